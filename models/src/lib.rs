@@ -1,1 +1,28 @@
-//! placeholder
+//! TacSushi model packages and the in-process policy pipeline.
+//!
+//! - [`package`]: a package directory (manifest, tokenizer, content hash) and the
+//!   preprocessing it defines ([`camera`], [`tactile`], [`text`]);
+//! - [`runtime`]: ONNX Runtime loading and execution providers;
+//! - [`pipeline`]: the four graphs run as one policy, with a batch axis;
+//! - [`worker`]: owner threads that serve a pipeline to many callers.
+//!
+//! The format is documented in `models/FORMAT.md`.
+
+pub mod camera;
+pub mod error;
+mod graphs;
+pub mod manifest;
+pub mod package;
+pub mod pipeline;
+pub mod runtime;
+pub mod tactile;
+pub mod text;
+pub mod worker;
+
+pub use camera::ImageData;
+pub use error::{InputError, LoadError, PackageError, RunError, RuntimeError};
+pub use manifest::{Fusion, Manifest};
+pub use package::{ModelPackage, ObservationRef, Prepared};
+pub use pipeline::{BatchOutput, Pipeline, StageTimes};
+pub use runtime::{Device, Runtime, RuntimeConfig};
+pub use worker::{InferenceHandle, JobOutput, WorkerConfig, WorkerPool};

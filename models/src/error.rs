@@ -1,0 +1,99 @@
+//! Errors of the model layer. Each names the file, section or tensor at fault so
+//! that a refused package tells its author exactly what to fix.
+
+use std::path::PathBuf;
+
+/// Loading or validating a model package failed.
+#[derive(Debug, thiserror::Error)]
+pub enum PackageError {
+    /// A file named by the package could not be read.
+    #[error("{path}: cannot read: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    /// `manifest.toml` is not valid TOML or does not match the schema.
+    #[error("{path}: {message}")]
+    Manifest { path: PathBuf, message: String },
+    /// The manifest parsed but a value is out of range or inconsistent.
+    #[error("{path}: [{section}] {message}")]
+    Invalid {
+        path: PathBuf,
+        section: String,
+        message: String,
+    },
+    /// The tokenizer file could not be loaded.
+    #[error("{path}: not a Hugging Face tokenizer.json: {message}")]
+    Tokenizer { path: PathBuf, message: String },
+    /// ONNX Runtime refused to load a graph.
+    #[error("{path}: ONNX Runtime cannot load the graph: {message}")]
+    Graph { path: PathBuf, message: String },
+    /// A graph's inputs or outputs do not match what the manifest declares.
+    #[error("{path}: tensor '{tensor}': {message}")]
+    Tensor {
+        path: PathBuf,
+        tensor: String,
+        message: String,
+    },
+}
+
+/// The ONNX Runtime library or an execution provider could not be set up.
+#[derive(Debug, thiserror::Error)]
+pub enum RuntimeError {
+    /// The shared library is missing or is not a usable ONNX Runtime.
+    #[error("cannot load ONNX Runtime from {path}: {message} (run `make setup` to install it, or pass --ort-lib / ORT_DYLIB_PATH)")]
+    Library { path: PathBuf, message: String },
+    /// `--device` could not be parsed.
+    #[error("unknown device '{0}': expected cpu, cuda[:N] or tensorrt[:N]")]
+    BadDevice(String),
+    /// The requested provider is not compiled into this binary.
+    #[error("device '{device}' needs a build with `--features {feature}` (and the onnxruntime-gpu library)")]
+    NotCompiled { device: String, feature: &'static str },
+    /// The requested provider could not be registered; we never fall back to CPU.
+    #[error("execution provider {device} could not be registered: {message}")]
+    Provider { device: String, message: String },
+    /// Creating the environment or thread pool failed.
+    #[error("ONNX Runtime environment: {0}")]
+    Environment(String),
+}
+
+/// Turning an observation into model inputs failed; `field` names the part at fault.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{field}: {message}")]
+pub struct InputError {
+    /// Path of the offending field, for example `images[0].data`.
+    pub field: String,
+    /// What was expected.
+    pub message: String,
+}
+
+impl InputError {
+    /// Builds an error for `field`.
+    pub fn new(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self { field: field.into(), message: message.into() }
+    }
+}
+
+/// Running the graphs failed (an ONNX Runtime error, or an output that broke its contract).
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// ONNX Runtime returned an error while running `graph`.
+    #[error("{graph}: {message}")]
+    Onnx { graph: &'static str, message: String },
+    /// The queue in front of the workers is full; try again later.
+    #[error("inference queue is full")]
+    Overloaded,
+    /// The inference worker has stopped.
+    #[error("inference worker stopped")]
+    WorkerGone,
+}
+
+/// Opening a package's graphs failed.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    #[error(transparent)]
+    Runtime(#[from] RuntimeError),
+    #[error(transparent)]
+    Package(#[from] PackageError),
+}

@@ -1,0 +1,200 @@
+//! ONNX Runtime set-up: load the shared library (ort `load-dynamic`), create one
+//! environment with one shared intra-op thread pool, and register the requested
+//! execution provider without any silent fallback to CPU.
+
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+use ort::environment::{Environment, GlobalThreadPoolOptions};
+use ort::session::builder::{GraphOptimizationLevel, SessionBuilder};
+
+use crate::error::RuntimeError;
+
+/// Where `make setup` puts the library, relative to the workspace root.
+pub const DEFAULT_ORT_LIB: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../.ort/lib/libonnxruntime.so");
+
+/// An ONNX Runtime execution provider, as given to `--device`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Device {
+    /// The default CPU provider.
+    Cpu,
+    /// CUDA on the given GPU ordinal.
+    Cuda(i32),
+    /// TensorRT on the given GPU ordinal.
+    TensorRt(i32),
+}
+
+impl FromStr for Device {
+    type Err = RuntimeError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let bad = || RuntimeError::BadDevice(s.to_owned());
+        let (kind, ordinal) = match s.split_once(':') {
+            Some((k, n)) => (k, n.parse::<i32>().ok().filter(|n| *n >= 0).ok_or_else(bad)?),
+            None => (s, 0),
+        };
+        match kind.to_ascii_lowercase().as_str() {
+            "cpu" if !s.contains(':') => Ok(Device::Cpu),
+            "cuda" => Ok(Device::Cuda(ordinal)),
+            "tensorrt" | "trt" => Ok(Device::TensorRt(ordinal)),
+            _ => Err(bad()),
+        }
+    }
+}
+
+impl fmt::Display for Device {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Device::Cpu => f.write_str("cpu"),
+            Device::Cuda(n) => write!(f, "cuda:{n}"),
+            Device::TensorRt(n) => write!(f, "tensorrt:{n}"),
+        }
+    }
+}
+
+/// How to set up ONNX Runtime.
+#[derive(Debug, Clone)]
+pub struct RuntimeConfig {
+    /// Path of `libonnxruntime.so`.
+    pub library: PathBuf,
+    /// Execution provider.
+    pub device: Device,
+    /// Threads of the one intra-op pool shared by every session (0 = one per core).
+    pub intra_threads: usize,
+}
+
+impl Default for RuntimeConfig {
+    fn default() -> Self {
+        Self { library: PathBuf::from(DEFAULT_ORT_LIB), device: Device::Cpu, intra_threads: 0 }
+    }
+}
+
+/// A loaded ONNX Runtime: the environment every session of the process shares.
+#[derive(Clone)]
+pub struct Runtime {
+    env: Environment,
+    device: Device,
+    version: String,
+}
+
+impl fmt::Debug for Runtime {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Runtime").field("device", &self.device).field("version", &self.version).finish()
+    }
+}
+
+impl Runtime {
+    /// Loads the library and builds the environment. Call first thing: with
+    /// `load-dynamic`, any other ort call before this would panic on a bad path.
+    ///
+    /// The library is loaded once per process; later calls reuse it.
+    pub fn init(config: &RuntimeConfig) -> Result<Self, RuntimeError> {
+        let path = absolute(&config.library);
+        if !path.is_file() {
+            return Err(RuntimeError::Library { path, message: "no such file".into() });
+        }
+        let lib_err = |message: String| RuntimeError::Library { path: path.clone(), message };
+        let builder = ort::init_from(&path).map_err(|e| lib_err(e.to_string()))?;
+        let version = ort::info().to_owned();
+        // One pool for all four sessions: separate spinning pools fight over the
+        // cores. Spinning is off because requests arrive in bursts, not back to back.
+        let pool = GlobalThreadPoolOptions::default()
+            .with_intra_threads(config.intra_threads)
+            .and_then(|p| p.with_inter_threads(1))
+            .and_then(|p| p.with_spin_control(false))
+            .map_err(|e| RuntimeError::Environment(e.to_string()))?;
+        let env = builder
+            .with_name("tacsushi")
+            .with_global_thread_pool(pool)
+            .build()
+            .map_err(|e| RuntimeError::Environment(e.to_string()))?;
+        Ok(Self { env, device: config.device, version })
+    }
+
+    /// The execution provider sessions run on.
+    pub fn device(&self) -> Device {
+        self.device
+    }
+
+    /// ONNX Runtime's build string, for logs.
+    pub fn version(&self) -> &str {
+        &self.version
+    }
+
+    /// A session builder with the project's options: full graph optimisation,
+    /// the shared pool, and the requested provider registered with
+    /// `error_on_failure` so a missing GPU stops start-up instead of falling back.
+    pub fn session_builder(&self) -> Result<SessionBuilder, RuntimeError> {
+        let env_err = |e: String| RuntimeError::Environment(e);
+        let builder = ort::session::Session::builder(&self.env)
+            .map_err(|e| env_err(e.to_string()))?
+            .with_optimization_level(GraphOptimizationLevel::All)
+            .map_err(|e| env_err(e.to_string()))?
+            .with_intra_op_spinning(false)
+            .map_err(|e| env_err(e.to_string()))?;
+        self.register_provider(builder)
+    }
+
+    #[allow(clippy::needless_return)]
+    fn register_provider(&self, builder: SessionBuilder) -> Result<SessionBuilder, RuntimeError> {
+        match self.device {
+            Device::Cpu => Ok(builder),
+            Device::Cuda(_id) => {
+                #[cfg(feature = "cuda")]
+                {
+                    let ep = ort::ep::CUDA::default().with_device_id(_id).build().error_on_failure();
+                    return builder.with_execution_providers([ep]).map_err(|e| self.provider_err(e.to_string()));
+                }
+                #[cfg(not(feature = "cuda"))]
+                Err(RuntimeError::NotCompiled { device: self.device.to_string(), feature: "cuda" })
+            }
+            Device::TensorRt(_id) => {
+                #[cfg(feature = "tensorrt")]
+                {
+                    let ep = ort::ep::TensorRT::default().with_device_id(_id).build().error_on_failure();
+                    return builder.with_execution_providers([ep]).map_err(|e| self.provider_err(e.to_string()));
+                }
+                #[cfg(not(feature = "tensorrt"))]
+                Err(RuntimeError::NotCompiled { device: self.device.to_string(), feature: "tensorrt" })
+            }
+        }
+    }
+
+    #[allow(dead_code)]
+    fn provider_err(&self, message: String) -> RuntimeError {
+        RuntimeError::Provider { device: self.device.to_string(), message }
+    }
+}
+
+fn absolute(path: &Path) -> PathBuf {
+    if path.is_absolute() {
+        path.to_owned()
+    } else {
+        std::env::current_dir().map(|d| d.join(path)).unwrap_or_else(|_| path.to_owned())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn parses_devices() {
+        assert_eq!("cpu".parse::<Device>().unwrap(), Device::Cpu);
+        assert_eq!("cuda".parse::<Device>().unwrap(), Device::Cuda(0));
+        assert_eq!("cuda:1".parse::<Device>().unwrap(), Device::Cuda(1));
+        assert_eq!("tensorrt:2".parse::<Device>().unwrap(), Device::TensorRt(2));
+        for bad in ["gpu", "cuda:-1", "cuda:x", "cpu:0", ""] {
+            assert!(bad.parse::<Device>().is_err(), "{bad}");
+        }
+        assert_eq!(Device::Cuda(3).to_string(), "cuda:3");
+    }
+
+    #[test]
+    fn missing_library_is_an_error_naming_path_and_fix() {
+        let cfg = RuntimeConfig { library: "/nonexistent/libonnxruntime.so".into(), ..Default::default() };
+        let msg = Runtime::init(&cfg).unwrap_err().to_string();
+        assert!(msg.contains("/nonexistent/libonnxruntime.so") && msg.contains("make setup"), "{msg}");
+    }
+}
