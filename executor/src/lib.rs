@@ -1,1 +1,9 @@
-//! placeholder
+//! Robot-side safety core for the Shadow Dexterous Hand Lite.
+//!
+//! [`hand`] holds the hand model (joint and actuator tables, forward
+//! kinematics, self-collision); [`guard`] is the filter every action chunk
+//! passes before any target reaches the driver.
+
+#![warn(missing_docs)]
+
+pub mod hand;

@@ -25,4 +25,4 @@ pub use manifest::{Fusion, Manifest};
 pub use package::{ModelPackage, ObservationRef, Prepared};
 pub use pipeline::{BatchOutput, Pipeline, StageTimes};
 pub use runtime::{Device, Runtime, RuntimeConfig};
-pub use worker::{InferenceHandle, JobOutput, WorkerConfig, WorkerPool};
+pub use worker::{InferenceHandle, JobOutput, Pending, WorkerConfig, WorkerPool};

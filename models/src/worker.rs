@@ -45,16 +45,32 @@ pub struct JobOutput {
     pub batch_size: usize,
 }
 
+enum Message {
+    Job(Job),
+    /// Sent once per worker by [`WorkerPool::shutdown`], behind every queued job.
+    Stop,
+}
+
 struct Job {
     prepared: Prepared,
     submitted: Instant,
     reply: oneshot::Sender<Result<JobOutput, RunError>>,
 }
 
+/// A submitted job. Dropping it abandons the job; the worker then skips it.
+pub struct Pending(oneshot::Receiver<Result<JobOutput, RunError>>);
+
+impl Pending {
+    /// Waits for the job's result.
+    pub async fn wait(self) -> Result<JobOutput, RunError> {
+        self.0.await.map_err(|_| RunError::WorkerGone)?
+    }
+}
+
 /// Submits jobs to the pool. Cheap to clone.
 #[derive(Clone)]
 pub struct InferenceHandle {
-    tx: Sender<Job>,
+    tx: Sender<Message>,
     package: Arc<ModelPackage>,
 }
 
@@ -71,7 +87,7 @@ impl WorkerPool {
     pub fn start(package: Arc<ModelPackage>, runtime: &Runtime, config: WorkerConfig) -> Result<Self, LoadError> {
         let workers = config.workers.max(1);
         let max_batch = config.max_batch.max(1);
-        let (tx, rx) = crossbeam_channel::bounded::<Job>(config.queue_capacity.max(1));
+        let (tx, rx) = crossbeam_channel::bounded::<Message>(config.queue_capacity.max(1));
         let mut threads = Vec::with_capacity(workers);
         for i in 0..workers {
             let mut pipeline = Pipeline::load(package.clone(), runtime)?;
@@ -98,10 +114,13 @@ impl WorkerPool {
         self.handle.clone()
     }
 
-    /// Closes the queue and waits for the workers to finish what was queued.
+    /// Lets the workers finish what is queued, then stops them and waits.
+    /// Jobs submitted afterwards fail with [`RunError::WorkerGone`].
     pub fn shutdown(self) {
         let Self { handle, threads } = self;
-        drop(handle);
+        for _ in &threads {
+            let _ = handle.tx.send(Message::Stop);
+        }
         for t in threads {
             let _ = t.join();
         }
@@ -122,35 +141,49 @@ impl InferenceHandle {
     /// Queues `prepared` and waits for its chunk. Fails fast with
     /// [`RunError::Overloaded`] when the queue is full.
     pub async fn infer(&self, prepared: Prepared) -> Result<JobOutput, RunError> {
+        self.submit(prepared)?.wait().await
+    }
+
+    /// Queues `prepared` now and returns the pending result, so a caller can
+    /// keep working (a session keeps reading samples) while it computes.
+    pub fn submit(&self, prepared: Prepared) -> Result<Pending, RunError> {
         let (reply, rx) = oneshot::channel();
         let job = Job { prepared, submitted: Instant::now(), reply };
-        self.tx.try_send(job).map_err(|e| match e {
+        self.tx.try_send(Message::Job(job)).map_err(|e| match e {
             TrySendError::Full(_) => RunError::Overloaded,
             TrySendError::Disconnected(_) => RunError::WorkerGone,
         })?;
-        rx.await.map_err(|_| RunError::WorkerGone)?
+        Ok(Pending(rx))
     }
 
     /// Blocking form of [`infer`](Self::infer), for callers outside an async runtime.
     pub fn infer_blocking(&self, prepared: Prepared) -> Result<JobOutput, RunError> {
         let (reply, rx) = oneshot::channel();
         let job = Job { prepared, submitted: Instant::now(), reply };
-        self.tx.send(job).map_err(|_| RunError::WorkerGone)?;
+        self.tx.send(Message::Job(job)).map_err(|_| RunError::WorkerGone)?;
         rx.blocking_recv().map_err(|_| RunError::WorkerGone)?
     }
 }
 
-fn run_worker(mut pipeline: Pipeline, rx: Receiver<Job>, max_batch: usize) {
+fn run_worker(mut pipeline: Pipeline, rx: Receiver<Message>, max_batch: usize) {
     let chunk_len = {
         let c = &pipeline.package().manifest().chunk;
         c.horizon * c.action_dim
     };
     let mut jobs: Vec<Job> = Vec::with_capacity(max_batch);
-    while let Ok(first) = rx.recv() {
-        jobs.push(first);
+    let mut stopping = false;
+    while !stopping {
+        match rx.recv() {
+            Ok(Message::Job(job)) => jobs.push(job),
+            Ok(Message::Stop) | Err(_) => break,
+        }
         while jobs.len() < max_batch {
             match rx.try_recv() {
-                Ok(job) => jobs.push(job),
+                Ok(Message::Job(job)) => jobs.push(job),
+                Ok(Message::Stop) => {
+                    stopping = true;
+                    break;
+                }
                 Err(_) => break,
             }
         }

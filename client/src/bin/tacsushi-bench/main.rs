@@ -1,0 +1,132 @@
+//! `tacsushi-bench`: probes and (later) loads a TacSushi policy server.
+//!
+//! One module per mode; today only `probe`.
+
+mod probe;
+mod stats;
+
+use std::process::ExitCode;
+use std::time::Duration;
+
+use clap::{Args, Parser, Subcommand};
+use tacsushi_client::{ClientError, ConnectOptions, PolicyConnection};
+
+/// Exercise a TacSushi policy server over gRPC and report what a robot would see.
+///
+/// Exit status: 0 everything succeeded; 1 a call failed (connection, RPC,
+/// contract violation, step-index mismatch); 2 usage error.
+#[derive(Debug, Parser)]
+#[command(name = "tacsushi-bench", version, propagate_version = true)]
+struct Cli {
+    #[command(flatten)]
+    conn: ConnArgs,
+
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// Connection settings shared by every mode.
+#[derive(Debug, Args)]
+#[command(next_help_heading = "Connection")]
+struct ConnArgs {
+    /// Server URL (http://host:port; TLS is not supported yet).
+    #[arg(
+        long,
+        global = true,
+        env = "TACSUSHI_SERVER",
+        default_value = "http://127.0.0.1:50051"
+    )]
+    server: String,
+
+    /// Bearer token sent as `authorization: Bearer <token>` on every call.
+    #[arg(long, global = true, env = "TACSUSHI_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+
+    /// Connection timeout in milliseconds.
+    #[arg(long, global = true, default_value_t = 5000, value_name = "MS")]
+    connect_timeout_ms: u64,
+}
+
+impl ConnArgs {
+    fn options(&self) -> ConnectOptions {
+        ConnectOptions {
+            connect_timeout: Duration::from_millis(self.connect_timeout_ms),
+            token: self.token.clone(),
+            ..ConnectOptions::default()
+        }
+    }
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Fetch the spec, run a few Predict calls and one Session, and report
+    /// chunk contents and latency (client round trip and server stages).
+    #[command(long_about = probe::LONG_ABOUT)]
+    Probe(probe::ProbeArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()
+    {
+        Ok(rt) => rt,
+        Err(e) => {
+            eprintln!("error: cannot start the async runtime: {e}");
+            return ExitCode::from(1);
+        }
+    };
+    let json = match &cli.command {
+        Command::Probe(a) => a.json,
+    };
+    match runtime.block_on(run(&cli)) {
+        Ok(true) => ExitCode::SUCCESS,
+        Ok(false) => ExitCode::from(1),
+        Err(err) => {
+            report_fatal(&cli.conn.server, &err, json);
+            ExitCode::from(1)
+        }
+    }
+}
+
+/// Runs the chosen mode; `Ok(false)` means it ran but some call failed.
+async fn run(cli: &Cli) -> anyhow::Result<bool> {
+    let conn = PolicyConnection::connect(&cli.conn.server, cli.conn.options()).await?;
+    match &cli.command {
+        Command::Probe(args) => probe::run(&conn, args).await,
+    }
+}
+
+/// Prints a fatal error as one clear line (and a JSON object with `--json`).
+fn report_fatal(url: &str, err: &anyhow::Error, json: bool) {
+    let line = match err.downcast_ref::<ClientError>() {
+        Some(e @ ClientError::Connect { .. }) => format!(
+            "{e}. Is the policy server running? Start it with `make demo` or `tacsushi-server` \
+             (or point --server / TACSUSHI_SERVER at it)."
+        ),
+        Some(
+            e @ ClientError::Status {
+                code: tonic::Code::Unavailable,
+                ..
+            },
+        ) => format!(
+            "{url} is unavailable ({e}). Is the policy server running? Start it with `make demo` \
+             or `tacsushi-server`."
+        ),
+        _ => format!("{err:#}"),
+    };
+    eprintln!("error: {line}");
+    if json {
+        let obj = serde_json::json!({ "server": url, "ok": false, "errors": [line] });
+        println!("{obj}");
+    }
+}

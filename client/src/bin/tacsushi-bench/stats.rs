@@ -1,0 +1,108 @@
+//! Small latency statistics shared by the bench modes.
+
+use std::time::Duration;
+
+use serde::Serialize;
+use tacsushi_client::proto::StageDurations;
+
+/// Nearest-rank percentile of a sorted slice (`q` in 0..=1).
+pub fn percentile<T: Copy>(sorted: &[T], q: f64) -> Option<T> {
+    if sorted.is_empty() {
+        return None;
+    }
+    let rank = (q.clamp(0.0, 1.0) * sorted.len() as f64).ceil() as usize;
+    Some(sorted[rank.saturating_sub(1).min(sorted.len() - 1)])
+}
+
+/// Client round-trip summary in milliseconds.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct RttSummary {
+    /// Median.
+    pub p50: f64,
+    /// 90th percentile.
+    pub p90: f64,
+    /// Maximum.
+    pub max: f64,
+}
+
+impl RttSummary {
+    /// Summary of `samples`, `None` when empty.
+    pub fn of(samples: &[Duration]) -> Option<Self> {
+        let mut ms: Vec<f64> = samples.iter().map(|d| d.as_secs_f64() * 1e3).collect();
+        ms.sort_by(f64::total_cmp);
+        Some(RttSummary {
+            p50: percentile(&ms, 0.5)?,
+            p90: percentile(&ms, 0.9)?,
+            max: *ms.last()?,
+        })
+    }
+}
+
+/// Median of each server stage duration, microseconds.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct StageMedians {
+    /// `StageDurations.queue_us`.
+    pub queue: u64,
+    /// `StageDurations.preprocess_us`.
+    pub preprocess: u64,
+    /// `StageDurations.backbone_us`.
+    pub backbone: u64,
+    /// `StageDurations.tactile_encoder_us`.
+    pub tactile_encoder: u64,
+    /// `StageDurations.fusion_us`.
+    pub fusion: u64,
+    /// `StageDurations.head_us`.
+    pub head: u64,
+    /// `StageDurations.total_us`.
+    pub total: u64,
+    /// `StageDurations.batch_size`.
+    pub batch_size: u64,
+}
+
+impl StageMedians {
+    /// Medians over `timings`, `None` when empty.
+    pub fn of(timings: &[StageDurations]) -> Option<Self> {
+        let med = |f: fn(&StageDurations) -> u64| {
+            let mut v: Vec<u64> = timings.iter().map(f).collect();
+            v.sort_unstable();
+            percentile(&v, 0.5)
+        };
+        Some(StageMedians {
+            queue: med(|t| t.queue_us)?,
+            preprocess: med(|t| t.preprocess_us)?,
+            backbone: med(|t| t.backbone_us)?,
+            tactile_encoder: med(|t| t.tactile_encoder_us)?,
+            fusion: med(|t| t.fusion_us)?,
+            head: med(|t| t.head_us)?,
+            total: med(|t| t.total_us)?,
+            batch_size: med(|t| u64::from(t.batch_size))?,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearest_rank() {
+        let v: Vec<u32> = (1..=10).collect();
+        assert_eq!(percentile(&v, 0.5), Some(5));
+        assert_eq!(percentile(&v, 0.9), Some(9));
+        assert_eq!(percentile(&v, 1.0), Some(10));
+        assert_eq!(percentile(&v, 0.0), Some(1));
+        assert_eq!(percentile::<u32>(&[], 0.5), None);
+        assert_eq!(percentile(&[7], 0.9), Some(7));
+    }
+
+    #[test]
+    fn rtt_summary() {
+        let d: Vec<Duration> = [3, 1, 2]
+            .iter()
+            .map(|&ms| Duration::from_millis(ms))
+            .collect();
+        let s = RttSummary::of(&d).unwrap();
+        assert_eq!((s.p50, s.max), (2.0, 3.0));
+        assert!(RttSummary::of(&[]).is_none());
+    }
+}

@@ -1,0 +1,355 @@
+//! Connecting to a policy server and the unary calls (`GetSpec`, `Predict`).
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use tacsushi_proto::v1::policy_client::PolicyClient;
+use tacsushi_proto::v1::{GetSpecRequest, ModelSpec, Observation, PredictRequest, SessionOpen};
+use tokio::sync::OnceCell;
+use tonic::metadata::{Ascii, MetadataValue};
+use tonic::service::Interceptor;
+use tonic::service::interceptor::InterceptedService;
+use tonic::transport::{Channel, Endpoint};
+
+use crate::error::{BoxError, ClientError, Result};
+use crate::session::{self, SessionHandle};
+use crate::validate::{validate_chunk, validate_spec};
+use tacsushi_proto::v1::Chunk;
+
+/// Default receive limit: 16 MiB (tonic's own default is 4 MiB).
+pub const DEFAULT_MAX_DECODE_BYTES: usize = 16 * 1024 * 1024;
+
+/// How to connect. Build with `ConnectOptions { field: value, ..Default::default() }`.
+///
+/// TLS is not supported yet: `https://` URLs are refused. A later version adds
+/// TLS fields here; the bearer token is already implemented.
+#[derive(Debug, Clone)]
+pub struct ConnectOptions {
+    /// Limit for establishing the connection (TCP connect and HTTP/2 handshake).
+    /// Default 5 s.
+    pub connect_timeout: Duration,
+    /// Disable Nagle's algorithm (small messages go out at once). Default true.
+    pub tcp_nodelay: bool,
+    /// Interval of HTTP/2 keepalive pings; `None` disables them. Default 10 s.
+    pub keepalive_interval: Option<Duration>,
+    /// How long to wait for a keepalive ping's answer before the connection is
+    /// considered dead. Default 20 s.
+    pub keepalive_timeout: Duration,
+    /// Send keepalive pings even when no call is in flight. Default true.
+    pub keepalive_while_idle: bool,
+    /// Largest message the client accepts, in bytes. Default 16 MiB.
+    pub max_decode_bytes: usize,
+    /// Bearer token; when set, every call carries
+    /// `authorization: Bearer <token>` metadata. Default none.
+    pub token: Option<String>,
+    /// Capacity of a session's outgoing message queue (samples and chunk
+    /// requests). When full, [`SessionHandle::send_sample`] waits. Default 64.
+    pub session_buffer: usize,
+    /// Limit for a session's handshake (`SessionOpen` to `SessionReady`).
+    /// Default 10 s.
+    pub session_open_timeout: Duration,
+}
+
+impl Default for ConnectOptions {
+    fn default() -> Self {
+        ConnectOptions {
+            connect_timeout: Duration::from_secs(5),
+            tcp_nodelay: true,
+            keepalive_interval: Some(Duration::from_secs(10)),
+            keepalive_timeout: Duration::from_secs(20),
+            keepalive_while_idle: true,
+            max_decode_bytes: DEFAULT_MAX_DECODE_BYTES,
+            token: None,
+            session_buffer: 64,
+            session_open_timeout: Duration::from_secs(10),
+        }
+    }
+}
+
+/// Interceptor that adds `authorization: Bearer <token>` to every call when a
+/// token is configured, and does nothing otherwise.
+#[derive(Debug, Clone, Default)]
+pub struct BearerAuth {
+    header: Option<MetadataValue<Ascii>>,
+}
+
+impl BearerAuth {
+    /// An interceptor for `token` (`None`: no header).
+    ///
+    /// Fails with [`ClientError::InvalidOptions`] when the token contains
+    /// characters not allowed in an HTTP header value.
+    pub fn new(token: Option<&str>) -> Result<Self> {
+        let header = match token {
+            None => None,
+            Some(t) => {
+                let mut value: MetadataValue<Ascii> =
+                    format!("Bearer {t}").try_into().map_err(|_| {
+                        ClientError::InvalidOptions(
+                            "token contains characters not allowed in an HTTP header".to_owned(),
+                        )
+                    })?;
+                value.set_sensitive(true);
+                Some(value)
+            }
+        };
+        Ok(BearerAuth { header })
+    }
+}
+
+impl Interceptor for BearerAuth {
+    fn call(
+        &mut self,
+        mut request: tonic::Request<()>,
+    ) -> std::result::Result<tonic::Request<()>, tonic::Status> {
+        if let Some(value) = &self.header {
+            request
+                .metadata_mut()
+                .insert("authorization", value.clone());
+        }
+        Ok(request)
+    }
+}
+
+/// The generated client as this crate configures it (with [`BearerAuth`]).
+/// Available through [`PolicyConnection::raw`] for calls that must bypass the
+/// client's checks (for example negative tests sending malformed requests).
+pub type RawClient = PolicyClient<InterceptedService<Channel, BearerAuth>>;
+
+/// A connection to a policy server.
+///
+/// Cheap to clone; clones share the HTTP/2 connection and the cached spec, and
+/// may be used from several tasks at once (calls are multiplexed).
+#[derive(Debug, Clone)]
+pub struct PolicyConnection {
+    client: RawClient,
+    url: Arc<str>,
+    spec: Arc<OnceCell<Arc<ModelSpec>>>,
+    session_buffer: usize,
+    session_open_timeout: Duration,
+}
+
+impl PolicyConnection {
+    /// Connects to `url` (`http://host:port`).
+    ///
+    /// Fails with [`ClientError::InvalidUrl`] for a malformed URL or an
+    /// unsupported scheme (`https` until TLS is added), and with
+    /// [`ClientError::Connect`] when the server cannot be reached within
+    /// `opts.connect_timeout`. The spec is not fetched here; see [`Self::spec`].
+    pub async fn connect(url: &str, opts: ConnectOptions) -> Result<Self> {
+        let endpoint = endpoint(url, &opts)?;
+        let channel = match tokio::time::timeout(opts.connect_timeout, endpoint.connect()).await {
+            Ok(Ok(channel)) => channel,
+            Ok(Err(source)) => {
+                return Err(ClientError::Connect {
+                    url: url.to_owned(),
+                    source: Box::new(source),
+                });
+            }
+            Err(_elapsed) => {
+                let source: BoxError = Box::new(std::io::Error::new(
+                    std::io::ErrorKind::TimedOut,
+                    format!("no connection within {:?}", opts.connect_timeout),
+                ));
+                return Err(ClientError::Connect {
+                    url: url.to_owned(),
+                    source,
+                });
+            }
+        };
+        Self::from_channel(channel, url, &opts)
+    }
+
+    /// Wraps an existing tonic [`Channel`] (for example one built with
+    /// `Endpoint::connect_with_connector` over an in-process transport).
+    /// `url` is only used in messages. The transport settings of `opts` are
+    /// ignored; the token, receive limit and session settings apply.
+    pub fn from_channel(channel: Channel, url: &str, opts: &ConnectOptions) -> Result<Self> {
+        let auth = BearerAuth::new(opts.token.as_deref())?;
+        let client = PolicyClient::with_interceptor(channel, auth)
+            .max_decoding_message_size(opts.max_decode_bytes);
+        Ok(PolicyConnection {
+            client,
+            url: Arc::from(url),
+            spec: Arc::new(OnceCell::new()),
+            session_buffer: opts.session_buffer.max(1),
+            session_open_timeout: opts.session_open_timeout,
+        })
+    }
+
+    /// The URL this connection was made to.
+    pub fn url(&self) -> &str {
+        &self.url
+    }
+
+    /// A clone of the underlying generated client (no spec caching, no chunk
+    /// validation).
+    pub fn raw(&self) -> RawClient {
+        self.client.clone()
+    }
+
+    /// The served model's spec. Fetched with `GetSpec` on first use, checked
+    /// with [`validate_spec`], then cached for the life of the connection (and
+    /// its clones).
+    pub async fn spec(&self) -> Result<Arc<ModelSpec>> {
+        let spec = self
+            .spec
+            .get_or_try_init(|| async {
+                let mut client = self.client.clone();
+                let spec = client.get_spec(GetSpecRequest {}).await?.into_inner();
+                validate_spec(&spec)?;
+                Ok::<_, ClientError>(Arc::new(spec))
+            })
+            .await?;
+        Ok(Arc::clone(spec))
+    }
+
+    /// Stateless inference: one observation in, one chunk out.
+    ///
+    /// `timeout` is sent to the server as `grpc-timeout` and enforced on the
+    /// client too; a miss surfaces as a [`ClientError::Status`] for which
+    /// [`ClientError::is_deadline_miss`] is true (`CANCELLED` or
+    /// `DEADLINE_EXCEEDED`).
+    ///
+    /// The reply is checked: its shape must match the spec ([`validate_chunk`])
+    /// and its `step_index` must echo the observation's, else
+    /// [`ClientError::Protocol`]. The first call also fetches the spec.
+    pub async fn predict(
+        &self,
+        observation: Observation,
+        timeout: Option<Duration>,
+    ) -> Result<Chunk> {
+        let spec = self.spec().await?;
+        let step_index = observation.step_index;
+        let mut request = tonic::Request::new(PredictRequest {
+            observation: Some(observation),
+        });
+        if let Some(t) = timeout {
+            request.set_timeout(t);
+        }
+        let mut client = self.client.clone();
+        let chunk = client.predict(request).await?.into_inner();
+        validate_chunk(&spec, &chunk)?;
+        if chunk.step_index != step_index {
+            return Err(ClientError::protocol(format!(
+                "Predict for step {step_index} answered with a chunk for step {}",
+                chunk.step_index
+            )));
+        }
+        Ok(chunk)
+    }
+
+    /// Opens a `Session` stream: sends `SessionOpen { instruction,
+    /// actuator_names }` and waits (at most
+    /// [`ConnectOptions::session_open_timeout`]) for `SessionReady`.
+    ///
+    /// `actuator_names` is the caller's actuator order; the server refuses a
+    /// session whose order differs from the model's. See [`SessionHandle`].
+    pub async fn open_session(
+        &self,
+        instruction: impl Into<String>,
+        actuator_names: Vec<String>,
+    ) -> Result<SessionHandle> {
+        let open = SessionOpen {
+            instruction: instruction.into(),
+            actuator_names,
+        };
+        session::open(
+            self.client.clone(),
+            open,
+            self.session_buffer,
+            self.session_open_timeout,
+        )
+        .await
+    }
+}
+
+/// Parses and checks `url` and applies the transport options.
+fn endpoint(url: &str, opts: &ConnectOptions) -> Result<Endpoint> {
+    let invalid = |reason: &str| ClientError::InvalidUrl {
+        url: url.to_owned(),
+        reason: reason.to_owned(),
+    };
+    let endpoint = Endpoint::from_shared(url.to_owned())
+        .map_err(|_| invalid("not a valid URI; expected http://host:port"))?;
+    match endpoint.uri().scheme_str() {
+        Some("http") => {}
+        Some("https") => {
+            return Err(invalid(
+                "TLS is not supported by this client yet; use http://",
+            ));
+        }
+        Some(_) => return Err(invalid("unsupported scheme; expected http://host:port")),
+        None => return Err(invalid("missing scheme; expected http://host:port")),
+    }
+    if endpoint.uri().host().is_none_or(str::is_empty) {
+        return Err(invalid("missing host; expected http://host:port"));
+    }
+    let mut endpoint = endpoint
+        .connect_timeout(opts.connect_timeout)
+        .tcp_nodelay(opts.tcp_nodelay)
+        .keep_alive_timeout(opts.keepalive_timeout)
+        .keep_alive_while_idle(opts.keepalive_while_idle);
+    if let Some(interval) = opts.keepalive_interval {
+        endpoint = endpoint.http2_keep_alive_interval(interval);
+    }
+    Ok(endpoint)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn refuses_bad_urls() {
+        let opts = ConnectOptions::default();
+        for url in [
+            "127.0.0.1:50051",
+            "https://127.0.0.1:50051",
+            "ftp://x:1",
+            "not a url",
+            "http://",
+        ] {
+            assert!(
+                matches!(endpoint(url, &opts), Err(ClientError::InvalidUrl { .. })),
+                "{url} should be refused"
+            );
+        }
+        assert!(endpoint("http://127.0.0.1:50051", &opts).is_ok());
+        assert!(endpoint("http://localhost:50051", &opts).is_ok());
+    }
+
+    #[test]
+    fn bearer_header_is_added_only_with_a_token() {
+        let mut none = BearerAuth::new(None).unwrap();
+        let req = none.call(tonic::Request::new(())).unwrap();
+        assert!(req.metadata().get("authorization").is_none());
+
+        let mut some = BearerAuth::new(Some("s3cret")).unwrap();
+        let req = some.call(tonic::Request::new(())).unwrap();
+        assert_eq!(
+            req.metadata().get("authorization").unwrap(),
+            "Bearer s3cret"
+        );
+
+        assert!(matches!(
+            BearerAuth::new(Some("bad\ntoken")),
+            Err(ClientError::InvalidOptions(_))
+        ));
+    }
+
+    #[tokio::test]
+    async fn connection_refused_is_a_connect_error() {
+        // Bind then drop a listener to get a port that is (almost surely) closed.
+        let port = {
+            let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+            l.local_addr().unwrap().port()
+        };
+        let url = format!("http://127.0.0.1:{port}");
+        let err = PolicyConnection::connect(&url, ConnectOptions::default())
+            .await
+            .unwrap_err();
+        assert!(matches!(err, ClientError::Connect { .. }), "{err:?}");
+        assert!(err.to_string().contains(&url), "{err}");
+        assert!(err.is_unavailable());
+    }
+}

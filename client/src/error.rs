@@ -1,0 +1,178 @@
+//! The client's typed error.
+//!
+//! Every failure a caller can see is one of these variants, so a robot-side
+//! controller can decide what to do (retry, hold position, abort) from the
+//! variant and the gRPC code rather than from a string.
+
+use tonic::Code;
+
+/// A boxed error, as a connection failure's cause.
+pub type BoxError = Box<dyn std::error::Error + Send + Sync + 'static>;
+
+/// Errors returned by [`crate::PolicyConnection`] and [`crate::SessionHandle`].
+#[derive(Debug, thiserror::Error)]
+pub enum ClientError {
+    /// The server URL could not be used (bad syntax, unsupported scheme).
+    #[error("invalid server URL {url:?}: {reason}")]
+    InvalidUrl {
+        /// The URL as given.
+        url: String,
+        /// What is wrong with it.
+        reason: String,
+    },
+
+    /// A [`crate::ConnectOptions`] value could not be used (for example a
+    /// token with characters that are not allowed in an HTTP header).
+    #[error("invalid connect options: {0}")]
+    InvalidOptions(String),
+
+    /// The TCP/HTTP2 connection to the server could not be established.
+    #[error("cannot connect to {url}: {}", root_cause(.source.as_ref()))]
+    Connect {
+        /// The URL we tried.
+        url: String,
+        /// The transport error from tonic, or a timeout.
+        #[source]
+        source: BoxError,
+    },
+
+    /// The server (or the transport) answered a call with a non-OK gRPC status.
+    #[error("server returned {code:?}: {message}")]
+    Status {
+        /// The gRPC status code.
+        code: Code,
+        /// The status message (names the field at fault for INVALID_ARGUMENT).
+        message: String,
+    },
+
+    /// A session message was refused by the server with a `MessageError`
+    /// (the session itself goes on).
+    #[error("server rejected step {step_index} ({}): {field}: {message}", Code::from_i32(*.code).description())]
+    Rejected {
+        /// Field at fault, for example `chunk_request.images`.
+        field: String,
+        /// What the server expected.
+        message: String,
+        /// gRPC status code number (3 = INVALID_ARGUMENT, 9 = FAILED_PRECONDITION, ...).
+        code: i32,
+        /// Step index of the refused message.
+        step_index: u64,
+    },
+
+    /// The server broke the contract: a chunk of the wrong shape, a session
+    /// reply out of order, a missing `SessionReady`, ...
+    #[error("protocol violation by the server: {0}")]
+    Protocol(String),
+
+    /// The session stream is closed (by [`crate::SessionHandle::close`], or the
+    /// server ended it) and cannot carry more messages.
+    #[error("session closed")]
+    SessionClosed,
+}
+
+impl ClientError {
+    /// True when the call missed its deadline.
+    ///
+    /// tonic reports a server-side timeout as `CANCELLED` and a client-side
+    /// one as `DEADLINE_EXCEEDED` (or `CANCELLED` from its own timeout layer),
+    /// so both count as a miss. A session `MessageError` carrying either code
+    /// counts as well.
+    pub fn is_deadline_miss(&self) -> bool {
+        match self {
+            ClientError::Status { code, .. } => is_deadline_code(*code),
+            ClientError::Rejected { code, .. } => is_deadline_code(Code::from_i32(*code)),
+            _ => false,
+        }
+    }
+
+    /// The gRPC code of a `Status` or `Rejected` error, if it is one.
+    pub fn code(&self) -> Option<Code> {
+        match self {
+            ClientError::Status { code, .. } => Some(*code),
+            ClientError::Rejected { code, .. } => Some(Code::from_i32(*code)),
+            _ => None,
+        }
+    }
+
+    /// True for connection-level failures: the URL could not be reached or
+    /// the status is `UNAVAILABLE`.
+    pub fn is_unavailable(&self) -> bool {
+        matches!(self, ClientError::Connect { .. })
+            || matches!(
+                self,
+                ClientError::Status {
+                    code: Code::Unavailable,
+                    ..
+                }
+            )
+    }
+
+    /// Shorthand for a [`ClientError::Protocol`] error.
+    pub(crate) fn protocol(msg: impl Into<String>) -> Self {
+        ClientError::Protocol(msg.into())
+    }
+}
+
+fn is_deadline_code(code: Code) -> bool {
+    matches!(code, Code::DeadlineExceeded | Code::Cancelled)
+}
+
+impl From<tonic::Status> for ClientError {
+    fn from(status: tonic::Status) -> Self {
+        ClientError::Status {
+            code: status.code(),
+            message: status.message().to_owned(),
+        }
+    }
+}
+
+/// The innermost error message of a chain (tonic's transport error alone
+/// only says "transport error"; the cause, such as "Connection refused", is
+/// deeper).
+fn root_cause(err: &(dyn std::error::Error + 'static)) -> String {
+    let mut cur = err;
+    while let Some(next) = cur.source() {
+        cur = next;
+    }
+    cur.to_string()
+}
+
+/// Result alias for this crate.
+pub type Result<T, E = ClientError> = std::result::Result<T, E>;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn deadline_miss_counts_cancelled_and_deadline_exceeded() {
+        let cancelled: ClientError = tonic::Status::cancelled("Timeout expired").into();
+        let deadline: ClientError = tonic::Status::deadline_exceeded("late").into();
+        let invalid: ClientError = tonic::Status::invalid_argument("observation.images").into();
+        assert!(cancelled.is_deadline_miss());
+        assert!(deadline.is_deadline_miss());
+        assert!(!invalid.is_deadline_miss());
+        assert!(!ClientError::SessionClosed.is_deadline_miss());
+        let rejected = ClientError::Rejected {
+            field: "chunk_request".into(),
+            message: "late".into(),
+            code: Code::DeadlineExceeded as i32,
+            step_index: 3,
+        };
+        assert!(rejected.is_deadline_miss());
+    }
+
+    #[test]
+    fn status_keeps_code_and_message() {
+        let err: ClientError =
+            tonic::Status::invalid_argument("observation.joint_positions: want 16").into();
+        match &err {
+            ClientError::Status { code, message } => {
+                assert_eq!(*code, Code::InvalidArgument);
+                assert_eq!(message, "observation.joint_positions: want 16");
+            }
+            other => panic!("unexpected {other:?}"),
+        }
+        assert_eq!(err.code(), Some(Code::InvalidArgument));
+    }
+}

@@ -1,0 +1,71 @@
+#!/usr/bin/env bash
+# One-time, idempotent set-up of everything the project needs beyond cargo:
+#   .ort/lib/libonnxruntime.so  ONNX Runtime from the pinned PyPI wheel (sha256-checked)
+#   .venv/                      Python with the pinned generator packages
+#   models/generated/{tiny,small,...}   reference model packages (seeded random weights)
+# Called by `make demo`, `make test` and `make bench`; safe to run again.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+ORT_VERSION=1.31.1
+ORT_WHEEL="onnxruntime-${ORT_VERSION}-cp311-cp311-manylinux_2_28_x86_64.whl"
+ORT_SHA256=5752bd508126ae7c49894d3b9d2e83f0c3d487319246d04c444b393308d7ad7f
+PYTHON=${PYTHON:-python3}
+
+say() { printf '[setup] %s\n' "$*" >&2; }
+
+install_ort() {
+  local lib=.ort/lib/libonnxruntime.so.${ORT_VERSION}
+  if [[ -f $lib && -L .ort/lib/libonnxruntime.so ]]; then return; fi
+  say "ONNX Runtime ${ORT_VERSION}: fetching ${ORT_WHEEL} from PyPI"
+  mkdir -p .cache/wheels .ort/lib
+  local whl=.cache/wheels/${ORT_WHEEL}
+  if [[ ! -f $whl ]] || ! echo "${ORT_SHA256}  ${whl}" | sha256sum -c --quiet - 2>/dev/null; then
+    rm -f "$whl"
+    "$PYTHON" -m pip download --quiet --no-deps --only-binary=:all: \
+      --python-version 3.11 --platform manylinux_2_28_x86_64 \
+      -d .cache/wheels "onnxruntime==${ORT_VERSION}"
+  fi
+  echo "${ORT_SHA256}  ${whl}" | sha256sum -c --quiet - || {
+    echo "setup: ${whl} does not match the pinned sha256 ${ORT_SHA256}; refusing to use it" >&2; exit 1; }
+  "$PYTHON" - "$whl" "$ORT_VERSION" <<'PY'
+import sys, zipfile, os
+whl, ver = sys.argv[1], sys.argv[2]
+with zipfile.ZipFile(whl) as z:
+    for name in (f"onnxruntime/capi/libonnxruntime.so.{ver}", "onnxruntime/capi/libonnxruntime_providers_shared.so"):
+        dst = os.path.join(".ort/lib", os.path.basename(name))
+        with z.open(name) as src, open(dst + ".tmp", "wb") as out:
+            out.write(src.read())
+        os.replace(dst + ".tmp", dst)
+PY
+  ln -sfn "libonnxruntime.so.${ORT_VERSION}" .ort/lib/libonnxruntime.so
+  say "ONNX Runtime installed in .ort/lib"
+}
+
+install_python() {
+  local req=models/generator/requirements.txt stamp=.venv/.requirements
+  if [[ -f $stamp ]] && cmp -s "$req" "$stamp"; then return; fi
+  say "Python venv .venv with $(tr '\n' ' ' < "$req")"
+  "$PYTHON" -m venv .venv
+  .venv/bin/pip install --quiet --disable-pip-version-check -r "$req"
+  cp "$req" "$stamp"
+}
+
+generate() {
+  local name=$1; shift
+  local out=models/generated/$name stamp=models/generated/$name/.generator-args
+  local want="$* $(sha256sum models/generator/*.py | sha256sum | cut -c1-16)"
+  if [[ -f $stamp && "$(cat "$stamp")" == "$want" ]]; then return; fi
+  say "reference model '$name' ($*)"
+  rm -rf "$out"
+  .venv/bin/python models/generator/generate.py --out "$out" "$@" >&2
+  echo "$want" > "$stamp"
+}
+
+install_ort
+install_python
+generate tiny --size tiny
+generate tiny-concat --size tiny --fusion concat
+generate tiny-nan --size tiny --poison nan
+if [[ ${1:-} == --small ]]; then generate small --size small; fi
+say "ready"

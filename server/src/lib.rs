@@ -1,0 +1,251 @@
+//! The TacSushi policy server: the `tacsushi.policy.v1.Policy` gRPC service in
+//! front of the ONNX Runtime pipeline, with standard health and reflection.
+//!
+//! Start-up order matters for robots: the ONNX Runtime library and the package
+//! are checked first (a bad path or package is a one-line error), then the
+//! port opens with health NOT_SERVING, then every worker loads and warms up,
+//! and only then health turns SERVING.
+
+mod core;
+mod service;
+mod session;
+pub mod spec;
+mod status;
+mod validate;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use tacsushi_model::{LoadError, ModelPackage, PackageError, Runtime, RuntimeConfig, RuntimeError, WorkerConfig, WorkerPool};
+use tacsushi_proto::v1::policy_server::PolicyServer;
+use tokio::net::TcpListener;
+use tokio::sync::{oneshot, watch};
+use tonic::transport::server::TcpIncoming;
+use tonic_health::ServingStatus;
+
+pub use service::PolicyService;
+
+/// Name under which the policy service reports health.
+pub const SERVICE_NAME: &str = "tacsushi.policy.v1.Policy";
+
+/// How long in-flight calls get to finish after a shutdown signal.
+const DRAIN: Duration = Duration::from_secs(5);
+
+/// Everything the server needs to start.
+#[derive(Debug)]
+pub struct ServerOptions {
+    /// Model package directory.
+    pub model_dir: PathBuf,
+    /// ONNX Runtime library, provider and threads.
+    pub runtime: RuntimeConfig,
+    /// Inference workers.
+    pub workers: WorkerConfig,
+    /// When set, warm-up waits for this signal (orchestration and tests use it to
+    /// observe NOT_SERVING); dropping the sender also releases it.
+    pub warmup_gate: Option<oneshot::Receiver<()>>,
+}
+
+/// Why the server could not start or stopped with an error.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    #[error(transparent)]
+    Runtime(#[from] RuntimeError),
+    #[error(transparent)]
+    Package(#[from] PackageError),
+    #[error(transparent)]
+    Load(#[from] LoadError),
+    #[error("cannot listen on {addr}: {source}")]
+    Bind { addr: String, source: std::io::Error },
+    #[error("gRPC transport: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    #[error("warm-up thread failed: {0}")]
+    Join(String),
+}
+
+/// A started server (for tests and embedding): its address and a way to stop it.
+pub struct RunningServer {
+    /// The bound address (useful with port 0).
+    pub addr: SocketAddr,
+    /// The provider in use, as reported in GetSpec.
+    pub provider: String,
+    stop: Option<oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<Result<(), ServerError>>,
+}
+
+impl RunningServer {
+    /// Stops the server gracefully and waits for it.
+    pub async fn stop(mut self) -> Result<(), ServerError> {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        self.task.await.map_err(|e| ServerError::Join(e.to_string()))?
+    }
+
+    /// Waits until the server ends on its own (a warm-up failure, for example).
+    pub async fn wait(self) -> Result<(), ServerError> {
+        self.task.await.map_err(|e| ServerError::Join(e.to_string()))?
+    }
+}
+
+/// Checks the runtime and package, binds `listener`, and serves in the
+/// background until [`RunningServer::stop`].
+pub async fn start(options: ServerOptions, listener: TcpListener) -> Result<RunningServer, ServerError> {
+    let (stop_tx, stop_rx) = oneshot::channel::<()>();
+    let addr = listener.local_addr().map_err(|source| ServerError::Bind { addr: "listener".into(), source })?;
+    let prepared = prepare(&options)?;
+    let provider = prepared.runtime.device().to_string();
+    let task = tokio::spawn(serve_prepared(options, prepared, listener, async {
+        let _ = stop_rx.await;
+    }));
+    Ok(RunningServer { addr, provider, stop: Some(stop_tx), task })
+}
+
+/// Runs the server on `listener` until `shutdown` resolves.
+pub async fn serve(options: ServerOptions, listener: TcpListener, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<(), ServerError> {
+    let prepared = prepare(&options)?;
+    serve_prepared(options, prepared, listener, shutdown).await
+}
+
+struct Prepared {
+    runtime: Runtime,
+    package: Arc<ModelPackage>,
+}
+
+/// The checks that must fail before the port opens.
+fn prepare(options: &ServerOptions) -> Result<Prepared, ServerError> {
+    let runtime = Runtime::init(&options.runtime)?;
+    let package = Arc::new(ModelPackage::load(&options.model_dir)?);
+    Ok(Prepared { runtime, package })
+}
+
+async fn serve_prepared(
+    mut options: ServerOptions,
+    prepared: Prepared,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServerError> {
+    let Prepared { runtime, package } = prepared;
+    let addr = listener.local_addr().map_err(|source| ServerError::Bind { addr: "listener".into(), source })?;
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health.set_service_status("", ServingStatus::NotServing).await;
+    health.set_service_status(SERVICE_NAME, ServingStatus::NotServing).await;
+
+    let reflection = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(tacsushi_proto::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| ServerError::Join(format!("reflection: {e}")))?;
+
+    let core_slot: Arc<OnceLock<Arc<core::Core>>> = Arc::new(OnceLock::new());
+    let (shutdown_tx, shutdown_rx) = watch::channel(false);
+    let policy = PolicyService::new(core_slot.clone(), shutdown_rx);
+    let max_message = max_message_bytes(&package);
+    let policy = PolicyServer::new(policy).max_decoding_message_size(max_message);
+
+    // Warm-up runs beside the listening server, so health can say NOT_SERVING meanwhile.
+    let (failed_tx, failed_rx) = oneshot::channel::<ServerError>();
+    let gate = options.warmup_gate.take();
+    let warm = {
+        let health = health.clone();
+        let core_slot = core_slot.clone();
+        let package = package.clone();
+        let workers = options.workers;
+        async move {
+            if let Some(gate) = gate {
+                let _ = gate.await;
+            }
+            let provider = runtime.device().to_string();
+            let started = std::time::Instant::now();
+            let pool = tokio::task::spawn_blocking(move || WorkerPool::start(package.clone(), &runtime, workers).map(|p| (p, package)))
+                .await;
+            match pool {
+                Ok(Ok((pool, package))) => {
+                    let spec = spec::model_spec(&package, &provider);
+                    tracing::info!(
+                        model = %spec.model_id, hash = %&spec.model_hash[..12], provider = %provider,
+                        workers = workers.workers, max_batch = workers.max_batch,
+                        warmup_ms = started.elapsed().as_millis() as u64, "model warm; serving"
+                    );
+                    let core = Arc::new(core::Core { package, spec, inference: pool.handle() });
+                    let _ = core_slot.set(core);
+                    health.set_service_status("", ServingStatus::Serving).await;
+                    health.set_service_status(SERVICE_NAME, ServingStatus::Serving).await;
+                    Some(pool)
+                }
+                Ok(Err(e)) => {
+                    let _ = failed_tx.send(e.into());
+                    None
+                }
+                Err(e) => {
+                    let _ = failed_tx.send(ServerError::Join(e.to_string()));
+                    None
+                }
+            }
+        }
+    };
+    let warm = tokio::spawn(warm);
+
+    let (signal_tx, signal_rx) = oneshot::channel::<()>();
+    let failure = Arc::new(std::sync::Mutex::new(None::<ServerError>));
+    {
+        let failure = failure.clone();
+        let health = health.clone();
+        tokio::spawn(async move {
+            tokio::select! {
+                _ = shutdown => tracing::info!("shutdown requested"),
+                Ok(e) = failed_rx => {
+                    tracing::error!(error = %e, "start-up failed");
+                    if let Ok(mut f) = failure.lock() { *f = Some(e); }
+                }
+            }
+            health.set_service_status("", ServingStatus::NotServing).await;
+            health.set_service_status(SERVICE_NAME, ServingStatus::NotServing).await;
+            let _ = shutdown_tx.send(true);
+            let _ = signal_tx.send(());
+        });
+    }
+
+    tracing::info!(%addr, "listening");
+    let (drained_tx, drained_rx) = oneshot::channel::<()>();
+    let server = tonic::transport::Server::builder()
+        .http2_keepalive_interval(Some(Duration::from_secs(10)))
+        .add_service(health_service)
+        .add_service(reflection)
+        .add_service(policy)
+        // Nagle plus delayed ACKs would add tens of milliseconds to small replies.
+        .serve_with_incoming_shutdown(TcpIncoming::from(listener).with_nodelay(Some(true)), async move {
+            let _ = signal_rx.await;
+            let _ = drained_tx.send(());
+        });
+    tokio::pin!(server);
+    let result = tokio::select! {
+        r = &mut server => r,
+        _ = async { let _ = drained_rx.await; tokio::time::sleep(DRAIN).await } => {
+            tracing::warn!("drain deadline passed; closing remaining calls");
+            Ok(())
+        }
+    };
+    drop(server);
+    drop(core_slot);
+    if let Ok(Some(pool)) = warm.await {
+        let _ = tokio::task::spawn_blocking(move || pool.shutdown()).await;
+    }
+    result?;
+    if let Some(e) = failure.lock().ok().and_then(|mut f| f.take()) {
+        return Err(e);
+    }
+    tracing::info!("stopped");
+    Ok(())
+}
+
+/// Largest request accepted: every camera as raw RGB8, twice over, plus room
+/// for the tactile window and joints. Above tonic's 4 MiB default only when the
+/// cameras need it.
+fn max_message_bytes(package: &ModelPackage) -> usize {
+    let images: usize = package.cameras().iter().map(|c| c.width as usize * c.height as usize * 3 * 2).sum();
+    let tactile = package.tactile().channels() * package.tactile().window() * 5;
+    (images + tactile + (64 << 10)).max(4 << 20)
+}

@@ -1,0 +1,215 @@
+//! One `Session` stream: the executor's path. The server keeps the causal
+//! tactile history and the latest joints; chunk requests use them with the
+//! images attached to the request. Replies leave in message order, while the
+//! reader keeps ingesting samples during inference.
+
+use std::collections::VecDeque;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant};
+
+use tacsushi_model::{InputError, Pending};
+use tacsushi_proto::v1::session_request::Message as In;
+use tacsushi_proto::v1::session_response::Message as Out;
+use tacsushi_proto::v1::{ChunkRequest, MessageError, SensorSample, SessionOpen, SessionReady, SessionRequest, SessionResponse};
+use tokio::sync::{mpsc, watch};
+use tonic::{Code, Status, Streaming};
+
+use crate::core::Core;
+use crate::status;
+use crate::validate;
+
+/// Replies buffered between the reader and the writer; bounds a client that
+/// asks faster than it reads.
+const ORDERED_REPLIES: usize = 16;
+
+static SESSION_IDS: AtomicU64 = AtomicU64::new(1);
+
+/// A reply in message order: ready now, or waiting on inference.
+enum Reply {
+    Now(Out),
+    Later { step_index: u64, pending: Pending, preprocess: Duration, received: Instant },
+}
+
+/// Per-session state kept between messages.
+struct State {
+    instruction: String,
+    history: VecDeque<Vec<f32>>,
+    joints: Vec<f32>,
+    last_step: Option<u64>,
+}
+
+/// Serves one session until the client closes it, the server shuts down, or
+/// the open message is refused. Responses go to `out`.
+pub async fn run(
+    core: Arc<Core>,
+    mut inbound: Streaming<SessionRequest>,
+    out: mpsc::Sender<Result<SessionResponse, Status>>,
+    mut shutdown: watch::Receiver<bool>,
+) {
+    let id = format!("s{}", SESSION_IDS.fetch_add(1, Ordering::Relaxed));
+    let first = tokio::select! {
+        m = inbound.message() => m,
+        _ = shutdown.changed() => return,
+    };
+    let mut state = match first {
+        Ok(Some(SessionRequest { message: Some(In::Open(open)) })) => match open_session(&core, open) {
+            Ok(state) => state,
+            Err(status) => {
+                let _ = out.send(Err(status)).await;
+                return;
+            }
+        },
+        Ok(Some(_)) => {
+            let _ = out.send(Err(Status::failed_precondition("open: the first message of a session must be `open`"))).await;
+            return;
+        }
+        Ok(None) | Err(_) => return,
+    };
+    let ready = SessionResponse {
+        message: Some(Out::Ready(SessionReady { session_id: id.clone(), spec: Some(core.spec.clone()) })),
+    };
+    if out.send(Ok(ready)).await.is_err() {
+        return;
+    }
+    tracing::info!(session = %id, instruction = %state.instruction, "session opened");
+
+    let (ordered_tx, ordered_rx) = mpsc::channel::<Reply>(ORDERED_REPLIES);
+    let writer = tokio::spawn(write_in_order(core.clone(), ordered_rx, out.clone()));
+    loop {
+        let message = tokio::select! {
+            m = inbound.message() => m,
+            _ = shutdown.changed() => {
+                let _ = out.send(Err(Status::unavailable("server is shutting down; reconnect to another instance"))).await;
+                break;
+            }
+        };
+        let reply = match message {
+            Ok(Some(SessionRequest { message: Some(m) })) => handle(&core, &mut state, m),
+            Ok(Some(SessionRequest { message: None })) => {
+                Some(Reply::Now(error(0, Code::InvalidArgument, "message", "empty SessionRequest: set open, sample or chunk_request")))
+            }
+            Ok(None) => break,
+            Err(status) => {
+                tracing::debug!(session = %id, %status, "session stream error");
+                break;
+            }
+        };
+        if let Some(reply) = reply {
+            if ordered_tx.send(reply).await.is_err() {
+                break;
+            }
+        }
+    }
+    drop(ordered_tx);
+    let _ = writer.await;
+    tracing::info!(session = %id, "session closed");
+}
+
+fn open_session(core: &Core, open: SessionOpen) -> Result<State, Status> {
+    let spec_names: Vec<&str> = core.spec.actuators.iter().map(|a| a.name.as_str()).collect();
+    if open.actuator_names != spec_names {
+        return Err(Status::invalid_argument(format!(
+            "open.actuator_names: client order [{}] differs from the model's [{}]; map your actuators to the model's order",
+            open.actuator_names.join(", "),
+            spec_names.join(", ")
+        )));
+    }
+    validate::instruction("open.instruction", &open.instruction, core.package.tokenizer().max_bytes())
+        .map_err(|e| status::invalid(&e))?;
+    let window = core.package.tactile().window();
+    Ok(State { instruction: open.instruction, history: VecDeque::with_capacity(window), joints: Vec::new(), last_step: None })
+}
+
+fn handle(core: &Core, state: &mut State, message: In) -> Option<Reply> {
+    match message {
+        In::Open(_) => Some(Reply::Now(error(0, Code::FailedPrecondition, "open", "the session is already open"))),
+        In::Sample(sample) => {
+            let step = sample.step_index;
+            add_sample(core, state, sample).err().map(|e| Reply::Now(error(step, Code::InvalidArgument, &e.field, &e.message)))
+        }
+        In::ChunkRequest(request) => Some(chunk_request(core, state, request)),
+    }
+}
+
+fn add_sample(core: &Core, state: &mut State, sample: SensorSample) -> Result<(), InputError> {
+    if let Some(last) = state.last_step {
+        if sample.step_index <= last {
+            return Err(InputError::new(
+                "sample.step_index",
+                format!("{} is not after the previous sample's {last}; step indices must increase", sample.step_index),
+            ));
+        }
+    }
+    validate::finite_vector("sample.joint_positions", &sample.joint_positions, core.joints(), "one per joint in ModelSpec.joint_names")?;
+    validate::finite_vector("sample.tactile", &sample.tactile, core.channels(), "one raw sample, TactileLayout.channels")?;
+    let window = core.package.tactile().window();
+    let slot = if state.history.len() == window { state.history.pop_front() } else { None };
+    let mut buf = slot.unwrap_or_default();
+    buf.clear();
+    buf.extend_from_slice(&sample.tactile);
+    state.history.push_back(buf);
+    state.joints = sample.joint_positions;
+    state.last_step = Some(sample.step_index);
+    Ok(())
+}
+
+fn chunk_request(core: &Core, state: &State, request: ChunkRequest) -> Reply {
+    let received = Instant::now();
+    let step = request.step_index;
+    match state.last_step {
+        None => {
+            return Reply::Now(error(
+                step,
+                Code::FailedPrecondition,
+                "chunk_request.step_index",
+                "no sensor sample yet; send a sample before asking for a chunk",
+            ));
+        }
+        Some(last) if last != step => {
+            return Reply::Now(error(
+                step,
+                Code::InvalidArgument,
+                "chunk_request.step_index",
+                &format!("must equal the latest sample's step index {last}"),
+            ));
+        }
+        Some(_) => {}
+    }
+    let t = Instant::now();
+    let samples: Vec<&[f32]> = state.history.iter().map(Vec::as_slice).collect();
+    let prepared = match core.prepare("chunk_request", &state.instruction, &state.joints, &samples, &request.images) {
+        Ok(p) => p,
+        Err(e) => return Reply::Now(error(step, Code::InvalidArgument, &e.field, &e.message)),
+    };
+    let preprocess = t.elapsed();
+    match core.inference.submit(prepared) {
+        Ok(pending) => Reply::Later { step_index: step, pending, preprocess, received },
+        Err(e) => {
+            let s = status::run_error(&e);
+            Reply::Now(error(step, s.code(), "chunk_request", s.message()))
+        }
+    }
+}
+
+async fn write_in_order(core: Arc<Core>, mut replies: mpsc::Receiver<Reply>, out: mpsc::Sender<Result<SessionResponse, Status>>) {
+    while let Some(reply) = replies.recv().await {
+        let message = match reply {
+            Reply::Now(m) => m,
+            Reply::Later { step_index, pending, preprocess, received } => match pending.wait().await {
+                Ok(result) => Out::Chunk(core.chunk(step_index, result, preprocess, received)),
+                Err(e) => {
+                    let s = status::run_error(&e);
+                    error(step_index, s.code(), "chunk_request", s.message())
+                }
+            },
+        };
+        if out.send(Ok(SessionResponse { message: Some(message) })).await.is_err() {
+            return;
+        }
+    }
+}
+
+fn error(step_index: u64, code: Code, field: &str, message: &str) -> Out {
+    Out::Error(MessageError { step_index, code: status::code_number(code), field: field.to_owned(), message: message.to_owned() })
+}
