@@ -67,5 +67,6 @@ install_python
 generate tiny --size tiny
 generate tiny-concat --size tiny --fusion concat
 generate tiny-nan --size tiny --poison nan
+generate tiny-static-batch --size tiny --static-batch
 if [[ ${1:-} == --small ]]; then generate small --size small; fi
 say "ready"

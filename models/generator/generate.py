@@ -209,8 +209,13 @@ class GraphBuilder:
         return model
 
 
+# Axis 0 of every graph input and output. Only the --static-batch test variant
+# changes it, to produce a package the server must refuse.
+BATCH_DIM: object = "batch"
+
+
 def tensor(name: str, elem, dims) -> onnx.ValueInfoProto:
-    return helper.make_tensor_value_info(name, elem, ["batch", *dims])
+    return helper.make_tensor_value_info(name, elem, [BATCH_DIM, *dims])
 
 
 # --------------------------------------------------------------------------- graphs
@@ -566,7 +571,13 @@ def main(argv=None) -> int:
                         "(a package to test the rejection path). Default none")
     parser.add_argument("--baseline", action="store_true",
                         help="write a [tactile] baseline of 204 small integer raw offsets")
+    parser.add_argument("--static-batch", action="store_true",
+                        help="export axis 0 as a fixed 1 instead of the dynamic 'batch' (an invalid "
+                        "package, to test that the server refuses it)")
     args = parser.parse_args(argv)
+    if args.static_batch:
+        global BATCH_DIM
+        BATCH_DIM = 1
     if args.seed < 0:
         parser.error("--seed must be >= 0")
 

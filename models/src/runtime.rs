@@ -5,6 +5,7 @@
 use std::fmt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
+use std::sync::Mutex;
 
 use ort::environment::{Environment, GlobalThreadPoolOptions};
 use ort::session::builder::{GraphOptimizationLevel, SessionBuilder};
@@ -88,8 +89,26 @@ impl Runtime {
     /// Loads the library and builds the environment. Call first thing: with
     /// `load-dynamic`, any other ort call before this would panic on a bad path.
     ///
-    /// The library is loaded once per process; later calls reuse it.
+    /// ONNX Runtime allows one environment per process: the first call builds
+    /// it, later calls with the same configuration share it, and a call with a
+    /// different configuration is an error.
     pub fn init(config: &RuntimeConfig) -> Result<Self, RuntimeError> {
+        static PROCESS: Mutex<Option<(RuntimeConfig, Runtime)>> = Mutex::new(None);
+        let mut process = PROCESS.lock().map_err(|_| RuntimeError::Environment("set-up panicked earlier".into()))?;
+        if let Some((existing, runtime)) = process.as_ref() {
+            if existing.library == config.library && existing.device == config.device && existing.intra_threads == config.intra_threads {
+                return Ok(runtime.clone());
+            }
+            return Err(RuntimeError::Environment(format!(
+                "already set up in this process with {existing:?}; one environment per process, cannot switch to {config:?}"
+            )));
+        }
+        let runtime = Self::build(config)?;
+        *process = Some((config.clone(), runtime.clone()));
+        Ok(runtime)
+    }
+
+    fn build(config: &RuntimeConfig) -> Result<Self, RuntimeError> {
         let path = absolute(&config.library);
         if !path.is_file() {
             return Err(RuntimeError::Library { path, message: "no such file".into() });

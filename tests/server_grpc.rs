@@ -1,0 +1,379 @@
+//! The policy server end to end on 127.0.0.1:0 with the `tiny` reference package.
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use tacsushi_client::{ImageFormat, PayloadGenerator};
+use tacsushi_model::{ImageData, ModelPackage, ObservationRef, Pipeline, WorkerConfig};
+use tacsushi_proto::v1::session_request::Message as In;
+use tacsushi_proto::v1::session_response::Message as Out;
+use tacsushi_proto::v1::{
+    GetSpecRequest, Image, ImageEncoding, ModelSpec, Observation, PredictRequest, SessionOpen, SessionRequest, SessionResponse,
+};
+use tacsushi_tests::{package, runtime, serve_and_connect, server_options, start_server, url, wait_serving};
+use tokio::sync::mpsc;
+use tokio_stream::wrappers::ReceiverStream;
+use tonic::Code;
+
+const TOL: f32 = 1e-5;
+
+fn workers() -> WorkerConfig {
+    WorkerConfig { workers: 1, max_batch: 8, queue_capacity: 64 }
+}
+
+/// The in-process pipeline's chunk for a wire observation (same conversion as the server).
+fn in_process(pipeline: &mut Pipeline, pkg: &ModelPackage, obs: &Observation) -> Vec<f32> {
+    let channels = pkg.tactile().channels();
+    let samples: Vec<&[f32]> = obs.tactile.chunks_exact(channels).collect();
+    let images: Vec<ImageData<'_>> = obs
+        .images
+        .iter()
+        .map(|i| match ImageEncoding::try_from(i.encoding).unwrap() {
+            ImageEncoding::Rgb8 => ImageData::Rgb8 { width: i.width, height: i.height, data: &i.data },
+            ImageEncoding::Jpeg => ImageData::Jpeg(&i.data),
+            ImageEncoding::Png => ImageData::Png(&i.data),
+            ImageEncoding::Unspecified => unreachable!(),
+        })
+        .collect();
+    let prepared = pkg
+        .prepare(ObservationRef {
+            instruction: &obs.instruction,
+            joints: &obs.joint_positions,
+            tactile: &samples,
+            images: &images,
+        })
+        .unwrap();
+    pipeline.run(&[&prepared]).unwrap().actions
+}
+
+fn assert_close(a: &[f32], b: &[f32], what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}: lengths");
+    let max = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    assert!(max <= TOL, "{what}: max abs difference {max} > {TOL}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn get_spec_describes_the_package() {
+    let (server, client) = serve_and_connect("tiny", workers()).await;
+    let spec = client.spec().await.unwrap();
+    let pkg = package("tiny");
+    assert_eq!(spec.contract_version, 1);
+    assert_eq!(spec.model_id, "tacsushi-reference-tiny");
+    assert_eq!(spec.model_hash, pkg.hash());
+    assert_eq!(spec.model_hash.len(), 64);
+    assert_eq!((spec.horizon, spec.action_dim), (16, 13));
+    let actuators: Vec<&str> = spec.actuators.iter().map(|a| a.name.as_str()).collect();
+    assert_eq!(
+        actuators,
+        ["FFJ0", "FFJ3", "FFJ4", "MFJ0", "MFJ3", "MFJ4", "RFJ0", "RFJ3", "RFJ4", "THJ1", "THJ2", "THJ4", "THJ5"]
+    );
+    let ffj0 = &spec.actuators[0];
+    assert!((ffj0.lower - 0.0).abs() < 1e-9 && (ffj0.upper - std::f64::consts::PI).abs() < 1e-6);
+    assert_eq!(spec.joint_names.len(), 16);
+    assert_eq!(spec.joint_names[0], "FFJ4");
+    assert_eq!(spec.joint_names[15], "THJ1");
+    assert_eq!(spec.cameras.len(), 1);
+    assert_eq!((spec.cameras[0].name.as_str(), spec.cameras[0].height, spec.cameras[0].width), ("workspace", 96, 128));
+    let t = spec.tactile.as_ref().unwrap();
+    assert_eq!((t.tips.len(), t.taxels_per_tip, t.axes, t.channels, t.window), (4, 17, 3, 204, 8));
+    assert!((spec.step_period_s - 1.1 / 16.0).abs() < 1e-12);
+    assert_eq!(spec.default_exec_steps, 12);
+    assert_eq!(spec.fusion, tacsushi_proto::v1::FusionKind::Gate as i32);
+    assert_eq!(spec.execution_provider, "cpu");
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn predict_matches_the_in_process_pipeline() {
+    let (server, client) = serve_and_connect("tiny", workers()).await;
+    let spec = client.spec().await.unwrap();
+    let pkg = package("tiny");
+    let mut pipeline = Pipeline::load(pkg.clone(), &runtime()).unwrap();
+    for (i, format) in [ImageFormat::Raw, ImageFormat::Png, ImageFormat::Jpeg].into_iter().enumerate() {
+        let payload = PayloadGenerator::new(spec.clone(), 7 + i as u64).with_image_format(format);
+        for step in [0u64, 5, 41] {
+            let obs = payload.observation(step, 1 + (step as usize % 8));
+            let chunk = client.predict(obs.clone(), Some(Duration::from_secs(10))).await.unwrap();
+            assert_eq!(chunk.step_index, step);
+            assert_eq!((chunk.horizon, chunk.action_dim), (16, 13));
+            assert_eq!(chunk.targets.len(), 16 * 13);
+            assert!(chunk.targets.iter().all(|v| v.is_finite()), "non-finite target");
+            assert_eq!(chunk.model_hash, spec.model_hash);
+            let t = chunk.timings.unwrap();
+            assert!(t.total_us >= t.backbone_us + t.head_us && t.batch_size >= 1, "{t:?}");
+            let want = in_process(&mut pipeline, &pkg, &obs);
+            assert_close(&chunk.targets, &want, &format!("{format:?} step {step}"));
+        }
+    }
+    // Different inputs give different chunks (the model is not constant).
+    let payload = PayloadGenerator::new(spec.clone(), 1);
+    let a = client.predict(payload.observation(1, 4), None).await.unwrap();
+    let b = client.predict(payload.observation(2, 4), None).await.unwrap();
+    assert!(a.targets.iter().zip(&b.targets).any(|(x, y)| (x - y).abs() > 1e-4));
+    server.stop().await.unwrap();
+}
+
+/// One invalid observation and the field its error must name.
+struct Case {
+    name: &'static str,
+    field: &'static str,
+    mutate: fn(&mut Observation, &ModelSpec),
+}
+
+fn rgb(spec: &ModelSpec, w: u32, h: u32, len: usize) -> Image {
+    Image { camera: spec.cameras[0].name.clone(), encoding: ImageEncoding::Rgb8 as i32, width: w, height: h, data: vec![0; len] }
+}
+
+fn bad_cases() -> Vec<Case> {
+    vec![
+        Case { name: "15 joints", field: "observation.joint_positions", mutate: |o, _| { o.joint_positions.pop(); } },
+        Case { name: "NaN joint", field: "observation.joint_positions[3]", mutate: |o, _| o.joint_positions[3] = f32::NAN },
+        Case { name: "tactile not a multiple of 204", field: "observation.tactile", mutate: |o, _| { o.tactile.pop(); } },
+        Case { name: "no tactile", field: "observation.tactile", mutate: |o, _| o.tactile.clear() },
+        Case { name: "more tactile samples than the window", field: "observation.tactile", mutate: |o, _| o.tactile = vec![0.0; 204 * 9] },
+        Case { name: "infinite tactile", field: "observation.tactile[100]", mutate: |o, _| o.tactile[100] = f32::INFINITY },
+        Case { name: "no image", field: "observation.images", mutate: |o, _| o.images.clear() },
+        Case { name: "two images", field: "observation.images", mutate: |o, _| { let i = o.images[0].clone(); o.images.push(i); } },
+        Case { name: "unknown camera", field: "observation.images[0].camera", mutate: |o, _| o.images[0].camera = "front".into() },
+        Case { name: "RGB8 of the wrong size", field: "observation.images[0].width", mutate: |o, s| o.images[0] = rgb(s, 64, 64, 64 * 64 * 3) },
+        Case { name: "RGB8 with too few bytes", field: "observation.images[0].data", mutate: |o, s| o.images[0] = rgb(s, 128, 96, 100) },
+        Case { name: "unspecified encoding", field: "observation.images[0].encoding", mutate: |o, _| o.images[0].encoding = 0 },
+        Case {
+            name: "JPEG that is not a JPEG",
+            field: "observation.images[0].data",
+            mutate: |o, _| { o.images[0].encoding = ImageEncoding::Jpeg as i32; o.images[0].data = b"GIF89a....".to_vec(); },
+        },
+        Case {
+            name: "oversized encoded image",
+            field: "observation.images[0].data",
+            mutate: |o, _| { o.images[0].encoding = ImageEncoding::Png as i32; o.images[0].data = vec![0; 1 << 20]; },
+        },
+        Case { name: "empty instruction", field: "observation.instruction", mutate: |o, _| o.instruction = "  ".into() },
+        Case { name: "instruction too long", field: "observation.instruction", mutate: |o, _| o.instruction = "rice ".repeat(103) },
+    ]
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn each_bad_input_is_invalid_argument_naming_the_field_and_the_server_keeps_serving() {
+    let (server, client) = serve_and_connect("tiny", workers()).await;
+    let spec = client.spec().await.unwrap();
+    let payload = PayloadGenerator::new(spec.clone(), 3);
+    let mut raw = client.raw();
+
+    let missing = raw.predict(PredictRequest { observation: None }).await.unwrap_err();
+    assert_eq!(missing.code(), Code::InvalidArgument);
+    assert!(missing.message().starts_with("observation"), "{}", missing.message());
+
+    for (i, case) in bad_cases().into_iter().enumerate() {
+        let mut obs = payload.observation(i as u64, 2);
+        (case.mutate)(&mut obs, &spec);
+        let status = raw.predict(PredictRequest { observation: Some(obs) }).await.unwrap_err();
+        assert_eq!(status.code(), Code::InvalidArgument, "{}: {}", case.name, status.message());
+        assert!(
+            status.message().starts_with(&format!("{}:", case.field)),
+            "{}: message '{}' does not start with field '{}'",
+            case.name,
+            status.message(),
+            case.field
+        );
+        let ok = client.predict(payload.observation(1000 + i as u64, 2), None).await;
+        assert!(ok.is_ok(), "after '{}', a good request failed: {:?}", case.name, ok.err());
+    }
+    server.stop().await.unwrap();
+}
+
+/// A raw session stream, to see exactly what the server sends.
+struct RawSession {
+    tx: mpsc::Sender<SessionRequest>,
+    rx: tonic::Streaming<SessionResponse>,
+}
+
+impl RawSession {
+    async fn open(client: &tacsushi_client::PolicyConnection, open: SessionOpen) -> Result<RawSession, tonic::Status> {
+        let (tx, rx) = mpsc::channel(64);
+        tx.send(SessionRequest { message: Some(In::Open(open)) }).await.unwrap();
+        let rx = client.raw().session(ReceiverStream::new(rx)).await?.into_inner();
+        Ok(RawSession { tx, rx })
+    }
+
+    async fn send(&self, m: In) {
+        self.tx.send(SessionRequest { message: Some(m) }).await.unwrap();
+    }
+
+    async fn next(&mut self) -> Result<Out, tonic::Status> {
+        let m = tokio::time::timeout(Duration::from_secs(10), self.rx.message()).await.expect("reply within 10 s")?;
+        Ok(m.expect("stream ended").message.expect("empty response"))
+    }
+}
+
+fn session_open(spec: &ModelSpec) -> SessionOpen {
+    SessionOpen {
+        instruction: "shape the rice ball".into(),
+        actuator_names: spec.actuators.iter().map(|a| a.name.clone()).collect(),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn session_answers_in_order_and_keeps_the_causal_tactile_history() {
+    let (server, client) = serve_and_connect("tiny", workers()).await;
+    let spec = client.spec().await.unwrap();
+    let pkg = package("tiny");
+    let window = 8usize;
+    let payload = PayloadGenerator::new(spec.clone(), 11).with_instruction("shape the rice ball");
+    let mut s = RawSession::open(&client, session_open(&spec)).await.unwrap();
+    match s.next().await.unwrap() {
+        Out::Ready(r) => assert_eq!(r.spec.unwrap().model_hash, spec.model_hash),
+        other => panic!("expected ready, got {other:?}"),
+    }
+    // 30 samples, a chunk request every 5 (two in flight at times), without waiting.
+    let mut requested = Vec::new();
+    for step in 0..30u64 {
+        s.send(In::Sample(payload.sensor_sample(step))).await;
+        if step % 5 == 4 {
+            s.send(In::ChunkRequest(payload.chunk_request(step))).await;
+            requested.push(step);
+        }
+    }
+    let mut pipeline = Pipeline::load(pkg.clone(), &runtime()).unwrap();
+    for &step in &requested {
+        let chunk = match s.next().await.unwrap() {
+            Out::Chunk(c) => c,
+            other => panic!("expected chunk for step {step}, got {other:?}"),
+        };
+        assert_eq!(chunk.step_index, step, "answers come in request order");
+        assert_eq!(chunk.targets.len(), 16 * 13);
+        // The same chunk from a stateless Predict with the last W samples, oldest first.
+        let first = (step + 1).saturating_sub(window as u64);
+        let tactile: Vec<f32> = (first..=step).flat_map(|k| payload.sensor_sample(k).tactile).collect();
+        let obs = Observation {
+            step_index: step,
+            timestamp_ns: 0,
+            instruction: "shape the rice ball".into(),
+            joint_positions: payload.sensor_sample(step).joint_positions,
+            tactile,
+            images: payload.chunk_request(step).images,
+        };
+        assert_close(&chunk.targets, &in_process(&mut pipeline, &pkg, &obs), &format!("session chunk {step}"));
+    }
+    // Closing the request stream ends the session cleanly.
+    drop(s.tx);
+    let end = tokio::time::timeout(Duration::from_secs(10), s.rx.message()).await.unwrap();
+    assert!(matches!(end, Ok(None)), "expected a clean end, got {end:?}");
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn session_refuses_bad_messages_one_by_one_and_goes_on() {
+    let (server, client) = serve_and_connect("tiny", workers()).await;
+    let spec = client.spec().await.unwrap();
+    let payload = PayloadGenerator::new(spec.clone(), 5);
+    let mut s = RawSession::open(&client, session_open(&spec)).await.unwrap();
+    assert!(matches!(s.next().await.unwrap(), Out::Ready(_)));
+
+    let expect_error = |m: Out, field: &str, code: Code| match m {
+        Out::Error(e) => {
+            assert_eq!(e.field, field, "{e:?}");
+            assert_eq!(e.code, code as i32, "{e:?}");
+        }
+        other => panic!("expected error on {field}, got {other:?}"),
+    };
+    s.send(In::ChunkRequest(payload.chunk_request(0))).await;
+    expect_error(s.next().await.unwrap(), "chunk_request.step_index", Code::FailedPrecondition);
+    s.send(In::Sample(payload.sensor_sample(10))).await;
+    s.send(In::Sample(payload.sensor_sample(10))).await;
+    expect_error(s.next().await.unwrap(), "sample.step_index", Code::InvalidArgument);
+    let mut short = payload.sensor_sample(11);
+    short.joint_positions.truncate(15);
+    s.send(In::Sample(short)).await;
+    expect_error(s.next().await.unwrap(), "sample.joint_positions", Code::InvalidArgument);
+    let mut nan = payload.sensor_sample(12);
+    nan.tactile[7] = f32::NAN;
+    s.send(In::Sample(nan)).await;
+    expect_error(s.next().await.unwrap(), "sample.tactile[7]", Code::InvalidArgument);
+    s.send(In::ChunkRequest(payload.chunk_request(9))).await;
+    expect_error(s.next().await.unwrap(), "chunk_request.step_index", Code::InvalidArgument);
+    let mut no_image = payload.chunk_request(10);
+    no_image.images.clear();
+    s.send(In::ChunkRequest(no_image)).await;
+    expect_error(s.next().await.unwrap(), "chunk_request.images", Code::InvalidArgument);
+    s.send(In::Open(session_open(&spec))).await;
+    expect_error(s.next().await.unwrap(), "open", Code::FailedPrecondition);
+    // Still alive: a good request gets its chunk.
+    s.send(In::ChunkRequest(payload.chunk_request(10))).await;
+    match s.next().await.unwrap() {
+        Out::Chunk(c) => assert_eq!(c.step_index, 10),
+        other => panic!("expected chunk, got {other:?}"),
+    }
+
+    // A client whose actuator order differs from the model's is refused at open.
+    let mut swapped = session_open(&spec);
+    swapped.actuator_names.swap(0, 1);
+    let status = match RawSession::open(&client, swapped).await {
+        Err(status) => status,
+        Ok(mut s) => s.next().await.unwrap_err(),
+    };
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(status.message().starts_with("open.actuator_names"), "{}", status.message());
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_is_not_serving_until_warm_up_has_run() {
+    let (gate_tx, gate_rx) = tokio::sync::oneshot::channel();
+    let mut options = server_options("tiny", workers());
+    options.warmup_gate = Some(gate_rx);
+    let server = start_server(options).await;
+    let channel = tonic::transport::Endpoint::from_shared(url(&server)).unwrap().connect().await.unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel.clone());
+    use tonic_health::pb::health_check_response::ServingStatus;
+    for service in ["", tacsushi_server::SERVICE_NAME] {
+        let r = health.check(tonic_health::pb::HealthCheckRequest { service: service.into() }).await.unwrap();
+        assert_eq!(r.into_inner().status, ServingStatus::NotServing as i32, "service '{service}' before warm-up");
+    }
+    let mut policy = tacsushi_proto::v1::policy_client::PolicyClient::new(channel);
+    let early = policy.get_spec(GetSpecRequest {}).await.unwrap_err();
+    assert_eq!(early.code(), Code::Unavailable);
+    gate_tx.send(()).unwrap();
+    wait_serving(&server).await;
+    assert!(policy.get_spec(GetSpecRequest {}).await.is_ok());
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reflection_lists_the_policy_and_health_services() {
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
+    use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
+    let (server, _client) = serve_and_connect("tiny", workers()).await;
+    let channel = tonic::transport::Endpoint::from_shared(url(&server)).unwrap().connect().await.unwrap();
+    let mut reflection = ServerReflectionClient::new(channel);
+    let request = ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
+    let mut replies = reflection.server_reflection_info(tokio_stream::iter([request])).await.unwrap().into_inner();
+    let reply = replies.message().await.unwrap().unwrap();
+    let Some(MessageResponse::ListServicesResponse(list)) = reply.message_response else { panic!("{reply:?}") };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(names.contains(&tacsushi_server::SERVICE_NAME.to_string()), "{names:?}");
+    assert!(names.contains(&"grpc.health.v1.Health".to_string()), "{names:?}");
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concat_fusion_and_poisoned_packages_serve_as_exported() {
+    let (server, client) = serve_and_connect("tiny-concat", workers()).await;
+    let spec = client.spec().await.unwrap();
+    assert_eq!(spec.fusion, tacsushi_proto::v1::FusionKind::Concat as i32);
+    let pkg: Arc<ModelPackage> = package("tiny-concat");
+    let mut pipeline = Pipeline::load(pkg.clone(), &runtime()).unwrap();
+    let obs = PayloadGenerator::new(spec.clone(), 2).observation(3, 8);
+    let chunk = client.predict(obs.clone(), None).await.unwrap();
+    assert_close(&chunk.targets, &in_process(&mut pipeline, &pkg, &obs), "concat");
+    server.stop().await.unwrap();
+
+    // The server reports what the model computed; the executor owns safety.
+    let (server, client) = serve_and_connect("tiny-nan", workers()).await;
+    let spec = client.spec().await.unwrap();
+    let chunk = client.predict(PayloadGenerator::new(spec, 2).observation(3, 1), None).await.unwrap();
+    assert!(chunk.targets.iter().all(|v| v.is_nan()));
+    server.stop().await.unwrap();
+}

@@ -1,0 +1,99 @@
+//! Shared set-up for the end-to-end tests and benchmarks: where the ONNX
+//! Runtime library and the reference packages are, and a server on
+//! `127.0.0.1:0`. Missing prerequisites fail loudly with the set-up command;
+//! nothing here ever skips a test.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use tacsushi_client::{ConnectOptions, PolicyConnection};
+use tacsushi_model::{ModelPackage, Runtime, RuntimeConfig, WorkerConfig};
+use tacsushi_server::{RunningServer, ServerOptions};
+
+/// The workspace root.
+pub fn workspace() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// The ONNX Runtime library: `ORT_DYLIB_PATH` or the one `make setup` installs.
+pub fn ort_library() -> PathBuf {
+    let path = std::env::var_os("ORT_DYLIB_PATH")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| workspace().join(".ort/lib/libonnxruntime.so"));
+    assert!(
+        path.is_file(),
+        "ONNX Runtime library not found at {}: run `make test` (or `scripts/setup.sh`) to install it",
+        path.display()
+    );
+    path
+}
+
+/// A generated reference package (`tiny`, `tiny-concat`, `tiny-nan`, `small`).
+pub fn package_dir(name: &str) -> PathBuf {
+    let dir = workspace().join("models/generated").join(name);
+    let hint = if name == "small" { "`make bench` (or `scripts/setup.sh --small`)" } else { "`make test` (or `scripts/setup.sh`)" };
+    assert!(
+        dir.join("manifest.toml").is_file(),
+        "reference model package '{name}' not found in {}: run {hint} to generate it",
+        dir.display()
+    );
+    dir
+}
+
+/// Runtime configuration for tests: CPU, the installed library, `threads` intra-op threads.
+pub fn runtime_config(threads: usize) -> RuntimeConfig {
+    RuntimeConfig { library: ort_library(), intra_threads: threads, ..RuntimeConfig::default() }
+}
+
+/// The process-wide ONNX Runtime.
+pub fn runtime() -> Runtime {
+    Runtime::init(&runtime_config(1)).unwrap_or_else(|e| panic!("{e}"))
+}
+
+/// Loads a reference package.
+pub fn package(name: &str) -> Arc<ModelPackage> {
+    Arc::new(ModelPackage::load(package_dir(name)).unwrap_or_else(|e| panic!("{e}")))
+}
+
+/// Options for a server on a reference package.
+pub fn server_options(name: &str, workers: WorkerConfig) -> ServerOptions {
+    ServerOptions { model_dir: package_dir(name), runtime: runtime_config(1), workers, warmup_gate: None }
+}
+
+/// Starts a server on 127.0.0.1:0.
+pub async fn start_server(options: ServerOptions) -> RunningServer {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind 127.0.0.1:0");
+    tacsushi_server::start(options, listener).await.unwrap_or_else(|e| panic!("server did not start: {e}"))
+}
+
+/// `http://ADDR` of a running server.
+pub fn url(server: &RunningServer) -> String {
+    format!("http://{}", server.addr)
+}
+
+/// Waits until the server reports SERVING (bounded: 30 s).
+pub async fn wait_serving(server: &RunningServer) {
+    let channel = tonic::transport::Endpoint::from_shared(url(server)).expect("url").connect_lazy();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
+    loop {
+        let request = tonic_health::pb::HealthCheckRequest { service: tacsushi_server::SERVICE_NAME.into() };
+        if let Ok(r) = health.check(request).await {
+            if r.into_inner().status == tonic_health::pb::health_check_response::ServingStatus::Serving as i32 {
+                return;
+            }
+        }
+        assert!(std::time::Instant::now() < deadline, "server did not become SERVING within 30 s");
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+    }
+}
+
+/// Starts a server on a reference package and connects a client once it is SERVING.
+pub async fn serve_and_connect(name: &str, workers: WorkerConfig) -> (RunningServer, PolicyConnection) {
+    let server = start_server(server_options(name, workers)).await;
+    wait_serving(&server).await;
+    let client = PolicyConnection::connect(&url(&server), ConnectOptions::default())
+        .await
+        .unwrap_or_else(|e| panic!("connect: {e}"));
+    (server, client)
+}
