@@ -45,6 +45,11 @@ struct ConnArgs {
     /// Connection timeout in milliseconds.
     #[arg(long, global = true, default_value_t = 5000, value_name = "MS")]
     connect_timeout_ms: u64,
+
+    /// Wait up to this many seconds for the server to come up and finish its
+    /// warm-up (retrying refused connections and UNAVAILABLE) before starting.
+    #[arg(long, global = true, env = "TACSUSHI_WAIT_READY", default_value_t = 0.0, value_name = "SECS")]
+    wait_ready: f64,
 }
 
 impl ConnArgs {
@@ -100,9 +105,29 @@ fn main() -> ExitCode {
 
 /// Runs the chosen mode; `Ok(false)` means it ran but some call failed.
 async fn run(cli: &Cli) -> anyhow::Result<bool> {
-    let conn = PolicyConnection::connect(&cli.conn.server, cli.conn.options()).await?;
+    let conn = connect_when_ready(&cli.conn).await?;
     match &cli.command {
         Command::Probe(args) => probe::run(&conn, args).await,
+    }
+}
+
+/// Connects and fetches the spec, retrying while the server is starting
+/// (connection refused, or UNAVAILABLE during warm-up) for `--wait-ready`.
+async fn connect_when_ready(args: &ConnArgs) -> Result<PolicyConnection, ClientError> {
+    let deadline = std::time::Instant::now() + Duration::from_secs_f64(args.wait_ready.max(0.0));
+    loop {
+        let attempt = async {
+            let conn = PolicyConnection::connect(&args.server, args.options()).await?;
+            conn.spec().await?;
+            Ok::<_, ClientError>(conn)
+        };
+        match attempt.await {
+            Ok(conn) => return Ok(conn),
+            Err(e) if e.is_unavailable() && std::time::Instant::now() < deadline => {
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            Err(e) => return Err(e),
+        }
     }
 }
 

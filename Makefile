@@ -1,0 +1,30 @@
+# The two commands a new user needs: `make demo` and `make test`.
+# Both install everything first (ONNX Runtime, Python venv, reference models).
+
+CARGO ?= cargo
+export CARGO_TERM_COLOR ?= never
+
+.PHONY: demo test bench setup setup-small build clean-generated
+
+## Run the server on the reference model and drive it end to end.
+demo: setup
+	$(CARGO) build --release --locked -p tacsushi-server -p tacsushi-client
+	scripts/demo.sh
+
+## All set-up, then every test of the workspace.
+test: setup
+	$(CARGO) test --workspace --locked
+
+## Benchmarks (needs the `small` reference model as well).
+bench: setup-small
+	$(CARGO) bench --locked -p tacsushi-tests --bench serving
+	$(CARGO) bench --locked -p tacsushi-executor
+
+setup:
+	scripts/setup.sh
+
+setup-small:
+	scripts/setup.sh --small
+
+clean-generated:
+	rm -rf models/generated

@@ -1,0 +1,29 @@
+#!/usr/bin/env bash
+# The demo behind `make demo`: the policy server on the tiny reference model
+# (seeded random weights: the chunks are shaped right, not trained), driven by
+# the bench client's probe over Predict and Session. Loopback only.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PORT=${TACSUSHI_DEMO_PORT:-50051}
+MODEL=${TACSUSHI_DEMO_MODEL:-models/generated/tiny}
+BIN=target/release
+LOG=$(mktemp -t tacsushi-server.XXXXXX.log)
+
+if (exec 3<>"/dev/tcp/127.0.0.1/$PORT") 2>/dev/null; then
+  echo "demo: port $PORT on 127.0.0.1 is in use; set TACSUSHI_DEMO_PORT to a free port" >&2
+  exit 1
+fi
+
+echo "== starting tacsushi-server on 127.0.0.1:$PORT with $MODEL (log: $LOG)"
+"$BIN/tacsushi-server" --listen "127.0.0.1:$PORT" --model-dir "$MODEL" 2>"$LOG" &
+SERVER=$!
+trap 'kill -TERM $SERVER 2>/dev/null || true; wait $SERVER 2>/dev/null || true' EXIT
+
+echo "== probing: GetSpec, 20 Predict calls, one Session with 20 chunk requests"
+"$BIN/tacsushi-bench" --server "http://127.0.0.1:$PORT" --wait-ready 30 probe --predicts 20 --chunks 20 "$@"
+
+kill -TERM $SERVER
+wait $SERVER
+echo "== server stopped cleanly (SIGTERM); its log:"
+sed -e 's/\x1b\[[0-9;]*m//g' "$LOG" | tail -n 5
