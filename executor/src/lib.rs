@@ -6,4 +6,5 @@
 
 #![warn(missing_docs)]
 
+pub mod guard;
 pub mod hand;

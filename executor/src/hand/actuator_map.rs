@@ -12,7 +12,9 @@ use super::actuators::{ACTUATOR_COUNT, Actuator, ActuatorVector};
 #[derive(Debug, Clone, PartialEq, Eq, Error)]
 pub enum ActuatorMapError {
     /// A declared name is not one of the hand's 13 actuators.
-    #[error("declared actuator {index} is {name:?}, which is not an actuator of this hand (expected one of FFJ0, FFJ3, FFJ4, MFJ0, MFJ3, MFJ4, RFJ0, RFJ3, RFJ4, THJ1, THJ2, THJ4, THJ5)")]
+    #[error(
+        "declared actuator {index} is {name:?}, which is not an actuator of this hand (expected one of FFJ0, FFJ3, FFJ4, MFJ0, MFJ3, MFJ4, RFJ0, RFJ3, RFJ4, THJ1, THJ2, THJ4, THJ5)"
+    )]
     Unknown {
         /// Position in the declared list.
         index: usize,
@@ -81,7 +83,10 @@ impl ActuatorMap {
             // 13 names, so every spec index is < 13.
             spec_to_hand[spec] = actuator;
         }
-        Ok(Self { spec_to_hand, hand_to_spec })
+        Ok(Self {
+            spec_to_hand,
+            hand_to_spec,
+        })
     }
 
     /// The identity map: declared order is Shadow's controller order.
@@ -105,6 +110,11 @@ impl ActuatorMap {
     /// The actuator at declared position `spec_index`, if in range.
     pub fn actuator_at(&self, spec_index: usize) -> Option<Actuator> {
         self.spec_to_hand.get(spec_index).copied()
+    }
+
+    /// The actuators in declared order.
+    pub fn spec_order(&self) -> &[Actuator; ACTUATOR_COUNT] {
+        &self.spec_to_hand
     }
 
     /// The declared position of `actuator`.
@@ -156,7 +166,10 @@ mod tests {
     #[test]
     fn hand_order_is_identity() {
         let names = Actuator::ALL.map(Actuator::name);
-        assert_eq!(ActuatorMap::from_names(&names), Ok(ActuatorMap::hand_order()));
+        assert_eq!(
+            ActuatorMap::from_names(&names),
+            Ok(ActuatorMap::hand_order())
+        );
     }
 
     #[test]
@@ -164,7 +177,13 @@ mod tests {
         let mut names = SHUFFLED.map(str::to_owned);
         names[4] = "LFJ4".to_owned();
         let err = ActuatorMap::from_names(&names).unwrap_err();
-        assert_eq!(err, ActuatorMapError::Unknown { index: 4, name: "LFJ4".into() });
+        assert_eq!(
+            err,
+            ActuatorMapError::Unknown {
+                index: 4,
+                name: "LFJ4".into()
+            }
+        );
         assert!(err.to_string().contains("\"LFJ4\""));
     }
 
@@ -183,7 +202,14 @@ mod tests {
         let mut names = SHUFFLED;
         names[12] = "FFJ0";
         let err = ActuatorMap::from_names(&names).unwrap_err();
-        assert_eq!(err, ActuatorMapError::Duplicate { name: "FFJ0".into(), first: 3, second: 12 });
+        assert_eq!(
+            err,
+            ActuatorMapError::Duplicate {
+                name: "FFJ0".into(),
+                first: 3,
+                second: 12
+            }
+        );
         assert!(err.to_string().contains("FFJ0"));
     }
 

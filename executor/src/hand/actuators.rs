@@ -166,9 +166,23 @@ impl Actuator {
 
     /// Looks an actuator up by its exact (case-sensitive) Shadow name.
     pub fn from_name(name: &str) -> Option<Actuator> {
-        ACTUATOR_TABLE.iter().find(|r| r.name == name).map(|r| r.actuator)
+        ACTUATOR_TABLE
+            .iter()
+            .find(|r| r.name == name)
+            .map(|r| r.actuator)
     }
 }
+
+/// The joints driven through a J0 coupling (each finger's J2 and J1): the
+/// only joints whose values depend on how a J0 command splits.
+pub const COUPLED_JOINTS: [Joint; 6] = [
+    Joint::FFJ2,
+    Joint::FFJ1,
+    Joint::MFJ2,
+    Joint::MFJ1,
+    Joint::RFJ2,
+    Joint::RFJ1,
+];
 
 /// The hand's actuator limits in [`Actuator::ALL`] order.
 pub fn actuator_limits() -> [Limits; ACTUATOR_COUNT] {
@@ -272,6 +286,23 @@ mod tests {
     }
 
     #[test]
+    fn coupled_joints_match_the_table() {
+        let mut from_table: Vec<Joint> = ACTUATOR_TABLE
+            .iter()
+            .filter_map(|r| match r.drive {
+                Drive::Coupled { distal, middle } => Some([middle, distal]),
+                Drive::Direct(_) => None,
+            })
+            .flatten()
+            .collect();
+        from_table.sort();
+        let mut listed = COUPLED_JOINTS.to_vec();
+        listed.sort();
+        assert_eq!(from_table, listed);
+    }
+
+    #[test]
+    #[allow(clippy::approx_constant)] // 1.570796 is the URDF's number, not pi/2
     fn j0_limits_are_zero_to_pi() {
         assert_eq!(Actuator::FFJ0.limits(), Limits::new(0.0, PI));
         assert_eq!(Actuator::THJ4.limits(), Limits::new(0.0, 1.221730));

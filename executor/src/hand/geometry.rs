@@ -5,7 +5,7 @@
 //! used. Every primitive is given in its link's frame; palm boxes in the palm
 //! frame, as centre and *full* size.
 
-use super::kinematics::Frame;
+use super::kinematics::{Finger, Frame};
 
 /// Number of collision bodies.
 pub const LINK_COUNT: usize = 17;
@@ -70,6 +70,9 @@ pub struct LinkInfo {
     pub name: &'static str,
     /// The kinematic frame the primitives are expressed in.
     pub frame: Frame,
+    /// The digit the body belongs to (`None` for the palm). Bodies of two
+    /// digits that are far apart are culled together by the collision check.
+    pub digit: Option<Finger>,
     /// The body it is attached to by a joint (`None` for the palm). Parent and
     /// child always touch at their joint, so that pair is never checked.
     pub parent: Option<LinkName>,
@@ -78,11 +81,18 @@ pub struct LinkInfo {
 }
 
 const fn sphere(radius: f64) -> Primitive {
-    Primitive::Sphere { center: [0.0, 0.0, 0.0], radius }
+    Primitive::Sphere {
+        center: [0.0, 0.0, 0.0],
+        radius,
+    }
 }
 
 const fn capsule_z(z0: f64, z1: f64, radius: f64) -> Primitive {
-    Primitive::Capsule { a: [0.0, 0.0, z0], b: [0.0, 0.0, z1], radius }
+    Primitive::Capsule {
+        a: [0.0, 0.0, z0],
+        b: [0.0, 0.0, z1],
+        radius,
+    }
 }
 
 const fn cuboid(center: [f64; 3], size: [f64; 3]) -> Primitive {
@@ -117,7 +127,21 @@ const fn link(
     parent: Option<LinkName>,
     primitives: &'static [Primitive],
 ) -> LinkInfo {
-    LinkInfo { link, name, frame, parent, primitives }
+    let digit = match name.as_bytes() {
+        [b'f', b'f', ..] => Some(Finger::First),
+        [b'm', b'f', ..] => Some(Finger::Middle),
+        [b'r', b'f', ..] => Some(Finger::Ring),
+        [b't', b'h', ..] => Some(Finger::Thumb),
+        _ => None,
+    };
+    LinkInfo {
+        link,
+        name,
+        frame,
+        digit,
+        parent,
+        primitives,
+    }
 }
 
 /// The collision bodies, indexed by `LinkName as usize`.
@@ -125,22 +149,112 @@ pub const LINK_TABLE: [LinkInfo; LINK_COUNT] = {
     use LinkName as L;
     [
         link(L::Palm, "palm", Frame::Palm, None, PALM),
-        link(L::FfKnuckle, "ffknuckle", Frame::FfKnuckle, Some(L::Palm), KNUCKLE),
-        link(L::FfProximal, "ffproximal", Frame::FfProximal, Some(L::FfKnuckle), PROXIMAL),
-        link(L::FfMiddle, "ffmiddle", Frame::FfMiddle, Some(L::FfProximal), MIDDLE),
-        link(L::FfDistal, "ffdistal", Frame::FfDistal, Some(L::FfMiddle), DISTAL),
-        link(L::MfKnuckle, "mfknuckle", Frame::MfKnuckle, Some(L::Palm), KNUCKLE),
-        link(L::MfProximal, "mfproximal", Frame::MfProximal, Some(L::MfKnuckle), PROXIMAL),
-        link(L::MfMiddle, "mfmiddle", Frame::MfMiddle, Some(L::MfProximal), MIDDLE),
-        link(L::MfDistal, "mfdistal", Frame::MfDistal, Some(L::MfMiddle), DISTAL),
-        link(L::RfKnuckle, "rfknuckle", Frame::RfKnuckle, Some(L::Palm), KNUCKLE),
-        link(L::RfProximal, "rfproximal", Frame::RfProximal, Some(L::RfKnuckle), PROXIMAL),
-        link(L::RfMiddle, "rfmiddle", Frame::RfMiddle, Some(L::RfProximal), MIDDLE),
-        link(L::RfDistal, "rfdistal", Frame::RfDistal, Some(L::RfMiddle), DISTAL),
+        link(
+            L::FfKnuckle,
+            "ffknuckle",
+            Frame::FfKnuckle,
+            Some(L::Palm),
+            KNUCKLE,
+        ),
+        link(
+            L::FfProximal,
+            "ffproximal",
+            Frame::FfProximal,
+            Some(L::FfKnuckle),
+            PROXIMAL,
+        ),
+        link(
+            L::FfMiddle,
+            "ffmiddle",
+            Frame::FfMiddle,
+            Some(L::FfProximal),
+            MIDDLE,
+        ),
+        link(
+            L::FfDistal,
+            "ffdistal",
+            Frame::FfDistal,
+            Some(L::FfMiddle),
+            DISTAL,
+        ),
+        link(
+            L::MfKnuckle,
+            "mfknuckle",
+            Frame::MfKnuckle,
+            Some(L::Palm),
+            KNUCKLE,
+        ),
+        link(
+            L::MfProximal,
+            "mfproximal",
+            Frame::MfProximal,
+            Some(L::MfKnuckle),
+            PROXIMAL,
+        ),
+        link(
+            L::MfMiddle,
+            "mfmiddle",
+            Frame::MfMiddle,
+            Some(L::MfProximal),
+            MIDDLE,
+        ),
+        link(
+            L::MfDistal,
+            "mfdistal",
+            Frame::MfDistal,
+            Some(L::MfMiddle),
+            DISTAL,
+        ),
+        link(
+            L::RfKnuckle,
+            "rfknuckle",
+            Frame::RfKnuckle,
+            Some(L::Palm),
+            KNUCKLE,
+        ),
+        link(
+            L::RfProximal,
+            "rfproximal",
+            Frame::RfProximal,
+            Some(L::RfKnuckle),
+            PROXIMAL,
+        ),
+        link(
+            L::RfMiddle,
+            "rfmiddle",
+            Frame::RfMiddle,
+            Some(L::RfProximal),
+            MIDDLE,
+        ),
+        link(
+            L::RfDistal,
+            "rfdistal",
+            Frame::RfDistal,
+            Some(L::RfMiddle),
+            DISTAL,
+        ),
         link(L::ThBase, "thbase", Frame::ThBase, Some(L::Palm), TH_BASE),
-        link(L::ThProximal, "thproximal", Frame::ThProximal, Some(L::ThBase), TH_PROXIMAL),
-        link(L::ThMiddle, "thmiddle", Frame::ThMiddle, Some(L::ThProximal), TH_MIDDLE),
-        link(L::ThDistal, "thdistal", Frame::ThDistal, Some(L::ThMiddle), TH_DISTAL),
+        link(
+            L::ThProximal,
+            "thproximal",
+            Frame::ThProximal,
+            Some(L::ThBase),
+            TH_PROXIMAL,
+        ),
+        link(
+            L::ThMiddle,
+            "thmiddle",
+            Frame::ThMiddle,
+            Some(L::ThProximal),
+            TH_MIDDLE,
+        ),
+        link(
+            L::ThDistal,
+            "thdistal",
+            Frame::ThDistal,
+            Some(L::ThMiddle),
+            TH_DISTAL,
+        ),
     ]
 };
 
@@ -201,6 +315,8 @@ mod tests {
             assert_eq!(row.link as usize, i);
             assert_eq!(LinkName::ALL[i], row.link);
             assert!(!row.primitives.is_empty());
+            let digit = row.digit.map_or("palm", |f| f.prefix());
+            assert!(row.name.starts_with(digit), "{}", row.name);
         }
     }
 

@@ -5,6 +5,10 @@
 //! observation order used on the wire: FF J4..J1, MF J4..J1, RF J4..J1, then
 //! TH J5, J4, J2, J1 (THJ3 is fixed on the Lite and does not appear).
 
+// The limits are the URDF's own rounded numbers (1.570796, 1.047198, ...),
+// copied verbatim so they can be checked against the source, not pi/2 or pi/3.
+#![allow(clippy::approx_constant)]
+
 use super::limits::Limits;
 
 /// Number of observed joints.
@@ -56,7 +60,12 @@ const J1: Limits = Limits::new(0.0, 1.570796);
 const FINGER_VELOCITY: f64 = 2.0;
 
 const fn row(joint: Joint, name: &'static str, limits: Limits, velocity: f64) -> JointInfo {
-    JointInfo { joint, name, limits, velocity }
+    JointInfo {
+        joint,
+        name,
+        limits,
+        velocity,
+    }
 }
 
 /// The joint table, indexed by `Joint as usize`.

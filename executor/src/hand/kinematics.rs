@@ -94,31 +94,103 @@ struct FrameSpec {
 const ZERO: [f64; 3] = [0.0, 0.0, 0.0];
 const X: [f64; 3] = [1.0, 0.0, 0.0];
 
-const fn moving(frame: Frame, parent: Frame, xyz: [f64; 3], joint: Joint, axis: [f64; 3]) -> FrameSpec {
-    FrameSpec { frame, parent, xyz, rpy: ZERO, joint: Some((joint, axis)) }
+const fn moving(
+    frame: Frame,
+    parent: Frame,
+    xyz: [f64; 3],
+    joint: Joint,
+    axis: [f64; 3],
+) -> FrameSpec {
+    FrameSpec {
+        frame,
+        parent,
+        xyz,
+        rpy: ZERO,
+        joint: Some((joint, axis)),
+    }
 }
 
 const fn fixed(frame: Frame, parent: Frame, xyz: [f64; 3]) -> FrameSpec {
-    FrameSpec { frame, parent, xyz, rpy: ZERO, joint: None }
+    FrameSpec {
+        frame,
+        parent,
+        xyz,
+        rpy: ZERO,
+        joint: None,
+    }
 }
 
 /// The tree in topological order (every parent before its children).
 const FRAME_TABLE: [FrameSpec; FRAME_COUNT - 1] = [
-    moving(Frame::FfKnuckle, Frame::Palm, [0.033, 0.0, 0.095], Joint::FFJ4, [0.0, -1.0, 0.0]),
+    moving(
+        Frame::FfKnuckle,
+        Frame::Palm,
+        [0.033, 0.0, 0.095],
+        Joint::FFJ4,
+        [0.0, -1.0, 0.0],
+    ),
     moving(Frame::FfProximal, Frame::FfKnuckle, ZERO, Joint::FFJ3, X),
-    moving(Frame::FfMiddle, Frame::FfProximal, [0.0, 0.0, 0.045], Joint::FFJ2, X),
-    moving(Frame::FfDistal, Frame::FfMiddle, [0.0, 0.0, 0.025], Joint::FFJ1, X),
+    moving(
+        Frame::FfMiddle,
+        Frame::FfProximal,
+        [0.0, 0.0, 0.045],
+        Joint::FFJ2,
+        X,
+    ),
+    moving(
+        Frame::FfDistal,
+        Frame::FfMiddle,
+        [0.0, 0.0, 0.025],
+        Joint::FFJ1,
+        X,
+    ),
     fixed(Frame::FfTip, Frame::FfDistal, [0.0, 0.0, 0.026]),
-    moving(Frame::MfKnuckle, Frame::Palm, [0.011, 0.0, 0.099], Joint::MFJ4, [0.0, -1.0, 0.0]),
+    moving(
+        Frame::MfKnuckle,
+        Frame::Palm,
+        [0.011, 0.0, 0.099],
+        Joint::MFJ4,
+        [0.0, -1.0, 0.0],
+    ),
     moving(Frame::MfProximal, Frame::MfKnuckle, ZERO, Joint::MFJ3, X),
-    moving(Frame::MfMiddle, Frame::MfProximal, [0.0, 0.0, 0.045], Joint::MFJ2, X),
-    moving(Frame::MfDistal, Frame::MfMiddle, [0.0, 0.0, 0.025], Joint::MFJ1, X),
+    moving(
+        Frame::MfMiddle,
+        Frame::MfProximal,
+        [0.0, 0.0, 0.045],
+        Joint::MFJ2,
+        X,
+    ),
+    moving(
+        Frame::MfDistal,
+        Frame::MfMiddle,
+        [0.0, 0.0, 0.025],
+        Joint::MFJ1,
+        X,
+    ),
     fixed(Frame::MfTip, Frame::MfDistal, [0.0, 0.0, 0.026]),
     // The ring finger's J4 axis is +y: spreading is negative on both sides.
-    moving(Frame::RfKnuckle, Frame::Palm, [-0.011, 0.0, 0.095], Joint::RFJ4, [0.0, 1.0, 0.0]),
+    moving(
+        Frame::RfKnuckle,
+        Frame::Palm,
+        [-0.011, 0.0, 0.095],
+        Joint::RFJ4,
+        [0.0, 1.0, 0.0],
+    ),
     moving(Frame::RfProximal, Frame::RfKnuckle, ZERO, Joint::RFJ3, X),
-    moving(Frame::RfMiddle, Frame::RfProximal, [0.0, 0.0, 0.045], Joint::RFJ2, X),
-    moving(Frame::RfDistal, Frame::RfMiddle, [0.0, 0.0, 0.025], Joint::RFJ1, X),
+    moving(
+        Frame::RfMiddle,
+        Frame::RfProximal,
+        [0.0, 0.0, 0.045],
+        Joint::RFJ2,
+        X,
+    ),
+    moving(
+        Frame::RfDistal,
+        Frame::RfMiddle,
+        [0.0, 0.0, 0.025],
+        Joint::RFJ1,
+        X,
+    ),
     fixed(Frame::RfTip, Frame::RfDistal, [0.0, 0.0, 0.026]),
     FrameSpec {
         frame: Frame::ThBase,
@@ -127,11 +199,23 @@ const FRAME_TABLE: [FrameSpec; FRAME_COUNT - 1] = [
         rpy: [-FRAC_PI_4, 0.0, -2.0 * FRAC_PI_4],
         joint: Some((Joint::THJ5, [0.0, 0.0, -1.0])),
     },
-    moving(Frame::ThProximal, Frame::ThBase, ZERO, Joint::THJ4, [0.0, 1.0, 0.0]),
+    moving(
+        Frame::ThProximal,
+        Frame::ThBase,
+        ZERO,
+        Joint::THJ4,
+        [0.0, 1.0, 0.0],
+    ),
     // THJ3 is fixed on the Lite.
     fixed(Frame::ThHub, Frame::ThProximal, [0.0, 0.0, 0.038]),
     moving(Frame::ThMiddle, Frame::ThHub, ZERO, Joint::THJ2, X),
-    moving(Frame::ThDistal, Frame::ThMiddle, [0.0, 0.0, 0.032], Joint::THJ1, X),
+    moving(
+        Frame::ThDistal,
+        Frame::ThMiddle,
+        [0.0, 0.0, 0.032],
+        Joint::THJ1,
+        X,
+    ),
     fixed(Frame::ThTip, Frame::ThDistal, [0.0, 0.0, 0.0275]),
 ];
 
@@ -147,6 +231,10 @@ struct Step {
     parent: usize,
     origin: Isometry3<f64>,
     joint: Option<(usize, Unit<Vector3<f64>>)>,
+    /// Bit `j` set when joint `j` lies on the chain from the palm to this frame.
+    chain: u16,
+    /// The origin has rpy = 0.
+    origin_unrotated: bool,
 }
 
 /// URDF fixed-axis roll-pitch-yaw: `Rz(yaw) * Ry(pitch) * Rx(roll)`.
@@ -165,18 +253,49 @@ impl Default for Kinematics {
 impl Kinematics {
     /// Precomputes the constant joint origins and axes.
     pub fn new() -> Self {
-        let steps = FRAME_TABLE.each_ref().map(|spec| Step {
-            frame: spec.frame as usize,
-            parent: spec.parent as usize,
-            origin: Isometry3::from_parts(
-                Translation3::new(spec.xyz[0], spec.xyz[1], spec.xyz[2]),
-                rpy_rotation(spec.rpy),
-            ),
-            joint: spec.joint.map(|(joint, axis)| {
-                (joint.index(), Unit::new_normalize(Vector3::new(axis[0], axis[1], axis[2])))
-            }),
+        let mut chain_of = [0u16; FRAME_COUNT];
+        let steps = FRAME_TABLE.each_ref().map(|spec| {
+            let own = spec.joint.map_or(0, |(joint, _)| 1u16 << joint.index());
+            let chain = chain_of[spec.parent as usize] | own;
+            chain_of[spec.frame as usize] = chain;
+            Step {
+                frame: spec.frame as usize,
+                parent: spec.parent as usize,
+                origin: Isometry3::from_parts(
+                    Translation3::new(spec.xyz[0], spec.xyz[1], spec.xyz[2]),
+                    rpy_rotation(spec.rpy),
+                ),
+                joint: spec.joint.map(|(joint, axis)| {
+                    (
+                        joint.index(),
+                        Unit::new_normalize(Vector3::new(axis[0], axis[1], axis[2])),
+                    )
+                }),
+                chain,
+                origin_unrotated: spec.rpy == ZERO,
+            }
         });
         Self { steps }
+    }
+
+    /// True when `frame` moves with any of `joints` (a joint on its chain).
+    pub fn depends_on(&self, frame: Frame, joints: &[Joint]) -> bool {
+        let mask = joint_mask(joints);
+        self.steps
+            .iter()
+            .any(|s| s.frame == frame as usize && s.chain & mask != 0)
+    }
+
+    /// Recomputes, in place, only the frames downstream of the `changed`
+    /// joints, taking the other frames from `pose`. With `pose` computed for
+    /// a `q` that differs from the new one only in `changed`, the result
+    /// equals `forward(q)`. Used to evaluate the second J1/J2 split without
+    /// redoing the thumb, palm and proximal frames.
+    pub fn update(&self, pose: &mut HandPose, q: &JointVector, changed: &[Joint]) {
+        let mask = joint_mask(changed);
+        for step in self.steps.iter().filter(|s| s.chain & mask != 0) {
+            pose.frames[step.frame] = pose.frames[step.parent] * step.local(q);
+        }
     }
 
     /// All frames for joint positions `q` (observation order), in the palm frame.
@@ -184,13 +303,28 @@ impl Kinematics {
     pub fn forward(&self, q: &JointVector) -> HandPose {
         let mut frames = [Isometry3::identity(); FRAME_COUNT];
         for step in &self.steps {
-            let mut local = step.origin;
-            if let Some((joint, axis)) = step.joint {
-                local *= UnitQuaternion::from_axis_angle(&axis, q[joint]);
-            }
-            frames[step.frame] = frames[step.parent] * local;
+            frames[step.frame] = frames[step.parent] * step.local(q);
         }
         HandPose { frames }
+    }
+}
+
+fn joint_mask(joints: &[Joint]) -> u16 {
+    joints.iter().fold(0u16, |m, j| m | (1u16 << j.index()))
+}
+
+impl Step {
+    /// This frame in its parent's frame for joint positions `q`.
+    fn local(&self, q: &JointVector) -> Isometry3<f64> {
+        match self.joint {
+            // Every joint origin but THJ5's has no rotation: skip the product.
+            Some((joint, axis)) if self.origin_unrotated => Isometry3::from_parts(
+                self.origin.translation,
+                UnitQuaternion::from_axis_angle(&axis, q[joint]),
+            ),
+            Some((joint, axis)) => self.origin * UnitQuaternion::from_axis_angle(&axis, q[joint]),
+            None => self.origin,
+        }
     }
 }
 
@@ -271,6 +405,7 @@ mod tests {
 
     /// Doc FK vector 2: fingers curled (J1=J2=J3=1.5707), thumb opposed.
     #[test]
+    #[allow(clippy::approx_constant)] // 1.5707 is the doc's test value, not pi/2
     fn fk_fist() {
         use Joint::*;
         let mut pairs = vec![(THJ1, 0.73), (THJ2, 0.70), (THJ4, 1.22), (THJ5, 0.05)];
@@ -329,6 +464,32 @@ mod tests {
         assert!((p(Frame::RfDistal) - Vector3::new(-0.011, 0.0, 0.165)).norm() < 1e-12);
         assert!((p(Frame::ThBase) - Vector3::new(0.034, -0.00858, 0.029)).norm() < 1e-12);
         assert_eq!(pose.frame(Frame::Palm), &Isometry3::identity());
+    }
+
+    #[test]
+    fn update_matches_forward() {
+        let k = Kinematics::new();
+        let q0: JointVector = std::array::from_fn(|i| 0.05 * i as f64);
+        let mut q1 = q0;
+        q1[Joint::MFJ2.index()] = 1.1;
+        q1[Joint::MFJ1.index()] = 0.2;
+        q1[Joint::RFJ1.index()] = 0.7;
+        let mut pose = k.forward(&q0);
+        k.update(&mut pose, &q1, &[Joint::MFJ2, Joint::MFJ1, Joint::RFJ1]);
+        let want = k.forward(&q1);
+        for f in [
+            Frame::MfTip,
+            Frame::RfTip,
+            Frame::MfMiddle,
+            Frame::FfTip,
+            Frame::ThTip,
+        ] {
+            assert!(
+                (pose.frame(f).translation.vector - want.frame(f).translation.vector).norm()
+                    < 1e-15
+            );
+            assert!(pose.frame(f).rotation.angle_to(&want.frame(f).rotation) < 1e-12);
+        }
     }
 
     #[test]

@@ -1,0 +1,236 @@
+//! Self-collision check of the capsule/sphere/box model in [`super::geometry`].
+//!
+//! Distances are computed by parry3d. A capsule is a segment swept by a ball
+//! and a sphere is a point swept by a ball, so the signed distance between
+//! two rounded shapes is `distance(core_a, core_b) - r_a - r_b`, where a core
+//! is parry's [`Segment`](parry3d::shape::Segment) (a capsule's `segment`), a
+//! zero-radius [`Ball`](parry3d::shape::Ball) (a point) or a
+//! [`Cuboid`](parry3d::shape::Cuboid). This is exact when positive and,
+//! unlike parry's `distance` (0 for any overlap), also gives a penetration
+//! depth. Segment-segment and point-anything use parry's closed forms;
+//! segment-box goes through parry's `query::distance` (GJK).
+//!
+//! Units: parry is fed **millimetres**. parry3d (f32) uses absolute
+//! tolerances of the order of `f32::EPSILON` in its closed forms and GJK,
+//! sized for objects about one unit across. With the hand's 1-5 cm links in
+//! metres, parry 0.25.3 misreports badly: its segment-segment routine treats
+//! two fingertip segments (23 mm) less than about 40 degrees apart as
+//! parallel (its `|d1|^2 |d2|^2 sin^2` falls under the epsilon) and returns a
+//! non-minimal pair (5.0 mm read as 6.4 mm at 20 degrees), and GJK stops
+//! early (fingertip capsules 2.8 mm apart, offset 4 mm along their axes, read
+//! 6.0 mm; thumb middle core to a palm box, 19.2 mm, reads 30.1 mm). In
+//! millimetres every query agrees with an independent f64 oracle to 1
+//! micrometre (see the tests). Reports are in metres.
+//!
+//! Hot path: forward kinematics, place the 23 primitives (palm boxes are
+//! placed once), then walk a precomputed pair table grouped by digit pair and
+//! ordered closest-first at q = 0, with AABB lower bounds that skip digit
+//! pairs and primitive pairs which can neither collide nor beat the current
+//! minimum (branch and bound, so `min_distance` is still exact). The second
+//! J1/J2 split reuses every frame and primitive that does not depend on the
+//! split. [`CollisionModel::collides_actuators`] answers only "closer than
+//! the margin?" and stops at the first such pair: the guard's per-step query.
+//! Nothing is allocated unless a pair collides.
+
+mod pair_table;
+mod placed;
+mod report;
+mod sweep;
+#[cfg(test)]
+mod tests;
+
+use thiserror::Error;
+
+pub use report::{CollisionReport, PairDistance, SplitReport};
+
+use crate::hand::actuators::{ActuatorVector, COUPLED_JOINTS, SplitPolicy, actuators_to_joints};
+use crate::hand::geometry::LinkName;
+use crate::hand::joints::{Joint, JointVector};
+use crate::hand::kinematics::Kinematics;
+use pair_table::{PairTable, link_distance};
+use placed::{MM_PER_M, Primitives, metres};
+
+/// Why a collision query could not be answered.
+#[derive(Debug, Clone, Copy, PartialEq, Error)]
+pub enum CollisionError {
+    /// A joint position is NaN or infinite.
+    #[error("joint {} is not finite ({value})", joint.name())]
+    NonFiniteJoint {
+        /// The joint.
+        joint: Joint,
+        /// Its value.
+        value: f64,
+    },
+    /// An actuator position is NaN or infinite.
+    #[error("actuator {index} is not finite ({value})")]
+    NonFiniteActuator {
+        /// Index in hand order.
+        index: usize,
+        /// Its value.
+        value: f64,
+    },
+    /// The margin is negative or not finite.
+    #[error("collision margin must be finite and >= 0, got {0}")]
+    InvalidMargin(f64),
+}
+
+/// The precomputed collision model: kinematics, primitives and pair table.
+/// Build once (it sorts the pair table); queries take `&self`.
+#[derive(Debug, Clone)]
+pub struct CollisionModel {
+    kinematics: Kinematics,
+    prims: Primitives,
+    table: PairTable,
+}
+
+impl Default for CollisionModel {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl CollisionModel {
+    /// Builds the model from the geometry table.
+    pub fn new() -> Self {
+        let kinematics = Kinematics::new();
+        let prims = Primitives::new(&kinematics);
+        let world = prims.place(&kinematics.forward(&[0.0; Joint::ALL.len()]));
+        let table = PairTable::new(&prims, &world);
+        Self {
+            kinematics,
+            prims,
+            table,
+        }
+    }
+
+    /// The kinematics the model uses (for callers that also want frames).
+    pub fn kinematics(&self) -> &Kinematics {
+        &self.kinematics
+    }
+
+    /// The checked pairs (every pair except parent-child and palm-proximal),
+    /// in the order the check visits them.
+    pub fn checked_pairs(&self) -> &[(LinkName, LinkName)] {
+        &self.table.pairs
+    }
+
+    /// Checks one joint configuration (observation order). A pair collides
+    /// when its signed distance is below `margin` (m).
+    pub fn check(
+        &self,
+        joints: &JointVector,
+        margin: f64,
+    ) -> Result<CollisionReport, CollisionError> {
+        validate_margin(margin)?;
+        validate_joints(joints)?;
+        let world = self.prims.place(&self.kinematics.forward(joints));
+        Ok(sweep::sweep(&self.table, &world, to_mm(margin)))
+    }
+
+    /// Checks an actuator configuration (hand order) at both ends of every
+    /// finger's J1/J2 split: equal and middle-first.
+    pub fn check_actuators(
+        &self,
+        actuators: &ActuatorVector,
+        margin: f64,
+    ) -> Result<SplitReport, CollisionError> {
+        validate_margin(margin)?;
+        validate_actuators(actuators)?;
+        let margin = to_mm(margin);
+        let q_equal = actuators_to_joints(actuators, SplitPolicy::Equal);
+        let q_middle = actuators_to_joints(actuators, SplitPolicy::MiddleFirst);
+        let mut pose = self.kinematics.forward(&q_equal);
+        let mut world = self.prims.place(&pose);
+        let equal = sweep::sweep(&self.table, &world, margin);
+        // The two ends coincide when every J0 is 0.
+        if q_equal == q_middle {
+            return Ok(SplitReport {
+                middle_first: equal.clone(),
+                equal,
+            });
+        }
+        self.kinematics
+            .update(&mut pose, &q_middle, &COUPLED_JOINTS);
+        self.prims.replace_split_dependent(&mut world, &pose);
+        let middle_first = sweep::sweep(&self.table, &world, margin);
+        Ok(SplitReport {
+            equal,
+            middle_first,
+        })
+    }
+
+    /// True when either end of the J1/J2 split has a pair closer than
+    /// `margin` (m). Same answer as `check_actuators(..)?.collides()`, but
+    /// stops at the first such pair and never computes the minimum, so a
+    /// free configuration costs only culling tests: the guard's per-step query.
+    pub fn collides_actuators(
+        &self,
+        actuators: &ActuatorVector,
+        margin: f64,
+    ) -> Result<bool, CollisionError> {
+        validate_margin(margin)?;
+        validate_actuators(actuators)?;
+        let margin = to_mm(margin);
+        let q_equal = actuators_to_joints(actuators, SplitPolicy::Equal);
+        let mut pose = self.kinematics.forward(&q_equal);
+        let mut world = self.prims.place(&pose);
+        if sweep::any_closer_than(&self.table, &world, margin) {
+            return Ok(true);
+        }
+        let q_middle = actuators_to_joints(actuators, SplitPolicy::MiddleFirst);
+        if q_middle == q_equal {
+            return Ok(false);
+        }
+        self.kinematics
+            .update(&mut pose, &q_middle, &COUPLED_JOINTS);
+        self.prims.replace_split_dependent(&mut world, &pose);
+        Ok(sweep::any_closer_than(&self.table, &world, margin))
+    }
+
+    /// Signed distance between two bodies, no culling (for tests and tools).
+    /// Returns `None` for a skipped pair.
+    pub fn distance_between(
+        &self,
+        joints: &JointVector,
+        a: LinkName,
+        b: LinkName,
+    ) -> Result<Option<f64>, CollisionError> {
+        validate_joints(joints)?;
+        if LinkName::is_skipped_pair(a, b) {
+            return Ok(None);
+        }
+        let world = self.prims.place(&self.kinematics.forward(joints));
+        Ok(Some(metres(link_distance(&self.prims, &world, a, b))))
+    }
+}
+
+fn to_mm(margin_m: f64) -> f32 {
+    (margin_m * MM_PER_M) as f32
+}
+
+fn validate_margin(margin: f64) -> Result<(), CollisionError> {
+    if margin.is_finite() && margin >= 0.0 {
+        Ok(())
+    } else {
+        Err(CollisionError::InvalidMargin(margin))
+    }
+}
+
+fn validate_actuators(actuators: &ActuatorVector) -> Result<(), CollisionError> {
+    for (index, &value) in actuators.iter().enumerate() {
+        if !value.is_finite() {
+            return Err(CollisionError::NonFiniteActuator { index, value });
+        }
+    }
+    Ok(())
+}
+
+fn validate_joints(joints: &JointVector) -> Result<(), CollisionError> {
+    for joint in Joint::ALL {
+        let value = joints[joint.index()];
+        if !value.is_finite() {
+            return Err(CollisionError::NonFiniteJoint { joint, value });
+        }
+    }
+    Ok(())
+}
