@@ -6,5 +6,9 @@
 
 #![warn(missing_docs)]
 
+pub mod driver;
 pub mod guard;
 pub mod hand;
+pub mod sim;
+pub mod control;
+pub mod record;

@@ -17,18 +17,31 @@ struct Cli {
     command: Command,
 }
 
-/// One variant per subcommand. The control loop (`run`) is added here later.
+/// One variant per subcommand.
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Run the hand under a policy server (receding horizon, guarded).
+    #[command(after_help = cli::run::AFTER_HELP)]
+    Run(cli::run::RunArgs),
     /// Check hand poses (JSON lines on stdin) for self-collision.
     #[command(long_about = cli::check_pose::LONG_ABOUT, after_help = cli::check_pose::AFTER_HELP)]
     CheckPose(cli::check_pose::CheckPoseArgs),
+}
+
+fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("TACSUSHI_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::CheckPose(args) => cli::check_pose::run_stdio(&args),
+        Command::Run(args) => {
+            init_tracing();
+            cli::run::run(&args)
+        }
     };
     match result {
         Ok(code) => code.into(),

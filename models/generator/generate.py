@@ -410,11 +410,18 @@ def manifest_toml(size: Size, model_id: str, fusion: str, baseline: list[int] | 
     for name, r in ACTUATORS:
         if name.endswith("J0"):
             action_mean.append(J0_RELAXED)
+        elif name in ("FFJ4", "RFJ4"):
+            # Outer fingers spread (negative J4) so that random outputs rarely
+            # drive them into the middle finger, which any adduction does.
+            action_mean.append(-0.15)
         elif name.endswith("J4") and not name.startswith("TH"):
             action_mean.append(0.0)
         else:
             action_mean.append(mid(r))
-    action_std = [(r[1] - r[0]) / 12.0 for _, r in ACTUATORS]
+    action_std = [
+        (r[1] - r[0]) / (30.0 if name.endswith("J4") and not name.startswith("TH") else 12.0)
+        for name, r in ACTUATORS
+    ]
 
     lines: list[str] = []
 

@@ -1,0 +1,167 @@
+//! `tacsushi-executor run`: a rollout on a hand, driven by a policy server.
+
+use std::io::{IsTerminal, Write};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+use anyhow::Context as _;
+use clap::Args;
+use tacsushi_client::ConnectOptions;
+use tacsushi_executor::control::{self, Mode, Progress, RunConfig};
+use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
+
+pub const AFTER_HELP: &str = "\
+Example:
+  tacsushi-executor run --server http://127.0.0.1:50051 --instruction \"shape the rice ball\" \\
+      --hand sim --mode async --duration 10s --record rollout.mcap
+
+Exit status: 0 the rollout ran to the end; 1 it stopped early (server spec not
+usable by this hand, driver failure); 2 usage error; 4 it ran but had deadline
+misses and --fail-on-miss was given.";
+
+/// Which hand to drive.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum HandKind {
+    /// The built-in simulated hand (first-order actuators, a rice ball, tactile, top camera).
+    Sim,
+}
+
+#[derive(Debug, Args)]
+pub struct RunArgs {
+    /// Policy server URL.
+    #[arg(long, env = "TACSUSHI_SERVER", default_value = "http://127.0.0.1:50051")]
+    server: String,
+
+    /// Bearer token for the server.
+    #[arg(long, env = "TACSUSHI_TOKEN", hide_env_values = true)]
+    token: Option<String>,
+
+    /// Instruction for the policy.
+    #[arg(long, default_value = "shape the rice ball")]
+    instruction: String,
+
+    /// Hand driver.
+    #[arg(long, value_enum, default_value = "sim")]
+    hand: HandKind,
+
+    /// sync: stop, observe, request, wait, execute; async: request while executing.
+    #[arg(long, value_enum, default_value = "async")]
+    mode: Mode,
+
+    /// How long to run, e.g. 10s, 1m30s.
+    #[arg(long, default_value = "10s", value_parser = humantime::parse_duration)]
+    duration: Duration,
+
+    /// Record the rollout to this MCAP file (opens in Foxglove).
+    #[arg(long, value_name = "FILE")]
+    record: Option<PathBuf>,
+
+    /// Servo rate in Hz.
+    #[arg(long, default_value_t = 100.0)]
+    servo_hz: f64,
+
+    /// Steps of each chunk to execute [default: the server's, 12].
+    #[arg(long)]
+    exec_steps: Option<usize>,
+
+    /// Async: request the next chunk this many steps before the current one runs out.
+    #[arg(long, default_value_t = 4)]
+    prefetch_steps: usize,
+
+    /// Sync: a chunk later than this after its request is a deadline miss.
+    #[arg(long, default_value = "275ms", value_parser = humantime::parse_duration)]
+    sync_deadline: Duration,
+
+    /// Guard: largest actuator speed, rad/s (the paper's teleoperation filter: 0.10 rad per 0.1 s).
+    #[arg(long, default_value_t = tacsushi_executor::guard::DEFAULT_MAX_RATE_RAD_S)]
+    max_rate: f64,
+
+    /// Guard: low-pass alpha in (0, 1] (the paper's filter used 0.30); off by default.
+    #[arg(long)]
+    low_pass: Option<f64>,
+
+    /// Guard: self-collision margin in metres.
+    #[arg(long, env = "TACSUSHI_COLLISION_MARGIN", default_value_t = tacsushi_executor::guard::DEFAULT_COLLISION_MARGIN_M)]
+    margin: f64,
+
+    /// Seed of the simulated hand (tactile offsets and noise).
+    #[arg(long, default_value_t = 0)]
+    sim_seed: u64,
+
+    /// Print the summary as one JSON object on stdout.
+    #[arg(long)]
+    json: bool,
+
+    /// Exit with status 4 when any deadline was missed.
+    #[arg(long)]
+    fail_on_miss: bool,
+}
+
+pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
+    let config = RunConfig {
+        server: args.server.clone(),
+        connect: ConnectOptions { token: args.token.clone(), ..ConnectOptions::default() },
+        instruction: args.instruction.clone(),
+        mode: args.mode,
+        duration: args.duration,
+        servo_hz: args.servo_hz,
+        exec_steps: args.exec_steps,
+        prefetch_steps: args.prefetch_steps,
+        sync_deadline: args.sync_deadline,
+        max_rate_rad_s: args.max_rate,
+        low_pass_alpha: args.low_pass,
+        collision_margin_m: args.margin,
+        record: args.record.clone(),
+        ..RunConfig::default()
+    };
+    let (driver, camera) = match args.hand {
+        HandKind::Sim => {
+            let hand = SimHand::new(SimConfig { seed: args.sim_seed, ..SimConfig::default() })
+                .context("cannot set up the simulated hand")?;
+            let camera = hand.camera(CameraView::top());
+            (Box::new(hand) as Box<dyn tacsushi_executor::driver::HandDriver>, Box::new(camera) as Box<dyn tacsushi_executor::driver::Camera>)
+        }
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone()).context("cannot watch Ctrl-C")?;
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone()).context("cannot watch SIGTERM")?;
+
+    let live = std::io::stderr().is_terminal();
+    let mut print_progress = |p: &Progress| {
+        let line = format!(
+            "{:6.1}s  {}  chunks {:4}  misses {:3}  interventions {:4}  latency {:6.2} ms",
+            p.elapsed_s,
+            if p.connected { "connected   " } else { "holding: no server" },
+            p.chunks_executed,
+            p.deadline_misses,
+            p.interventions,
+            p.last_latency_ms
+        );
+        let mut err = std::io::stderr();
+        if live {
+            let _ = write!(err, "\r{line}");
+        } else if (p.elapsed_s * 4.0).round() as u64 % 8 == 0 {
+            let _ = writeln!(err, "{line}");
+        }
+        let _ = err.flush();
+    };
+    let summary = control::run(config, driver, camera, stop, Some(&mut print_progress));
+    if live {
+        eprintln!();
+    }
+    let summary = summary.with_context(|| format!("rollout against {}", args.server))?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        println!("{}", summary.human());
+    }
+    if summary.stopped_because.as_deref().is_some_and(|w| w != "interrupted") {
+        return Ok(1);
+    }
+    if args.fail_on_miss && summary.deadline_misses > 0 {
+        return Ok(4);
+    }
+    Ok(0)
+}

@@ -1,0 +1,137 @@
+//! Receding-horizon control over the `Session` stream.
+//!
+//! The servo loop runs on its own thread at the servo rate (100 Hz by
+//! default): read the hand, stream the sample, interpolate the current plan,
+//! command the hand. The network lives in [`link`], on a separate thread, so a
+//! slow or absent server never delays a servo tick. Every chunk passes the
+//! [`Guard`](crate::guard::Guard) before any of its targets is used; when no
+//! valid target is available the hand holds the last safe one.
+//!
+//! Two modes, as in the paper and its real-time successors:
+//! - `sync`: stop, observe, request, wait (holding), execute `K_exec` steps;
+//! - `async`: request the next chunk while the current one still runs; when
+//!   it arrives, skip the steps that elapsed since its observation (counted
+//!   in servo ticks, never by comparing clocks) and blend into it; a chunk
+//!   that arrives after its executable steps is dropped and counted.
+
+pub mod link;
+pub mod plan;
+mod recording;
+mod servo;
+pub mod summary;
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::AtomicBool;
+use std::time::Duration;
+
+pub use plan::{Plan, PlanTarget};
+pub use servo::RunError;
+pub use summary::{Percentiles, RunSummary};
+
+use crate::driver::{Camera, HandDriver};
+use tacsushi_client::ConnectOptions;
+
+/// How chunks are scheduled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// Stop, observe, request, wait, execute (the paper's).
+    Sync,
+    /// Request the next chunk while the current one runs.
+    Async,
+}
+
+impl Mode {
+    /// Lowercase name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Mode::Sync => "sync",
+            Mode::Async => "async",
+        }
+    }
+}
+
+/// Everything a rollout needs besides the hand.
+#[derive(Debug, Clone)]
+pub struct RunConfig {
+    /// Policy server URL.
+    pub server: String,
+    /// Connection options (timeouts, token).
+    pub connect: ConnectOptions,
+    /// Instruction for the session.
+    pub instruction: String,
+    pub mode: Mode,
+    /// How long to run the control loop.
+    pub duration: Duration,
+    /// Servo rate (Hz).
+    pub servo_hz: f64,
+    /// Steps of each chunk to execute; `None` = the spec's default (12).
+    pub exec_steps: Option<usize>,
+    /// Async: request the next chunk this many steps before the current one runs out.
+    pub prefetch_steps: usize,
+    /// Sync: a chunk later than this after its request counts as a deadline miss.
+    pub sync_deadline: Duration,
+    /// A request unanswered after this is abandoned and asked again.
+    pub request_timeout: Duration,
+    /// Guard: largest actuator speed (rad/s).
+    pub max_rate_rad_s: f64,
+    /// Guard: optional low-pass alpha.
+    pub low_pass_alpha: Option<f64>,
+    /// Guard: collision margin (m).
+    pub collision_margin_m: f64,
+    /// Readings averaged for the tactile tare at start.
+    pub tare_samples: usize,
+    /// MCAP file to record to.
+    pub record: Option<PathBuf>,
+    /// Reconnect backoff bounds.
+    pub backoff_min: Duration,
+    pub backoff_max: Duration,
+}
+
+impl Default for RunConfig {
+    fn default() -> Self {
+        Self {
+            server: "http://127.0.0.1:50051".into(),
+            connect: ConnectOptions::default(),
+            instruction: "shape the rice ball".into(),
+            mode: Mode::Async,
+            duration: Duration::from_secs(10),
+            servo_hz: 100.0,
+            exec_steps: None,
+            prefetch_steps: 4,
+            sync_deadline: Duration::from_millis(275),
+            request_timeout: Duration::from_secs(2),
+            max_rate_rad_s: crate::guard::DEFAULT_MAX_RATE_RAD_S,
+            low_pass_alpha: None,
+            collision_margin_m: crate::guard::DEFAULT_COLLISION_MARGIN_M,
+            tare_samples: 20,
+            record: None,
+            backoff_min: Duration::from_millis(100),
+            backoff_max: Duration::from_secs(2),
+        }
+    }
+}
+
+/// A live view of the run, for progress lines.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Progress {
+    pub elapsed_s: f64,
+    pub connected: bool,
+    pub chunks_executed: u64,
+    pub deadline_misses: u64,
+    pub interventions: u64,
+    pub last_latency_ms: f64,
+}
+
+/// Runs one rollout on `driver` until `config.duration` passes or `stop` is set.
+/// The hand holds its last safe target when this returns.
+pub fn run(
+    config: RunConfig,
+    driver: Box<dyn HandDriver>,
+    camera: Box<dyn Camera>,
+    stop: Arc<AtomicBool>,
+    progress: Option<&mut dyn FnMut(&Progress)>,
+) -> Result<RunSummary, RunError> {
+    servo::run(config, driver, camera, stop, progress)
+}

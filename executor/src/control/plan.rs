@@ -1,0 +1,134 @@
+//! A guarded chunk laid on the servo clock: which target the hand should be
+//! at on each tick, interpolating linearly between step targets.
+//!
+//! Time is counted in servo ticks (the sample step indices the executor sends),
+//! never in wall-clock differences between machines. Chunk step `j` of a chunk
+//! anchored at tick `a` is due at tick `a + (j + 1) * ticks_per_step`.
+
+use crate::hand::ActuatorVector;
+
+/// The targets of one chunk on the tick timeline.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Plan {
+    anchor_tick: u64,
+    ticks_per_step: f64,
+    first_step: usize,
+    targets: Vec<ActuatorVector>,
+    start: ActuatorVector,
+    start_tick: u64,
+}
+
+/// What the plan says for a tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PlanTarget {
+    /// Interpolated target; `step` is the chunk step being approached.
+    Active { target: ActuatorVector, step: usize },
+    /// Past the last executable step: hold this target.
+    Exhausted(ActuatorVector),
+}
+
+impl Plan {
+    /// `targets[i]` is the guarded target of chunk step `first_step + i`; the
+    /// hand starts from `start` (the target commanded at `start_tick`).
+    pub fn new(
+        anchor_tick: u64,
+        ticks_per_step: f64,
+        first_step: usize,
+        targets: Vec<ActuatorVector>,
+        start: ActuatorVector,
+        start_tick: u64,
+    ) -> Self {
+        Self { anchor_tick, ticks_per_step, first_step, targets, start, start_tick }
+    }
+
+    /// Chunk steps whose due tick is at or before `tick` (steps that elapsed
+    /// since the anchor): the number to skip when a chunk arrives late.
+    pub fn elapsed_steps(anchor_tick: u64, tick: u64, ticks_per_step: f64) -> usize {
+        (tick.saturating_sub(anchor_tick) as f64 / ticks_per_step).floor() as usize
+    }
+
+    /// Tick at which chunk step `step` is due.
+    pub fn due_tick(&self, step: usize) -> f64 {
+        self.anchor_tick as f64 + (step as f64 + 1.0) * self.ticks_per_step
+    }
+
+    /// One past the last chunk step this plan executes.
+    pub fn end_step(&self) -> usize {
+        self.first_step + self.targets.len()
+    }
+
+    /// The last target of the plan (what the hand holds after it).
+    pub fn last_target(&self) -> ActuatorVector {
+        self.targets.last().copied().unwrap_or(self.start)
+    }
+
+    /// The target for `tick`.
+    pub fn target_at(&self, tick: u64) -> PlanTarget {
+        let t = tick as f64;
+        let mut from_tick = self.start_tick as f64;
+        let mut from = self.start;
+        for (i, to) in self.targets.iter().enumerate() {
+            let step = self.first_step + i;
+            let due = self.due_tick(step);
+            if t <= due {
+                let span = due - from_tick;
+                let alpha = if span <= 0.0 { 1.0 } else { ((t - from_tick) / span).clamp(0.0, 1.0) };
+                let mut target = from;
+                for (v, (a, b)) in target.iter_mut().zip(from.iter().zip(to)) {
+                    *v = a + (b - a) * alpha;
+                }
+                return PlanTarget::Active { target, step };
+            }
+            from_tick = due;
+            from = *to;
+        }
+        PlanTarget::Exhausted(self.last_target())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn v(x: f64) -> ActuatorVector {
+        [x; 13]
+    }
+
+    #[test]
+    fn interpolates_linearly_between_step_targets() {
+        // Anchor 0, 10 ticks per step: step 0 due at 10, step 1 at 20.
+        let plan = Plan::new(0, 10.0, 0, vec![v(1.0), v(3.0)], v(0.0), 0);
+        assert_eq!(plan.target_at(0), PlanTarget::Active { target: v(0.0), step: 0 });
+        assert_eq!(plan.target_at(5), PlanTarget::Active { target: v(0.5), step: 0 });
+        assert_eq!(plan.target_at(10), PlanTarget::Active { target: v(1.0), step: 0 });
+        assert_eq!(plan.target_at(15), PlanTarget::Active { target: v(2.0), step: 1 });
+        assert_eq!(plan.target_at(20), PlanTarget::Active { target: v(3.0), step: 1 });
+        assert_eq!(plan.target_at(21), PlanTarget::Exhausted(v(3.0)));
+    }
+
+    #[test]
+    fn a_late_chunk_skips_elapsed_steps_and_blends_from_the_current_target() {
+        // Observation at tick 100, 6.875 ticks per step; it arrives at tick 115:
+        // steps 0 and 1 (due 106.9 and 113.75) have passed, so it starts at step 2.
+        let d = Plan::elapsed_steps(100, 115, 6.875);
+        assert_eq!(d, 2);
+        let plan = Plan::new(100, 6.875, d, vec![v(2.0), v(3.0)], v(0.0), 115);
+        let due = plan.due_tick(2); // 120.625
+        assert!((due - 120.625).abs() < 1e-9);
+        match plan.target_at(118) {
+            PlanTarget::Active { target, step } => {
+                assert_eq!(step, 2);
+                let want = 2.0 * (118.0 - 115.0) / (120.625 - 115.0);
+                assert!((target[0] - want).abs() < 1e-9);
+            }
+            other => panic!("{other:?}"),
+        }
+        assert_eq!(plan.end_step(), 4);
+    }
+
+    #[test]
+    fn an_empty_plan_holds_its_start() {
+        let plan = Plan::new(0, 10.0, 0, vec![], v(0.7), 0);
+        assert_eq!(plan.target_at(3), PlanTarget::Exhausted(v(0.7)));
+    }
+}

@@ -1,0 +1,569 @@
+//! The servo loop: one thread, one tick per servo period.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use crossbeam_channel::Receiver;
+use tacsushi_client::proto::{Chunk, ChunkRequest, Image, ImageEncoding, ModelSpec, SensorSample};
+use tokio::sync::mpsc;
+
+use super::link::{self, FromLink, LinkConfig, ToLink};
+use super::plan::{Plan, PlanTarget};
+use super::recording::{Record, RecordingHandle};
+use super::summary::{InterventionSummary, Percentiles, RunSummary};
+use super::{Mode, Progress, RunConfig};
+use crate::driver::{Camera, DriverError, HandDriver, SensorReading, Tare, TareConfig, TareError};
+use crate::guard::{Guard, GuardConfig, Intervention, InterventionKind};
+use crate::hand::{Actuator, ActuatorVector, Joint, actuator_limits, joints_to_actuators};
+use crate::record::{ChunkRecord, DeadlineMissRecord, InterventionRecord, ServerTimings};
+
+/// Why a rollout could not run or stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    #[error("hand driver: {0}")]
+    Driver(#[from] DriverError),
+    #[error("tactile tare: {0}")]
+    Tare(#[from] TareError),
+    #[error("recording: {0}")]
+    Record(#[from] crate::record::RecordError),
+    #[error("guard configuration: {0}")]
+    Guard(#[from] crate::guard::GuardConfigError),
+    #[error("configuration: {0}")]
+    Config(String),
+    #[error("cannot start the network thread: {0}")]
+    Thread(std::io::Error),
+}
+
+/// The chunk request in flight.
+struct Outstanding {
+    tick: u64,
+    sent: Instant,
+    miss_counted: bool,
+}
+
+/// Per-connection facts from the spec.
+struct Link {
+    spec: Arc<ModelSpec>,
+    guard: Guard,
+    ticks_per_step: f64,
+    exec_steps: usize,
+}
+
+struct Loop {
+    config: RunConfig,
+    driver: Box<dyn HandDriver>,
+    camera: Box<dyn Camera>,
+    to_link: mpsc::Sender<ToLink>,
+    from_link: Receiver<FromLink>,
+    record: RecordingHandle,
+    tare: Tare,
+    t0: Instant,
+    period: Duration,
+    link: Option<Link>,
+    plan: Option<Plan>,
+    outstanding: Option<Outstanding>,
+    /// After an unusable answer, the next request waits until this tick (one
+    /// step), so a server that keeps failing is not asked on every tick.
+    retry_tick: u64,
+    /// Tick of the last sample handed to the link.
+    last_sample_tick: Option<u64>,
+    command: ActuatorVector,
+    reading: Option<SensorReading>,
+    stats: Stats,
+    first_spec: Option<Arc<ModelSpec>>,
+    stopped_because: Option<String>,
+}
+
+#[derive(Default)]
+struct Stats {
+    ticks: u64,
+    chunks_requested: u64,
+    chunks_received: u64,
+    chunks_executed: u64,
+    chunks_dropped_late: u64,
+    chunks_stale: u64,
+    server_rejections: u64,
+    request_timeouts: u64,
+    deadline_misses: u64,
+    miss_streak: u64,
+    longest_miss_streak: u64,
+    stall_ticks: u64,
+    latency_ms: Vec<f64>,
+    delay_steps: Vec<f64>,
+    lateness_us: Vec<f64>,
+    interventions: InterventionSummary,
+    disconnects: u64,
+    sessions: u64,
+    samples_dropped: u64,
+    last_latency_ms: f64,
+}
+
+pub(super) fn run(
+    config: RunConfig,
+    mut driver: Box<dyn HandDriver>,
+    camera: Box<dyn Camera>,
+    stop: Arc<AtomicBool>,
+    mut progress: Option<&mut dyn FnMut(&Progress)>,
+) -> Result<RunSummary, RunError> {
+    if !(config.servo_hz.is_finite() && config.servo_hz > 0.0 && config.servo_hz <= 2000.0) {
+        return Err(RunError::Config(format!("servo rate {} Hz must be in (0, 2000]", config.servo_hz)));
+    }
+    let period = Duration::from_secs_f64(1.0 / config.servo_hz);
+    // Tare with the hand open and free, before anything moves.
+    let tare_config = TareConfig { samples: config.tare_samples.max(1), interval: period, ..TareConfig::default() };
+    let tare = Tare::capture(driver.as_mut(), &tare_config)?;
+    let first = driver.read()?;
+    let command = joints_to_actuators(&first.joints);
+    driver.command(&command)?;
+
+    let (to_link, link_rx) = mpsc::channel::<ToLink>(1024);
+    let (link_tx, from_link) = crossbeam_channel::unbounded::<FromLink>();
+    let link_config = LinkConfig {
+        url: config.server.clone(),
+        options: config.connect.clone(),
+        instruction: config.instruction.clone(),
+        backoff_min: config.backoff_min,
+        backoff_max: config.backoff_max,
+    };
+    let link_stop = Arc::new(AtomicBool::new(false));
+    let net = {
+        let link_stop = link_stop.clone();
+        std::thread::Builder::new()
+            .name("tacsushi-link".into())
+            .spawn(move || {
+                match tokio::runtime::Builder::new_current_thread().enable_all().build() {
+                    Ok(rt) => rt.block_on(link::run(link_config, link_rx, link_tx, link_stop)),
+                    Err(e) => {
+                        let _ = link_tx.send(FromLink::Fatal { reason: format!("cannot start the network runtime: {e}") });
+                    }
+                }
+            })
+            .map_err(RunError::Thread)?
+    };
+
+    let mut lp = Loop {
+        config,
+        driver,
+        camera,
+        to_link,
+        from_link,
+        record: RecordingHandle::none(),
+        tare,
+        t0: Instant::now(),
+        period,
+        link: None,
+        plan: None,
+        outstanding: None,
+        retry_tick: 0,
+        last_sample_tick: None,
+        command,
+        reading: Some(first),
+        stats: Stats::default(),
+        first_spec: None,
+        stopped_because: None,
+    };
+    let result = lp.control(&stop, &mut progress);
+    // Whatever happened, the hand holds its last safe target.
+    let hold = lp.command;
+    let _ = lp.driver.command(&hold);
+    link_stop.store(true, Ordering::Relaxed);
+    let elapsed = lp.t0.elapsed();
+    let Loop { record, stats, first_spec, config, stopped_because, to_link, .. } = lp;
+    drop(to_link);
+    let _ = net.join();
+    let record_messages = record.finish()?;
+    result?;
+    let spec = first_spec.as_deref();
+    Ok(RunSummary {
+        mode: config.mode.as_str().into(),
+        model_id: spec.map(|s| s.model_id.clone()).unwrap_or_default(),
+        model_hash: spec.map(|s| s.model_hash.clone()).unwrap_or_default(),
+        duration_s: elapsed.as_secs_f64(),
+        ticks: stats.ticks,
+        chunks_requested: stats.chunks_requested,
+        chunks_received: stats.chunks_received,
+        chunks_executed: stats.chunks_executed,
+        chunks_dropped_late: stats.chunks_dropped_late,
+        chunks_stale: stats.chunks_stale,
+        server_rejections: stats.server_rejections,
+        request_timeouts: stats.request_timeouts,
+        deadline_misses: stats.deadline_misses,
+        longest_miss_streak: stats.longest_miss_streak,
+        stall_fraction: if stats.ticks == 0 { 0.0 } else { stats.stall_ticks as f64 / stats.ticks as f64 },
+        latency_ms: Percentiles::of(&stats.latency_ms),
+        delay_steps: Percentiles::of(&stats.delay_steps),
+        servo_lateness_us: Percentiles::of(&stats.lateness_us),
+        interventions: stats.interventions,
+        disconnects: stats.disconnects,
+        sessions: stats.sessions,
+        samples_dropped: stats.samples_dropped,
+        record_path: config.record.as_ref().map(|p| p.display().to_string()),
+        record_messages,
+        stopped_because,
+    })
+}
+
+impl Loop {
+    fn control(&mut self, stop: &AtomicBool, progress: &mut Option<&mut dyn FnMut(&Progress)>) -> Result<(), RunError> {
+        let total_ticks = (self.config.duration.as_secs_f64() * self.config.servo_hz).round() as u64;
+        let mut last_progress = Instant::now();
+        for tick in 0..total_ticks {
+            if stop.load(Ordering::Relaxed) {
+                self.stopped_because = Some("interrupted".into());
+                break;
+            }
+            let due = self.t0 + self.period.mul_f64(tick as f64);
+            let now = Instant::now();
+            if due > now {
+                std::thread::sleep(due - now);
+            }
+            self.stats.lateness_us.push(Instant::now().saturating_duration_since(due).as_secs_f64() * 1e6);
+            self.stats.ticks += 1;
+            if let Err(e) = self.tick(tick) {
+                if let RunError::Config(reason) = &e {
+                    self.stopped_because = Some(reason.clone());
+                }
+                return Err(e);
+            }
+            if let Some(p) = progress.as_mut() {
+                if last_progress.elapsed() >= Duration::from_millis(250) {
+                    last_progress = Instant::now();
+                    p(&Progress {
+                        elapsed_s: self.t0.elapsed().as_secs_f64(),
+                        connected: self.link.is_some(),
+                        chunks_executed: self.stats.chunks_executed,
+                        deadline_misses: self.stats.deadline_misses,
+                        interventions: {
+                            let i = &self.stats.interventions;
+                            i.clamp + i.rate_limit + i.collision_cut + i.rejected_chunk
+                        },
+                        last_latency_ms: self.stats.last_latency_ms,
+                    });
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn since_start(&self) -> Duration {
+        self.t0.elapsed()
+    }
+
+    fn tick(&mut self, tick: u64) -> Result<(), RunError> {
+        let mut reading = self.driver.read()?;
+        self.tare.apply(&mut reading.tactile);
+        let t = self.since_start();
+        if self.record.enabled() {
+            self.record.send(Record::Joints(t, reading.joints));
+            self.record.send(Record::Tactile(t, reading.tactile.to_vec()));
+        }
+        if self.link.is_some() {
+            let sample = SensorSample {
+                step_index: tick,
+                timestamp_ns: t.as_nanos() as u64,
+                joint_positions: reading.joints.iter().map(|v| *v as f32).collect(),
+                tactile: reading.tactile.to_vec(),
+            };
+            match self.to_link.try_send(ToLink::Sample(sample)) {
+                Ok(()) => self.last_sample_tick = Some(tick),
+                Err(_) => self.stats.samples_dropped += 1,
+            }
+        }
+        self.reading = Some(reading);
+
+        while let Ok(event) = self.from_link.try_recv() {
+            self.on_link_event(tick, event)?;
+        }
+        self.maybe_request(tick)?;
+        self.step_command(tick)?;
+        Ok(())
+    }
+
+    fn on_link_event(&mut self, tick: u64, event: FromLink) -> Result<(), RunError> {
+        let t = self.since_start();
+        match event {
+            FromLink::Connected { spec, session_id, map } => {
+                let exec_steps = self.config.exec_steps.unwrap_or(spec.default_exec_steps as usize).clamp(1, spec.horizon as usize);
+                let guard_config = GuardConfig {
+                    horizon: spec.horizon as usize,
+                    action_dim: spec.action_dim as usize,
+                    step_period_s: spec.step_period_s,
+                    max_rate_rad_s: self.config.max_rate_rad_s,
+                    low_pass_alpha: self.config.low_pass_alpha,
+                    collision_margin_m: self.config.collision_margin_m,
+                    limits: actuator_limits(),
+                };
+                let guard = Guard::new(guard_config, map.clone())?;
+                let ticks_per_step = spec.step_period_s * self.config.servo_hz;
+                if self.first_spec.is_none() {
+                    self.first_spec = Some(spec.clone());
+                    if let Some(path) = self.config.record.clone() {
+                        self.record = RecordingHandle::start(
+                            &path,
+                            self.run_config_json(&spec),
+                            &spec.model_id,
+                            &spec.model_hash,
+                            Joint::ALL.iter().map(|j| j.name().to_owned()).collect(),
+                            Actuator::ALL.iter().map(|a| a.name().to_owned()).collect(),
+                        )?;
+                    }
+                }
+                self.stats.sessions += 1;
+                self.record.send(Record::Event(t, "connected".into(), format!("session {session_id}, model {}", spec.model_hash)));
+                self.link = Some(Link { spec, guard, ticks_per_step, exec_steps });
+                self.outstanding = None;
+            }
+            FromLink::Disconnected { reason } => {
+                self.stats.disconnects += 1;
+                self.record.send(Record::Event(t, "disconnected".into(), reason));
+                // Hold where we are: no plan survives the loss of its server.
+                self.link = None;
+                self.plan = None;
+                self.outstanding = None;
+            }
+            FromLink::Fatal { reason } => {
+                self.record.send(Record::Event(t, "fatal".into(), reason.clone()));
+                return Err(RunError::Config(reason));
+            }
+            FromLink::Rejected { step_index, field, message } => {
+                self.record.send(Record::Event(t, "server_rejected".into(), format!("step {step_index}: {field}: {message}")));
+                if self.outstanding.as_ref().is_some_and(|o| o.tick == step_index) && field.starts_with("chunk_request") {
+                    self.stats.server_rejections += 1;
+                    self.outstanding = None;
+                    self.retry_tick = tick + self.link.as_ref().map_or(1, |l| l.ticks_per_step.ceil() as u64);
+                }
+            }
+            FromLink::Chunk { chunk, received } => self.on_chunk(tick, chunk, received),
+        }
+        Ok(())
+    }
+
+    fn on_chunk(&mut self, tick: u64, chunk: Chunk, received: Instant) {
+        let t = self.since_start();
+        let Some(out) = self.outstanding.take_if(|o| o.tick == chunk.step_index) else {
+            self.stats.chunks_stale += 1;
+            return;
+        };
+        let Some(link) = self.link.as_mut() else { return };
+        self.stats.chunks_received += 1;
+        let latency = received.saturating_duration_since(out.sent);
+        let latency_ms = latency.as_secs_f64() * 1e3;
+        self.stats.latency_ms.push(latency_ms);
+        self.stats.last_latency_ms = latency_ms;
+        let horizon = chunk.horizon as usize;
+        let dim = chunk.action_dim as usize;
+        let exec_end = link.exec_steps.min(horizon);
+        // Steps that elapsed since the observation: skipped in async; in sync
+        // the hand waited, so the chunk starts now from step 0.
+        let (anchor, skip) = match self.config.mode {
+            Mode::Sync => (tick, 0),
+            Mode::Async => (chunk.step_index, Plan::elapsed_steps(chunk.step_index, tick, link.ticks_per_step)),
+        };
+        self.stats.delay_steps.push(skip as f64);
+        let mut record = ChunkRecord {
+            step_index: chunk.step_index,
+            received_step: tick,
+            latency_us: latency.as_micros() as u64,
+            server: server_timings(&chunk),
+            horizon: chunk.horizon,
+            action_dim: chunk.action_dim,
+            targets: chunk.targets.clone(),
+            accepted: false,
+            skipped_steps: skip as u32,
+        };
+        let retry = tick + link.ticks_per_step.ceil() as u64;
+        if skip >= exec_end {
+            self.retry_tick = 0;
+            self.stats.chunks_dropped_late += 1;
+            self.record.send(Record::Chunk(t, record));
+            self.record.send(Record::Event(t, "dropped_late".into(), format!("step {}: {skip} steps elapsed", chunk.step_index)));
+            return;
+        }
+        let measured = self.reading.as_ref().map(|r| joints_to_actuators(&r.joints)).unwrap_or(self.command);
+        // A malformed chunk goes to the guard whole, which rejects it for its shape.
+        let well_formed = chunk.targets.len() == horizon * dim && dim == link.spec.action_dim as usize;
+        let rows = match chunk.targets.get(skip * dim..exec_end * dim) {
+            Some(rows) if well_formed => rows,
+            _ => &chunk.targets[..],
+        };
+        match link.guard.filter_chunk(rows, exec_end - skip, &measured, Some(&self.command)) {
+            Err(rejection) => {
+                self.retry_tick = retry;
+                self.stats.interventions.rejected_chunk += 1;
+                let i = rejection.intervention();
+                self.record.send(Record::Chunk(t, record));
+                self.record.send(Record::Intervention(t, intervention_record(chunk.step_index, &i, &rejection.to_string())));
+            }
+            Ok(guarded) => {
+                for i in &guarded.interventions {
+                    match i.kind {
+                        InterventionKind::Clamp => self.stats.interventions.clamp += 1,
+                        InterventionKind::RateLimit => self.stats.interventions.rate_limit += 1,
+                        InterventionKind::CollisionCut { .. } => self.stats.interventions.collision_cut += 1,
+                        InterventionKind::Rejected => self.stats.interventions.rejected_chunk += 1,
+                    }
+                    self.record.send(Record::Intervention(t, intervention_record(chunk.step_index, i, "")));
+                }
+                record.accepted = !guarded.targets.is_empty();
+                self.record.send(Record::Chunk(t, record));
+                if guarded.targets.is_empty() {
+                    // Cut at its first step: hold, and ask again after a step.
+                    self.plan = None;
+                    self.retry_tick = retry;
+                } else {
+                    self.stats.chunks_executed += 1;
+                    self.plan = Some(Plan::new(anchor, link.ticks_per_step, skip, guarded.targets, self.command, tick));
+                }
+                self.stats.miss_streak = 0;
+            }
+        }
+        self.record.send(Record::Flush);
+    }
+
+    fn maybe_request(&mut self, tick: u64) -> Result<(), RunError> {
+        let Some(link) = self.link.as_ref() else { return Ok(()) };
+        if let Some(out) = &self.outstanding {
+            if out.sent.elapsed() < self.config.request_timeout {
+                return Ok(());
+            }
+            self.stats.request_timeouts += 1;
+            self.outstanding = None;
+        }
+        let want = match &self.plan {
+            None => true,
+            Some(plan) => match plan.target_at(tick) {
+                PlanTarget::Exhausted(_) => true,
+                PlanTarget::Active { step, .. } => {
+                    self.config.mode == Mode::Async && step + self.config.prefetch_steps >= plan.end_step()
+                }
+            },
+        };
+        // The server answers the latest sample: this tick's must have gone out.
+        if !want || tick < self.retry_tick || self.last_sample_tick != Some(tick) {
+            return Ok(());
+        }
+        let spec = link.spec.clone();
+        let t = self.since_start();
+        let mut images = Vec::with_capacity(spec.cameras.len());
+        for cam in &spec.cameras {
+            let frame = self.camera.capture(cam.width, cam.height)?;
+            if self.record.enabled() {
+                self.record.send(Record::Camera { t, camera: cam.name.clone(), width: frame.width, height: frame.height, rgb: frame.rgb.clone() });
+            }
+            images.push(Image {
+                camera: cam.name.clone(),
+                encoding: ImageEncoding::Rgb8 as i32,
+                width: frame.width,
+                height: frame.height,
+                data: frame.rgb,
+            });
+        }
+        match self.to_link.try_send(ToLink::Request(ChunkRequest { step_index: tick, images })) {
+            Ok(()) => {
+                self.stats.chunks_requested += 1;
+                self.outstanding = Some(Outstanding { tick, sent: Instant::now(), miss_counted: false });
+            }
+            Err(_) => self.stats.samples_dropped += 1,
+        }
+        Ok(())
+    }
+
+    fn step_command(&mut self, tick: u64) -> Result<(), RunError> {
+        let target = match &self.plan {
+            Some(plan) => plan.target_at(tick),
+            None => PlanTarget::Exhausted(self.command),
+        };
+        let (command, holding) = match target {
+            PlanTarget::Active { target, .. } => (target, false),
+            PlanTarget::Exhausted(hold) => (hold, true),
+        };
+        let waiting = holding && self.link.is_some();
+        if holding {
+            self.stats.stall_ticks += 1;
+        }
+        // A miss: the hand ran out of valid targets (async), or a sync request
+        // is older than its deadline. Counted once per request.
+        let t = self.since_start();
+        if let Some(out) = self.outstanding.as_mut() {
+            let late = match self.config.mode {
+                Mode::Async => waiting && self.plan.is_some(),
+                Mode::Sync => out.sent.elapsed() > self.config.sync_deadline,
+            };
+            if late && !out.miss_counted {
+                out.miss_counted = true;
+                self.stats.deadline_misses += 1;
+                self.stats.miss_streak += 1;
+                self.stats.longest_miss_streak = self.stats.longest_miss_streak.max(self.stats.miss_streak);
+                self.record.send(Record::DeadlineMiss(
+                    t,
+                    DeadlineMissRecord {
+                        step_index: out.tick,
+                        waited_ms: out.sent.elapsed().as_secs_f64() * 1e3,
+                        detail: "no valid chunk in time; holding the last safe target".into(),
+                    },
+                ));
+            }
+        }
+        self.command = command;
+        self.driver.command(&command)?;
+        if self.record.enabled() {
+            self.record.send(Record::Target(t, tick, command));
+        }
+        Ok(())
+    }
+
+    fn run_config_json(&self, spec: &ModelSpec) -> serde_json::Value {
+        let c = &self.config;
+        serde_json::json!({
+            "server": c.server,
+            "instruction": c.instruction,
+            "mode": c.mode.as_str(),
+            "duration_s": c.duration.as_secs_f64(),
+            "servo_hz": c.servo_hz,
+            "exec_steps": c.exec_steps.unwrap_or(spec.default_exec_steps as usize),
+            "prefetch_steps": c.prefetch_steps,
+            "sync_deadline_ms": c.sync_deadline.as_secs_f64() * 1e3,
+            "max_rate_rad_s": c.max_rate_rad_s,
+            "low_pass_alpha": c.low_pass_alpha,
+            "collision_margin_m": c.collision_margin_m,
+            "hand": self.driver.name(),
+            "camera": self.camera.name(),
+            "model_id": spec.model_id,
+            "model_hash": spec.model_hash,
+            "horizon": spec.horizon,
+            "step_period_s": spec.step_period_s,
+        })
+    }
+}
+
+fn server_timings(chunk: &Chunk) -> ServerTimings {
+    let d = chunk.timings.unwrap_or_default();
+    ServerTimings {
+        queue_us: d.queue_us,
+        preprocess_us: d.preprocess_us,
+        backbone_us: d.backbone_us,
+        tactile_encoder_us: d.tactile_encoder_us,
+        fusion_us: d.fusion_us,
+        head_us: d.head_us,
+        total_us: d.total_us,
+        batch_size: d.batch_size,
+    }
+}
+
+fn intervention_record(step_index: u64, i: &Intervention, detail: &str) -> InterventionRecord {
+    let kind = match i.kind {
+        InterventionKind::Clamp => "clamp",
+        InterventionKind::RateLimit => "rate_limit",
+        InterventionKind::CollisionCut { .. } => "collision_cut",
+        InterventionKind::Rejected => "rejected_chunk",
+    };
+    InterventionRecord {
+        kind: kind.into(),
+        step_index,
+        actuator: i.actuator.map(|a| a.name().to_owned()),
+        requested: i.requested.is_finite().then_some(i.requested),
+        applied: i.applied.is_finite().then_some(i.applied),
+        detail: if detail.is_empty() { format!("{:?} at chunk step {}", i.kind, i.step) } else { detail.to_owned() },
+    }
+}

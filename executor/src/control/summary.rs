@@ -1,0 +1,151 @@
+//! What a rollout did, for the end-of-run report and `--json`.
+
+use serde::Serialize;
+
+/// Latency percentiles in milliseconds.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+pub struct Percentiles {
+    pub count: usize,
+    pub p50: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+impl Percentiles {
+    /// Nearest-rank percentiles of `values` (any unit; the caller names it).
+    pub fn of(values: &[f64]) -> Self {
+        if values.is_empty() {
+            return Self::default();
+        }
+        let mut v = values.to_vec();
+        v.sort_by(f64::total_cmp);
+        let rank = |p: f64| v[((p * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
+        Self { count: v.len(), p50: rank(0.50), p99: rank(0.99), max: v[v.len() - 1] }
+    }
+}
+
+/// Interventions by kind, over the whole run.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, Eq)]
+pub struct InterventionSummary {
+    pub clamp: u64,
+    pub rate_limit: u64,
+    pub collision_cut: u64,
+    pub rejected_chunk: u64,
+}
+
+/// The end-of-run summary (`--json` prints this object; fields are stable).
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct RunSummary {
+    /// `sync` or `async`.
+    pub mode: String,
+    pub model_id: String,
+    pub model_hash: String,
+    /// Wall time of the control loop, seconds.
+    pub duration_s: f64,
+    /// Servo ticks run.
+    pub ticks: u64,
+    pub chunks_requested: u64,
+    pub chunks_received: u64,
+    /// Chunks whose guarded steps were executed.
+    pub chunks_executed: u64,
+    /// Chunks that arrived after their executable steps had passed.
+    pub chunks_dropped_late: u64,
+    /// Replies whose step index matched no outstanding request.
+    pub chunks_stale: u64,
+    /// Requests the server refused (MessageError).
+    pub server_rejections: u64,
+    /// Requests that got no answer within the request timeout.
+    pub request_timeouts: u64,
+    /// Times the hand ran out of valid targets and held.
+    pub deadline_misses: u64,
+    /// Longest run of consecutive missed chunks.
+    pub longest_miss_streak: u64,
+    /// Fraction of ticks spent holding while waiting for a chunk.
+    pub stall_fraction: f64,
+    /// Request-to-arrival latency on the executor's clock, ms.
+    pub latency_ms: Percentiles,
+    /// Steps of a chunk already executed when it arrived (async), per chunk.
+    pub delay_steps: Percentiles,
+    /// How late each servo tick woke up, microseconds.
+    pub servo_lateness_us: Percentiles,
+    pub interventions: InterventionSummary,
+    /// Times the server went away.
+    pub disconnects: u64,
+    /// Sessions opened (1 + reconnects).
+    pub sessions: u64,
+    /// Sensor samples dropped because the network queue was full.
+    pub samples_dropped: u64,
+    /// Recording file, when `--record` was given.
+    pub record_path: Option<String>,
+    /// Messages written per topic.
+    pub record_messages: std::collections::BTreeMap<String, u64>,
+    /// Why the run ended early, if it did.
+    pub stopped_because: Option<String>,
+}
+
+impl RunSummary {
+    /// The human summary printed at the end of `run`.
+    pub fn human(&self) -> String {
+        let i = &self.interventions;
+        let mut s = format!(
+            "mode {} on {} ({})\n\
+             ran {:.1} s, {} ticks; sessions {}, disconnects {}\n\
+             chunks: {} requested, {} received, {} executed, {} dropped late, {} stale, {} refused by server, {} timed out\n\
+             latency ms: p50 {:.2}  p99 {:.2}  max {:.2}   delay steps p50 {:.0} max {:.0}\n\
+             deadline misses {} (longest streak {}), stall {:.1}% of ticks\n\
+             interventions: clamp {}, rate limit {}, collision cut {}, rejected chunk {}\n\
+             servo lateness us: p50 {:.0}  p99 {:.0}  max {:.0}",
+            self.mode,
+            self.model_id,
+            self.model_hash.get(..12).unwrap_or(&self.model_hash),
+            self.duration_s,
+            self.ticks,
+            self.sessions,
+            self.disconnects,
+            self.chunks_requested,
+            self.chunks_received,
+            self.chunks_executed,
+            self.chunks_dropped_late,
+            self.chunks_stale,
+            self.server_rejections,
+            self.request_timeouts,
+            self.latency_ms.p50,
+            self.latency_ms.p99,
+            self.latency_ms.max,
+            self.delay_steps.p50,
+            self.delay_steps.max,
+            self.deadline_misses,
+            self.longest_miss_streak,
+            self.stall_fraction * 100.0,
+            i.clamp,
+            i.rate_limit,
+            i.collision_cut,
+            i.rejected_chunk,
+            self.servo_lateness_us.p50,
+            self.servo_lateness_us.p99,
+            self.servo_lateness_us.max,
+        );
+        if let Some(path) = &self.record_path {
+            let total: u64 = self.record_messages.values().sum();
+            s.push_str(&format!("\nrecording: {path} ({total} messages)"));
+        }
+        if let Some(why) = &self.stopped_because {
+            s.push_str(&format!("\nstopped early: {why}"));
+        }
+        s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nearest_rank_percentiles() {
+        let v: Vec<f64> = (1..=100).map(f64::from).collect();
+        let p = Percentiles::of(&v);
+        assert_eq!((p.count, p.p50, p.p99, p.max), (100, 50.0, 99.0, 100.0));
+        assert_eq!(Percentiles::of(&[]), Percentiles::default());
+        assert_eq!(Percentiles::of(&[3.0]).p99, 3.0);
+    }
+}
