@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The demo behind `make demo`: the policy server on the tiny reference model
-# (seeded random weights: the chunks are shaped right, not trained), driven by
-# the bench client's probe over Predict and Session. Loopback only.
+# (seeded random weights: the chunks are shaped right, not trained), probed
+# over Predict and Session, then the executor driving the simulated hand for
+# about 10 seconds through the safety guard, recorded to MCAP. Loopback only.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -22,6 +23,14 @@ trap 'kill -TERM $SERVER 2>/dev/null || true; wait $SERVER 2>/dev/null || true' 
 
 echo "== probing: GetSpec, 20 Predict calls, one Session with 20 chunk requests"
 "$BIN/tacsushi-bench" --server "http://127.0.0.1:$PORT" --wait-ready 30 probe --predicts 20 --chunks 20 "$@"
+
+ROLLOUT=${TACSUSHI_DEMO_RECORD:-out/rollout.mcap}
+mkdir -p "$(dirname "$ROLLOUT")"
+echo
+echo "== executor: simulated hand, async receding horizon, ${TACSUSHI_DEMO_DURATION:-10s}, recording to $ROLLOUT"
+"$BIN/tacsushi-executor" run --server "http://127.0.0.1:$PORT" --instruction "shape the rice ball" \
+  --hand sim --mode async --duration "${TACSUSHI_DEMO_DURATION:-10s}" --record "$ROLLOUT"
+echo "== rollout recorded: $ROLLOUT (open it in Foxglove)"
 
 kill -TERM $SERVER
 wait $SERVER

@@ -480,7 +480,7 @@ fn lock<'a>(world: &'a SharedWorld, who: &str) -> Result<MutexGuard<'a, SimWorld
     })
 }
 
-/// The simulated hand, in real time.
+/// The simulated hand, in real time. A clone drives the same world.
 #[derive(Debug, Clone)]
 pub struct SimHand {
     world: SharedWorld,

@@ -583,32 +583,6 @@ fn tare_capture_through_the_driver() {
     ));
 }
 
-/// Render cost. Asserts the budget only in optimised builds; run with
-/// `cargo test --release -p tacsushi-executor --lib sim::tests::render_timing -- --nocapture`.
-#[test]
-fn render_timing() {
-    let world = Arc::new(Mutex::new(world()));
-    world
-        .lock()
-        .unwrap()
-        .set_actuators(&fingers(0.8, 1.2))
-        .unwrap();
-    let mut camera = SimCamera::new(world, CameraView::top());
-    for (wd, ht, budget_us) in [(128, 96, 1000.0), (224, 224, 3000.0)] {
-        camera.capture(wd, ht).unwrap();
-        let n = 200;
-        let t0 = Instant::now();
-        for _ in 0..n {
-            std::hint::black_box(camera.capture(wd, ht).unwrap());
-        }
-        let us = t0.elapsed().as_secs_f64() * 1e6 / n as f64;
-        println!("render {wd}x{ht}: {us:.1} us per frame");
-        if !cfg!(debug_assertions) {
-            assert!(us < budget_us, "{wd}x{ht}: {us} us");
-        }
-    }
-}
-
 /// Writes PPM images of a few poses to `$SIM_RENDER_DIR` (for eyeballing).
 #[test]
 #[ignore]

@@ -1,0 +1,66 @@
+//! Servo timing: how late 100 Hz ticks wake up while the loop does a tick's
+//! work on the simulated hand (read, tare, command), and what a camera frame
+//! costs. Reports medians and p99; never fails on speed.
+//!
+//! `cargo bench -p tacsushi-executor --bench servo` (TACSUSHI_BENCH_SECONDS, default 5).
+
+use std::time::{Duration, Instant};
+
+use tacsushi_executor::driver::{Camera, HandDriver, Tare};
+use tacsushi_executor::hand::joints_to_actuators;
+use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    sorted[((p * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1]
+}
+
+fn main() {
+    let seconds: f64 = std::env::var("TACSUSHI_BENCH_SECONDS").ok().and_then(|s| s.parse().ok()).unwrap_or(5.0);
+    let mut hand = SimHand::new(SimConfig::default()).expect("sim hand");
+    let mut camera = hand.camera(CameraView::top());
+    let tare = Tare::identity();
+
+    for (w, h) in [(128u32, 96u32), (224, 224)] {
+        let mut t: Vec<f64> = (0..200)
+            .map(|_| {
+                let s = Instant::now();
+                std::hint::black_box(camera.capture(w, h).expect("frame"));
+                s.elapsed().as_secs_f64() * 1e6
+            })
+            .collect();
+        t.sort_by(f64::total_cmp);
+        println!("camera {w}x{h}: median {:.0} us, p99 {:.0} us", percentile(&t, 0.5), percentile(&t, 0.99));
+    }
+
+    let hz = 100.0;
+    let period = Duration::from_secs_f64(1.0 / hz);
+    let ticks = (seconds * hz) as u64;
+    let mut lateness = Vec::with_capacity(ticks as usize);
+    let mut work = Vec::with_capacity(ticks as usize);
+    let t0 = Instant::now();
+    for tick in 0..ticks {
+        let due = t0 + period.mul_f64(tick as f64);
+        let now = Instant::now();
+        if due > now {
+            std::thread::sleep(due - now);
+        }
+        let woke = Instant::now();
+        lateness.push(woke.saturating_duration_since(due).as_secs_f64() * 1e6);
+        let mut r = hand.read().expect("read");
+        tare.apply(&mut r.tactile);
+        let mut target = joints_to_actuators(&r.joints);
+        target[0] = 0.5 * (1.0 - (tick as f64 * 0.01).cos());
+        hand.command(&target).expect("command");
+        work.push(woke.elapsed().as_secs_f64() * 1e6);
+    }
+    lateness.sort_by(f64::total_cmp);
+    work.sort_by(f64::total_cmp);
+    println!(
+        "servo {hz:.0} Hz, {ticks} ticks: lateness median {:.0} us, p99 {:.0} us, max {:.0} us; tick work median {:.1} us, p99 {:.1} us",
+        percentile(&lateness, 0.5),
+        percentile(&lateness, 0.99),
+        lateness[lateness.len() - 1],
+        percentile(&work, 0.5),
+        percentile(&work, 0.99)
+    );
+}
