@@ -20,7 +20,9 @@ use crate::hand::{ActuatorMap, Joint};
 /// Messages from the servo thread.
 #[derive(Debug)]
 pub enum ToLink {
+    /// One servo tick's sensor reading; its `step_index` is the tick.
     Sample(SensorSample),
+    /// Ask for a chunk conditioned on the sample of the same `step_index`.
     Request(ChunkRequest),
 }
 
@@ -28,24 +30,56 @@ pub enum ToLink {
 #[derive(Debug)]
 pub enum FromLink {
     /// A session is open against this spec.
-    Connected { spec: Arc<ModelSpec>, session_id: String, map: ActuatorMap },
+    Connected {
+        /// The served model's spec, already checked against this hand.
+        spec: Arc<ModelSpec>,
+        /// Server-assigned id of the new session.
+        session_id: String,
+        /// Maps the spec's actuator order to this hand's.
+        map: ActuatorMap,
+    },
     /// A chunk, and when it arrived.
-    Chunk { chunk: Chunk, received: Instant },
+    Chunk {
+        /// The chunk as the server sent it (not yet guarded).
+        chunk: Chunk,
+        /// When the link thread received it, on the executor's monotonic clock.
+        received: Instant,
+    },
     /// The server refused a message.
-    Rejected { step_index: u64, field: String, message: String },
+    Rejected {
+        /// Step index (servo tick) of the refused sample or request.
+        step_index: u64,
+        /// Field at fault, e.g. `"sample.joint_positions"`; a `chunk_request*`
+        /// field means the chunk request itself was refused.
+        field: String,
+        /// What the server expected.
+        message: String,
+    },
     /// The session is gone; the servo thread holds until `Connected` again.
-    Disconnected { reason: String },
+    Disconnected {
+        /// Why the session was lost (connection or stream error).
+        reason: String,
+    },
     /// The server's spec cannot drive this hand; the run must stop.
-    Fatal { reason: String },
+    Fatal {
+        /// Why the run cannot go on.
+        reason: String,
+    },
 }
 
 /// Where and how to connect.
 #[derive(Debug, Clone)]
 pub struct LinkConfig {
+    /// Policy server URL.
     pub url: String,
+    /// Connection options (timeouts, token).
     pub options: ConnectOptions,
+    /// Instruction sent in `SessionOpen`.
     pub instruction: String,
+    /// First wait before reconnecting; doubled after each failed try and
+    /// reset once a session has been open.
     pub backoff_min: Duration,
+    /// Upper bound on the reconnect wait.
     pub backoff_max: Duration,
 }
 

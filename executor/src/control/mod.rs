@@ -61,6 +61,7 @@ pub struct RunConfig {
     pub connect: ConnectOptions,
     /// Instruction for the session.
     pub instruction: String,
+    /// How chunks are scheduled (sync or async).
     pub mode: Mode,
     /// How long to run the control loop.
     pub duration: Duration,
@@ -84,8 +85,10 @@ pub struct RunConfig {
     pub tare_samples: usize,
     /// MCAP file to record to.
     pub record: Option<PathBuf>,
-    /// Reconnect backoff bounds.
+    /// Reconnect backoff: first wait after a lost session (doubled on each
+    /// failed try, reset once a session opens).
     pub backoff_min: Duration,
+    /// Reconnect backoff: the longest wait between tries.
     pub backoff_max: Duration,
 }
 
@@ -116,11 +119,20 @@ impl Default for RunConfig {
 /// A live view of the run, for progress lines.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct Progress {
+    /// Wall time since the control loop started, seconds.
     pub elapsed_s: f64,
+    /// Whether a session is open (chunks can be requested).
     pub connected: bool,
+    /// Chunks whose guarded steps were executed so far.
     pub chunks_executed: u64,
+    /// Times so far the hand ran out of valid targets and held (see
+    /// [`RunSummary::deadline_misses`]).
     pub deadline_misses: u64,
+    /// Guard interventions so far, all kinds together (clamps, rate limits,
+    /// collision cuts, rejected chunks).
     pub interventions: u64,
+    /// Request-to-arrival latency of the most recent chunk, ms (0 before
+    /// the first).
     pub last_latency_ms: f64,
 }
 

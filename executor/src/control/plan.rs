@@ -22,7 +22,12 @@ pub struct Plan {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum PlanTarget {
     /// Interpolated target; `step` is the chunk step being approached.
-    Active { target: ActuatorVector, step: usize },
+    Active {
+        /// Actuator targets for this tick (rad, hand order).
+        target: ActuatorVector,
+        /// Chunk step (index in the whole chunk) being approached.
+        step: usize,
+    },
     /// Past the last executable step: hold this target.
     Exhausted(ActuatorVector),
 }

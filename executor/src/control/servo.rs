@@ -21,16 +21,23 @@ use crate::record::{ChunkRecord, DeadlineMissRecord, InterventionRecord, ServerT
 /// Why a rollout could not run or stopped.
 #[derive(Debug, thiserror::Error)]
 pub enum RunError {
+    /// The hand driver failed to read or command.
     #[error("hand driver: {0}")]
     Driver(#[from] DriverError),
+    /// The tactile tare at start failed.
     #[error("tactile tare: {0}")]
     Tare(#[from] TareError),
+    /// The MCAP recording could not be started or finished.
     #[error("recording: {0}")]
     Record(#[from] crate::record::RecordError),
+    /// The guard could not be built from the config and the server's spec.
     #[error("guard configuration: {0}")]
     Guard(#[from] crate::guard::GuardConfigError),
+    /// Invalid run configuration, or a fatal mismatch with the server (its
+    /// spec cannot drive this hand, or it refused the session).
     #[error("configuration: {0}")]
     Config(String),
+    /// The network (link) thread could not be spawned.
     #[error("cannot start the network thread: {0}")]
     Thread(std::io::Error),
 }

@@ -5,9 +5,13 @@ use serde::Serialize;
 /// Latency percentiles in milliseconds.
 #[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
 pub struct Percentiles {
+    /// Number of values summarised.
     pub count: usize,
+    /// Median (nearest rank); 0 when `count` is 0.
     pub p50: f64,
+    /// 99th percentile (nearest rank); 0 when `count` is 0.
     pub p99: f64,
+    /// Largest value; 0 when `count` is 0.
     pub max: f64,
 }
 
@@ -27,9 +31,15 @@ impl Percentiles {
 /// Interventions by kind, over the whole run.
 #[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, Eq)]
 pub struct InterventionSummary {
+    /// Actuator targets clamped to their limits (rad), counted per actuator
+    /// and chunk step.
     pub clamp: u64,
+    /// Actuator targets shortened by the rate limit (rad/s), counted per
+    /// actuator and chunk step.
     pub rate_limit: u64,
+    /// Chunks cut at a self-colliding step.
     pub collision_cut: u64,
+    /// Chunks the guard refused whole (bad shape or non-finite values).
     pub rejected_chunk: u64,
 }
 
@@ -38,13 +48,18 @@ pub struct InterventionSummary {
 pub struct RunSummary {
     /// `sync` or `async`.
     pub mode: String,
+    /// Model identifier from the first session's spec; empty if none opened.
     pub model_id: String,
+    /// Hex sha256 of the model package from the first session's spec; empty
+    /// if none opened.
     pub model_hash: String,
     /// Wall time of the control loop, seconds.
     pub duration_s: f64,
     /// Servo ticks run.
     pub ticks: u64,
+    /// Chunk requests handed to the network thread.
     pub chunks_requested: u64,
+    /// Chunks that answered the outstanding request.
     pub chunks_received: u64,
     /// Chunks whose guarded steps were executed.
     pub chunks_executed: u64,
@@ -68,6 +83,7 @@ pub struct RunSummary {
     pub delay_steps: Percentiles,
     /// How late each servo tick woke up, microseconds.
     pub servo_lateness_us: Percentiles,
+    /// Guard interventions by kind.
     pub interventions: InterventionSummary,
     /// Times the server went away.
     pub disconnects: u64,
