@@ -15,9 +15,15 @@ demo: setup
 test: setup
 	$(CARGO) test --workspace --locked
 
-## Benchmarks (needs the `small` reference model as well).
+BENCH_MODELS ?=
+BENCH_JSON ?=
+BENCH_ITERS ?=
+BENCH_THREADS ?=
+
+## Benchmarks (needs the `small` reference model as well). Medians, never fails on speed.
 bench: setup-small
-	$(CARGO) bench --locked -p tacsushi-tests --bench serving
+	TACSUSHI_BENCH_JSON="$(BENCH_JSON)" TACSUSHI_BENCH_ITERS="$(BENCH_ITERS)" TACSUSHI_BENCH_THREADS="$(BENCH_THREADS)" \
+	  $(CARGO) bench --locked -p tacsushi-tests --bench serving -- $(BENCH_MODELS)
 	$(CARGO) bench --locked -p tacsushi-executor
 
 setup:

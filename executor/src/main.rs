@@ -20,6 +20,8 @@ struct Cli {
 /// One variant per subcommand.
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Summarise a rollout recording (message counts per topic, run metadata).
+    Inspect(cli::inspect::InspectArgs),
     /// Run the hand under a policy server (receding horizon, guarded).
     #[command(after_help = cli::run::AFTER_HELP)]
     Run(cli::run::RunArgs),
@@ -38,6 +40,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     let result = match cli.command {
         Command::CheckPose(args) => cli::check_pose::run_stdio(&args),
+        Command::Inspect(args) => cli::inspect::run(&args),
         Command::Run(args) => {
             init_tracing();
             cli::run::run(&args)

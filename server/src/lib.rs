@@ -212,6 +212,9 @@ async fn serve_prepared(
     let (drained_tx, drained_rx) = oneshot::channel::<()>();
     let server = tonic::transport::Server::builder()
         .http2_keepalive_interval(Some(Duration::from_secs(10)))
+        // A camera image spans several 16 KiB frames by default; larger frames
+        // cut per-request syscalls (measured in tests/benches/serving.rs).
+        .max_frame_size(Some(1 << 20))
         .add_service(health_service)
         .add_service(reflection)
         .add_service(policy)

@@ -1,6 +1,7 @@
 //! Subcommand implementations for the `tacsushi-executor` binary.
 
 pub mod check_pose;
+pub mod inspect;
 pub mod run;
 
 /// Exit code for a failure that is not about the input lines (an I/O error

@@ -1,0 +1,53 @@
+//! `tacsushi-executor inspect`: what a rollout recording holds.
+
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use clap::Args;
+use tacsushi_executor::record;
+
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    /// An MCAP file written by `run --record` (complete, or left by a killed run).
+    file: PathBuf,
+
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Exit 0 for a complete file, 1 for a truncated one (readable up to the cut;
+/// `mcap recover` rebuilds its index), 3 when it cannot be read at all.
+pub fn run(args: &InspectArgs) -> anyhow::Result<u8> {
+    let info = record::inspect(&args.file).with_context(|| format!("cannot read {}", args.file.display()))?;
+    if args.json {
+        let obj = serde_json::json!({
+            "file": args.file.display().to_string(),
+            "complete": info.complete,
+            "truncation": info.truncation,
+            "messages": info.messages,
+            "metadata": info.metadata,
+            "log_time_range_ns": info.log_time_range,
+        });
+        println!("{}", serde_json::to_string_pretty(&obj)?);
+    } else {
+        println!("{}: {}", args.file.display(), if info.complete { "complete" } else { "truncated" });
+        if let Some(why) = &info.truncation {
+            println!("  stopped reading at: {why} (run `mcap recover` to rebuild the index)");
+        }
+        if let Some((a, b)) = info.log_time_range {
+            println!("  span {:.3} s", (b.saturating_sub(a)) as f64 / 1e9);
+        }
+        for (topic, n) in &info.messages {
+            println!("  {n:>8}  {topic}");
+        }
+        if let Some(run) = info.metadata.get(record::RUN_METADATA) {
+            for key in ["model_id", "model_hash"] {
+                if let Some(v) = run.get(key) {
+                    println!("  {key}: {v}");
+                }
+            }
+        }
+    }
+    Ok(if info.complete { 0 } else { 1 })
+}
