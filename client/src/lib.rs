@@ -58,6 +58,7 @@
 
 #![warn(missing_docs)]
 
+pub mod bench;
 pub mod connect;
 pub mod error;
 pub mod payload;

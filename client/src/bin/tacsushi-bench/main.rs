@@ -1,6 +1,7 @@
 //! `tacsushi-bench`: probes and (later) loads a TacSushi policy server.
 //!
-//! One module per mode; today only `probe`.
+//! `probe` lives here; the load modes (`rate`, `concurrency`, `robot`) are
+//! the library module `tacsushi_client::bench`, so they can be tested.
 
 mod probe;
 mod stats;
@@ -13,8 +14,14 @@ use tacsushi_client::{ClientError, ConnectOptions, PolicyConnection};
 
 /// Exercise a TacSushi policy server over gRPC and report what a robot would see.
 ///
+/// Modes: `probe` (a quick end-to-end check), `rate` (open-loop Predict),
+/// `concurrency` (closed-loop sweep until stable), `robot` (virtual robots on
+/// Session streams, control-loop deadline misses). `tacsushi-bench help MODE`
+/// gives each mode's JSON schema.
+///
 /// Exit status: 0 everything succeeded; 1 a call failed (connection, RPC,
-/// contract violation, step-index mismatch); 2 usage error.
+/// contract violation, step-index mismatch); 2 usage error; 3 a `--fail-if`
+/// threshold was violated (load modes).
 #[derive(Debug, Parser)]
 #[command(name = "tacsushi-bench", version, propagate_version = true)]
 struct Cli {
@@ -68,6 +75,9 @@ enum Command {
     /// chunk contents and latency (client round trip and server stages).
     #[command(long_about = probe::LONG_ABOUT)]
     Probe(probe::ProbeArgs),
+
+    #[command(flatten)]
+    Load(tacsushi_client::bench::LoadCommand),
 }
 
 fn main() -> ExitCode {
@@ -92,10 +102,11 @@ fn main() -> ExitCode {
     };
     let json = match &cli.command {
         Command::Probe(a) => a.json,
+        Command::Load(l) => l.common().json,
     };
     match runtime.block_on(run(&cli)) {
-        Ok(true) => ExitCode::SUCCESS,
-        Ok(false) => ExitCode::from(1),
+        Ok(0) => ExitCode::SUCCESS,
+        Ok(code) => ExitCode::from(code),
         Err(err) => {
             report_fatal(&cli.conn.server, &err, json);
             ExitCode::from(1)
@@ -103,11 +114,23 @@ fn main() -> ExitCode {
     }
 }
 
-/// Runs the chosen mode; `Ok(false)` means it ran but some call failed.
-async fn run(cli: &Cli) -> anyhow::Result<bool> {
+/// Runs the chosen mode; returns the exit code (non-zero: it ran but some
+/// call failed, or a threshold was violated).
+async fn run(cli: &Cli) -> anyhow::Result<u8> {
+    #[cfg(feature = "inproc")]
+    if let Command::Load(cmd @ tacsushi_client::bench::LoadCommand::Inproc(args)) = &cli.command {
+        let outcome = tacsushi_client::bench::execute_inproc(args)?;
+        tacsushi_client::bench::print(&outcome, cmd)?;
+        return Ok(outcome.exit_code);
+    }
     let conn = connect_when_ready(&cli.conn).await?;
     match &cli.command {
-        Command::Probe(args) => probe::run(&conn, args).await,
+        Command::Probe(args) => Ok(if probe::run(&conn, args).await? { 0 } else { 1 }),
+        Command::Load(cmd) => {
+            let outcome = tacsushi_client::bench::execute(&conn, cmd).await?;
+            tacsushi_client::bench::print(&outcome, cmd)?;
+            Ok(outcome.exit_code)
+        }
     }
 }
 

@@ -1,0 +1,152 @@
+//! `inproc` (feature `inproc`): the model pipeline in this process, no gRPC,
+//! as the floor the served latency is compared with.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::Context as _;
+use clap::Args;
+use tacsushi_model::{Fusion, ImageData, ModelPackage, ObservationRef, Pipeline, Runtime, RuntimeConfig};
+
+use super::report::{LevelReport, Warmup};
+use super::stats::{Outcome, Recorder};
+use super::{CommonArgs, Pool};
+use crate::proto::{Actuator, Camera, FusionKind, ImageEncoding, ModelSpec, Observation, StageDurations, TactileLayout};
+
+/// `inproc`: preprocess and run the pipeline in process, one observation at a time.
+#[derive(Debug, Clone, Args)]
+pub struct InprocArgs {
+    /// Model package directory.
+    #[arg(long, env = "TACSUSHI_MODEL_DIR", value_name = "DIR")]
+    pub model_dir: PathBuf,
+    /// ONNX Runtime shared library [default: the one `make setup` installs].
+    #[arg(long, env = "ORT_DYLIB_PATH", value_name = "FILE")]
+    pub ort_lib: Option<PathBuf>,
+    /// Intra-op threads (0: ONNX Runtime's default).
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// Measured time.
+    #[arg(long, default_value = "10s", value_parser = super::stats::parse_duration, value_name = "DUR")]
+    pub duration: Duration,
+    #[command(flatten)]
+    #[allow(missing_docs)]
+    pub common: CommonArgs,
+}
+
+/// The spec the server would publish for `package` (as `tacsushi-server`'s `model_spec`).
+fn spec_of(package: &ModelPackage, provider: &str) -> ModelSpec {
+    let m = package.manifest();
+    let t = &m.tactile;
+    ModelSpec {
+        contract_version: tacsushi_proto::CONTRACT_VERSION,
+        model_id: m.model.id.clone(),
+        model_hash: package.hash().to_owned(),
+        horizon: m.chunk.horizon as u32,
+        action_dim: m.chunk.action_dim as u32,
+        actuators: m
+            .robot
+            .actuators
+            .iter()
+            .map(|a| Actuator { name: a.name.clone(), lower: a.lower, upper: a.upper })
+            .collect(),
+        joint_names: m.robot.joint_names.clone(),
+        cameras: m.cameras.iter().map(|c| Camera { name: c.name.clone(), height: c.height, width: c.width }).collect(),
+        tactile: Some(TactileLayout {
+            tips: t.tips.clone(),
+            taxels_per_tip: t.taxels_per_tip as u32,
+            axes: t.axes as u32,
+            channels: t.channels() as u32,
+            window: t.window as u32,
+        }),
+        step_period_s: m.chunk.step_period_s,
+        default_exec_steps: m.chunk.default_exec_steps as u32,
+        fusion: match m.model.fusion {
+            Fusion::Gate => FusionKind::Gate,
+            Fusion::Concat => FusionKind::Concat,
+        } as i32,
+        execution_provider: provider.to_owned(),
+        max_instruction_bytes: m.tokenizer.max_instruction_bytes as u32,
+    }
+}
+
+/// Preprocesses and runs one observation; returns the stage durations.
+fn infer(package: &ModelPackage, pipeline: &mut Pipeline, obs: &Observation) -> anyhow::Result<StageDurations> {
+    let t0 = Instant::now();
+    let channels = package.tactile().channels();
+    let samples: Vec<&[f32]> = obs.tactile.chunks_exact(channels).collect();
+    let images: Vec<ImageData<'_>> = package
+        .cameras()
+        .iter()
+        .map(|cam| {
+            let img = obs.images.iter().find(|i| i.camera == cam.name).context("missing camera image")?;
+            Ok(match ImageEncoding::try_from(img.encoding) {
+                Ok(ImageEncoding::Jpeg) => ImageData::Jpeg(&img.data),
+                Ok(ImageEncoding::Png) => ImageData::Png(&img.data),
+                _ => ImageData::Rgb8 { width: img.width, height: img.height, data: &img.data },
+            })
+        })
+        .collect::<anyhow::Result<_>>()?;
+    let prepared = package
+        .prepare(ObservationRef {
+            instruction: &obs.instruction,
+            joints: &obs.joint_positions,
+            tactile: &samples,
+            images: &images,
+        })
+        .map_err(|e| anyhow::anyhow!("prepare: {e}"))?;
+    let t1 = Instant::now();
+    let out = pipeline.run(&[&prepared]).map_err(|e| anyhow::anyhow!("run: {e}"))?;
+    let us = |d: Duration| u64::try_from(d.as_micros()).unwrap_or(u64::MAX);
+    Ok(StageDurations {
+        queue_us: 0,
+        preprocess_us: us(t1 - t0),
+        backbone_us: us(out.times.backbone),
+        tactile_encoder_us: us(out.times.tactile),
+        fusion_us: us(out.times.fusion),
+        head_us: us(out.times.head),
+        total_us: us(t0.elapsed()),
+        batch_size: 1,
+    })
+}
+
+/// Runs the in-process floor; returns (model id, hash, level, warm-up).
+pub(crate) fn run_inproc(args: &InprocArgs) -> anyhow::Result<(String, String, Vec<LevelReport>, Warmup)> {
+    let mut config = RuntimeConfig { intra_threads: args.threads, ..RuntimeConfig::default() };
+    if let Some(lib) = &args.ort_lib {
+        config.library = lib.clone();
+    }
+    let runtime = Runtime::init(&config).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let package = Arc::new(
+        ModelPackage::load(&args.model_dir)
+            .map_err(|e| anyhow::anyhow!("{e}"))
+            .with_context(|| format!("cannot load {}", args.model_dir.display()))?,
+    );
+    let mut pipeline = Pipeline::load(Arc::clone(&package), &runtime).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let spec = Arc::new(spec_of(&package, &runtime.device().to_string()));
+    let pool = Pool::new(&spec, &args.common);
+    let origin = Instant::now();
+    let mut warm = Recorder::new();
+    let mut rec = Recorder::new();
+    let measure_start = origin + args.common.warmup;
+    let end = measure_start + args.duration;
+    let mut i = 0u64;
+    loop {
+        let t0 = Instant::now();
+        if t0 >= end {
+            break;
+        }
+        let obs = pool.get(i);
+        i += 1;
+        let res = infer(&package, &mut pipeline, &obs);
+        let done = Instant::now();
+        let target = if t0 < measure_start { &mut warm } else { &mut rec };
+        match res {
+            Ok(t) => target.record(origin, t0, t0, done, Outcome::Ok, Some(t), None),
+            Err(e) => target.record(origin, t0, t0, done, Outcome::Error, None, Some(format!("{e:#}"))),
+        }
+    }
+    let warmup = Warmup { requests: warm.requests, seconds: args.common.warmup.as_secs_f64() };
+    let level = LevelReport::from_recorder(1.0, &rec, args.duration.as_secs_f64());
+    Ok((spec.model_id.clone(), spec.model_hash.clone(), vec![level], warmup))
+}

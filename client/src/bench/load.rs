@@ -1,0 +1,213 @@
+//! `rate` (open loop) and `concurrency` (closed loop) over Predict.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use tokio::sync::Semaphore;
+
+use super::report::{LevelReport, Warmup};
+use super::stats::{Outcome, Recorder};
+use super::{Arrivals, ConcurrencyArgs, Pool, Progress, RateArgs, Rng};
+use crate::PolicyConnection;
+use crate::proto::ModelSpec;
+
+/// One Predict, recorded into `rec`.
+#[allow(clippy::too_many_arguments)]
+async fn one_predict(
+    conn: &PolicyConnection,
+    pool: &Pool,
+    i: u64,
+    timeout: Duration,
+    origin: Instant,
+    intended: Instant,
+    rec: &Mutex<Recorder>,
+    progress: &Progress,
+) {
+    let obs = pool.get(i);
+    let sent = Instant::now();
+    progress.sent.fetch_add(1, Ordering::Relaxed);
+    let result = conn.predict(obs, Some(timeout)).await;
+    let done = Instant::now();
+    progress.done.fetch_add(1, Ordering::Relaxed);
+    let (outcome, timings, msg) = match result {
+        Ok(chunk) => (Outcome::Ok, chunk.timings, None),
+        Err(e) => {
+            progress.failed.fetch_add(1, Ordering::Relaxed);
+            (Outcome::of(&e), None, Some(e.to_string()))
+        }
+    };
+    if let Ok(mut r) = rec.lock() {
+        r.record(origin, intended, sent, done, outcome, timings, msg);
+    }
+}
+
+/// Open-loop Predict at each rate.
+pub(crate) async fn run_rate(
+    conn: &PolicyConnection,
+    spec: &Arc<ModelSpec>,
+    args: &RateArgs,
+    progress: &Arc<Progress>,
+) -> anyhow::Result<(Vec<LevelReport>, Warmup)> {
+    anyhow::ensure!(
+        args.rate.iter().all(|r| r.is_finite() && *r > 0.0),
+        "--rate must be positive"
+    );
+    let pool = Arc::new(Pool::new(spec, &args.common));
+    let timeout = args.common.timeout;
+    let mut rng = Rng::new(args.common.seed);
+    let mut levels = Vec::new();
+    let mut warmup = Warmup::default();
+    let mut next_index = 0u64;
+    for (li, &rate) in args.rate.iter().enumerate() {
+        progress.set_label(format!("rate {rate}/s ({}/{})", li + 1, args.rate.len()));
+        let warm = if li == 0 {
+            args.common.warmup
+        } else {
+            Duration::ZERO
+        };
+        let origin = Instant::now();
+        let measure_start = origin + warm;
+        let end = measure_start + args.duration;
+        let rec = Arc::new(Mutex::new(Recorder::new()));
+        let warm_rec = Arc::new(Mutex::new(Recorder::new()));
+        let sem = Arc::new(Semaphore::new(args.max_in_flight as usize));
+        let mut intended = origin;
+        while intended < end {
+            tokio::time::sleep_until(intended.into()).await;
+            let permit = Arc::clone(&sem).acquire_owned().await?;
+            let (conn, pool, progress) = (conn.clone(), Arc::clone(&pool), Arc::clone(progress));
+            let target = if intended < measure_start {
+                Arc::clone(&warm_rec)
+            } else {
+                Arc::clone(&rec)
+            };
+            let i = next_index;
+            next_index += 1;
+            let at = intended;
+            tokio::spawn(async move {
+                one_predict(&conn, &pool, i, timeout, origin, at, &target, &progress).await;
+                drop(permit);
+            });
+            let gap = match args.arrivals {
+                Arrivals::Constant => 1.0 / rate,
+                Arrivals::Poisson => -(1.0 - rng.next_f64()).ln() / rate,
+            };
+            intended += Duration::from_secs_f64(gap);
+        }
+        // Wait for everything in flight (bounded by the deadline plus a margin).
+        let all = args.max_in_flight;
+        let _ = tokio::time::timeout(timeout + Duration::from_secs(2), sem.acquire_many(all)).await;
+        let r = rec.lock().map(|r| r.clone()).unwrap_or_default();
+        let w = warm_rec.lock().map(|r| r.clone()).unwrap_or_default();
+        warmup.requests += w.requests;
+        warmup.seconds += warm.as_secs_f64();
+        // Throughput over the measured span, or longer when the server fell behind.
+        let span = match (r.first, r.last) {
+            (Some(a), Some(b)) => b.saturating_duration_since(a).as_secs_f64(),
+            _ => 0.0,
+        };
+        levels.push(LevelReport::from_recorder(
+            rate,
+            &r,
+            args.duration.as_secs_f64().max(span),
+        ));
+    }
+    Ok((levels, warmup))
+}
+
+fn agree(a: f64, b: f64, tol: f64) -> bool {
+    let m = a.abs().max(b.abs());
+    m == 0.0 || (a - b).abs() / m <= tol
+}
+
+/// Closed-loop sweep.
+pub(crate) async fn run_concurrency(
+    conn: &PolicyConnection,
+    spec: &Arc<ModelSpec>,
+    args: &ConcurrencyArgs,
+    progress: &Arc<Progress>,
+) -> anyhow::Result<(Vec<LevelReport>, Warmup)> {
+    anyhow::ensure!(
+        !args.levels.is_empty() && args.levels.iter().all(|&l| l > 0),
+        "--levels must be positive"
+    );
+    anyhow::ensure!(!args.window.is_zero(), "--window must be > 0");
+    let pool = Arc::new(Pool::new(spec, &args.common));
+    let timeout = args.common.timeout;
+    let mut levels = Vec::new();
+    let mut warmup = Warmup::default();
+    let counter = Arc::new(std::sync::atomic::AtomicU64::new(0));
+    for (li, &level) in args.levels.iter().enumerate() {
+        progress.set_label(format!(
+            "concurrency {level} ({}/{})",
+            li + 1,
+            args.levels.len()
+        ));
+        let origin = Instant::now();
+        let current = Arc::new(Mutex::new(Recorder::new()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let mut workers = Vec::new();
+        for _ in 0..level {
+            let (conn, pool, progress) = (conn.clone(), Arc::clone(&pool), Arc::clone(progress));
+            let (current, stop, counter) = (
+                Arc::clone(&current),
+                Arc::clone(&stop),
+                Arc::clone(&counter),
+            );
+            workers.push(tokio::spawn(async move {
+                while !stop.load(Ordering::Relaxed) {
+                    let i = counter.fetch_add(1, Ordering::Relaxed);
+                    let t0 = Instant::now();
+                    one_predict(&conn, &pool, i, timeout, origin, t0, &current, &progress).await;
+                }
+            }));
+        }
+        if li == 0 && !args.common.warmup.is_zero() {
+            tokio::time::sleep(args.common.warmup).await;
+            let w = std::mem::take(&mut *current.lock().expect("recorder lock"));
+            warmup.requests += w.requests;
+            warmup.seconds += args.common.warmup.as_secs_f64();
+        } else {
+            // Discard what the ramp-up of this level recorded so far.
+            let _ = std::mem::take(&mut *current.lock().expect("recorder lock"));
+        }
+        let mut windows: Vec<(Recorder, f64)> = Vec::new();
+        let mut stable = false;
+        let mut t_prev = Instant::now();
+        while windows.len() < args.max_windows as usize {
+            tokio::time::sleep(args.window).await;
+            let w = std::mem::take(&mut *current.lock().expect("recorder lock"));
+            let now = Instant::now();
+            let secs = now.duration_since(t_prev).as_secs_f64();
+            t_prev = now;
+            windows.push((w, secs));
+            if let [.., (a, sa), (b, sb)] = windows.as_slice() {
+                let thr = |r: &Recorder, s: f64| r.ok as f64 / s;
+                if let (Some(pa), Some(pb)) = (a.p50_ms(), b.p50_ms())
+                    && agree(pa, pb, args.stability)
+                    && agree(thr(a, *sa), thr(b, *sb), args.stability)
+                {
+                    stable = true;
+                    break;
+                }
+            }
+        }
+        stop.store(true, Ordering::Relaxed);
+        for w in workers {
+            let _ = tokio::time::timeout(timeout + Duration::from_secs(2), w).await;
+        }
+        let n = windows.len();
+        let mut merged = Recorder::new();
+        let mut secs = 0.0;
+        for (w, s) in &windows[n.saturating_sub(2)..] {
+            merged.merge(w);
+            secs += s;
+        }
+        let mut report = LevelReport::from_recorder(f64::from(level), &merged, secs);
+        report.windows = Some(n as u32);
+        report.stable = Some(stable);
+        levels.push(report);
+    }
+    Ok((levels, warmup))
+}

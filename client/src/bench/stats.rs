@@ -1,0 +1,334 @@
+//! Timing core: HdrHistograms of corrected and uncorrected latency, outcome
+//! counts, server stage durations and a latency timeline, per load level.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use hdrhistogram::Histogram;
+use serde::Serialize;
+use tonic::Code;
+
+use crate::ClientError;
+use crate::proto::StageDurations;
+
+/// Highest latency the histograms hold: one hour, in microseconds.
+const MAX_US: u64 = 3_600_000_000;
+/// Timeline points kept per level (for the plot); later points thin out.
+const TIMELINE_CAP: usize = 20_000;
+/// Distinct error messages kept per level.
+const ERROR_KINDS_CAP: usize = 32;
+
+/// How one request ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    /// A chunk came back.
+    Ok,
+    /// DEADLINE_EXCEEDED or CANCELLED (a missed deadline).
+    Miss,
+    /// RESOURCE_EXHAUSTED (the server shed the request).
+    Shed,
+    /// Anything else.
+    Error,
+}
+
+impl Outcome {
+    /// Classifies a client error.
+    pub fn of(err: &ClientError) -> Outcome {
+        if err.is_deadline_miss() {
+            Outcome::Miss
+        } else if err.code() == Some(Code::ResourceExhausted) {
+            Outcome::Shed
+        } else {
+            Outcome::Error
+        }
+    }
+}
+
+/// Measurements of one level (or one window of it).
+#[derive(Debug, Clone)]
+pub struct Recorder {
+    /// Latency from the intended send time, microseconds.
+    pub corrected: Histogram<u64>,
+    /// Latency from the actual send time, microseconds.
+    pub uncorrected: Histogram<u64>,
+    /// Requests recorded (all outcomes).
+    pub requests: u64,
+    /// Outcome counts.
+    pub ok: u64,
+    /// Deadline misses.
+    pub misses: u64,
+    /// Shed requests.
+    pub shed: u64,
+    /// Other errors.
+    pub errors: u64,
+    /// Error message -> count (at most 32 kinds).
+    pub error_messages: BTreeMap<String, u64>,
+    /// Server stage durations of the chunks received.
+    pub timings: Vec<StageDurations>,
+    /// (seconds since the run's clock origin, corrected latency ms).
+    pub timeline: Vec<(f64, f64)>,
+    timeline_stride: u64,
+    timeline_seen: u64,
+    /// First intended send and last completion, for throughput.
+    pub first: Option<Instant>,
+    /// Last completion.
+    pub last: Option<Instant>,
+}
+
+impl Default for Recorder {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+fn hist() -> Histogram<u64> {
+    Histogram::new_with_bounds(1, MAX_US, 3).expect("valid histogram bounds")
+}
+
+fn us(d: Duration) -> u64 {
+    u64::try_from(d.as_micros())
+        .unwrap_or(MAX_US)
+        .clamp(1, MAX_US)
+}
+
+impl Recorder {
+    /// An empty recorder.
+    pub fn new() -> Self {
+        Recorder {
+            corrected: hist(),
+            uncorrected: hist(),
+            requests: 0,
+            ok: 0,
+            misses: 0,
+            shed: 0,
+            errors: 0,
+            error_messages: BTreeMap::new(),
+            timings: Vec::new(),
+            timeline: Vec::new(),
+            timeline_stride: 1,
+            timeline_seen: 0,
+            first: None,
+            last: None,
+        }
+    }
+
+    /// Records one request: intended send time, actual send time, completion,
+    /// outcome. `origin` is the run's clock origin (for the timeline).
+    /// Latency is recorded for `Ok` and `Miss` (a miss at the time it failed).
+    #[allow(clippy::too_many_arguments)]
+    pub fn record(
+        &mut self,
+        origin: Instant,
+        intended: Instant,
+        sent: Instant,
+        done: Instant,
+        outcome: Outcome,
+        timings: Option<StageDurations>,
+        error: Option<String>,
+    ) {
+        self.requests += 1;
+        self.first = Some(self.first.map_or(intended, |f| f.min(intended)));
+        self.last = Some(self.last.map_or(done, |l| l.max(done)));
+        match outcome {
+            Outcome::Ok => self.ok += 1,
+            Outcome::Miss => self.misses += 1,
+            Outcome::Shed => self.shed += 1,
+            Outcome::Error => self.errors += 1,
+        }
+        if let Some(msg) = error
+            && matches!(outcome, Outcome::Error | Outcome::Shed)
+            && (self.error_messages.len() < ERROR_KINDS_CAP
+                || self.error_messages.contains_key(&msg))
+        {
+            *self.error_messages.entry(msg).or_insert(0) += 1;
+        }
+        if matches!(outcome, Outcome::Ok | Outcome::Miss) {
+            let c = done.saturating_duration_since(intended);
+            let u = done.saturating_duration_since(sent);
+            let _ = self.corrected.record(us(c));
+            let _ = self.uncorrected.record(us(u));
+            self.timeline_seen += 1;
+            if self.timeline_seen.is_multiple_of(self.timeline_stride) {
+                self.timeline.push((
+                    intended.saturating_duration_since(origin).as_secs_f64(),
+                    c.as_secs_f64() * 1e3,
+                ));
+                if self.timeline.len() >= TIMELINE_CAP {
+                    // Keep every other point and sample half as often from now on.
+                    let kept: Vec<_> = self.timeline.iter().copied().step_by(2).collect();
+                    self.timeline = kept;
+                    self.timeline_stride *= 2;
+                }
+            }
+        }
+        if let Some(t) = timings {
+            self.timings.push(t);
+        }
+    }
+
+    /// Adds another recorder's measurements.
+    pub fn merge(&mut self, other: &Recorder) {
+        let _ = self.corrected.add(&other.corrected);
+        let _ = self.uncorrected.add(&other.uncorrected);
+        self.requests += other.requests;
+        self.ok += other.ok;
+        self.misses += other.misses;
+        self.shed += other.shed;
+        self.errors += other.errors;
+        for (k, v) in &other.error_messages {
+            *self.error_messages.entry(k.clone()).or_insert(0) += v;
+        }
+        self.timings.extend_from_slice(&other.timings);
+        self.timeline.extend_from_slice(&other.timeline);
+        self.timeline.sort_by(|a, b| a.0.total_cmp(&b.0));
+        self.first = match (self.first, other.first) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        };
+        self.last = match (self.last, other.last) {
+            (Some(a), Some(b)) => Some(a.max(b)),
+            (a, b) => a.or(b),
+        };
+    }
+
+    /// Corrected-latency median in ms (None when nothing was recorded).
+    pub fn p50_ms(&self) -> Option<f64> {
+        (!self.corrected.is_empty()).then(|| self.corrected.value_at_quantile(0.5) as f64 / 1e3)
+    }
+}
+
+/// Latency percentiles in milliseconds.
+#[derive(Debug, Clone, Copy, Serialize, serde::Deserialize, PartialEq)]
+pub struct Percentiles {
+    /// Median.
+    pub p50: f64,
+    /// 90th percentile.
+    pub p90: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// 99.9th percentile.
+    pub p999: f64,
+    /// Maximum.
+    pub max: f64,
+    /// Mean.
+    pub mean: f64,
+}
+
+impl Percentiles {
+    /// Percentiles of a microsecond histogram; `None` when empty.
+    pub fn of(h: &Histogram<u64>) -> Option<Self> {
+        if h.is_empty() {
+            return None;
+        }
+        let ms = |q: f64| h.value_at_quantile(q) as f64 / 1e3;
+        Some(Percentiles {
+            p50: ms(0.5),
+            p90: ms(0.9),
+            p99: ms(0.99),
+            p999: ms(0.999),
+            max: h.max() as f64 / 1e3,
+            mean: h.mean() / 1e3,
+        })
+    }
+}
+
+/// Median of each server stage duration, microseconds.
+#[derive(Debug, Clone, Copy, Serialize, serde::Deserialize, PartialEq)]
+pub struct StageMedians {
+    /// `StageDurations.queue_us`.
+    pub queue: u64,
+    /// `StageDurations.preprocess_us`.
+    pub preprocess: u64,
+    /// `StageDurations.backbone_us`.
+    pub backbone: u64,
+    /// `StageDurations.tactile_encoder_us`.
+    pub tactile_encoder: u64,
+    /// `StageDurations.fusion_us`.
+    pub fusion: u64,
+    /// `StageDurations.head_us`.
+    pub head: u64,
+    /// `StageDurations.total_us`.
+    pub total: u64,
+    /// `StageDurations.batch_size`.
+    pub batch_size: u64,
+}
+
+/// Median of a slice of values (nearest rank), `None` when empty.
+pub fn median_u64(mut v: Vec<u64>) -> Option<u64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_unstable();
+    Some(v[(v.len() - 1) / 2])
+}
+
+impl StageMedians {
+    /// Medians over `timings`, `None` when empty.
+    pub fn of(timings: &[StageDurations]) -> Option<Self> {
+        let med = |f: fn(&StageDurations) -> u64| median_u64(timings.iter().map(f).collect());
+        Some(StageMedians {
+            queue: med(|t| t.queue_us)?,
+            preprocess: med(|t| t.preprocess_us)?,
+            backbone: med(|t| t.backbone_us)?,
+            tactile_encoder: med(|t| t.tactile_encoder_us)?,
+            fusion: med(|t| t.fusion_us)?,
+            head: med(|t| t.head_us)?,
+            total: med(|t| t.total_us)?,
+            batch_size: med(|t| u64::from(t.batch_size))?,
+        })
+    }
+}
+
+/// Parses a duration: `250ms`, `1.5s`, `2m`, `800us`, or a bare number of seconds.
+pub fn parse_duration(s: &str) -> Result<Duration, String> {
+    let s = s.trim();
+    let (num, mult) = if let Some(n) = s.strip_suffix("ms") {
+        (n, 1e-3)
+    } else if let Some(n) = s.strip_suffix("us") {
+        (n, 1e-6)
+    } else if let Some(n) = s.strip_suffix('s') {
+        (n, 1.0)
+    } else if let Some(n) = s.strip_suffix('m') {
+        (n, 60.0)
+    } else {
+        (s, 1.0)
+    };
+    let v: f64 = num
+        .trim()
+        .parse()
+        .map_err(|_| format!("invalid duration {s:?} (examples: 250ms, 1.5s, 2m)"))?;
+    if !v.is_finite() || v < 0.0 {
+        return Err(format!("invalid duration {s:?}: must be >= 0"));
+    }
+    Ok(Duration::from_secs_f64(v * mult))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn corrected_includes_the_wait_before_sending() {
+        let mut r = Recorder::new();
+        let t0 = Instant::now();
+        let sent = t0 + Duration::from_millis(40);
+        let done = sent + Duration::from_millis(10);
+        r.record(t0, t0, sent, done, Outcome::Ok, None, None);
+        let c = Percentiles::of(&r.corrected).unwrap();
+        let u = Percentiles::of(&r.uncorrected).unwrap();
+        assert!((c.p50 - 50.0).abs() < 0.1, "{c:?}");
+        assert!((u.p50 - 10.0).abs() < 0.1, "{u:?}");
+        r.record(t0, t0, t0, done, Outcome::Shed, None, Some("busy".into()));
+        assert_eq!((r.requests, r.ok, r.shed), (2, 1, 1));
+        assert_eq!(r.error_messages["busy"], 1);
+    }
+
+    #[test]
+    fn durations_parse() {
+        assert_eq!(parse_duration("250ms").unwrap(), Duration::from_millis(250));
+        assert_eq!(parse_duration("1.5s").unwrap(), Duration::from_millis(1500));
+        assert_eq!(parse_duration("2").unwrap(), Duration::from_secs(2));
+        assert_eq!(parse_duration("1m").unwrap(), Duration::from_secs(60));
+        assert!(parse_duration("x").is_err());
+    }
+}
