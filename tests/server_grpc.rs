@@ -377,3 +377,17 @@ async fn concat_fusion_and_poisoned_packages_serve_as_exported() {
     assert!(chunk.targets.iter().all(|v| v.is_nan()));
     server.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_gpu_provider_that_cannot_be_registered_stops_the_server_before_it_listens() {
+    let mut options = server_options("tiny", workers());
+    options.runtime.device = tacsushi_model::Device::Cuda(0);
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let err = match tacsushi_server::start(options, listener).await {
+        Ok(_) => panic!("the server started without its CUDA provider"),
+        Err(e) => e.to_string(),
+    };
+    // A CPU-only build names the feature; a CUDA build on a machine without the
+    // GPU library says the provider could not be registered. Never a CPU fallback.
+    assert!(err.contains("cuda:0") && (err.contains("--features cuda") || err.contains("could not be registered")), "{err}");
+}

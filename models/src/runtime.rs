@@ -96,8 +96,9 @@ impl Runtime {
         static PROCESS: Mutex<Option<(RuntimeConfig, Runtime)>> = Mutex::new(None);
         let mut process = PROCESS.lock().map_err(|_| RuntimeError::Environment("set-up panicked earlier".into()))?;
         if let Some((existing, runtime)) = process.as_ref() {
-            if existing.library == config.library && existing.device == config.device && existing.intra_threads == config.intra_threads {
-                return Ok(runtime.clone());
+            // The provider is chosen per session, so only the library and the pool are shared.
+            if existing.library == config.library && existing.intra_threads == config.intra_threads {
+                return Ok(Runtime { device: config.device, ..runtime.clone() });
             }
             return Err(RuntimeError::Environment(format!(
                 "already set up in this process with {existing:?}; one environment per process, cannot switch to {config:?}"

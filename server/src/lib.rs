@@ -117,6 +117,8 @@ struct Prepared {
 /// The checks that must fail before the port opens.
 fn prepare(options: &ServerOptions) -> Result<Prepared, ServerError> {
     let runtime = Runtime::init(&options.runtime)?;
+    // Registering the provider once here makes a missing GPU fail before the port opens.
+    runtime.session_builder()?;
     let package = Arc::new(ModelPackage::load(&options.model_dir)?);
     Ok(Prepared { runtime, package })
 }
