@@ -7,12 +7,12 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
 use clap::Args;
-use tacsushi_model::{Fusion, ImageData, ModelPackage, ObservationRef, Pipeline, Runtime, RuntimeConfig};
+use tacsushi_model::{ImageData, ModelPackage, ObservationRef, Pipeline, Runtime, RuntimeConfig};
 
 use super::report::{LevelReport, Warmup};
 use super::stats::{Outcome, Recorder};
 use super::{CommonArgs, Pool};
-use crate::proto::{Actuator, Camera, FusionKind, ImageEncoding, ModelSpec, Observation, StageDurations, TactileLayout};
+use crate::proto::{ImageEncoding, Observation, StageDurations};
 
 /// `inproc`: preprocess and run the pipeline in process, one observation at a time.
 #[derive(Debug, Clone, Args)]
@@ -32,42 +32,6 @@ pub struct InprocArgs {
     #[command(flatten)]
     #[allow(missing_docs)]
     pub common: CommonArgs,
-}
-
-/// The spec the server would publish for `package` (as `tacsushi-server`'s `model_spec`).
-fn spec_of(package: &ModelPackage, provider: &str) -> ModelSpec {
-    let m = package.manifest();
-    let t = &m.tactile;
-    ModelSpec {
-        contract_version: tacsushi_proto::CONTRACT_VERSION,
-        model_id: m.model.id.clone(),
-        model_hash: package.hash().to_owned(),
-        horizon: m.chunk.horizon as u32,
-        action_dim: m.chunk.action_dim as u32,
-        actuators: m
-            .robot
-            .actuators
-            .iter()
-            .map(|a| Actuator { name: a.name.clone(), lower: a.lower, upper: a.upper })
-            .collect(),
-        joint_names: m.robot.joint_names.clone(),
-        cameras: m.cameras.iter().map(|c| Camera { name: c.name.clone(), height: c.height, width: c.width }).collect(),
-        tactile: Some(TactileLayout {
-            tips: t.tips.clone(),
-            taxels_per_tip: t.taxels_per_tip as u32,
-            axes: t.axes as u32,
-            channels: t.channels() as u32,
-            window: t.window as u32,
-        }),
-        step_period_s: m.chunk.step_period_s,
-        default_exec_steps: m.chunk.default_exec_steps as u32,
-        fusion: match m.model.fusion {
-            Fusion::Gate => FusionKind::Gate,
-            Fusion::Concat => FusionKind::Concat,
-        } as i32,
-        execution_provider: provider.to_owned(),
-        max_instruction_bytes: m.tokenizer.max_instruction_bytes as u32,
-    }
 }
 
 /// Preprocesses and runs one observation; returns the stage durations.
@@ -123,7 +87,7 @@ pub(crate) fn run_inproc(args: &InprocArgs) -> anyhow::Result<(String, String, V
             .with_context(|| format!("cannot load {}", args.model_dir.display()))?,
     );
     let mut pipeline = Pipeline::load(Arc::clone(&package), &runtime).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let spec = Arc::new(spec_of(&package, &runtime.device().to_string()));
+    let spec = Arc::new(tacsushi_server::spec::model_spec(&package, &runtime.device().to_string()));
     let pool = Pool::new(&spec, &args.common);
     let origin = Instant::now();
     let mut warm = Recorder::new();
