@@ -3,7 +3,6 @@
 use std::time::Duration;
 
 use serde::Serialize;
-use tacsushi_client::proto::StageDurations;
 
 /// Nearest-rank percentile of a sorted slice (`q` in 0..=1).
 pub fn percentile<T: Copy>(sorted: &[T], q: f64) -> Option<T> {
@@ -38,47 +37,8 @@ impl RttSummary {
     }
 }
 
-/// Median of each server stage duration, microseconds.
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct StageMedians {
-    /// `StageDurations.queue_us`.
-    pub queue: u64,
-    /// `StageDurations.preprocess_us`.
-    pub preprocess: u64,
-    /// `StageDurations.backbone_us`.
-    pub backbone: u64,
-    /// `StageDurations.tactile_encoder_us`.
-    pub tactile_encoder: u64,
-    /// `StageDurations.fusion_us`.
-    pub fusion: u64,
-    /// `StageDurations.head_us`.
-    pub head: u64,
-    /// `StageDurations.total_us`.
-    pub total: u64,
-    /// `StageDurations.batch_size`.
-    pub batch_size: u64,
-}
-
-impl StageMedians {
-    /// Medians over `timings`, `None` when empty.
-    pub fn of(timings: &[StageDurations]) -> Option<Self> {
-        let med = |f: fn(&StageDurations) -> u64| {
-            let mut v: Vec<u64> = timings.iter().map(f).collect();
-            v.sort_unstable();
-            percentile(&v, 0.5)
-        };
-        Some(StageMedians {
-            queue: med(|t| t.queue_us)?,
-            preprocess: med(|t| t.preprocess_us)?,
-            backbone: med(|t| t.backbone_us)?,
-            tactile_encoder: med(|t| t.tactile_encoder_us)?,
-            fusion: med(|t| t.fusion_us)?,
-            head: med(|t| t.head_us)?,
-            total: med(|t| t.total_us)?,
-            batch_size: med(|t| u64::from(t.batch_size))?,
-        })
-    }
-}
+/// Median of each server stage duration (shared with the load modes).
+pub use tacsushi_client::bench::stats::StageMedians;
 
 #[cfg(test)]
 mod tests {
