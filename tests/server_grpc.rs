@@ -4,7 +4,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use tacsushi_client::{ImageFormat, PayloadGenerator};
-use tacsushi_model::{ImageData, ModelPackage, ObservationRef, Pipeline, WorkerConfig};
+use tacsushi_model::{ModelPackage, Pipeline, WorkerConfig};
 use tacsushi_proto::v1::session_request::Message as In;
 use tacsushi_proto::v1::session_response::Message as Out;
 use tacsushi_proto::v1::{
@@ -21,28 +21,10 @@ fn workers() -> WorkerConfig {
     WorkerConfig { workers: 1, max_batch: 8, queue_capacity: 64 }
 }
 
-/// The in-process pipeline's chunk for a wire observation (same conversion as the server).
+/// The in-process pipeline's chunk for a wire observation, preprocessed by
+/// the same function Predict uses.
 fn in_process(pipeline: &mut Pipeline, pkg: &ModelPackage, obs: &Observation) -> Vec<f32> {
-    let channels = pkg.tactile().channels();
-    let samples: Vec<&[f32]> = obs.tactile.chunks_exact(channels).collect();
-    let images: Vec<ImageData<'_>> = obs
-        .images
-        .iter()
-        .map(|i| match ImageEncoding::try_from(i.encoding).unwrap() {
-            ImageEncoding::Rgb8 => ImageData::Rgb8 { width: i.width, height: i.height, data: &i.data },
-            ImageEncoding::Jpeg => ImageData::Jpeg(&i.data),
-            ImageEncoding::Png => ImageData::Png(&i.data),
-            ImageEncoding::Unspecified => unreachable!(),
-        })
-        .collect();
-    let prepared = pkg
-        .prepare(ObservationRef {
-            instruction: &obs.instruction,
-            joints: &obs.joint_positions,
-            tactile: &samples,
-            images: &images,
-        })
-        .unwrap();
+    let prepared = tacsushi_server::prepare::observation(pkg, "observation", obs).unwrap();
     pipeline.run(&[&prepared]).unwrap().actions
 }
 

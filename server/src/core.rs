@@ -1,14 +1,11 @@
 //! What every RPC shares once the model is warm: the package, its spec, and the
-//! handle to the inference workers. Turns wire observations into prepared
-//! inputs and results into chunks.
+//! handle to the inference workers. Turns results into chunks.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use tacsushi_model::{InferenceHandle, InputError, JobOutput, ModelPackage, ObservationRef, Prepared};
-use tacsushi_proto::v1::{Chunk, Image, ModelSpec, Observation, StageDurations};
-
-use crate::validate;
+use tacsushi_model::{InferenceHandle, JobOutput, ModelPackage};
+use tacsushi_proto::v1::{Chunk, ModelSpec, StageDurations};
 
 /// Shared, read-only serving state.
 pub struct Core {
@@ -26,32 +23,6 @@ impl Core {
     /// Raw tactile channels per sample.
     pub fn channels(&self) -> usize {
         self.package.tactile().channels()
-    }
-
-    /// Checks and preprocesses a Predict observation. `prefix` is its field path.
-    pub fn prepare_observation(&self, prefix: &str, obs: &Observation) -> Result<Prepared, InputError> {
-        let channels = self.channels();
-        let window = self.package.tactile().window();
-        let field = |f: &str| format!("{prefix}.{f}");
-        validate::instruction(&field("instruction"), &obs.instruction, self.package.tokenizer().max_bytes())?;
-        validate::finite_vector(&field("joint_positions"), &obs.joint_positions, self.joints(), "one per joint in ModelSpec.joint_names")?;
-        validate::tactile_samples(&field("tactile"), &obs.tactile, channels, window)?;
-        let samples: Vec<&[f32]> = obs.tactile.chunks_exact(channels).collect();
-        self.prepare(prefix, &obs.instruction, &obs.joint_positions, &samples, &obs.images)
-    }
-
-    /// Preprocesses checked joints and tactile samples with the wire images.
-    pub fn prepare(
-        &self,
-        prefix: &str,
-        instruction: &str,
-        joints: &[f32],
-        tactile: &[&[f32]],
-        images: &[Image],
-    ) -> Result<Prepared, InputError> {
-        let images = validate::images(&format!("{prefix}.images"), images, &self.package)?;
-        let obs = ObservationRef { instruction, joints, tactile, images: &images };
-        self.package.prepare(obs).map_err(|e| validate::within(prefix, e))
     }
 
     /// The reply for `step_index`.

@@ -7,6 +7,7 @@
 //! and only then health turns SERVING.
 
 mod core;
+pub mod prepare;
 mod service;
 mod session;
 pub mod spec;

@@ -12,6 +12,7 @@ use tonic::{Request, Response, Status, Streaming};
 use tracing::Instrument;
 
 use crate::core::Core;
+use crate::prepare;
 use crate::session;
 use crate::status;
 
@@ -52,7 +53,7 @@ impl Policy for PolicyService {
             .observation
             .ok_or_else(|| Status::invalid_argument("observation: required"))?;
         let t = Instant::now();
-        let prepared = core.prepare_observation("observation", &obs).map_err(|e| status::invalid(&e))?;
+        let prepared = prepare::observation(&core.package, "observation", &obs).map_err(|e| status::invalid(&e))?;
         let preprocess = t.elapsed();
         let out = core.inference.infer(prepared).await.map_err(|e| status::run_error(&e))?;
         Ok(Response::new(core.chunk(obs.step_index, out, preprocess, received)))

@@ -16,6 +16,7 @@ use tokio::sync::{mpsc, watch};
 use tonic::{Code, Status, Streaming};
 
 use crate::core::Core;
+use crate::prepare;
 use crate::status;
 use crate::validate;
 
@@ -178,7 +179,7 @@ fn chunk_request(core: &Core, state: &State, request: ChunkRequest) -> Reply {
     }
     let t = Instant::now();
     let samples: Vec<&[f32]> = state.history.iter().map(Vec::as_slice).collect();
-    let prepared = match core.prepare("chunk_request", &state.instruction, &state.joints, &samples, &request.images) {
+    let prepared = match prepare::parts(&core.package, "chunk_request", &state.instruction, &state.joints, &samples, &request.images) {
         Ok(p) => p,
         Err(e) => return Reply::Now(error(step, Code::InvalidArgument, &e.field, &e.message)),
     };

@@ -34,10 +34,10 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
-use tacsushi_client::proto::{GetSpecRequest, ImageEncoding, ModelSpec, Observation, PredictRequest};
+use tacsushi_client::proto::{GetSpecRequest, ModelSpec, Observation, PredictRequest};
 use tacsushi_client::{ConnectOptions, PayloadGenerator, PolicyConnection, RawClient};
 use tacsushi_model::{
-    ImageData, InferenceHandle, ModelPackage, ObservationRef, Pipeline, Prepared, Runtime, WorkerConfig, WorkerPool,
+    InferenceHandle, ModelPackage, Pipeline, Prepared, Runtime, WorkerConfig, WorkerPool,
 };
 use tacsushi_server::{RunningServer, ServerOptions};
 use tacsushi_tests as support;
@@ -560,36 +560,9 @@ fn setup(
     }
 }
 
-/// Converts a wire observation as the server's `Core::prepare_observation`
-/// does (the same checks, tactile split into samples, images mapped onto the
-/// cameras in manifest order) and preprocesses it.
+/// Checks and preprocesses a wire observation exactly as Predict does.
 fn prepare(package: &ModelPackage, obs: &Observation) -> Prepared {
-    let channels = package.tactile().channels();
-    assert!(!obs.instruction.trim().is_empty() && obs.instruction.len() <= package.tokenizer().max_bytes());
-    assert!(obs.joint_positions.iter().all(|v| v.is_finite()), "joint positions");
-    assert!(!obs.tactile.is_empty() && obs.tactile.len().is_multiple_of(channels), "tactile");
-    assert!(obs.tactile.iter().all(|v| v.is_finite()), "tactile");
-    let samples: Vec<&[f32]> = obs.tactile.chunks_exact(channels).collect();
-    let images: Vec<ImageData<'_>> = package
-        .cameras()
-        .iter()
-        .map(|cam| {
-            let img = obs.images.iter().find(|i| i.camera == cam.name).expect("one image per camera");
-            match ImageEncoding::try_from(img.encoding).expect("image encoding") {
-                ImageEncoding::Rgb8 => ImageData::Rgb8 { width: img.width, height: img.height, data: &img.data },
-                ImageEncoding::Jpeg => ImageData::Jpeg(&img.data),
-                ImageEncoding::Png => ImageData::Png(&img.data),
-                other => panic!("unexpected encoding {other:?}"),
-            }
-        })
-        .collect();
-    let obs = ObservationRef {
-        instruction: &obs.instruction,
-        joints: &obs.joint_positions,
-        tactile: &samples,
-        images: &images,
-    };
-    package.prepare(obs).unwrap_or_else(|e| panic!("prepare: {e}"))
+    tacsushi_server::prepare::observation(package, "observation", obs).unwrap_or_else(|e| panic!("prepare: {e}"))
 }
 
 /// Takes one measurement of `kind` on `m`, records it when `record`, and

@@ -7,12 +7,12 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
 use clap::Args;
-use tacsushi_model::{ImageData, ModelPackage, ObservationRef, Pipeline, Runtime, RuntimeConfig};
+use tacsushi_model::{ModelPackage, Pipeline, Runtime, RuntimeConfig};
 
 use super::report::{LevelReport, Warmup};
 use super::stats::{Outcome, Recorder};
 use super::{CommonArgs, Pool};
-use crate::proto::{ImageEncoding, Observation, StageDurations};
+use crate::proto::{Observation, StageDurations};
 
 /// `inproc`: preprocess and run the pipeline in process, one observation at a time.
 #[derive(Debug, Clone, Args)]
@@ -37,27 +37,7 @@ pub struct InprocArgs {
 /// Preprocesses and runs one observation; returns the stage durations.
 fn infer(package: &ModelPackage, pipeline: &mut Pipeline, obs: &Observation) -> anyhow::Result<StageDurations> {
     let t0 = Instant::now();
-    let channels = package.tactile().channels();
-    let samples: Vec<&[f32]> = obs.tactile.chunks_exact(channels).collect();
-    let images: Vec<ImageData<'_>> = package
-        .cameras()
-        .iter()
-        .map(|cam| {
-            let img = obs.images.iter().find(|i| i.camera == cam.name).context("missing camera image")?;
-            Ok(match ImageEncoding::try_from(img.encoding) {
-                Ok(ImageEncoding::Jpeg) => ImageData::Jpeg(&img.data),
-                Ok(ImageEncoding::Png) => ImageData::Png(&img.data),
-                _ => ImageData::Rgb8 { width: img.width, height: img.height, data: &img.data },
-            })
-        })
-        .collect::<anyhow::Result<_>>()?;
-    let prepared = package
-        .prepare(ObservationRef {
-            instruction: &obs.instruction,
-            joints: &obs.joint_positions,
-            tactile: &samples,
-            images: &images,
-        })
+    let prepared = tacsushi_server::prepare::observation(package, "observation", obs)
         .map_err(|e| anyhow::anyhow!("prepare: {e}"))?;
     let t1 = Instant::now();
     let out = pipeline.run(&[&prepared]).map_err(|e| anyhow::anyhow!("run: {e}"))?;
