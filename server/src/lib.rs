@@ -49,6 +49,15 @@ pub struct ServerOptions {
     pub warmup_gate: Option<oneshot::Receiver<()>>,
 }
 
+impl ServerOptions {
+    /// Options with every optional part at its default (no warm-up gate).
+    /// Embedders and tests start here and set the fields they need, so that
+    /// new options do not break them.
+    pub fn new(model_dir: PathBuf, runtime: RuntimeConfig, workers: WorkerConfig) -> Self {
+        Self { model_dir, runtime, workers, warmup_gate: None }
+    }
+}
+
 /// Why the server could not start or stopped with an error.
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {

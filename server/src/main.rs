@@ -92,12 +92,11 @@ fn run(args: Args) -> anyhow::Result<()> {
         .build()
         .context("cannot start the async runtime")?;
     runtime.block_on(async {
-        let options = ServerOptions {
-            model_dir: args.model_dir,
-            runtime: RuntimeConfig { library: args.ort_lib, device: args.device, intra_threads: args.intra_threads },
-            workers: WorkerConfig { workers: args.workers, max_batch: args.max_batch, queue_capacity: args.queue },
-            warmup_gate: None,
-        };
+        let options = ServerOptions::new(
+            args.model_dir,
+            RuntimeConfig { library: args.ort_lib, device: args.device, intra_threads: args.intra_threads },
+            WorkerConfig { workers: args.workers, max_batch: args.max_batch, queue_capacity: args.queue },
+        );
         let listener = tokio::net::TcpListener::bind(args.listen)
             .await
             .with_context(|| format!("cannot listen on {} (is another server running? pick another --listen)", args.listen))?;

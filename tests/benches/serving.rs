@@ -484,12 +484,7 @@ fn setup(
     let handle = pool.handle();
 
     // Same as `support::serve_and_connect`, with the bench's runtime configuration.
-    let options = ServerOptions {
-        model_dir: support::package_dir(name),
-        runtime: config.clone(),
-        workers: WORKERS,
-        warmup_gate: None,
-    };
+    let options = ServerOptions::new(support::package_dir(name), config.clone(), WORKERS);
     let (server, conn) = rt.block_on(async {
         let server = support::start_server(options).await;
         support::wait_serving(&server).await;

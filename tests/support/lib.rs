@@ -57,7 +57,7 @@ pub fn package(name: &str) -> Arc<ModelPackage> {
 
 /// Options for a server on a reference package.
 pub fn server_options(name: &str, workers: WorkerConfig) -> ServerOptions {
-    ServerOptions { model_dir: package_dir(name), runtime: runtime_config(1), workers, warmup_gate: None }
+    ServerOptions::new(package_dir(name), runtime_config(1), workers)
 }
 
 /// Starts a server on 127.0.0.1:0.
