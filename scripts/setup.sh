@@ -2,7 +2,8 @@
 # One-time, idempotent set-up of everything the project needs beyond cargo:
 #   .ort/lib/libonnxruntime.so  ONNX Runtime from the pinned PyPI wheel (sha256-checked)
 #   .venv/                      Python with the pinned generator packages
-#   models/generated/{tiny,small,...}   reference model packages (seeded random weights)
+#   models/generated/{tiny,small,...}   reference model packages (seeded random weights;
+#                               tiny-* are test variants: concat, nan, static-batch, slow)
 # Called by `make demo`, `make test` and `make bench`; safe to run again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -68,5 +69,8 @@ generate tiny --size tiny
 generate tiny-concat --size tiny --fusion concat
 generate tiny-nan --size tiny --poison nan
 generate tiny-static-batch --size tiny --static-batch
+# Deliberately slow (tens of ms per chunk on one thread, cost linear in the batch), with
+# outputs identical to tiny's: overload, deadline and corrected-latency tests.
+generate tiny-slow --size tiny --stall 500
 if [[ ${1:-} == --small ]]; then generate small --size small; fi
 say "ready"

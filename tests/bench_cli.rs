@@ -1,6 +1,7 @@
 //! `tacsushi-bench` load modes (the `tacsushi_client::bench` library) against
-//! a real server with the `tiny` package on 127.0.0.1:0. Each run is bounded
-//! (about a second).
+//! a real server with the `tiny` package on 127.0.0.1:0 (the `tiny-slow` test
+//! package for a stalled server), with synthetic payloads or replayed from a
+//! rollout the executor recorded. Each run is bounded (a few seconds at most).
 
 use tacsushi_client::bench::{self, EXIT_OK, EXIT_THRESHOLD, RunOutcome};
 use tacsushi_client::PolicyConnection;
@@ -8,7 +9,7 @@ use tacsushi_model::WorkerConfig;
 use tacsushi_tests::serve_and_connect;
 
 fn workers() -> WorkerConfig {
-    WorkerConfig { workers: 1, max_batch: 8, queue_capacity: 64 }
+    WorkerConfig { workers: 1, max_batch: 8, queue_capacity: 64, ..WorkerConfig::default() }
 }
 
 async fn run(conn: &PolicyConnection, args: &[&str]) -> RunOutcome {
@@ -213,4 +214,295 @@ fn inproc_mode_runs_the_pipeline_without_a_server() {
     assert!(l.ok > 10, "{l:?}");
     assert!(l.server_us.unwrap().total > 0);
     assert!(o.report.warmup.requests > 0);
+}
+
+// ---- a deliberately slow server (the `tiny-slow` test package) ------------
+
+/// One worker, batches of at most 2: `tiny-slow` then serves about 20 chunks/s.
+fn slow_workers() -> WorkerConfig {
+    WorkerConfig { workers: 1, max_batch: 2, queue_capacity: 64, ..WorkerConfig::default() }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_stalled_server_shows_corrected_latency_above_uncorrected() {
+    // tiny-slow: tens of ms per chunk, batch cost linear in the batch size.
+    let (_server, conn) = serve_and_connect("tiny-slow", slow_workers()).await;
+    // 50 requests scheduled over 1 s, at most 2 in flight: the server falls
+    // behind, so sends wait for it. The uncorrected latency (from the actual
+    // send) stays near the service time; the corrected one (from the intended
+    // send) grows with the backlog, as a robot's control loop would see it.
+    let o = run(
+        &conn,
+        &["rate", "--rate", "50", "--max-in-flight", "2", "--duration", "1s", "--warmup", "0s", "--timeout", "10s"],
+    )
+    .await;
+    no_errors(&o);
+    assert_eq!(o.report.model, "tacsushi-reference-tiny-slow");
+    let l = &o.report.levels[0];
+    assert_eq!((l.requests, l.ok, l.misses), (50, 50, 0));
+    assert!(l.throughput_rps < 45.0, "the slow package should not keep up with 50/s: {l:?}");
+    let s = l.server_us.expect("server stage medians");
+    assert!(s.backbone > 5_000, "the backbone is the slow stage: {s:?}");
+    let (c, u) = (l.latency_ms.corrected.unwrap(), l.latency_ms.uncorrected.unwrap());
+    assert!(c.p50 > 3.0 * u.p50, "corrected {c:?} vs uncorrected {u:?}");
+    assert!(c.p90 > u.p90 && c.p99 > u.p99 && c.max > u.max, "corrected {c:?} vs uncorrected {u:?}");
+    let json = serde_json::to_value(&o.report).unwrap();
+    let lat = &json["levels"][0]["latency_ms"];
+    for key in ["p50", "p90", "p99", "p999", "max"] {
+        let (c, u) = (lat["corrected"][key].as_f64().unwrap(), lat["uncorrected"][key].as_f64().unwrap());
+        assert!(c > u, "{key}: corrected {c} <= uncorrected {u}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn the_slow_test_package_answers_exactly_like_tiny() {
+    let one = WorkerConfig { workers: 1, max_batch: 1, queue_capacity: 64, ..WorkerConfig::default() };
+    let (_tiny, tiny) = serve_and_connect("tiny", one).await;
+    let (_slow, slow) = serve_and_connect("tiny-slow", one).await;
+    let (a, b) = (tiny.spec().await.unwrap(), slow.spec().await.unwrap());
+    assert_eq!(
+        (a.cameras.clone(), a.tactile.clone(), a.joint_names.clone()),
+        (b.cameras.clone(), b.tactile.clone(), b.joint_names.clone())
+    );
+    assert_ne!(a.model_hash, b.model_hash);
+    let payload = tacsushi_client::PayloadGenerator::new(a, 3);
+    for step in [0, 40] {
+        let obs = payload.observation(step, 4);
+        let fast = tiny.predict(obs.clone(), None).await.unwrap();
+        let slow = slow.predict(obs, None).await.unwrap();
+        assert_eq!(fast.targets, slow.targets, "step {step}: the stall must not change the chunk");
+        let (tf, ts) = (fast.timings.unwrap(), slow.timings.unwrap());
+        assert!(ts.backbone_us > 5_000 && ts.backbone_us > 20 * tf.backbone_us, "fast {tf:?} slow {ts:?}");
+    }
+}
+
+// ---- --replay: observations from a recorded rollout ----------------------
+
+/// Records a rollout of `seconds` with the executor on the simulated hand.
+async fn record_rollout(server: &str, path: &std::path::Path, seconds: f64) -> tacsushi_executor::control::RunSummary {
+    use tacsushi_executor::control::{self, Mode, RunConfig};
+    use tacsushi_executor::driver::{Camera, HandDriver};
+    use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
+    let config = RunConfig {
+        server: server.to_owned(),
+        mode: Mode::Async,
+        duration: std::time::Duration::from_secs_f64(seconds),
+        record: Some(path.to_owned()),
+        ..RunConfig::default()
+    };
+    let rollout = std::thread::spawn(move || {
+        let hand = SimHand::new(SimConfig::default()).expect("simulated hand");
+        let camera: Box<dyn Camera> = Box::new(hand.camera(CameraView::top()));
+        let driver: Box<dyn HandDriver> = Box::new(hand);
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        control::run(config, driver, camera, stop, None).unwrap_or_else(|e| panic!("rollout failed: {e}"))
+    });
+    tokio::task::spawn_blocking(move || rollout.join().expect("rollout thread panicked")).await.unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn every_mode_replays_a_recorded_rollout() {
+    let (server, conn) = serve_and_connect("tiny", workers()).await;
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("rollout.mcap");
+    let summary = record_rollout(&tacsushi_tests::url(&server), &path, 1.5).await;
+    assert!(summary.chunks_requested >= 2, "{summary:#?}");
+    let file = path.to_str().unwrap();
+
+    // What will be replayed: every recorded sample, every recorded request, JPEG as recorded.
+    let spec = conn.spec().await.unwrap();
+    let counts = tacsushi_executor::record::read_counts(&path).unwrap();
+    let replay = tacsushi_client::replay::Replay::load(&path, &spec).unwrap();
+    assert_eq!(replay.samples() as u64, counts["/hand/tactile"]);
+    assert_eq!(replay.requests() as u64, counts["/camera/workspace"]);
+    assert_eq!(replay.instruction(), tacsushi_executor::control::RunConfig::default().instruction);
+    let obs = replay.observation(0, 3);
+    assert_eq!((obs.joint_positions.len(), obs.tactile.len()), (16, 3 * 204));
+    let img = &obs.images[0];
+    assert_eq!(
+        (img.camera.as_str(), img.width, img.height),
+        ("workspace", spec.cameras[0].width, spec.cameras[0].height)
+    );
+    assert_eq!(img.encoding, tacsushi_client::proto::ImageEncoding::Jpeg as i32);
+    assert_eq!(&img.data[..2], &[0xFF, 0xD8], "JPEG bytes as recorded");
+    // Looping, in order.
+    assert_eq!(replay.observation(replay.requests() as u64, 3).joint_positions, obs.joint_positions);
+
+    let o = run(
+        &conn,
+        &["rate", "--replay", file, "--rate", "40", "--duration", "500ms", "--warmup", "0s", "--timeout", "5s"],
+    )
+    .await;
+    no_errors(&o);
+    assert_eq!((o.report.levels[0].requests, o.report.levels[0].ok), (20, 20));
+
+    let o = run(
+        &conn,
+        &[
+            "concurrency",
+            "--replay",
+            file,
+            "--levels",
+            "2",
+            "--window",
+            "200ms",
+            "--max-windows",
+            "2",
+            "--warmup",
+            "0s",
+        ],
+    )
+    .await;
+    no_errors(&o);
+    assert!(o.report.levels[0].ok > 0);
+
+    let o = run(
+        &conn,
+        &[
+            "robot",
+            "--replay",
+            file,
+            "--robots",
+            "2",
+            "--duration",
+            "600ms",
+            "--warmup",
+            "100ms",
+            "--step-period",
+            "20ms",
+            "--phases",
+            "aligned",
+            "--timeout",
+            "5s",
+        ],
+    )
+    .await;
+    no_errors(&o);
+    let r = o.report.levels[0].robot.as_ref().unwrap();
+    assert!(r.chunks >= 2 && r.samples_sent >= 100, "{r:?}");
+    assert_eq!(o.report.levels[0].requests, r.chunks);
+
+    // The in-process floor replays it too.
+    let cmd = bench::parse_command([
+        "inproc",
+        "--model-dir",
+        tacsushi_tests::package_dir("tiny").to_str().unwrap(),
+        "--ort-lib",
+        tacsushi_tests::ort_library().to_str().unwrap(),
+        "--replay",
+        file,
+        "--duration",
+        "200ms",
+        "--warmup",
+        "0s",
+        "--quiet",
+    ])
+    .unwrap();
+    let bench::LoadCommand::Inproc(args) = &cmd else { panic!("not inproc: {cmd:?}") };
+    let o = bench::execute_inproc(args).unwrap();
+    no_errors(&o);
+    assert!(o.report.levels[0].ok > 0);
+}
+
+/// Writes a small recording with the executor's recorder: `ticks` samples of
+/// `channels` tactile values, and a frame of each camera every 10 ticks.
+fn write_recording(path: &std::path::Path, channels: Option<usize>, cameras: &[(&str, u32, u32)], ticks: u64) {
+    let mut rec = tacsushi_executor::record::Recorder::create(
+        path,
+        &serde_json::json!({"instruction": "press the rice"}),
+        "m",
+        "h",
+    )
+    .unwrap();
+    for tick in 0..ticks {
+        let t = std::time::Duration::from_millis(10 * tick);
+        rec.joints(t, &[0.1; 16], &[]).unwrap();
+        if let Some(n) = channels {
+            rec.tactile(t, &vec![5.0; n]).unwrap();
+        }
+        if tick % 10 == 0 {
+            for &(name, w, h) in cameras {
+                rec.camera(t, name, w, h, &vec![128u8; (w * h * 3) as usize]).unwrap();
+            }
+        }
+    }
+    rec.finish().unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_recording_that_does_not_fit_is_one_clear_error() {
+    let (_server, conn) = serve_and_connect("tiny", workers()).await;
+    let spec = conn.spec().await.unwrap();
+    let cam = &spec.cameras[0];
+    let (w, h) = (cam.width, cam.height);
+    let dir = tempfile::tempdir().unwrap();
+    let error = |name: &str| {
+        let path = dir.path().join(name);
+        let cmd = bench::parse_command([
+            "rate",
+            "--replay",
+            path.to_str().unwrap(),
+            "--rate",
+            "10",
+            "--duration",
+            "100ms",
+            "--quiet",
+        ])
+        .unwrap();
+        (path, cmd)
+    };
+
+    // A small recording that fits replays (the baseline of the cases below).
+    let (path, cmd) = error("ok.mcap");
+    write_recording(&path, Some(204), &[("workspace", w, h)], 30);
+    let replay = tacsushi_client::replay::Replay::load(&path, &spec).unwrap();
+    assert_eq!((replay.samples(), replay.requests(), replay.instruction()), (30, 3, "press the rice"));
+    let o = bench::execute(&conn, &cmd).await.unwrap();
+    no_errors(&o);
+
+    // (file, tactile channels, cameras (name, width, height), what the error must say)
+    type Case<'a> = (&'a str, Option<usize>, Vec<(&'a str, u32, u32)>, &'a [&'a str]);
+    let cases: [Case; 4] = [
+        (
+            "no-tactile.mcap",
+            None,
+            vec![("workspace", w, h)],
+            &["no /hand/tactile messages", "/hand/joints (20)", "tacsushi-executor run"],
+        ),
+        (
+            "wrong-camera.mcap",
+            Some(204),
+            vec![("top", w, h)],
+            &["camera 'workspace'", "no /camera/workspace frames", "cameras recorded: top"],
+        ),
+        (
+            "wrong-size.mcap",
+            Some(204),
+            vec![("workspace", w / 2, h / 2)],
+            &["frame 0 is", "expects camera 'workspace' at"],
+        ),
+        ("wrong-channels.mcap", Some(100), vec![("workspace", w, h)], &["has 100 channels", "expects 204"]),
+    ];
+    for (name, channels, cameras, wants) in cases {
+        let (path, cmd) = error(name);
+        write_recording(&path, channels, &cameras, 20);
+        let err = format!("{:#}", bench::execute(&conn, &cmd).await.expect_err(name));
+        assert!(err.contains(path.to_str().unwrap()), "{name}: the error names the file: {err}");
+        for want in wants {
+            assert!(err.contains(want), "{name}: {want:?} not in: {err}");
+        }
+    }
+
+    // Not an MCAP file at all, and a file that is not there.
+    let (path, cmd) = error("text.mcap");
+    std::fs::write(&path, "not a recording\n").unwrap();
+    let err = format!("{:#}", bench::execute(&conn, &cmd).await.expect_err("text"));
+    assert!(err.contains("not a readable MCAP file") && err.contains(path.to_str().unwrap()), "{err}");
+    let (_, cmd) = error("missing.mcap");
+    let err = format!("{:#}", bench::execute(&conn, &cmd).await.expect_err("missing"));
+    assert!(err.contains("cannot read recording") && err.contains("missing.mcap"), "{err}");
+
+    // Images are replayed as recorded: --jpeg and --payloads do not apply.
+    assert!(bench::parse_command(["rate", "--rate", "5", "--replay", "x.mcap", "--jpeg"]).is_err());
+    assert!(bench::parse_command(["rate", "--rate", "5", "--replay", "x.mcap", "--payloads", "3"]).is_err());
 }

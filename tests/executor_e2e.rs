@@ -25,7 +25,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
 
 fn workers() -> WorkerConfig {
-    WorkerConfig { workers: 1, max_batch: 8, queue_capacity: 64 }
+    WorkerConfig { workers: 1, max_batch: 8, queue_capacity: 64, ..WorkerConfig::default() }
 }
 
 fn config(server: &str, mode: Mode, seconds: f64) -> RunConfig {

@@ -18,7 +18,7 @@ use tonic::Code;
 const TOL: f32 = 1e-5;
 
 fn workers() -> WorkerConfig {
-    WorkerConfig { workers: 1, max_batch: 8, queue_capacity: 64 }
+    WorkerConfig { workers: 1, max_batch: 8, queue_capacity: 64, ..WorkerConfig::default() }
 }
 
 /// The in-process pipeline's chunk for a wire observation, preprocessed by

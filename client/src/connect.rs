@@ -1,7 +1,12 @@
 //! Connecting to a policy server and the unary calls (`GetSpec`, `Predict`).
 
+use std::fmt;
+use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
+
+use rustls_pki_types::pem::{self, PemObject};
+use rustls_pki_types::{CertificateDer, PrivateKeyDer};
 
 use tacsushi_proto::v1::policy_client::PolicyClient;
 use tacsushi_proto::v1::{GetSpecRequest, ModelSpec, Observation, PredictRequest, SessionOpen};
@@ -9,7 +14,7 @@ use tokio::sync::OnceCell;
 use tonic::metadata::{Ascii, MetadataValue};
 use tonic::service::Interceptor;
 use tonic::service::interceptor::InterceptedService;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 
 use crate::error::{BoxError, ClientError, Result};
 use crate::session::{self, SessionHandle};
@@ -21,8 +26,9 @@ pub const DEFAULT_MAX_DECODE_BYTES: usize = 16 * 1024 * 1024;
 
 /// How to connect. Build with `ConnectOptions { field: value, ..Default::default() }`.
 ///
-/// TLS is not supported yet: `https://` URLs are refused. A later version adds
-/// TLS fields here; the bearer token is already implemented.
+/// `http://` URLs are plain text; `https://` URLs need [`ConnectOptions::tls`]
+/// (the CA to trust, and a client certificate for mutual TLS). The
+/// [`crate::ConnectArgs`] command-line flags build these options.
 #[derive(Debug, Clone)]
 pub struct ConnectOptions {
     /// Limit for establishing the connection (TCP connect and HTTP/2 handshake).
@@ -42,6 +48,9 @@ pub struct ConnectOptions {
     /// Bearer token; when set, every call carries
     /// `authorization: Bearer <token>` metadata. Default none.
     pub token: Option<String>,
+    /// TLS settings, required for `https://` URLs and refused with `http://`
+    /// ones. Default none (plain text).
+    pub tls: Option<TlsOptions>,
     /// Capacity of a session's outgoing message queue (samples and chunk
     /// requests). When full, [`SessionHandle::send_sample`] waits. Default 64.
     pub session_buffer: usize,
@@ -60,10 +69,146 @@ impl Default for ConnectOptions {
             keepalive_while_idle: true,
             max_decode_bytes: DEFAULT_MAX_DECODE_BYTES,
             token: None,
+            tls: None,
             session_buffer: 64,
             session_open_timeout: Duration::from_secs(10),
         }
     }
+}
+
+/// TLS settings of a connection: PEM bytes, checked when the options are
+/// built from files ([`TlsOptions::from_files`]) and again at connect.
+///
+/// There is no system root store: the CA that signed the server's
+/// certificate is always given explicitly, which is what a robot cell with its
+/// own CA needs and keeps the client free of platform certificate code.
+#[derive(Clone, Default)]
+pub struct TlsOptions {
+    /// PEM certificate(s) of the CA(s) to trust for the server's certificate.
+    pub ca_pem: Vec<u8>,
+    /// Client certificate chain and private key (PEM), for servers that
+    /// require mutual TLS.
+    pub client_identity: Option<ClientIdentity>,
+    /// Name to check the server certificate against, instead of the URL's
+    /// host (for example when connecting by IP to a certificate issued for a
+    /// DNS name).
+    pub server_name: Option<String>,
+}
+
+/// A client certificate and its key, PEM-encoded.
+#[derive(Clone)]
+pub struct ClientIdentity {
+    /// Certificate chain, leaf first.
+    pub cert_pem: Vec<u8>,
+    /// Private key (PKCS#8, PKCS#1 or SEC1).
+    pub key_pem: Vec<u8>,
+}
+
+impl fmt::Debug for TlsOptions {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("TlsOptions")
+            .field("ca_pem_bytes", &self.ca_pem.len())
+            .field("client_identity", &self.client_identity.is_some())
+            .field("server_name", &self.server_name)
+            .finish()
+    }
+}
+
+impl fmt::Debug for ClientIdentity {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str("ClientIdentity(<redacted>)")
+    }
+}
+
+impl TlsOptions {
+    /// Reads the CA certificate(s) and, for mutual TLS, the client
+    /// certificate and key. Errors ([`ClientError::InvalidOptions`]) name the
+    /// file and the `--tls-ca`, `--tls-cert` or `--tls-key` flag.
+    pub fn from_files(
+        ca: &Path,
+        client: Option<(&Path, &Path)>,
+        server_name: Option<String>,
+    ) -> Result<Self> {
+        let ca_pem = read_pem_file("--tls-ca", ca)?;
+        check_certificates(&ca_pem, &origin("--tls-ca", ca))?;
+        let client_identity = match client {
+            None => None,
+            Some((cert, key)) => {
+                let cert_pem = read_pem_file("--tls-cert", cert)?;
+                check_certificates(&cert_pem, &origin("--tls-cert", cert))?;
+                let key_pem = read_pem_file("--tls-key", key)?;
+                check_key(&key_pem, &origin("--tls-key", key))?;
+                Some(ClientIdentity { cert_pem, key_pem })
+            }
+        };
+        Ok(TlsOptions {
+            ca_pem,
+            client_identity,
+            server_name,
+        })
+    }
+
+    /// tonic's configuration, after checking the PEM content.
+    fn client_config(&self) -> Result<ClientTlsConfig> {
+        check_certificates(&self.ca_pem, "TLS CA certificate")?;
+        let mut config = ClientTlsConfig::new().ca_certificate(Certificate::from_pem(&self.ca_pem));
+        if let Some(id) = &self.client_identity {
+            check_certificates(&id.cert_pem, "TLS client certificate")?;
+            check_key(&id.key_pem, "TLS client key")?;
+            config = config.identity(Identity::from_pem(&id.cert_pem, &id.key_pem));
+        }
+        if let Some(name) = &self.server_name {
+            config = config.domain_name(name.clone());
+        }
+        Ok(config)
+    }
+}
+
+fn origin(flag: &str, path: &Path) -> String {
+    format!("{flag} file {}", path.display())
+}
+
+fn read_pem_file(flag: &str, path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| {
+        ClientError::InvalidOptions(format!("cannot read {}: {e}", origin(flag, path)))
+    })
+}
+
+fn check_certificates(pem_bytes: &[u8], origin: &str) -> Result<()> {
+    let mut count = 0;
+    for cert in CertificateDer::pem_slice_iter(pem_bytes) {
+        cert.map_err(|e| pem_error(origin, e, "CERTIFICATE"))?;
+        count += 1;
+    }
+    if count == 0 {
+        return Err(pem_error(origin, pem::Error::NoItemsFound, "CERTIFICATE"));
+    }
+    Ok(())
+}
+
+fn check_key(pem_bytes: &[u8], origin: &str) -> Result<()> {
+    PrivateKeyDer::from_pem_slice(pem_bytes)
+        .map(|_| ())
+        .map_err(|e| pem_error(origin, e, "PRIVATE KEY"))
+}
+
+fn pem_error(origin: &str, error: pem::Error, wanted: &str) -> ClientError {
+    let reason = match error {
+        pem::Error::NoItemsFound => {
+            format!("no PEM `{wanted}` block found (expected `-----BEGIN {wanted}-----`)")
+        }
+        pem::Error::MissingSectionEnd { end_marker } => format!(
+            "invalid PEM: missing `{}`",
+            String::from_utf8_lossy(&end_marker).trim()
+        ),
+        pem::Error::IllegalSectionStart { line } => format!(
+            "invalid PEM: malformed line `{}`",
+            String::from_utf8_lossy(&line).trim()
+        ),
+        pem::Error::Base64Decode(e) => format!("invalid PEM: bad base64 ({e})"),
+        other => format!("invalid PEM: {other}"),
+    };
+    ClientError::InvalidOptions(format!("{origin}: {reason}"))
 }
 
 /// Interceptor that adds `authorization: Bearer <token>` to every call when a
@@ -129,10 +274,13 @@ pub struct PolicyConnection {
 }
 
 impl PolicyConnection {
-    /// Connects to `url` (`http://host:port`).
+    /// Connects to `url` (`http://host:port`, or `https://host:port` with
+    /// [`ConnectOptions::tls`]).
     ///
-    /// Fails with [`ClientError::InvalidUrl`] for a malformed URL or an
-    /// unsupported scheme (`https` until TLS is added), and with
+    /// Fails with [`ClientError::InvalidUrl`] for a malformed URL, an
+    /// unsupported scheme or `https` without TLS options, with
+    /// [`ClientError::InvalidOptions`] for TLS options with `http` or with
+    /// unusable PEM content, and with
     /// [`ClientError::Connect`] when the server cannot be reached within
     /// `opts.connect_timeout`. The spec is not fetched here; see [`Self::spec`].
     pub async fn connect(url: &str, opts: ConnectOptions) -> Result<Self> {
@@ -271,19 +419,39 @@ fn endpoint(url: &str, opts: &ConnectOptions) -> Result<Endpoint> {
     };
     let endpoint = Endpoint::from_shared(url.to_owned())
         .map_err(|_| invalid("not a valid URI; expected http://host:port"))?;
-    match endpoint.uri().scheme_str() {
-        Some("http") => {}
-        Some("https") => {
+    let https = match endpoint.uri().scheme_str() {
+        Some("http") => false,
+        Some("https") => true,
+        Some(_) => {
             return Err(invalid(
-                "TLS is not supported by this client yet; use http://",
+                "unsupported scheme; expected http://host:port or https://host:port",
             ));
         }
-        Some(_) => return Err(invalid("unsupported scheme; expected http://host:port")),
         None => return Err(invalid("missing scheme; expected http://host:port")),
-    }
+    };
     if endpoint.uri().host().is_none_or(str::is_empty) {
         return Err(invalid("missing host; expected http://host:port"));
     }
+    let endpoint = match (https, &opts.tls) {
+        (false, None) => endpoint,
+        (true, Some(tls)) => endpoint.tls_config(tls.client_config()?).map_err(|e| {
+            ClientError::InvalidOptions(format!(
+                "TLS set-up failed: {}",
+                crate::error::root_cause(&e)
+            ))
+        })?,
+        (true, None) => {
+            return Err(invalid(
+                "https:// needs the CA certificate to trust (--tls-ca, or ConnectOptions::tls); \
+                 this client does not use a system root store",
+            ));
+        }
+        (false, Some(_)) => {
+            return Err(ClientError::InvalidOptions(format!(
+                "TLS options are set but {url} is plain text; use https://"
+            )));
+        }
+    };
     let mut endpoint = endpoint
         .connect_timeout(opts.connect_timeout)
         .tcp_nodelay(opts.tcp_nodelay)
@@ -305,6 +473,7 @@ mod tests {
         for url in [
             "127.0.0.1:50051",
             "https://127.0.0.1:50051",
+            "https://",
             "ftp://x:1",
             "not a url",
             "http://",

@@ -129,7 +129,7 @@ impl From<tonic::Status> for ClientError {
 /// The innermost error message of a chain (tonic's transport error alone
 /// only says "transport error"; the cause, such as "Connection refused", is
 /// deeper).
-fn root_cause(err: &(dyn std::error::Error + 'static)) -> String {
+pub(crate) fn root_cause(err: &(dyn std::error::Error + 'static)) -> String {
     let mut cur = err;
     while let Some(next) = cur.source() {
         cur = next;

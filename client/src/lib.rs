@@ -52,20 +52,28 @@
 //! # Ok(()) }
 //! ```
 //!
-//! TLS is not implemented yet (`https://` URLs are refused with
-//! [`ClientError::InvalidUrl`]); a bearer token can be sent with
-//! [`ConnectOptions::token`].
+//! # Security
+//!
+//! `https://` URLs use TLS with an explicitly given CA
+//! ([`ConnectOptions::tls`], [`TlsOptions`]), optionally with a client
+//! certificate for mutual TLS; a bearer token is sent with
+//! [`ConnectOptions::token`]. [`ConnectArgs`] provides the matching
+//! command-line flags (`--tls-ca`, `--tls-cert`, `--tls-key`,
+//! `--tls-server-name`, `--token-file`, `--token`).
 
 #![warn(missing_docs)]
 
 pub mod bench;
 pub mod connect;
+pub mod connect_args;
 pub mod error;
 pub mod payload;
+pub mod replay;
 pub mod session;
 pub mod validate;
 
-pub use connect::{BearerAuth, ConnectOptions, PolicyConnection, RawClient};
+pub use connect::{BearerAuth, ClientIdentity, ConnectOptions, PolicyConnection, RawClient, TlsOptions};
+pub use connect_args::ConnectArgs;
 pub use error::{ClientError, Result};
 pub use payload::{ImageFormat, PayloadGenerator, example_spec};
 pub use session::{SampleSender, SessionEvent, SessionHandle};

@@ -395,6 +395,7 @@ impl PayloadGenerator {
         ChunkRequest {
             step_index,
             images: self.images(step_index),
+            ..Default::default()
         }
     }
 }

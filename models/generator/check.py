@@ -12,6 +12,8 @@ For each package directory given:
   four graphs end to end (backbone, tactile -> fusion -> head), also with batch 1;
 * tokenizes a few instructions with a re-implementation of the tokenizer (Lowercase,
   Whitespace, WordLevel) and checks that pad tokens do not change h_v;
+* for a deliberately slow test package (``generate.py --stall N``, id ending in "-slow"),
+  checks that the slow branch is there and leaves h_v bit for bit as it was;
 * when onnxruntime is importable (it is not a requirement), compares ONNX Runtime's
   outputs with the reference evaluator's and times one chunk (the four graphs, batch 1)
   on 1 and 2 threads.
@@ -37,6 +39,10 @@ try:
     import onnxruntime as ort
 except ImportError:  # optional
     ort = None
+
+
+# The backbone's h_v before a --stall branch is added (generate.PRE_STALL).
+PRE_STALL = "h_v.pre_stall"
 
 
 class CheckError(Exception):
@@ -199,9 +205,20 @@ def check_package(d: Path, rng) -> dict:
     all_pad[gr["backbone"]["tokens"]] = np.zeros((1, L), dtype=np.int64)
     require(np.isfinite(run_ref(models["backbone"], all_pad)).all(), "all-pad instruction gives non-finite h_v")
 
+    # --stall: h_v = h_v.pre_stall + 0 * mean(stall chain), exactly h_v.pre_stall.
+    stall_ops = sum(1 for n in models["backbone"].graph.node if n.op_type == "MatMul" and n.name.startswith("stall."))
+    require((stall_ops > 0) == m["model"]["id"].endswith("-slow"),
+            f"id {m['model']['id']!r} with {stall_ops} stall MatMuls (a '-slow' id needs them, others must not)")
+    if stall_ops:
+        probe = onnx.ModelProto()
+        probe.CopyFrom(models["backbone"])
+        probe.graph.output.append(onnx.helper.make_tensor_value_info(PRE_STALL, TensorProto.FLOAT, None))
+        hv_s, pre = ReferenceEvaluator(probe).run([gr["backbone"]["output"], PRE_STALL], feeds_b)
+        require(np.array_equal(hv_s, pre), f"the stall branch changes h_v: max diff {np.abs(hv_s - pre).max()}")
+
     report = {
         "id": m["model"]["id"], "fusion": fusion, "D_v": d_v, "D_tau": d_tau, "D_f": d_f,
-        "ref_eval_ms_batch2": round(ref_s * 1e3, 1),
+        "ref_eval_ms_batch2": round(ref_s * 1e3, 1), "stall_matmuls": stall_ops,
         "h_v_std": float(h_v.std()), "h_tau_std": float(h_tau.std()),
     }
     if not poisoned:

@@ -20,6 +20,12 @@ Examples::
     python generate.py --size tiny --out ../generated/tiny
     python generate.py --size small --out /tmp/small --fusion concat --seed 7
     python generate.py --size tiny --out /tmp/nan --poison nan
+    python generate.py --size tiny --out ../generated/tiny-slow --stall 500
+
+``--stall N`` (a test package that models compute-bound GPU work) adds N repetitions of a
+heavy but numerically neutral computation to the backbone: ``h_v`` is exactly the package
+without ``--stall``'s (same weights, same outputs), only slower, and the cost grows linearly
+with the batch size.
 """
 
 from __future__ import annotations
@@ -153,6 +159,7 @@ class Weights:
         # One independent stream per graph, so that e.g. --fusion does not shift the head's
         # weights: default_rng([seed, stream]) hashes both through a SeedSequence.
         self.rng = np.random.default_rng([seed, stream])
+        self.seed = seed
 
     def he(self, shape, fan_in):
         return (self.rng.standard_normal(shape) * math.sqrt(2.0 / fan_in)).astype(np.float32)
@@ -221,7 +228,41 @@ def tensor(name: str, elem, dims) -> onnx.ValueInfoProto:
 # --------------------------------------------------------------------------- graphs
 
 
-def build_backbone(size: Size, w: Weights, vocab_size: int) -> onnx.ModelProto:
+# --stall: one repetition is x = Tanh(x @ W) on x [B, STALL_ROWS, STALL_DIM], W [STALL_DIM,
+# STALL_DIM] shared by all repetitions (so the file stays small): 2 * 64 * 256^2 = 8.4 MFLOP per
+# batch item, compute-bound (W is reused by 64 * B rows), so batch B costs about B times batch 1.
+STALL_ROWS = 64
+STALL_DIM = 256
+
+
+def add_stall(g: GraphBuilder, x: str, x_dim: int, h_v: str, reps: int, w: Weights) -> str:
+    """Returns h_v + 0 * mean(stall(x)): h_v exactly, after `reps` data-dependent MatMuls.
+
+    The chain depends on the input (so ONNX Runtime cannot constant-fold it), stays finite
+    (Tanh keeps every value in [-1, 1]), and its mean is multiplied by 0.0 and added, which
+    leaves every value of h_v bit for bit as it was.
+    """
+    s = g.linear(x, w.xavier((x_dim, STALL_DIM), x_dim, STALL_DIM), None, "stall.in")  # [B, K]
+    s = g.node("Tanh", [s], stem="stall.in")
+    s = g.node("Unsqueeze", [s, g.init("stall.axis1", np.array([1], dtype=np.int64))], stem="stall.rows")
+    # [B, 1, K] + [M, K] -> [B, M, K]: distinct rows, so no two products are the same.
+    s = g.node("Add", [s, g.init("stall.row_offset", w.normal((STALL_ROWS, STALL_DIM), 0.5))], stem="stall.rows")
+    weight = g.init("stall.weight", w.normal((STALL_DIM, STALL_DIM), 1.0 / math.sqrt(STALL_DIM)))
+    for i in range(reps):
+        s = g.node("MatMul", [s, weight], stem=f"stall.rep{i}")
+        s = g.node("Tanh", [s], stem=f"stall.rep{i}")
+    # Opset 17: ReduceMean takes its axes as an attribute (ReduceSum as an input).
+    mean = g.node("ReduceMean", [s], stem="stall.mean", axes=[1, 2], keepdims=0)  # [B]
+    mean = g.node("Unsqueeze", [mean, g.init("stall.axis1b", np.array([1], dtype=np.int64))], stem="stall.mean")
+    zero = g.node("Mul", [mean, g.init("stall.zero", np.array([0.0], dtype=np.float32))], stem="stall.zero")
+    return g.node("Add", [h_v, zero], ["h_v"], stem="stall.neutral")
+
+
+# Name of the backbone's h_v before the --stall branch is added (check.py compares the two).
+PRE_STALL = "h_v.pre_stall"
+
+
+def build_backbone(size: Size, w: Weights, vocab_size: int, stall: int = 0) -> onnx.ModelProto:
     g = GraphBuilder("tacsushi_backbone")
     h, wd = size.resize
 
@@ -267,7 +308,11 @@ def build_backbone(size: Size, w: Weights, vocab_size: int) -> onnx.ModelProto:
 
     cat = g.node("Concat", [img_feat, tok_feat, joint_feat], stem="fuse_in", axis=1)
     cat_dim = img_dim + size.embed_dim + size.joint_hidden
-    g.linear(cat, w.xavier((cat_dim, size.d_v), cat_dim, size.d_v), w.normal((size.d_v,), 0.01), "proj", out="h_v")
+    proj = g.linear(cat, w.xavier((cat_dim, size.d_v), cat_dim, size.d_v), w.normal((size.d_v,), 0.01), "proj",
+                    out=PRE_STALL if stall else "h_v")
+    if stall:
+        # Its own random stream, so the weights above are those of the package without --stall.
+        add_stall(g, cat, cat_dim, proj, stall, Weights(w.seed, 6))
 
     return g.build(
         [
@@ -512,23 +557,25 @@ def manifest_toml(size: Size, model_id: str, fusion: str, baseline: list[int] | 
 # --------------------------------------------------------------------------- main
 
 
-def model_id_for(size: str, fusion: str, poison: str) -> str:
+def model_id_for(size: str, fusion: str, poison: str, stall: int = 0) -> str:
     mid_ = f"tacsushi-reference-{size}"
     if fusion == "concat":
         mid_ += "-concat"
     if poison == "nan":
         mid_ += "-nan"
+    if stall:
+        mid_ += "-slow"
     return mid_
 
 
 def generate(size_name: str, out: str, seed: int = 0, fusion: str = "gate", poison: str = "none",
-             baseline: bool = False) -> dict[str, str]:
+             baseline: bool = False, stall: int = 0) -> dict[str, str]:
     size = SIZES[size_name]
     vocab = vocabulary()
 
     # One random stream per part: backbone, tactile and (for the same fusion kind) fusion do not
     # depend on --poison or --baseline; only the head's first layer changes shape with --fusion.
-    backbone = build_backbone(size, Weights(seed, 1), len(vocab))
+    backbone = build_backbone(size, Weights(seed, 1), len(vocab), stall)
     tactile = build_tactile(size, Weights(seed, 2))
     fusion_model, d_f = build_fusion(size, Weights(seed, 3), fusion)
     head = build_head(size, Weights(seed, 4), d_f, poison)
@@ -538,8 +585,9 @@ def generate(size_name: str, out: str, seed: int = 0, fusion: str = "gate", pois
 
     files = {
         "manifest.toml": manifest_toml(
-            size, model_id_for(size_name, fusion, poison), fusion, base,
-            f"--size {size_name} --seed {seed} --fusion {fusion} --poison {poison}" + (" --baseline" if baseline else ""),
+            size, model_id_for(size_name, fusion, poison, stall), fusion, base,
+            f"--size {size_name} --seed {seed} --fusion {fusion} --poison {poison}" + (" --baseline" if baseline else "")
+            + (f" --stall {stall}" if stall else ""),
         ).encode(),
         "backbone.onnx": backbone.SerializeToString(deterministic=True),
         "tactile.onnx": tactile.SerializeToString(deterministic=True),
@@ -581,14 +629,22 @@ def main(argv=None) -> int:
     parser.add_argument("--static-batch", action="store_true",
                         help="export axis 0 as a fixed 1 instead of the dynamic 'batch' (an invalid "
                         "package, to test that the server refuses it)")
+    parser.add_argument("--stall", type=int, default=0, metavar="N",
+                        help="a deliberately slow test package: add N repetitions of a [B, 64, 256] x "
+                        "[256, 256] MatMul + Tanh (8.4 MFLOP per batch item each, so the cost grows "
+                        "linearly with the batch, like compute-bound GPU work) to the backbone, whose "
+                        "result is multiplied by 0 and added to h_v: outputs are exactly those of the "
+                        "package without --stall. The model id gets '-slow'. Default 0 (none)")
     args = parser.parse_args(argv)
+    if args.stall < 0:
+        parser.error("--stall must be >= 0")
     if args.static_batch:
         global BATCH_DIM
         BATCH_DIM = 1
     if args.seed < 0:
         parser.error("--seed must be >= 0")
 
-    paths = generate(args.size, args.out, args.seed, args.fusion, args.poison, args.baseline)
+    paths = generate(args.size, args.out, args.seed, args.fusion, args.poison, args.baseline, args.stall)
     for name, path in paths.items():
         print(f"{os.path.getsize(path):>10}  {path}")
     return 0

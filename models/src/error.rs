@@ -87,6 +87,9 @@ pub enum RunError {
     /// The inference worker has stopped.
     #[error("inference worker stopped")]
     WorkerGone,
+    /// The request's deadline could not be met, so it was not computed.
+    #[error("deadline cannot be met: about {needed:?} of compute needed, {left:?} left")]
+    DeadlineExceeded { needed: std::time::Duration, left: std::time::Duration },
 }
 
 /// Opening a package's graphs failed.

@@ -4,10 +4,12 @@
 //!   preprocessing it defines ([`camera`], [`tactile`], [`text`]);
 //! - [`runtime`]: ONNX Runtime loading and execution providers;
 //! - [`pipeline`]: the four graphs run as one policy, with a batch axis;
-//! - [`worker`]: owner threads that serve a pipeline to many callers.
+//! - [`worker`]: owner threads that serve a pipeline to many callers, with
+//!   dynamic batching ([`batching`] holds its policy).
 //!
 //! The format is documented in `models/FORMAT.md`.
 
+pub mod batching;
 pub mod camera;
 pub mod error;
 mod graphs;
@@ -25,4 +27,6 @@ pub use manifest::{Fusion, Manifest};
 pub use package::{ModelPackage, ObservationRef, Prepared};
 pub use pipeline::{BatchOutput, Pipeline, StageTimes};
 pub use runtime::{Device, Runtime, RuntimeConfig};
-pub use worker::{InferenceHandle, JobOutput, Pending, WorkerConfig, WorkerPool};
+pub use worker::{
+    BatchReport, DropReason, InferenceHandle, JobOutput, NoObserver, Pending, Ticket, WorkerConfig, WorkerObserver, WorkerPool,
+};

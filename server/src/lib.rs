@@ -7,7 +7,10 @@
 //! and only then health turns SERVING.
 
 mod core;
+mod deadline;
+pub mod metrics;
 pub mod prepare;
+pub mod security;
 mod service;
 mod session;
 pub mod spec;
@@ -24,16 +27,18 @@ use tacsushi_model::{LoadError, ModelPackage, PackageError, Runtime, RuntimeConf
 use tacsushi_proto::v1::policy_server::PolicyServer;
 use tokio::net::TcpListener;
 use tokio::sync::{oneshot, watch};
+use tonic::service::interceptor::InterceptedService;
 use tonic::transport::server::TcpIncoming;
 use tonic_health::ServingStatus;
 
+pub use security::{SecurityError, SecurityOptions};
 pub use service::PolicyService;
 
 /// Name under which the policy service reports health.
 pub const SERVICE_NAME: &str = "tacsushi.policy.v1.Policy";
 
-/// How long in-flight calls get to finish after a shutdown signal.
-const DRAIN: Duration = Duration::from_secs(5);
+/// Default time in-flight calls get to finish after a shutdown signal.
+pub const DEFAULT_DRAIN: Duration = Duration::from_secs(5);
 
 /// Everything the server needs to start.
 #[derive(Debug)]
@@ -47,6 +52,14 @@ pub struct ServerOptions {
     /// When set, warm-up waits for this signal (orchestration and tests use it to
     /// observe NOT_SERVING); dropping the sender also releases it.
     pub warmup_gate: Option<oneshot::Receiver<()>>,
+    /// TLS, bearer token and the exposure rule ([`security`]); default: plain
+    /// text, no token, loopback only.
+    pub security: SecurityOptions,
+    /// Where to serve Prometheus metrics (`GET /metrics`); `None`: not served.
+    pub metrics_listen: Option<SocketAddr>,
+    /// After a shutdown signal: how long in-flight calls get to finish before
+    /// the remaining ones are closed.
+    pub drain: Duration,
 }
 
 impl ServerOptions {
@@ -54,7 +67,15 @@ impl ServerOptions {
     /// Embedders and tests start here and set the fields they need, so that
     /// new options do not break them.
     pub fn new(model_dir: PathBuf, runtime: RuntimeConfig, workers: WorkerConfig) -> Self {
-        Self { model_dir, runtime, workers, warmup_gate: None }
+        Self {
+            model_dir,
+            runtime,
+            workers,
+            warmup_gate: None,
+            security: SecurityOptions::default(),
+            metrics_listen: None,
+            drain: DEFAULT_DRAIN,
+        }
     }
 }
 
@@ -69,6 +90,8 @@ pub enum ServerError {
     Load(#[from] LoadError),
     #[error("cannot listen on {addr}: {source}")]
     Bind { addr: String, source: std::io::Error },
+    #[error(transparent)]
+    Security(#[from] SecurityError),
     #[error("gRPC transport: {0}")]
     Transport(#[from] tonic::transport::Error),
     #[error("warm-up thread failed: {0}")]
@@ -81,6 +104,8 @@ pub struct RunningServer {
     pub addr: SocketAddr,
     /// The provider in use, as reported in GetSpec.
     pub provider: String,
+    /// The bound metrics address, when metrics are served.
+    pub metrics_addr: Option<SocketAddr>,
     stop: Option<oneshot::Sender<()>>,
     task: tokio::task::JoinHandle<Result<(), ServerError>>,
 }
@@ -105,32 +130,43 @@ impl RunningServer {
 pub async fn start(options: ServerOptions, listener: TcpListener) -> Result<RunningServer, ServerError> {
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
     let addr = listener.local_addr().map_err(|source| ServerError::Bind { addr: "listener".into(), source })?;
-    let prepared = prepare(&options)?;
+    options.security.check_exposure(addr)?;
+    let prepared = prepare(&options).await?;
     let provider = prepared.runtime.device().to_string();
+    let metrics_addr = prepared.metrics_listener.as_ref().and_then(|l| l.local_addr().ok());
     let task = tokio::spawn(serve_prepared(options, prepared, listener, async {
         let _ = stop_rx.await;
     }));
-    Ok(RunningServer { addr, provider, stop: Some(stop_tx), task })
+    Ok(RunningServer { addr, provider, metrics_addr, stop: Some(stop_tx), task })
 }
 
 /// Runs the server on `listener` until `shutdown` resolves.
 pub async fn serve(options: ServerOptions, listener: TcpListener, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<(), ServerError> {
-    let prepared = prepare(&options)?;
+    let addr = listener.local_addr().map_err(|source| ServerError::Bind { addr: "listener".into(), source })?;
+    options.security.check_exposure(addr)?;
+    let prepared = prepare(&options).await?;
     serve_prepared(options, prepared, listener, shutdown).await
 }
 
 struct Prepared {
     runtime: Runtime,
     package: Arc<ModelPackage>,
+    metrics_listener: Option<TcpListener>,
 }
 
 /// The checks that must fail before the port opens.
-fn prepare(options: &ServerOptions) -> Result<Prepared, ServerError> {
+async fn prepare(options: &ServerOptions) -> Result<Prepared, ServerError> {
     let runtime = Runtime::init(&options.runtime)?;
     // Registering the provider once here makes a missing GPU fail before the port opens.
     runtime.session_builder()?;
     let package = Arc::new(ModelPackage::load(&options.model_dir)?);
-    Ok(Prepared { runtime, package })
+    let metrics_listener = match options.metrics_listen {
+        Some(addr) => Some(
+            TcpListener::bind(addr).await.map_err(|source| ServerError::Bind { addr: format!("{addr} (metrics)"), source })?,
+        ),
+        None => None,
+    };
+    Ok(Prepared { runtime, package, metrics_listener })
 }
 
 async fn serve_prepared(
@@ -139,7 +175,8 @@ async fn serve_prepared(
     listener: TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServerError> {
-    let Prepared { runtime, package } = prepared;
+    let Prepared { runtime, package, metrics_listener } = prepared;
+    let metrics = Arc::new(metrics::Metrics::new(options.workers.max_batch));
     let addr = listener.local_addr().map_err(|source| ServerError::Bind { addr: "listener".into(), source })?;
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_service_status("", ServingStatus::NotServing).await;
@@ -150,12 +187,28 @@ async fn serve_prepared(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1()
         .map_err(|e| ServerError::Join(format!("reflection: {e}")))?;
+    // The token guards the policy and reflection; health stays open for probes (see `security`).
+    let auth = options.security.authenticator();
+    let reflection = InterceptedService::new(reflection, auth.clone());
 
     let core_slot: Arc<OnceLock<Arc<core::Core>>> = Arc::new(OnceLock::new());
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
-    let policy = PolicyService::new(core_slot.clone(), shutdown_rx);
+    let policy = PolicyService::new(core_slot.clone(), shutdown_rx.clone(), metrics.clone());
+    if let Some(listener) = metrics_listener {
+        let at = listener.local_addr().map(metrics::describe).unwrap_or_default();
+        let mut stop = shutdown_rx.clone();
+        let serving = metrics::serve(listener, metrics.clone(), core_slot.clone(), async move {
+            let _ = stop.wait_for(|&s| s).await;
+        });
+        tokio::spawn(async move {
+            if let Err(e) = serving.await {
+                tracing::error!(error = %e, "metrics endpoint stopped");
+            }
+        });
+        tracing::info!(%at, "metrics");
+    }
     let max_message = max_message_bytes(&package);
-    let policy = PolicyServer::new(policy).max_decoding_message_size(max_message);
+    let policy = InterceptedService::new(PolicyServer::new(policy).max_decoding_message_size(max_message), auth);
 
     // Warm-up runs beside the listening server, so health can say NOT_SERVING meanwhile.
     let (failed_tx, failed_rx) = oneshot::channel::<ServerError>();
@@ -165,17 +218,20 @@ async fn serve_prepared(
         let core_slot = core_slot.clone();
         let package = package.clone();
         let workers = options.workers;
+        let metrics = metrics.clone();
+        let observer: Arc<dyn tacsushi_model::WorkerObserver> = metrics.clone();
         async move {
             if let Some(gate) = gate {
                 let _ = gate.await;
             }
             let provider = runtime.device().to_string();
             let started = std::time::Instant::now();
-            let pool = tokio::task::spawn_blocking(move || WorkerPool::start(package.clone(), &runtime, workers).map(|p| (p, package)))
+            let pool = tokio::task::spawn_blocking(move || WorkerPool::start_observed(package.clone(), &runtime, workers, observer).map(|p| (p, package)))
                 .await;
             match pool {
                 Ok(Ok((pool, package))) => {
                     let spec = spec::model_spec(&package, &provider);
+                    metrics.model(&spec);
                     tracing::info!(
                         model = %spec.model_id, hash = %&spec.model_hash[..12], provider = %provider,
                         workers = workers.workers, max_batch = workers.max_batch,
@@ -213,16 +269,23 @@ async fn serve_prepared(
                     if let Ok(mut f) = failure.lock() { *f = Some(e); }
                 }
             }
+            // Refuse new calls first, so a client that sees NOT_SERVING is never
+            // admitted afterwards; sessions are told to end.
+            let _ = shutdown_tx.send(true);
             health.set_service_status("", ServingStatus::NotServing).await;
             health.set_service_status(SERVICE_NAME, ServingStatus::NotServing).await;
-            let _ = shutdown_tx.send(true);
             let _ = signal_tx.send(());
         });
     }
 
-    tracing::info!(%addr, "listening");
+    let transport = options.security.transport();
+    tracing::info!(%addr, ?transport, token = options.security.token.is_some(), "listening");
     let (drained_tx, drained_rx) = oneshot::channel::<()>();
-    let server = tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = &options.security.tls {
+        builder = builder.tls_config(tls.server_config())?;
+    }
+    let server = builder
         .http2_keepalive_interval(Some(Duration::from_secs(10)))
         // A camera image spans several 16 KiB frames by default; larger frames
         // cut per-request syscalls (measured in tests/benches/serving.rs).
@@ -238,7 +301,7 @@ async fn serve_prepared(
     tokio::pin!(server);
     let result = tokio::select! {
         r = &mut server => r,
-        _ = async { let _ = drained_rx.await; tokio::time::sleep(DRAIN).await } => {
+        _ = async { let _ = drained_rx.await; tokio::time::sleep(options.drain).await } => {
             tracing::warn!("drain deadline passed; closing remaining calls");
             Ok(())
         }

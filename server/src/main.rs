@@ -2,12 +2,14 @@
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
+use std::time::Duration;
 
 use anyhow::Context as _;
 use clap::Parser;
 use tacsushi_model::runtime::DEFAULT_ORT_LIB;
 use tacsushi_model::{Device, RuntimeConfig, WorkerConfig};
 use tacsushi_server::ServerOptions;
+use tacsushi_server::security::{self, BearerToken, SecurityError, SecurityOptions, TlsOptions};
 use tracing_subscriber::EnvFilter;
 
 /// Serve a TacSushi policy (four ONNX graphs in a model package) over gRPC.
@@ -15,6 +17,11 @@ use tracing_subscriber::EnvFilter;
 /// The server answers `tacsushi.policy.v1.Policy` (GetSpec, Predict, Session),
 /// standard `grpc.health.v1` health (NOT_SERVING until every worker is warm)
 /// and server reflection, so `grpcurl -plaintext 127.0.0.1:50051 list` works.
+///
+/// Security: --tls-cert/--tls-key serve TLS, --tls-client-ca adds mutual TLS,
+/// --token-file or TACSUSHI_TOKEN requires `authorization: Bearer <token>` on
+/// the policy service and reflection (health stays open for probes). A
+/// non-loopback --listen needs a token or mutual TLS, or --insecure.
 ///
 /// Example:
 ///   tacsushi-server --model-dir models/generated/tiny
@@ -26,6 +33,29 @@ struct Args {
     /// not be reachable from the network by accident.
     #[arg(long, env = "TACSUSHI_LISTEN", default_value = "127.0.0.1:50051")]
     listen: SocketAddr,
+
+    /// PEM certificate chain to serve TLS with (with --tls-key).
+    #[arg(long, env = "TACSUSHI_TLS_CERT", value_name = "PEM", requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+
+    /// PEM private key of --tls-cert.
+    #[arg(long, env = "TACSUSHI_TLS_KEY", value_name = "PEM", requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+
+    /// PEM CA certificate(s): clients must present a certificate signed by
+    /// one of them (mutual TLS). Needs --tls-cert.
+    #[arg(long, env = "TACSUSHI_TLS_CLIENT_CA", value_name = "PEM", requires = "tls_cert")]
+    tls_client_ca: Option<PathBuf>,
+
+    /// File holding the bearer token clients must send as `authorization:
+    /// Bearer <token>` (surrounding whitespace is ignored). The token can be
+    /// given in TACSUSHI_TOKEN instead, never on the command line.
+    #[arg(long, env = "TACSUSHI_TOKEN_FILE", value_name = "FILE")]
+    token_file: Option<PathBuf>,
+
+    /// Serve on a non-loopback --listen address without a token or mutual TLS.
+    #[arg(long)]
+    insecure: bool,
 
     /// Model package directory (manifest.toml, four ONNX graphs, tokenizer.json).
     #[arg(long, env = "TACSUSHI_MODEL_DIR")]
@@ -57,6 +87,21 @@ struct Args {
     #[arg(long, env = "TACSUSHI_QUEUE", default_value_t = 64)]
     queue: usize,
 
+    /// Longest a request waits for others to join its batch (for example 2ms;
+    /// 0 turns waiting off). A worker only waits while other requests are
+    /// being prepared, and never past a request's deadline.
+    #[arg(long, env = "TACSUSHI_MAX_WAIT", default_value = "2ms", value_parser = humantime::parse_duration)]
+    max_wait: Duration,
+
+    /// Prometheus metrics endpoint (`GET /metrics`), or `off`.
+    #[arg(long, env = "TACSUSHI_METRICS_LISTEN", default_value = "127.0.0.1:9464", value_parser = parse_metrics_listen)]
+    metrics_listen: MetricsListen,
+
+    /// After SIGTERM or Ctrl-C: how long in-flight calls get to finish (health
+    /// turns NOT_SERVING at once, new calls are refused, sessions are told to end).
+    #[arg(long, env = "TACSUSHI_DRAIN", default_value = "5s", value_parser = humantime::parse_duration)]
+    drain: Duration,
+
     /// Threads of the async gRPC runtime.
     #[arg(long, env = "TACSUSHI_IO_THREADS", default_value_t = 2)]
     io_threads: usize,
@@ -64,6 +109,17 @@ struct Args {
     /// Log format.
     #[arg(long, env = "TACSUSHI_LOG_FORMAT", value_enum, default_value = "text")]
     log_format: LogFormat,
+}
+
+/// `--metrics-listen`: an address, or `off`.
+#[derive(Debug, Clone, Copy)]
+struct MetricsListen(Option<SocketAddr>);
+
+fn parse_metrics_listen(value: &str) -> Result<MetricsListen, String> {
+    if value.eq_ignore_ascii_case("off") {
+        return Ok(MetricsListen(None));
+    }
+    value.parse().map(|a| MetricsListen(Some(a))).map_err(|e| format!("{e}; give HOST:PORT (for example 127.0.0.1:9464) or `off`"))
 }
 
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
@@ -85,6 +141,9 @@ fn main() -> std::process::ExitCode {
 }
 
 fn run(args: Args) -> anyhow::Result<()> {
+    // TLS files, the token and the exposure rule are checked before anything binds.
+    let security = security_options(&args)?;
+    security::check_exposure(args.listen, security.transport(), security.token.is_some(), security.insecure)?;
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(args.io_threads.max(1))
         .thread_name("tacsushi-io")
@@ -95,14 +154,33 @@ fn run(args: Args) -> anyhow::Result<()> {
         let options = ServerOptions::new(
             args.model_dir,
             RuntimeConfig { library: args.ort_lib, device: args.device, intra_threads: args.intra_threads },
-            WorkerConfig { workers: args.workers, max_batch: args.max_batch, queue_capacity: args.queue },
+            WorkerConfig { workers: args.workers, max_batch: args.max_batch, queue_capacity: args.queue, max_wait: args.max_wait },
         );
+        let options = ServerOptions { metrics_listen: args.metrics_listen.0, drain: args.drain, ..options };
+        let options = ServerOptions { security, ..options };
         let listener = tokio::net::TcpListener::bind(args.listen)
             .await
             .with_context(|| format!("cannot listen on {} (is another server running? pick another --listen)", args.listen))?;
         tacsushi_server::serve(options, listener, shutdown_signal()).await?;
         Ok(())
     })
+}
+
+/// `--tls-*`, `--token-file` / TACSUSHI_TOKEN and `--insecure`, read and checked.
+fn security_options(args: &Args) -> Result<SecurityOptions, SecurityError> {
+    let tls = match (&args.tls_cert, &args.tls_key) {
+        (Some(cert), Some(key)) => Some(TlsOptions::from_files(cert, key, args.tls_client_ca.as_deref())?),
+        _ => None,
+    };
+    let env_token = match std::env::var(security::TOKEN_ENV) {
+        Ok(token) => Some(token),
+        Err(std::env::VarError::NotPresent) => None,
+        Err(std::env::VarError::NotUnicode(_)) => {
+            return Err(SecurityError::InvalidToken { origin: security::TOKEN_ENV.to_owned() });
+        }
+    };
+    let token = BearerToken::from_file_or_env(args.token_file.as_deref(), env_token.as_deref())?;
+    Ok(SecurityOptions { tls, token, insecure: args.insecure })
 }
 
 async fn shutdown_signal() {

@@ -8,32 +8,58 @@ use tacsushi_proto::v1::policy_server::Policy;
 use tacsushi_proto::v1::{Chunk, GetSpecRequest, ModelSpec, PredictRequest, SessionRequest, SessionResponse};
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
-use tonic::{Request, Response, Status, Streaming};
+use tonic::{Code, Request, Response, Status, Streaming};
 use tracing::Instrument;
 
 use crate::core::Core;
-use crate::prepare;
-use crate::session;
+use crate::metrics::Metrics;
 use crate::status;
+use crate::{deadline, prepare, session};
 
 /// Replies queued towards one session's client.
 const SESSION_OUTBOUND: usize = 16;
 
-/// The gRPC service. Answers UNAVAILABLE until the workers are warm.
+/// The gRPC service. Answers UNAVAILABLE until the workers are warm and once
+/// shutdown has begun.
 #[derive(Clone)]
 pub struct PolicyService {
     core: Arc<OnceLock<Arc<Core>>>,
     shutdown: watch::Receiver<bool>,
+    metrics: Arc<Metrics>,
 }
 
 impl PolicyService {
     /// A service that becomes ready when `core` is set.
-    pub fn new(core: Arc<OnceLock<Arc<Core>>>, shutdown: watch::Receiver<bool>) -> Self {
-        Self { core, shutdown }
+    pub fn new(core: Arc<OnceLock<Arc<Core>>>, shutdown: watch::Receiver<bool>, metrics: Arc<Metrics>) -> Self {
+        Self { core, shutdown, metrics }
     }
 
     fn core(&self) -> Result<&Arc<Core>, Status> {
+        if *self.shutdown.borrow() {
+            return Err(status::shutting_down());
+        }
         self.core.get().ok_or_else(|| Status::unavailable("model is warming up; wait for health SERVING"))
+    }
+
+    async fn predict_chunk(&self, request: Request<PredictRequest>, received: Instant) -> Result<Chunk, Status> {
+        let core = self.core()?;
+        let deadline = deadline::from_metadata(request.metadata(), received);
+        let ticket = core.inference.announce();
+        let obs = request.into_inner().observation.ok_or_else(|| Status::invalid_argument("observation: required"))?;
+        let t = Instant::now();
+        let prepared = prepare::observation(&core.package, "observation", &obs).map_err(|e| status::invalid(&e))?;
+        let preprocess = t.elapsed();
+        let pending = ticket.submit(prepared, deadline).map_err(|e| status::run_error(&e))?;
+        let out = match deadline {
+            // Answer DEADLINE_EXCEEDED ourselves; dropping `pending` tells the
+            // worker to skip the job if it has not started.
+            Some(d) => tokio::time::timeout_at(d.into(), pending.wait()).await.map_err(|_| status::deadline_passed())?,
+            None => pending.wait().await,
+        }
+        .map_err(|e| status::run_error(&e))?;
+        let chunk = core.chunk(obs.step_index, out, preprocess, received);
+        self.metrics.chunk(&chunk);
+        Ok(chunk)
     }
 }
 
@@ -42,21 +68,17 @@ type SessionStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<SessionRespo
 #[tonic::async_trait]
 impl Policy for PolicyService {
     async fn get_spec(&self, _request: Request<GetSpecRequest>) -> Result<Response<ModelSpec>, Status> {
-        Ok(Response::new(self.core()?.spec.clone()))
+        let result = self.core().map(|core| core.spec.clone());
+        self.metrics.request("GetSpec", result.as_ref().map_or_else(Status::code, |_| Code::Ok));
+        result.map(Response::new)
     }
 
     async fn predict(&self, request: Request<PredictRequest>) -> Result<Response<Chunk>, Status> {
         let received = Instant::now();
-        let core = self.core()?;
-        let obs = request
-            .into_inner()
-            .observation
-            .ok_or_else(|| Status::invalid_argument("observation: required"))?;
-        let t = Instant::now();
-        let prepared = prepare::observation(&core.package, "observation", &obs).map_err(|e| status::invalid(&e))?;
-        let preprocess = t.elapsed();
-        let out = core.inference.infer(prepared).await.map_err(|e| status::run_error(&e))?;
-        Ok(Response::new(core.chunk(obs.step_index, out, preprocess, received)))
+        let span = tracing::info_span!("predict", peer = ?request.remote_addr());
+        let result = self.predict_chunk(request, received).instrument(span).await;
+        self.metrics.request("Predict", result.as_ref().map_or_else(Status::code, |_| Code::Ok));
+        result.map(Response::new)
     }
 
     type SessionStream = SessionStream;
@@ -65,7 +87,7 @@ impl Policy for PolicyService {
         let core = self.core()?.clone();
         let peer = request.remote_addr();
         let (tx, rx) = mpsc::channel(SESSION_OUTBOUND);
-        let task = session::run(core, request.into_inner(), tx, self.shutdown.clone());
+        let task = session::run(core, request.into_inner(), tx, self.shutdown.clone(), self.metrics.clone());
         tokio::spawn(task.instrument(tracing::info_span!("session", peer = ?peer)));
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }

@@ -16,6 +16,7 @@ use tokio::sync::{mpsc, watch};
 use tonic::{Code, Status, Streaming};
 
 use crate::core::Core;
+use crate::metrics::Metrics;
 use crate::prepare;
 use crate::status;
 use crate::validate;
@@ -29,7 +30,7 @@ static SESSION_IDS: AtomicU64 = AtomicU64::new(1);
 /// A reply in message order: ready now, or waiting on inference.
 enum Reply {
     Now(Out),
-    Later { step_index: u64, pending: Pending, preprocess: Duration, received: Instant },
+    Later { step_index: u64, pending: Pending, preprocess: Duration, received: Instant, deadline: Option<Instant> },
 }
 
 /// Per-session state kept between messages.
@@ -42,11 +43,16 @@ struct State {
 
 /// Serves one session until the client closes it, the server shuts down, or
 /// the open message is refused. Responses go to `out`.
+///
+/// On shutdown the session stops reading, answers the chunk requests it has
+/// already accepted, then ends the stream with UNAVAILABLE so the client knows
+/// to reconnect elsewhere.
 pub async fn run(
     core: Arc<Core>,
     mut inbound: Streaming<SessionRequest>,
     out: mpsc::Sender<Result<SessionResponse, Status>>,
     mut shutdown: watch::Receiver<bool>,
+    metrics: Arc<Metrics>,
 ) {
     let id = format!("s{}", SESSION_IDS.fetch_add(1, Ordering::Relaxed));
     let first = tokio::select! {
@@ -73,15 +79,17 @@ pub async fn run(
     if out.send(Ok(ready)).await.is_err() {
         return;
     }
+    let _open = metrics.session_opened();
     tracing::info!(session = %id, instruction = %state.instruction, "session opened");
 
     let (ordered_tx, ordered_rx) = mpsc::channel::<Reply>(ORDERED_REPLIES);
-    let writer = tokio::spawn(write_in_order(core.clone(), ordered_rx, out.clone()));
-    loop {
+    let writer = tokio::spawn(write_in_order(core.clone(), ordered_rx, out.clone(), metrics));
+    let mut shutting_down = *shutdown.borrow();
+    while !shutting_down {
         let message = tokio::select! {
             m = inbound.message() => m,
             _ = shutdown.changed() => {
-                let _ = out.send(Err(Status::unavailable("server is shutting down; reconnect to another instance"))).await;
+                shutting_down = true;
                 break;
             }
         };
@@ -104,6 +112,9 @@ pub async fn run(
     }
     drop(ordered_tx);
     let _ = writer.await;
+    if shutting_down {
+        let _ = out.send(Err(status::shutting_down())).await;
+    }
     tracing::info!(session = %id, "session closed");
 }
 
@@ -158,6 +169,7 @@ fn add_sample(core: &Core, state: &mut State, sample: SensorSample) -> Result<()
 fn chunk_request(core: &Core, state: &State, request: ChunkRequest) -> Reply {
     let received = Instant::now();
     let step = request.step_index;
+    let deadline = (request.deadline_us > 0).then(|| received + Duration::from_micros(request.deadline_us));
     match state.last_step {
         None => {
             return Reply::Now(error(
@@ -177,6 +189,7 @@ fn chunk_request(core: &Core, state: &State, request: ChunkRequest) -> Reply {
         }
         Some(_) => {}
     }
+    let ticket = core.inference.announce();
     let t = Instant::now();
     let samples: Vec<&[f32]> = state.history.iter().map(Vec::as_slice).collect();
     let prepared = match prepare::parts(&core.package, "chunk_request", &state.instruction, &state.joints, &samples, &request.images) {
@@ -184,8 +197,8 @@ fn chunk_request(core: &Core, state: &State, request: ChunkRequest) -> Reply {
         Err(e) => return Reply::Now(error(step, Code::InvalidArgument, &e.field, &e.message)),
     };
     let preprocess = t.elapsed();
-    match core.inference.submit(prepared) {
-        Ok(pending) => Reply::Later { step_index: step, pending, preprocess, received },
+    match ticket.submit(prepared, deadline) {
+        Ok(pending) => Reply::Later { step_index: step, pending, preprocess, received, deadline },
         Err(e) => {
             let s = status::run_error(&e);
             Reply::Now(error(step, s.code(), "chunk_request", s.message()))
@@ -193,21 +206,46 @@ fn chunk_request(core: &Core, state: &State, request: ChunkRequest) -> Reply {
     }
 }
 
-async fn write_in_order(core: Arc<Core>, mut replies: mpsc::Receiver<Reply>, out: mpsc::Sender<Result<SessionResponse, Status>>) {
+async fn write_in_order(
+    core: Arc<Core>,
+    mut replies: mpsc::Receiver<Reply>,
+    out: mpsc::Sender<Result<SessionResponse, Status>>,
+    metrics: Arc<Metrics>,
+) {
     while let Some(reply) = replies.recv().await {
         let message = match reply {
             Reply::Now(m) => m,
-            Reply::Later { step_index, pending, preprocess, received } => match pending.wait().await {
-                Ok(result) => Out::Chunk(core.chunk(step_index, result, preprocess, received)),
-                Err(e) => {
-                    let s = status::run_error(&e);
-                    error(step_index, s.code(), "chunk_request", s.message())
+            Reply::Later { step_index, pending, preprocess, received, deadline } => {
+                let result = match deadline {
+                    Some(d) => tokio::time::timeout_at(d.into(), pending.wait()).await.map_err(|_| status::deadline_passed()),
+                    None => Ok(pending.wait().await),
+                };
+                match result.and_then(|r| r.map_err(|e| status::run_error(&e))) {
+                    Ok(output) => Out::Chunk(core.chunk(step_index, output, preprocess, received)),
+                    Err(s) => error(step_index, s.code(), "chunk_request", s.message()),
                 }
-            },
+            }
         };
+        count(&metrics, &message);
         if out.send(Ok(SessionResponse { message: Some(message) })).await.is_err() {
             return;
         }
+    }
+}
+
+/// Chunks and refused chunk requests count as `Session.chunk`; other refused
+/// messages as `Session.message`.
+fn count(metrics: &Metrics, message: &Out) {
+    match message {
+        Out::Chunk(chunk) => {
+            metrics.request("Session.chunk", Code::Ok);
+            metrics.chunk(chunk);
+        }
+        Out::Error(e) => {
+            let method = if e.field.starts_with("chunk_request") { "Session.chunk" } else { "Session.message" };
+            metrics.request(method, Code::from_i32(e.code));
+        }
+        Out::Ready(_) => {}
     }
 }
 

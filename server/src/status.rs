@@ -13,8 +13,24 @@ pub fn run_error(e: &RunError) -> Status {
     match e {
         RunError::Overloaded => Status::resource_exhausted("inference queue is full; retry with backoff"),
         RunError::WorkerGone => Status::unavailable("inference workers stopped (server shutting down)"),
+        RunError::DeadlineExceeded { needed, left } => Status::deadline_exceeded(format!(
+            "not computed: the queue and the model need at least {:.2} ms, the deadline leaves {:.2} ms; \
+             allow more time or add capacity",
+            needed.as_secs_f64() * 1e3,
+            left.as_secs_f64() * 1e3
+        )),
         RunError::Onnx { .. } => Status::internal(format!("inference failed: {e}")),
     }
+}
+
+/// A deadline that passed while the request was queued or computing.
+pub fn deadline_passed() -> Status {
+    Status::deadline_exceeded("the deadline passed while the request was queued or computing")
+}
+
+/// A call that arrived after shutdown began.
+pub fn shutting_down() -> Status {
+    Status::unavailable("server is shutting down; reconnect to another instance")
 }
 
 /// The numeric code of a status, for `MessageError.code`.

@@ -49,7 +49,7 @@ const BATCH: usize = 8;
 /// The overhead target for `tiny`, in milliseconds.
 const TARGET_MS: f64 = 0.3;
 /// Worker configuration of the server (and of the in-process pool reference).
-const WORKERS: WorkerConfig = WorkerConfig { workers: 1, max_batch: 1, queue_capacity: 64 };
+const WORKERS: WorkerConfig = WorkerConfig { workers: 1, max_batch: 1, queue_capacity: 64, max_wait: std::time::Duration::ZERO };
 
 /// One kind of measurement taken each round.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -648,7 +648,7 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
             let handle = &m.handle;
             let t0 = Instant::now();
             let prepared = prepare(&m.package, obs);
-            let out = rt.block_on(handle.infer(prepared)).unwrap_or_else(|e| panic!("infer: {e}"));
+            let out = rt.block_on(handle.infer(prepared, None)).unwrap_or_else(|e| panic!("infer: {e}"));
             let d = t0.elapsed();
             black_box(&out.actions);
             if record {

@@ -28,7 +28,8 @@ pub fn ort_library() -> PathBuf {
     path
 }
 
-/// A generated reference package (`tiny`, `tiny-concat`, `tiny-nan`, `small`).
+/// A generated reference package (`tiny`, `tiny-concat`, `tiny-nan`,
+/// `tiny-static-batch`, `tiny-slow`, `small`; see `models/FORMAT.md`).
 pub fn package_dir(name: &str) -> PathBuf {
     let dir = workspace().join("models/generated").join(name);
     let hint = if name == "small" { "`make bench` (or `scripts/setup.sh --small`)" } else { "`make test` (or `scripts/setup.sh`)" };

@@ -68,7 +68,7 @@ pub(crate) fn run_inproc(args: &InprocArgs) -> anyhow::Result<(String, String, V
     );
     let mut pipeline = Pipeline::load(Arc::clone(&package), &runtime).map_err(|e| anyhow::anyhow!("{e}"))?;
     let spec = Arc::new(tacsushi_server::spec::model_spec(&package, &runtime.device().to_string()));
-    let pool = Pool::new(&spec, &args.common);
+    let pool = Pool::new(&spec, &args.common)?;
     let origin = Instant::now();
     let mut warm = Recorder::new();
     let mut rec = Recorder::new();

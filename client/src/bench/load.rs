@@ -53,7 +53,7 @@ pub(crate) async fn run_rate(
         args.rate.iter().all(|r| r.is_finite() && *r > 0.0),
         "--rate must be positive"
     );
-    let pool = Arc::new(Pool::new(spec, &args.common));
+    let pool = Arc::new(Pool::new(spec, &args.common)?);
     let timeout = args.common.timeout;
     let mut rng = Rng::new(args.common.seed);
     let mut levels = Vec::new();
@@ -133,7 +133,7 @@ pub(crate) async fn run_concurrency(
         "--levels must be positive"
     );
     anyhow::ensure!(!args.window.is_zero(), "--window must be > 0");
-    let pool = Arc::new(Pool::new(spec, &args.common));
+    let pool = Arc::new(Pool::new(spec, &args.common)?);
     let timeout = args.common.timeout;
     let mut levels = Vec::new();
     let mut warmup = Warmup::default();

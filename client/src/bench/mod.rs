@@ -28,7 +28,8 @@ use std::time::Duration;
 use anyhow::Context as _;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
-use crate::proto::{ModelSpec, Observation};
+use crate::proto::{Image, ModelSpec, Observation, SensorSample};
+use crate::replay::Replay;
 use crate::{ImageFormat, PayloadGenerator, PolicyConnection};
 pub use report::{LevelReport, Report, Threshold};
 use stats::parse_duration;
@@ -81,6 +82,15 @@ pub struct CommonArgs {
     /// Distinct pre-generated observations cycled through.
     #[arg(long, default_value_t = 8, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
     pub payloads: u32,
+    /// Replay the observations of a rollout recorded with `tacsushi-executor
+    /// run --record FILE.mcap` instead of synthetic ones, in order and looping:
+    /// Predict sends the recorded chunk requests (joints, tactile window, camera
+    /// frames as recorded, JPEG); robots stream the recorded samples (robot r
+    /// starts r/N of the way in) with the latest recorded frames. The file must
+    /// fit the served model (joints, tactile channels, cameras and sizes);
+    /// `--seed` then only seeds arrivals and phases.
+    #[arg(long, value_name = "FILE.mcap", conflicts_with_all = ["jpeg", "payloads"])]
+    pub replay: Option<PathBuf>,
     /// No progress line on stderr.
     #[arg(long)]
     pub quiet: bool,
@@ -432,34 +442,90 @@ pub fn print(outcome: &RunOutcome, cmd: &LoadCommand) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Pre-generated observations for Predict, cycled through.
+/// Reads `--replay FILE` (if given) and checks it against `spec`.
+pub(crate) fn load_replay(spec: &ModelSpec, common: &CommonArgs) -> anyhow::Result<Option<Arc<Replay>>> {
+    let Some(path) = &common.replay else {
+        return Ok(None);
+    };
+    let replay = Replay::load(path, spec)?;
+    tracing::info!(
+        file = %path.display(),
+        samples = replay.samples(),
+        requests = replay.requests(),
+        complete = replay.complete(),
+        "replaying a recorded rollout"
+    );
+    Ok(Some(Arc::new(replay)))
+}
+
+/// Pre-generated (or replayed) observations for Predict, cycled through.
 pub(crate) struct Pool {
     obs: Vec<Observation>,
 }
 
 impl Pool {
-    pub(crate) fn new(spec: &Arc<ModelSpec>, common: &CommonArgs) -> Self {
+    /// Synthetic observations, or with `--replay` every recorded request in order.
+    pub(crate) fn new(spec: &Arc<ModelSpec>, common: &CommonArgs) -> anyhow::Result<Self> {
+        let window = spec
+            .tactile
+            .as_ref()
+            .map_or(1, |t| t.window.max(1) as usize);
+        let n_tactile = common.tactile_samples.unwrap_or(window);
+        if let Some(replay) = load_replay(spec, common)? {
+            let obs = (0..replay.requests() as u64)
+                .map(|i| replay.observation(i, n_tactile))
+                .collect();
+            return Ok(Pool { obs });
+        }
         let format = if common.jpeg {
             ImageFormat::Jpeg
         } else {
             ImageFormat::Raw
         };
         let gen_ = PayloadGenerator::new(Arc::clone(spec), common.seed).with_image_format(format);
-        let window = spec
-            .tactile
-            .as_ref()
-            .map_or(1, |t| t.window.max(1) as usize);
-        let n_tactile = common.tactile_samples.unwrap_or(window);
         let obs = (0..u64::from(common.payloads))
             .map(|i| gen_.observation(i * 7, n_tactile))
             .collect();
-        Pool { obs }
+        Ok(Pool { obs })
     }
 
     pub(crate) fn get(&self, i: u64) -> Observation {
         let mut o = self.obs[(i % self.obs.len() as u64) as usize].clone();
         o.step_index = i;
         o
+    }
+}
+
+/// Where a virtual robot's sensor samples and chunk-request images come from.
+pub(crate) enum Feed {
+    /// Synthetic samples; images cycled per request.
+    Synthetic {
+        gen_: PayloadGenerator,
+        images: Vec<Vec<Image>>,
+    },
+    /// A recorded rollout, starting `offset` samples in.
+    Replay { replay: Arc<Replay>, offset: u64 },
+}
+
+impl Feed {
+    /// Sensor sample number `i` of this robot (`step_index = i`).
+    pub(crate) fn sensor_sample(&self, i: u64) -> SensorSample {
+        match self {
+            Feed::Synthetic { gen_, .. } => gen_.sensor_sample(i),
+            Feed::Replay { replay, offset } => {
+                let mut s = replay.sensor_sample(i.wrapping_add(*offset));
+                s.step_index = i;
+                s
+            }
+        }
+    }
+
+    /// Images of chunk request number `req_no`, asked at sample `sample`.
+    pub(crate) fn images(&self, req_no: usize, sample: u64) -> Vec<Image> {
+        match self {
+            Feed::Synthetic { images, .. } => images[req_no % images.len()].clone(),
+            Feed::Replay { replay, offset } => replay.images_at_sample(sample.wrapping_add(*offset)),
+        }
     }
 }
 

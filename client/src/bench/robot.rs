@@ -8,7 +8,7 @@ use anyhow::Context as _;
 
 use super::report::{DelayStats, LevelReport, RobotStats, SlackStats, Warmup};
 use super::stats::{Outcome, Recorder};
-use super::{Phases, Progress, Rng, RobotArgs, RobotMode};
+use super::{Feed, Phases, Progress, Rng, RobotArgs, RobotMode};
 use crate::proto::{ChunkRequest, Image, ModelSpec};
 use crate::{
     ClientError, ImageFormat, PayloadGenerator, PolicyConnection, SessionEvent, SessionHandle,
@@ -52,8 +52,7 @@ struct Pending {
 #[allow(clippy::too_many_arguments)]
 async fn robot_loop(
     mut session: SessionHandle,
-    gen_: PayloadGenerator,
-    images: Vec<Vec<Image>>,
+    feed: Feed,
     clock: Clock,
     origin: Instant,
     phase: Duration,
@@ -165,7 +164,7 @@ async fn robot_loop(
                 }
             }
             _ = sensor.tick() => {
-                let mut sample = gen_.sensor_sample(sample_idx);
+                let mut sample = feed.sensor_sample(sample_idx);
                 sample.timestamp_ns = u64::try_from(origin.elapsed().as_nanos()).unwrap_or(u64::MAX);
                 match session.try_send_sample(sample) {
                     Ok(true) => {
@@ -186,7 +185,7 @@ async fn robot_loop(
                 let step = match last_sample {
                     Some(s) => s,
                     None => {
-                        let mut sample = gen_.sensor_sample(sample_idx);
+                        let mut sample = feed.sensor_sample(sample_idx);
                         sample.timestamp_ns = u64::try_from(origin.elapsed().as_nanos()).unwrap_or(u64::MAX);
                         if session.send_sample(sample).await.is_err() {
                             break;
@@ -197,7 +196,7 @@ async fn robot_loop(
                         sample_idx - 1
                     }
                 };
-                let request = ChunkRequest { step_index: step, images: images[req_no % images.len()].clone() };
+                let request = ChunkRequest { step_index: step, images: feed.images(req_no, step), ..Default::default() };
                 req_no += 1;
                 let sent = Instant::now();
                 if let Err(e) = session.request_chunk(request).await {
@@ -272,6 +271,7 @@ pub(crate) async fn run_robots(
     } else {
         ImageFormat::Raw
     };
+    let replay = super::load_replay(spec, &args.common)?;
     let mut rng = Rng::new(args.common.seed ^ 0xA5A5);
     let mut levels = Vec::new();
     let mut warmup = Warmup::default();
@@ -281,28 +281,41 @@ pub(crate) async fn run_robots(
         for r in 0..n {
             let gen_ = PayloadGenerator::new(Arc::clone(spec), args.common.seed + u64::from(r))
                 .with_image_format(format);
+            let instruction = replay
+                .as_ref()
+                .map_or(gen_.instruction(), |p| p.instruction())
+                .to_owned();
             let session = conn
-                .open_session(gen_.instruction(), gen_.actuator_names())
+                .open_session(&instruction, gen_.actuator_names())
                 .await
                 .with_context(|| format!("robot {r}: cannot open a session"))?;
-            let images: Vec<Vec<Image>> = (0..u64::from(args.common.payloads))
-                .map(|i| gen_.images(i * 7))
-                .collect();
-            sessions.push((session, gen_, images));
+            let feed = match &replay {
+                // Robot r starts r/N of the way into the recording.
+                Some(p) => Feed::Replay {
+                    replay: Arc::clone(p),
+                    offset: p.samples() as u64 * u64::from(r) / u64::from(n),
+                },
+                None => {
+                    let images: Vec<Vec<Image>> = (0..u64::from(args.common.payloads))
+                        .map(|i| gen_.images(i * 7))
+                        .collect();
+                    Feed::Synthetic { gen_, images }
+                }
+            };
+            sessions.push((session, feed));
         }
         let origin = Instant::now();
         let measure_start = origin + args.common.warmup;
         let end = measure_start + args.duration;
         let mut tasks = Vec::new();
-        for (session, gen_, images) in sessions {
+        for (session, feed) in sessions {
             let phase = match args.phases {
                 Phases::Aligned => Duration::ZERO,
                 Phases::Random => (period * exec).mul_f64(rng.next_f64()),
             };
             tasks.push(tokio::spawn(robot_loop(
                 session,
-                gen_,
-                images,
+                feed,
                 clock,
                 origin,
                 phase,

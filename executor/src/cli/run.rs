@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use anyhow::Context as _;
 use clap::Args;
-use tacsushi_client::ConnectOptions;
+use tacsushi_client::ConnectArgs;
 use tacsushi_executor::control::{self, Mode, Progress, RunConfig};
 use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
 
@@ -30,13 +30,14 @@ pub enum HandKind {
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
-    /// Policy server URL.
+    /// Policy server URL (http://host:port, or https://host:port with --tls-ca).
     #[arg(long, env = "TACSUSHI_SERVER", default_value = "http://127.0.0.1:50051")]
     server: String,
 
-    /// Bearer token for the server.
-    #[arg(long, env = "TACSUSHI_TOKEN", hide_env_values = true)]
-    token: Option<String>,
+    /// TLS and bearer token (--tls-ca, --tls-cert, --tls-key, --tls-server-name,
+    /// --token-file, --token).
+    #[command(flatten)]
+    connect: ConnectArgs,
 
     /// Instruction for the policy.
     #[arg(long, default_value = "shape the rice ball")]
@@ -102,7 +103,7 @@ pub struct RunArgs {
 pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
     let config = RunConfig {
         server: args.server.clone(),
-        connect: ConnectOptions { token: args.token.clone(), ..ConnectOptions::default() },
+        connect: args.connect.to_options()?,
         instruction: args.instruction.clone(),
         mode: args.mode,
         duration: args.duration,

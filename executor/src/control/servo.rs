@@ -466,7 +466,7 @@ impl Loop {
                 data: frame.rgb,
             });
         }
-        match self.to_link.try_send(ToLink::Request(ChunkRequest { step_index: tick, images })) {
+        match self.to_link.try_send(ToLink::Request(ChunkRequest { step_index: tick, images, ..Default::default() })) {
             Ok(()) => {
                 self.stats.chunks_requested += 1;
                 self.outstanding = Some(Outstanding { tick, sent: Instant::now(), miss_counted: false });

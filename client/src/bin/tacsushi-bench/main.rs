@@ -17,7 +17,9 @@ use tacsushi_client::{ClientError, ConnectOptions, PolicyConnection};
 /// Modes: `probe` (a quick end-to-end check), `rate` (open-loop Predict),
 /// `concurrency` (closed-loop sweep until stable), `robot` (virtual robots on
 /// Session streams, control-loop deadline misses). `tacsushi-bench help MODE`
-/// gives each mode's JSON schema.
+/// gives each mode's JSON schema. Payloads are synthetic (from `--seed`) or,
+/// with `--replay FILE.mcap`, a rollout recorded by `tacsushi-executor run
+/// --record`.
 ///
 /// Exit status: 0 everything succeeded; 1 a call failed (connection, RPC,
 /// contract violation, step-index mismatch); 2 usage error; 3 a `--fail-if`
@@ -36,7 +38,7 @@ struct Cli {
 #[derive(Debug, Args)]
 #[command(next_help_heading = "Connection")]
 struct ConnArgs {
-    /// Server URL (http://host:port; TLS is not supported yet).
+    /// Server URL (http://host:port, or https://host:port with --tls-ca).
     #[arg(
         long,
         global = true,
@@ -45,9 +47,10 @@ struct ConnArgs {
     )]
     server: String,
 
-    /// Bearer token sent as `authorization: Bearer <token>` on every call.
-    #[arg(long, global = true, env = "TACSUSHI_TOKEN", hide_env_values = true)]
-    token: Option<String>,
+    /// TLS and bearer token (--tls-ca, --tls-cert, --tls-key, --tls-server-name,
+    /// --token-file, --token).
+    #[command(flatten)]
+    security: tacsushi_client::ConnectArgs,
 
     /// Connection timeout in milliseconds.
     #[arg(long, global = true, default_value_t = 5000, value_name = "MS")]
@@ -60,15 +63,16 @@ struct ConnArgs {
 }
 
 impl ConnArgs {
-    fn options(&self) -> ConnectOptions {
-        ConnectOptions {
+    fn options(&self) -> Result<ConnectOptions, ClientError> {
+        self.security.apply(ConnectOptions {
             connect_timeout: Duration::from_millis(self.connect_timeout_ms),
-            token: self.token.clone(),
             ..ConnectOptions::default()
-        }
+        })
     }
 }
 
+// Parsed once per process: the size of the load variant does not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Fetch the spec, run a few Predict calls and one Session, and report
@@ -140,7 +144,7 @@ async fn connect_when_ready(args: &ConnArgs) -> Result<PolicyConnection, ClientE
     let deadline = std::time::Instant::now() + Duration::from_secs_f64(args.wait_ready.max(0.0));
     loop {
         let attempt = async {
-            let conn = PolicyConnection::connect(&args.server, args.options()).await?;
+            let conn = PolicyConnection::connect(&args.server, args.options()?).await?;
             conn.spec().await?;
             Ok::<_, ClientError>(conn)
         };

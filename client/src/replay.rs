@@ -1,0 +1,893 @@
+//! Observations replayed from a rollout recorded by `tacsushi-executor run --record`.
+//!
+//! A recording is an MCAP file of JSON messages (see the executor's `record`
+//! module for the full list). The replay reads three kinds of topic:
+//!
+//! | topic            | JSON                                                      | used as |
+//! |------------------|-----------------------------------------------------------|---------|
+//! | `/hand/joints`   | `{timestamp, name?: [16 names], position: [16 rad]}`      | joint positions, reordered to the spec's `joint_names` when names are present |
+//! | `/hand/tactile`  | `{timestamp, raw: [channels counts]}`                     | one sensor sample per message (the sensor rate) |
+//! | `/camera/<name>` | `foxglove.CompressedImage` `{timestamp, frame_id, data (base64), format}` | the images of a chunk request, sent as recorded (JPEG or PNG) |
+//!
+//! and the `"run"` metadata record's `config.instruction`, if any. Messages are
+//! ordered by their MCAP log time. Each `/hand/tactile` message becomes one
+//! [`SensorSample`] with the latest joint positions at or before it. Each frame
+//! of the spec's first camera marks a **request**: the moment the executor
+//! asked for a chunk; a request's [`Observation`] holds the joints and the
+//! tactile window ending at the latest sample at or before it, and for every
+//! spec camera its latest frame at or before it.
+//!
+//! [`Replay::load`] checks the recording against the served model's spec
+//! (joint names or count, tactile channels, every camera present at its size),
+//! so a mismatch is one [`ReplayError`] naming the file and what is missing,
+//! instead of a stream of rejected requests. A recording left by a killed
+//! process (no summary and footer) is read up to its truncation.
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{self, Cursor, Read, Seek, SeekFrom};
+use std::path::{Path, PathBuf};
+
+use base64::Engine as _;
+use mcap::records::Record;
+use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+use serde::Deserialize;
+
+use crate::proto::{ChunkRequest, Image, ImageEncoding, ModelSpec, Observation, SensorSample};
+
+/// Measured joint positions topic.
+pub const JOINTS_TOPIC: &str = "/hand/joints";
+/// Raw tactile readings topic.
+pub const TACTILE_TOPIC: &str = "/hand/tactile";
+/// Prefix of camera topics, `/camera/<name>`.
+pub const CAMERA_PREFIX: &str = "/camera/";
+/// Name of the metadata record that describes the run.
+pub const RUN_METADATA: &str = "run";
+
+/// The instruction used when a recording does not name one (the executor's default).
+pub const DEFAULT_INSTRUCTION: &str = "shape the rice ball";
+
+/// How to make a recording that fits (appended to mismatch errors).
+const FIX: &str = "record a rollout against a server serving this model \
+(`tacsushi-executor run --server URL --record FILE.mcap`), or serve the model it was recorded with";
+
+/// Why a recording cannot be replayed.
+#[derive(Debug, thiserror::Error)]
+pub enum ReplayError {
+    /// The file could not be opened or read.
+    #[error("cannot read recording {path}: {cause}")]
+    Open {
+        /// The file.
+        path: PathBuf,
+        /// The cause (part of the message, so not a `source`).
+        cause: io::Error,
+    },
+    /// The file is not a readable MCAP file.
+    #[error(
+        "recording {path} is not a readable MCAP file ({reason}); give a file written by \
+         `tacsushi-executor run --record`"
+    )]
+    Mcap {
+        /// The file.
+        path: PathBuf,
+        /// What the MCAP reader said.
+        reason: String,
+    },
+    /// A topic the replay needs has no messages.
+    #[error("recording {path} has no {topic} messages (topics in it: {found}); {fix}", fix = FIX)]
+    MissingTopic {
+        /// The file.
+        path: PathBuf,
+        /// The topic, e.g. `/hand/tactile` or `/camera/workspace`.
+        topic: String,
+        /// The topics the file has, with message counts.
+        found: String,
+    },
+    /// The recording does not fit the served model (joints, tactile channels, cameras).
+    #[error("recording {path} does not fit the served model: {what}; {fix}", fix = FIX)]
+    Mismatch {
+        /// The file.
+        path: PathBuf,
+        /// What does not fit.
+        what: String,
+    },
+    /// A message could not be decoded.
+    #[error("recording {path}: message {index} on {topic}: {reason}")]
+    BadMessage {
+        /// The file.
+        path: PathBuf,
+        /// Its topic.
+        topic: String,
+        /// Its position on the topic (0-based, in log-time order).
+        index: usize,
+        /// What is wrong with it.
+        reason: String,
+    },
+}
+
+/// One message as read: log time and JSON payload.
+struct RawMessage {
+    log_time: u64,
+    data: Vec<u8>,
+}
+
+/// The raw contents of a recording: messages per topic (in log-time order)
+/// and the run metadata.
+struct RawRecording {
+    /// Messages of the replayed topics (every replayed channel has an entry).
+    topics: BTreeMap<String, Vec<RawMessage>>,
+    /// Message count of every channel in the file.
+    counts: BTreeMap<String, u64>,
+    run: BTreeMap<String, String>,
+}
+
+#[derive(Deserialize)]
+struct JointsMsg {
+    #[serde(default)]
+    name: Vec<String>,
+    position: Vec<Option<f64>>,
+}
+
+#[derive(Deserialize)]
+struct TactileMsg {
+    raw: Vec<Option<f32>>,
+}
+
+#[derive(Deserialize)]
+struct CompressedImageMsg {
+    data: String,
+    format: String,
+}
+
+#[derive(Debug, Clone)]
+struct Sample {
+    t: u64,
+    joints: Vec<f32>,
+    tactile: Vec<f32>,
+}
+
+#[derive(Debug, Clone)]
+struct Request {
+    /// Index into `samples` of the latest sample at or before the request.
+    sample: usize,
+    /// One image per spec camera, spec order.
+    images: Vec<Image>,
+}
+
+/// A recording checked against a spec, ready to be replayed in order (and
+/// looped). See the [module docs](self).
+#[derive(Debug, Clone)]
+pub struct Replay {
+    path: PathBuf,
+    instruction: String,
+    samples: Vec<Sample>,
+    requests: Vec<Request>,
+    /// Per sample: the index into `requests` of the latest request at or before it.
+    request_at: Vec<usize>,
+    complete: bool,
+}
+
+impl Replay {
+    /// Reads `path` and checks it against `spec` (from `GetSpec`).
+    pub fn load(path: &Path, spec: &ModelSpec) -> Result<Self, ReplayError> {
+        let (raw, complete) = read_mcap(path)?;
+        Self::from_raw(path, raw, complete, spec)
+    }
+
+    /// The file it was read from.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The instruction of the recorded run (`config.instruction` of the
+    /// `"run"` metadata), or [`DEFAULT_INSTRUCTION`] when it has none.
+    pub fn instruction(&self) -> &str {
+        &self.instruction
+    }
+
+    /// Sensor samples (one per `/hand/tactile` message).
+    pub fn samples(&self) -> usize {
+        self.samples.len()
+    }
+
+    /// Recorded chunk requests (frames of the spec's first camera; one per
+    /// sample when the spec has no camera).
+    pub fn requests(&self) -> usize {
+        self.requests.len()
+    }
+
+    /// Whether the file was read to its end (`false`: a truncated recording,
+    /// replayed up to the truncation).
+    pub fn complete(&self) -> bool {
+        self.complete
+    }
+
+    /// The observation of recorded request `i` (looping), with
+    /// `n_tactile_samples` tactile samples ending at the request's sample
+    /// (the first sample repeated before the recording starts). `step_index`
+    /// is `i`; `timestamp_ns` is the sample's time since the first message.
+    pub fn observation(&self, i: u64, n_tactile_samples: usize) -> Observation {
+        let request = &self.requests[(i % self.requests.len() as u64) as usize];
+        let sample = &self.samples[request.sample];
+        let mut tactile = Vec::with_capacity(n_tactile_samples * sample.tactile.len());
+        for k in (0..n_tactile_samples).rev() {
+            let s = request.sample.saturating_sub(k);
+            tactile.extend_from_slice(&self.samples[s].tactile);
+        }
+        Observation {
+            step_index: i,
+            timestamp_ns: sample.t.saturating_sub(self.samples[0].t),
+            instruction: self.instruction.clone(),
+            joint_positions: sample.joints.clone(),
+            tactile,
+            images: request.images.clone(),
+        }
+    }
+
+    /// Recorded sample `i` (looping) as a session sensor sample with
+    /// `step_index = i`; `timestamp_ns` is its time since the first message.
+    pub fn sensor_sample(&self, i: u64) -> SensorSample {
+        let sample = &self.samples[self.sample_index(i)];
+        SensorSample {
+            step_index: i,
+            timestamp_ns: sample.t.saturating_sub(self.samples[0].t),
+            joint_positions: sample.joints.clone(),
+            tactile: sample.tactile.clone(),
+        }
+    }
+
+    /// The images of the latest recorded request at or before sample `i`
+    /// (looping; the first request's before it), one per spec camera.
+    pub fn images_at_sample(&self, i: u64) -> Vec<Image> {
+        self.requests[self.request_at[self.sample_index(i)]]
+            .images
+            .clone()
+    }
+
+    /// A session chunk request for sample `i` with [`Replay::images_at_sample`].
+    pub fn chunk_request(&self, i: u64) -> ChunkRequest {
+        ChunkRequest {
+            step_index: i,
+            images: self.images_at_sample(i),
+            ..Default::default()
+        }
+    }
+
+    fn sample_index(&self, i: u64) -> usize {
+        (i % self.samples.len() as u64) as usize
+    }
+
+    fn from_raw(
+        path: &Path,
+        mut raw: RawRecording,
+        complete: bool,
+        spec: &ModelSpec,
+    ) -> Result<Self, ReplayError> {
+        let path_buf = path.to_owned();
+        let found = describe_topics(&raw.counts);
+        let missing = |topic: &str| ReplayError::MissingTopic {
+            path: path_buf.clone(),
+            topic: topic.to_owned(),
+            found: found.clone(),
+        };
+        let mismatch = |what: String| ReplayError::Mismatch {
+            path: path_buf.clone(),
+            what,
+        };
+        let bad = |topic: &str, index: usize, reason: String| ReplayError::BadMessage {
+            path: path_buf.clone(),
+            topic: topic.to_owned(),
+            index,
+            reason,
+        };
+
+        // Joints, reordered to the spec's names.
+        let joint_msgs = raw
+            .topics
+            .remove(JOINTS_TOPIC)
+            .filter(|m| !m.is_empty())
+            .ok_or_else(|| missing(JOINTS_TOPIC))?;
+        let n_joints = spec.joint_names.len();
+        let mut joints: Vec<(u64, Vec<f32>)> = Vec::with_capacity(joint_msgs.len());
+        let mut order: Option<(Vec<String>, Vec<usize>)> = None;
+        for (index, m) in joint_msgs.iter().enumerate() {
+            let msg: JointsMsg = serde_json::from_slice(&m.data).map_err(|e| {
+                bad(
+                    JOINTS_TOPIC,
+                    index,
+                    format!("not a tacsushi.JointState: {e}"),
+                )
+            })?;
+            let position = finite(&msg.position, "position")
+                .map_err(|reason| bad(JOINTS_TOPIC, index, reason))?;
+            let position: Vec<f32> = position.into_iter().map(|v| v as f32).collect();
+            let values: Vec<f32> = if msg.name.is_empty() {
+                if position.len() != n_joints {
+                    return Err(mismatch(format!(
+                        "{JOINTS_TOPIC} has {} positions (without names), the model expects {n_joints} \
+                         joints ({})",
+                        position.len(),
+                        spec.joint_names.join(", ")
+                    )));
+                }
+                position
+            } else {
+                if msg.name.len() != position.len() {
+                    return Err(bad(
+                        JOINTS_TOPIC,
+                        index,
+                        format!("{} names for {} positions", msg.name.len(), position.len()),
+                    ));
+                }
+                let map = match &order {
+                    Some((names, map)) if *names == msg.name => map.clone(),
+                    _ => {
+                        let map = joint_order(&msg.name, &spec.joint_names).map_err(&mismatch)?;
+                        order = Some((msg.name.clone(), map.clone()));
+                        map
+                    }
+                };
+                map.iter().map(|&k| position[k]).collect()
+            };
+            joints.push((m.log_time, values));
+        }
+
+        // Tactile samples, each with the latest joints at or before it.
+        let tactile_msgs = raw
+            .topics
+            .remove(TACTILE_TOPIC)
+            .filter(|m| !m.is_empty())
+            .ok_or_else(|| missing(TACTILE_TOPIC))?;
+        let channels = spec.tactile.as_ref().map_or(0, |t| t.channels as usize);
+        let mut samples = Vec::with_capacity(tactile_msgs.len());
+        let mut j = 0usize;
+        for (index, m) in tactile_msgs.iter().enumerate() {
+            let msg: TactileMsg = serde_json::from_slice(&m.data)
+                .map_err(|e| bad(TACTILE_TOPIC, index, format!("not a tacsushi.Tactile: {e}")))?;
+            let tactile =
+                finite(&msg.raw, "raw").map_err(|reason| bad(TACTILE_TOPIC, index, reason))?;
+            if tactile.len() != channels {
+                return Err(mismatch(format!(
+                    "{TACTILE_TOPIC} message {index} has {} channels, the model expects {channels} \
+                     (tactile layout of the spec)",
+                    tactile.len()
+                )));
+            }
+            while j + 1 < joints.len() && joints[j + 1].0 <= m.log_time {
+                j += 1;
+            }
+            samples.push(Sample {
+                t: m.log_time,
+                joints: joints[j].1.clone(),
+                tactile,
+            });
+        }
+
+        // Camera frames of every spec camera, checked for size and format.
+        let recorded: Vec<String> = raw
+            .topics
+            .iter()
+            .filter(|(t, m)| t.starts_with(CAMERA_PREFIX) && !m.is_empty())
+            .map(|(t, _)| t[CAMERA_PREFIX.len()..].to_owned())
+            .collect();
+        let mut frames: Vec<Vec<(u64, Image)>> = Vec::with_capacity(spec.cameras.len());
+        for cam in &spec.cameras {
+            let topic = format!("{CAMERA_PREFIX}{}", cam.name);
+            let msgs = raw
+                .topics
+                .remove(&topic)
+                .filter(|m| !m.is_empty())
+                .ok_or_else(|| {
+                    mismatch(format!(
+                        "the model expects camera '{}' but the file has no {topic} frames \
+                         (cameras recorded: {})",
+                        cam.name,
+                        if recorded.is_empty() {
+                            "none".to_owned()
+                        } else {
+                            recorded.join(", ")
+                        }
+                    ))
+                })?;
+            let mut out = Vec::with_capacity(msgs.len());
+            for (index, m) in msgs.iter().enumerate() {
+                let msg: CompressedImageMsg = serde_json::from_slice(&m.data).map_err(|e| {
+                    bad(
+                        &topic,
+                        index,
+                        format!("not a foxglove.CompressedImage: {e}"),
+                    )
+                })?;
+                let (encoding, format) = match msg.format.to_ascii_lowercase().as_str() {
+                    "jpeg" | "jpg" => (ImageEncoding::Jpeg, image::ImageFormat::Jpeg),
+                    "png" => (ImageEncoding::Png, image::ImageFormat::Png),
+                    other => {
+                        return Err(bad(
+                            &topic,
+                            index,
+                            format!("image format '{other}' cannot be sent (jpeg or png)"),
+                        ));
+                    }
+                };
+                let data = base64::engine::general_purpose::STANDARD
+                    .decode(msg.data.as_bytes())
+                    .map_err(|e| bad(&topic, index, format!("data is not base64: {e}")))?;
+                let (width, height) = image::ImageReader::with_format(Cursor::new(&data), format)
+                    .into_dimensions()
+                    .map_err(|e| bad(&topic, index, format!("not a {} image: {e}", msg.format)))?;
+                if (width, height) != (cam.width, cam.height) {
+                    return Err(mismatch(format!(
+                        "{topic} frame {index} is {width}x{height}, the model expects camera '{}' at \
+                         {}x{}",
+                        cam.name, cam.width, cam.height
+                    )));
+                }
+                out.push((
+                    m.log_time,
+                    Image {
+                        camera: cam.name.clone(),
+                        encoding: encoding as i32,
+                        width,
+                        height,
+                        data,
+                    },
+                ));
+            }
+            frames.push(out);
+        }
+
+        // Requests: the frames of the first camera (every sample without cameras).
+        let times: Vec<u64> = match frames.first() {
+            Some(first) => first.iter().map(|(t, _)| *t).collect(),
+            None => samples.iter().map(|s| s.t).collect(),
+        };
+        let latest = |ts: &[u64], t: u64| ts.partition_point(|&x| x <= t).saturating_sub(1);
+        let sample_times: Vec<u64> = samples.iter().map(|s| s.t).collect();
+        let frame_times: Vec<Vec<u64>> = frames
+            .iter()
+            .map(|f| f.iter().map(|(t, _)| *t).collect())
+            .collect();
+        let requests: Vec<Request> = times
+            .iter()
+            .map(|&t| Request {
+                sample: latest(&sample_times, t),
+                images: frames
+                    .iter()
+                    .zip(&frame_times)
+                    .map(|(f, ft)| f[latest(ft, t)].1.clone())
+                    .collect(),
+            })
+            .collect();
+        let request_at = sample_times.iter().map(|&t| latest(&times, t)).collect();
+
+        let instruction = raw
+            .run
+            .get("config")
+            .and_then(|c| serde_json::from_str::<serde_json::Value>(c).ok())
+            .and_then(|c| c.get("instruction")?.as_str().map(str::to_owned))
+            .filter(|s| !s.is_empty())
+            .unwrap_or_else(|| DEFAULT_INSTRUCTION.to_owned());
+        Ok(Replay {
+            path: path_buf,
+            instruction,
+            samples,
+            requests,
+            request_at,
+            complete,
+        })
+    }
+}
+
+/// `map[k]` = index in `recorded` of the spec's joint `k`.
+fn joint_order(recorded: &[String], spec: &[String]) -> Result<Vec<usize>, String> {
+    let mut map = Vec::with_capacity(spec.len());
+    let mut missing = Vec::new();
+    for name in spec {
+        match recorded.iter().position(|r| r == name) {
+            Some(k) => map.push(k),
+            None => missing.push(name.as_str()),
+        }
+    }
+    if missing.is_empty() {
+        Ok(map)
+    } else {
+        Err(format!(
+            "{JOINTS_TOPIC} has no joint {} (recorded joints: {})",
+            missing.join(", "),
+            recorded.join(", ")
+        ))
+    }
+}
+
+fn finite<T: Copy + Into<f64>>(values: &[Option<T>], field: &str) -> Result<Vec<T>, String> {
+    values
+        .iter()
+        .enumerate()
+        .map(|(i, v)| match v {
+            Some(x) if (*x).into().is_finite() => Ok(*x),
+            _ => Err(format!("{field}[{i}] is not a finite number")),
+        })
+        .collect()
+}
+
+fn describe_topics(counts: &BTreeMap<String, u64>) -> String {
+    if counts.is_empty() {
+        return "none".to_owned();
+    }
+    counts
+        .iter()
+        .map(|(t, n)| format!("{t} ({n})"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+/// Whether the replay needs the messages of `topic`.
+fn wanted(topic: &str) -> bool {
+    topic == JOINTS_TOPIC || topic == TACTILE_TOPIC || topic.starts_with(CAMERA_PREFIX)
+}
+
+/// Reads the messages of the replayed topics, the message count of every
+/// channel and the run metadata; returns whether the file was read to its end.
+fn read_mcap(path: &Path) -> Result<(RawRecording, bool), ReplayError> {
+    let open_err = |cause| ReplayError::Open {
+        path: path.to_owned(),
+        cause,
+    };
+    let mut file = File::open(path).map_err(open_err)?;
+    let len = file.metadata().map_err(open_err)?.len();
+    let mut magic = [0u8; 8];
+    let got = read_retrying(&mut file, &mut magic).map_err(open_err)?;
+    if magic[..got] != *mcap::MAGIC {
+        return Err(ReplayError::Mcap {
+            path: path.to_owned(),
+            reason: "it does not start with the MCAP magic bytes".to_owned(),
+        });
+    }
+    file.seek(SeekFrom::Start(0)).map_err(open_err)?;
+    let mut reader = LinearReader::new_with_options(
+        LinearReaderOptions::default()
+            .with_validate_chunk_crcs(true)
+            .with_record_length_limit(usize::try_from(len).unwrap_or(usize::MAX).max(1024)),
+    );
+    let mut raw = RawRecording {
+        topics: BTreeMap::new(),
+        counts: BTreeMap::new(),
+        run: BTreeMap::new(),
+    };
+    let mut channels: BTreeMap<u16, String> = BTreeMap::new();
+    let mut messages = 0u64;
+    let mut past_data_end = false;
+    let complete = loop {
+        let failure = match reader.next_event() {
+            None => break true,
+            Some(Err(e)) => e.to_string(),
+            Some(Ok(LinearReadEvent::ReadRequest(need))) => {
+                let read = read_retrying(&mut file, reader.insert(need)).map_err(open_err)?;
+                reader.notify_read(read);
+                continue;
+            }
+            Some(Ok(LinearReadEvent::Record { data, opcode })) => {
+                match mcap::parse_record(opcode, data) {
+                    Err(e) => e.to_string(),
+                    Ok(Record::Channel(c)) => {
+                        raw.counts.entry(c.topic.clone()).or_insert(0);
+                        if wanted(&c.topic) {
+                            raw.topics.entry(c.topic.clone()).or_default();
+                        }
+                        channels.insert(c.id, c.topic);
+                        continue;
+                    }
+                    Ok(Record::Message { header, data }) if !past_data_end => {
+                        messages += 1;
+                        if let Some(topic) = channels.get(&header.channel_id) {
+                            *raw.counts.entry(topic.clone()).or_insert(0) += 1;
+                            if let Some(list) = raw.topics.get_mut(topic) {
+                                list.push(RawMessage {
+                                    log_time: header.log_time,
+                                    data: data.into_owned(),
+                                });
+                            }
+                        }
+                        continue;
+                    }
+                    Ok(Record::Metadata(m)) => {
+                        if m.name == RUN_METADATA {
+                            raw.run = m.metadata;
+                        }
+                        continue;
+                    }
+                    Ok(Record::DataEnd(_)) => {
+                        past_data_end = true;
+                        continue;
+                    }
+                    Ok(_) => continue,
+                }
+            }
+        };
+        if messages == 0 {
+            return Err(ReplayError::Mcap {
+                path: path.to_owned(),
+                reason: failure,
+            });
+        }
+        tracing::warn!(
+            file = %path.display(),
+            reason = %failure,
+            "recording ends early (killed recorder?); replaying what was read"
+        );
+        break false;
+    };
+    for list in raw.topics.values_mut() {
+        list.sort_by_key(|m| m.log_time);
+    }
+    Ok((raw, complete))
+}
+
+fn read_retrying(file: &mut File, buf: &mut [u8]) -> io::Result<usize> {
+    loop {
+        match file.read(buf) {
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+            other => return other,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use std::collections::BTreeMap;
+
+    use image::ImageEncoder as _;
+    use mcap::records::{MessageHeader, Metadata};
+    use serde_json::json;
+
+    use super::*;
+    use crate::example_spec;
+
+    /// Messages as (topic, log time ms, JSON); cameras get a JPEG of `size` unless the JSON has `data`.
+    fn write(name: &str, messages: &[(&str, u64, serde_json::Value)], size: (u32, u32)) -> PathBuf {
+        let path = std::env::temp_dir().join(format!(
+            "tacsushi-replay-{}-{name}.mcap",
+            std::process::id()
+        ));
+        let mut w =
+            mcap::Writer::new(std::io::BufWriter::new(File::create(&path).unwrap())).unwrap();
+        let schema = w.add_schema("x", "jsonschema", b"{}").unwrap();
+        let mut channels = BTreeMap::new();
+        let mut jpeg = Vec::new();
+        image::codecs::jpeg::JpegEncoder::new(&mut jpeg)
+            .write_image(
+                &vec![90u8; (size.0 * size.1 * 3) as usize],
+                size.0,
+                size.1,
+                image::ExtendedColorType::Rgb8,
+            )
+            .unwrap();
+        let b64 = base64::engine::general_purpose::STANDARD.encode(&jpeg);
+        w.write_metadata(&Metadata {
+            name: RUN_METADATA.into(),
+            metadata: [(
+                "config".to_owned(),
+                json!({"instruction": "roll the nori"}).to_string(),
+            )]
+            .into(),
+        })
+        .unwrap();
+        for (seq, (topic, ms, body)) in messages.iter().enumerate() {
+            let id = *channels.entry(topic.to_string()).or_insert_with(|| {
+                w.add_channel(schema, topic, "json", &BTreeMap::new())
+                    .unwrap()
+            });
+            let mut body = body.clone();
+            if topic.starts_with(CAMERA_PREFIX) && body.get("data").is_none() {
+                body["data"] = json!(b64);
+                body["format"] = json!("jpeg");
+            }
+            let header = MessageHeader {
+                channel_id: id,
+                sequence: seq as u32,
+                log_time: ms * 1_000_000,
+                publish_time: 0,
+            };
+            w.write_to_known_channel(&header, &serde_json::to_vec(&body).unwrap())
+                .unwrap();
+        }
+        w.finish().unwrap();
+        drop(w);
+        path
+    }
+
+    fn joints(v: f64) -> serde_json::Value {
+        json!({ "position": vec![v; 16] })
+    }
+
+    fn tactile(v: f32) -> serde_json::Value {
+        json!({ "raw": vec![v; 204] })
+    }
+
+    fn camera() -> serde_json::Value {
+        json!({ "frame_id": "workspace" })
+    }
+
+    /// 6 samples (joints k, tactile 10 k) every 10 ms, a request at 25 ms and at 45 ms.
+    fn rollout() -> Vec<(&'static str, u64, serde_json::Value)> {
+        let mut m = Vec::new();
+        for k in 0..6u64 {
+            m.push((JOINTS_TOPIC, 10 * k, joints(k as f64)));
+            m.push((TACTILE_TOPIC, 10 * k, tactile(10.0 * k as f32)));
+        }
+        m.push(("/camera/workspace", 25, camera()));
+        m.push(("/camera/workspace", 45, camera()));
+        m.push(("/policy/chunk", 30, json!({})));
+        m
+    }
+
+    #[test]
+    fn requests_pair_with_the_latest_sample_and_loop_in_order() {
+        let spec = example_spec();
+        let path = write("ok", &rollout(), (224, 224));
+        let r = Replay::load(&path, &spec).unwrap();
+        assert_eq!(
+            (r.samples(), r.requests(), r.instruction(), r.complete()),
+            (6, 2, "roll the nori", true)
+        );
+        // Request 0 at 25 ms: sample 2; its window of 4 is samples 0, 0, 1, 2 (padded with the first).
+        let o = r.observation(0, 4);
+        assert_eq!(o.joint_positions, vec![2.0; 16]);
+        let firsts: Vec<f32> = o.tactile.chunks(204).map(|c| c[0]).collect();
+        assert_eq!(firsts, [0.0, 0.0, 10.0, 20.0]);
+        assert_eq!(
+            (o.step_index, o.timestamp_ns, o.instruction.as_str()),
+            (0, 20_000_000, "roll the nori")
+        );
+        assert_eq!(o.images.len(), 1);
+        assert_eq!((o.images[0].width, o.images[0].height), (224, 224));
+        assert_eq!(o.images[0].encoding, ImageEncoding::Jpeg as i32);
+        // Request 1 at 45 ms: sample 4; then it loops.
+        assert_eq!(r.observation(1, 1).joint_positions, vec![4.0; 16]);
+        assert_eq!(r.observation(2, 1).joint_positions, vec![2.0; 16]);
+        // Samples loop too; images are the latest request's (the first one's before it).
+        assert_eq!(r.sensor_sample(7).tactile[0], 10.0);
+        assert_eq!(r.sensor_sample(7).step_index, 7);
+        assert_eq!(r.images_at_sample(0), r.observation(0, 1).images);
+        assert_eq!(r.chunk_request(5).images, r.observation(1, 1).images);
+        let _ = std::fs::remove_file(path);
+    }
+
+    #[test]
+    fn named_joints_are_reordered_to_the_spec() {
+        let spec = example_spec();
+        let mut names = spec.joint_names.clone();
+        names.reverse();
+        let position: Vec<f64> = (0..16).map(f64::from).collect();
+        let m = vec![
+            (
+                JOINTS_TOPIC,
+                0,
+                json!({ "name": names, "position": position }),
+            ),
+            (TACTILE_TOPIC, 0, tactile(1.0)),
+            ("/camera/workspace", 0, camera()),
+        ];
+        let path = write("names", &m, (224, 224));
+        let r = Replay::load(&path, &spec).unwrap();
+        let want: Vec<f32> = (0..16).rev().map(|v| v as f32).collect();
+        assert_eq!(r.sensor_sample(0).joint_positions, want);
+
+        let mut bad_names = spec.joint_names.clone();
+        bad_names[3] = "XXJ9".into();
+        let m = vec![
+            (
+                JOINTS_TOPIC,
+                0,
+                json!({ "name": bad_names, "position": position }),
+            ),
+            (TACTILE_TOPIC, 0, tactile(1.0)),
+            ("/camera/workspace", 0, camera()),
+        ];
+        let path2 = write("bad-names", &m, (224, 224));
+        let err = Replay::load(&path2, &spec).unwrap_err().to_string();
+        assert!(
+            err.contains(&format!("no joint {}", spec.joint_names[3])),
+            "{err}"
+        );
+        let _ = (std::fs::remove_file(path), std::fs::remove_file(path2));
+    }
+
+    #[test]
+    fn what_does_not_fit_is_named() {
+        let spec = example_spec();
+        type Case = (
+            &'static str,
+            Vec<(&'static str, u64, serde_json::Value)>,
+            (u32, u32),
+            &'static str,
+        );
+        let cases: Vec<Case> = vec![
+            (
+                "no-joints",
+                vec![
+                    (TACTILE_TOPIC, 0, tactile(1.0)),
+                    ("/camera/workspace", 0, camera()),
+                ],
+                (224, 224),
+                "no /hand/joints messages",
+            ),
+            (
+                "nan",
+                vec![
+                    (JOINTS_TOPIC, 0, json!({"position": [null]})),
+                    (TACTILE_TOPIC, 0, tactile(1.0)),
+                ],
+                (224, 224),
+                "message 0 on /hand/joints: position[0] is not a finite number",
+            ),
+            (
+                "count",
+                vec![
+                    (JOINTS_TOPIC, 0, json!({"position": [1.0, 2.0]})),
+                    (TACTILE_TOPIC, 0, tactile(1.0)),
+                ],
+                (224, 224),
+                "/hand/joints has 2 positions (without names), the model expects 16",
+            ),
+            (
+                "size",
+                rollout(),
+                (64, 48),
+                "frame 0 is 64x48, the model expects camera 'workspace' at 224x224",
+            ),
+            (
+                "format",
+                vec![
+                    (JOINTS_TOPIC, 0, joints(0.0)),
+                    (TACTILE_TOPIC, 0, tactile(1.0)),
+                    (
+                        "/camera/workspace",
+                        0,
+                        json!({"frame_id": "workspace", "data": "AAAA", "format": "webp"}),
+                    ),
+                ],
+                (224, 224),
+                "image format 'webp' cannot be sent",
+            ),
+            (
+                "base64",
+                vec![
+                    (JOINTS_TOPIC, 0, joints(0.0)),
+                    (TACTILE_TOPIC, 0, tactile(1.0)),
+                    (
+                        "/camera/workspace",
+                        0,
+                        json!({"frame_id": "workspace", "data": "!!", "format": "jpeg"}),
+                    ),
+                ],
+                (224, 224),
+                "data is not base64",
+            ),
+        ];
+        for (name, messages, size, want) in cases {
+            let path = write(name, &messages, size);
+            let err = Replay::load(&path, &spec).unwrap_err().to_string();
+            assert!(
+                err.contains(want) && err.contains(path.to_str().unwrap()),
+                "{name}: {err}"
+            );
+            let _ = std::fs::remove_file(path);
+        }
+    }
+
+    #[test]
+    fn a_truncated_recording_replays_what_was_read() {
+        let spec = example_spec();
+        // Cut inside the footer, as a killed recorder leaves it: the messages are all there.
+        let path = write("full", &rollout(), (224, 224));
+        let bytes = std::fs::read(&path).unwrap();
+        let cut =
+            std::env::temp_dir().join(format!("tacsushi-replay-{}-cut.mcap", std::process::id()));
+        std::fs::write(&cut, &bytes[..bytes.len() - 30]).unwrap();
+        let r = Replay::load(&cut, &spec).unwrap();
+        assert!(!r.complete());
+        assert_eq!((r.samples(), r.requests()), (6, 2));
+        let _ = (std::fs::remove_file(path), std::fs::remove_file(cut));
+    }
+}

@@ -1,0 +1,230 @@
+//! Prometheus metrics, served in the text exposition format on their own
+//! listen address (so a scraper never needs the robots' port or token).
+//!
+//! | metric | type | labels |
+//! |---|---|---|
+//! | `tacsushi_requests_total` | counter | `method` (`Predict`, `GetSpec`, `Session.chunk`), `code` (gRPC code name) |
+//! | `tacsushi_dropped_total` | counter | `reason` (`cancelled`, `deadline_exceeded`): jobs skipped before compute |
+//! | `tacsushi_queue_depth` | gauge | jobs waiting for a worker, read at scrape time |
+//! | `tacsushi_open_sessions` | gauge | Session streams open |
+//! | `tacsushi_batch_size` | histogram | jobs per batch run |
+//! | `tacsushi_stage_seconds` | histogram | `stage`: per request `queue`, `preprocess`, `total`; per batch `backbone`, `tactile_encoder`, `fusion`, `head`, `batch` |
+//! | `tacsushi_model_info` | gauge (1) | `model_id`, `model_hash`, `provider`, `contract` |
+//!
+//! Each server owns its registry (no global state), so several servers in one
+//! process, tests included, count separately.
+
+use std::net::SocketAddr;
+use std::sync::atomic::AtomicI64;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use prometheus_client::encoding::EncodeLabelSet;
+use prometheus_client::metrics::counter::Counter;
+use prometheus_client::metrics::family::Family;
+use prometheus_client::metrics::gauge::Gauge;
+use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
+use prometheus_client::registry::Registry;
+use tacsushi_model::{BatchReport, DropReason, WorkerObserver};
+use tacsushi_proto::v1::{Chunk, ModelSpec};
+use tokio::net::TcpListener;
+use tonic::Code;
+
+use crate::core::Core;
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct RequestLabels {
+    method: &'static str,
+    code: &'static str,
+}
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct StageLabels {
+    stage: &'static str,
+}
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct DropLabels {
+    reason: &'static str,
+}
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct InfoLabels {
+    model_id: String,
+    model_hash: String,
+    provider: String,
+    contract: String,
+}
+
+type HistogramFamily<L> = Family<L, Histogram, fn() -> Histogram>;
+
+/// The server's metrics. Cheap to update from any thread.
+pub struct Metrics {
+    registry: Registry,
+    requests: Family<RequestLabels, Counter>,
+    dropped: Family<DropLabels, Counter>,
+    queue_depth: Gauge,
+    open_sessions: Gauge<i64, AtomicI64>,
+    batch_size: Histogram,
+    stages: HistogramFamily<StageLabels>,
+    info: Family<InfoLabels, Gauge>,
+}
+
+/// Latency buckets: 50 µs doubling to about 0.8 s, enough for a tiny model on
+/// CPU and a large one on a busy GPU.
+fn latency_histogram() -> Histogram {
+    Histogram::new(exponential_buckets(50e-6, 2.0, 15))
+}
+
+impl Metrics {
+    /// A registry with every metric registered and at zero. `max_batch` sizes
+    /// the batch-size buckets (1, 2, 3, ... up to it).
+    pub fn new(max_batch: usize) -> Self {
+        let mut registry = Registry::with_prefix("tacsushi");
+        let requests = Family::<RequestLabels, Counter>::default();
+        registry.register("requests", "Calls answered, by method and gRPC status code", requests.clone());
+        let dropped = Family::<DropLabels, Counter>::default();
+        registry.register("dropped", "Jobs skipped before compute, by reason", dropped.clone());
+        let queue_depth = Gauge::default();
+        registry.register("queue_depth", "Jobs waiting for an inference worker", queue_depth.clone());
+        let open_sessions = Gauge::<i64, AtomicI64>::default();
+        registry.register("open_sessions", "Session streams currently open", open_sessions.clone());
+        let batch_size = Histogram::new((1..=max_batch.max(1)).map(|b| b as f64));
+        registry.register("batch_size", "Jobs per batch run by a worker", batch_size.clone());
+        let stages: HistogramFamily<StageLabels> = Family::new_with_constructor(latency_histogram);
+        registry.register_with_unit(
+            "stage",
+            "Time per stage: per request queue, preprocess and total; per batch the four graphs and the whole batch",
+            prometheus_client::registry::Unit::Seconds,
+            stages.clone(),
+        );
+        let info = Family::<InfoLabels, Gauge>::default();
+        registry.register("model_info", "The model being served (value 1)", info.clone());
+        Self { registry, requests, dropped, queue_depth, open_sessions, batch_size, stages, info }
+    }
+
+    /// Records the model being served, once it is warm.
+    pub fn model(&self, spec: &ModelSpec) {
+        let labels = InfoLabels {
+            model_id: spec.model_id.clone(),
+            model_hash: spec.model_hash.clone(),
+            provider: spec.execution_provider.clone(),
+            contract: spec.contract_version.to_string(),
+        };
+        self.info.get_or_create(&labels).set(1);
+    }
+
+    /// Counts one answered call.
+    pub fn request(&self, method: &'static str, code: Code) {
+        self.requests.get_or_create(&RequestLabels { method, code: code_name(code) }).inc();
+    }
+
+    /// Records the per-request stages of a chunk that was sent.
+    pub fn chunk(&self, chunk: &Chunk) {
+        if let Some(t) = &chunk.timings {
+            let us = |v: u64| v as f64 * 1e-6;
+            self.stage("queue", us(t.queue_us));
+            self.stage("preprocess", us(t.preprocess_us));
+            self.stage("total", us(t.total_us));
+        }
+    }
+
+    /// A guard that counts an open session until dropped.
+    pub fn session_opened(self: &Arc<Self>) -> OpenSession {
+        self.open_sessions.inc();
+        OpenSession(self.clone())
+    }
+
+    fn stage(&self, stage: &'static str, seconds: f64) {
+        self.stages.get_or_create(&StageLabels { stage }).observe(seconds);
+    }
+
+    /// The text exposition of every metric, with the queue depth read now.
+    pub fn render(&self, core: Option<&Core>) -> String {
+        if let Some(core) = core {
+            self.queue_depth.set(core.inference.queue_depth() as i64);
+        }
+        let mut out = String::new();
+        // Encoding into a String cannot fail.
+        let _ = prometheus_client::encoding::text::encode(&mut out, &self.registry);
+        out
+    }
+}
+
+impl WorkerObserver for Metrics {
+    fn batch(&self, report: &BatchReport) {
+        self.batch_size.observe(report.size as f64);
+        let s = |d: Duration| d.as_secs_f64();
+        self.stage("backbone", s(report.times.backbone));
+        self.stage("tactile_encoder", s(report.times.tactile));
+        self.stage("fusion", s(report.times.fusion));
+        self.stage("head", s(report.times.head));
+        self.stage("batch", s(report.took));
+    }
+
+    fn dropped(&self, reason: DropReason) {
+        let reason = match reason {
+            DropReason::Cancelled => "cancelled",
+            DropReason::DeadlineExceeded => "deadline_exceeded",
+        };
+        self.dropped.get_or_create(&DropLabels { reason }).inc();
+    }
+}
+
+/// Counts an open session; decrements when dropped.
+pub struct OpenSession(Arc<Metrics>);
+
+impl Drop for OpenSession {
+    fn drop(&mut self) {
+        self.0.open_sessions.dec();
+    }
+}
+
+/// The gRPC code name, as gRPC documents it (`OK`, `RESOURCE_EXHAUSTED`, ...).
+fn code_name(code: Code) -> &'static str {
+    match code {
+        Code::Ok => "OK",
+        Code::Cancelled => "CANCELLED",
+        Code::Unknown => "UNKNOWN",
+        Code::InvalidArgument => "INVALID_ARGUMENT",
+        Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
+        Code::NotFound => "NOT_FOUND",
+        Code::AlreadyExists => "ALREADY_EXISTS",
+        Code::PermissionDenied => "PERMISSION_DENIED",
+        Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
+        Code::FailedPrecondition => "FAILED_PRECONDITION",
+        Code::Aborted => "ABORTED",
+        Code::OutOfRange => "OUT_OF_RANGE",
+        Code::Unimplemented => "UNIMPLEMENTED",
+        Code::Internal => "INTERNAL",
+        Code::Unavailable => "UNAVAILABLE",
+        Code::DataLoss => "DATA_LOSS",
+        Code::Unauthenticated => "UNAUTHENTICATED",
+    }
+}
+
+/// Serves `GET /metrics` on `listener` until `shutdown` resolves.
+pub async fn serve(
+    listener: TcpListener,
+    metrics: Arc<Metrics>,
+    core: Arc<OnceLock<Arc<Core>>>,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> std::io::Result<()> {
+    let app = axum::Router::new().route(
+        "/metrics",
+        axum::routing::get(move || {
+            let metrics = metrics.clone();
+            let core = core.clone();
+            async move {
+                let body = metrics.render(core.get().map(|c| c.as_ref()));
+                ([(axum::http::header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], body)
+            }
+        }),
+    );
+    axum::serve(listener, app).with_graceful_shutdown(shutdown).await
+}
+
+/// The address the metrics endpoint is bound to, for logs.
+pub fn describe(addr: SocketAddr) -> String {
+    format!("http://{addr}/metrics")
+}

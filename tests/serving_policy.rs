@@ -1,0 +1,294 @@
+//! Serving many callers: dynamic batching, admission control (overload and
+//! deadlines), shutdown, and the metrics endpoint. On 127.0.0.1:0 with the
+//! `tiny` package, and `tiny-slow` (same outputs, tens of milliseconds per
+//! run) where a queue has to build up.
+
+use std::time::{Duration, Instant};
+
+use tacsushi_client::{ClientError, PayloadGenerator, PolicyConnection};
+use tacsushi_model::{Pipeline, WorkerConfig};
+use tacsushi_proto::v1::Chunk;
+use tacsushi_server::RunningServer;
+use tacsushi_tests::{package, runtime, server_options, start_server, url, wait_serving};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tonic::Code;
+use tonic_health::pb::health_check_response::ServingStatus;
+
+const TOL: f32 = 1e-5;
+
+fn workers(max_batch: usize, queue_capacity: usize, max_wait: Duration) -> WorkerConfig {
+    WorkerConfig { workers: 1, max_batch, queue_capacity, max_wait }
+}
+
+async fn serve(name: &str, workers: WorkerConfig, metrics: bool) -> (RunningServer, PolicyConnection) {
+    let mut options = server_options(name, workers);
+    if metrics {
+        options.metrics_listen = Some("127.0.0.1:0".parse().expect("address"));
+    }
+    let server = start_server(options).await;
+    wait_serving(&server).await;
+    let client = PolicyConnection::connect(&url(&server), Default::default()).await.unwrap_or_else(|e| panic!("connect: {e}"));
+    (server, client)
+}
+
+/// `n` Predict calls at once, each with its own observation; results in call order.
+async fn predict_all(
+    client: &PolicyConnection,
+    payload: &PayloadGenerator,
+    n: usize,
+    timeout: Option<Duration>,
+) -> Vec<(Result<Chunk, ClientError>, Duration)> {
+    let calls = (0..n).map(|i| {
+        let client = client.clone();
+        let obs = payload.observation(100 + i as u64, 1 + i % 8);
+        tokio::spawn(async move {
+            let t = Instant::now();
+            let r = client.predict(obs, timeout).await;
+            (r, t.elapsed())
+        })
+    });
+    let calls: Vec<_> = calls.collect();
+    let mut out = Vec::with_capacity(n);
+    for c in calls {
+        out.push(c.await.expect("call task"));
+    }
+    out
+}
+
+/// `GET /metrics` over a plain HTTP/1.1 connection.
+async fn scrape(server: &RunningServer) -> String {
+    let addr = server.metrics_addr.expect("metrics are served");
+    let mut stream = tokio::net::TcpStream::connect(addr).await.expect("connect to metrics");
+    stream.write_all(b"GET /metrics HTTP/1.1\r\nHost: test\r\nConnection: close\r\n\r\n").await.expect("send");
+    let mut response = String::new();
+    stream.read_to_string(&mut response).await.expect("read");
+    assert!(response.starts_with("HTTP/1.1 200"), "metrics answered: {}", response.lines().next().unwrap_or(""));
+    response
+}
+
+/// The value of the sample line `name` (with its labels, as exposed).
+fn sample(text: &str, name: &str) -> Option<f64> {
+    text.lines().find_map(|l| l.strip_prefix(name).and_then(|rest| rest.strip_prefix(' ')).and_then(|v| v.trim().parse().ok()))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn concurrent_requests_form_batches_equal_to_unbatched_inference() {
+    // A long wait window makes batching certain: the worker waits while the
+    // other calls are being prepared.
+    let (server, client) = serve("tiny", workers(8, 64, Duration::from_millis(50)), false).await;
+    let spec = client.spec().await.unwrap();
+    let payload = PayloadGenerator::new(spec.clone(), 21);
+    let pkg = package("tiny");
+    let mut pipeline = Pipeline::load(pkg.clone(), &runtime()).unwrap();
+
+    let mut largest = 0;
+    for round in 0..3 {
+        let results = predict_all(&client, &payload, 8, None).await;
+        for (i, (r, _)) in results.into_iter().enumerate() {
+            let chunk = r.unwrap_or_else(|e| panic!("round {round} call {i}: {e}"));
+            let obs = payload.observation(100 + i as u64, 1 + i % 8);
+            let prepared = tacsushi_server::prepare::observation(&pkg, "observation", &obs).unwrap();
+            let alone = pipeline.run(&[&prepared]).unwrap().actions;
+            let max = chunk.targets.iter().zip(&alone).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+            assert!(max <= TOL, "call {i}: batched result differs from unbatched by {max}");
+            largest = largest.max(chunk.timings.unwrap().batch_size);
+        }
+    }
+    assert!(largest > 1, "8 concurrent calls never shared a batch (largest batch {largest})");
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_full_queue_answers_resource_exhausted_at_once_and_memory_stays_flat() {
+    let (server, client) = serve("tiny-slow", workers(1, 2, Duration::ZERO), false).await;
+    let spec = client.spec().await.unwrap();
+    let payload = PayloadGenerator::new(spec, 4);
+    let mut rss = Vec::new();
+    for wave in 0..4 {
+        let results = predict_all(&client, &payload, 12, None).await;
+        let ok: Vec<Duration> = results.iter().filter(|(r, _)| r.is_ok()).map(|(_, t)| *t).collect();
+        let shed: Vec<Duration> = results
+            .iter()
+            .filter(|(r, _)| r.as_ref().err().and_then(ClientError::code) == Some(Code::ResourceExhausted))
+            .map(|(_, t)| *t)
+            .collect();
+        assert_eq!(ok.len() + shed.len(), results.len(), "wave {wave}: only OK or RESOURCE_EXHAUSTED expected");
+        assert!(!shed.is_empty(), "wave {wave}: 12 calls on a queue of 2 were all accepted");
+        assert!(ok.len() >= 2, "wave {wave}: at least the queued calls succeed, got {}", ok.len());
+        // Refusals do not wait for the queue: each came back before the last
+        // computed call, which waited for at least three model runs.
+        let slowest_ok = ok.iter().max().copied().unwrap_or_default();
+        let slowest_shed = shed.iter().max().copied().unwrap_or_default();
+        assert!(slowest_shed < slowest_ok, "wave {wave}: a refusal took {slowest_shed:?}, the last computed call {slowest_ok:?}");
+        rss.push(resident_kib());
+    }
+    let growth = rss[3].saturating_sub(rss[1]);
+    assert!(growth < 32 * 1024, "resident memory grew by {growth} KiB between waves 2 and 4: {rss:?}");
+    server.stop().await.unwrap();
+}
+
+fn resident_kib() -> u64 {
+    let status = std::fs::read_to_string("/proc/self/status").expect("/proc/self/status");
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .expect("VmRSS in /proc/self/status")
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_deadline_shorter_than_the_queue_wait_is_refused_without_compute() {
+    let (server, client) = serve("tiny-slow", workers(1, 16, Duration::ZERO), true).await;
+    let spec = client.spec().await.unwrap();
+    let payload = PayloadGenerator::new(spec, 9);
+    // Four calls without a deadline fill the queue for several model runs.
+    let busy: Vec<_> = (0..4)
+        .map(|i| {
+            let client = client.clone();
+            let obs = payload.observation(i, 1);
+            tokio::spawn(async move { client.predict(obs, None).await })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(10)).await;
+    let t = Instant::now();
+    let late = client.predict(payload.observation(50, 1), Some(Duration::from_millis(5))).await;
+    let took = t.elapsed();
+    let err = late.expect_err("a 5 ms deadline behind four slow runs cannot be met");
+    assert_eq!(err.code(), Some(Code::DeadlineExceeded), "{err}");
+    assert!(err.to_string().contains("not computed"), "the message says it was not computed: {err}");
+    for b in busy {
+        b.await.unwrap().unwrap_or_else(|e| panic!("call without deadline: {e}"));
+    }
+    assert!(took < Duration::from_secs(1), "refused after {took:?}");
+    // A deadline that leaves room is served.
+    client.predict(payload.observation(60, 1), Some(Duration::from_secs(30))).await.unwrap();
+
+    let m = scrape(&server).await;
+    assert_eq!(sample(&m, r#"tacsushi_batch_size_count"#), Some(5.0), "only the five admitted calls were computed:\n{m}");
+    assert_eq!(sample(&m, r#"tacsushi_requests_total{method="Predict",code="DEADLINE_EXCEEDED"}"#), Some(1.0), "{m}");
+    assert_eq!(sample(&m, r#"tacsushi_requests_total{method="Predict",code="OK"}"#), Some(5.0), "{m}");
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn session_chunk_requests_past_their_deadline_are_refused_and_the_session_goes_on() {
+    let (server, client) = serve("tiny-slow", workers(1, 16, Duration::ZERO), false).await;
+    let spec = client.spec().await.unwrap();
+    let payload = PayloadGenerator::new(spec.clone(), 3);
+    // Keep the worker busy with calls from another client.
+    let busy: Vec<_> = (0..3)
+        .map(|i| {
+            let client = client.clone();
+            let obs = payload.observation(i, 1);
+            tokio::spawn(async move { client.predict(obs, None).await })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(10)).await;
+    let channel = tonic::transport::Endpoint::from_shared(url(&server)).unwrap().connect().await.unwrap();
+    let mut raw = tacsushi_proto::v1::policy_client::PolicyClient::new(channel);
+    let (tx, rx) = tokio::sync::mpsc::channel(8);
+    use tacsushi_proto::v1::session_request::Message as In;
+    use tacsushi_proto::v1::session_response::Message as Out;
+    use tacsushi_proto::v1::SessionRequest;
+    let send = |m: In| {
+        let tx = tx.clone();
+        async move { tx.send(SessionRequest { message: Some(m) }).await.unwrap() }
+    };
+    send(In::Open(payload.session_open())).await;
+    let mut replies = raw.session(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    assert!(matches!(replies.message().await.unwrap().unwrap().message, Some(Out::Ready(_))));
+    send(In::Sample(payload.sensor_sample(1))).await;
+    let mut late = payload.chunk_request(1);
+    late.deadline_us = 2_000;
+    send(In::ChunkRequest(late)).await;
+    match replies.message().await.unwrap().unwrap().message {
+        Some(Out::Error(e)) => {
+            assert_eq!(e.code, Code::DeadlineExceeded as i32, "{e:?}");
+            assert_eq!(e.step_index, 1);
+        }
+        other => panic!("expected a DEADLINE_EXCEEDED message error, got {other:?}"),
+    }
+    send(In::Sample(payload.sensor_sample(2))).await;
+    send(In::ChunkRequest(payload.chunk_request(2))).await;
+    match replies.message().await.unwrap().unwrap().message {
+        Some(Out::Chunk(c)) => assert_eq!(c.step_index, 2),
+        other => panic!("expected a chunk after the refused request, got {other:?}"),
+    }
+    for b in busy {
+        b.await.unwrap().unwrap();
+    }
+    drop(tx);
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_turns_health_not_serving_first_and_finishes_in_flight_calls() {
+    let (server, client) = serve("tiny-slow", workers(1, 16, Duration::ZERO), false).await;
+    let spec = client.spec().await.unwrap();
+    let payload = PayloadGenerator::new(spec, 5);
+    let channel = tonic::transport::Endpoint::from_shared(url(&server)).unwrap().connect().await.unwrap();
+    let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
+    let request = tonic_health::pb::HealthCheckRequest { service: tacsushi_server::SERVICE_NAME.into() };
+    let mut watch = health.watch(request).await.unwrap().into_inner();
+    assert_eq!(watch.message().await.unwrap().unwrap().status, ServingStatus::Serving as i32);
+
+    let in_flight: Vec<_> = (0..3)
+        .map(|i| {
+            let client = client.clone();
+            let obs = payload.observation(i, 1);
+            tokio::spawn(async move {
+                let r = client.predict(obs, None).await;
+                (r, Instant::now())
+            })
+        })
+        .collect();
+    tokio::time::sleep(Duration::from_millis(15)).await;
+    let stopping = tokio::spawn(server.stop());
+    let status = tokio::time::timeout(Duration::from_secs(10), watch.message()).await.expect("health update").unwrap().unwrap();
+    let not_serving_at = Instant::now();
+    assert_eq!(status.status, ServingStatus::NotServing as i32, "health turns NOT_SERVING on shutdown");
+    drop(watch);
+
+    let refused = client.predict(payload.observation(99, 1), None).await;
+    assert!(refused.is_err(), "a call after shutdown began is refused");
+
+    let mut last_done = not_serving_at;
+    for c in in_flight {
+        let (r, done) = c.await.unwrap();
+        r.unwrap_or_else(|e| panic!("an in-flight call failed during drain: {e}"));
+        last_done = last_done.max(done);
+    }
+    assert!(last_done > not_serving_at, "health turned NOT_SERVING before the in-flight calls finished");
+    stopping.await.unwrap().unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_metrics_endpoint_counts_a_known_number_of_requests() {
+    let (server, client) = serve("tiny", workers(8, 64, Duration::from_millis(2)), true).await;
+    let spec = client.spec().await.unwrap();
+    let payload = PayloadGenerator::new(spec, 8);
+    for i in 0..5 {
+        client.predict(payload.observation(i, 1), None).await.unwrap();
+    }
+    let mut bad = payload.observation(9, 1);
+    bad.joint_positions.pop();
+    let err = client.predict(bad, None).await.expect_err("15 joints are refused");
+    assert_eq!(err.code(), Some(Code::InvalidArgument));
+
+    let m = scrape(&server).await;
+    let expect = [
+        (r#"tacsushi_requests_total{method="Predict",code="OK"}"#, 5.0),
+        (r#"tacsushi_requests_total{method="Predict",code="INVALID_ARGUMENT"}"#, 1.0),
+        (r#"tacsushi_requests_total{method="GetSpec",code="OK"}"#, 1.0),
+        ("tacsushi_batch_size_count", 5.0),
+        (r#"tacsushi_stage_seconds_count{stage="total"}"#, 5.0),
+        (r#"tacsushi_stage_seconds_count{stage="backbone"}"#, 5.0),
+        ("tacsushi_queue_depth", 0.0),
+        ("tacsushi_open_sessions", 0.0),
+    ];
+    for (name, want) in expect {
+        assert_eq!(sample(&m, name), Some(want), "{name} in\n{m}");
+    }
+    assert!(m.lines().any(|l| l.starts_with("tacsushi_model_info{") && l.contains(r#"provider="cpu""#)), "model info in\n{m}");
+    server.stop().await.unwrap();
+}
