@@ -8,6 +8,7 @@ use std::str::FromStr;
 use std::sync::Mutex;
 
 use ort::environment::{Environment, GlobalThreadPoolOptions};
+use ort::memory::{AllocationDevice, AllocatorType, MemoryInfo, MemoryType};
 use ort::session::builder::{GraphOptimizationLevel, SessionBuilder};
 
 use crate::error::RuntimeError;
@@ -142,6 +143,23 @@ impl Runtime {
         &self.version
     }
 
+    /// The memory the execution provider computes in, for binding outputs that
+    /// stay on the device (IoBinding): host memory for CPU, the GPU's memory for
+    /// CUDA and TensorRT (TensorRT runs on CUDA memory).
+    pub fn device_memory(&self) -> Result<MemoryInfo<'static>, RuntimeError> {
+        let (device, id) = match self.device {
+            Device::Cpu => return self.host_memory(),
+            Device::Cuda(id) | Device::TensorRt(id) => (AllocationDevice::CUDA, id),
+        };
+        MemoryInfo::new(device, id, AllocatorType::Device, MemoryType::Default).map_err(|e| self.provider_err(e.to_string()))
+    }
+
+    /// Host (CPU) memory, for outputs that are read on the host.
+    pub fn host_memory(&self) -> Result<MemoryInfo<'static>, RuntimeError> {
+        MemoryInfo::new(AllocationDevice::CPU, 0, AllocatorType::Device, MemoryType::Default)
+            .map_err(|e| self.provider_err(e.to_string()))
+    }
+
     /// A session builder with the project's options: full graph optimisation,
     /// the shared pool, and the requested provider registered with
     /// `error_on_failure` so a missing GPU stops start-up instead of falling back.
@@ -181,7 +199,6 @@ impl Runtime {
         }
     }
 
-    #[allow(dead_code)]
     fn provider_err(&self, message: String) -> RuntimeError {
         RuntimeError::Provider { device: self.device.to_string(), message }
     }
