@@ -997,6 +997,11 @@ fn overhead_us(m: &Model) -> f64 {
     m.res.rpc.median() - m.res.b1.total.median()
 }
 
+/// Overhead seen by a client configured like the executor's link.
+fn overhead_executor_us(m: &Model) -> f64 {
+    m.res.rpc_current_thread.median() - m.res.b1.total.median()
+}
+
 fn print_report(models: &[Model], threads: usize, measure_s: f64) {
     let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
     println!();
@@ -1075,15 +1080,21 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
     row1("  paired per-round overhead, median (ms)", models, |m| ms(m.res.paired_overhead.median()));
     row1("  paired per-round overhead, p90 (ms)", models, |m| ms(m.res.paired_overhead.p90()));
     row1("  compute-matched overhead (ms) [1]", models, |m| ms(compute_matched_us(m)));
+    row1("  round trip, executor-style client, median (ms) [2]", models, |m| ms(m.res.rpc_current_thread.median()));
+    row1("  overhead, executor-style client (ms) [2]", models, |m| ms(overhead_executor_us(m)));
     for m in models.iter().filter(|m| m.name == "tiny") {
+        let verdict = |o: f64| if o < TARGET_MS { "MET" } else { "NOT MET" };
         let o = overhead_us(m) / 1e3;
-        let verdict = if o < TARGET_MS { "MET" } else { "NOT MET" };
-        println!("  TARGET tiny: median loopback overhead < {TARGET_MS} ms -> {verdict} ({o:.3} ms)");
+        println!("  TARGET tiny: median loopback overhead < {TARGET_MS} ms, multi-thread client -> {} ({o:.3} ms)", verdict(o));
+        let o = overhead_executor_us(m) / 1e3;
+        println!("  TARGET tiny: median loopback overhead < {TARGET_MS} ms, executor-style client -> {} ({o:.3} ms)", verdict(o));
     }
     println!("  [1] median(round trip - that call's server graph times) - median(in-process total - its graph times):");
     println!(
         "      the four graphs' variance between runs and threads cancels (it dominates the difference for small)."
     );
+    println!("  [2] PolicyConnection::predict on its own connection from a current-thread runtime on the calling");
+    println!("      thread, which is how the executor's link talks to the server (executor/src/control/servo.rs).");
 
     println!();
     println!("4. Where the overhead goes: reference points measured in the same rounds (µs)");
