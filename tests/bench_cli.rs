@@ -3,8 +3,8 @@
 //! package for a stalled server), with synthetic payloads or replayed from a
 //! rollout the executor recorded. Each run is bounded (a few seconds at most).
 
-use tacsushi_client::bench::{self, EXIT_OK, EXIT_THRESHOLD, RunOutcome};
 use tacsushi_client::PolicyConnection;
+use tacsushi_client::bench::{self, EXIT_OK, EXIT_THRESHOLD, RunOutcome};
 use tacsushi_model::WorkerConfig;
 use tacsushi_tests::serve_and_connect;
 
@@ -69,11 +69,8 @@ async fn a_saturated_server_shows_corrected_latency_above_uncorrected() {
     // One request in flight at most, scheduled far faster than the server
     // answers: the sends queue up behind each other. A closed-loop tool would
     // report the (small) service time; the corrected latency shows the backlog.
-    let o = run(
-        &conn,
-        &["rate", "--rate", "2000", "--max-in-flight", "1", "--duration", "300ms", "--warmup", "0s", "--timeout", "5s"],
-    )
-    .await;
+    let o =
+        run(&conn, &["rate", "--rate", "2000", "--max-in-flight", "1", "--duration", "300ms", "--warmup", "0s", "--timeout", "5s"]).await;
     no_errors(&o);
     let l = &o.report.levels[0];
     assert_eq!(l.requests, 600);
@@ -85,11 +82,7 @@ async fn a_saturated_server_shows_corrected_latency_above_uncorrected() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn concurrency_mode_sweeps_levels_in_windows() {
     let (_server, conn) = serve_and_connect("tiny", workers()).await;
-    let o = run(
-        &conn,
-        &["concurrency", "--levels", "1,2", "--window", "250ms", "--max-windows", "3", "--warmup", "100ms"],
-    )
-    .await;
+    let o = run(&conn, &["concurrency", "--levels", "1,2", "--window", "250ms", "--max-windows", "3", "--warmup", "100ms"]).await;
     no_errors(&o);
     assert_eq!(o.exit_code, EXIT_OK);
     let levels: Vec<f64> = o.report.levels.iter().map(|l| l.level).collect();
@@ -111,8 +104,21 @@ async fn robot_mode_measures_chunks_on_sessions() {
     let o = run(
         &conn,
         &[
-            "robot", "--robots", "2", "--duration", "1s", "--warmup", "250ms", "--step-period", "20ms",
-            "--mode", "async", "--phases", "aligned", "--timeout", "5s",
+            "robot",
+            "--robots",
+            "2",
+            "--duration",
+            "1s",
+            "--warmup",
+            "250ms",
+            "--step-period",
+            "20ms",
+            "--mode",
+            "async",
+            "--phases",
+            "aligned",
+            "--timeout",
+            "5s",
         ],
     )
     .await;
@@ -136,8 +142,19 @@ async fn robot_mode_measures_chunks_on_sessions() {
     let o = run(
         &conn,
         &[
-            "robot", "--robots", "1,2", "--duration", "600ms", "--warmup", "100ms", "--step-period", "10ms",
-            "--mode", "sync", "--sync-deadline", "2s",
+            "robot",
+            "--robots",
+            "1,2",
+            "--duration",
+            "600ms",
+            "--warmup",
+            "100ms",
+            "--step-period",
+            "10ms",
+            "--mode",
+            "sync",
+            "--sync-deadline",
+            "2s",
         ],
     )
     .await;
@@ -161,8 +178,21 @@ async fn thresholds_set_the_exit_code_and_files_are_written() {
     let o = run(
         &conn,
         &[
-            "rate", "--rate", "50,100", "--duration", "300ms", "--warmup", "0s", "--fail-if", "p50<1us",
-            "--fail-if", "error-rate<=0", "--plot", plot_s, "--csv", csv_s,
+            "rate",
+            "--rate",
+            "50,100",
+            "--duration",
+            "300ms",
+            "--warmup",
+            "0s",
+            "--fail-if",
+            "p50<1us",
+            "--fail-if",
+            "error-rate<=0",
+            "--plot",
+            plot_s,
+            "--csv",
+            csv_s,
         ],
     )
     .await;
@@ -231,11 +261,7 @@ async fn a_stalled_server_shows_corrected_latency_above_uncorrected() {
     // behind, so sends wait for it. The uncorrected latency (from the actual
     // send) stays near the service time; the corrected one (from the intended
     // send) grows with the backlog, as a robot's control loop would see it.
-    let o = run(
-        &conn,
-        &["rate", "--rate", "50", "--max-in-flight", "2", "--duration", "1s", "--warmup", "0s", "--timeout", "10s"],
-    )
-    .await;
+    let o = run(&conn, &["rate", "--rate", "50", "--max-in-flight", "2", "--duration", "1s", "--warmup", "0s", "--timeout", "10s"]).await;
     no_errors(&o);
     assert_eq!(o.report.model, "tacsushi-reference-tiny-slow");
     let l = &o.report.levels[0];
@@ -319,40 +345,18 @@ async fn every_mode_replays_a_recorded_rollout() {
     let obs = replay.observation(0, 3);
     assert_eq!((obs.joint_positions.len(), obs.tactile.len()), (16, 3 * 204));
     let img = &obs.images[0];
-    assert_eq!(
-        (img.camera.as_str(), img.width, img.height),
-        ("workspace", spec.cameras[0].width, spec.cameras[0].height)
-    );
+    assert_eq!((img.camera.as_str(), img.width, img.height), ("workspace", spec.cameras[0].width, spec.cameras[0].height));
     assert_eq!(img.encoding, tacsushi_client::proto::ImageEncoding::Jpeg as i32);
     assert_eq!(&img.data[..2], &[0xFF, 0xD8], "JPEG bytes as recorded");
     // Looping, in order.
     assert_eq!(replay.observation(replay.requests() as u64, 3).joint_positions, obs.joint_positions);
 
-    let o = run(
-        &conn,
-        &["rate", "--replay", file, "--rate", "40", "--duration", "500ms", "--warmup", "0s", "--timeout", "5s"],
-    )
-    .await;
+    let o = run(&conn, &["rate", "--replay", file, "--rate", "40", "--duration", "500ms", "--warmup", "0s", "--timeout", "5s"]).await;
     no_errors(&o);
     assert_eq!((o.report.levels[0].requests, o.report.levels[0].ok), (20, 20));
 
-    let o = run(
-        &conn,
-        &[
-            "concurrency",
-            "--replay",
-            file,
-            "--levels",
-            "2",
-            "--window",
-            "200ms",
-            "--max-windows",
-            "2",
-            "--warmup",
-            "0s",
-        ],
-    )
-    .await;
+    let o =
+        run(&conn, &["concurrency", "--replay", file, "--levels", "2", "--window", "200ms", "--max-windows", "2", "--warmup", "0s"]).await;
     no_errors(&o);
     assert!(o.report.levels[0].ok > 0);
 
@@ -407,13 +411,8 @@ async fn every_mode_replays_a_recorded_rollout() {
 /// Writes a small recording with the executor's recorder: `ticks` samples of
 /// `channels` tactile values, and a frame of each camera every 10 ticks.
 fn write_recording(path: &std::path::Path, channels: Option<usize>, cameras: &[(&str, u32, u32)], ticks: u64) {
-    let mut rec = tacsushi_executor::record::Recorder::create(
-        path,
-        &serde_json::json!({"instruction": "press the rice"}),
-        "m",
-        "h",
-    )
-    .unwrap();
+    let mut rec =
+        tacsushi_executor::record::Recorder::create(path, &serde_json::json!({"instruction": "press the rice"}), "m", "h").unwrap();
     for tick in 0..ticks {
         let t = std::time::Duration::from_millis(10 * tick);
         rec.joints(t, &[0.1; 16], &[]).unwrap();
@@ -438,17 +437,8 @@ async fn a_recording_that_does_not_fit_is_one_clear_error() {
     let dir = tempfile::tempdir().unwrap();
     let error = |name: &str| {
         let path = dir.path().join(name);
-        let cmd = bench::parse_command([
-            "rate",
-            "--replay",
-            path.to_str().unwrap(),
-            "--rate",
-            "10",
-            "--duration",
-            "100ms",
-            "--quiet",
-        ])
-        .unwrap();
+        let cmd =
+            bench::parse_command(["rate", "--replay", path.to_str().unwrap(), "--rate", "10", "--duration", "100ms", "--quiet"]).unwrap();
         (path, cmd)
     };
 
@@ -463,24 +453,14 @@ async fn a_recording_that_does_not_fit_is_one_clear_error() {
     // (file, tactile channels, cameras (name, width, height), what the error must say)
     type Case<'a> = (&'a str, Option<usize>, Vec<(&'a str, u32, u32)>, &'a [&'a str]);
     let cases: [Case; 4] = [
-        (
-            "no-tactile.mcap",
-            None,
-            vec![("workspace", w, h)],
-            &["no /hand/tactile messages", "/hand/joints (20)", "tacsushi-executor run"],
-        ),
+        ("no-tactile.mcap", None, vec![("workspace", w, h)], &["no /hand/tactile messages", "/hand/joints (20)", "tacsushi-executor run"]),
         (
             "wrong-camera.mcap",
             Some(204),
             vec![("top", w, h)],
             &["camera 'workspace'", "no /camera/workspace frames", "cameras recorded: top"],
         ),
-        (
-            "wrong-size.mcap",
-            Some(204),
-            vec![("workspace", w / 2, h / 2)],
-            &["frame 0 is", "expects camera 'workspace' at"],
-        ),
+        ("wrong-size.mcap", Some(204), vec![("workspace", w / 2, h / 2)], &["frame 0 is", "expects camera 'workspace' at"]),
         ("wrong-channels.mcap", Some(100), vec![("workspace", w, h)], &["has 100 channels", "expects 204"]),
     ];
     for (name, channels, cameras, wants) in cases {

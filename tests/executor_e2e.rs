@@ -16,9 +16,7 @@ use tacsushi_model::WorkerConfig;
 use tacsushi_proto::v1::policy_server::{Policy, PolicyServer};
 use tacsushi_proto::v1::session_request::Message as In;
 use tacsushi_proto::v1::session_response::Message as Out;
-use tacsushi_proto::v1::{
-    Chunk, GetSpecRequest, ModelSpec, PredictRequest, SessionReady, SessionRequest, SessionResponse, StageDurations,
-};
+use tacsushi_proto::v1::{Chunk, GetSpecRequest, ModelSpec, PredictRequest, SessionReady, SessionRequest, SessionResponse, StageDurations};
 use tacsushi_tests::{package, server_options, start_server, url, wait_serving};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -48,8 +46,8 @@ fn spawn_rollout(config: RunConfig) -> std::thread::JoinHandle<(RunSummary, [f64
         let world = hand.world();
         let driver: Box<dyn HandDriver> = Box::new(hand);
         let camera: Box<dyn Camera> = Box::new(camera);
-        let summary = control::run(config, driver, camera, Arc::new(AtomicBool::new(false)), None)
-            .unwrap_or_else(|e| panic!("rollout failed: {e}"));
+        let summary =
+            control::run(config, driver, camera, Arc::new(AtomicBool::new(false)), None).unwrap_or_else(|e| panic!("rollout failed: {e}"));
         let last = world.lock().expect("sim world").targets();
         (summary, last)
     })

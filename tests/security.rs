@@ -8,18 +8,11 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
 
-use rcgen::{
-    BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair,
-    KeyUsagePurpose,
-};
+use rcgen::{BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair, KeyUsagePurpose};
 use tacsushi_client::proto::ModelSpec;
-use tacsushi_client::{
-    BearerAuth, ClientError, ClientIdentity, ConnectOptions, PayloadGenerator, PolicyConnection,
-};
+use tacsushi_client::{BearerAuth, ClientError, ClientIdentity, ConnectOptions, PayloadGenerator, PolicyConnection};
 use tacsushi_model::WorkerConfig;
-use tacsushi_server::security::{
-    BearerToken, SecurityError, TlsOptions, Transport, check_exposure,
-};
+use tacsushi_server::security::{BearerToken, SecurityError, TlsOptions, Transport, check_exposure};
 use tacsushi_server::{RunningServer, SecurityOptions};
 use tacsushi_tests::{server_options, start_server, url, wait_serving};
 use tonic::Code;
@@ -27,12 +20,7 @@ use tonic::Code;
 const TOKEN: &str = "correct-horse-battery-staple";
 
 fn workers() -> WorkerConfig {
-    WorkerConfig {
-        workers: 1,
-        max_batch: 8,
-        queue_capacity: 64,
-        ..WorkerConfig::default()
-    }
+    WorkerConfig { workers: 1, max_batch: 8, queue_capacity: 64, ..WorkerConfig::default() }
 }
 
 /// A test CA, a server certificate for 127.0.0.1 and localhost, a client
@@ -52,23 +40,14 @@ fn new_ca(name: &str) -> (String, Issuer<'static, KeyPair>) {
     let mut params = CertificateParams::new(Vec::<String>::new()).unwrap();
     params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
     params.distinguished_name.push(DnType::CommonName, name);
-    params.key_usages = vec![
-        KeyUsagePurpose::KeyCertSign,
-        KeyUsagePurpose::CrlSign,
-        KeyUsagePurpose::DigitalSignature,
-    ];
+    params.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign, KeyUsagePurpose::DigitalSignature];
     let key = KeyPair::generate().unwrap();
     let cert = params.self_signed(&key).unwrap();
     (cert.pem(), Issuer::new(params, key))
 }
 
-fn new_leaf(
-    issuer: &Issuer<'static, KeyPair>,
-    names: &[&str],
-    usage: ExtendedKeyUsagePurpose,
-) -> (String, String) {
-    let mut params =
-        CertificateParams::new(names.iter().map(|n| n.to_string()).collect::<Vec<_>>()).unwrap();
+fn new_leaf(issuer: &Issuer<'static, KeyPair>, names: &[&str], usage: ExtendedKeyUsagePurpose) -> (String, String) {
+    let mut params = CertificateParams::new(names.iter().map(|n| n.to_string()).collect::<Vec<_>>()).unwrap();
     params.distinguished_name.push(DnType::CommonName, names[0]);
     params.key_usages = vec![KeyUsagePurpose::DigitalSignature];
     params.extended_key_usages = vec![usage];
@@ -80,29 +59,11 @@ fn new_leaf(
 
 fn pki() -> Pki {
     let (ca, issuer) = new_ca("TacSushi test CA");
-    let (server_cert, server_key) = new_leaf(
-        &issuer,
-        &["localhost", "127.0.0.1"],
-        ExtendedKeyUsagePurpose::ServerAuth,
-    );
-    let (client_cert, client_key) =
-        new_leaf(&issuer, &["robot-1"], ExtendedKeyUsagePurpose::ClientAuth);
+    let (server_cert, server_key) = new_leaf(&issuer, &["localhost", "127.0.0.1"], ExtendedKeyUsagePurpose::ServerAuth);
+    let (client_cert, client_key) = new_leaf(&issuer, &["robot-1"], ExtendedKeyUsagePurpose::ClientAuth);
     let (rogue_ca, rogue_issuer) = new_ca("Rogue CA");
-    let (rogue_cert, rogue_key) = new_leaf(
-        &rogue_issuer,
-        &["intruder"],
-        ExtendedKeyUsagePurpose::ClientAuth,
-    );
-    Pki {
-        ca,
-        server_cert,
-        server_key,
-        client_cert,
-        client_key,
-        rogue_ca,
-        rogue_cert,
-        rogue_key,
-    }
+    let (rogue_cert, rogue_key) = new_leaf(&rogue_issuer, &["intruder"], ExtendedKeyUsagePurpose::ClientAuth);
+    Pki { ca, server_cert, server_key, client_cert, client_key, rogue_ca, rogue_cert, rogue_key }
 }
 
 async fn start_secured(security: SecurityOptions) -> RunningServer {
@@ -119,10 +80,8 @@ fn tls(ca: &str, identity: Option<(&str, &str)>, server_name: Option<&str>) -> C
     ConnectOptions {
         tls: Some(tacsushi_client::TlsOptions {
             ca_pem: ca.as_bytes().to_vec(),
-            client_identity: identity.map(|(cert, key)| ClientIdentity {
-                cert_pem: cert.as_bytes().to_vec(),
-                key_pem: key.as_bytes().to_vec(),
-            }),
+            client_identity: identity
+                .map(|(cert, key)| ClientIdentity { cert_pem: cert.as_bytes().to_vec(), key_pem: key.as_bytes().to_vec() }),
             server_name: server_name.map(str::to_owned),
         }),
         connect_timeout: Duration::from_secs(5),
@@ -131,10 +90,7 @@ fn tls(ca: &str, identity: Option<(&str, &str)>, server_name: Option<&str>) -> C
 }
 
 /// Connects and makes the first call (GetSpec).
-async fn first_call(
-    url: &str,
-    opts: ConnectOptions,
-) -> Result<(PolicyConnection, Arc<ModelSpec>), ClientError> {
+async fn first_call(url: &str, opts: ConnectOptions) -> Result<(PolicyConnection, Arc<ModelSpec>), ClientError> {
     let conn = PolicyConnection::connect(url, opts).await?;
     let spec = conn.spec().await?;
     Ok((conn, spec))
@@ -147,9 +103,7 @@ async fn ready(url: &str, opts: ConnectOptions) -> (PolicyConnection, Arc<ModelS
     loop {
         match first_call(url, opts.clone()).await {
             Ok(ok) => return ok,
-            Err(e)
-                if e.code() == Some(Code::Unavailable) && std::time::Instant::now() < deadline =>
-            {
+            Err(e) if e.code() == Some(Code::Unavailable) && std::time::Instant::now() < deadline => {
                 tokio::time::sleep(Duration::from_millis(20)).await;
             }
             Err(e) => panic!("{url}: {e}"),
@@ -160,30 +114,15 @@ async fn ready(url: &str, opts: ConnectOptions) -> (PolicyConnection, Arc<ModelS
 /// One Predict through the client library (which checks the chunk's shape and step).
 async fn predict_once(conn: &PolicyConnection, spec: &Arc<ModelSpec>) {
     let obs = PayloadGenerator::new(spec.clone(), 7).observation(3, 2);
-    let chunk = conn
-        .predict(obs, Some(Duration::from_secs(10)))
-        .await
-        .unwrap_or_else(|e| panic!("predict: {e}"));
+    let chunk = conn.predict(obs, Some(Duration::from_secs(10))).await.unwrap_or_else(|e| panic!("predict: {e}"));
     assert_eq!(chunk.step_index, 3);
 }
 
-fn assert_unauthenticated(
-    result: Result<(PolicyConnection, Arc<ModelSpec>), ClientError>,
-    wanted: &str,
-) {
+fn assert_unauthenticated(result: Result<(PolicyConnection, Arc<ModelSpec>), ClientError>, wanted: &str) {
     match result {
-        Err(ClientError::Status {
-            code: Code::Unauthenticated,
-            message,
-        }) => {
-            assert!(
-                message.contains(wanted),
-                "message {message:?} should contain {wanted:?}"
-            );
-            assert!(
-                !message.contains(TOKEN),
-                "the token must never be echoed: {message:?}"
-            );
+        Err(ClientError::Status { code: Code::Unauthenticated, message }) => {
+            assert!(message.contains(wanted), "message {message:?} should contain {wanted:?}");
+            assert!(!message.contains(TOKEN), "the token must never be echoed: {message:?}");
         }
         Err(other) => panic!("expected UNAUTHENTICATED, got {other}"),
         Ok(_) => panic!("expected UNAUTHENTICATED, the call succeeded"),
@@ -191,17 +130,11 @@ fn assert_unauthenticated(
 }
 
 fn with_token(token: &str) -> ConnectOptions {
-    ConnectOptions {
-        token: Some(token.to_owned()),
-        ..ConnectOptions::default()
-    }
+    ConnectOptions { token: Some(token.to_owned()), ..ConnectOptions::default() }
 }
 
 fn token_security() -> SecurityOptions {
-    SecurityOptions {
-        token: Some(BearerToken::new(TOKEN, "test").unwrap()),
-        ..SecurityOptions::default()
-    }
+    SecurityOptions { token: Some(BearerToken::new(TOKEN, "test").unwrap()), ..SecurityOptions::default() }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -211,198 +144,95 @@ async fn the_token_guards_policy_and_reflection_but_not_health() {
     wait_serving(&server).await;
     let url = url(&server);
 
-    assert_unauthenticated(
-        first_call(&url, ConnectOptions::default()).await,
-        "missing `authorization`",
-    );
-    assert_unauthenticated(
-        first_call(&url, with_token("guess")).await,
-        "does not match",
-    );
-    assert_unauthenticated(
-        first_call(&url, with_token(&format!("{TOKEN}x"))).await,
-        "does not match",
-    );
+    assert_unauthenticated(first_call(&url, ConnectOptions::default()).await, "missing `authorization`");
+    assert_unauthenticated(first_call(&url, with_token("guess")).await, "does not match");
+    assert_unauthenticated(first_call(&url, with_token(&format!("{TOKEN}x"))).await, "does not match");
 
-    let (conn, spec) = first_call(&url, with_token(TOKEN))
-        .await
-        .unwrap_or_else(|e| panic!("{e}"));
+    let (conn, spec) = first_call(&url, with_token(TOKEN)).await.unwrap_or_else(|e| panic!("{e}"));
     assert_eq!(spec.model_id, "tacsushi-reference-tiny");
     predict_once(&conn, &spec).await;
     // The Session stream goes through the same check.
     let names = spec.actuators.iter().map(|a| a.name.clone()).collect();
-    let session = conn
-        .open_session("shape the rice ball", names)
-        .await
-        .unwrap_or_else(|e| panic!("{e}"));
+    let session = conn.open_session("shape the rice ball", names).await.unwrap_or_else(|e| panic!("{e}"));
     session.close().await.unwrap();
-    let anonymous = PolicyConnection::connect(&url, ConnectOptions::default())
-        .await
-        .unwrap();
-    let err = anonymous
-        .open_session("shape the rice ball", vec![])
-        .await
-        .unwrap_err();
+    let anonymous = PolicyConnection::connect(&url, ConnectOptions::default()).await.unwrap();
+    let err = anonymous.open_session("shape the rice ball", vec![]).await.unwrap_err();
     assert_eq!(err.code(), Some(Code::Unauthenticated), "{err}");
 
     // Reflection: refused without the token, answered with it.
     use tonic_reflection::pb::v1::ServerReflectionRequest;
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
     use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
-    let channel = tonic::transport::Endpoint::from_shared(url.clone())
-        .unwrap()
-        .connect()
-        .await
-        .unwrap();
-    let list = || ServerReflectionRequest {
-        host: String::new(),
-        message_request: Some(MessageRequest::ListServices(String::new())),
-    };
+    let channel = tonic::transport::Endpoint::from_shared(url.clone()).unwrap().connect().await.unwrap();
+    let list = || ServerReflectionRequest { host: String::new(), message_request: Some(MessageRequest::ListServices(String::new())) };
     let mut open = ServerReflectionClient::new(channel.clone());
-    let status = open
-        .server_reflection_info(tokio_stream::iter([list()]))
-        .await
-        .unwrap_err();
+    let status = open.server_reflection_info(tokio_stream::iter([list()])).await.unwrap_err();
     assert_eq!(status.code(), Code::Unauthenticated, "{status:?}");
-    let mut authed = ServerReflectionClient::with_interceptor(
-        channel.clone(),
-        BearerAuth::new(Some(TOKEN)).unwrap(),
-    );
-    let mut replies = authed
-        .server_reflection_info(tokio_stream::iter([list()]))
-        .await
-        .unwrap()
-        .into_inner();
+    let mut authed = ServerReflectionClient::with_interceptor(channel.clone(), BearerAuth::new(Some(TOKEN)).unwrap());
+    let mut replies = authed.server_reflection_info(tokio_stream::iter([list()])).await.unwrap().into_inner();
     assert!(replies.message().await.unwrap().is_some());
 
     // Health, explicitly: SERVING without credentials.
     let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
-    let reply = health
-        .check(tonic_health::pb::HealthCheckRequest {
-            service: tacsushi_server::SERVICE_NAME.into(),
-        })
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(
-        reply.status,
-        tonic_health::pb::health_check_response::ServingStatus::Serving as i32
-    );
+    let reply =
+        health.check(tonic_health::pb::HealthCheckRequest { service: tacsushi_server::SERVICE_NAME.into() }).await.unwrap().into_inner();
+    assert_eq!(reply.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
     server.stop().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tls_serves_the_client_library_and_refuses_plain_text() {
     let pki = pki();
-    let tls_options =
-        TlsOptions::from_pem(pki.server_cert.as_str(), pki.server_key.as_str(), None).unwrap();
-    let server = start_secured(SecurityOptions {
-        tls: Some(tls_options),
-        ..SecurityOptions::default()
-    })
-    .await;
+    let tls_options = TlsOptions::from_pem(pki.server_cert.as_str(), pki.server_key.as_str(), None).unwrap();
+    let server = start_secured(SecurityOptions { tls: Some(tls_options), ..SecurityOptions::default() }).await;
     let https = https(&server);
 
     // By IP (SAN 127.0.0.1), and by name with the override (SAN localhost).
     let (conn, spec) = ready(&https, tls(&pki.ca, None, None)).await;
     predict_once(&conn, &spec).await;
-    let (conn, spec) = first_call(&https, tls(&pki.ca, None, Some("localhost")))
-        .await
-        .unwrap_or_else(|e| panic!("{e}"));
+    let (conn, spec) = first_call(&https, tls(&pki.ca, None, Some("localhost"))).await.unwrap_or_else(|e| panic!("{e}"));
     predict_once(&conn, &spec).await;
 
     // A name the certificate does not carry, and a CA that did not sign it.
-    let err = first_call(&https, tls(&pki.ca, None, Some("robot.example")))
-        .await
-        .unwrap_err();
-    assert!(
-        err.is_unavailable() && err.to_string().contains("not valid for name"),
-        "{err}"
-    );
-    let err = first_call(&https, tls(&pki.rogue_ca, None, None))
-        .await
-        .unwrap_err();
-    assert!(
-        err.is_unavailable() && err.to_string().contains("UnknownIssuer"),
-        "{err}"
-    );
+    let err = first_call(&https, tls(&pki.ca, None, Some("robot.example"))).await.unwrap_err();
+    assert!(err.is_unavailable() && err.to_string().contains("not valid for name"), "{err}");
+    let err = first_call(&https, tls(&pki.rogue_ca, None, None)).await.unwrap_err();
+    assert!(err.is_unavailable() && err.to_string().contains("UnknownIssuer"), "{err}");
 
     // A plain-text client gets nowhere.
-    let plain = ConnectOptions {
-        connect_timeout: Duration::from_secs(5),
-        ..ConnectOptions::default()
-    };
-    let err = tokio::time::timeout(Duration::from_secs(20), first_call(&url(&server), plain))
-        .await
-        .expect("bounded")
-        .unwrap_err();
+    let plain = ConnectOptions { connect_timeout: Duration::from_secs(5), ..ConnectOptions::default() };
+    let err = tokio::time::timeout(Duration::from_secs(20), first_call(&url(&server), plain)).await.expect("bounded").unwrap_err();
     assert!(err.is_unavailable() || err.code().is_some(), "{err}");
 
     // https:// without a CA, and TLS options with http://, are refused before connecting.
-    let err = PolicyConnection::connect(&https, ConnectOptions::default())
-        .await
-        .unwrap_err();
-    assert!(
-        matches!(err, ClientError::InvalidUrl { .. }) && err.to_string().contains("--tls-ca"),
-        "{err}"
-    );
-    let err = PolicyConnection::connect(&url(&server), tls(&pki.ca, None, None))
-        .await
-        .unwrap_err();
-    assert!(
-        matches!(err, ClientError::InvalidOptions(_)) && err.to_string().contains("https://"),
-        "{err}"
-    );
+    let err = PolicyConnection::connect(&https, ConnectOptions::default()).await.unwrap_err();
+    assert!(matches!(err, ClientError::InvalidUrl { .. }) && err.to_string().contains("--tls-ca"), "{err}");
+    let err = PolicyConnection::connect(&url(&server), tls(&pki.ca, None, None)).await.unwrap_err();
+    assert!(matches!(err, ClientError::InvalidOptions(_)) && err.to_string().contains("https://"), "{err}");
     server.stop().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn mutual_tls_requires_a_certificate_from_the_client_ca() {
     let pki = pki();
-    let tls_options = TlsOptions::from_pem(
-        pki.server_cert.as_str(),
-        pki.server_key.as_str(),
-        Some(pki.ca.as_bytes().to_vec()),
-    )
-    .unwrap();
+    let tls_options = TlsOptions::from_pem(pki.server_cert.as_str(), pki.server_key.as_str(), Some(pki.ca.as_bytes().to_vec())).unwrap();
     assert!(tls_options.is_mutual());
-    let server = start_secured(SecurityOptions {
-        tls: Some(tls_options),
-        ..SecurityOptions::default()
-    })
-    .await;
+    let server = start_secured(SecurityOptions { tls: Some(tls_options), ..SecurityOptions::default() }).await;
     let https = https(&server);
 
-    let (conn, spec) = ready(
-        &https,
-        tls(&pki.ca, Some((&pki.client_cert, &pki.client_key)), None),
-    )
-    .await;
+    let (conn, spec) = ready(&https, tls(&pki.ca, Some((&pki.client_cert, &pki.client_key)), None)).await;
     predict_once(&conn, &spec).await;
 
     // Without a certificate, or with one from another CA: the handshake fails
     // (with TLS 1.3 the client learns it on its first call).
-    for (what, identity) in [
-        ("no certificate", None),
-        (
-            "rogue certificate",
-            Some((pki.rogue_cert.as_str(), pki.rogue_key.as_str())),
-        ),
-    ] {
-        let result = tokio::time::timeout(
-            Duration::from_secs(20),
-            first_call(&https, tls(&pki.ca, identity, None)),
-        )
-        .await
-        .expect("bounded");
+    for (what, identity) in [("no certificate", None), ("rogue certificate", Some((pki.rogue_cert.as_str(), pki.rogue_key.as_str())))] {
+        let result =
+            tokio::time::timeout(Duration::from_secs(20), first_call(&https, tls(&pki.ca, identity, None))).await.expect("bounded");
         // The transport fails: refused connection, UNAVAILABLE, or the call
         // cancelled when the server's alert arrives mid-request.
         match result {
             Ok(_) => panic!("{what}: the server accepted the client"),
-            Err(err) => assert!(
-                err.is_unavailable() || matches!(err.code(), Some(Code::Unknown | Code::Cancelled)),
-                "{what}: {err}"
-            ),
+            Err(err) => assert!(err.is_unavailable() || matches!(err.code(), Some(Code::Unknown | Code::Cancelled)), "{what}: {err}"),
         }
     }
     server.stop().await.unwrap();
@@ -411,42 +241,21 @@ async fn mutual_tls_requires_a_certificate_from_the_client_ca() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tls_and_token_together() {
     let pki = pki();
-    let tls_options =
-        TlsOptions::from_pem(pki.server_cert.as_str(), pki.server_key.as_str(), None).unwrap();
-    let server = start_secured(SecurityOptions {
-        tls: Some(tls_options),
-        ..token_security()
-    })
-    .await;
+    let tls_options = TlsOptions::from_pem(pki.server_cert.as_str(), pki.server_key.as_str(), None).unwrap();
+    let server = start_secured(SecurityOptions { tls: Some(tls_options), ..token_security() }).await;
     let https = https(&server);
-    let with = ConnectOptions {
-        token: Some(TOKEN.into()),
-        ..tls(&pki.ca, None, None)
-    };
+    let with = ConnectOptions { token: Some(TOKEN.into()), ..tls(&pki.ca, None, None) };
     let (conn, spec) = ready(&https, with).await;
     predict_once(&conn, &spec).await;
-    assert_unauthenticated(
-        first_call(&https, tls(&pki.ca, None, None)).await,
-        "missing `authorization`",
-    );
+    assert_unauthenticated(first_call(&https, tls(&pki.ca, None, None)).await, "missing `authorization`");
     server.stop().await.unwrap();
 }
 
 #[test]
 fn exposure_rule() {
     use Transport::{MutualTls, Plain, Tls};
-    let loopback = [
-        "127.0.0.1:50051",
-        "127.8.9.10:1",
-        "[::1]:50051",
-        "[::ffff:127.0.0.1]:50051",
-    ];
-    let exposed = [
-        "0.0.0.0:50051",
-        "[::]:50051",
-        "192.168.1.5:50051",
-        "[2001:db8::1]:50051",
-    ];
+    let loopback = ["127.0.0.1:50051", "127.8.9.10:1", "[::1]:50051", "[::ffff:127.0.0.1]:50051"];
+    let exposed = ["0.0.0.0:50051", "[::]:50051", "192.168.1.5:50051", "[2001:db8::1]:50051"];
     // (transport, token, insecure) -> allowed on a non-loopback address
     let table = [
         (Plain, false, false, false),
@@ -461,36 +270,20 @@ fn exposure_rule() {
     for (transport, token, insecure, allowed_exposed) in table {
         for addr in loopback {
             let addr = addr.parse().unwrap();
-            assert!(
-                check_exposure(addr, transport, token, insecure).is_ok(),
-                "{addr} {transport:?} token={token} insecure={insecure}"
-            );
+            assert!(check_exposure(addr, transport, token, insecure).is_ok(), "{addr} {transport:?} token={token} insecure={insecure}");
         }
         for addr in exposed {
             let addr = addr.parse().unwrap();
             let result = check_exposure(addr, transport, token, insecure);
-            assert_eq!(
-                result.is_ok(),
-                allowed_exposed,
-                "{addr} {transport:?} token={token} insecure={insecure}: {result:?}"
-            );
+            assert_eq!(result.is_ok(), allowed_exposed, "{addr} {transport:?} token={token} insecure={insecure}: {result:?}");
             if let Err(e) = result {
                 let msg = e.to_string();
                 assert!(matches!(e, SecurityError::Exposed { .. }));
                 assert!(msg.contains(&addr.to_string()), "{msg}");
-                for fix in [
-                    "--listen 127.0.0.1",
-                    "--token-file",
-                    "--tls-client-ca",
-                    "--insecure",
-                ] {
+                for fix in ["--listen 127.0.0.1", "--token-file", "--tls-client-ca", "--insecure"] {
                     assert!(msg.contains(fix), "{msg} should name {fix}");
                 }
-                assert_eq!(
-                    msg.contains("TLS without --tls-client-ca"),
-                    transport == Tls,
-                    "{msg}"
-                );
+                assert_eq!(msg.contains("TLS without --tls-client-ca"), transport == Tls, "{msg}");
             }
         }
     }
@@ -508,21 +301,14 @@ fn bad_files_and_tokens_are_named_precisely() {
     let cert = write("server.pem", &pki.server_cert);
     let key = write("server.key", &pki.server_key);
     let garbage = write("garbage.pem", "this is not PEM\n");
-    let truncated = write(
-        "truncated.pem",
-        &pki.server_cert[..pki.server_cert.len() / 2],
-    );
+    let truncated = write("truncated.pem", &pki.server_cert[..pki.server_cert.len() / 2]);
     let other_key = write("client.key", &pki.client_key);
     let missing = dir.path().join("missing.pem");
 
     assert!(TlsOptions::from_files(&cert, &key, None).is_ok());
     let msg = |r: Result<TlsOptions, SecurityError>| r.unwrap_err().to_string();
     let shows = |m: &str, flag: &str, path: &Path| {
-        assert!(
-            m.contains(&format!("{flag} file {}", path.display())),
-            "{m} should name {flag} and {}",
-            path.display()
-        );
+        assert!(m.contains(&format!("{flag} file {}", path.display())), "{m} should name {flag} and {}", path.display());
         assert!(!m.contains('\n'), "one line: {m}");
     };
     let m = msg(TlsOptions::from_files(&garbage, &key, None));
@@ -537,57 +323,25 @@ fn bad_files_and_tokens_are_named_precisely() {
     let m = msg(TlsOptions::from_files(&cert, &key, Some(&garbage)));
     shows(&m, "--tls-client-ca", &garbage);
     let m = msg(TlsOptions::from_files(&missing, &key, None));
-    assert!(
-        m.starts_with(&format!(
-            "cannot read --tls-cert file {}",
-            missing.display()
-        )),
-        "{m}"
-    );
+    assert!(m.starts_with(&format!("cannot read --tls-cert file {}", missing.display())), "{m}");
     // A key that does not belong to the certificate.
     let m = msg(TlsOptions::from_files(&cert, &other_key, None));
-    assert!(
-        m.contains("--tls-cert") && m.contains("--tls-key") && m.contains("does not belong"),
-        "{m}"
-    );
+    assert!(m.contains("--tls-cert") && m.contains("--tls-key") && m.contains("does not belong"), "{m}");
 
     let empty = write("empty.token", " \n");
     let err = BearerToken::from_file(&empty).unwrap_err().to_string();
-    assert!(
-        err.contains("--token-file") && err.contains("empty"),
-        "{err}"
-    );
-    let err = BearerToken::from_file_or_env(None, Some(""))
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains("TACSUSHI_TOKEN") && err.contains("empty"),
-        "{err}"
-    );
+    assert!(err.contains("--token-file") && err.contains("empty"), "{err}");
+    let err = BearerToken::from_file_or_env(None, Some("")).unwrap_err().to_string();
+    assert!(err.contains("TACSUSHI_TOKEN") && err.contains("empty"), "{err}");
     let good = write("good.token", &format!("{TOKEN}\n"));
-    assert!(
-        BearerToken::from_file_or_env(Some(&good), None)
-            .unwrap()
-            .is_some()
-    );
-    let err = BearerToken::from_file_or_env(Some(&good), Some(TOKEN))
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains("--token-file") && err.contains("TACSUSHI_TOKEN") && !err.contains(TOKEN),
-        "{err}"
-    );
+    assert!(BearerToken::from_file_or_env(Some(&good), None).unwrap().is_some());
+    let err = BearerToken::from_file_or_env(Some(&good), Some(TOKEN)).unwrap_err().to_string();
+    assert!(err.contains("--token-file") && err.contains("TACSUSHI_TOKEN") && !err.contains(TOKEN), "{err}");
 
     // The client's flags report their files the same way.
-    let args = tacsushi_client::ConnectArgs {
-        tls_ca: Some(garbage.clone()),
-        ..Default::default()
-    };
+    let args = tacsushi_client::ConnectArgs { tls_ca: Some(garbage.clone()), ..Default::default() };
     let err = args.to_options().unwrap_err().to_string();
-    assert!(
-        err.contains(&format!("--tls-ca file {}", garbage.display())),
-        "{err}"
-    );
+    assert!(err.contains(&format!("--tls-ca file {}", garbage.display())), "{err}");
     let args = tacsushi_client::ConnectArgs {
         tls_ca: Some(cert.clone()),
         tls_cert: Some(cert.clone()),
@@ -595,9 +349,6 @@ fn bad_files_and_tokens_are_named_precisely() {
         ..Default::default()
     };
     let err = args.to_options().unwrap_err().to_string();
-    assert!(
-        err.contains(&format!("--tls-key file {}", garbage.display())),
-        "{err}"
-    );
+    assert!(err.contains(&format!("--tls-key file {}", garbage.display())), "{err}");
     let _ = std::fs::remove_file(truncated);
 }

@@ -45,10 +45,7 @@ async fn get_spec_describes_the_package() {
     assert_eq!(spec.model_hash.len(), 64);
     assert_eq!((spec.horizon, spec.action_dim), (16, 13));
     let actuators: Vec<&str> = spec.actuators.iter().map(|a| a.name.as_str()).collect();
-    assert_eq!(
-        actuators,
-        ["FFJ0", "FFJ3", "FFJ4", "MFJ0", "MFJ3", "MFJ4", "RFJ0", "RFJ3", "RFJ4", "THJ1", "THJ2", "THJ4", "THJ5"]
-    );
+    assert_eq!(actuators, ["FFJ0", "FFJ3", "FFJ4", "MFJ0", "MFJ3", "MFJ4", "RFJ0", "RFJ3", "RFJ4", "THJ1", "THJ2", "THJ4", "THJ5"]);
     let ffj0 = &spec.actuators[0];
     assert!((ffj0.lower - 0.0).abs() < 1e-9 && (ffj0.upper - std::f64::consts::PI).abs() < 1e-6);
     assert_eq!(spec.joint_names.len(), 16);
@@ -108,27 +105,56 @@ fn rgb(spec: &ModelSpec, w: u32, h: u32, len: usize) -> Image {
 
 fn bad_cases() -> Vec<Case> {
     vec![
-        Case { name: "15 joints", field: "observation.joint_positions", mutate: |o, _| { o.joint_positions.pop(); } },
+        Case {
+            name: "15 joints",
+            field: "observation.joint_positions",
+            mutate: |o, _| {
+                o.joint_positions.pop();
+            },
+        },
         Case { name: "NaN joint", field: "observation.joint_positions[3]", mutate: |o, _| o.joint_positions[3] = f32::NAN },
-        Case { name: "tactile not a multiple of 204", field: "observation.tactile", mutate: |o, _| { o.tactile.pop(); } },
+        Case {
+            name: "tactile not a multiple of 204",
+            field: "observation.tactile",
+            mutate: |o, _| {
+                o.tactile.pop();
+            },
+        },
         Case { name: "no tactile", field: "observation.tactile", mutate: |o, _| o.tactile.clear() },
         Case { name: "more tactile samples than the window", field: "observation.tactile", mutate: |o, _| o.tactile = vec![0.0; 204 * 9] },
         Case { name: "infinite tactile", field: "observation.tactile[100]", mutate: |o, _| o.tactile[100] = f32::INFINITY },
         Case { name: "no image", field: "observation.images", mutate: |o, _| o.images.clear() },
-        Case { name: "two images", field: "observation.images", mutate: |o, _| { let i = o.images[0].clone(); o.images.push(i); } },
+        Case {
+            name: "two images",
+            field: "observation.images",
+            mutate: |o, _| {
+                let i = o.images[0].clone();
+                o.images.push(i);
+            },
+        },
         Case { name: "unknown camera", field: "observation.images[0].camera", mutate: |o, _| o.images[0].camera = "front".into() },
-        Case { name: "RGB8 of the wrong size", field: "observation.images[0].width", mutate: |o, s| o.images[0] = rgb(s, 64, 64, 64 * 64 * 3) },
+        Case {
+            name: "RGB8 of the wrong size",
+            field: "observation.images[0].width",
+            mutate: |o, s| o.images[0] = rgb(s, 64, 64, 64 * 64 * 3),
+        },
         Case { name: "RGB8 with too few bytes", field: "observation.images[0].data", mutate: |o, s| o.images[0] = rgb(s, 128, 96, 100) },
         Case { name: "unspecified encoding", field: "observation.images[0].encoding", mutate: |o, _| o.images[0].encoding = 0 },
         Case {
             name: "JPEG that is not a JPEG",
             field: "observation.images[0].data",
-            mutate: |o, _| { o.images[0].encoding = ImageEncoding::Jpeg as i32; o.images[0].data = b"GIF89a....".to_vec(); },
+            mutate: |o, _| {
+                o.images[0].encoding = ImageEncoding::Jpeg as i32;
+                o.images[0].data = b"GIF89a....".to_vec();
+            },
         },
         Case {
             name: "oversized encoded image",
             field: "observation.images[0].data",
-            mutate: |o, _| { o.images[0].encoding = ImageEncoding::Png as i32; o.images[0].data = vec![0; 1 << 20]; },
+            mutate: |o, _| {
+                o.images[0].encoding = ImageEncoding::Png as i32;
+                o.images[0].data = vec![0; 1 << 20];
+            },
         },
         Case { name: "empty instruction", field: "observation.instruction", mutate: |o, _| o.instruction = "  ".into() },
         Case { name: "instruction too long", field: "observation.instruction", mutate: |o, _| o.instruction = "rice ".repeat(103) },
@@ -189,10 +215,7 @@ impl RawSession {
 }
 
 fn session_open(spec: &ModelSpec) -> SessionOpen {
-    SessionOpen {
-        instruction: "shape the rice ball".into(),
-        actuator_names: spec.actuators.iter().map(|a| a.name.clone()).collect(),
-    }
+    SessionOpen { instruction: "shape the rice ball".into(), actuator_names: spec.actuators.iter().map(|a| a.name.clone()).collect() }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -323,10 +346,10 @@ async fn health_is_not_serving_until_warm_up_has_run() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn reflection_lists_the_policy_and_health_services() {
+    use tonic_reflection::pb::v1::ServerReflectionRequest;
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
     use tonic_reflection::pb::v1::server_reflection_request::MessageRequest;
     use tonic_reflection::pb::v1::server_reflection_response::MessageResponse;
-    use tonic_reflection::pb::v1::ServerReflectionRequest;
     let (server, _client) = serve_and_connect("tiny", workers()).await;
     let channel = tonic::transport::Endpoint::from_shared(url(&server)).unwrap().connect().await.unwrap();
     let mut reflection = ServerReflectionClient::new(channel);

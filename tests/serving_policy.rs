@@ -187,9 +187,9 @@ async fn session_chunk_requests_past_their_deadline_are_refused_and_the_session_
     let channel = tonic::transport::Endpoint::from_shared(url(&server)).unwrap().connect().await.unwrap();
     let mut raw = tacsushi_proto::v1::policy_client::PolicyClient::new(channel);
     let (tx, rx) = tokio::sync::mpsc::channel(8);
+    use tacsushi_proto::v1::SessionRequest;
     use tacsushi_proto::v1::session_request::Message as In;
     use tacsushi_proto::v1::session_response::Message as Out;
-    use tacsushi_proto::v1::SessionRequest;
     let send = |m: In| {
         let tx = tx.clone();
         async move { tx.send(SessionRequest { message: Some(m) }).await.unwrap() }

@@ -124,11 +124,7 @@ impl TlsOptions {
     /// Reads the CA certificate(s) and, for mutual TLS, the client
     /// certificate and key. Errors ([`ClientError::InvalidOptions`]) name the
     /// file and the `--tls-ca`, `--tls-cert` or `--tls-key` flag.
-    pub fn from_files(
-        ca: &Path,
-        client: Option<(&Path, &Path)>,
-        server_name: Option<String>,
-    ) -> Result<Self> {
+    pub fn from_files(ca: &Path, client: Option<(&Path, &Path)>, server_name: Option<String>) -> Result<Self> {
         let ca_pem = read_pem_file("--tls-ca", ca)?;
         check_certificates(&ca_pem, &origin("--tls-ca", ca))?;
         let client_identity = match client {
@@ -141,11 +137,7 @@ impl TlsOptions {
                 Some(ClientIdentity { cert_pem, key_pem })
             }
         };
-        Ok(TlsOptions {
-            ca_pem,
-            client_identity,
-            server_name,
-        })
+        Ok(TlsOptions { ca_pem, client_identity, server_name })
     }
 
     /// tonic's configuration, after checking the PEM content.
@@ -169,9 +161,7 @@ fn origin(flag: &str, path: &Path) -> String {
 }
 
 fn read_pem_file(flag: &str, path: &Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|e| {
-        ClientError::InvalidOptions(format!("cannot read {}: {e}", origin(flag, path)))
-    })
+    std::fs::read(path).map_err(|e| ClientError::InvalidOptions(format!("cannot read {}: {e}", origin(flag, path))))
 }
 
 fn check_certificates(pem_bytes: &[u8], origin: &str) -> Result<()> {
@@ -187,9 +177,7 @@ fn check_certificates(pem_bytes: &[u8], origin: &str) -> Result<()> {
 }
 
 fn check_key(pem_bytes: &[u8], origin: &str) -> Result<()> {
-    PrivateKeyDer::from_pem_slice(pem_bytes)
-        .map(|_| ())
-        .map_err(|e| pem_error(origin, e, "PRIVATE KEY"))
+    PrivateKeyDer::from_pem_slice(pem_bytes).map(|_| ()).map_err(|e| pem_error(origin, e, "PRIVATE KEY"))
 }
 
 fn pem_error(origin: &str, error: pem::Error, wanted: &str) -> ClientError {
@@ -197,14 +185,8 @@ fn pem_error(origin: &str, error: pem::Error, wanted: &str) -> ClientError {
         pem::Error::NoItemsFound => {
             format!("no PEM `{wanted}` block found (expected `-----BEGIN {wanted}-----`)")
         }
-        pem::Error::MissingSectionEnd { end_marker } => format!(
-            "invalid PEM: missing `{}`",
-            String::from_utf8_lossy(&end_marker).trim()
-        ),
-        pem::Error::IllegalSectionStart { line } => format!(
-            "invalid PEM: malformed line `{}`",
-            String::from_utf8_lossy(&line).trim()
-        ),
+        pem::Error::MissingSectionEnd { end_marker } => format!("invalid PEM: missing `{}`", String::from_utf8_lossy(&end_marker).trim()),
+        pem::Error::IllegalSectionStart { line } => format!("invalid PEM: malformed line `{}`", String::from_utf8_lossy(&line).trim()),
         pem::Error::Base64Decode(e) => format!("invalid PEM: bad base64 ({e})"),
         other => format!("invalid PEM: {other}"),
     };
@@ -227,12 +209,9 @@ impl BearerAuth {
         let header = match token {
             None => None,
             Some(t) => {
-                let mut value: MetadataValue<Ascii> =
-                    format!("Bearer {t}").try_into().map_err(|_| {
-                        ClientError::InvalidOptions(
-                            "token contains characters not allowed in an HTTP header".to_owned(),
-                        )
-                    })?;
+                let mut value: MetadataValue<Ascii> = format!("Bearer {t}")
+                    .try_into()
+                    .map_err(|_| ClientError::InvalidOptions("token contains characters not allowed in an HTTP header".to_owned()))?;
                 value.set_sensitive(true);
                 Some(value)
             }
@@ -242,14 +221,9 @@ impl BearerAuth {
 }
 
 impl Interceptor for BearerAuth {
-    fn call(
-        &mut self,
-        mut request: tonic::Request<()>,
-    ) -> std::result::Result<tonic::Request<()>, tonic::Status> {
+    fn call(&mut self, mut request: tonic::Request<()>) -> std::result::Result<tonic::Request<()>, tonic::Status> {
         if let Some(value) = &self.header {
-            request
-                .metadata_mut()
-                .insert("authorization", value.clone());
+            request.metadata_mut().insert("authorization", value.clone());
         }
         Ok(request)
     }
@@ -288,20 +262,12 @@ impl PolicyConnection {
         let channel = match tokio::time::timeout(opts.connect_timeout, endpoint.connect()).await {
             Ok(Ok(channel)) => channel,
             Ok(Err(source)) => {
-                return Err(ClientError::Connect {
-                    url: url.to_owned(),
-                    source: Box::new(source),
-                });
+                return Err(ClientError::Connect { url: url.to_owned(), source: Box::new(source) });
             }
             Err(_elapsed) => {
-                let source: BoxError = Box::new(std::io::Error::new(
-                    std::io::ErrorKind::TimedOut,
-                    format!("no connection within {:?}", opts.connect_timeout),
-                ));
-                return Err(ClientError::Connect {
-                    url: url.to_owned(),
-                    source,
-                });
+                let source: BoxError =
+                    Box::new(std::io::Error::new(std::io::ErrorKind::TimedOut, format!("no connection within {:?}", opts.connect_timeout)));
+                return Err(ClientError::Connect { url: url.to_owned(), source });
             }
         };
         Self::from_channel(channel, url, &opts)
@@ -313,8 +279,7 @@ impl PolicyConnection {
     /// ignored; the token, receive limit and session settings apply.
     pub fn from_channel(channel: Channel, url: &str, opts: &ConnectOptions) -> Result<Self> {
         let auth = BearerAuth::new(opts.token.as_deref())?;
-        let client = PolicyClient::with_interceptor(channel, auth)
-            .max_decoding_message_size(opts.max_decode_bytes);
+        let client = PolicyClient::with_interceptor(channel, auth).max_decoding_message_size(opts.max_decode_bytes);
         Ok(PolicyConnection {
             client,
             url: Arc::from(url),
@@ -361,16 +326,10 @@ impl PolicyConnection {
     /// The reply is checked: its shape must match the spec ([`validate_chunk`])
     /// and its `step_index` must echo the observation's, else
     /// [`ClientError::Protocol`]. The first call also fetches the spec.
-    pub async fn predict(
-        &self,
-        observation: Observation,
-        timeout: Option<Duration>,
-    ) -> Result<Chunk> {
+    pub async fn predict(&self, observation: Observation, timeout: Option<Duration>) -> Result<Chunk> {
         let spec = self.spec().await?;
         let step_index = observation.step_index;
-        let mut request = tonic::Request::new(PredictRequest {
-            observation: Some(observation),
-        });
+        let mut request = tonic::Request::new(PredictRequest { observation: Some(observation) });
         if let Some(t) = timeout {
             request.set_timeout(t);
         }
@@ -392,40 +351,21 @@ impl PolicyConnection {
     ///
     /// `actuator_names` is the caller's actuator order; the server refuses a
     /// session whose order differs from the model's. See [`SessionHandle`].
-    pub async fn open_session(
-        &self,
-        instruction: impl Into<String>,
-        actuator_names: Vec<String>,
-    ) -> Result<SessionHandle> {
-        let open = SessionOpen {
-            instruction: instruction.into(),
-            actuator_names,
-        };
-        session::open(
-            self.client.clone(),
-            open,
-            self.session_buffer,
-            self.session_open_timeout,
-        )
-        .await
+    pub async fn open_session(&self, instruction: impl Into<String>, actuator_names: Vec<String>) -> Result<SessionHandle> {
+        let open = SessionOpen { instruction: instruction.into(), actuator_names };
+        session::open(self.client.clone(), open, self.session_buffer, self.session_open_timeout).await
     }
 }
 
 /// Parses and checks `url` and applies the transport options.
 fn endpoint(url: &str, opts: &ConnectOptions) -> Result<Endpoint> {
-    let invalid = |reason: &str| ClientError::InvalidUrl {
-        url: url.to_owned(),
-        reason: reason.to_owned(),
-    };
-    let endpoint = Endpoint::from_shared(url.to_owned())
-        .map_err(|_| invalid("not a valid URI; expected http://host:port"))?;
+    let invalid = |reason: &str| ClientError::InvalidUrl { url: url.to_owned(), reason: reason.to_owned() };
+    let endpoint = Endpoint::from_shared(url.to_owned()).map_err(|_| invalid("not a valid URI; expected http://host:port"))?;
     let https = match endpoint.uri().scheme_str() {
         Some("http") => false,
         Some("https") => true,
         Some(_) => {
-            return Err(invalid(
-                "unsupported scheme; expected http://host:port or https://host:port",
-            ));
+            return Err(invalid("unsupported scheme; expected http://host:port or https://host:port"));
         }
         None => return Err(invalid("missing scheme; expected http://host:port")),
     };
@@ -434,12 +374,9 @@ fn endpoint(url: &str, opts: &ConnectOptions) -> Result<Endpoint> {
     }
     let endpoint = match (https, &opts.tls) {
         (false, None) => endpoint,
-        (true, Some(tls)) => endpoint.tls_config(tls.client_config()?).map_err(|e| {
-            ClientError::InvalidOptions(format!(
-                "TLS set-up failed: {}",
-                crate::error::root_cause(&e)
-            ))
-        })?,
+        (true, Some(tls)) => endpoint
+            .tls_config(tls.client_config()?)
+            .map_err(|e| ClientError::InvalidOptions(format!("TLS set-up failed: {}", crate::error::root_cause(&e))))?,
         (true, None) => {
             return Err(invalid(
                 "https:// needs the CA certificate to trust (--tls-ca, or ConnectOptions::tls); \
@@ -447,9 +384,7 @@ fn endpoint(url: &str, opts: &ConnectOptions) -> Result<Endpoint> {
             ));
         }
         (false, Some(_)) => {
-            return Err(ClientError::InvalidOptions(format!(
-                "TLS options are set but {url} is plain text; use https://"
-            )));
+            return Err(ClientError::InvalidOptions(format!("TLS options are set but {url} is plain text; use https://")));
         }
     };
     let mut endpoint = endpoint
@@ -470,18 +405,8 @@ mod tests {
     #[test]
     fn refuses_bad_urls() {
         let opts = ConnectOptions::default();
-        for url in [
-            "127.0.0.1:50051",
-            "https://127.0.0.1:50051",
-            "https://",
-            "ftp://x:1",
-            "not a url",
-            "http://",
-        ] {
-            assert!(
-                matches!(endpoint(url, &opts), Err(ClientError::InvalidUrl { .. })),
-                "{url} should be refused"
-            );
+        for url in ["127.0.0.1:50051", "https://127.0.0.1:50051", "https://", "ftp://x:1", "not a url", "http://"] {
+            assert!(matches!(endpoint(url, &opts), Err(ClientError::InvalidUrl { .. })), "{url} should be refused");
         }
         assert!(endpoint("http://127.0.0.1:50051", &opts).is_ok());
         assert!(endpoint("http://localhost:50051", &opts).is_ok());
@@ -495,15 +420,9 @@ mod tests {
 
         let mut some = BearerAuth::new(Some("s3cret")).unwrap();
         let req = some.call(tonic::Request::new(())).unwrap();
-        assert_eq!(
-            req.metadata().get("authorization").unwrap(),
-            "Bearer s3cret"
-        );
+        assert_eq!(req.metadata().get("authorization").unwrap(), "Bearer s3cret");
 
-        assert!(matches!(
-            BearerAuth::new(Some("bad\ntoken")),
-            Err(ClientError::InvalidOptions(_))
-        ));
+        assert!(matches!(BearerAuth::new(Some("bad\ntoken")), Err(ClientError::InvalidOptions(_))));
     }
 
     #[tokio::test]
@@ -514,9 +433,7 @@ mod tests {
             l.local_addr().unwrap().port()
         };
         let url = format!("http://127.0.0.1:{port}");
-        let err = PolicyConnection::connect(&url, ConnectOptions::default())
-            .await
-            .unwrap_err();
+        let err = PolicyConnection::connect(&url, ConnectOptions::default()).await.unwrap_err();
         assert!(matches!(err, ClientError::Connect { .. }), "{err:?}");
         assert!(err.to_string().contains(&url), "{err}");
         assert!(err.is_unavailable());

@@ -24,32 +24,15 @@ pub struct ConnectArgs {
     pub tls_ca: Option<PathBuf>,
 
     /// PEM client certificate for servers that require mutual TLS (with --tls-key).
-    #[arg(
-        long,
-        global = true,
-        env = "TACSUSHI_CLIENT_CERT",
-        value_name = "PEM",
-        requires = "tls_key"
-    )]
+    #[arg(long, global = true, env = "TACSUSHI_CLIENT_CERT", value_name = "PEM", requires = "tls_key")]
     pub tls_cert: Option<PathBuf>,
 
     /// PEM private key of --tls-cert.
-    #[arg(
-        long,
-        global = true,
-        env = "TACSUSHI_CLIENT_KEY",
-        value_name = "PEM",
-        requires = "tls_cert"
-    )]
+    #[arg(long, global = true, env = "TACSUSHI_CLIENT_KEY", value_name = "PEM", requires = "tls_cert")]
     pub tls_key: Option<PathBuf>,
 
     /// Name to verify the server certificate against instead of the URL's host.
-    #[arg(
-        long,
-        global = true,
-        env = "TACSUSHI_TLS_SERVER_NAME",
-        value_name = "NAME"
-    )]
+    #[arg(long, global = true, env = "TACSUSHI_TLS_SERVER_NAME", value_name = "NAME")]
     pub tls_server_name: Option<String>,
 
     /// File holding the bearer token sent as `authorization: Bearer <token>`
@@ -59,13 +42,7 @@ pub struct ConnectArgs {
     pub token_file: Option<PathBuf>,
 
     /// Bearer token sent as `authorization: Bearer <token>` on every call.
-    #[arg(
-        long,
-        global = true,
-        env = "TACSUSHI_TOKEN",
-        hide_env_values = true,
-        value_name = "TOKEN"
-    )]
+    #[arg(long, global = true, env = "TACSUSHI_TOKEN", hide_env_values = true, value_name = "TOKEN")]
     pub token: Option<String>,
 }
 
@@ -76,8 +53,7 @@ impl ConnectArgs {
         opts.token = match (&self.token, &self.token_file) {
             (Some(_), Some(_)) => {
                 return Err(ClientError::InvalidOptions(
-                    "both --token (TACSUSHI_TOKEN) and --token-file (TACSUSHI_TOKEN_FILE) are set; give the token one way only"
-                        .to_owned(),
+                    "both --token (TACSUSHI_TOKEN) and --token-file (TACSUSHI_TOKEN_FILE) are set; give the token one way only".to_owned(),
                 ));
             }
             (Some(token), None) => Some(checked_token(token, "--token (TACSUSHI_TOKEN)")?),
@@ -88,23 +64,14 @@ impl ConnectArgs {
             (Some(cert), Some(key)) => Some((cert.as_path(), key.as_path())),
             (None, None) => None,
             _ => {
-                return Err(ClientError::InvalidOptions(
-                    "--tls-cert and --tls-key go together; give both or neither".to_owned(),
-                ));
+                return Err(ClientError::InvalidOptions("--tls-cert and --tls-key go together; give both or neither".to_owned()));
             }
         };
         match &self.tls_ca {
-            Some(ca) => {
-                opts.tls = Some(TlsOptions::from_files(
-                    ca,
-                    client,
-                    self.tls_server_name.clone(),
-                )?)
-            }
+            Some(ca) => opts.tls = Some(TlsOptions::from_files(ca, client, self.tls_server_name.clone())?),
             None if client.is_some() || self.tls_server_name.is_some() => {
                 return Err(ClientError::InvalidOptions(
-                    "--tls-cert, --tls-key and --tls-server-name need --tls-ca (the CA that signed the server's certificate)"
-                        .to_owned(),
+                    "--tls-cert, --tls-key and --tls-server-name need --tls-ca (the CA that signed the server's certificate)".to_owned(),
                 ));
             }
             None => {}
@@ -119,18 +86,15 @@ impl ConnectArgs {
 }
 
 fn read_token(path: &Path) -> Result<String> {
-    let text = std::fs::read_to_string(path).map_err(|e| {
-        ClientError::InvalidOptions(format!("cannot read --token-file {}: {e}", path.display()))
-    })?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| ClientError::InvalidOptions(format!("cannot read --token-file {}: {e}", path.display())))?;
     checked_token(&text, &format!("--token-file {}", path.display()))
 }
 
 fn checked_token(token: &str, origin: &str) -> Result<String> {
     let token = token.trim();
     if token.is_empty() {
-        return Err(ClientError::InvalidOptions(format!(
-            "the bearer token from {origin} is empty"
-        )));
+        return Err(ClientError::InvalidOptions(format!("the bearer token from {origin} is empty")));
     }
     Ok(token.to_owned())
 }
@@ -141,85 +105,43 @@ mod tests {
 
     #[test]
     fn token_sources_are_exclusive_and_trimmed() {
-        let dir =
-            std::env::temp_dir().join(format!("tacsushi-connect-args-{}", std::process::id()));
+        let dir = std::env::temp_dir().join(format!("tacsushi-connect-args-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let file = dir.join("token");
         std::fs::write(&file, "  s3cret\n").unwrap();
 
-        let args = ConnectArgs {
-            token_file: Some(file.clone()),
-            ..Default::default()
-        };
+        let args = ConnectArgs { token_file: Some(file.clone()), ..Default::default() };
         assert_eq!(args.to_options().unwrap().token.as_deref(), Some("s3cret"));
 
-        let both = ConnectArgs {
-            token_file: Some(file.clone()),
-            token: Some("x".into()),
-            ..Default::default()
-        };
-        assert!(
-            both.to_options()
-                .unwrap_err()
-                .to_string()
-                .contains("one way only")
-        );
+        let both = ConnectArgs { token_file: Some(file.clone()), token: Some("x".into()), ..Default::default() };
+        assert!(both.to_options().unwrap_err().to_string().contains("one way only"));
 
         std::fs::write(&file, "\n").unwrap();
         let err = args.to_options().unwrap_err().to_string();
-        assert!(
-            err.contains("--token-file") && err.contains("empty"),
-            "{err}"
-        );
+        assert!(err.contains("--token-file") && err.contains("empty"), "{err}");
 
-        let missing = ConnectArgs {
-            token_file: Some(dir.join("absent")),
-            ..Default::default()
-        };
+        let missing = ConnectArgs { token_file: Some(dir.join("absent")), ..Default::default() };
         let err = missing.to_options().unwrap_err().to_string();
-        assert!(
-            err.contains("cannot read --token-file") && err.contains("absent"),
-            "{err}"
-        );
+        assert!(err.contains("cannot read --token-file") && err.contains("absent"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]
     fn tls_flags_name_the_file_at_fault() {
-        let ca = ConnectArgs {
-            tls_ca: Some("/nonexistent/ca.pem".into()),
-            ..Default::default()
-        };
+        let ca = ConnectArgs { tls_ca: Some("/nonexistent/ca.pem".into()), ..Default::default() };
         let err = ca.to_options().unwrap_err().to_string();
         assert!(err.contains("--tls-ca file /nonexistent/ca.pem"), "{err}");
 
-        let no_ca = ConnectArgs {
-            tls_server_name: Some("robot".into()),
-            ..Default::default()
-        };
-        assert!(
-            no_ca
-                .to_options()
-                .unwrap_err()
-                .to_string()
-                .contains("need --tls-ca")
-        );
+        let no_ca = ConnectArgs { tls_server_name: Some("robot".into()), ..Default::default() };
+        assert!(no_ca.to_options().unwrap_err().to_string().contains("need --tls-ca"));
 
-        let dir =
-            std::env::temp_dir().join(format!("tacsushi-connect-args-tls-{}", std::process::id()));
+        let dir = std::env::temp_dir().join(format!("tacsushi-connect-args-tls-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let bad = dir.join("ca.pem");
         std::fs::write(&bad, "hello").unwrap();
-        let args = ConnectArgs {
-            tls_ca: Some(bad.clone()),
-            ..Default::default()
-        };
+        let args = ConnectArgs { tls_ca: Some(bad.clone()), ..Default::default() };
         let err = args.to_options().unwrap_err().to_string();
-        assert!(
-            err.contains(&format!("--tls-ca file {}", bad.display()))
-                && err.contains("no PEM `CERTIFICATE`"),
-            "{err}"
-        );
+        assert!(err.contains(&format!("--tls-ca file {}", bad.display())) && err.contains("no PEM `CERTIFICATE`"), "{err}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 
@@ -231,12 +153,8 @@ mod tests {
             #[command(flatten)]
             conn: ConnectArgs,
         }
-        let cli =
-            Cli::try_parse_from(["x", "--tls-ca", "ca.pem", "--tls-server-name", "robot"]).unwrap();
+        let cli = Cli::try_parse_from(["x", "--tls-ca", "ca.pem", "--tls-server-name", "robot"]).unwrap();
         assert_eq!(cli.conn.tls_ca.as_deref(), Some(Path::new("ca.pem")));
-        assert!(
-            Cli::try_parse_from(["x", "--tls-cert", "c.pem"]).is_err(),
-            "--tls-cert without --tls-key"
-        );
+        assert!(Cli::try_parse_from(["x", "--tls-cert", "c.pem"]).is_err(), "--tls-cert without --tls-key");
     }
 }

@@ -97,14 +97,7 @@ impl ClientError {
     /// True for connection-level failures: the URL could not be reached or
     /// the status is `UNAVAILABLE`.
     pub fn is_unavailable(&self) -> bool {
-        matches!(self, ClientError::Connect { .. })
-            || matches!(
-                self,
-                ClientError::Status {
-                    code: Code::Unavailable,
-                    ..
-                }
-            )
+        matches!(self, ClientError::Connect { .. }) || matches!(self, ClientError::Status { code: Code::Unavailable, .. })
     }
 
     /// Shorthand for a [`ClientError::Protocol`] error.
@@ -119,10 +112,7 @@ fn is_deadline_code(code: Code) -> bool {
 
 impl From<tonic::Status> for ClientError {
     fn from(status: tonic::Status) -> Self {
-        ClientError::Status {
-            code: status.code(),
-            message: status.message().to_owned(),
-        }
+        ClientError::Status { code: status.code(), message: status.message().to_owned() }
     }
 }
 
@@ -164,8 +154,7 @@ mod tests {
 
     #[test]
     fn status_keeps_code_and_message() {
-        let err: ClientError =
-            tonic::Status::invalid_argument("observation.joint_positions: want 16").into();
+        let err: ClientError = tonic::Status::invalid_argument("observation.joint_positions: want 16").into();
         match &err {
             ClientError::Status { code, message } => {
                 assert_eq!(*code, Code::InvalidArgument);

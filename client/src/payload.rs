@@ -32,8 +32,7 @@ use image::codecs::jpeg::JpegEncoder;
 use image::codecs::png::PngEncoder;
 use image::{ExtendedColorType, ImageEncoder};
 use tacsushi_proto::v1::{
-    Actuator, Camera, ChunkRequest, FusionKind, Image, ImageEncoding, ModelSpec, Observation,
-    SensorSample, SessionOpen, TactileLayout,
+    Actuator, Camera, ChunkRequest, FusionKind, Image, ImageEncoding, ModelSpec, Observation, SensorSample, SessionOpen, TactileLayout,
 };
 
 /// How generated images are encoded.
@@ -49,12 +48,8 @@ pub enum ImageFormat {
 }
 
 /// Instructions in the spirit of the paper's tasks.
-const INSTRUCTIONS: &[&str] = &[
-    "shape the rice into a ball",
-    "wrap the seaweed around the rice",
-    "place the surf clam on the rice",
-    "press the rice ball gently",
-];
+const INSTRUCTIONS: &[&str] =
+    &["shape the rice into a ball", "wrap the seaweed around the rice", "place the surf clam on the rice", "press the rice ball gently"];
 
 /// Signed 12-bit raw count range of the STF Hall sensors.
 const RAW_MIN: f32 = -2048.0;
@@ -106,16 +101,11 @@ impl PayloadGenerator {
         let joints = joint_models(&spec, seed);
         let (channels, tips, taxels) = tactile_dims(&spec);
         let mut rng = SplitMix64::keyed(seed, TAG_TACTILE_OFFSET, 0);
-        let tactile_offsets = (0..channels)
-            .map(|_| (rng.uniform(-200.0, 200.0)).round() as f32)
-            .collect();
+        let tactile_offsets = (0..channels).map(|_| (rng.uniform(-200.0, 200.0)).round() as f32).collect();
         let mut rng = SplitMix64::keyed(seed, TAG_TAXEL_WEIGHT, 0);
-        let taxel_weights = (0..tips * taxels)
-            .map(|_| rng.uniform(0.2, 1.0) as f32)
-            .collect();
+        let taxel_weights = (0..tips * taxels).map(|_| rng.uniform(0.2, 1.0) as f32).collect();
         let instruction = truncate_utf8(
-            INSTRUCTIONS[(SplitMix64::keyed(seed, TAG_INSTRUCTION, 0).next_u64()
-                % INSTRUCTIONS.len() as u64) as usize],
+            INSTRUCTIONS[(SplitMix64::keyed(seed, TAG_INSTRUCTION, 0).next_u64() % INSTRUCTIONS.len() as u64) as usize],
             spec.max_instruction_bytes as usize,
         );
         PayloadGenerator {
@@ -188,10 +178,7 @@ impl PayloadGenerator {
 
     /// A `SessionOpen` with this generator's instruction and the spec's actuator order.
     pub fn session_open(&self) -> SessionOpen {
-        SessionOpen {
-            instruction: self.instruction.clone(),
-            actuator_names: self.actuator_names(),
-        }
+        SessionOpen { instruction: self.instruction.clone(), actuator_names: self.actuator_names() }
     }
 
     /// Joint positions (radians, spec `joint_names` order) at `step_index`.
@@ -221,11 +208,8 @@ impl PayloadGenerator {
         // Derived from `channels` so indexing stays in bounds for any spec.
         let axes = channels.checked_div(tips * taxels).unwrap_or(0);
         let mut noise = SplitMix64::keyed(self.seed, TAG_TACTILE_NOISE, step_index);
-        let mut out: Vec<f32> = self
-            .tactile_offsets
-            .iter()
-            .map(|&o| o + (noise.uniform(-3.0, 3.0) + noise.uniform(-3.0, 3.0)).round() as f32)
-            .collect();
+        let mut out: Vec<f32> =
+            self.tactile_offsets.iter().map(|&o| o + (noise.uniform(-3.0, 3.0) + noise.uniform(-3.0, 3.0)).round() as f32).collect();
         for tip in 0..tips {
             let press = self.contact_level(tip as u64, step_index);
             if press <= 0.0 {
@@ -235,11 +219,7 @@ impl PayloadGenerator {
                 let w = self.taxel_weights[tip * taxels + taxel];
                 for axis in 0..axes {
                     // Normal force on the last axis, smaller shear on the others.
-                    let gain = if axis + 1 == axes {
-                        1.0
-                    } else {
-                        0.15 * if axis % 2 == 0 { 1.0 } else { -1.0 }
-                    };
+                    let gain = if axis + 1 == axes { 1.0 } else { 0.15 * if axis % 2 == 0 { 1.0 } else { -1.0 } };
                     let ch = (tip * taxels + taxel) * axes + axis;
                     out[ch] += (press * w * gain).round();
                 }
@@ -292,41 +272,25 @@ impl PayloadGenerator {
     pub fn image(&self, camera: &Camera, step_index: u64) -> Image {
         let (w, h) = (camera.width, camera.height);
         let rgb = self.render(camera, step_index);
-        let (encoding, data) =
-            match self.format {
-                ImageFormat::Raw => (ImageEncoding::Rgb8, rgb),
-                ImageFormat::Jpeg => {
-                    let mut buf = Vec::new();
-                    let res = JpegEncoder::new_with_quality(&mut buf, self.jpeg_quality)
-                        .write_image(&rgb, w, h, ExtendedColorType::Rgb8);
-                    (
-                        ImageEncoding::Jpeg,
-                        encoded_or_empty(res, buf, &camera.name),
-                    )
-                }
-                ImageFormat::Png => {
-                    let mut buf = Vec::new();
-                    let res =
-                        PngEncoder::new(&mut buf).write_image(&rgb, w, h, ExtendedColorType::Rgb8);
-                    (ImageEncoding::Png, encoded_or_empty(res, buf, &camera.name))
-                }
-            };
-        Image {
-            camera: camera.name.clone(),
-            encoding: encoding as i32,
-            width: w,
-            height: h,
-            data,
-        }
+        let (encoding, data) = match self.format {
+            ImageFormat::Raw => (ImageEncoding::Rgb8, rgb),
+            ImageFormat::Jpeg => {
+                let mut buf = Vec::new();
+                let res = JpegEncoder::new_with_quality(&mut buf, self.jpeg_quality).write_image(&rgb, w, h, ExtendedColorType::Rgb8);
+                (ImageEncoding::Jpeg, encoded_or_empty(res, buf, &camera.name))
+            }
+            ImageFormat::Png => {
+                let mut buf = Vec::new();
+                let res = PngEncoder::new(&mut buf).write_image(&rgb, w, h, ExtendedColorType::Rgb8);
+                (ImageEncoding::Png, encoded_or_empty(res, buf, &camera.name))
+            }
+        };
+        Image { camera: camera.name.clone(), encoding: encoding as i32, width: w, height: h, data }
     }
 
     /// One image per camera in the spec, at `step_index`.
     pub fn images(&self, step_index: u64) -> Vec<Image> {
-        self.spec
-            .cameras
-            .iter()
-            .map(|c| self.image(c, step_index))
-            .collect()
+        self.spec.cameras.iter().map(|c| self.image(c, step_index)).collect()
     }
 
     /// Raw RGB8 pixels: gradient background, a disc that moves with the step, light noise.
@@ -334,10 +298,7 @@ impl PayloadGenerator {
         let (w, h) = (camera.width as usize, camera.height as usize);
         let mut rng = SplitMix64::keyed(self.seed, TAG_IMAGE, step_index);
         let t = step_index as f64 * 0.05;
-        let (cx, cy) = (
-            w as f64 * (0.5 + 0.25 * t.cos()),
-            h as f64 * (0.5 + 0.25 * (1.3 * t).sin()),
-        );
+        let (cx, cy) = (w as f64 * (0.5 + 0.25 * t.cos()), h as f64 * (0.5 + 0.25 * (1.3 * t).sin()));
         let r2 = (w.min(h) as f64 * 0.18).powi(2);
         let tint = (self.seed % 64) as f64;
         let mut px = Vec::with_capacity(w * h * 3);
@@ -350,11 +311,7 @@ impl PayloadGenerator {
                 } else {
                     let fx = x as f64 / w.max(1) as f64;
                     let fy = y as f64 / h.max(1) as f64;
-                    (
-                        60.0 + 120.0 * fx + tint,
-                        50.0 + 90.0 * fy,
-                        40.0 + 60.0 * (1.0 - fx),
-                    )
+                    (60.0 + 120.0 * fx + tint, 50.0 + 90.0 * fy, 40.0 + 60.0 * (1.0 - fx))
                 };
                 px.push((r + n).clamp(0.0, 255.0) as u8);
                 px.push((g + n).clamp(0.0, 255.0) as u8);
@@ -392,11 +349,7 @@ impl PayloadGenerator {
     /// A session chunk request for `step_index` (which must be the latest
     /// sample's) with one image per camera.
     pub fn chunk_request(&self, step_index: u64) -> ChunkRequest {
-        ChunkRequest {
-            step_index,
-            images: self.images(step_index),
-            ..Default::default()
-        }
+        ChunkRequest { step_index, images: self.images(step_index), ..Default::default() }
     }
 }
 
@@ -412,10 +365,7 @@ fn encoded_or_empty(res: image::ImageResult<()>, buf: Vec<u8>, camera: &str) -> 
 
 /// (channels, tips, taxels_per_tip) from the spec, zeros when absent.
 fn tactile_dims(spec: &ModelSpec) -> (usize, usize, usize) {
-    spec.tactile
-        .as_ref()
-        .map(|t| (t.channels as usize, t.tips.len(), t.taxels_per_tip as usize))
-        .unwrap_or((0, 0, 0))
+    spec.tactile.as_ref().map(|t| (t.channels as usize, t.tips.len(), t.taxels_per_tip as usize)).unwrap_or((0, 0, 0))
 }
 
 fn joint_models(spec: &ModelSpec, seed: u64) -> Vec<JointModel> {
@@ -429,13 +379,7 @@ fn joint_models(spec: &ModelSpec, seed: u64) -> Vec<JointModel> {
                 .strip_suffix("J1")
                 .filter(|finger| matches!(*finger, "FF" | "MF" | "RF"))
                 .and_then(|finger| names.iter().position(|n| *n == format!("{finger}J2")));
-            JointModel {
-                lower,
-                upper,
-                phase: rng.uniform(0.0, TAU),
-                period: rng.uniform(300.0, 900.0),
-                j2_partner,
-            }
+            JointModel { lower, upper, phase: rng.uniform(0.0, TAU), period: rng.uniform(300.0, 900.0), j2_partner }
         })
         .collect()
 }
@@ -475,9 +419,7 @@ struct SplitMix64(u64);
 
 impl SplitMix64 {
     fn keyed(seed: u64, tag: u64, index: u64) -> Self {
-        let k = mix(seed
-            ^ mix(tag.wrapping_mul(0xA24B_AED4_963E_E407)
-                ^ mix(index.wrapping_add(0x9FB2_1C65_1E98_DF25))));
+        let k = mix(seed ^ mix(tag.wrapping_mul(0xA24B_AED4_963E_E407) ^ mix(index.wrapping_add(0x9FB2_1C65_1E98_DF25))));
         SplitMix64(k)
     }
 
@@ -530,11 +472,7 @@ pub fn example_spec() -> ModelSpec {
         action_dim: actuators.len() as u32,
         actuators,
         joint_names,
-        cameras: vec![Camera {
-            name: "workspace".into(),
-            height: 224,
-            width: 224,
-        }],
+        cameras: vec![Camera { name: "workspace".into(), height: 224, width: 224 }],
         tactile: Some(TactileLayout {
             tips: ["ff", "mf", "rf", "th"].map(String::from).to_vec(),
             taxels_per_tip: 17,
@@ -551,11 +489,7 @@ pub fn example_spec() -> ModelSpec {
 }
 
 fn actuator(name: &str, lower: f64, upper: f64) -> Actuator {
-    Actuator {
-        name: name.into(),
-        lower,
-        upper,
-    }
+    Actuator { name: name.into(), lower, upper }
 }
 
 #[cfg(test)]
@@ -587,53 +521,23 @@ mod tests {
     #[test]
     fn one_image_per_camera_of_the_right_size() {
         let mut spec = spec();
-        spec.cameras = vec![
-            Camera {
-                name: "front".into(),
-                height: 48,
-                width: 64,
-            },
-            Camera {
-                name: "top".into(),
-                height: 30,
-                width: 20,
-            },
-        ];
+        spec.cameras = vec![Camera { name: "front".into(), height: 48, width: 64 }, Camera { name: "top".into(), height: 30, width: 20 }];
         let g = PayloadGenerator::new(spec, 2);
         let imgs = g.images(3);
         assert_eq!(imgs.len(), 2);
-        assert_eq!(
-            (imgs[0].camera.as_str(), imgs[0].data.len()),
-            ("front", 48 * 64 * 3)
-        );
-        assert_eq!(
-            (imgs[1].camera.as_str(), imgs[1].data.len()),
-            ("top", 30 * 20 * 3)
-        );
+        assert_eq!((imgs[0].camera.as_str(), imgs[0].data.len()), ("front", 48 * 64 * 3));
+        assert_eq!((imgs[1].camera.as_str(), imgs[1].data.len()), ("top", 30 * 20 * 3));
     }
 
     #[test]
     fn jpeg_and_png_decode_to_the_camera_size() {
-        for (format, want) in [
-            (ImageFormat::Jpeg, image::ImageFormat::Jpeg),
-            (ImageFormat::Png, image::ImageFormat::Png),
-        ] {
+        for (format, want) in [(ImageFormat::Jpeg, image::ImageFormat::Jpeg), (ImageFormat::Png, image::ImageFormat::Png)] {
             let g = PayloadGenerator::new(spec(), 3).with_image_format(format);
             let img = g.chunk_request(9).images.remove(0);
-            assert_eq!(
-                img.encoding,
-                if format == ImageFormat::Jpeg {
-                    ImageEncoding::Jpeg
-                } else {
-                    ImageEncoding::Png
-                } as i32
-            );
+            assert_eq!(img.encoding, if format == ImageFormat::Jpeg { ImageEncoding::Jpeg } else { ImageEncoding::Png } as i32);
             let decoded = image::load_from_memory_with_format(&img.data, want).unwrap();
             assert_eq!((decoded.width(), decoded.height()), (224, 224));
-            assert!(
-                img.data.len() < 224 * 224 * 3,
-                "compressed image should be smaller than raw"
-            );
+            assert!(img.data.len() < 224 * 224 * 3, "compressed image should be smaller than raw");
         }
     }
 
@@ -645,23 +549,11 @@ mod tests {
             let q = g.joint_positions(step);
             for (i, name) in spec.joint_names.iter().enumerate() {
                 let (lo, hi) = joint_range(&spec, name);
-                assert!(
-                    q[i] as f64 >= lo - 1e-6 && q[i] as f64 <= hi + 1e-6,
-                    "{name}={} outside [{lo},{hi}]",
-                    q[i]
-                );
+                assert!(q[i] as f64 >= lo - 1e-6 && q[i] as f64 <= hi + 1e-6, "{name}={} outside [{lo},{hi}]", q[i]);
             }
             for f in ["FF", "MF", "RF"] {
-                let j1 = spec
-                    .joint_names
-                    .iter()
-                    .position(|n| *n == format!("{f}J1"))
-                    .unwrap();
-                let j2 = spec
-                    .joint_names
-                    .iter()
-                    .position(|n| *n == format!("{f}J2"))
-                    .unwrap();
+                let j1 = spec.joint_names.iter().position(|n| *n == format!("{f}J1")).unwrap();
+                let j2 = spec.joint_names.iter().position(|n| *n == format!("{f}J2")).unwrap();
                 assert!(q[j1] <= q[j2], "{f}: J1 {} > J2 {}", q[j1], q[j2]);
             }
         }
@@ -674,23 +566,13 @@ mod tests {
         for step in 0..1000 {
             let s = g.tactile_sample(step);
             assert_eq!(s.len(), 204);
-            assert!(
-                s.iter()
-                    .all(|v| (RAW_MIN..=RAW_MAX).contains(v) && v.fract() == 0.0)
-            );
-            let max_dev = s
-                .iter()
-                .zip(&g.tactile_offsets)
-                .map(|(v, o)| (v - o).abs())
-                .fold(0.0, f32::max);
+            assert!(s.iter().all(|v| (RAW_MIN..=RAW_MAX).contains(v) && v.fract() == 0.0));
+            let max_dev = s.iter().zip(&g.tactile_offsets).map(|(v, o)| (v - o).abs()).fold(0.0, f32::max);
             if max_dev > 50.0 {
                 contact_steps += 1;
             }
         }
-        assert!(
-            contact_steps > 50 && contact_steps < 900,
-            "contact in {contact_steps} of 1000 samples"
-        );
+        assert!(contact_steps > 50 && contact_steps < 900, "contact in {contact_steps} of 1000 samples");
     }
 
     #[test]
@@ -730,10 +612,7 @@ mod tests {
         assert_eq!(open.actuator_names.len(), 13);
         assert_eq!(open.actuator_names[0], spec.actuators[0].name);
         let s = g.sensor_sample(5);
-        assert_eq!(
-            (s.step_index, s.joint_positions.len(), s.tactile.len()),
-            (5, 16, 204)
-        );
+        assert_eq!((s.step_index, s.joint_positions.len(), s.tactile.len()), (5, 16, 204));
         assert_eq!(s.timestamp_ns, 50_000_000);
         let r = g.chunk_request(5);
         assert_eq!((r.step_index, r.images.len()), (5, 1));

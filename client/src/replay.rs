@@ -239,41 +239,23 @@ impl Replay {
     /// The images of the latest recorded request at or before sample `i`
     /// (looping; the first request's before it), one per spec camera.
     pub fn images_at_sample(&self, i: u64) -> Vec<Image> {
-        self.requests[self.request_at[self.sample_index(i)]]
-            .images
-            .clone()
+        self.requests[self.request_at[self.sample_index(i)]].images.clone()
     }
 
     /// A session chunk request for sample `i` with [`Replay::images_at_sample`].
     pub fn chunk_request(&self, i: u64) -> ChunkRequest {
-        ChunkRequest {
-            step_index: i,
-            images: self.images_at_sample(i),
-            ..Default::default()
-        }
+        ChunkRequest { step_index: i, images: self.images_at_sample(i), ..Default::default() }
     }
 
     fn sample_index(&self, i: u64) -> usize {
         (i % self.samples.len() as u64) as usize
     }
 
-    fn from_raw(
-        path: &Path,
-        mut raw: RawRecording,
-        complete: bool,
-        spec: &ModelSpec,
-    ) -> Result<Self, ReplayError> {
+    fn from_raw(path: &Path, mut raw: RawRecording, complete: bool, spec: &ModelSpec) -> Result<Self, ReplayError> {
         let path_buf = path.to_owned();
         let found = describe_topics(&raw.counts);
-        let missing = |topic: &str| ReplayError::MissingTopic {
-            path: path_buf.clone(),
-            topic: topic.to_owned(),
-            found: found.clone(),
-        };
-        let mismatch = |what: String| ReplayError::Mismatch {
-            path: path_buf.clone(),
-            what,
-        };
+        let missing = |topic: &str| ReplayError::MissingTopic { path: path_buf.clone(), topic: topic.to_owned(), found: found.clone() };
+        let mismatch = |what: String| ReplayError::Mismatch { path: path_buf.clone(), what };
         let bad = |topic: &str, index: usize, reason: String| ReplayError::BadMessage {
             path: path_buf.clone(),
             topic: topic.to_owned(),
@@ -282,24 +264,14 @@ impl Replay {
         };
 
         // Joints, reordered to the spec's names.
-        let joint_msgs = raw
-            .topics
-            .remove(JOINTS_TOPIC)
-            .filter(|m| !m.is_empty())
-            .ok_or_else(|| missing(JOINTS_TOPIC))?;
+        let joint_msgs = raw.topics.remove(JOINTS_TOPIC).filter(|m| !m.is_empty()).ok_or_else(|| missing(JOINTS_TOPIC))?;
         let n_joints = spec.joint_names.len();
         let mut joints: Vec<(u64, Vec<f32>)> = Vec::with_capacity(joint_msgs.len());
         let mut order: Option<(Vec<String>, Vec<usize>)> = None;
         for (index, m) in joint_msgs.iter().enumerate() {
-            let msg: JointsMsg = serde_json::from_slice(&m.data).map_err(|e| {
-                bad(
-                    JOINTS_TOPIC,
-                    index,
-                    format!("not a tacsushi.JointState: {e}"),
-                )
-            })?;
-            let position = finite(&msg.position, "position")
-                .map_err(|reason| bad(JOINTS_TOPIC, index, reason))?;
+            let msg: JointsMsg =
+                serde_json::from_slice(&m.data).map_err(|e| bad(JOINTS_TOPIC, index, format!("not a tacsushi.JointState: {e}")))?;
+            let position = finite(&msg.position, "position").map_err(|reason| bad(JOINTS_TOPIC, index, reason))?;
             let position: Vec<f32> = position.into_iter().map(|v| v as f32).collect();
             let values: Vec<f32> = if msg.name.is_empty() {
                 if position.len() != n_joints {
@@ -313,11 +285,7 @@ impl Replay {
                 position
             } else {
                 if msg.name.len() != position.len() {
-                    return Err(bad(
-                        JOINTS_TOPIC,
-                        index,
-                        format!("{} names for {} positions", msg.name.len(), position.len()),
-                    ));
+                    return Err(bad(JOINTS_TOPIC, index, format!("{} names for {} positions", msg.name.len(), position.len())));
                 }
                 let map = match &order {
                     Some((names, map)) if *names == msg.name => map.clone(),
@@ -333,19 +301,14 @@ impl Replay {
         }
 
         // Tactile samples, each with the latest joints at or before it.
-        let tactile_msgs = raw
-            .topics
-            .remove(TACTILE_TOPIC)
-            .filter(|m| !m.is_empty())
-            .ok_or_else(|| missing(TACTILE_TOPIC))?;
+        let tactile_msgs = raw.topics.remove(TACTILE_TOPIC).filter(|m| !m.is_empty()).ok_or_else(|| missing(TACTILE_TOPIC))?;
         let channels = spec.tactile.as_ref().map_or(0, |t| t.channels as usize);
         let mut samples = Vec::with_capacity(tactile_msgs.len());
         let mut j = 0usize;
         for (index, m) in tactile_msgs.iter().enumerate() {
-            let msg: TactileMsg = serde_json::from_slice(&m.data)
-                .map_err(|e| bad(TACTILE_TOPIC, index, format!("not a tacsushi.Tactile: {e}")))?;
-            let tactile =
-                finite(&msg.raw, "raw").map_err(|reason| bad(TACTILE_TOPIC, index, reason))?;
+            let msg: TactileMsg =
+                serde_json::from_slice(&m.data).map_err(|e| bad(TACTILE_TOPIC, index, format!("not a tacsushi.Tactile: {e}")))?;
+            let tactile = finite(&msg.raw, "raw").map_err(|reason| bad(TACTILE_TOPIC, index, reason))?;
             if tactile.len() != channels {
                 return Err(mismatch(format!(
                     "{TACTILE_TOPIC} message {index} has {} channels, the model expects {channels} \
@@ -356,11 +319,7 @@ impl Replay {
             while j + 1 < joints.len() && joints[j + 1].0 <= m.log_time {
                 j += 1;
             }
-            samples.push(Sample {
-                t: m.log_time,
-                joints: joints[j].1.clone(),
-                tactile,
-            });
+            samples.push(Sample { t: m.log_time, joints: joints[j].1.clone(), tactile });
         }
 
         // Camera frames of every spec camera, checked for size and format.
@@ -373,40 +332,23 @@ impl Replay {
         let mut frames: Vec<Vec<(u64, Image)>> = Vec::with_capacity(spec.cameras.len());
         for cam in &spec.cameras {
             let topic = format!("{CAMERA_PREFIX}{}", cam.name);
-            let msgs = raw
-                .topics
-                .remove(&topic)
-                .filter(|m| !m.is_empty())
-                .ok_or_else(|| {
-                    mismatch(format!(
-                        "the model expects camera '{}' but the file has no {topic} frames \
+            let msgs = raw.topics.remove(&topic).filter(|m| !m.is_empty()).ok_or_else(|| {
+                mismatch(format!(
+                    "the model expects camera '{}' but the file has no {topic} frames \
                          (cameras recorded: {})",
-                        cam.name,
-                        if recorded.is_empty() {
-                            "none".to_owned()
-                        } else {
-                            recorded.join(", ")
-                        }
-                    ))
-                })?;
+                    cam.name,
+                    if recorded.is_empty() { "none".to_owned() } else { recorded.join(", ") }
+                ))
+            })?;
             let mut out = Vec::with_capacity(msgs.len());
             for (index, m) in msgs.iter().enumerate() {
-                let msg: CompressedImageMsg = serde_json::from_slice(&m.data).map_err(|e| {
-                    bad(
-                        &topic,
-                        index,
-                        format!("not a foxglove.CompressedImage: {e}"),
-                    )
-                })?;
+                let msg: CompressedImageMsg =
+                    serde_json::from_slice(&m.data).map_err(|e| bad(&topic, index, format!("not a foxglove.CompressedImage: {e}")))?;
                 let (encoding, format) = match msg.format.to_ascii_lowercase().as_str() {
                     "jpeg" | "jpg" => (ImageEncoding::Jpeg, image::ImageFormat::Jpeg),
                     "png" => (ImageEncoding::Png, image::ImageFormat::Png),
                     other => {
-                        return Err(bad(
-                            &topic,
-                            index,
-                            format!("image format '{other}' cannot be sent (jpeg or png)"),
-                        ));
+                        return Err(bad(&topic, index, format!("image format '{other}' cannot be sent (jpeg or png)")));
                     }
                 };
                 let data = base64::engine::general_purpose::STANDARD
@@ -422,16 +364,7 @@ impl Replay {
                         cam.name, cam.width, cam.height
                     )));
                 }
-                out.push((
-                    m.log_time,
-                    Image {
-                        camera: cam.name.clone(),
-                        encoding: encoding as i32,
-                        width,
-                        height,
-                        data,
-                    },
-                ));
+                out.push((m.log_time, Image { camera: cam.name.clone(), encoding: encoding as i32, width, height, data }));
             }
             frames.push(out);
         }
@@ -443,19 +376,12 @@ impl Replay {
         };
         let latest = |ts: &[u64], t: u64| ts.partition_point(|&x| x <= t).saturating_sub(1);
         let sample_times: Vec<u64> = samples.iter().map(|s| s.t).collect();
-        let frame_times: Vec<Vec<u64>> = frames
-            .iter()
-            .map(|f| f.iter().map(|(t, _)| *t).collect())
-            .collect();
+        let frame_times: Vec<Vec<u64>> = frames.iter().map(|f| f.iter().map(|(t, _)| *t).collect()).collect();
         let requests: Vec<Request> = times
             .iter()
             .map(|&t| Request {
                 sample: latest(&sample_times, t),
-                images: frames
-                    .iter()
-                    .zip(&frame_times)
-                    .map(|(f, ft)| f[latest(ft, t)].1.clone())
-                    .collect(),
+                images: frames.iter().zip(&frame_times).map(|(f, ft)| f[latest(ft, t)].1.clone()).collect(),
             })
             .collect();
         let request_at = sample_times.iter().map(|&t| latest(&times, t)).collect();
@@ -467,14 +393,7 @@ impl Replay {
             .and_then(|c| c.get("instruction")?.as_str().map(str::to_owned))
             .filter(|s| !s.is_empty())
             .unwrap_or_else(|| DEFAULT_INSTRUCTION.to_owned());
-        Ok(Replay {
-            path: path_buf,
-            instruction,
-            samples,
-            requests,
-            request_at,
-            complete,
-        })
+        Ok(Replay { path: path_buf, instruction, samples, requests, request_at, complete })
     }
 }
 
@@ -491,11 +410,7 @@ fn joint_order(recorded: &[String], spec: &[String]) -> Result<Vec<usize>, Strin
     if missing.is_empty() {
         Ok(map)
     } else {
-        Err(format!(
-            "{JOINTS_TOPIC} has no joint {} (recorded joints: {})",
-            missing.join(", "),
-            recorded.join(", ")
-        ))
+        Err(format!("{JOINTS_TOPIC} has no joint {} (recorded joints: {})", missing.join(", "), recorded.join(", ")))
     }
 }
 
@@ -514,11 +429,7 @@ fn describe_topics(counts: &BTreeMap<String, u64>) -> String {
     if counts.is_empty() {
         return "none".to_owned();
     }
-    counts
-        .iter()
-        .map(|(t, n)| format!("{t} ({n})"))
-        .collect::<Vec<_>>()
-        .join(", ")
+    counts.iter().map(|(t, n)| format!("{t} ({n})")).collect::<Vec<_>>().join(", ")
 }
 
 /// Whether the replay needs the messages of `topic`.
@@ -529,19 +440,13 @@ fn wanted(topic: &str) -> bool {
 /// Reads the messages of the replayed topics, the message count of every
 /// channel and the run metadata; returns whether the file was read to its end.
 fn read_mcap(path: &Path) -> Result<(RawRecording, bool), ReplayError> {
-    let open_err = |cause| ReplayError::Open {
-        path: path.to_owned(),
-        cause,
-    };
+    let open_err = |cause| ReplayError::Open { path: path.to_owned(), cause };
     let mut file = File::open(path).map_err(open_err)?;
     let len = file.metadata().map_err(open_err)?.len();
     let mut magic = [0u8; 8];
     let got = read_retrying(&mut file, &mut magic).map_err(open_err)?;
     if magic[..got] != *mcap::MAGIC {
-        return Err(ReplayError::Mcap {
-            path: path.to_owned(),
-            reason: "it does not start with the MCAP magic bytes".to_owned(),
-        });
+        return Err(ReplayError::Mcap { path: path.to_owned(), reason: "it does not start with the MCAP magic bytes".to_owned() });
     }
     file.seek(SeekFrom::Start(0)).map_err(open_err)?;
     let mut reader = LinearReader::new_with_options(
@@ -549,11 +454,7 @@ fn read_mcap(path: &Path) -> Result<(RawRecording, bool), ReplayError> {
             .with_validate_chunk_crcs(true)
             .with_record_length_limit(usize::try_from(len).unwrap_or(usize::MAX).max(1024)),
     );
-    let mut raw = RawRecording {
-        topics: BTreeMap::new(),
-        counts: BTreeMap::new(),
-        run: BTreeMap::new(),
-    };
+    let mut raw = RawRecording { topics: BTreeMap::new(), counts: BTreeMap::new(), run: BTreeMap::new() };
     let mut channels: BTreeMap<u16, String> = BTreeMap::new();
     let mut messages = 0u64;
     let mut past_data_end = false;
@@ -566,49 +467,41 @@ fn read_mcap(path: &Path) -> Result<(RawRecording, bool), ReplayError> {
                 reader.notify_read(read);
                 continue;
             }
-            Some(Ok(LinearReadEvent::Record { data, opcode })) => {
-                match mcap::parse_record(opcode, data) {
-                    Err(e) => e.to_string(),
-                    Ok(Record::Channel(c)) => {
-                        raw.counts.entry(c.topic.clone()).or_insert(0);
-                        if wanted(&c.topic) {
-                            raw.topics.entry(c.topic.clone()).or_default();
-                        }
-                        channels.insert(c.id, c.topic);
-                        continue;
+            Some(Ok(LinearReadEvent::Record { data, opcode })) => match mcap::parse_record(opcode, data) {
+                Err(e) => e.to_string(),
+                Ok(Record::Channel(c)) => {
+                    raw.counts.entry(c.topic.clone()).or_insert(0);
+                    if wanted(&c.topic) {
+                        raw.topics.entry(c.topic.clone()).or_default();
                     }
-                    Ok(Record::Message { header, data }) if !past_data_end => {
-                        messages += 1;
-                        if let Some(topic) = channels.get(&header.channel_id) {
-                            *raw.counts.entry(topic.clone()).or_insert(0) += 1;
-                            if let Some(list) = raw.topics.get_mut(topic) {
-                                list.push(RawMessage {
-                                    log_time: header.log_time,
-                                    data: data.into_owned(),
-                                });
-                            }
-                        }
-                        continue;
-                    }
-                    Ok(Record::Metadata(m)) => {
-                        if m.name == RUN_METADATA {
-                            raw.run = m.metadata;
-                        }
-                        continue;
-                    }
-                    Ok(Record::DataEnd(_)) => {
-                        past_data_end = true;
-                        continue;
-                    }
-                    Ok(_) => continue,
+                    channels.insert(c.id, c.topic);
+                    continue;
                 }
-            }
+                Ok(Record::Message { header, data }) if !past_data_end => {
+                    messages += 1;
+                    if let Some(topic) = channels.get(&header.channel_id) {
+                        *raw.counts.entry(topic.clone()).or_insert(0) += 1;
+                        if let Some(list) = raw.topics.get_mut(topic) {
+                            list.push(RawMessage { log_time: header.log_time, data: data.into_owned() });
+                        }
+                    }
+                    continue;
+                }
+                Ok(Record::Metadata(m)) => {
+                    if m.name == RUN_METADATA {
+                        raw.run = m.metadata;
+                    }
+                    continue;
+                }
+                Ok(Record::DataEnd(_)) => {
+                    past_data_end = true;
+                    continue;
+                }
+                Ok(_) => continue,
+            },
         };
         if messages == 0 {
-            return Err(ReplayError::Mcap {
-                path: path.to_owned(),
-                reason: failure,
-            });
+            return Err(ReplayError::Mcap { path: path.to_owned(), reason: failure });
         }
         tracing::warn!(
             file = %path.display(),
@@ -645,51 +538,29 @@ mod tests {
 
     /// Messages as (topic, log time ms, JSON); cameras get a JPEG of `size` unless the JSON has `data`.
     fn write(name: &str, messages: &[(&str, u64, serde_json::Value)], size: (u32, u32)) -> PathBuf {
-        let path = std::env::temp_dir().join(format!(
-            "tacsushi-replay-{}-{name}.mcap",
-            std::process::id()
-        ));
-        let mut w =
-            mcap::Writer::new(std::io::BufWriter::new(File::create(&path).unwrap())).unwrap();
+        let path = std::env::temp_dir().join(format!("tacsushi-replay-{}-{name}.mcap", std::process::id()));
+        let mut w = mcap::Writer::new(std::io::BufWriter::new(File::create(&path).unwrap())).unwrap();
         let schema = w.add_schema("x", "jsonschema", b"{}").unwrap();
         let mut channels = BTreeMap::new();
         let mut jpeg = Vec::new();
         image::codecs::jpeg::JpegEncoder::new(&mut jpeg)
-            .write_image(
-                &vec![90u8; (size.0 * size.1 * 3) as usize],
-                size.0,
-                size.1,
-                image::ExtendedColorType::Rgb8,
-            )
+            .write_image(&vec![90u8; (size.0 * size.1 * 3) as usize], size.0, size.1, image::ExtendedColorType::Rgb8)
             .unwrap();
         let b64 = base64::engine::general_purpose::STANDARD.encode(&jpeg);
         w.write_metadata(&Metadata {
             name: RUN_METADATA.into(),
-            metadata: [(
-                "config".to_owned(),
-                json!({"instruction": "roll the nori"}).to_string(),
-            )]
-            .into(),
+            metadata: [("config".to_owned(), json!({"instruction": "roll the nori"}).to_string())].into(),
         })
         .unwrap();
         for (seq, (topic, ms, body)) in messages.iter().enumerate() {
-            let id = *channels.entry(topic.to_string()).or_insert_with(|| {
-                w.add_channel(schema, topic, "json", &BTreeMap::new())
-                    .unwrap()
-            });
+            let id = *channels.entry(topic.to_string()).or_insert_with(|| w.add_channel(schema, topic, "json", &BTreeMap::new()).unwrap());
             let mut body = body.clone();
             if topic.starts_with(CAMERA_PREFIX) && body.get("data").is_none() {
                 body["data"] = json!(b64);
                 body["format"] = json!("jpeg");
             }
-            let header = MessageHeader {
-                channel_id: id,
-                sequence: seq as u32,
-                log_time: ms * 1_000_000,
-                publish_time: 0,
-            };
-            w.write_to_known_channel(&header, &serde_json::to_vec(&body).unwrap())
-                .unwrap();
+            let header = MessageHeader { channel_id: id, sequence: seq as u32, log_time: ms * 1_000_000, publish_time: 0 };
+            w.write_to_known_channel(&header, &serde_json::to_vec(&body).unwrap()).unwrap();
         }
         w.finish().unwrap();
         drop(w);
@@ -726,19 +597,13 @@ mod tests {
         let spec = example_spec();
         let path = write("ok", &rollout(), (224, 224));
         let r = Replay::load(&path, &spec).unwrap();
-        assert_eq!(
-            (r.samples(), r.requests(), r.instruction(), r.complete()),
-            (6, 2, "roll the nori", true)
-        );
+        assert_eq!((r.samples(), r.requests(), r.instruction(), r.complete()), (6, 2, "roll the nori", true));
         // Request 0 at 25 ms: sample 2; its window of 4 is samples 0, 0, 1, 2 (padded with the first).
         let o = r.observation(0, 4);
         assert_eq!(o.joint_positions, vec![2.0; 16]);
         let firsts: Vec<f32> = o.tactile.chunks(204).map(|c| c[0]).collect();
         assert_eq!(firsts, [0.0, 0.0, 10.0, 20.0]);
-        assert_eq!(
-            (o.step_index, o.timestamp_ns, o.instruction.as_str()),
-            (0, 20_000_000, "roll the nori")
-        );
+        assert_eq!((o.step_index, o.timestamp_ns, o.instruction.as_str()), (0, 20_000_000, "roll the nori"));
         assert_eq!(o.images.len(), 1);
         assert_eq!((o.images[0].width, o.images[0].height), (224, 224));
         assert_eq!(o.images[0].encoding, ImageEncoding::Jpeg as i32);
@@ -760,11 +625,7 @@ mod tests {
         names.reverse();
         let position: Vec<f64> = (0..16).map(f64::from).collect();
         let m = vec![
-            (
-                JOINTS_TOPIC,
-                0,
-                json!({ "name": names, "position": position }),
-            ),
+            (JOINTS_TOPIC, 0, json!({ "name": names, "position": position })),
             (TACTILE_TOPIC, 0, tactile(1.0)),
             ("/camera/workspace", 0, camera()),
         ];
@@ -776,76 +637,46 @@ mod tests {
         let mut bad_names = spec.joint_names.clone();
         bad_names[3] = "XXJ9".into();
         let m = vec![
-            (
-                JOINTS_TOPIC,
-                0,
-                json!({ "name": bad_names, "position": position }),
-            ),
+            (JOINTS_TOPIC, 0, json!({ "name": bad_names, "position": position })),
             (TACTILE_TOPIC, 0, tactile(1.0)),
             ("/camera/workspace", 0, camera()),
         ];
         let path2 = write("bad-names", &m, (224, 224));
         let err = Replay::load(&path2, &spec).unwrap_err().to_string();
-        assert!(
-            err.contains(&format!("no joint {}", spec.joint_names[3])),
-            "{err}"
-        );
+        assert!(err.contains(&format!("no joint {}", spec.joint_names[3])), "{err}");
         let _ = (std::fs::remove_file(path), std::fs::remove_file(path2));
     }
 
     #[test]
     fn what_does_not_fit_is_named() {
         let spec = example_spec();
-        type Case = (
-            &'static str,
-            Vec<(&'static str, u64, serde_json::Value)>,
-            (u32, u32),
-            &'static str,
-        );
+        type Case = (&'static str, Vec<(&'static str, u64, serde_json::Value)>, (u32, u32), &'static str);
         let cases: Vec<Case> = vec![
             (
                 "no-joints",
-                vec![
-                    (TACTILE_TOPIC, 0, tactile(1.0)),
-                    ("/camera/workspace", 0, camera()),
-                ],
+                vec![(TACTILE_TOPIC, 0, tactile(1.0)), ("/camera/workspace", 0, camera())],
                 (224, 224),
                 "no /hand/joints messages",
             ),
             (
                 "nan",
-                vec![
-                    (JOINTS_TOPIC, 0, json!({"position": [null]})),
-                    (TACTILE_TOPIC, 0, tactile(1.0)),
-                ],
+                vec![(JOINTS_TOPIC, 0, json!({"position": [null]})), (TACTILE_TOPIC, 0, tactile(1.0))],
                 (224, 224),
                 "message 0 on /hand/joints: position[0] is not a finite number",
             ),
             (
                 "count",
-                vec![
-                    (JOINTS_TOPIC, 0, json!({"position": [1.0, 2.0]})),
-                    (TACTILE_TOPIC, 0, tactile(1.0)),
-                ],
+                vec![(JOINTS_TOPIC, 0, json!({"position": [1.0, 2.0]})), (TACTILE_TOPIC, 0, tactile(1.0))],
                 (224, 224),
                 "/hand/joints has 2 positions (without names), the model expects 16",
             ),
-            (
-                "size",
-                rollout(),
-                (64, 48),
-                "frame 0 is 64x48, the model expects camera 'workspace' at 224x224",
-            ),
+            ("size", rollout(), (64, 48), "frame 0 is 64x48, the model expects camera 'workspace' at 224x224"),
             (
                 "format",
                 vec![
                     (JOINTS_TOPIC, 0, joints(0.0)),
                     (TACTILE_TOPIC, 0, tactile(1.0)),
-                    (
-                        "/camera/workspace",
-                        0,
-                        json!({"frame_id": "workspace", "data": "AAAA", "format": "webp"}),
-                    ),
+                    ("/camera/workspace", 0, json!({"frame_id": "workspace", "data": "AAAA", "format": "webp"})),
                 ],
                 (224, 224),
                 "image format 'webp' cannot be sent",
@@ -855,11 +686,7 @@ mod tests {
                 vec![
                     (JOINTS_TOPIC, 0, joints(0.0)),
                     (TACTILE_TOPIC, 0, tactile(1.0)),
-                    (
-                        "/camera/workspace",
-                        0,
-                        json!({"frame_id": "workspace", "data": "!!", "format": "jpeg"}),
-                    ),
+                    ("/camera/workspace", 0, json!({"frame_id": "workspace", "data": "!!", "format": "jpeg"})),
                 ],
                 (224, 224),
                 "data is not base64",
@@ -868,10 +695,7 @@ mod tests {
         for (name, messages, size, want) in cases {
             let path = write(name, &messages, size);
             let err = Replay::load(&path, &spec).unwrap_err().to_string();
-            assert!(
-                err.contains(want) && err.contains(path.to_str().unwrap()),
-                "{name}: {err}"
-            );
+            assert!(err.contains(want) && err.contains(path.to_str().unwrap()), "{name}: {err}");
             let _ = std::fs::remove_file(path);
         }
     }
@@ -882,8 +706,7 @@ mod tests {
         // Cut inside the footer, as a killed recorder leaves it: the messages are all there.
         let path = write("full", &rollout(), (224, 224));
         let bytes = std::fs::read(&path).unwrap();
-        let cut =
-            std::env::temp_dir().join(format!("tacsushi-replay-{}-cut.mcap", std::process::id()));
+        let cut = std::env::temp_dir().join(format!("tacsushi-replay-{}-cut.mcap", std::process::id()));
         std::fs::write(&cut, &bytes[..bytes.len() - 30]).unwrap();
         let r = Replay::load(&cut, &spec).unwrap();
         assert!(!r.complete());

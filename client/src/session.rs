@@ -26,10 +26,7 @@ use std::time::Duration;
 
 use tacsushi_proto::v1::session_request::Message as Outbound;
 use tacsushi_proto::v1::session_response::Message as Inbound;
-use tacsushi_proto::v1::{
-    Chunk, ChunkRequest, MessageError, ModelSpec, SensorSample, SessionOpen, SessionRequest,
-    SessionResponse,
-};
+use tacsushi_proto::v1::{Chunk, ChunkRequest, MessageError, ModelSpec, SensorSample, SessionOpen, SessionRequest, SessionResponse};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Code;
@@ -88,10 +85,7 @@ pub struct SampleSender {
 impl SampleSender {
     /// Queues one sample, waiting while the queue is full.
     pub async fn send(&self, sample: SensorSample) -> Result<()> {
-        self.tx
-            .send(sample_msg(sample))
-            .await
-            .map_err(|_| ClientError::SessionClosed)
+        self.tx.send(sample_msg(sample)).await.map_err(|_| ClientError::SessionClosed)
     }
 
     /// Queues one sample without waiting. Returns `Ok(false)` (and drops the
@@ -102,9 +96,7 @@ impl SampleSender {
 }
 
 fn sample_msg(sample: SensorSample) -> SessionRequest {
-    SessionRequest {
-        message: Some(Outbound::Sample(sample)),
-    }
+    SessionRequest { message: Some(Outbound::Sample(sample)) }
 }
 
 fn try_send(tx: &mpsc::Sender<SessionRequest>, msg: SessionRequest) -> Result<bool> {
@@ -116,20 +108,11 @@ fn try_send(tx: &mpsc::Sender<SessionRequest>, msg: SessionRequest) -> Result<bo
 }
 
 /// Opens a session: queues `SessionOpen`, starts the call and waits for `SessionReady`.
-pub(crate) async fn open(
-    mut client: RawClient,
-    open: SessionOpen,
-    buffer: usize,
-    timeout: Duration,
-) -> Result<SessionHandle> {
+pub(crate) async fn open(mut client: RawClient, open: SessionOpen, buffer: usize, timeout: Duration) -> Result<SessionHandle> {
     let (tx, rx) = mpsc::channel(buffer.max(1));
     // Queue the open message before starting the call, so a server that waits
     // for the first message before answering the headers cannot deadlock us.
-    tx.send(SessionRequest {
-        message: Some(Outbound::Open(open)),
-    })
-    .await
-    .map_err(|_| ClientError::SessionClosed)?;
+    tx.send(SessionRequest { message: Some(Outbound::Open(open)) }).await.map_err(|_| ClientError::SessionClosed)?;
 
     let handshake = async {
         let mut inbound = client.session(ReceiverStream::new(rx)).await?.into_inner();
@@ -138,24 +121,16 @@ pub(crate) async fn open(
     };
     let (inbound, first) = tokio::time::timeout(timeout, handshake)
         .await
-        .map_err(|_| ClientError::Status {
-            code: Code::DeadlineExceeded,
-            message: format!("no SessionReady within {timeout:?}"),
-        })??;
+        .map_err(|_| ClientError::Status { code: Code::DeadlineExceeded, message: format!("no SessionReady within {timeout:?}") })??;
 
     let ready = match first.and_then(|r| r.message) {
         Some(Inbound::Ready(ready)) => ready,
         Some(Inbound::Error(e)) => return Err(rejected(e)),
         Some(Inbound::Chunk(c)) => {
-            return Err(ClientError::protocol(format!(
-                "first session reply is a chunk (step {}), expected SessionReady",
-                c.step_index
-            )));
+            return Err(ClientError::protocol(format!("first session reply is a chunk (step {}), expected SessionReady", c.step_index)));
         }
         None => {
-            return Err(ClientError::protocol(
-                "session ended or sent an empty reply before SessionReady",
-            ));
+            return Err(ClientError::protocol("session ended or sent an empty reply before SessionReady"));
         }
     };
     let Some(spec) = ready.spec else {
@@ -175,12 +150,7 @@ pub(crate) async fn open(
 }
 
 fn rejected(e: MessageError) -> ClientError {
-    ClientError::Rejected {
-        field: e.field,
-        message: e.message,
-        code: e.code,
-        step_index: e.step_index,
-    }
+    ClientError::Rejected { field: e.field, message: e.message, code: e.code, step_index: e.step_index }
 }
 
 /// True when a `MessageError` answers a chunk request (see the module docs).
@@ -218,10 +188,7 @@ impl SessionHandle {
     /// ([`crate::ConnectOptions::session_buffer`]) is full, in which case it
     /// waits for room (back-pressure from the connection).
     pub async fn send_sample(&self, sample: SensorSample) -> Result<()> {
-        self.sender()?
-            .send(sample_msg(sample))
-            .await
-            .map_err(|_| ClientError::SessionClosed)
+        self.sender()?.send(sample_msg(sample)).await.map_err(|_| ClientError::SessionClosed)
     }
 
     /// Queues one sensor sample without waiting; `Ok(false)` means the queue
@@ -239,9 +206,7 @@ impl SessionHandle {
     async fn enqueue_request(&mut self, request: ChunkRequest) -> Result<u64> {
         let step_index = request.step_index;
         self.sender()?
-            .send(SessionRequest {
-                message: Some(Outbound::ChunkRequest(request)),
-            })
+            .send(SessionRequest { message: Some(Outbound::ChunkRequest(request)) })
             .await
             .map_err(|_| ClientError::SessionClosed)?;
         let ticket = self.next_ticket;
@@ -333,11 +298,7 @@ impl SessionHandle {
                 Ok(Some((Some(front.ticket), SessionEvent::Chunk(chunk))))
             }
             Some(Inbound::Error(e)) => {
-                let ticket = if answers_chunk_request(&e) {
-                    self.pending.pop_front().map(|p| p.ticket)
-                } else {
-                    None
-                };
+                let ticket = if answers_chunk_request(&e) { self.pending.pop_front().map(|p| p.ticket) } else { None };
                 Ok(Some((ticket, SessionEvent::Error(e))))
             }
         }
@@ -365,12 +326,7 @@ mod tests {
     use super::*;
 
     fn err(field: &str) -> MessageError {
-        MessageError {
-            step_index: 1,
-            code: 3,
-            field: field.into(),
-            message: "x".into(),
-        }
+        MessageError { step_index: 1, code: 3, field: field.into(), message: "x".into() }
     }
 
     #[test]
@@ -378,9 +334,7 @@ mod tests {
         assert!(!answers_chunk_request(&err("sample.joint_positions")));
         assert!(!answers_chunk_request(&err("sample")));
         assert!(!answers_chunk_request(&err("open.actuator_names")));
-        assert!(!answers_chunk_request(&err(
-            "session_request.sample.tactile"
-        )));
+        assert!(!answers_chunk_request(&err("session_request.sample.tactile")));
         assert!(answers_chunk_request(&err("chunk_request.images")));
         assert!(answers_chunk_request(&err("chunk_request.step_index")));
         assert!(answers_chunk_request(&err("")));

@@ -36,9 +36,7 @@ pub fn validate_spec(spec: &ModelSpec) -> Result<()> {
     let Some(tactile) = spec.tactile.as_ref() else {
         return Err(ClientError::protocol("ModelSpec.tactile is missing"));
     };
-    let product = (tactile.tips.len() as u64)
-        .saturating_mul(u64::from(tactile.taxels_per_tip))
-        .saturating_mul(u64::from(tactile.axes));
+    let product = (tactile.tips.len() as u64).saturating_mul(u64::from(tactile.taxels_per_tip)).saturating_mul(u64::from(tactile.axes));
     if product != u64::from(tactile.channels) {
         return Err(ClientError::protocol(format!(
             "ModelSpec.tactile.channels is {} but tips x taxels_per_tip x axes = {} x {} x {} = {}",
@@ -111,10 +109,7 @@ mod tests {
         let mut chunk = good_chunk(&spec);
         chunk.targets.pop();
         let err = validate_chunk(&spec, &chunk).unwrap_err();
-        assert!(
-            matches!(err, ClientError::Protocol(ref m) if m.contains("207 targets")),
-            "{err}"
-        );
+        assert!(matches!(err, ClientError::Protocol(ref m) if m.contains("207 targets")), "{err}");
     }
 
     #[test]
@@ -124,42 +119,27 @@ mod tests {
         // Same number of targets, transposed shape: still a contract break.
         chunk.horizon = spec.action_dim;
         chunk.action_dim = spec.horizon;
-        assert!(matches!(
-            validate_chunk(&spec, &chunk),
-            Err(ClientError::Protocol(_))
-        ));
+        assert!(matches!(validate_chunk(&spec, &chunk), Err(ClientError::Protocol(_))));
     }
 
     #[test]
     fn rejects_bad_specs() {
         let mut spec = example_spec();
         spec.contract_version = 2;
-        assert!(matches!(
-            validate_spec(&spec),
-            Err(ClientError::Protocol(_))
-        ));
+        assert!(matches!(validate_spec(&spec), Err(ClientError::Protocol(_))));
 
         let mut spec = example_spec();
         spec.actuators.pop();
-        assert!(matches!(
-            validate_spec(&spec),
-            Err(ClientError::Protocol(_))
-        ));
+        assert!(matches!(validate_spec(&spec), Err(ClientError::Protocol(_))));
 
         let mut spec = example_spec();
         spec.tactile = None;
-        assert!(matches!(
-            validate_spec(&spec),
-            Err(ClientError::Protocol(_))
-        ));
+        assert!(matches!(validate_spec(&spec), Err(ClientError::Protocol(_))));
 
         let mut spec = example_spec();
         if let Some(t) = spec.tactile.as_mut() {
             t.channels = 200;
         }
-        assert!(matches!(
-            validate_spec(&spec),
-            Err(ClientError::Protocol(_))
-        ));
+        assert!(matches!(validate_spec(&spec), Err(ClientError::Protocol(_))));
     }
 }

@@ -11,12 +11,9 @@ use tacsushi_client::proto::policy_server::{Policy, PolicyServer};
 use tacsushi_client::proto::session_request::Message as Req;
 use tacsushi_client::proto::session_response::Message as Resp;
 use tacsushi_client::proto::{
-    Camera, Chunk, GetSpecRequest, MessageError, ModelSpec, PredictRequest, SessionReady,
-    SessionRequest, SessionResponse, StageDurations,
+    Camera, Chunk, GetSpecRequest, MessageError, ModelSpec, PredictRequest, SessionReady, SessionRequest, SessionResponse, StageDurations,
 };
-use tacsushi_client::{
-    ClientError, ConnectOptions, PayloadGenerator, PolicyConnection, SessionEvent, example_spec,
-};
+use tacsushi_client::{ClientError, ConnectOptions, PayloadGenerator, PolicyConnection, SessionEvent, example_spec};
 use tokio::sync::mpsc;
 use tokio_stream::Stream;
 use tokio_stream::wrappers::ReceiverStream;
@@ -45,11 +42,7 @@ struct Mock {
 
 fn small_spec() -> ModelSpec {
     let mut spec = example_spec();
-    spec.cameras = vec![Camera {
-        name: "workspace".into(),
-        height: 24,
-        width: 32,
-    }];
+    spec.cameras = vec![Camera { name: "workspace".into(), height: 24, width: 32 }];
     spec
 }
 
@@ -60,13 +53,7 @@ fn chunk_for(spec: &ModelSpec, step_index: u64, n: usize) -> Chunk {
         action_dim: spec.action_dim,
         targets: (0..n).map(|i| (i % 7) as f32 * 0.1).collect(),
         model_hash: spec.model_hash.clone(),
-        timings: Some(StageDurations {
-            preprocess_us: 100,
-            head_us: 50,
-            total_us: 900,
-            batch_size: 1,
-            ..Default::default()
-        }),
+        timings: Some(StageDurations { preprocess_us: 100, head_us: 50, total_us: 900, batch_size: 1, ..Default::default() }),
     }
 }
 
@@ -76,11 +63,7 @@ impl Mock {
             return Ok(());
         };
         let want = format!("Bearer {token}");
-        match req
-            .metadata()
-            .get("authorization")
-            .and_then(|v| v.to_str().ok())
-        {
+        match req.metadata().get("authorization").and_then(|v| v.to_str().ok()) {
             Some(got) if got == want => Ok(()),
             _ => Err(Status::unauthenticated("missing or wrong bearer token")),
         }
@@ -99,14 +82,9 @@ impl Policy for Mock {
 
     async fn predict(&self, req: Request<PredictRequest>) -> Result<Response<Chunk>, Status> {
         self.check_token(&req)?;
-        let obs = req
-            .into_inner()
-            .observation
-            .ok_or_else(|| Status::invalid_argument("observation: missing"))?;
+        let obs = req.into_inner().observation.ok_or_else(|| Status::invalid_argument("observation: missing"))?;
         if obs.joint_positions.len() != self.spec.joint_names.len() {
-            return Err(Status::invalid_argument(
-                "observation.joint_positions: want 16 values",
-            ));
+            return Err(Status::invalid_argument("observation.joint_positions: want 16 values"));
         }
         if self.fault == Fault::Slow {
             tokio::time::sleep(Duration::from_millis(300)).await;
@@ -120,10 +98,7 @@ impl Policy for Mock {
 
     type SessionStream = SessionStream;
 
-    async fn session(
-        &self,
-        req: Request<tonic::Streaming<SessionRequest>>,
-    ) -> Result<Response<Self::SessionStream>, Status> {
+    async fn session(&self, req: Request<tonic::Streaming<SessionRequest>>) -> Result<Response<Self::SessionStream>, Status> {
         self.check_token(&req)?;
         let mut inbound = req.into_inner();
         let (tx, rx) = mpsc::channel(16);
@@ -134,15 +109,10 @@ impl Policy for Mock {
             let reply = |m: Resp| Ok(SessionResponse { message: Some(m) });
             while let Ok(Some(msg)) = inbound.message().await {
                 let out = match msg.message {
-                    Some(Req::Open(_)) if fault == Fault::NoReady => Resp::Chunk(chunk_for(
-                        &spec,
-                        0,
-                        (spec.horizon * spec.action_dim) as usize,
-                    )),
-                    Some(Req::Open(_)) => Resp::Ready(SessionReady {
-                        session_id: "s-1".into(),
-                        spec: Some(spec.clone()),
-                    }),
+                    Some(Req::Open(_)) if fault == Fault::NoReady => {
+                        Resp::Chunk(chunk_for(&spec, 0, (spec.horizon * spec.action_dim) as usize))
+                    }
+                    Some(Req::Open(_)) => Resp::Ready(SessionReady { session_id: "s-1".into(), spec: Some(spec.clone()) }),
                     Some(Req::Sample(s)) => {
                         if s.joint_positions.len() != spec.joint_names.len() {
                             Resp::Error(MessageError {
@@ -156,25 +126,15 @@ impl Policy for Mock {
                             continue;
                         }
                     }
-                    Some(Req::ChunkRequest(r)) if latest != Some(r.step_index) => {
-                        Resp::Error(MessageError {
-                            step_index: r.step_index,
-                            code: 9,
-                            field: "chunk_request.step_index".into(),
-                            message: "must equal the latest sample's step index".into(),
-                        })
-                    }
+                    Some(Req::ChunkRequest(r)) if latest != Some(r.step_index) => Resp::Error(MessageError {
+                        step_index: r.step_index,
+                        code: 9,
+                        field: "chunk_request.step_index".into(),
+                        message: "must equal the latest sample's step index".into(),
+                    }),
                     Some(Req::ChunkRequest(r)) => {
-                        let step = if fault == Fault::WrongStep {
-                            r.step_index + 1
-                        } else {
-                            r.step_index
-                        };
-                        Resp::Chunk(chunk_for(
-                            &spec,
-                            step,
-                            (spec.horizon * spec.action_dim) as usize,
-                        ))
+                        let step = if fault == Fault::WrongStep { r.step_index + 1 } else { r.step_index };
+                        Resp::Chunk(chunk_for(&spec, step, (spec.horizon * spec.action_dim) as usize))
                     }
                     None => continue,
                 };
@@ -196,27 +156,17 @@ async fn serve(fault: Fault, token: Option<&str>) -> Served {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let url = format!("http://{}", listener.local_addr().unwrap());
     let get_spec_calls = Arc::new(AtomicUsize::new(0));
-    let mock = Mock {
-        spec: small_spec(),
-        fault,
-        token: token.map(str::to_owned),
-        get_spec_calls: get_spec_calls.clone(),
-    };
+    let mock = Mock { spec: small_spec(), fault, token: token.map(str::to_owned), get_spec_calls: get_spec_calls.clone() };
     tokio::spawn(
         tonic::transport::Server::builder()
             .add_service(PolicyServer::new(mock))
             .serve_with_incoming(TcpIncoming::from(listener).with_nodelay(Some(true))),
     );
-    Served {
-        url,
-        get_spec_calls,
-    }
+    Served { url, get_spec_calls }
 }
 
 async fn connect(s: &Served) -> PolicyConnection {
-    PolicyConnection::connect(&s.url, ConnectOptions::default())
-        .await
-        .unwrap()
+    PolicyConnection::connect(&s.url, ConnectOptions::default()).await.unwrap()
 }
 
 #[tokio::test]
@@ -225,17 +175,10 @@ async fn spec_is_cached_and_predict_validates() {
     let conn = connect(&s).await;
     let spec = conn.spec().await.unwrap();
     let _ = conn.clone().spec().await.unwrap();
-    assert_eq!(
-        s.get_spec_calls.load(Ordering::SeqCst),
-        1,
-        "spec must be cached across clones"
-    );
+    assert_eq!(s.get_spec_calls.load(Ordering::SeqCst), 1, "spec must be cached across clones");
 
     let g = PayloadGenerator::new(spec.clone(), 1);
-    let chunk = conn
-        .predict(g.observation(5, 3), Some(Duration::from_secs(2)))
-        .await
-        .unwrap();
+    let chunk = conn.predict(g.observation(5, 3), Some(Duration::from_secs(2))).await.unwrap();
     assert_eq!(chunk.step_index, 5);
     assert_eq!(chunk.targets.len(), 16 * 13);
 
@@ -265,10 +208,7 @@ async fn predict_timeout_is_a_deadline_miss() {
     let s = serve(Fault::Slow, None).await;
     let conn = connect(&s).await;
     let g = PayloadGenerator::new(conn.spec().await.unwrap(), 1);
-    let err = conn
-        .predict(g.observation(0, 1), Some(Duration::from_millis(50)))
-        .await
-        .unwrap_err();
+    let err = conn.predict(g.observation(0, 1), Some(Duration::from_millis(50))).await.unwrap_err();
     assert!(err.is_deadline_miss(), "{err:?}");
 }
 
@@ -279,10 +219,7 @@ async fn bearer_token_is_sent() {
     let err = without.spec().await.unwrap_err();
     assert_eq!(err.code(), Some(tonic::Code::Unauthenticated));
 
-    let opts = ConnectOptions {
-        token: Some("t0k".into()),
-        ..Default::default()
-    };
+    let opts = ConnectOptions { token: Some("t0k".into()), ..Default::default() };
     let with = PolicyConnection::connect(&s.url, opts).await.unwrap();
     with.spec().await.unwrap();
 }
@@ -293,10 +230,7 @@ async fn session_round_trip_rejections_and_order() {
     let conn = connect(&s).await;
     let spec = conn.spec().await.unwrap();
     let g = PayloadGenerator::new(spec.clone(), 2);
-    let mut session = conn
-        .open_session(g.instruction(), g.actuator_names())
-        .await
-        .unwrap();
+    let mut session = conn.open_session(g.instruction(), g.actuator_names()).await.unwrap();
     assert_eq!(session.session_id(), "s-1");
     assert_eq!(session.spec().horizon, spec.horizon);
 
@@ -344,19 +278,10 @@ async fn session_round_trip_rejections_and_order() {
     // Samples from another task through a SampleSender.
     let sender = session.sample_sender().unwrap();
     let g2 = g.clone();
-    tokio::spawn(async move { sender.send(g2.sensor_sample(11)).await })
-        .await
-        .unwrap()
-        .unwrap();
-    assert_eq!(
-        session.chunk(g.chunk_request(11)).await.unwrap().step_index,
-        11
-    );
+    tokio::spawn(async move { sender.send(g2.sensor_sample(11)).await }).await.unwrap().unwrap();
+    assert_eq!(session.chunk(g.chunk_request(11)).await.unwrap().step_index, 11);
 
-    let leftover = tokio::time::timeout(Duration::from_secs(5), session.close())
-        .await
-        .unwrap()
-        .unwrap();
+    let leftover = tokio::time::timeout(Duration::from_secs(5), session.close()).await.unwrap().unwrap();
     assert!(leftover.is_empty(), "{leftover:?}");
 }
 
@@ -365,16 +290,10 @@ async fn wrong_step_in_session_is_a_protocol_error() {
     let s = serve(Fault::WrongStep, None).await;
     let conn = connect(&s).await;
     let g = PayloadGenerator::new(conn.spec().await.unwrap(), 3);
-    let mut session = conn
-        .open_session(g.instruction(), g.actuator_names())
-        .await
-        .unwrap();
+    let mut session = conn.open_session(g.instruction(), g.actuator_names()).await.unwrap();
     session.send_sample(g.sensor_sample(0)).await.unwrap();
     let err = session.chunk(g.chunk_request(0)).await.unwrap_err();
-    assert!(
-        matches!(err, ClientError::Protocol(ref m) if m.contains("in order")),
-        "{err:?}"
-    );
+    assert!(matches!(err, ClientError::Protocol(ref m) if m.contains("in order")), "{err:?}");
 }
 
 #[tokio::test]
@@ -382,10 +301,7 @@ async fn missing_ready_is_a_protocol_error() {
     let s = serve(Fault::NoReady, None).await;
     let conn = connect(&s).await;
     let g = PayloadGenerator::new(conn.spec().await.unwrap(), 3);
-    let err = conn
-        .open_session(g.instruction(), g.actuator_names())
-        .await
-        .unwrap_err();
+    let err = conn.open_session(g.instruction(), g.actuator_names()).await.unwrap_err();
     assert!(matches!(err, ClientError::Protocol(_)), "{err:?}");
 }
 
@@ -399,28 +315,11 @@ fn bench() -> std::process::Command {
 async fn bench_probe_json_ok() {
     let s = serve(Fault::None, None).await;
     let out = tokio::task::spawn_blocking(move || {
-        bench()
-            .args([
-                "--server",
-                &s.url,
-                "probe",
-                "--predicts",
-                "3",
-                "--chunks",
-                "4",
-                "--json",
-                "--jpeg",
-            ])
-            .output()
-            .unwrap()
+        bench().args(["--server", &s.url, "probe", "--predicts", "3", "--chunks", "4", "--json", "--jpeg"]).output().unwrap()
     })
     .await
     .unwrap();
-    assert!(
-        out.status.success(),
-        "stderr: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(v["ok"], true);
     assert_eq!(v["predict"]["ok"], 3);
@@ -438,45 +337,16 @@ async fn bench_probe_human_and_step_mismatch() {
     let good = serve(Fault::None, None).await;
     let bad = serve(Fault::WrongStep, None).await;
     let (ok, mismatch) = tokio::task::spawn_blocking(move || {
-        let ok = bench()
-            .args([
-                "--server",
-                &good.url,
-                "probe",
-                "--predicts",
-                "2",
-                "--chunks",
-                "2",
-            ])
-            .output()
-            .unwrap();
-        let mismatch = bench()
-            .args([
-                "--server",
-                &bad.url,
-                "probe",
-                "--predicts",
-                "1",
-                "--chunks",
-                "2",
-            ])
-            .output()
-            .unwrap();
+        let ok = bench().args(["--server", &good.url, "probe", "--predicts", "2", "--chunks", "2"]).output().unwrap();
+        let mismatch = bench().args(["--server", &bad.url, "probe", "--predicts", "1", "--chunks", "2"]).output().unwrap();
         (ok, mismatch)
     })
     .await
     .unwrap();
     let text = String::from_utf8_lossy(&ok.stdout);
     eprintln!("{text}");
-    assert!(
-        ok.status.success(),
-        "{text}\n{}",
-        String::from_utf8_lossy(&ok.stderr)
-    );
-    assert!(
-        text.contains("FFJ0") && text.contains("p50 ms") && text.contains("result      ok"),
-        "{text}"
-    );
+    assert!(ok.status.success(), "{text}\n{}", String::from_utf8_lossy(&ok.stderr));
+    assert!(text.contains("FFJ0") && text.contains("p50 ms") && text.contains("result      ok"), "{text}");
 
     assert_eq!(mismatch.status.code(), Some(1));
     let err = String::from_utf8_lossy(&mismatch.stderr);
@@ -486,27 +356,17 @@ async fn bench_probe_human_and_step_mismatch() {
 
 #[test]
 fn bench_connection_failure_is_one_clear_line() {
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let url = format!("http://127.0.0.1:{port}");
     let out = bench().args(["--server", &url, "probe"]).output().unwrap();
     assert_eq!(out.status.code(), Some(1));
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(err.trim().lines().count(), 1, "{err}");
-    assert!(
-        err.contains(&url) && err.contains("make demo") && err.contains("tacsushi-server"),
-        "{err}"
-    );
+    assert!(err.contains(&url) && err.contains("make demo") && err.contains("tacsushi-server"), "{err}");
 }
 
 #[test]
 fn bench_usage_error_exits_2() {
-    let out = bench()
-        .args(["probe", "--predicts", "many"])
-        .output()
-        .unwrap();
+    let out = bench().args(["probe", "--predicts", "many"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
 }

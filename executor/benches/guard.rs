@@ -9,9 +9,7 @@ use std::hint::black_box;
 use std::time::{Duration, Instant};
 
 use tacsushi_executor::guard::{Guard, GuardConfig};
-use tacsushi_executor::hand::{
-    ACTUATOR_COUNT, Actuator, ActuatorMap, ActuatorVector, CollisionModel,
-};
+use tacsushi_executor::hand::{ACTUATOR_COUNT, Actuator, ActuatorMap, ActuatorVector, CollisionModel};
 
 const H: usize = 16;
 const WARMUP: usize = 200;
@@ -87,11 +85,7 @@ fn time(mut f: impl FnMut()) -> Vec<Duration> {
 
 fn main() {
     let model = CollisionModel::new();
-    for (name, (chunk, measured)) in [
-        ("approach", approach_chunk()),
-        ("rest", rest_chunk()),
-        ("cut at step 8", cut_chunk()),
-    ] {
+    for (name, (chunk, measured)) in [("approach", approach_chunk()), ("rest", rest_chunk()), ("cut at step 8", cut_chunk())] {
         let mut guard = match Guard::new(GuardConfig::default(), ActuatorMap::hand_order()) {
             Ok(g) => g,
             Err(e) => panic!("default config refused: {e}"),
@@ -102,23 +96,12 @@ fn main() {
             let out = guard.filter_chunk(black_box(&chunk), H, black_box(&measured), None);
             black_box(out.is_ok());
         });
-        report(
-            &format!("guard.filter_chunk, {name} ({kept}/{H} kept)"),
-            samples,
-        );
+        report(&format!("guard.filter_chunk, {name} ({kept}/{H} kept)"), samples);
 
-        let rows: Vec<ActuatorVector> = chunk
-            .chunks_exact(ACTUATOR_COUNT)
-            .map(|r| std::array::from_fn(|i| f64::from(r[i])))
-            .collect();
+        let rows: Vec<ActuatorVector> = chunk.chunks_exact(ACTUATOR_COUNT).map(|r| std::array::from_fn(|i| f64::from(r[i]))).collect();
         let samples = time(|| {
             for row in &rows {
-                black_box(
-                    model
-                        .check_actuators(black_box(row), 0.001)
-                        .map(|r| r.collides())
-                        .ok(),
-                );
+                black_box(model.check_actuators(black_box(row), 0.001).map(|r| r.collides()).ok());
             }
         });
         report(&format!("16 x check_actuators, {name}"), samples);

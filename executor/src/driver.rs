@@ -261,11 +261,7 @@ pub struct TareConfig {
 impl Default for TareConfig {
     /// 50 readings 10 ms apart (0.5 s), spread at most 40 counts.
     fn default() -> Self {
-        Self {
-            samples: 50,
-            interval: Duration::from_millis(10),
-            max_spread: 40.0,
-        }
+        Self { samples: 50, interval: Duration::from_millis(10), max_spread: 40.0 }
     }
 }
 
@@ -325,18 +321,12 @@ impl Default for Tare {
 impl Tare {
     /// A tare that subtracts nothing.
     pub fn identity() -> Self {
-        Self {
-            baseline: [0.0; TACTILE_CHANNELS],
-            samples: 0,
-        }
+        Self { baseline: [0.0; TACTILE_CHANNELS], samples: 0 }
     }
 
     /// A tare from a known baseline (e.g. one saved at a previous start).
     pub fn from_baseline(baseline: [f32; TACTILE_CHANNELS]) -> Self {
-        Self {
-            baseline,
-            samples: 0,
-        }
+        Self { baseline, samples: 0 }
     }
 
     /// The mean of `readings`, refusing non-finite channels, tips in error
@@ -355,10 +345,7 @@ impl Tare {
     /// Reads `config.samples` readings from `driver`, `config.interval`
     /// apart, and averages them. The caller has commanded the hand open and
     /// waited for it to settle; nothing may touch the fingertips meanwhile.
-    pub fn capture<D: HandDriver + ?Sized>(
-        driver: &mut D,
-        config: &TareConfig,
-    ) -> Result<Self, TareError> {
+    pub fn capture<D: HandDriver + ?Sized>(driver: &mut D, config: &TareConfig) -> Result<Self, TareError> {
         if config.samples == 0 {
             return Err(TareError::NoSamples);
         }
@@ -409,12 +396,7 @@ struct TareAccumulator {
 
 impl TareAccumulator {
     fn new() -> Self {
-        Self {
-            sum: [0.0; TACTILE_CHANNELS],
-            min: [f32::INFINITY; TACTILE_CHANNELS],
-            max: [f32::NEG_INFINITY; TACTILE_CHANNELS],
-            n: 0,
-        }
+        Self { sum: [0.0; TACTILE_CHANNELS], min: [f32::INFINITY; TACTILE_CHANNELS], max: [f32::NEG_INFINITY; TACTILE_CHANNELS], n: 0 }
     }
 
     fn add(&mut self, r: &SensorReading) -> Result<(), TareError> {
@@ -441,11 +423,7 @@ impl TareAccumulator {
             let spread = self.max[channel] - self.min[channel];
             // A NaN limit refuses rather than passes.
             if max_spread.is_nan() || spread > max_spread {
-                return Err(TareError::Unsteady {
-                    channel,
-                    spread,
-                    limit: max_spread,
-                });
+                return Err(TareError::Unsteady { channel, spread, limit: max_spread });
             }
         }
         let n = self.n as f64;
@@ -453,10 +431,7 @@ impl TareAccumulator {
         for (b, s) in baseline.iter_mut().zip(self.sum.iter()) {
             *b = (s / n) as f32;
         }
-        Ok(Tare {
-            baseline,
-            samples: self.n,
-        })
+        Ok(Tare { baseline, samples: self.n })
     }
 }
 
@@ -465,12 +440,7 @@ mod tests {
     use super::*;
 
     fn reading(tactile: [f32; TACTILE_CHANNELS]) -> SensorReading {
-        SensorReading {
-            timestamp: Instant::now(),
-            joints: [0.0; 16],
-            tactile,
-            tip_status: [TIP_OK; TACTILE_TIPS],
-        }
+        SensorReading { timestamp: Instant::now(), joints: [0.0; 16], tactile, tip_status: [TIP_OK; TACTILE_TIPS] }
     }
 
     #[test]
@@ -513,23 +483,14 @@ mod tests {
         let mut t = [0.0; TACTILE_CHANNELS];
         t[7] = 100.0;
         let b = reading(t);
-        assert!(matches!(
-            Tare::from_readings([&a, &b], 40.0),
-            Err(TareError::Unsteady { channel: 7, .. })
-        ));
+        assert!(matches!(Tare::from_readings([&a, &b], 40.0), Err(TareError::Unsteady { channel: 7, .. })));
         assert!(Tare::from_readings([&a, &b], f32::INFINITY).is_ok());
         assert!(Tare::from_readings([&a, &b], f32::NAN).is_err());
         t[9] = f32::NAN;
-        assert_eq!(
-            Tare::from_readings([&reading(t)], 40.0),
-            Err(TareError::NonFinite { channel: 9 })
-        );
+        assert_eq!(Tare::from_readings([&reading(t)], 40.0), Err(TareError::NonFinite { channel: 9 }));
         let mut bad = reading([0.0; TACTILE_CHANNELS]);
         bad.tip_status[3] = 2;
-        assert_eq!(
-            Tare::from_readings([&bad], 40.0),
-            Err(TareError::TipStatus { tip: 3, status: 2 })
-        );
+        assert_eq!(Tare::from_readings([&bad], 40.0), Err(TareError::TipStatus { tip: 3, status: 2 }));
         bad.tip_status[3] = TIP_ABSENT;
         assert!(Tare::from_readings([&bad], 40.0).is_ok());
     }

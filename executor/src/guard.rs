@@ -30,15 +30,13 @@ mod intervention;
 mod rejection;
 
 pub use config::{
-    DEFAULT_COLLISION_MARGIN_M, DEFAULT_HORIZON, DEFAULT_MAX_RATE_RAD_S, DEFAULT_STEP_PERIOD_S,
-    GuardConfig, GuardConfigError, PAPER_LOW_PASS_ALPHA,
+    DEFAULT_COLLISION_MARGIN_M, DEFAULT_HORIZON, DEFAULT_MAX_RATE_RAD_S, DEFAULT_STEP_PERIOD_S, GuardConfig, GuardConfigError,
+    PAPER_LOW_PASS_ALPHA,
 };
 pub use intervention::{Intervention, InterventionCounts, InterventionKind};
 pub use rejection::Rejection;
 
-use crate::hand::{
-    ACTUATOR_COUNT, Actuator, ActuatorMap, ActuatorVector, CollisionModel, LinkName, SplitPolicy,
-};
+use crate::hand::{ACTUATOR_COUNT, Actuator, ActuatorMap, ActuatorVector, CollisionModel, LinkName, SplitPolicy};
 
 /// Where and why a chunk was cut.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -107,13 +105,7 @@ impl Guard {
     pub fn new(config: GuardConfig, map: ActuatorMap) -> Result<Self, GuardConfigError> {
         config.validate()?;
         let max_step = config.max_step();
-        Ok(Self {
-            config,
-            map,
-            model: CollisionModel::new(),
-            max_step,
-            counts: InterventionCounts::default(),
-        })
+        Ok(Self { config, map, model: CollisionModel::new(), max_step, counts: InterventionCounts::default() })
     }
 
     /// The configuration in force.
@@ -169,28 +161,15 @@ impl Guard {
         previous_target: Option<&ActuatorVector>,
     ) -> Result<(), Rejection> {
         let action_dim = self.config.action_dim;
-        if horizon == 0
-            || horizon > self.config.horizon
-            || horizon.checked_mul(action_dim) != Some(chunk.len())
-        {
-            return Err(Rejection::WrongShape {
-                len: chunk.len(),
-                horizon,
-                max_horizon: self.config.horizon,
-                action_dim,
-            });
+        if horizon == 0 || horizon > self.config.horizon || horizon.checked_mul(action_dim) != Some(chunk.len()) {
+            return Err(Rejection::WrongShape { len: chunk.len(), horizon, max_horizon: self.config.horizon, action_dim });
         }
         for (step, row) in chunk.chunks_exact(action_dim).enumerate() {
             let declared = self.map.spec_order().iter().zip(row).enumerate();
             for (spec_index, (&actuator, &value)) in declared {
                 if !value.is_finite() {
                     let value = f64::from(value);
-                    return Err(Rejection::NonFiniteTarget {
-                        step,
-                        spec_index,
-                        actuator,
-                        value,
-                    });
+                    return Err(Rejection::NonFiniteTarget { step, spec_index, actuator, value });
                 }
             }
         }
@@ -216,13 +195,7 @@ impl Guard {
         let limits = self.config.limits[a];
         let mut record = |kind, requested, applied| {
             let actuator = Some(stage.actuator);
-            out.record(Intervention {
-                step: stage.step,
-                kind,
-                actuator,
-                requested,
-                applied,
-            });
+            out.record(Intervention { step: stage.step, kind, actuator, requested, applied });
         };
         let clamped = limits.clamp(requested);
         if clamped != requested {
@@ -274,35 +247,17 @@ impl Guard {
             let mut target = [0.0; ACTUATOR_COUNT];
             for actuator in Actuator::ALL {
                 let a = actuator.index();
-                let stage = Stage {
-                    step,
-                    actuator,
-                    filter_state: filter_state[a],
-                    rate_base: rate_base[a],
-                };
+                let stage = Stage { step, actuator, filter_state: filter_state[a], rate_base: rate_base[a] };
                 target[a] = self.filter_value(&stage, requested[a], &mut out);
             }
             // Fast boolean check per step; the full report only for the cut.
-            if self
-                .model
-                .collides_actuators(&target, self.config.collision_margin_m)?
-            {
-                let report = self
-                    .model
-                    .check_actuators(&target, self.config.collision_margin_m)?;
+            if self.model.collides_actuators(&target, self.config.collision_margin_m)? {
+                let report = self.model.check_actuators(&target, self.config.collision_margin_m)?;
                 let (split, worst) = report.worse();
-                let cut = CollisionCut {
-                    step,
-                    split,
-                    pair: worst.closest_pair,
-                    distance: worst.min_distance,
-                };
+                let cut = CollisionCut { step, split, pair: worst.closest_pair, distance: worst.min_distance };
                 let i = Intervention {
                     step,
-                    kind: InterventionKind::CollisionCut {
-                        pair: cut.pair,
-                        split,
-                    },
+                    kind: InterventionKind::CollisionCut { pair: cut.pair, split },
                     actuator: None,
                     requested: cut.distance,
                     applied: self.config.collision_margin_m,
@@ -333,9 +288,7 @@ mod tests {
 
     /// A chunk holding the hand-order row `row` at every step.
     fn constant_chunk(row: &ActuatorVector, steps: usize) -> Vec<f32> {
-        (0..steps)
-            .flat_map(|_| row.iter().map(|&v| v as f32))
-            .collect()
+        (0..steps).flat_map(|_| row.iter().map(|&v| v as f32)).collect()
     }
 
     const REST: ActuatorVector = [0.0; D];
@@ -346,14 +299,7 @@ mod tests {
         let mut chunk = constant_chunk(&REST, H);
         chunk[5 * D + Actuator::MFJ3.index()] = f32::NAN;
         let err = g.filter_chunk(&chunk, H, &REST, None).unwrap_err();
-        assert!(matches!(
-            err,
-            Rejection::NonFiniteTarget {
-                step: 5,
-                actuator: Actuator::MFJ3,
-                ..
-            }
-        ));
+        assert!(matches!(err, Rejection::NonFiniteTarget { step: 5, actuator: Actuator::MFJ3, .. }));
         assert_eq!(err.intervention().kind, InterventionKind::Rejected);
         chunk[5 * D + Actuator::MFJ3.index()] = f32::INFINITY;
         assert!(g.filter_chunk(&chunk, H, &REST, None).is_err());
@@ -367,21 +313,12 @@ mod tests {
         let chunk = constant_chunk(&REST, H);
         let mut measured = REST;
         measured[Actuator::THJ2.index()] = f64::NAN;
-        assert!(matches!(
-            g.filter_chunk(&chunk, H, &measured, None),
-            Err(Rejection::NonFiniteMeasured {
-                actuator: Actuator::THJ2,
-                ..
-            })
-        ));
+        assert!(matches!(g.filter_chunk(&chunk, H, &measured, None), Err(Rejection::NonFiniteMeasured { actuator: Actuator::THJ2, .. })));
         let mut previous = REST;
         previous[0] = f64::NEG_INFINITY;
         assert!(matches!(
             g.filter_chunk(&chunk, H, &REST, Some(&previous)),
-            Err(Rejection::NonFinitePrevious {
-                actuator: Actuator::FFJ0,
-                ..
-            })
+            Err(Rejection::NonFinitePrevious { actuator: Actuator::FFJ0, .. })
         ));
     }
 
@@ -390,44 +327,21 @@ mod tests {
         let mut g = guard();
         let chunk = constant_chunk(&REST, H);
         // Length does not match the declared horizon.
-        assert!(matches!(
-            g.filter_chunk(&chunk[..chunk.len() - 1], H, &REST, None),
-            Err(Rejection::WrongShape { .. })
-        ));
+        assert!(matches!(g.filter_chunk(&chunk[..chunk.len() - 1], H, &REST, None), Err(Rejection::WrongShape { .. })));
         // Horizon longer than the spec's.
         let long = constant_chunk(&REST, H + 1);
-        assert!(matches!(
-            g.filter_chunk(&long, H + 1, &REST, None),
-            Err(Rejection::WrongShape { .. })
-        ));
+        assert!(matches!(g.filter_chunk(&long, H + 1, &REST, None), Err(Rejection::WrongShape { .. })));
         // Empty chunk.
-        assert!(matches!(
-            g.filter_chunk(&[], 0, &REST, None),
-            Err(Rejection::WrongShape { .. })
-        ));
+        assert!(matches!(g.filter_chunk(&[], 0, &REST, None), Err(Rejection::WrongShape { .. })));
         // 16 x 12 values presented as horizon 16.
         let narrow = vec![0.0f32; H * 12];
         let err = g.filter_chunk(&narrow, H, &REST, None).unwrap_err();
-        assert_eq!(
-            err,
-            Rejection::WrongShape {
-                len: 192,
-                horizon: 16,
-                max_horizon: 16,
-                action_dim: 13
-            }
-        );
+        assert_eq!(err, Rejection::WrongShape { len: 192, horizon: 16, max_horizon: 16, action_dim: 13 });
         assert_eq!(err.intervention().requested, 192.0);
         assert_eq!(g.counts().rejected_chunks, 4);
         // A shorter chunk (steps left after skipping) is accepted.
         let short = constant_chunk(&REST, 4);
-        assert_eq!(
-            g.filter_chunk(&short, 4, &REST, None)
-                .expect("valid")
-                .targets
-                .len(),
-            4
-        );
+        assert_eq!(g.filter_chunk(&short, 4, &REST, None).expect("valid").targets.len(), 4);
     }
 
     #[test]
@@ -441,9 +355,7 @@ mod tests {
         let mut row = measured;
         row[Actuator::FFJ0.index()] = 3.5; // above pi
         row[Actuator::THJ5.index()] = -2.0; // below -1.047198
-        let out = g
-            .filter_chunk(&constant_chunk(&row, 3), 3, &measured, None)
-            .expect("valid");
+        let out = g.filter_chunk(&constant_chunk(&row, 3), 3, &measured, None).expect("valid");
         assert!(out.cut.is_none(), "{:?}", out.cut);
         for t in &out.targets {
             assert!((t[Actuator::FFJ0.index()] - std::f64::consts::PI).abs() < 1e-9);
@@ -469,9 +381,7 @@ mod tests {
         row[Actuator::THJ4.index()] = f64::from(0.2f32); // -0.8 rad away
         // A previous command elsewhere must not be the base.
         let previous = row;
-        let out = g
-            .filter_chunk(&constant_chunk(&row, H), H, &measured, Some(&previous))
-            .expect("valid");
+        let out = g.filter_chunk(&constant_chunk(&row, H), H, &measured, Some(&previous)).expect("valid");
         assert!(out.cut.is_none());
         // 1.0 rad/s x 1.1 s / 16 = 0.06875 rad per step.
         let first = out.targets[0];
@@ -508,10 +418,7 @@ mod tests {
         assert!(out.interventions.is_empty());
         assert_eq!(out.counts.total(), 0);
         for (k, t) in out.targets.iter().enumerate() {
-            assert_eq!(
-                t[Actuator::MFJ3.index()],
-                f64::from(chunk[k * D + Actuator::MFJ3.index()])
-            );
+            assert_eq!(t[Actuator::MFJ3.index()], f64::from(chunk[k * D + Actuator::MFJ3.index()]));
         }
     }
 
@@ -539,41 +446,22 @@ mod tests {
         assert_eq!(out.targets.len(), 5);
         assert!(cut.distance < g.config().collision_margin_m);
         let names = [cut.pair.0.name(), cut.pair.1.name()];
-        assert!(
-            names.iter().any(|n| n.starts_with("ff")) && names.iter().any(|n| n.starts_with("mf")),
-            "{cut:?}"
-        );
+        assert!(names.iter().any(|n| n.starts_with("ff")) && names.iter().any(|n| n.starts_with("mf")), "{cut:?}");
         // Every kept step is clear; the last kept one is what the executor holds.
         for t in &out.targets {
-            let r = CollisionModel::new()
-                .check_actuators(t, g.config().collision_margin_m)
-                .expect("valid");
+            let r = CollisionModel::new().check_actuators(t, g.config().collision_margin_m).expect("valid");
             assert!(!r.collides());
         }
-        assert_eq!(
-            out.last_target().map(|t| t[Actuator::MFJ3.index()]),
-            Some(f64::from(0.04f32))
-        );
+        assert_eq!(out.last_target().map(|t| t[Actuator::MFJ3.index()]), Some(f64::from(0.04f32)));
         assert!(out.targets.iter().all(|t| t[Actuator::FFJ4.index()] == 0.0));
         // Step 5 was first rate-limited, then cut.
         let step5: Vec<&Intervention> = out.interventions.iter().filter(|i| i.step == 5).collect();
         assert_eq!(step5.len(), 2, "{step5:?}");
         assert_eq!(step5[0].kind, InterventionKind::RateLimit);
         assert!((step5[0].applied - 0.06875).abs() < 1e-12);
-        assert!(matches!(
-            step5[1].kind,
-            InterventionKind::CollisionCut { .. }
-        ));
+        assert!(matches!(step5[1].kind, InterventionKind::CollisionCut { .. }));
         assert_eq!(step5[1].applied, g.config().collision_margin_m);
-        assert_eq!(
-            out.counts,
-            InterventionCounts {
-                clamped: 0,
-                rate_limited: 1,
-                collision_cuts: 1,
-                rejected_chunks: 0
-            }
-        );
+        assert_eq!(out.counts, InterventionCounts { clamped: 0, rate_limited: 1, collision_cuts: 1, rejected_chunks: 0 });
         assert_eq!(g.counts().collision_cuts, 1);
     }
 
@@ -583,9 +471,7 @@ mod tests {
         let mut g = guard();
         let mut measured = REST;
         measured[Actuator::FFJ4.index()] = 20f64.to_radians();
-        let out = g
-            .filter_chunk(&constant_chunk(&measured, H), H, &measured, None)
-            .expect("valid");
+        let out = g.filter_chunk(&constant_chunk(&measured, H), H, &measured, None).expect("valid");
         assert_eq!(out.cut.map(|c| c.step), Some(0));
         assert!(out.targets.is_empty() && out.last_target().is_none());
     }
@@ -594,23 +480,15 @@ mod tests {
     /// is clear with the equal split but collides middle-first is cut.
     #[test]
     fn cut_uses_the_worse_split() {
-        let mut g = Guard::new(
-            GuardConfig {
-                max_rate_rad_s: 2.0,
-                step_period_s: 1.0,
-                ..GuardConfig::default()
-            },
-            ActuatorMap::hand_order(),
-        )
-        .expect("valid");
+        let mut g =
+            Guard::new(GuardConfig { max_rate_rad_s: 2.0, step_period_s: 1.0, ..GuardConfig::default() }, ActuatorMap::hand_order())
+                .expect("valid");
         let mut row = REST;
         row[Actuator::FFJ3.index()] = 0.1;
         row[Actuator::FFJ0.index()] = 1.2;
         row[Actuator::MFJ3.index()] = 0.8;
         row[Actuator::MFJ4.index()] = -0.14;
-        let out = g
-            .filter_chunk(&constant_chunk(&row, 2), 2, &row, None)
-            .expect("valid");
+        let out = g.filter_chunk(&constant_chunk(&row, 2), 2, &row, None).expect("valid");
         let cut = out.cut.expect("cut");
         assert_eq!((cut.step, cut.split), (0, SplitPolicy::MiddleFirst));
     }
@@ -631,32 +509,19 @@ mod tests {
         spec_row[0] = f32::NAN;
         assert!(matches!(
             g.filter_chunk(&spec_row, 1, &REST, None),
-            Err(Rejection::NonFiniteTarget {
-                spec_index: 0,
-                actuator: Actuator::THJ5,
-                ..
-            })
+            Err(Rejection::NonFiniteTarget { spec_index: 0, actuator: Actuator::THJ5, .. })
         ));
     }
 
     #[test]
     fn low_pass_when_enabled() {
-        let config = GuardConfig {
-            low_pass_alpha: Some(PAPER_LOW_PASS_ALPHA),
-            ..GuardConfig::default()
-        };
+        let config = GuardConfig { low_pass_alpha: Some(PAPER_LOW_PASS_ALPHA), ..GuardConfig::default() };
         let mut g = Guard::new(config, ActuatorMap::hand_order()).expect("valid");
         let mut row = REST;
         row[Actuator::MFJ3.index()] = 0.125;
-        let out = g
-            .filter_chunk(&constant_chunk(&row, 3), 3, &REST, None)
-            .expect("valid");
+        let out = g.filter_chunk(&constant_chunk(&row, 3), 3, &REST, None).expect("valid");
         // 0.3 * 0.125 = 0.0375, then 0.0375 + 0.3 * 0.0875 = 0.06375, then 0.06375 + 0.3 * 0.06125 = 0.082125.
-        let got: Vec<f64> = out
-            .targets
-            .iter()
-            .map(|t| t[Actuator::MFJ3.index()])
-            .collect();
+        let got: Vec<f64> = out.targets.iter().map(|t| t[Actuator::MFJ3.index()]).collect();
         let x = 0.125;
         for (g, w) in got.iter().zip([0.0375, 0.06375, 0.082125]) {
             assert!((g - w).abs() < 1e-12, "{got:?}");
@@ -667,13 +532,9 @@ mod tests {
         let mut measured = REST;
         measured[Actuator::MFJ3.index()] = 0.1;
         let previous = row;
-        let out = g
-            .filter_chunk(&constant_chunk(&row, 1), 1, &measured, Some(&previous))
-            .expect("valid");
+        let out = g.filter_chunk(&constant_chunk(&row, 1), 1, &measured, Some(&previous)).expect("valid");
         assert!((out.targets[0][Actuator::MFJ3.index()] - x).abs() < 1e-12);
-        let out = g
-            .filter_chunk(&constant_chunk(&row, 1), 1, &measured, None)
-            .expect("valid");
+        let out = g.filter_chunk(&constant_chunk(&row, 1), 1, &measured, None).expect("valid");
         assert!((out.targets[0][Actuator::MFJ3.index()] - (0.1 + 0.3 * 0.025)).abs() < 1e-12);
     }
 
@@ -684,9 +545,7 @@ mod tests {
         measured[Actuator::THJ4.index()] = 1.4; // limit 1.22173; noisy reading
         let mut row = REST;
         row[Actuator::THJ4.index()] = 1.2;
-        let out = g
-            .filter_chunk(&constant_chunk(&row, 1), 1, &measured, None)
-            .expect("valid");
+        let out = g.filter_chunk(&constant_chunk(&row, 1), 1, &measured, None).expect("valid");
         let t = out.targets[0][Actuator::THJ4.index()];
         assert!(Limits::new(0.0, 1.221730).contains(t), "{t}");
         assert!(out.counts.clamped >= 1);

@@ -6,9 +6,9 @@
 
 #![warn(missing_docs)]
 
+pub mod control;
 pub mod driver;
 pub mod guard;
 pub mod hand;
-pub mod sim;
-pub mod control;
 pub mod record;
+pub mod sim;

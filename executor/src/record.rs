@@ -250,15 +250,8 @@ pub struct Inspection {
 }
 
 /// Topics registered in [`Recorder::create`]; the index constants below point into it.
-const FIXED_TOPICS: [&str; 7] = [
-    topics::JOINTS,
-    topics::TACTILE,
-    topics::CHUNK,
-    topics::TARGET,
-    topics::INTERVENTION,
-    topics::DEADLINE_MISS,
-    topics::EVENT,
-];
+const FIXED_TOPICS: [&str; 7] =
+    [topics::JOINTS, topics::TACTILE, topics::CHUNK, topics::TARGET, topics::INTERVENTION, topics::DEADLINE_MISS, topics::EVENT];
 const JOINTS: usize = 0;
 const TACTILE: usize = 1;
 const CHUNK: usize = 2;
@@ -295,10 +288,7 @@ struct Stamp {
 
 impl Stamp {
     fn from_ns(ns: u64) -> Self {
-        Self {
-            sec: ns / 1_000_000_000,
-            nsec: (ns % 1_000_000_000) as u32,
-        }
+        Self { sec: ns / 1_000_000_000, nsec: (ns % 1_000_000_000) as u32 }
     }
 }
 
@@ -346,34 +336,17 @@ impl Recorder {
     /// `model_hash`, `start_unix_ns` (see the module docs on the clock) and
     /// `recorder`. All channels except cameras are registered here; camera
     /// channels on their first frame.
-    pub fn create(
-        path: &Path,
-        run_config: &Value,
-        model_id: &str,
-        model_hash: &str,
-    ) -> Result<Self, RecordError> {
+    pub fn create(path: &Path, run_config: &Value, model_id: &str, model_hash: &str) -> Result<Self, RecordError> {
         let started = Instant::now();
-        let start_unix_ns = SystemTime::now()
-            .duration_since(UNIX_EPOCH)
-            .map(|d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
-            .unwrap_or(0);
-        let file = File::create(path).map_err(|source| RecordError::Open {
-            path: path.to_owned(),
-            source,
-        })?;
-        let recorder_id = format!(
-            "tacsushi-executor/{} ({})",
-            env!("CARGO_PKG_VERSION"),
-            mcap::LIBRARY_IDENTIFIER
-        );
+        let start_unix_ns =
+            SystemTime::now().duration_since(UNIX_EPOCH).map(|d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)).unwrap_or(0);
+        let file = File::create(path).map_err(|source| RecordError::Open { path: path.to_owned(), source })?;
+        let recorder_id = format!("tacsushi-executor/{} ({})", env!("CARGO_PKG_VERSION"), mcap::LIBRARY_IDENTIFIER);
         // No compression (no C build; JPEG frames would not shrink anyway).
         // Seeking disabled: each chunk is built in memory and written whole
         // when it ends, so a killed process never leaves a placeholder chunk
         // header in the file.
-        let options = WriteOptions::new()
-            .compression(None)
-            .library(recorder_id.clone())
-            .disable_seeking(true);
+        let options = WriteOptions::new().compression(None).library(recorder_id.clone()).disable_seeking(true);
         let mut writer = options.create(NoSeek::new(BufWriter::with_capacity(256 * 1024, file)))?;
 
         let mut run = BTreeMap::new();
@@ -381,27 +354,15 @@ impl Recorder {
         run.insert("model_id".to_owned(), model_id.to_owned());
         run.insert("model_hash".to_owned(), model_hash.to_owned());
         run.insert("start_unix_ns".to_owned(), start_unix_ns.to_string());
-        run.insert(
-            "clock".to_owned(),
-            "log_time = start_unix_ns + monotonic time since run start".to_owned(),
-        );
+        run.insert("clock".to_owned(), "log_time = start_unix_ns + monotonic time since run start".to_owned());
         run.insert("recorder".to_owned(), recorder_id);
-        writer.write_metadata(&Metadata {
-            name: RUN_METADATA.to_owned(),
-            metadata: run,
-        })?;
+        writer.write_metadata(&Metadata { name: RUN_METADATA.to_owned(), metadata: run })?;
 
         let schemas = [
-            (
-                "tacsushi.JointState",
-                joint_like_schema("tacsushi.JointState", false),
-            ),
+            ("tacsushi.JointState", joint_like_schema("tacsushi.JointState", false)),
             ("tacsushi.Tactile", tactile_schema()),
             ("tacsushi.PolicyChunk", chunk_schema()),
-            (
-                "tacsushi.ExecutorTarget",
-                joint_like_schema("tacsushi.ExecutorTarget", true),
-            ),
+            ("tacsushi.ExecutorTarget", joint_like_schema("tacsushi.ExecutorTarget", true)),
             ("tacsushi.Intervention", intervention_schema()),
             ("tacsushi.DeadlineMiss", deadline_miss_schema()),
             ("tacsushi.Event", event_schema()),
@@ -410,18 +371,9 @@ impl Recorder {
         for (topic, (name, schema)) in FIXED_TOPICS.iter().zip(schemas) {
             let schema_id = writer.add_schema(name, "jsonschema", &serde_json::to_vec(&schema)?)?;
             let id = writer.add_channel(schema_id, topic, "json", &BTreeMap::new())?;
-            channels.push(ChannelState {
-                id,
-                topic: (*topic).to_owned(),
-                sequence: 0,
-                count: 0,
-            });
+            channels.push(ChannelState { id, topic: (*topic).to_owned(), sequence: 0, count: 0 });
         }
-        let image_schema = writer.add_schema(
-            "foxglove.CompressedImage",
-            "jsonschema",
-            &serde_json::to_vec(&compressed_image_schema())?,
-        )?;
+        let image_schema = writer.add_schema("foxglove.CompressedImage", "jsonschema", &serde_json::to_vec(&compressed_image_schema())?)?;
 
         Ok(Self {
             writer,
@@ -454,29 +406,17 @@ impl Recorder {
 
     /// Messages written so far, per topic.
     pub fn counts(&self) -> BTreeMap<String, u64> {
-        self.channels
-            .iter()
-            .map(|c| (c.topic.clone(), c.count))
-            .collect()
+        self.channels.iter().map(|c| (c.topic.clone(), c.count)).collect()
     }
 
     /// Records the 16 measured joint positions (rad) on `/hand/joints` as
     /// `{timestamp, name, position}`. `names` must hold 16 names, or none
     /// (then `name` is left out).
-    pub fn joints(
-        &mut self,
-        t: Duration,
-        joints: &[f64; 16],
-        names: &[&str],
-    ) -> Result<(), RecordError> {
+    pub fn joints(&mut self, t: Duration, joints: &[f64; 16], names: &[&str]) -> Result<(), RecordError> {
         check_names("joints", names, joints.len())?;
         let log_time = self.log_time(t);
-        let payload = serde_json::to_vec(&NamedValues {
-            timestamp: Stamp::from_ns(log_time),
-            step_index: None,
-            name: names,
-            position: joints,
-        })?;
+        let payload =
+            serde_json::to_vec(&NamedValues { timestamp: Stamp::from_ns(log_time), step_index: None, name: names, position: joints })?;
         self.write(JOINTS, log_time, &payload)
     }
 
@@ -485,45 +425,27 @@ impl Recorder {
     /// non-finite values are written as `null`.
     pub fn tactile(&mut self, t: Duration, raw: &[f32]) -> Result<(), RecordError> {
         let log_time = self.log_time(t);
-        let payload = serde_json::to_vec(&TactileMsg {
-            timestamp: Stamp::from_ns(log_time),
-            raw,
-        })?;
+        let payload = serde_json::to_vec(&TactileMsg { timestamp: Stamp::from_ns(log_time), raw })?;
         self.write(TACTILE, log_time, &payload)
     }
 
     /// Encodes an RGB8 frame (`width * height * 3` bytes, row-major) as JPEG
     /// and records it on `/camera/<camera>` as a `foxglove.CompressedImage`
     /// with `frame_id = camera`, `format = "jpeg"`.
-    pub fn camera(
-        &mut self,
-        t: Duration,
-        camera: &str,
-        width: u32,
-        height: u32,
-        rgb: &[u8],
-    ) -> Result<(), RecordError> {
+    pub fn camera(&mut self, t: Duration, camera: &str, width: u32, height: u32, rgb: &[u8]) -> Result<(), RecordError> {
         if camera.is_empty() {
             return Err(RecordError::Invalid("camera name is empty".to_owned()));
         }
         let expected = u64::from(width) * u64::from(height) * 3;
         if width == 0 || height == 0 || rgb.len() as u64 != expected {
-            return Err(RecordError::Invalid(format!(
-                "camera {camera}: {width}x{height} RGB8 needs {expected} bytes, got {}",
-                rgb.len()
-            )));
+            return Err(RecordError::Invalid(format!("camera {camera}: {width}x{height} RGB8 needs {expected} bytes, got {}", rgb.len())));
         }
         let index = match self.cameras.get(camera) {
             Some(&index) => index,
             None => self.add_camera(camera)?,
         };
         self.jpeg.clear();
-        JpegEncoder::new_with_quality(&mut self.jpeg, JPEG_QUALITY).encode(
-            rgb,
-            width,
-            height,
-            ExtendedColorType::Rgb8,
-        )?;
+        JpegEncoder::new_with_quality(&mut self.jpeg, JPEG_QUALITY).encode(rgb, width, height, ExtendedColorType::Rgb8)?;
         let log_time = self.log_time(t);
         let payload = serde_json::to_vec(&CompressedImageMsg {
             timestamp: Stamp::from_ns(log_time),
@@ -543,13 +465,7 @@ impl Recorder {
     /// Records the 13 actuator targets sent for control step `step_index` on
     /// `/executor/target` as `{timestamp, step_index, name, position}`.
     /// `names` must hold 13 names, or none.
-    pub fn target(
-        &mut self,
-        t: Duration,
-        step_index: u64,
-        targets: &[f64; 13],
-        names: &[&str],
-    ) -> Result<(), RecordError> {
+    pub fn target(&mut self, t: Duration, step_index: u64, targets: &[f64; 13], names: &[&str]) -> Result<(), RecordError> {
         check_names("targets", names, targets.len())?;
         let log_time = self.log_time(t);
         let payload = serde_json::to_vec(&NamedValues {
@@ -562,20 +478,12 @@ impl Recorder {
     }
 
     /// Records a safety-guard intervention on `/executor/intervention`.
-    pub fn intervention(
-        &mut self,
-        t: Duration,
-        rec: &InterventionRecord,
-    ) -> Result<(), RecordError> {
+    pub fn intervention(&mut self, t: Duration, rec: &InterventionRecord) -> Result<(), RecordError> {
         self.write_stamped(INTERVENTION, t, rec)
     }
 
     /// Records a missed chunk deadline on `/executor/deadline_miss`.
-    pub fn deadline_miss(
-        &mut self,
-        t: Duration,
-        rec: &DeadlineMissRecord,
-    ) -> Result<(), RecordError> {
+    pub fn deadline_miss(&mut self, t: Duration, rec: &DeadlineMissRecord) -> Result<(), RecordError> {
         self.write_stamped(DEADLINE_MISS, t, rec)
     }
 
@@ -583,11 +491,7 @@ impl Recorder {
     /// as `{timestamp, kind, detail}`.
     pub fn event(&mut self, t: Duration, kind: &str, detail: &str) -> Result<(), RecordError> {
         let log_time = self.log_time(t);
-        let payload = serde_json::to_vec(&EventMsg {
-            timestamp: Stamp::from_ns(log_time),
-            kind,
-            detail,
-        })?;
+        let payload = serde_json::to_vec(&EventMsg { timestamp: Stamp::from_ns(log_time), kind, detail })?;
         self.write(EVENT, log_time, &payload)
     }
 
@@ -605,25 +509,12 @@ impl Recorder {
     /// at most once; a recorder dropped without it is finished on drop with
     /// errors ignored.
     pub fn finish(self) -> Result<RecordingSummary, RecordError> {
-        let Self {
-            mut writer,
-            path,
-            channels,
-            ..
-        } = self;
+        let Self { mut writer, path, channels, .. } = self;
         writer.finish()?;
-        let file = writer
-            .into_inner()
-            .into_inner()
-            .into_inner()
-            .map_err(io::IntoInnerError::into_error)?;
+        let file = writer.into_inner().into_inner().into_inner().map_err(io::IntoInnerError::into_error)?;
         file.sync_all()?;
         let bytes = file.metadata()?.len();
-        Ok(RecordingSummary {
-            path,
-            messages: channels.into_iter().map(|c| (c.topic, c.count)).collect(),
-            bytes,
-        })
+        Ok(RecordingSummary { path, messages: channels.into_iter().map(|c| (c.topic, c.count)).collect(), bytes })
     }
 
     fn log_time(&self, t: Duration) -> u64 {
@@ -633,42 +524,22 @@ impl Recorder {
 
     fn add_camera(&mut self, camera: &str) -> Result<usize, RecordError> {
         let topic = topics::camera(camera);
-        let id = self
-            .writer
-            .add_channel(self.image_schema, &topic, "json", &BTreeMap::new())?;
-        self.channels.push(ChannelState {
-            id,
-            topic,
-            sequence: 0,
-            count: 0,
-        });
+        let id = self.writer.add_channel(self.image_schema, &topic, "json", &BTreeMap::new())?;
+        self.channels.push(ChannelState { id, topic, sequence: 0, count: 0 });
         let index = self.channels.len() - 1;
         self.cameras.insert(camera.to_owned(), index);
         Ok(index)
     }
 
-    fn write_stamped<T: Serialize>(
-        &mut self,
-        channel: usize,
-        t: Duration,
-        body: &T,
-    ) -> Result<(), RecordError> {
+    fn write_stamped<T: Serialize>(&mut self, channel: usize, t: Duration, body: &T) -> Result<(), RecordError> {
         let log_time = self.log_time(t);
-        let payload = serde_json::to_vec(&Stamped {
-            timestamp: Stamp::from_ns(log_time),
-            body,
-        })?;
+        let payload = serde_json::to_vec(&Stamped { timestamp: Stamp::from_ns(log_time), body })?;
         self.write(channel, log_time, &payload)
     }
 
     fn write(&mut self, channel: usize, log_time: u64, payload: &[u8]) -> Result<(), RecordError> {
         let state = &mut self.channels[channel];
-        let header = MessageHeader {
-            channel_id: state.id,
-            sequence: state.sequence,
-            log_time,
-            publish_time: log_time,
-        };
+        let header = MessageHeader { channel_id: state.id, sequence: state.sequence, log_time, publish_time: log_time };
         self.writer.write_to_known_channel(&header, payload)?;
         state.sequence = state.sequence.wrapping_add(1);
         state.count += 1;
@@ -680,10 +551,7 @@ fn check_names(what: &str, names: &[&str], values: usize) -> Result<(), RecordEr
     if names.is_empty() || names.len() == values {
         Ok(())
     } else {
-        Err(RecordError::Invalid(format!(
-            "{what}: {} names for {values} values",
-            names.len()
-        )))
+        Err(RecordError::Invalid(format!("{what}: {} names for {values} values", names.len())))
     }
 }
 
@@ -696,10 +564,7 @@ fn check_names(what: &str, names: &[&str], values: usize) -> Result<(), RecordEr
 /// recovery path for a killed run; `mcap recover` (MCAP CLI) rewrites such a
 /// file into a complete one. Chunk and data-section CRCs are checked.
 pub fn inspect(path: &Path) -> Result<Inspection, RecordError> {
-    let mut file = File::open(path).map_err(|source| RecordError::Open {
-        path: path.to_owned(),
-        source,
-    })?;
+    let mut file = File::open(path).map_err(|source| RecordError::Open { path: path.to_owned(), source })?;
     let len = usize::try_from(file.metadata()?.len()).unwrap_or(usize::MAX);
     let mut reader = LinearReader::new_with_options(
         LinearReaderOptions::default()
@@ -726,15 +591,13 @@ pub fn inspect(path: &Path) -> Result<Inspection, RecordError> {
                 reader.notify_read(read);
                 continue;
             }
-            Some(Ok(LinearReadEvent::Record { data, opcode })) => {
-                match mcap::parse_record(opcode, data) {
-                    Ok(record) => record,
-                    Err(err) => {
-                        out.truncation = Some(err.to_string());
-                        break;
-                    }
+            Some(Ok(LinearReadEvent::Record { data, opcode })) => match mcap::parse_record(opcode, data) {
+                Ok(record) => record,
+                Err(err) => {
+                    out.truncation = Some(err.to_string());
+                    break;
                 }
-            }
+            },
         };
         match record {
             Record::Channel(channel) => {
@@ -743,8 +606,7 @@ pub fn inspect(path: &Path) -> Result<Inspection, RecordError> {
             }
             Record::Message { header, .. } if !past_data_end => {
                 let Some(topic) = topics.get(&header.channel_id) else {
-                    out.truncation =
-                        Some(format!("message on unknown channel {}", header.channel_id));
+                    out.truncation = Some(format!("message on unknown channel {}", header.channel_id));
                     break;
                 };
                 *out.messages.entry(topic.clone()).or_insert(0) += 1;
@@ -775,9 +637,7 @@ pub fn read_counts(path: &Path) -> Result<BTreeMap<String, u64>, RecordError> {
         Err(RecordError::Incomplete {
             path: path.to_owned(),
             messages: inspection.messages,
-            reason: inspection
-                .truncation
-                .unwrap_or_else(|| "ends early".to_owned()),
+            reason: inspection.truncation.unwrap_or_else(|| "ends early".to_owned()),
         })
     }
 }
@@ -836,28 +696,16 @@ fn joint_like_schema(title: &str, with_step: bool) -> Value {
 }
 
 fn tactile_schema() -> Value {
-    object_schema(
-        "tacsushi.Tactile",
-        json!({ "raw": number_array() }),
-        &["raw"],
-    )
+    object_schema("tacsushi.Tactile", json!({ "raw": number_array() }), &["raw"])
 }
 
 fn chunk_schema() -> Value {
     let uint = json!({ "type": "integer", "minimum": 0 });
-    let timings: serde_json::Map<String, Value> = [
-        "queue_us",
-        "preprocess_us",
-        "backbone_us",
-        "tactile_encoder_us",
-        "fusion_us",
-        "head_us",
-        "total_us",
-        "batch_size",
-    ]
-    .iter()
-    .map(|k| ((*k).to_owned(), uint.clone()))
-    .collect();
+    let timings: serde_json::Map<String, Value> =
+        ["queue_us", "preprocess_us", "backbone_us", "tactile_encoder_us", "fusion_us", "head_us", "total_us", "batch_size"]
+            .iter()
+            .map(|k| ((*k).to_owned(), uint.clone()))
+            .collect();
     object_schema(
         "tacsushi.PolicyChunk",
         json!({
@@ -871,15 +719,7 @@ fn chunk_schema() -> Value {
             "accepted": { "type": "boolean" },
             "skipped_steps": uint
         }),
-        &[
-            "step_index",
-            "received_step",
-            "latency_us",
-            "horizon",
-            "action_dim",
-            "targets",
-            "accepted",
-        ],
+        &["step_index", "received_step", "latency_us", "horizon", "action_dim", "targets", "accepted"],
     )
 }
 

@@ -20,11 +20,7 @@ fn check_pose(args: &[&str], stdin: &str) -> (i32, String, String) {
         Err(e) => panic!("write stdin: {e}"),
     }
     let out = child.wait_with_output().expect("wait");
-    (
-        out.status.code().unwrap_or(-1),
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
+    (out.status.code().unwrap_or(-1), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
 }
 
 const OPEN: &str = "[0,0,0,0, 0,0,0,0, 0,0,0,0, 0,0,0,0]\n";
@@ -37,8 +33,7 @@ fn exit_codes() {
     let (code, out, err) = check_pose(&[], &format!("{OPEN}[1,2,3]\n{FFJ4_20DEG}"));
     assert_eq!(code, 2);
     assert_eq!(out.lines().count(), 2);
-    let e: serde_json::Value =
-        serde_json::from_str(err.lines().next().expect("error line")).expect("JSON");
+    let e: serde_json::Value = serde_json::from_str(err.lines().next().expect("error line")).expect("JSON");
     assert_eq!(e["line"], 2);
 }
 
@@ -54,12 +49,7 @@ fn margin_flag_and_env() {
         .stderr(Stdio::null())
         .spawn()
         .expect("spawn");
-    child
-        .stdin
-        .take()
-        .expect("stdin")
-        .write_all(OPEN.as_bytes())
-        .expect("write");
+    child.stdin.take().expect("stdin").write_all(OPEN.as_bytes()).expect("write");
     assert_eq!(child.wait().expect("wait").code(), Some(1));
     // A negative margin is a usage error.
     assert_eq!(check_pose(&["--margin", "-0.001"], OPEN).0, 2);
@@ -69,15 +59,7 @@ fn margin_flag_and_env() {
 fn output_shape() {
     let (_, out, _) = check_pose(&["--split", "both"], FFJ4_20DEG);
     let v: serde_json::Value = serde_json::from_str(out.trim()).expect("JSON");
-    for key in [
-        "line",
-        "min_distance",
-        "closest_pair",
-        "colliding_pairs",
-        "fingertips",
-        "collides",
-        "split",
-    ] {
+    for key in ["line", "min_distance", "closest_pair", "colliding_pairs", "fingertips", "collides", "split"] {
         assert!(v.get(key).is_some(), "missing {key}: {v}");
     }
     for tip in ["ff", "mf", "rf", "th"] {
@@ -87,13 +69,7 @@ fn output_shape() {
 
 #[test]
 fn help_has_an_example() {
-    let out = Command::new(env!("CARGO_BIN_EXE_tacsushi-executor"))
-        .args(["check-pose", "--help"])
-        .output()
-        .expect("run --help");
+    let out = Command::new(env!("CARGO_BIN_EXE_tacsushi-executor")).args(["check-pose", "--help"]).output().expect("run --help");
     let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        text.contains("Examples:") && text.contains("--margin") && text.contains("middle-first"),
-        "{text}"
-    );
+    assert!(text.contains("Examples:") && text.contains("--margin") && text.contains("middle-first"), "{text}");
 }

@@ -94,10 +94,7 @@ impl CameraPreprocess {
         if width != self.width || height != self.height {
             return Err(InputError::new(
                 field,
-                format!(
-                    "camera '{}' expects {}x{} (width x height), got {width}x{height}",
-                    self.name, self.width, self.height
-                ),
+                format!("camera '{}' expects {}x{} (width x height), got {width}x{height}", self.name, self.width, self.height),
             ));
         }
         Ok(())
@@ -113,10 +110,9 @@ impl CameraPreprocess {
         reader.limits(limits);
         let name = if format == ImageFormat::Jpeg { "JPEG" } else { "PNG" };
         let img = reader.decode().map_err(|e| match e {
-            image::ImageError::Limits(_) => InputError::new(
-                field,
-                format!("{name} is larger than camera '{}' ({}x{})", self.name, self.width, self.height),
-            ),
+            image::ImageError::Limits(_) => {
+                InputError::new(field, format!("{name} is larger than camera '{}' ({}x{})", self.name, self.width, self.height))
+            }
             other => InputError::new(format!("{field}.data"), format!("not a valid {name}: {other}")),
         })?;
         self.check_size(img.width(), img.height(), field)?;
@@ -158,15 +154,7 @@ mod tests {
     use super::*;
 
     fn camera(h: u32, w: u32, resize: [u32; 2], mean: [f32; 3], std: [f32; 3]) -> CameraPreprocess {
-        CameraPreprocess::new(&CameraSection {
-            name: "cam".into(),
-            height: h,
-            width: w,
-            input: "image".into(),
-            resize,
-            mean,
-            std,
-        })
+        CameraPreprocess::new(&CameraSection { name: "cam".into(), height: h, width: w, input: "image".into(), resize, mean, std })
     }
 
     #[test]

@@ -18,11 +18,7 @@ pub enum PackageError {
     Manifest { path: PathBuf, message: String },
     /// The manifest parsed but a value is out of range or inconsistent.
     #[error("{path}: [{section}] {message}")]
-    Invalid {
-        path: PathBuf,
-        section: String,
-        message: String,
-    },
+    Invalid { path: PathBuf, section: String, message: String },
     /// The tokenizer file could not be loaded.
     #[error("{path}: not a Hugging Face tokenizer.json: {message}")]
     Tokenizer { path: PathBuf, message: String },
@@ -31,11 +27,7 @@ pub enum PackageError {
     Graph { path: PathBuf, message: String },
     /// A graph's inputs or outputs do not match what the manifest declares.
     #[error("{path}: tensor '{tensor}': {message}")]
-    Tensor {
-        path: PathBuf,
-        tensor: String,
-        message: String,
-    },
+    Tensor { path: PathBuf, tensor: String, message: String },
 }
 
 /// The ONNX Runtime library or an execution provider could not be set up.

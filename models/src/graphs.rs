@@ -29,17 +29,8 @@ impl<'a> Expect<'a> {
 
 /// Checks that `session` has exactly the `inputs` and at least the `outputs`;
 /// returns the static dims (after batch) of each expected output.
-pub(crate) fn check(
-    path: &Path,
-    session: &Session,
-    inputs: &[Expect<'_>],
-    outputs: &[Expect<'_>],
-) -> Result<Vec<Vec<i64>>, PackageError> {
-    let err = |tensor: &str, message: String| PackageError::Tensor {
-        path: path.to_owned(),
-        tensor: tensor.to_owned(),
-        message,
-    };
+pub(crate) fn check(path: &Path, session: &Session, inputs: &[Expect<'_>], outputs: &[Expect<'_>]) -> Result<Vec<Vec<i64>>, PackageError> {
+    let err = |tensor: &str, message: String| PackageError::Tensor { path: path.to_owned(), tensor: tensor.to_owned(), message };
     let names = |outlets: &[Outlet]| outlets.iter().map(|o| o.name().to_owned()).collect::<Vec<_>>().join(", ");
     for outlet in session.inputs() {
         if !inputs.iter().any(|e| e.name == outlet.name()) {
@@ -54,14 +45,20 @@ pub(crate) fn check(
     }
     for expect in inputs {
         let outlet = session.inputs().iter().find(|o| o.name() == expect.name).ok_or_else(|| {
-            err(expect.name, format!("declared in the manifest but the graph has no such input (graph inputs: {})", names(session.inputs())))
+            err(
+                expect.name,
+                format!("declared in the manifest but the graph has no such input (graph inputs: {})", names(session.inputs())),
+            )
         })?;
         check_outlet(outlet, expect).map_err(|m| err(expect.name, format!("input {m}")))?;
     }
     let mut dims = Vec::with_capacity(outputs.len());
     for expect in outputs {
         let outlet = session.outputs().iter().find(|o| o.name() == expect.name).ok_or_else(|| {
-            err(expect.name, format!("declared in the manifest but the graph has no such output (graph outputs: {})", names(session.outputs())))
+            err(
+                expect.name,
+                format!("declared in the manifest but the graph has no such output (graph outputs: {})", names(session.outputs())),
+            )
         })?;
         dims.push(check_outlet(outlet, expect).map_err(|m| err(expect.name, format!("output {m}")))?);
     }

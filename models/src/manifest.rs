@@ -190,26 +190,17 @@ pub struct HeadGraph {
 impl Manifest {
     /// Parses `text` (read from `path`, used in messages) and checks it.
     pub fn parse(path: &Path, text: &str) -> Result<Self, PackageError> {
-        let manifest: Manifest = toml::from_str(text).map_err(|e| PackageError::Manifest {
-            path: path.to_owned(),
-            message: e.to_string().trim_end().replace('\n', " "),
-        })?;
+        let manifest: Manifest = toml::from_str(text)
+            .map_err(|e| PackageError::Manifest { path: path.to_owned(), message: e.to_string().trim_end().replace('\n', " ") })?;
         manifest.check(path)?;
         Ok(manifest)
     }
 
     /// Semantic checks: counts, ranges, positivity, uniqueness.
     fn check(&self, path: &Path) -> Result<(), PackageError> {
-        let bad = |section: &str, message: String| PackageError::Invalid {
-            path: path.to_owned(),
-            section: section.to_owned(),
-            message,
-        };
+        let bad = |section: &str, message: String| PackageError::Invalid { path: path.to_owned(), section: section.to_owned(), message };
         if self.format_version != FORMAT_VERSION {
-            return Err(bad(
-                "format_version",
-                format!("is {}, this server reads format {FORMAT_VERSION}", self.format_version),
-            ));
+            return Err(bad("format_version", format!("is {}, this server reads format {FORMAT_VERSION}", self.format_version)));
         }
         if self.model.id.trim().is_empty() {
             return Err(bad("model", "id is empty".into()));
@@ -222,21 +213,14 @@ impl Manifest {
             return Err(bad("chunk", format!("step_period_s must be a positive number, got {}", c.step_period_s)));
         }
         if c.default_exec_steps == 0 || c.default_exec_steps > c.horizon {
-            return Err(bad(
-                "chunk",
-                format!("default_exec_steps must be in 1..={}, got {}", c.horizon, c.default_exec_steps),
-            ));
+            return Err(bad("chunk", format!("default_exec_steps must be in 1..={}, got {}", c.horizon, c.default_exec_steps)));
         }
         let r = &self.robot;
         if r.actuators.len() != c.action_dim {
-            return Err(bad(
-                "robot",
-                format!("{} actuators declared but chunk.action_dim is {}", r.actuators.len(), c.action_dim),
-            ));
+            return Err(bad("robot", format!("{} actuators declared but chunk.action_dim is {}", r.actuators.len(), c.action_dim)));
         }
         unique(r.joint_names.iter().map(String::as_str)).map_err(|n| bad("robot", format!("joint '{n}' listed twice")))?;
-        unique(r.actuators.iter().map(|a| a.name.as_str()))
-            .map_err(|n| bad("robot.actuators", format!("actuator '{n}' listed twice")))?;
+        unique(r.actuators.iter().map(|a| a.name.as_str())).map_err(|n| bad("robot.actuators", format!("actuator '{n}' listed twice")))?;
         for a in &r.actuators {
             if !(a.lower.is_finite() && a.upper.is_finite() && a.lower < a.upper) {
                 return Err(bad(
@@ -264,8 +248,7 @@ impl Manifest {
         if self.cameras.is_empty() {
             return Err(bad("cameras", "at least one camera is required".into()));
         }
-        unique(self.cameras.iter().map(|c| c.name.as_str()))
-            .map_err(|n| bad("cameras", format!("camera '{n}' listed twice")))?;
+        unique(self.cameras.iter().map(|c| c.name.as_str())).map_err(|n| bad("cameras", format!("camera '{n}' listed twice")))?;
         for cam in &self.cameras {
             if cam.height == 0 || cam.width == 0 || cam.resize[0] == 0 || cam.resize[1] == 0 {
                 return Err(bad("cameras", format!("'{}': sizes must be positive", cam.name)));

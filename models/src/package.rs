@@ -61,12 +61,8 @@ impl ModelPackage {
         let text = read_to_string(&manifest_path)?;
         let manifest = Manifest::parse(&manifest_path, &text)?;
         let tokenizer_path = dir.join(&manifest.tokenizer.file);
-        let graph_files = [
-            &manifest.graphs.backbone.file,
-            &manifest.graphs.tactile.file,
-            &manifest.graphs.fusion.file,
-            &manifest.graphs.head.file,
-        ];
+        let graph_files =
+            [&manifest.graphs.backbone.file, &manifest.graphs.tactile.file, &manifest.graphs.fusion.file, &manifest.graphs.head.file];
         let mut hasher = Sha256::new();
         for path in std::iter::once(manifest_path.clone())
             .chain(graph_files.iter().map(|f| dir.join(f)))

@@ -160,8 +160,7 @@ impl PipelineOptions {
         let mut options = Self::default();
         if let Some(v) = std::env::var_os(IO_BINDING_ENV).filter(|v| !v.is_empty()) {
             let v = v.to_string_lossy();
-            options.io_binding =
-                v.parse().map_err(|e: BadIoBindingMode| RuntimeError::Environment(format!("{IO_BINDING_ENV}: {e}")))?;
+            options.io_binding = v.parse().map_err(|e: BadIoBindingMode| RuntimeError::Environment(format!("{IO_BINDING_ENV}: {e}")))?;
         }
         Ok(options)
     }
@@ -242,15 +241,11 @@ impl Pipeline {
         let fusion = open("fusion", &g.fusion.file)?;
         let head = open("head", &g.head.file)?;
 
-        let mut bb_inputs: Vec<Expect<'_>> = m
-            .cameras
-            .iter()
-            .map(|c| Expect::f32(&c.input, &[Some(3), Some(c.resize[0] as i64), Some(c.resize[1] as i64)]))
-            .collect();
+        let mut bb_inputs: Vec<Expect<'_>> =
+            m.cameras.iter().map(|c| Expect::f32(&c.input, &[Some(3), Some(c.resize[0] as i64), Some(c.resize[1] as i64)])).collect();
         bb_inputs.push(Expect::i64(&g.backbone.tokens, &[Some(m.tokenizer.max_tokens as i64)]));
         bb_inputs.push(Expect::f32(&g.backbone.joints, &[Some(m.robot.joint_names.len() as i64)]));
-        let d_v = graphs::check(&backbone.path, &backbone.session, &bb_inputs, &[Expect::f32(&g.backbone.output, &[None])])?
-            [0][0];
+        let d_v = graphs::check(&backbone.path, &backbone.session, &bb_inputs, &[Expect::f32(&g.backbone.output, &[None])])?[0][0];
         let taxels = package.tactile().len() as i64;
         let d_tau = graphs::check(
             &tactile.path,
@@ -272,10 +267,7 @@ impl Pipeline {
             PackageError::Tensor { path, tensor, message } => PackageError::Tensor {
                 path,
                 tensor,
-                message: format!(
-                    "{message} (fusion = \"{}\" with h_v width {d_v}, h_tau width {d_tau})",
-                    m.model.fusion.as_str()
-                ),
+                message: format!("{message} (fusion = \"{}\" with h_v width {d_v}, h_tau width {d_tau})", m.model.fusion.as_str()),
             },
             other => other,
         })?;
@@ -369,10 +361,7 @@ impl Pipeline {
             if len == want {
                 Ok(())
             } else {
-                Err(RunError::Onnx {
-                    graph: head_name,
-                    message: format!("returned {len} values for a batch of {b}, expected {want}"),
-                })
+                Err(RunError::Onnx { graph: head_name, message: format!("returned {len} values for a batch of {b}, expected {want}") })
             }
         };
 
@@ -405,9 +394,8 @@ impl Pipeline {
             times.fusion = t.elapsed();
 
             let t = Instant::now();
-            let out = run_bound(&mut self.head, &mut bind.head, &g.head.output, &bind.host, |io| {
-                io.bind_input(g.head.input.as_str(), &h_f)
-            })?;
+            let out =
+                run_bound(&mut self.head, &mut bind.head, &g.head.output, &bind.host, |io| io.bind_input(g.head.input.as_str(), &h_f))?;
             drop(h_f);
             let (_, data) = out.try_extract_tensor::<f32>().map_err(onnx(self.head.name))?;
             check_len(data.len())?;
@@ -418,8 +406,7 @@ impl Pipeline {
             actions
         } else {
             let t = Instant::now();
-            let mut inputs: Vec<(std::borrow::Cow<'_, str>, SessionInputValue<'_>)> =
-                Vec::with_capacity(m.cameras.len() + 2);
+            let mut inputs: Vec<(std::borrow::Cow<'_, str>, SessionInputValue<'_>)> = Vec::with_capacity(m.cameras.len() + 2);
             for (cam, (pre, data)) in m.cameras.iter().zip(self.package.cameras().iter().zip(src.images)) {
                 let [c, h, w] = pre.output_shape();
                 let v = TensorRef::from_array_view(([b, c, h, w], data.as_slice())).map_err(onnx("backbone"))?;

@@ -125,11 +125,8 @@ impl Runtime {
             .and_then(|p| p.with_inter_threads(1))
             .and_then(|p| p.with_spin_control(false))
             .map_err(|e| RuntimeError::Environment(e.to_string()))?;
-        let env = builder
-            .with_name("tacsushi")
-            .with_global_thread_pool(pool)
-            .build()
-            .map_err(|e| RuntimeError::Environment(e.to_string()))?;
+        let env =
+            builder.with_name("tacsushi").with_global_thread_pool(pool).build().map_err(|e| RuntimeError::Environment(e.to_string()))?;
         Ok(Self { env, device: config.device, version })
     }
 
@@ -156,8 +153,7 @@ impl Runtime {
 
     /// Host (CPU) memory, for outputs that are read on the host.
     pub fn host_memory(&self) -> Result<MemoryInfo<'static>, RuntimeError> {
-        MemoryInfo::new(AllocationDevice::CPU, 0, AllocatorType::Device, MemoryType::Default)
-            .map_err(|e| self.provider_err(e.to_string()))
+        MemoryInfo::new(AllocationDevice::CPU, 0, AllocatorType::Device, MemoryType::Default).map_err(|e| self.provider_err(e.to_string()))
     }
 
     /// A session builder with the project's options: full graph optimisation,
@@ -205,11 +201,7 @@ impl Runtime {
 }
 
 fn absolute(path: &Path) -> PathBuf {
-    if path.is_absolute() {
-        path.to_owned()
-    } else {
-        std::env::current_dir().map(|d| d.join(path)).unwrap_or_else(|_| path.to_owned())
-    }
+    if path.is_absolute() { path.to_owned() } else { std::env::current_dir().map(|d| d.join(path)).unwrap_or_else(|_| path.to_owned()) }
 }
 
 #[cfg(test)]

@@ -101,14 +101,7 @@ mod tests {
     use super::*;
 
     fn features(taxels_per_tip: usize, window: usize, scale: f32, baseline: Option<Vec<f32>>) -> TactileFeatures {
-        TactileFeatures::new(&TactileSection {
-            tips: vec!["a".into()],
-            taxels_per_tip,
-            axes: 3,
-            window,
-            scale,
-            baseline,
-        })
+        TactileFeatures::new(&TactileSection { tips: vec!["a".into()], taxels_per_tip, axes: 3, window, scale, baseline })
     }
 
     fn run(f: &TactileFeatures, samples: &[Vec<f32>]) -> Vec<f32> {
@@ -129,12 +122,7 @@ mod tests {
     fn peak_and_mean_are_causal_over_the_window() {
         let f = features(1, 3, 1.0, None);
         // magnitudes oldest..newest: 10, 2, 6, 4 ; window 3 keeps 2, 6, 4
-        let samples = [
-            vec![0.0, 0.0, 10.0],
-            vec![0.0, 2.0, 0.0],
-            vec![6.0, 0.0, 0.0],
-            vec![0.0, 0.0, -4.0],
-        ];
+        let samples = [vec![0.0, 0.0, 10.0], vec![0.0, 2.0, 0.0], vec![6.0, 0.0, 0.0], vec![0.0, 0.0, -4.0]];
         let out = run(&f, &samples);
         assert_eq!(out[0], 4.0, "now is the last sample");
         assert_eq!(out[1], 6.0, "peak ignores the sample that left the window");

@@ -25,14 +25,8 @@ impl std::fmt::Debug for InstructionTokenizer {
 impl InstructionTokenizer {
     /// Loads `path` (the package's tokenizer file).
     pub fn load(path: &Path, section: &TokenizerSection) -> Result<Self, PackageError> {
-        let inner = Tokenizer::from_file(path)
-            .map_err(|e| PackageError::Tokenizer { path: path.to_owned(), message: e.to_string() })?;
-        Ok(Self {
-            inner,
-            max_tokens: section.max_tokens,
-            pad_id: section.pad_id,
-            max_bytes: section.max_instruction_bytes,
-        })
+        let inner = Tokenizer::from_file(path).map_err(|e| PackageError::Tokenizer { path: path.to_owned(), message: e.to_string() })?;
+        Ok(Self { inner, max_tokens: section.max_tokens, pad_id: section.pad_id, max_bytes: section.max_instruction_bytes })
     }
 
     /// Token length L.
@@ -48,18 +42,12 @@ impl InstructionTokenizer {
     /// Writes `max_tokens` ids for `text` into `out` (truncated, then padded with `pad_id`).
     pub fn encode_into(&self, text: &str, field: &str, out: &mut [i64]) -> Result<(), InputError> {
         if text.len() > self.max_bytes {
-            return Err(InputError::new(
-                field,
-                format!("instruction is {} bytes, at most {} allowed", text.len(), self.max_bytes),
-            ));
+            return Err(InputError::new(field, format!("instruction is {} bytes, at most {} allowed", text.len(), self.max_bytes)));
         }
         if text.trim().is_empty() {
             return Err(InputError::new(field, "instruction is empty"));
         }
-        let encoding = self
-            .inner
-            .encode(text, false)
-            .map_err(|e| InputError::new(field, format!("cannot tokenize: {e}")))?;
+        let encoding = self.inner.encode(text, false).map_err(|e| InputError::new(field, format!("cannot tokenize: {e}")))?;
         out.fill(self.pad_id);
         for (slot, id) in out.iter_mut().zip(encoding.get_ids()) {
             *slot = i64::from(*id);

@@ -141,7 +141,11 @@ pub async fn start(options: ServerOptions, listener: TcpListener) -> Result<Runn
 }
 
 /// Runs the server on `listener` until `shutdown` resolves.
-pub async fn serve(options: ServerOptions, listener: TcpListener, shutdown: impl Future<Output = ()> + Send + 'static) -> Result<(), ServerError> {
+pub async fn serve(
+    options: ServerOptions,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServerError> {
     let addr = listener.local_addr().map_err(|source| ServerError::Bind { addr: "listener".into(), source })?;
     options.security.check_exposure(addr)?;
     let prepared = prepare(&options).await?;
@@ -161,9 +165,9 @@ async fn prepare(options: &ServerOptions) -> Result<Prepared, ServerError> {
     runtime.session_builder()?;
     let package = Arc::new(ModelPackage::load(&options.model_dir)?);
     let metrics_listener = match options.metrics_listen {
-        Some(addr) => Some(
-            TcpListener::bind(addr).await.map_err(|source| ServerError::Bind { addr: format!("{addr} (metrics)"), source })?,
-        ),
+        Some(addr) => {
+            Some(TcpListener::bind(addr).await.map_err(|source| ServerError::Bind { addr: format!("{addr} (metrics)"), source })?)
+        }
         None => None,
     };
     Ok(Prepared { runtime, package, metrics_listener })
@@ -226,8 +230,10 @@ async fn serve_prepared(
             }
             let provider = runtime.device().to_string();
             let started = std::time::Instant::now();
-            let pool = tokio::task::spawn_blocking(move || WorkerPool::start_observed(package.clone(), &runtime, workers, observer).map(|p| (p, package)))
-                .await;
+            let pool = tokio::task::spawn_blocking(move || {
+                WorkerPool::start_observed(package.clone(), &runtime, workers, observer).map(|p| (p, package))
+            })
+            .await;
             match pool {
                 Ok(Ok((pool, package))) => {
                     let spec = spec::model_spec(&package, &provider);

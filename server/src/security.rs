@@ -94,17 +94,13 @@ pub enum SecurityError {
         reason: String,
     },
     /// The bearer token is empty after trimming.
-    #[error(
-        "the bearer token from {origin} is empty (after trimming whitespace); put a token there or unset it"
-    )]
+    #[error("the bearer token from {origin} is empty (after trimming whitespace); put a token there or unset it")]
     EmptyToken {
         /// Where the token came from.
         origin: String,
     },
     /// The bearer token cannot travel in an HTTP header.
-    #[error(
-        "the bearer token from {origin} contains characters not allowed in an HTTP header (only printable ASCII is)"
-    )]
+    #[error("the bearer token from {origin} contains characters not allowed in an HTTP header (only printable ASCII is)")]
     InvalidToken {
         /// Where the token came from.
         origin: String,
@@ -133,21 +129,12 @@ pub enum Transport {
 ///
 /// Pure, so that `tacsushi-server` can call it before binding and
 /// [`crate::serve`] / [`crate::start`] again on the bound address.
-pub fn check_exposure(
-    addr: SocketAddr,
-    transport: Transport,
-    has_token: bool,
-    insecure: bool,
-) -> Result<(), SecurityError> {
+pub fn check_exposure(addr: SocketAddr, transport: Transport, has_token: bool, insecure: bool) -> Result<(), SecurityError> {
     let ip = addr.ip().to_canonical();
     if ip.is_loopback() || has_token || transport == Transport::MutualTls || insecure {
         return Ok(());
     }
-    let detail = if transport == Transport::Tls {
-        " (TLS without --tls-client-ca encrypts but lets any client in)"
-    } else {
-        ""
-    };
+    let detail = if transport == Transport::Tls { " (TLS without --tls-client-ca encrypts but lets any client in)" } else { "" };
     Err(SecurityError::Exposed { addr, detail })
 }
 
@@ -176,16 +163,10 @@ impl TlsOptions {
     /// client CA (which turns on mutual TLS: a client certificate signed by it
     /// is then required). Errors name the file and its flag (`--tls-cert`,
     /// `--tls-key`, `--tls-client-ca`).
-    pub fn from_files(
-        cert: &Path,
-        key: &Path,
-        client_ca: Option<&Path>,
-    ) -> Result<Self, SecurityError> {
+    pub fn from_files(cert: &Path, key: &Path, client_ca: Option<&Path>) -> Result<Self, SecurityError> {
         let cert_pem = read_file("--tls-cert file", cert)?;
         let key_pem = read_file("--tls-key file", key)?;
-        let client_ca_pem = client_ca
-            .map(|p| read_file("--tls-client-ca file", p))
-            .transpose()?;
+        let client_ca_pem = client_ca.map(|p| read_file("--tls-client-ca file", p)).transpose()?;
         Self::build(
             cert_pem,
             key_pem,
@@ -203,14 +184,7 @@ impl TlsOptions {
         client_ca_pem: Option<Vec<u8>>,
     ) -> Result<Self, SecurityError> {
         let ca_origin = client_ca_pem.as_ref().map(|_| "TLS client CA".to_owned());
-        Self::build(
-            cert_pem.into(),
-            key_pem.into(),
-            client_ca_pem,
-            "TLS certificate".into(),
-            "TLS key".into(),
-            ca_origin,
-        )
+        Self::build(cert_pem.into(), key_pem.into(), client_ca_pem, "TLS certificate".into(), "TLS key".into(), ca_origin)
     }
 
     fn build(
@@ -222,32 +196,21 @@ impl TlsOptions {
         ca_origin: Option<String>,
     ) -> Result<Self, SecurityError> {
         check_certificates(&cert_pem, &cert_origin)?;
-        PrivateKeyDer::from_pem_slice(&key_pem)
-            .map_err(|e| pem_error(&key_origin, e, "PRIVATE KEY"))?;
+        PrivateKeyDer::from_pem_slice(&key_pem).map_err(|e| pem_error(&key_origin, e, "PRIVATE KEY"))?;
         if let (Some(ca), Some(origin)) = (&client_ca_pem, &ca_origin) {
             check_certificates(ca, origin)?;
         }
-        let options = TlsOptions {
-            cert_pem,
-            key_pem,
-            client_ca_pem,
-            cert_origin,
-            key_origin,
-        };
+        let options = TlsOptions { cert_pem, key_pem, client_ca_pem, cert_origin, key_origin };
         // rustls checks that the key matches the certificate and that the CA
         // is usable; doing it here makes a bad pair fail before the port opens.
-        tonic::transport::Server::builder()
-            .tls_config(options.server_config())
-            .map_err(|e| SecurityError::Tls {
-                cert: options.cert_origin.clone(),
-                key: options.key_origin.clone(),
-                reason: match root_cause(&e) {
-                    r if r.contains("KeyMismatch") => {
-                        "the private key does not belong to the certificate".to_owned()
-                    }
-                    r => r,
-                },
-            })?;
+        tonic::transport::Server::builder().tls_config(options.server_config()).map_err(|e| SecurityError::Tls {
+            cert: options.cert_origin.clone(),
+            key: options.key_origin.clone(),
+            reason: match root_cause(&e) {
+                r if r.contains("KeyMismatch") => "the private key does not belong to the certificate".to_owned(),
+                r => r,
+            },
+        })?;
         Ok(options)
     }
 
@@ -258,13 +221,9 @@ impl TlsOptions {
 
     /// tonic's configuration for these files.
     pub(crate) fn server_config(&self) -> ServerTlsConfig {
-        let mut config = ServerTlsConfig::new()
-            .identity(Identity::from_pem(&self.cert_pem, &self.key_pem))
-            .timeout(TLS_HANDSHAKE_TIMEOUT);
+        let mut config = ServerTlsConfig::new().identity(Identity::from_pem(&self.cert_pem, &self.key_pem)).timeout(TLS_HANDSHAKE_TIMEOUT);
         if let Some(ca) = &self.client_ca_pem {
-            config = config
-                .client_ca_root(Certificate::from_pem(ca))
-                .client_auth_optional(false);
+            config = config.client_ca_root(Certificate::from_pem(ca)).client_auth_optional(false);
         }
         config
     }
@@ -289,40 +248,27 @@ impl BearerToken {
     pub fn new(token: &str, origin: &str) -> Result<Self, SecurityError> {
         let token = token.trim();
         if token.is_empty() {
-            return Err(SecurityError::EmptyToken {
-                origin: origin.to_owned(),
-            });
+            return Err(SecurityError::EmptyToken { origin: origin.to_owned() });
         }
         if !token.bytes().all(|b| (0x20..0x7f).contains(&b)) {
-            return Err(SecurityError::InvalidToken {
-                origin: origin.to_owned(),
-            });
+            return Err(SecurityError::InvalidToken { origin: origin.to_owned() });
         }
-        Ok(BearerToken {
-            digest: Sha256::digest(token.as_bytes()).into(),
-        })
+        Ok(BearerToken { digest: Sha256::digest(token.as_bytes()).into() })
     }
 
     /// Reads the token from a file (the `--token-file` flag).
     pub fn from_file(path: &Path) -> Result<Self, SecurityError> {
         let bytes = read_file("--token-file", path)?;
         let origin = format!("--token-file {}", path.display());
-        let text = String::from_utf8(bytes).map_err(|_| SecurityError::InvalidToken {
-            origin: origin.clone(),
-        })?;
+        let text = String::from_utf8(bytes).map_err(|_| SecurityError::InvalidToken { origin: origin.clone() })?;
         Self::new(&text, &origin)
     }
 
     /// The token from `--token-file` or [`TOKEN_ENV`] (its value passed in as
     /// `env_token`); `None` when neither is set, an error when both are.
-    pub fn from_file_or_env(
-        file: Option<&Path>,
-        env_token: Option<&str>,
-    ) -> Result<Option<Self>, SecurityError> {
+    pub fn from_file_or_env(file: Option<&Path>, env_token: Option<&str>) -> Result<Option<Self>, SecurityError> {
         match (file, env_token) {
-            (Some(path), Some(_)) => Err(SecurityError::TokenConflict {
-                path: path.to_owned(),
-            }),
+            (Some(path), Some(_)) => Err(SecurityError::TokenConflict { path: path.to_owned() }),
             (Some(path), None) => Self::from_file(path).map(Some),
             (None, Some(token)) => Self::new(token, TOKEN_ENV).map(Some),
             (None, None) => Ok(None),
@@ -376,9 +322,7 @@ impl SecurityOptions {
 
     /// The interceptor that enforces the token (a no-op without one).
     pub(crate) fn authenticator(&self) -> Authenticator {
-        Authenticator {
-            token: self.token.clone().map(Arc::new),
-        }
+        Authenticator { token: self.token.clone().map(Arc::new) }
     }
 }
 
@@ -401,16 +345,12 @@ impl Interceptor for Authenticator {
         };
         let bytes = value.as_bytes();
         let Some(presented) = strip_bearer(bytes) else {
-            return Err(tonic::Status::unauthenticated(
-                "`authorization` metadata is not of the form `Bearer <token>`",
-            ));
+            return Err(tonic::Status::unauthenticated("`authorization` metadata is not of the form `Bearer <token>`"));
         };
         if token.matches(presented) {
             Ok(request)
         } else {
-            Err(tonic::Status::unauthenticated(
-                "bearer token rejected: it does not match the server's token",
-            ))
+            Err(tonic::Status::unauthenticated("bearer token rejected: it does not match the server's token"))
         }
     }
 }
@@ -426,11 +366,7 @@ fn strip_bearer(value: &[u8]) -> Option<&[u8]> {
 }
 
 fn read_file(origin: &str, path: &Path) -> Result<Vec<u8>, SecurityError> {
-    std::fs::read(path).map_err(|source| SecurityError::Read {
-        origin: origin.to_owned(),
-        path: path.to_owned(),
-        source,
-    })
+    std::fs::read(path).map_err(|source| SecurityError::Read { origin: origin.to_owned(), path: path.to_owned(), source })
 }
 
 fn check_certificates(pem_bytes: &[u8], origin: &str) -> Result<(), SecurityError> {
@@ -451,24 +387,15 @@ fn pem_error(origin: &str, error: pem::Error, wanted: &str) -> SecurityError {
             format!("no PEM `{wanted}` block found (expected `-----BEGIN {wanted}-----`)")
         }
         pem::Error::MissingSectionEnd { end_marker } => {
-            format!(
-                "invalid PEM: missing `{}`",
-                String::from_utf8_lossy(&end_marker).trim()
-            )
+            format!("invalid PEM: missing `{}`", String::from_utf8_lossy(&end_marker).trim())
         }
         pem::Error::IllegalSectionStart { line } => {
-            format!(
-                "invalid PEM: malformed line `{}`",
-                String::from_utf8_lossy(&line).trim()
-            )
+            format!("invalid PEM: malformed line `{}`", String::from_utf8_lossy(&line).trim())
         }
         pem::Error::Base64Decode(e) => format!("invalid PEM: bad base64 ({e})"),
         other => format!("invalid PEM: {other}"),
     };
-    SecurityError::Pem {
-        origin: origin.to_owned(),
-        reason,
-    }
+    SecurityError::Pem { origin: origin.to_owned(), reason }
 }
 
 fn root_cause(err: &(dyn std::error::Error + 'static)) -> String {
@@ -486,23 +413,15 @@ mod tests {
     fn call(auth: &mut Authenticator, header: Option<&str>) -> Result<(), tonic::Status> {
         let mut request = tonic::Request::new(());
         if let Some(h) = header {
-            request
-                .metadata_mut()
-                .insert("authorization", h.parse().unwrap());
+            request.metadata_mut().insert("authorization", h.parse().unwrap());
         }
         auth.call(request).map(|_| ())
     }
 
     #[test]
     fn tokens_are_trimmed_and_checked() {
-        assert!(matches!(
-            BearerToken::new(" \n", "test"),
-            Err(SecurityError::EmptyToken { .. })
-        ));
-        assert!(matches!(
-            BearerToken::new("a\u{e9}b", "test"),
-            Err(SecurityError::InvalidToken { .. })
-        ));
+        assert!(matches!(BearerToken::new(" \n", "test"), Err(SecurityError::EmptyToken { .. })));
+        assert!(matches!(BearerToken::new("a\u{e9}b", "test"), Err(SecurityError::InvalidToken { .. })));
         let token = BearerToken::new("  s3cret\n", "test").unwrap();
         assert!(token.matches(b"s3cret"));
         assert!(!token.matches(b"s3cre"));
@@ -517,30 +436,15 @@ mod tests {
         let mut open = SecurityOptions::default().authenticator();
         assert!(call(&mut open, None).is_ok());
 
-        let options = SecurityOptions {
-            token: Some(BearerToken::new("s3cret", "test").unwrap()),
-            ..Default::default()
-        };
+        let options = SecurityOptions { token: Some(BearerToken::new("s3cret", "test").unwrap()), ..Default::default() };
         let mut auth = options.authenticator();
         let missing = call(&mut auth, None).unwrap_err();
         assert_eq!(missing.code(), tonic::Code::Unauthenticated);
-        assert!(
-            missing.message().contains("missing `authorization`"),
-            "{}",
-            missing.message()
-        );
+        assert!(missing.message().contains("missing `authorization`"), "{}", missing.message());
         let scheme = call(&mut auth, Some("Basic s3cret")).unwrap_err();
-        assert!(
-            scheme.message().contains("Bearer <token>"),
-            "{}",
-            scheme.message()
-        );
+        assert!(scheme.message().contains("Bearer <token>"), "{}", scheme.message());
         let wrong = call(&mut auth, Some("Bearer guess")).unwrap_err();
-        assert!(
-            wrong.message().contains("does not match") && !wrong.message().contains("guess"),
-            "{}",
-            wrong.message()
-        );
+        assert!(wrong.message().contains("does not match") && !wrong.message().contains("guess"), "{}", wrong.message());
         assert!(call(&mut auth, Some("Bearer s3cret")).is_ok());
         assert!(call(&mut auth, Some("bearer  s3cret ")).is_ok());
     }
@@ -548,17 +452,8 @@ mod tests {
     #[test]
     fn bad_pem_names_the_origin() {
         let err = TlsOptions::from_pem("not pem", "not pem", None).unwrap_err();
-        assert!(
-            err.to_string()
-                .starts_with("TLS certificate: no PEM `CERTIFICATE` block"),
-            "{err}"
-        );
-        let err = TlsOptions::from_files(Path::new("/nonexistent/cert.pem"), Path::new("/k"), None)
-            .unwrap_err();
-        assert!(
-            err.to_string()
-                .contains("--tls-cert file /nonexistent/cert.pem"),
-            "{err}"
-        );
+        assert!(err.to_string().starts_with("TLS certificate: no PEM `CERTIFICATE` block"), "{err}");
+        let err = TlsOptions::from_files(Path::new("/nonexistent/cert.pem"), Path::new("/k"), None).unwrap_err();
+        assert!(err.to_string().contains("--tls-cert file /nonexistent/cert.pem"), "{err}");
     }
 }

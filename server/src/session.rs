@@ -73,9 +73,7 @@ pub async fn run(
         }
         Ok(None) | Err(_) => return,
     };
-    let ready = SessionResponse {
-        message: Some(Out::Ready(SessionReady { session_id: id.clone(), spec: Some(core.spec.clone()) })),
-    };
+    let ready = SessionResponse { message: Some(Out::Ready(SessionReady { session_id: id.clone(), spec: Some(core.spec.clone()) })) };
     if out.send(Ok(ready)).await.is_err() {
         return;
     }
@@ -127,8 +125,7 @@ fn open_session(core: &Core, open: SessionOpen) -> Result<State, Status> {
             spec_names.join(", ")
         )));
     }
-    validate::instruction("open.instruction", &open.instruction, core.package.tokenizer().max_bytes())
-        .map_err(|e| status::invalid(&e))?;
+    validate::instruction("open.instruction", &open.instruction, core.package.tokenizer().max_bytes()).map_err(|e| status::invalid(&e))?;
     let window = core.package.tactile().window();
     Ok(State { instruction: open.instruction, history: VecDeque::with_capacity(window), joints: Vec::new(), last_step: None })
 }

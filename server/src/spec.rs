@@ -13,12 +13,7 @@ pub fn model_spec(package: &ModelPackage, provider: &str) -> ModelSpec {
         model_hash: package.hash().to_owned(),
         horizon: m.chunk.horizon as u32,
         action_dim: m.chunk.action_dim as u32,
-        actuators: m
-            .robot
-            .actuators
-            .iter()
-            .map(|a| Actuator { name: a.name.clone(), lower: a.lower, upper: a.upper })
-            .collect(),
+        actuators: m.robot.actuators.iter().map(|a| Actuator { name: a.name.clone(), lower: a.lower, upper: a.upper }).collect(),
         joint_names: m.robot.joint_names.clone(),
         cameras: m.cameras.iter().map(|c| Camera { name: c.name.clone(), height: c.height, width: c.width }).collect(),
         tactile: Some(TactileLayout {

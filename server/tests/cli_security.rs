@@ -9,13 +9,7 @@ use std::process::{Command, Output};
 /// Runs the server binary with `args` and a clean security environment.
 fn server(args: &[&str], env: &[(&str, &str)]) -> Output {
     let mut cmd = Command::new(env!("CARGO_BIN_EXE_tacsushi-server"));
-    cmd.args([
-        "--model-dir",
-        "/nonexistent/tacsushi-model",
-        "--ort-lib",
-        "/nonexistent/libonnxruntime.so",
-    ])
-    .args(args);
+    cmd.args(["--model-dir", "/nonexistent/tacsushi-model", "--ort-lib", "/nonexistent/libonnxruntime.so"]).args(args);
     for var in [
         "TACSUSHI_LISTEN",
         "TACSUSHI_TOKEN",
@@ -49,24 +43,12 @@ fn an_exposed_address_without_authentication_is_refused_before_binding() {
         let out = server(&["--listen", listen], &[]);
         let err = stderr(&out);
         assert!(!out.status.success(), "{listen}: {err}");
-        assert!(
-            err.contains(&format!("refusing to listen on {listen}")),
-            "{err}"
-        );
-        for fix in [
-            "--listen 127.0.0.1",
-            "--token-file",
-            "TACSUSHI_TOKEN",
-            "--tls-client-ca",
-            "--insecure",
-        ] {
+        assert!(err.contains(&format!("refusing to listen on {listen}")), "{err}");
+        for fix in ["--listen 127.0.0.1", "--token-file", "TACSUSHI_TOKEN", "--tls-client-ca", "--insecure"] {
             assert!(err.contains(fix), "{err} should name {fix}");
         }
         // Nothing was bound or loaded: no "listening" line, no model or runtime error.
-        assert!(
-            !err.contains("listening") && !err.contains("nonexistent"),
-            "{err}"
-        );
+        assert!(!err.contains("listening") && !err.contains("nonexistent"), "{err}");
         assert_eq!(err.trim().lines().count(), 1, "one line: {err}");
     }
 }
@@ -76,62 +58,26 @@ fn an_empty_token_and_unreadable_files_are_named() {
     let out = server(&["--listen", "127.0.0.1:0"], &[("TACSUSHI_TOKEN", "  \n")]);
     let err = stderr(&out);
     assert!(!out.status.success());
-    assert!(
-        err.contains("bearer token from TACSUSHI_TOKEN is empty"),
-        "{err}"
-    );
+    assert!(err.contains("bearer token from TACSUSHI_TOKEN is empty"), "{err}");
 
     let empty = temp_file("empty.token", "\n");
-    let out = server(
-        &[
-            "--listen",
-            "127.0.0.1:0",
-            "--token-file",
-            empty.to_str().unwrap(),
-        ],
-        &[],
-    );
+    let out = server(&["--listen", "127.0.0.1:0", "--token-file", empty.to_str().unwrap()], &[]);
     let err = stderr(&out);
     assert!(!out.status.success());
-    assert!(
-        err.contains(&format!("--token-file {} is empty", empty.display())),
-        "{err}"
-    );
+    assert!(err.contains(&format!("--token-file {} is empty", empty.display())), "{err}");
 
-    let out = server(
-        &[
-            "--listen",
-            "127.0.0.1:0",
-            "--token-file",
-            "/nonexistent/token",
-        ],
-        &[],
-    );
+    let out = server(&["--listen", "127.0.0.1:0", "--token-file", "/nonexistent/token"], &[]);
     let err = stderr(&out);
-    assert!(
-        err.contains("cannot read --token-file /nonexistent/token"),
-        "{err}"
-    );
+    assert!(err.contains("cannot read --token-file /nonexistent/token"), "{err}");
 
     let garbage = temp_file("garbage.pem", "not a certificate\n");
     let g = garbage.to_str().unwrap();
-    let out = server(
-        &["--listen", "127.0.0.1:0", "--tls-cert", g, "--tls-key", g],
-        &[],
-    );
+    let out = server(&["--listen", "127.0.0.1:0", "--tls-cert", g, "--tls-key", g], &[]);
     let err = stderr(&out);
     assert!(!out.status.success());
-    assert!(
-        err.contains(&format!("--tls-cert file {g}: no PEM `CERTIFICATE` block")),
-        "{err}"
-    );
+    assert!(err.contains(&format!("--tls-cert file {g}: no PEM `CERTIFICATE` block")), "{err}");
 
     let out = server(&["--listen", "127.0.0.1:0", "--tls-cert", g], &[]);
-    assert_eq!(
-        out.status.code(),
-        Some(2),
-        "--tls-cert without --tls-key is a usage error: {}",
-        stderr(&out)
-    );
+    assert_eq!(out.status.code(), Some(2), "--tls-cert without --tls-key is a usage error: {}", stderr(&out));
     let _ = std::fs::remove_dir_all(garbage.parent().unwrap());
 }

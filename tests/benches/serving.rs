@@ -36,9 +36,7 @@ use std::time::{Duration, Instant};
 use serde_json::{Value, json};
 use tacsushi_client::proto::{GetSpecRequest, ModelSpec, Observation, PredictRequest};
 use tacsushi_client::{ConnectOptions, PayloadGenerator, PolicyConnection, RawClient};
-use tacsushi_model::{
-    InferenceHandle, ModelPackage, Pipeline, Prepared, Runtime, WorkerConfig, WorkerPool,
-};
+use tacsushi_model::{InferenceHandle, ModelPackage, Pipeline, Prepared, Runtime, WorkerConfig, WorkerPool};
 use tacsushi_server::{RunningServer, ServerOptions};
 use tacsushi_tests as support;
 
@@ -374,11 +372,7 @@ fn main() {
                 .map(|g| {
                     let (c0, v0) = before.get(*g).copied().unwrap_or_default();
                     let (c1, v1) = after.get(*g).copied().unwrap_or_default();
-                    (
-                        g.to_string(),
-                        (c1.saturating_sub(c0)) as f64 / 1e3 / calls as f64,
-                        v1.saturating_sub(v0) as f64 / calls as f64,
-                    )
+                    (g.to_string(), (c1.saturating_sub(c0)) as f64 / 1e3 / calls as f64, v1.saturating_sub(v0) as f64 / calls as f64)
                 })
                 .collect();
             m.res.cpu.push(CpuRow { kind, calls, wall_us, samples, groups });
@@ -459,13 +453,7 @@ impl Kind {
     }
 }
 
-fn setup(
-    name: &str,
-    iters: usize,
-    runtime: &Runtime,
-    config: &tacsushi_model::RuntimeConfig,
-    rt: &tokio::runtime::Runtime,
-) -> Model {
+fn setup(name: &str, iters: usize, runtime: &Runtime, config: &tacsushi_model::RuntimeConfig, rt: &tokio::runtime::Runtime) -> Model {
     eprintln!("[bench] setting up '{name}' ...");
     let package = support::package(name);
     let spec: ModelSpec = tacsushi_server::spec::model_spec(&package, &runtime.device().to_string());
@@ -474,9 +462,8 @@ fn setup(
     let observations: Vec<Observation> = (0..DISTINCT as u64).map(|s| generator.observation(100 + s, window)).collect();
     let refused = observations.iter().map(|o| Observation { instruction: String::new(), ..o.clone() }).collect();
     let o = &observations[0];
-    let payload_bytes = o.images.iter().map(|i| i.data.len()).sum::<usize>()
-        + 4 * (o.tactile.len() + o.joint_positions.len())
-        + o.instruction.len();
+    let payload_bytes =
+        o.images.iter().map(|i| i.data.len()).sum::<usize>() + 4 * (o.tactile.len() + o.joint_positions.len()) + o.instruction.len();
 
     let mut pipeline = Pipeline::load(package.clone(), runtime).unwrap_or_else(|e| panic!("{e}"));
     pipeline.warm_up(&[1, BATCH]).unwrap_or_else(|e| panic!("{e}"));
@@ -488,9 +475,8 @@ fn setup(
     let (server, conn) = rt.block_on(async {
         let server = support::start_server(options).await;
         support::wait_serving(&server).await;
-        let conn = PolicyConnection::connect(&support::url(&server), ConnectOptions::default())
-            .await
-            .unwrap_or_else(|e| panic!("connect: {e}"));
+        let conn =
+            PolicyConnection::connect(&support::url(&server), ConnectOptions::default()).await.unwrap_or_else(|e| panic!("connect: {e}"));
         let served = conn.spec().await.unwrap_or_else(|e| panic!("GetSpec: {e}"));
         assert_eq!(served.model_hash, package.hash(), "the server runs another package than the bench loaded");
         (server, conn)
@@ -499,8 +485,7 @@ fn setup(
     let local_rt = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("tokio runtime");
     let local_conn = local_rt.block_on(async {
         let url = format!("http://{}", server.addr);
-        let conn =
-            PolicyConnection::connect(&url, ConnectOptions::default()).await.unwrap_or_else(|e| panic!("connect: {e}"));
+        let conn = PolicyConnection::connect(&url, ConnectOptions::default()).await.unwrap_or_else(|e| panic!("connect: {e}"));
         conn.spec().await.unwrap_or_else(|e| panic!("GetSpec: {e}"));
         conn
     });
@@ -525,9 +510,7 @@ fn setup(
         let mut clients = Vec::new();
         for (frame, handoff) in [(None, false), (Some(1 << 20), false), (None, true)] {
             let url = echo::start(horizon, action_dim, frame, handoff).await;
-            let conn = PolicyConnection::connect(&url, ConnectOptions::default())
-                .await
-                .unwrap_or_else(|e| panic!("connect: {e}"));
+            let conn = PolicyConnection::connect(&url, ConnectOptions::default()).await.unwrap_or_else(|e| panic!("connect: {e}"));
             clients.push(conn.raw());
         }
         <[RawClient; 3]>::try_from(clients).unwrap_or_else(|_| unreachable!())
@@ -589,8 +572,7 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
         }
         Kind::InProc8 => {
             let t0 = Instant::now();
-            let prepared: Vec<Prepared> =
-                (0..BATCH).map(|j| prepare(&m.package, &m.observations[(i + j) % DISTINCT])).collect();
+            let prepared: Vec<Prepared> = (0..BATCH).map(|j| prepare(&m.package, &m.observations[(i + j) % DISTINCT])).collect();
             let t1 = Instant::now();
             let batch: Vec<&Prepared> = prepared.iter().collect();
             let out = m.pipeline.run(&batch).unwrap_or_else(|e| panic!("run: {e}"));
@@ -628,8 +610,7 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
                 s.fusion.push_us(t.fusion_us as f64);
                 s.head.push_us(t.head_us as f64);
                 s.total.push_us(t.total_us as f64);
-                let parts =
-                    t.queue_us + t.preprocess_us + t.backbone_us + t.tactile_encoder_us + t.fusion_us + t.head_us;
+                let parts = t.queue_us + t.preprocess_us + t.backbone_us + t.tactile_encoder_us + t.fusion_us + t.head_us;
                 s.unaccounted.push_us(t.total_us as f64 - parts as f64);
                 r.outside_server.push_us(rtt.as_secs_f64() * 1e6 - t.total_us as f64);
                 let graphs = t.backbone_us + t.tactile_encoder_us + t.fusion_us + t.head_us;
@@ -671,9 +652,8 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
             let obs = m.refused[i].clone();
             let mut raw = m.raw.clone();
             let t0 = Instant::now();
-            let err = rt
-                .block_on(raw.predict(PredictRequest { observation: Some(obs) }))
-                .expect_err("an empty instruction must be refused");
+            let err =
+                rt.block_on(raw.predict(PredictRequest { observation: Some(obs) })).expect_err("an empty instruction must be refused");
             let d = t0.elapsed();
             assert_eq!(err.code(), tonic::Code::InvalidArgument, "{err}");
             if record {
@@ -684,9 +664,7 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
         Kind::RefusedEmpty => {
             let mut raw = m.raw.clone();
             let t0 = Instant::now();
-            let err = rt
-                .block_on(raw.predict(PredictRequest { observation: None }))
-                .expect_err("a missing observation must be refused");
+            let err = rt.block_on(raw.predict(PredictRequest { observation: None })).expect_err("a missing observation must be refused");
             let d = t0.elapsed();
             assert_eq!(err.code(), tonic::Code::InvalidArgument, "{err}");
             if record {
@@ -778,9 +756,7 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
             let obs = m.observations[i].clone();
             let mut raw = m.echo[which].clone();
             let t0 = Instant::now();
-            let chunk = rt
-                .block_on(raw.predict(PredictRequest { observation: Some(obs) }))
-                .unwrap_or_else(|e| panic!("echo Predict: {e}"));
+            let chunk = rt.block_on(raw.predict(PredictRequest { observation: Some(obs) })).unwrap_or_else(|e| panic!("echo Predict: {e}"));
             let d = t0.elapsed();
             black_box(&chunk);
             if record {
@@ -837,9 +813,7 @@ fn thread_stats() -> std::collections::HashMap<&'static str, (u64, u64)> {
             .unwrap_or(0);
         let vol: u64 = std::fs::read_to_string(path.join("status"))
             .ok()
-            .and_then(|s| {
-                s.lines().find_map(|l| l.strip_prefix("voluntary_ctxt_switches:")).and_then(|v| v.trim().parse().ok())
-            })
+            .and_then(|s| s.lines().find_map(|l| l.strip_prefix("voluntary_ctxt_switches:")).and_then(|v| v.trim().parse().ok()))
             .unwrap_or(0);
         for g in [group_of(&tid, comm.trim()), "all"] {
             let e = out.entry(g).or_insert((0, 0));
@@ -893,13 +867,9 @@ mod echo {
             }))
         }
 
-        type SessionStream =
-            Pin<Box<dyn tokio_stream::Stream<Item = Result<SessionResponse, Status>> + Send + 'static>>;
+        type SessionStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<SessionResponse, Status>> + Send + 'static>>;
 
-        async fn session(
-            &self,
-            _: Request<Streaming<SessionRequest>>,
-        ) -> Result<Response<Self::SessionStream>, Status> {
+        async fn session(&self, _: Request<Streaming<SessionRequest>>) -> Result<Response<Self::SessionStream>, Status> {
             Err(Status::unimplemented("echo"))
         }
     }
@@ -1006,9 +976,7 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
     let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0);
     println!();
     println!("TacSushi serving benchmark");
-    println!(
-        "  ONNX Runtime intra threads {threads} (TACSUSHI_BENCH_THREADS), tokio multi-thread runtime 2 workers, {cpus} CPUs seen"
-    );
+    println!("  ONNX Runtime intra threads {threads} (TACSUSHI_BENCH_THREADS), tokio multi-thread runtime 2 workers, {cpus} CPUs seen");
     println!(
         "  server on 127.0.0.1:0, workers={} max_batch={} queue={}; {} distinct observations cycled, full tactile window, raw RGB8 images",
         WORKERS.workers, WORKERS.max_batch, WORKERS.queue_capacity, DISTINCT
@@ -1016,14 +984,11 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
     let iters: Vec<String> = models.iter().map(|m| format!("{} {} (+{} warm-up)", m.name, m.iters, m.warmup)).collect();
     println!("  iterations: {} (TACSUSHI_BENCH_ITERS); measuring took {measure_s:.1} s", iters.join(", "));
     println!("  kinds of measurement and models interleaved round by round; medians and p90 (nearest rank)");
-    let payload: Vec<String> =
-        models.iter().map(|m| format!("{} {:.1} KiB", m.name, m.payload_bytes as f64 / 1024.0)).collect();
+    let payload: Vec<String> = models.iter().map(|m| format!("{} {:.1} KiB", m.name, m.payload_bytes as f64 / 1024.0)).collect();
     println!("  request payload (images + tactile + joints + text): {}", payload.join(", "));
 
-    for (title, pick) in [
-        ("1a. In-process pipeline, batch 1 (µs)", 1usize),
-        ("1b. In-process pipeline, batch 8 (µs, whole batch)", BATCH),
-    ] {
+    for (title, pick) in [("1a. In-process pipeline, batch 1 (µs)", 1usize), ("1b. In-process pipeline, batch 8 (µs, whole batch)", BATCH)]
+    {
         println!();
         println!("{title}");
         header(models, ["median", "p90"]);
@@ -1044,9 +1009,7 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
                 let s = &m.res.b8.pipeline;
                 (us(s.median() / BATCH as f64), us(s.p90() / BATCH as f64))
             });
-            row1("  batching gain (b1 total / item)", models, |m| {
-                ratio(m.res.b1.total.median(), m.res.b8.total.median() / BATCH as f64)
-            });
+            row1("  batching gain (b1 total / item)", models, |m| ratio(m.res.b1.total.median(), m.res.b8.total.median() / BATCH as f64));
             row1("  batching gain, pipeline only", models, |m| {
                 ratio(m.res.b1.pipeline.median(), m.res.b8.pipeline.median() / BATCH as f64)
             });
@@ -1066,9 +1029,7 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
             (us(s.median()), us(s.p90()))
         });
     }
-    row2("  round trip - server total (µs)", models, |m| {
-        (us(m.res.outside_server.median()), us(m.res.outside_server.p90()))
-    });
+    row2("  round trip - server total (µs)", models, |m| (us(m.res.outside_server.median()), us(m.res.outside_server.p90())));
 
     println!();
     println!("3. Serving overhead (round trip vs in-process preprocess + pipeline at batch 1)");
@@ -1090,9 +1051,7 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
         println!("  TARGET tiny: median loopback overhead < {TARGET_MS} ms, executor-style client -> {} ({o:.3} ms)", verdict(o));
     }
     println!("  [1] median(round trip - that call's server graph times) - median(in-process total - its graph times):");
-    println!(
-        "      the four graphs' variance between runs and threads cancels (it dominates the difference for small)."
-    );
+    println!("      the four graphs' variance between runs and threads cancels (it dominates the difference for small).");
     println!("  [2] PolicyConnection::predict on its own connection from a current-thread runtime on the calling");
     println!("      thread, which is how the executor's link talks to the server (executor/src/control/servo.rs).");
 
@@ -1125,26 +1084,18 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
     let med = |s: &Samples| s.median();
     row1("    B-A queue hand-off + wake-ups", models, |m| us(med(&m.res.pool) - med(&m.res.b1.total)));
     row1("    D0  gRPC floor, trailers-only reply", models, |m| us(med(&m.res.refused_empty)));
-    row1("    C-D0 reply with a body (vs trailers-only)", models, |m| {
-        us(med(&m.res.get_spec) - med(&m.res.refused_empty))
-    });
+    row1("    C-D0 reply with a body (vs trailers-only)", models, |m| us(med(&m.res.get_spec) - med(&m.res.refused_empty)));
     row1("    D-D0 request payload (send + decode)", models, |m| us(med(&m.res.refused) - med(&m.res.refused_empty)));
     row1("    X   gRPC floor for these messages", models, |m| us(med(&m.res.echo)));
     row1("    X-X1M saved by 1 MiB frames", models, |m| us(med(&m.res.echo) - med(&m.res.echo_big_frames)));
     row1("    XH-X thread hand-off + oneshot back", models, |m| us(med(&m.res.echo_handoff) - med(&m.res.echo)));
-    row1("    E-X-A tacsushi handler beyond compute", models, |m| {
-        us(med(&m.res.rpc) - med(&m.res.echo) - med(&m.res.b1.total))
-    });
+    row1("    E-X-A tacsushi handler beyond compute", models, |m| us(med(&m.res.rpc) - med(&m.res.echo) - med(&m.res.b1.total)));
     row1("    E-B gRPC on top of the pool", models, |m| us(med(&m.res.rpc) - med(&m.res.pool)));
     row1("    E-E' client thread <-> runtime hops", models, |m| us(med(&m.res.rpc) - med(&m.res.rpc_in_task)));
-    row1("    E'' - A overhead, current-thread client", models, |m| {
-        us(med(&m.res.rpc_current_thread) - med(&m.res.b1.total))
-    });
+    row1("    E'' - A overhead, current-thread client", models, |m| us(med(&m.res.rpc_current_thread) - med(&m.res.b1.total)));
 
     println!();
-    println!(
-        "5. Back to back: each kind N times in a row after the rounds (warm caches, threads often still spinning)"
-    );
+    println!("5. Back to back: each kind N times in a row after the rounds (warm caches, threads often still spinning)");
     println!(
         "   wall median / p90 / mean (µs); CPU µs per call by thread group (/proc/self/task/*/schedstat); voluntary switches per call"
     );
@@ -1157,13 +1108,7 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
         }
         println!("{:>10}", "switches");
         for r in &m.res.cpu {
-            print!(
-                "    {:28}{:>9}{:>9}{:>9}",
-                kind_label(r.kind),
-                us(r.samples.median()),
-                us(r.samples.p90()),
-                us(r.wall_us)
-            );
+            print!("    {:28}{:>9}{:>9}{:>9}", kind_label(r.kind), us(r.samples.median()), us(r.samples.p90()), us(r.wall_us));
             for (_, cpu, _) in &r.groups {
                 print!("{:>9.1}", cpu);
             }

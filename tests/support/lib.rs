@@ -17,14 +17,8 @@ pub fn workspace() -> PathBuf {
 
 /// The ONNX Runtime library: `ORT_DYLIB_PATH` or the one `make setup` installs.
 pub fn ort_library() -> PathBuf {
-    let path = std::env::var_os("ORT_DYLIB_PATH")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| workspace().join(".ort/lib/libonnxruntime.so"));
-    assert!(
-        path.is_file(),
-        "ONNX Runtime library not found at {}: run `make test` (or `scripts/setup.sh`) to install it",
-        path.display()
-    );
+    let path = std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from).unwrap_or_else(|| workspace().join(".ort/lib/libonnxruntime.so"));
+    assert!(path.is_file(), "ONNX Runtime library not found at {}: run `make test` (or `scripts/setup.sh`) to install it", path.display());
     path
 }
 
@@ -93,8 +87,6 @@ pub async fn wait_serving(server: &RunningServer) {
 pub async fn serve_and_connect(name: &str, workers: WorkerConfig) -> (RunningServer, PolicyConnection) {
     let server = start_server(server_options(name, workers)).await;
     wait_serving(&server).await;
-    let client = PolicyConnection::connect(&url(&server), ConnectOptions::default())
-        .await
-        .unwrap_or_else(|e| panic!("connect: {e}"));
+    let client = PolicyConnection::connect(&url(&server), ConnectOptions::default()).await.unwrap_or_else(|e| panic!("connect: {e}"));
     (server, client)
 }

@@ -37,8 +37,7 @@ pub struct InprocArgs {
 /// Preprocesses and runs one observation; returns the stage durations.
 fn infer(package: &ModelPackage, pipeline: &mut Pipeline, obs: &Observation) -> anyhow::Result<StageDurations> {
     let t0 = Instant::now();
-    let prepared = tacsushi_server::prepare::observation(package, "observation", obs)
-        .map_err(|e| anyhow::anyhow!("prepare: {e}"))?;
+    let prepared = tacsushi_server::prepare::observation(package, "observation", obs).map_err(|e| anyhow::anyhow!("prepare: {e}"))?;
     let t1 = Instant::now();
     let out = pipeline.run(&[&prepared]).map_err(|e| anyhow::anyhow!("run: {e}"))?;
     let us = |d: Duration| u64::try_from(d.as_micros()).unwrap_or(u64::MAX);

@@ -49,10 +49,7 @@ pub(crate) async fn run_rate(
     args: &RateArgs,
     progress: &Arc<Progress>,
 ) -> anyhow::Result<(Vec<LevelReport>, Warmup)> {
-    anyhow::ensure!(
-        args.rate.iter().all(|r| r.is_finite() && *r > 0.0),
-        "--rate must be positive"
-    );
+    anyhow::ensure!(args.rate.iter().all(|r| r.is_finite() && *r > 0.0), "--rate must be positive");
     let pool = Arc::new(Pool::new(spec, &args.common)?);
     let timeout = args.common.timeout;
     let mut rng = Rng::new(args.common.seed);
@@ -61,11 +58,7 @@ pub(crate) async fn run_rate(
     let mut next_index = 0u64;
     for (li, &rate) in args.rate.iter().enumerate() {
         progress.set_label(format!("rate {rate}/s ({}/{})", li + 1, args.rate.len()));
-        let warm = if li == 0 {
-            args.common.warmup
-        } else {
-            Duration::ZERO
-        };
+        let warm = if li == 0 { args.common.warmup } else { Duration::ZERO };
         let origin = Instant::now();
         let measure_start = origin + warm;
         let end = measure_start + args.duration;
@@ -77,11 +70,7 @@ pub(crate) async fn run_rate(
             tokio::time::sleep_until(intended.into()).await;
             let permit = Arc::clone(&sem).acquire_owned().await?;
             let (conn, pool, progress) = (conn.clone(), Arc::clone(&pool), Arc::clone(progress));
-            let target = if intended < measure_start {
-                Arc::clone(&warm_rec)
-            } else {
-                Arc::clone(&rec)
-            };
+            let target = if intended < measure_start { Arc::clone(&warm_rec) } else { Arc::clone(&rec) };
             let i = next_index;
             next_index += 1;
             let at = intended;
@@ -107,11 +96,7 @@ pub(crate) async fn run_rate(
             (Some(a), Some(b)) => b.saturating_duration_since(a).as_secs_f64(),
             _ => 0.0,
         };
-        levels.push(LevelReport::from_recorder(
-            rate,
-            &r,
-            args.duration.as_secs_f64().max(span),
-        ));
+        levels.push(LevelReport::from_recorder(rate, &r, args.duration.as_secs_f64().max(span)));
     }
     Ok((levels, warmup))
 }
@@ -128,10 +113,7 @@ pub(crate) async fn run_concurrency(
     args: &ConcurrencyArgs,
     progress: &Arc<Progress>,
 ) -> anyhow::Result<(Vec<LevelReport>, Warmup)> {
-    anyhow::ensure!(
-        !args.levels.is_empty() && args.levels.iter().all(|&l| l > 0),
-        "--levels must be positive"
-    );
+    anyhow::ensure!(!args.levels.is_empty() && args.levels.iter().all(|&l| l > 0), "--levels must be positive");
     anyhow::ensure!(!args.window.is_zero(), "--window must be > 0");
     let pool = Arc::new(Pool::new(spec, &args.common)?);
     let timeout = args.common.timeout;
@@ -139,22 +121,14 @@ pub(crate) async fn run_concurrency(
     let mut warmup = Warmup::default();
     let counter = Arc::new(std::sync::atomic::AtomicU64::new(0));
     for (li, &level) in args.levels.iter().enumerate() {
-        progress.set_label(format!(
-            "concurrency {level} ({}/{})",
-            li + 1,
-            args.levels.len()
-        ));
+        progress.set_label(format!("concurrency {level} ({}/{})", li + 1, args.levels.len()));
         let origin = Instant::now();
         let current = Arc::new(Mutex::new(Recorder::new()));
         let stop = Arc::new(AtomicBool::new(false));
         let mut workers = Vec::new();
         for _ in 0..level {
             let (conn, pool, progress) = (conn.clone(), Arc::clone(&pool), Arc::clone(progress));
-            let (current, stop, counter) = (
-                Arc::clone(&current),
-                Arc::clone(&stop),
-                Arc::clone(&counter),
-            );
+            let (current, stop, counter) = (Arc::clone(&current), Arc::clone(&stop), Arc::clone(&counter));
             workers.push(tokio::spawn(async move {
                 while !stop.load(Ordering::Relaxed) {
                     let i = counter.fetch_add(1, Ordering::Relaxed);

@@ -31,10 +31,10 @@ use clap::{Args, Parser, Subcommand, ValueEnum};
 use crate::proto::{Image, ModelSpec, Observation, SensorSample};
 use crate::replay::Replay;
 use crate::{ImageFormat, PayloadGenerator, PolicyConnection};
-pub use report::{LevelReport, Report, Threshold};
-use stats::parse_duration;
 #[cfg(feature = "inproc")]
 pub use inproc::InprocArgs;
+pub use report::{LevelReport, Report, Threshold};
+use stats::parse_duration;
 
 /// Exit code: every request succeeded and every threshold held.
 pub const EXIT_OK: u8 = 0;
@@ -138,12 +138,7 @@ pub struct RateArgs {
 #[derive(Debug, Clone, Args)]
 pub struct ConcurrencyArgs {
     /// Concurrency levels (requests kept in flight).
-    #[arg(
-        long,
-        value_delimiter = ',',
-        default_value = "1,2,4,8",
-        value_name = "N[,N..]"
-    )]
+    #[arg(long, value_delimiter = ',', default_value = "1,2,4,8", value_name = "N[,N..]")]
     pub levels: Vec<u32>,
     /// Length of one measurement window.
     #[arg(long, default_value = "1s", value_parser = parse_duration, value_name = "DUR")]
@@ -181,12 +176,7 @@ pub enum Phases {
 #[derive(Debug, Clone, Args)]
 pub struct RobotArgs {
     /// Number(s) of robots; a list runs one level each.
-    #[arg(
-        long,
-        value_delimiter = ',',
-        default_value = "1",
-        value_name = "N[,N..]"
-    )]
+    #[arg(long, value_delimiter = ',', default_value = "1", value_name = "N[,N..]")]
     pub robots: Vec<u32>,
     /// Measured time per level.
     #[arg(long, default_value = "10s", value_parser = parse_duration, value_name = "DUR")]
@@ -283,17 +273,12 @@ where
     I: IntoIterator<Item = T>,
     T: Into<std::ffi::OsString> + Clone,
 {
-    let all = std::iter::once(std::ffi::OsString::from("tacsushi-bench"))
-        .chain(args.into_iter().map(Into::into));
+    let all = std::iter::once(std::ffi::OsString::from("tacsushi-bench")).chain(args.into_iter().map(Into::into));
     Wrapper::try_parse_from(all).map(|w| w.cmd)
 }
 
 fn parse_percent(s: &str) -> Result<f64, String> {
-    let v: f64 = s
-        .trim()
-        .trim_end_matches('%')
-        .parse()
-        .map_err(|_| format!("invalid percentage {s:?}"))?;
+    let v: f64 = s.trim().trim_end_matches('%').parse().map_err(|_| format!("invalid percentage {s:?}"))?;
     if !(0.0..=100.0).contains(&v) {
         return Err(format!("percentage {s:?} out of 0..100"));
     }
@@ -422,12 +407,10 @@ fn finish(
 
 fn write_files(report: &Report, common: &CommonArgs) -> anyhow::Result<()> {
     if let Some(path) = &common.csv {
-        std::fs::write(path, report::render_csv(report))
-            .with_context(|| format!("cannot write {}", path.display()))?;
+        std::fs::write(path, report::render_csv(report)).with_context(|| format!("cannot write {}", path.display()))?;
     }
     if let Some(path) = &common.plot {
-        std::fs::write(path, report::render_svg(report))
-            .with_context(|| format!("cannot write {}", path.display()))?;
+        std::fs::write(path, report::render_svg(report)).with_context(|| format!("cannot write {}", path.display()))?;
     }
     Ok(())
 }
@@ -466,26 +449,15 @@ pub(crate) struct Pool {
 impl Pool {
     /// Synthetic observations, or with `--replay` every recorded request in order.
     pub(crate) fn new(spec: &Arc<ModelSpec>, common: &CommonArgs) -> anyhow::Result<Self> {
-        let window = spec
-            .tactile
-            .as_ref()
-            .map_or(1, |t| t.window.max(1) as usize);
+        let window = spec.tactile.as_ref().map_or(1, |t| t.window.max(1) as usize);
         let n_tactile = common.tactile_samples.unwrap_or(window);
         if let Some(replay) = load_replay(spec, common)? {
-            let obs = (0..replay.requests() as u64)
-                .map(|i| replay.observation(i, n_tactile))
-                .collect();
+            let obs = (0..replay.requests() as u64).map(|i| replay.observation(i, n_tactile)).collect();
             return Ok(Pool { obs });
         }
-        let format = if common.jpeg {
-            ImageFormat::Jpeg
-        } else {
-            ImageFormat::Raw
-        };
+        let format = if common.jpeg { ImageFormat::Jpeg } else { ImageFormat::Raw };
         let gen_ = PayloadGenerator::new(Arc::clone(spec), common.seed).with_image_format(format);
-        let obs = (0..u64::from(common.payloads))
-            .map(|i| gen_.observation(i * 7, n_tactile))
-            .collect();
+        let obs = (0..u64::from(common.payloads)).map(|i| gen_.observation(i * 7, n_tactile)).collect();
         Ok(Pool { obs })
     }
 
@@ -499,10 +471,7 @@ impl Pool {
 /// Where a virtual robot's sensor samples and chunk-request images come from.
 pub(crate) enum Feed {
     /// Synthetic samples; images cycled per request.
-    Synthetic {
-        gen_: PayloadGenerator,
-        images: Vec<Vec<Image>>,
-    },
+    Synthetic { gen_: PayloadGenerator, images: Vec<Vec<Image>> },
     /// A recorded rollout, starting `offset` samples in.
     Replay { replay: Arc<Replay>, offset: u64 },
 }

@@ -207,10 +207,7 @@ impl LevelReport {
             error_messages: r.error_messages.clone(),
             seconds,
             throughput_rps: r.ok as f64 / seconds,
-            latency_ms: Latency {
-                corrected: Percentiles::of(&r.corrected),
-                uncorrected: Percentiles::of(&r.uncorrected),
-            },
+            latency_ms: Latency { corrected: Percentiles::of(&r.corrected), uncorrected: Percentiles::of(&r.uncorrected) },
             server_us: StageMedians::of(&r.timings),
             windows: None,
             stable: None,
@@ -266,9 +263,7 @@ impl Threshold {
     pub fn parse(s: &str) -> Result<Threshold, String> {
         let expr = s.trim().to_owned();
         let compact: String = expr.chars().filter(|c| !c.is_whitespace()).collect();
-        let pos = compact
-            .find(['<', '>'])
-            .ok_or_else(|| format!("--fail-if {s:?}: expected METRIC<VALUE, <=, > or >="))?;
+        let pos = compact.find(['<', '>']).ok_or_else(|| format!("--fail-if {s:?}: expected METRIC<VALUE, <=, > or >="))?;
         let metric = compact[..pos].to_ascii_lowercase();
         let rest = &compact[pos..];
         let (op, rest) = if let Some(r) = rest.strip_prefix("<=") {
@@ -282,19 +277,9 @@ impl Threshold {
         };
         let is_latency = metric_is_latency(&metric);
         let known = is_latency
-            || matches!(
-                metric.as_str(),
-                "miss-rate"
-                    | "error-rate"
-                    | "shed-rate"
-                    | "throughput"
-                    | "stall-fraction"
-                    | "deadline-miss-rate"
-            );
+            || matches!(metric.as_str(), "miss-rate" | "error-rate" | "shed-rate" | "throughput" | "stall-fraction" | "deadline-miss-rate");
         if !known {
-            return Err(format!(
-                "--fail-if {s:?}: unknown metric {metric:?}; known: {METRICS}"
-            ));
+            return Err(format!("--fail-if {s:?}: unknown metric {metric:?}; known: {METRICS}"));
         }
         let value = if is_latency {
             let (num, scale) = if let Some(n) = rest.strip_suffix("ms") {
@@ -308,17 +293,10 @@ impl Threshold {
             };
             num.parse::<f64>().map(|v| v * scale)
         } else {
-            rest.trim_end_matches('%')
-                .parse::<f64>()
-                .map(|v| if rest.ends_with('%') { v / 100.0 } else { v })
+            rest.trim_end_matches('%').parse::<f64>().map(|v| if rest.ends_with('%') { v / 100.0 } else { v })
         }
         .map_err(|_| format!("--fail-if {s:?}: cannot read the value {rest:?}"))?;
-        Ok(Threshold {
-            expr,
-            metric,
-            op,
-            value,
-        })
+        Ok(Threshold { expr, metric, op, value })
     }
 
     fn holds(&self, v: f64) -> bool {
@@ -346,20 +324,13 @@ impl Threshold {
                 Some(w) => w.min(v),
             });
         }
-        ThresholdResult {
-            expr: self.expr.clone(),
-            ok,
-            worst,
-        }
+        ThresholdResult { expr: self.expr.clone(), ok, worst }
     }
 }
 
 fn metric_is_latency(m: &str) -> bool {
     let m = m.strip_prefix("u-").unwrap_or(m);
-    matches!(
-        m,
-        "p50" | "p90" | "p99" | "p999" | "p99.9" | "max" | "mean" | "slack-min"
-    )
+    matches!(m, "p50" | "p90" | "p99" | "p999" | "p99.9" | "max" | "mean" | "slack-min")
 }
 
 fn metric_value(metric: &str, l: &LevelReport) -> Option<f64> {
@@ -400,11 +371,7 @@ fn f(p: Option<f64>) -> String {
 pub fn render_human(r: &Report) -> String {
     let mut out = String::new();
     let _ = writeln!(out, "{} against {} ({})", r.mode, r.server, r.model);
-    let _ = writeln!(
-        out,
-        "warm-up: {} requests in {:.2} s (excluded)",
-        r.warmup.requests, r.warmup.seconds
-    );
+    let _ = writeln!(out, "warm-up: {} requests in {:.2} s (excluded)", r.warmup.requests, r.warmup.seconds);
     let _ = writeln!(
         out,
         "{:>8} {:>7} {:>7} {:>5} {:>5} {:>5} {:>9} | {:^44} | {:^17} | server median us",
@@ -413,36 +380,14 @@ pub fn render_human(r: &Report) -> String {
     let _ = writeln!(
         out,
         "{:>8} {:>7} {:>7} {:>5} {:>5} {:>5} {:>9} | {:>8} {:>8} {:>8} {:>8} {:>8} | {:>8} {:>8} | {:>7} {:>7} {:>5}",
-        "level",
-        "reqs",
-        "ok",
-        "miss",
-        "shed",
-        "err",
-        "ok/s",
-        "p50",
-        "p90",
-        "p99",
-        "p99.9",
-        "max",
-        "p50",
-        "p99",
-        "queue",
-        "total",
-        "batch"
+        "level", "reqs", "ok", "miss", "shed", "err", "ok/s", "p50", "p90", "p99", "p99.9", "max", "p50", "p99", "queue", "total", "batch"
     );
     for l in &r.levels {
         let c = l.latency_ms.corrected;
         let u = l.latency_ms.uncorrected;
         let (q, t, b) = l.server_us.map_or_else(
             || ("-".to_owned(), "-".to_owned(), "-".to_owned()),
-            |s| {
-                (
-                    s.queue.to_string(),
-                    s.total.to_string(),
-                    s.batch_size.to_string(),
-                )
-            },
+            |s| (s.queue.to_string(), s.total.to_string(), s.batch_size.to_string()),
         );
         let _ = writeln!(
             out,
@@ -466,16 +411,7 @@ pub fn render_human(r: &Report) -> String {
             b,
         );
         if let (Some(w), Some(s)) = (l.windows, l.stable) {
-            let _ = writeln!(
-                out,
-                "{:>8}   {w} windows, {}",
-                "",
-                if s {
-                    "stable"
-                } else {
-                    "NOT stable (cap reached)"
-                }
-            );
+            let _ = writeln!(out, "{:>8}   {w} windows, {}", "", if s { "stable" } else { "NOT stable (cap reached)" });
         }
         if let Some(rb) = &l.robot {
             let _ = writeln!(
@@ -521,24 +457,14 @@ pub fn render_human(r: &Report) -> String {
         }
     }
     for t in &r.thresholds {
-        let _ = writeln!(
-            out,
-            "threshold {:<24} {} (worst {})",
-            t.expr,
-            if t.ok { "ok" } else { "VIOLATED" },
-            f(t.worst)
-        );
+        let _ = writeln!(out, "threshold {:<24} {} (worst {})", t.expr, if t.ok { "ok" } else { "VIOLATED" }, f(t.worst));
     }
     let _ = writeln!(out, "verdict: {}", r.verdict);
     out
 }
 
 fn trim_level(v: f64) -> String {
-    if v.fract() == 0.0 {
-        format!("{v:.0}")
-    } else {
-        format!("{v}")
-    }
+    if v.fract() == 0.0 { format!("{v:.0}") } else { format!("{v}") }
 }
 
 /// CSV: a header and one row per level.
@@ -576,17 +502,12 @@ srv_queue_us,srv_total_us,srv_batch,robot_miss_rate,robot_stall_fraction,robot_l
             pu(|p| p.p99),
             pu(|p| p.p999),
             pu(|p| p.max),
-            l.server_us
-                .map_or_else(String::new, |s| s.queue.to_string()),
-            l.server_us
-                .map_or_else(String::new, |s| s.total.to_string()),
-            l.server_us
-                .map_or_else(String::new, |s| s.batch_size.to_string()),
+            l.server_us.map_or_else(String::new, |s| s.queue.to_string()),
+            l.server_us.map_or_else(String::new, |s| s.total.to_string()),
+            l.server_us.map_or_else(String::new, |s| s.batch_size.to_string()),
             e(l.robot.as_ref().map(|r| r.miss_rate)),
             e(l.robot.as_ref().map(|r| r.stall_fraction)),
-            l.robot
-                .as_ref()
-                .map_or_else(String::new, |r| r.longest_miss_streak.to_string()),
+            l.robot.as_ref().map_or_else(String::new, |r| r.longest_miss_streak.to_string()),
         );
     }
     out
@@ -594,9 +515,7 @@ srv_queue_us,srv_total_us,srv_batch,robot_miss_rate,robot_stall_fraction,robot_l
 
 // ---------------------------------------------------------------- SVG
 
-const COLOURS: &[&str] = &[
-    "#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf",
-];
+const COLOURS: &[&str] = &["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf"];
 
 /// A two-panel SVG: percentile spectrum (x: nines, log) and latency over time, one line per level.
 pub fn render_svg(r: &Report) -> String {
@@ -617,57 +536,22 @@ pub fn render_svg(r: &Report) -> String {
         esc(&r.server),
         esc(&r.model)
     );
-    let series: Vec<(String, &Vec<(f64, f64)>)> = r
-        .levels
-        .iter()
-        .map(|l| (format!("level {}", trim_level(l.level)), &l.spectrum))
-        .collect();
-    panel(
-        &mut out,
-        30.0,
-        w,
-        h,
-        "Percentile spectrum (corrected)",
-        "percentile",
-        &series,
-        true,
-    );
-    let series: Vec<(String, &Vec<(f64, f64)>)> = r
-        .levels
-        .iter()
-        .map(|l| (format!("level {}", trim_level(l.level)), &l.timeline))
-        .collect();
-    panel(
-        &mut out,
-        30.0 + h,
-        w,
-        h,
-        "Latency over time (corrected)",
-        "time (s)",
-        &series,
-        false,
-    );
+    let series: Vec<(String, &Vec<(f64, f64)>)> =
+        r.levels.iter().map(|l| (format!("level {}", trim_level(l.level)), &l.spectrum)).collect();
+    panel(&mut out, 30.0, w, h, "Percentile spectrum (corrected)", "percentile", &series, true);
+    let series: Vec<(String, &Vec<(f64, f64)>)> =
+        r.levels.iter().map(|l| (format!("level {}", trim_level(l.level)), &l.timeline)).collect();
+    panel(&mut out, 30.0 + h, w, h, "Latency over time (corrected)", "time (s)", &series, false);
     out.push_str("</svg>\n");
     out
 }
 
 fn esc(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
 }
 
 #[allow(clippy::too_many_arguments)]
-fn panel(
-    out: &mut String,
-    top: f64,
-    w: f64,
-    h: f64,
-    title: &str,
-    xlabel: &str,
-    series: &[(String, &Vec<(f64, f64)>)],
-    nines_axis: bool,
-) {
+fn panel(out: &mut String, top: f64, w: f64, h: f64, title: &str, xlabel: &str, series: &[(String, &Vec<(f64, f64)>)], nines_axis: bool) {
     let (l, rgt, t, b) = (70.0, 150.0, 30.0, 45.0);
     let (pw, ph) = (w - l - rgt, h - t - b);
     let (x0, y0) = (l, top + t);
@@ -691,17 +575,8 @@ fn panel(
     let ymax = nice(if ymax > 0.0 { ymax * 1.05 } else { 1.0 });
     let sx = |x: f64| x0 + (x - xmin) / (xmax - xmin) * pw;
     let sy = |y: f64| y0 + ph - y / ymax * ph;
-    let _ = writeln!(
-        out,
-        r#"<text x="{}" y="{}" text-anchor="middle" font-size="13">{}</text>"#,
-        x0 + pw / 2.0,
-        top + 18.0,
-        esc(title)
-    );
-    let _ = writeln!(
-        out,
-        r##"<rect x="{x0}" y="{y0}" width="{pw}" height="{ph}" fill="none" stroke="#444"/>"##
-    );
+    let _ = writeln!(out, r#"<text x="{}" y="{}" text-anchor="middle" font-size="13">{}</text>"#, x0 + pw / 2.0, top + 18.0, esc(title));
+    let _ = writeln!(out, r##"<rect x="{x0}" y="{y0}" width="{pw}" height="{ph}" fill="none" stroke="#444"/>"##);
     for i in 0..=5 {
         let y = ymax * f64::from(i) / 5.0;
         let _ = writeln!(
@@ -735,21 +610,10 @@ fn panel(
     } else {
         for i in 0..=5 {
             let x = xmin + (xmax - xmin) * f64::from(i) / 5.0;
-            let _ = writeln!(
-                out,
-                r#"<text x="{}" y="{}" text-anchor="middle">{:.1}</text>"#,
-                sx(x),
-                y0 + ph + 15.0,
-                x
-            );
+            let _ = writeln!(out, r#"<text x="{}" y="{}" text-anchor="middle">{:.1}</text>"#, sx(x), y0 + ph + 15.0, x);
         }
     }
-    let _ = writeln!(
-        out,
-        r#"<text x="{}" y="{}" text-anchor="middle">{xlabel}</text>"#,
-        x0 + pw / 2.0,
-        y0 + ph + 32.0
-    );
+    let _ = writeln!(out, r#"<text x="{}" y="{}" text-anchor="middle">{xlabel}</text>"#, x0 + pw / 2.0, y0 + ph + 32.0);
     let _ = writeln!(
         out,
         r#"<text x="{}" y="{}" text-anchor="middle" transform="rotate(-90 {} {})">latency (ms)</text>"#,
@@ -766,11 +630,7 @@ fn panel(
                 let _ = write!(d, "{:.1},{:.1} ", sx(x), sy(y));
             }
             if nines_axis {
-                let _ = writeln!(
-                    out,
-                    r#"<polyline fill="none" stroke="{c}" stroke-width="1.5" points="{}"/>"#,
-                    d.trim_end()
-                );
+                let _ = writeln!(out, r#"<polyline fill="none" stroke="{c}" stroke-width="1.5" points="{}"/>"#, d.trim_end());
             } else {
                 // Scatter-ish: thin line, points are many.
                 let _ = writeln!(
@@ -814,15 +674,7 @@ mod tests {
         let t0 = Instant::now();
         for i in 1..=100u64 {
             let done = t0 + Duration::from_millis(i);
-            r.record(
-                t0,
-                t0,
-                t0,
-                done,
-                super::super::stats::Outcome::Ok,
-                None,
-                None,
-            );
+            r.record(t0, t0, t0, done, super::super::stats::Outcome::Ok, None, None);
         }
         LevelReport::from_recorder(1.0, &r, 1.0)
     }
@@ -854,11 +706,7 @@ mod tests {
             floor: None,
         };
         let svg = render_svg(&report);
-        assert!(
-            svg.starts_with("<svg")
-                && svg.contains("polyline")
-                && svg.trim_end().ends_with("</svg>")
-        );
+        assert!(svg.starts_with("<svg") && svg.contains("polyline") && svg.trim_end().ends_with("</svg>"));
         let csv = render_csv(&report);
         assert_eq!(csv.lines().count(), 2);
         assert!(render_human(&report).contains("verdict: ok"));

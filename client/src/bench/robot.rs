@@ -10,9 +10,7 @@ use super::report::{DelayStats, LevelReport, RobotStats, SlackStats, Warmup};
 use super::stats::{Outcome, Recorder};
 use super::{Feed, Phases, Progress, Rng, RobotArgs, RobotMode};
 use crate::proto::{ChunkRequest, Image, ModelSpec};
-use crate::{
-    ClientError, ImageFormat, PayloadGenerator, PolicyConnection, SessionEvent, SessionHandle,
-};
+use crate::{ClientError, ImageFormat, PayloadGenerator, PolicyConnection, SessionEvent, SessionHandle};
 
 /// Per-robot timing constants.
 #[derive(Debug, Clone, Copy)]
@@ -82,9 +80,7 @@ async fn robot_loop(
             break;
         }
         let wake = next_request_at.unwrap_or(far);
-        let give_up = pending
-            .as_ref()
-            .map_or(far, |q| q.sent + clock.timeout.max(p * clock.horizon));
+        let give_up = pending.as_ref().map_or(far, |q| q.sent + clock.timeout.max(p * clock.horizon));
         tokio::select! {
             biased;
             ev = session.next_event(), if pending.is_some() => {
@@ -240,22 +236,11 @@ pub(crate) async fn run_robots(
     args: &RobotArgs,
     progress: &Arc<Progress>,
 ) -> anyhow::Result<(Vec<LevelReport>, Warmup)> {
-    anyhow::ensure!(
-        args.robots.iter().all(|&n| n > 0),
-        "--robots must be positive"
-    );
-    anyhow::ensure!(
-        args.sensor_hz > 0.0 && args.sensor_hz.is_finite(),
-        "--sensor-hz must be positive"
-    );
-    let period = args
-        .step_period
-        .unwrap_or_else(|| Duration::from_secs_f64(spec.step_period_s.max(1e-4)));
+    anyhow::ensure!(args.robots.iter().all(|&n| n > 0), "--robots must be positive");
+    anyhow::ensure!(args.sensor_hz > 0.0 && args.sensor_hz.is_finite(), "--sensor-hz must be positive");
+    let period = args.step_period.unwrap_or_else(|| Duration::from_secs_f64(spec.step_period_s.max(1e-4)));
     let horizon = spec.horizon.max(1);
-    let exec = args
-        .exec_steps
-        .unwrap_or(spec.default_exec_steps)
-        .clamp(1, horizon);
+    let exec = args.exec_steps.unwrap_or(spec.default_exec_steps).clamp(1, horizon);
     let clock = Clock {
         period,
         exec,
@@ -266,11 +251,7 @@ pub(crate) async fn run_robots(
         sample_period: Duration::from_secs_f64(1.0 / args.sensor_hz),
         timeout: args.common.timeout,
     };
-    let format = if args.common.jpeg {
-        ImageFormat::Jpeg
-    } else {
-        ImageFormat::Raw
-    };
+    let format = if args.common.jpeg { ImageFormat::Jpeg } else { ImageFormat::Raw };
     let replay = super::load_replay(spec, &args.common)?;
     let mut rng = Rng::new(args.common.seed ^ 0xA5A5);
     let mut levels = Vec::new();
@@ -279,26 +260,17 @@ pub(crate) async fn run_robots(
         progress.set_label(format!("robots {n} ({}/{})", li + 1, args.robots.len()));
         let mut sessions = Vec::new();
         for r in 0..n {
-            let gen_ = PayloadGenerator::new(Arc::clone(spec), args.common.seed + u64::from(r))
-                .with_image_format(format);
-            let instruction = replay
-                .as_ref()
-                .map_or(gen_.instruction(), |p| p.instruction())
-                .to_owned();
+            let gen_ = PayloadGenerator::new(Arc::clone(spec), args.common.seed + u64::from(r)).with_image_format(format);
+            let instruction = replay.as_ref().map_or(gen_.instruction(), |p| p.instruction()).to_owned();
             let session = conn
                 .open_session(&instruction, gen_.actuator_names())
                 .await
                 .with_context(|| format!("robot {r}: cannot open a session"))?;
             let feed = match &replay {
                 // Robot r starts r/N of the way into the recording.
-                Some(p) => Feed::Replay {
-                    replay: Arc::clone(p),
-                    offset: p.samples() as u64 * u64::from(r) / u64::from(n),
-                },
+                Some(p) => Feed::Replay { replay: Arc::clone(p), offset: p.samples() as u64 * u64::from(r) / u64::from(n) },
                 None => {
-                    let images: Vec<Vec<Image>> = (0..u64::from(args.common.payloads))
-                        .map(|i| gen_.images(i * 7))
-                        .collect();
+                    let images: Vec<Vec<Image>> = (0..u64::from(args.common.payloads)).map(|i| gen_.images(i * 7)).collect();
                     Feed::Synthetic { gen_, images }
                 }
             };
@@ -313,16 +285,7 @@ pub(crate) async fn run_robots(
                 Phases::Aligned => Duration::ZERO,
                 Phases::Random => (period * exec).mul_f64(rng.next_f64()),
             };
-            tasks.push(tokio::spawn(robot_loop(
-                session,
-                feed,
-                clock,
-                origin,
-                phase,
-                measure_start,
-                end,
-                Arc::clone(progress),
-            )));
+            tasks.push(tokio::spawn(robot_loop(session, feed, clock, origin, phase, measure_start, end, Arc::clone(progress))));
         }
         let mut rec = Recorder::new();
         let mut stats = RobotStats {
@@ -353,27 +316,11 @@ pub(crate) async fn run_robots(
         warmup.seconds += args.common.warmup.as_secs_f64();
         slack.sort_by(f64::total_cmp);
         delay.sort_by(f64::total_cmp);
-        stats.miss_rate = if stats.chunks > 0 {
-            stats.deadline_misses as f64 / stats.chunks as f64
-        } else {
-            0.0
-        };
-        stats.slack_ms = SlackStats {
-            p50: pct(&slack, 0.5),
-            p1: pct(&slack, 0.01),
-            min: slack.first().copied().unwrap_or(0.0),
-        };
-        stats.delay_steps = DelayStats {
-            p50: pct(&delay, 0.5),
-            p99: pct(&delay, 0.99),
-            max: delay.last().copied().unwrap_or(0.0),
-        };
+        stats.miss_rate = if stats.chunks > 0 { stats.deadline_misses as f64 / stats.chunks as f64 } else { 0.0 };
+        stats.slack_ms = SlackStats { p50: pct(&slack, 0.5), p1: pct(&slack, 0.01), min: slack.first().copied().unwrap_or(0.0) };
+        stats.delay_steps = DelayStats { p50: pct(&delay, 0.5), p99: pct(&delay, 0.99), max: delay.last().copied().unwrap_or(0.0) };
         let robot_time = args.duration.as_secs_f64() * f64::from(n);
-        stats.stall_fraction = if robot_time > 0.0 {
-            (stall.as_secs_f64() / robot_time).min(1.0)
-        } else {
-            0.0
-        };
+        stats.stall_fraction = if robot_time > 0.0 { (stall.as_secs_f64() / robot_time).min(1.0) } else { 0.0 };
         let secs = args.duration.as_secs_f64();
         let mut level = LevelReport::from_recorder(f64::from(n), &rec, secs);
         level.throughput_rps = stats.chunks as f64 / secs.max(1e-9);

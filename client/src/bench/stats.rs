@@ -86,9 +86,7 @@ fn hist() -> Histogram<u64> {
 }
 
 fn us(d: Duration) -> u64 {
-    u64::try_from(d.as_micros())
-        .unwrap_or(MAX_US)
-        .clamp(1, MAX_US)
+    u64::try_from(d.as_micros()).unwrap_or(MAX_US).clamp(1, MAX_US)
 }
 
 impl Recorder {
@@ -137,8 +135,7 @@ impl Recorder {
         }
         if let Some(msg) = error
             && matches!(outcome, Outcome::Error | Outcome::Shed)
-            && (self.error_messages.len() < ERROR_KINDS_CAP
-                || self.error_messages.contains_key(&msg))
+            && (self.error_messages.len() < ERROR_KINDS_CAP || self.error_messages.contains_key(&msg))
         {
             *self.error_messages.entry(msg).or_insert(0) += 1;
         }
@@ -149,10 +146,7 @@ impl Recorder {
             let _ = self.uncorrected.record(us(u));
             self.timeline_seen += 1;
             if self.timeline_seen.is_multiple_of(self.timeline_stride) {
-                self.timeline.push((
-                    intended.saturating_duration_since(origin).as_secs_f64(),
-                    c.as_secs_f64() * 1e3,
-                ));
+                self.timeline.push((intended.saturating_duration_since(origin).as_secs_f64(), c.as_secs_f64() * 1e3));
                 if self.timeline.len() >= TIMELINE_CAP {
                     // Keep every other point and sample half as often from now on.
                     let kept: Vec<_> = self.timeline.iter().copied().step_by(2).collect();
@@ -221,14 +215,7 @@ impl Percentiles {
             return None;
         }
         let ms = |q: f64| h.value_at_quantile(q) as f64 / 1e3;
-        Some(Percentiles {
-            p50: ms(0.5),
-            p90: ms(0.9),
-            p99: ms(0.99),
-            p999: ms(0.999),
-            max: h.max() as f64 / 1e3,
-            mean: h.mean() / 1e3,
-        })
+        Some(Percentiles { p50: ms(0.5), p90: ms(0.9), p99: ms(0.99), p999: ms(0.999), max: h.max() as f64 / 1e3, mean: h.mean() / 1e3 })
     }
 }
 
@@ -293,10 +280,7 @@ pub fn parse_duration(s: &str) -> Result<Duration, String> {
     } else {
         (s, 1.0)
     };
-    let v: f64 = num
-        .trim()
-        .parse()
-        .map_err(|_| format!("invalid duration {s:?} (examples: 250ms, 1.5s, 2m)"))?;
+    let v: f64 = num.trim().parse().map_err(|_| format!("invalid duration {s:?} (examples: 250ms, 1.5s, 2m)"))?;
     if !v.is_finite() || v < 0.0 {
         return Err(format!("invalid duration {s:?}: must be >= 0"));
     }

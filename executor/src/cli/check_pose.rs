@@ -15,8 +15,8 @@ use serde_json::Value;
 
 use tacsushi_executor::guard::DEFAULT_COLLISION_MARGIN_M;
 use tacsushi_executor::hand::{
-    ACTUATOR_COUNT, Actuator, ActuatorVector, CollisionModel, CollisionReport, Finger, JOINT_COUNT,
-    Joint, JointVector, SplitPolicy, actuators_to_joints,
+    ACTUATOR_COUNT, Actuator, ActuatorVector, CollisionModel, CollisionReport, Finger, JOINT_COUNT, Joint, JointVector, SplitPolicy,
+    actuators_to_joints,
 };
 
 /// Long description shown by `check-pose --help`.
@@ -76,17 +76,8 @@ pub enum SplitArg {
 }
 
 fn parse_margin(text: &str) -> Result<f64, String> {
-    let value: f64 = text
-        .trim()
-        .parse()
-        .map_err(|e| format!("{text:?} is not a number: {e}"))?;
-    if value.is_finite() && value >= 0.0 {
-        Ok(value)
-    } else {
-        Err(format!(
-            "margin must be a finite number of metres >= 0, got {text}"
-        ))
-    }
+    let value: f64 = text.trim().parse().map_err(|e| format!("{text:?} is not a number: {e}"))?;
+    if value.is_finite() && value >= 0.0 { Ok(value) } else { Err(format!("margin must be a finite number of metres >= 0, got {text}")) }
 }
 
 /// A parsed input line.
@@ -118,18 +109,14 @@ fn parse_line(text: &str) -> Result<Pose, String> {
         Value::Array(values) => match values.len() {
             JOINT_COUNT => numbers(values, "joints").map(Pose::Joints),
             ACTUATOR_COUNT => numbers(values, "actuators").map(Pose::Actuators),
-            n => Err(format!(
-                "an array needs 16 (joints) or 13 (actuators) values, got {n}"
-            )),
+            n => Err(format!("an array needs 16 (joints) or 13 (actuators) values, got {n}")),
         },
         Value::Object(map) => {
             let keys: Vec<&String> = map.keys().collect();
             match (map.get("joints"), map.get("actuators"), keys.len()) {
                 (Some(Value::Array(v)), None, 1) => numbers(v, "joints").map(Pose::Joints),
                 (None, Some(Value::Array(v)), 1) => numbers(v, "actuators").map(Pose::Actuators),
-                _ => Err(format!(
-                    "an object needs exactly one key, \"joints\" or \"actuators\", holding an array; got keys {keys:?}"
-                )),
+                _ => Err(format!("an object needs exactly one key, \"joints\" or \"actuators\", holding an array; got keys {keys:?}")),
             }
         }
         other => Err(format!("expected an array or an object, got {other}")),
@@ -192,11 +179,7 @@ fn evaluate(
             (r, q, None)
         }
         (Pose::Actuators(a), SplitArg::Equal | SplitArg::MiddleFirst) => {
-            let policy = if args.split == SplitArg::Equal {
-                SplitPolicy::Equal
-            } else {
-                SplitPolicy::MiddleFirst
-            };
+            let policy = if args.split == SplitArg::Equal { SplitPolicy::Equal } else { SplitPolicy::MiddleFirst };
             let (r, q) = single(actuators_to_joints(a, policy))?;
             (r, q, Some(policy))
         }
@@ -212,12 +195,7 @@ fn limit_violations(pose: &Pose) -> Vec<LimitViolation> {
     let mut out = Vec::new();
     let mut push = |name: &'static str, value: f64, lower: f64, upper: f64| {
         if !(value >= lower && value <= upper) {
-            out.push(LimitViolation {
-                name,
-                value,
-                lower,
-                upper,
-            });
+            out.push(LimitViolation { name, value, lower, upper });
         }
     };
     match pose {
@@ -245,12 +223,7 @@ const DISTANCE_PER_M: f64 = 1e8;
 /// Position output resolution: 1 nm (forward kinematics is f64).
 const POSITION_PER_M: f64 = 1e9;
 
-fn pose_output(
-    line: usize,
-    model: &CollisionModel,
-    pose: &Pose,
-    args: &CheckPoseArgs,
-) -> anyhow::Result<PoseOut> {
+fn pose_output(line: usize, model: &CollisionModel, pose: &Pose, args: &CheckPoseArgs) -> anyhow::Result<PoseOut> {
     let (report, q, split) = evaluate(model, pose, args)?;
     let frames = model.kinematics().forward(&q);
     let tip = |f: Finger| {
@@ -269,18 +242,9 @@ fn pose_output(
         colliding_pairs: report
             .colliding_pairs
             .iter()
-            .map(|p| PairOut {
-                a: p.a.name(),
-                b: p.b.name(),
-                distance: round_to(p.distance, DISTANCE_PER_M),
-            })
+            .map(|p| PairOut { a: p.a.name(), b: p.b.name(), distance: round_to(p.distance, DISTANCE_PER_M) })
             .collect(),
-        fingertips: Fingertips {
-            ff: tip(Finger::First),
-            mf: tip(Finger::Middle),
-            rf: tip(Finger::Ring),
-            th: tip(Finger::Thumb),
-        },
+        fingertips: Fingertips { ff: tip(Finger::First), mf: tip(Finger::Middle), rf: tip(Finger::Ring), th: tip(Finger::Thumb) },
         limit_violations: limit_violations(pose),
         collides: report.collides(),
     })
@@ -288,12 +252,7 @@ fn pose_output(
 
 /// Runs `check-pose` over `input`, writing results to `out` and line errors
 /// to `err`. Returns the exit code (0, 1 or 2); `Err` only for I/O failures.
-pub fn run(
-    args: &CheckPoseArgs,
-    input: impl BufRead,
-    mut out: impl Write,
-    mut err: impl Write,
-) -> anyhow::Result<u8> {
+pub fn run(args: &CheckPoseArgs, input: impl BufRead, mut out: impl Write, mut err: impl Write) -> anyhow::Result<u8> {
     let model = CollisionModel::new();
     let (mut any_collides, mut any_malformed) = (false, false);
     for (index, line) in input.lines().enumerate() {
@@ -311,11 +270,7 @@ pub fn run(
             }
             Err(message) => {
                 any_malformed = true;
-                let e = LineErrorOut {
-                    line: number,
-                    error: &message,
-                    expected: EXPECTED,
-                };
+                let e = LineErrorOut { line: number, error: &message, expected: EXPECTED };
                 serde_json::to_writer(&mut err, &e).context("writing stderr")?;
                 writeln!(err).context("writing stderr")?;
             }
@@ -334,12 +289,7 @@ pub fn run(
 /// [`run`] on the process's stdin, stdout and stderr.
 pub fn run_stdio(args: &CheckPoseArgs) -> anyhow::Result<u8> {
     let stdin = std::io::stdin();
-    run(
-        args,
-        stdin.lock(),
-        std::io::stdout().lock(),
-        std::io::stderr().lock(),
-    )
+    run(args, stdin.lock(), std::io::stdout().lock(), std::io::stderr().lock())
 }
 
 #[cfg(test)]
@@ -347,21 +297,14 @@ mod tests {
     use super::*;
 
     fn args(split: SplitArg) -> CheckPoseArgs {
-        CheckPoseArgs {
-            margin: DEFAULT_COLLISION_MARGIN_M,
-            split,
-        }
+        CheckPoseArgs { margin: DEFAULT_COLLISION_MARGIN_M, split }
     }
 
     fn run_text(text: &str, split: SplitArg) -> (u8, Vec<Value>, Vec<Value>) {
         let (mut out, mut err) = (Vec::new(), Vec::new());
         let code = run(&args(split), text.as_bytes(), &mut out, &mut err).expect("in-memory I/O");
-        let parse = |b: &[u8]| -> Vec<Value> {
-            String::from_utf8_lossy(b)
-                .lines()
-                .map(|l| serde_json::from_str(l).expect("JSON line"))
-                .collect()
-        };
+        let parse =
+            |b: &[u8]| -> Vec<Value> { String::from_utf8_lossy(b).lines().map(|l| serde_json::from_str(l).expect("JSON line")).collect() };
         (code, parse(&out), parse(&err))
     }
 
@@ -371,26 +314,12 @@ mod tests {
         let zeros13 = format!("[{}]", vec!["0"; 13].join(","));
         assert_eq!(parse_line(&zeros16), Ok(Pose::Joints([0.0; 16])));
         assert_eq!(parse_line(&zeros13), Ok(Pose::Actuators([0.0; 13])));
-        assert_eq!(
-            parse_line(&format!("{{\"joints\":{zeros16}}}")),
-            Ok(Pose::Joints([0.0; 16]))
-        );
-        assert_eq!(
-            parse_line(&format!("{{\"actuators\":{zeros13}}}")),
-            Ok(Pose::Actuators([0.0; 13]))
-        );
+        assert_eq!(parse_line(&format!("{{\"joints\":{zeros16}}}")), Ok(Pose::Joints([0.0; 16])));
+        assert_eq!(parse_line(&format!("{{\"actuators\":{zeros13}}}")), Ok(Pose::Actuators([0.0; 13])));
         assert!(parse_line("[1,2,3]").unwrap_err().contains("got 3"));
-        assert!(
-            parse_line(&format!("{{\"joints\":{zeros13}}}"))
-                .unwrap_err()
-                .contains("16")
-        );
+        assert!(parse_line(&format!("{{\"joints\":{zeros13}}}")).unwrap_err().contains("16"));
         assert!(parse_line(&format!("{{\"joints\":{zeros16},\"x\":1}}")).is_err());
-        assert!(
-            parse_line("[0,0,0,0, 0,0,0,0, 0,0,0,0, 0,0,0,\"a\"]")
-                .unwrap_err()
-                .contains("value 15")
-        );
+        assert!(parse_line("[0,0,0,0, 0,0,0,0, 0,0,0,0, 0,0,0,\"a\"]").unwrap_err().contains("value 15"));
         assert!(parse_line("[0,0,0,0, 0,0,0,0, 0,0,0,0, 0,0,0,1e999]").is_err());
         assert!(parse_line("nope").unwrap_err().starts_with("not JSON"));
         assert!(parse_line("3").is_err());
@@ -409,12 +338,7 @@ mod tests {
         let d = o["min_distance"].as_f64().expect("number");
         assert!((d - 0.0028).abs() < 1e-4, "{d}");
         // Doc FK vector 1.
-        let ff: Vec<f64> = o["fingertips"]["ff"]
-            .as_array()
-            .expect("array")
-            .iter()
-            .filter_map(Value::as_f64)
-            .collect();
+        let ff: Vec<f64> = o["fingertips"]["ff"].as_array().expect("array").iter().filter_map(Value::as_f64).collect();
         assert!((ff[0] - 0.033).abs() < 1e-6 && ff[1].abs() < 1e-6 && (ff[2] - 0.191).abs() < 1e-6);
         let th = o["fingertips"]["th"][0].as_f64().expect("number");
         assert!((th - 0.102943).abs() < 1e-6);
@@ -430,10 +354,7 @@ mod tests {
         assert_eq!(out[0]["input"], "actuators");
         let pairs = out[0]["colliding_pairs"].as_array().expect("array");
         assert!(
-            pairs
-                .iter()
-                .any(|p| p["a"] == "ffproximal" && p["b"] == "mfproximal"
-                    || p["a"] == "mfproximal" && p["b"] == "ffproximal"),
+            pairs.iter().any(|p| p["a"] == "ffproximal" && p["b"] == "mfproximal" || p["a"] == "mfproximal" && p["b"] == "ffproximal"),
             "{pairs:?}"
         );
     }
@@ -460,12 +381,7 @@ mod tests {
         assert_eq!(err.len(), 1);
         assert_eq!(err[0]["line"], 3);
         assert!(err[0]["error"].as_str().expect("string").contains("got 2"));
-        assert!(
-            err[0]["expected"]
-                .as_str()
-                .expect("string")
-                .contains("16 joint values")
-        );
+        assert!(err[0]["expected"].as_str().expect("string").contains("16 joint values"));
     }
 
     #[test]

@@ -119,10 +119,13 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
     };
     let (driver, camera) = match args.hand {
         HandKind::Sim => {
-            let hand = SimHand::new(SimConfig { seed: args.sim_seed, ..SimConfig::default() })
-                .context("cannot set up the simulated hand")?;
+            let hand =
+                SimHand::new(SimConfig { seed: args.sim_seed, ..SimConfig::default() }).context("cannot set up the simulated hand")?;
             let camera = hand.camera(CameraView::top());
-            (Box::new(hand) as Box<dyn tacsushi_executor::driver::HandDriver>, Box::new(camera) as Box<dyn tacsushi_executor::driver::Camera>)
+            (
+                Box::new(hand) as Box<dyn tacsushi_executor::driver::HandDriver>,
+                Box::new(camera) as Box<dyn tacsushi_executor::driver::Camera>,
+            )
         }
     };
     let stop = Arc::new(AtomicBool::new(false));

@@ -87,23 +87,14 @@ pub struct LinkConfig {
 pub fn check_spec(spec: &ModelSpec) -> Result<ActuatorMap, String> {
     let hand: Vec<&str> = Joint::ALL.iter().map(|j| j.name()).collect();
     if spec.joint_names.iter().map(String::as_str).ne(hand.iter().copied()) {
-        return Err(format!(
-            "server joint order [{}] is not this hand's [{}]",
-            spec.joint_names.join(", "),
-            hand.join(", ")
-        ));
+        return Err(format!("server joint order [{}] is not this hand's [{}]", spec.joint_names.join(", "), hand.join(", ")));
     }
     let names: Vec<&str> = spec.actuators.iter().map(|a| a.name.as_str()).collect();
     ActuatorMap::from_names(&names).map_err(|e| format!("server actuators cannot drive this hand: {e}"))
 }
 
 /// Runs until `stop` is set or the servo side hangs up.
-pub async fn run(
-    config: LinkConfig,
-    mut from_servo: mpsc::Receiver<ToLink>,
-    to_servo: Sender<FromLink>,
-    stop: Arc<AtomicBool>,
-) {
+pub async fn run(config: LinkConfig, mut from_servo: mpsc::Receiver<ToLink>, to_servo: Sender<FromLink>, stop: Arc<AtomicBool>) {
     let mut backoff = config.backoff_min;
     let mut announced_down = false;
     while !stop.load(Ordering::Relaxed) {
@@ -141,12 +132,7 @@ enum Outcome {
     Lost { reason: String, was_open: bool },
 }
 
-async fn session(
-    config: &LinkConfig,
-    from_servo: &mut mpsc::Receiver<ToLink>,
-    to_servo: &Sender<FromLink>,
-    stop: &AtomicBool,
-) -> Outcome {
+async fn session(config: &LinkConfig, from_servo: &mut mpsc::Receiver<ToLink>, to_servo: &Sender<FromLink>, stop: &AtomicBool) -> Outcome {
     let lost = |reason: String| Outcome::Lost { reason, was_open: false };
     let conn = match PolicyConnection::connect(&config.url, config.options.clone()).await {
         Ok(c) => c,
@@ -161,10 +147,8 @@ async fn session(
         Err(reason) => return Outcome::Fatal(reason),
     };
     let (tx, rx) = mpsc::channel::<SessionRequest>(256);
-    let open = SessionOpen {
-        instruction: config.instruction.clone(),
-        actuator_names: spec.actuators.iter().map(|a| a.name.clone()).collect(),
-    };
+    let open =
+        SessionOpen { instruction: config.instruction.clone(), actuator_names: spec.actuators.iter().map(|a| a.name.clone()).collect() };
     if tx.send(SessionRequest { message: Some(Outbound::Open(open)) }).await.is_err() {
         return lost("session queue closed".into());
     }

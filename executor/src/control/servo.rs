@@ -138,12 +138,10 @@ pub(super) fn run(
         let link_stop = link_stop.clone();
         std::thread::Builder::new()
             .name("tacsushi-link".into())
-            .spawn(move || {
-                match tokio::runtime::Builder::new_current_thread().enable_all().build() {
-                    Ok(rt) => rt.block_on(link::run(link_config, link_rx, link_tx, link_stop)),
-                    Err(e) => {
-                        let _ = link_tx.send(FromLink::Fatal { reason: format!("cannot start the network runtime: {e}") });
-                    }
+            .spawn(move || match tokio::runtime::Builder::new_current_thread().enable_all().build() {
+                Ok(rt) => rt.block_on(link::run(link_config, link_rx, link_tx, link_stop)),
+                Err(e) => {
+                    let _ = link_tx.send(FromLink::Fatal { reason: format!("cannot start the network runtime: {e}") });
                 }
             })
             .map_err(RunError::Thread)?
@@ -441,9 +439,7 @@ impl Loop {
             None => true,
             Some(plan) => match plan.target_at(tick) {
                 PlanTarget::Exhausted(_) => true,
-                PlanTarget::Active { step, .. } => {
-                    self.config.mode == Mode::Async && step + self.config.prefetch_steps >= plan.end_step()
-                }
+                PlanTarget::Active { step, .. } => self.config.mode == Mode::Async && step + self.config.prefetch_steps >= plan.end_step(),
             },
         };
         // The server answers the latest sample: this tick's must have gone out.
@@ -456,7 +452,13 @@ impl Loop {
         for cam in &spec.cameras {
             let frame = self.camera.capture(cam.width, cam.height)?;
             if self.record.enabled() {
-                self.record.send(Record::Camera { t, camera: cam.name.clone(), width: frame.width, height: frame.height, rgb: frame.rgb.clone() });
+                self.record.send(Record::Camera {
+                    t,
+                    camera: cam.name.clone(),
+                    width: frame.width,
+                    height: frame.height,
+                    rgb: frame.rgb.clone(),
+                });
             }
             images.push(Image {
                 camera: cam.name.clone(),

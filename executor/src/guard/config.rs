@@ -120,11 +120,7 @@ impl GuardConfig {
             let limits = self.limits[actuator.index()];
             let hand = actuator.limits();
             if !hand.covers(&limits) {
-                return Err(GuardConfigError::Limits {
-                    actuator,
-                    limits,
-                    hand,
-                });
+                return Err(GuardConfigError::Limits { actuator, limits, hand });
             }
         }
         Ok(())
@@ -158,52 +154,21 @@ mod tests {
             c.validate()
         };
         assert_eq!(bad(|c| c.horizon = 0), Err(GuardConfigError::ZeroHorizon));
-        assert_eq!(
-            bad(|c| c.action_dim = 12),
-            Err(GuardConfigError::ActionDim(12))
-        );
-        assert!(matches!(
-            bad(|c| c.step_period_s = 0.0),
-            Err(GuardConfigError::StepPeriod(_))
-        ));
-        assert!(matches!(
-            bad(|c| c.max_rate_rad_s = f64::NAN),
-            Err(GuardConfigError::MaxRate(_))
-        ));
-        assert!(matches!(
-            bad(|c| c.low_pass_alpha = Some(0.0)),
-            Err(GuardConfigError::LowPassAlpha(_))
-        ));
-        assert!(matches!(
-            bad(|c| c.low_pass_alpha = Some(1.5)),
-            Err(GuardConfigError::LowPassAlpha(_))
-        ));
-        assert!(matches!(
-            bad(|c| c.collision_margin_m = -1e-3),
-            Err(GuardConfigError::Margin(_))
-        ));
+        assert_eq!(bad(|c| c.action_dim = 12), Err(GuardConfigError::ActionDim(12)));
+        assert!(matches!(bad(|c| c.step_period_s = 0.0), Err(GuardConfigError::StepPeriod(_))));
+        assert!(matches!(bad(|c| c.max_rate_rad_s = f64::NAN), Err(GuardConfigError::MaxRate(_))));
+        assert!(matches!(bad(|c| c.low_pass_alpha = Some(0.0)), Err(GuardConfigError::LowPassAlpha(_))));
+        assert!(matches!(bad(|c| c.low_pass_alpha = Some(1.5)), Err(GuardConfigError::LowPassAlpha(_))));
+        assert!(matches!(bad(|c| c.collision_margin_m = -1e-3), Err(GuardConfigError::Margin(_))));
         let err = bad(|c| c.limits[Actuator::THJ4.index()] = Limits::new(0.0, 1.3));
-        assert!(matches!(
-            err,
-            Err(GuardConfigError::Limits {
-                actuator: Actuator::THJ4,
-                ..
-            })
-        ));
+        assert!(matches!(err, Err(GuardConfigError::Limits { actuator: Actuator::THJ4, .. })));
         // Narrowing is fine.
-        assert_eq!(
-            bad(|c| c.limits[Actuator::THJ4.index()] = Limits::new(0.1, 1.0)),
-            Ok(())
-        );
+        assert_eq!(bad(|c| c.limits[Actuator::THJ4.index()] = Limits::new(0.1, 1.0)), Ok(()));
     }
 
     #[test]
     fn fast_rate_is_capped_by_urdf_velocity() {
-        let c = GuardConfig {
-            max_rate_rad_s: 3.0,
-            step_period_s: 0.1,
-            ..GuardConfig::default()
-        };
+        let c = GuardConfig { max_rate_rad_s: 3.0, step_period_s: 0.1, ..GuardConfig::default() };
         let s = c.max_step();
         assert!((s[Actuator::FFJ3.index()] - 0.2).abs() < 1e-12); // 2 rad/s
         assert!((s[Actuator::THJ5.index()] - 0.3).abs() < 1e-12); // 4 rad/s > 3

@@ -97,22 +97,11 @@ mod tests {
         c.record(&InterventionKind::Clamp);
         c.record(&InterventionKind::RateLimit);
         c.record(&InterventionKind::Rejected);
-        c.record(&InterventionKind::CollisionCut {
-            pair: (LinkName::FfProximal, LinkName::MfProximal),
-            split: SplitPolicy::Equal,
-        });
+        c.record(&InterventionKind::CollisionCut { pair: (LinkName::FfProximal, LinkName::MfProximal), split: SplitPolicy::Equal });
         let mut total = InterventionCounts::default();
         total.add(&c);
         total.add(&c);
-        assert_eq!(
-            total,
-            InterventionCounts {
-                clamped: 4,
-                rate_limited: 2,
-                collision_cuts: 2,
-                rejected_chunks: 2
-            }
-        );
+        assert_eq!(total, InterventionCounts { clamped: 4, rate_limited: 2, collision_cuts: 2, rejected_chunks: 2 });
         assert_eq!(total.total(), 10);
     }
 }

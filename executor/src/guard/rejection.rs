@@ -10,9 +10,7 @@ use crate::hand::{Actuator, CollisionError};
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum Rejection {
     /// The chunk's length or declared horizon does not match the spec.
-    #[error(
-        "chunk shape: got {len} values for horizon {horizon}; expected horizon 1..={max_horizon} with {action_dim} values per step"
-    )]
+    #[error("chunk shape: got {len} values for horizon {horizon}; expected horizon 1..={max_horizon} with {action_dim} values per step")]
     WrongShape {
         /// Values received.
         len: usize,
@@ -62,22 +60,12 @@ impl Rejection {
     pub fn intervention(&self) -> Intervention {
         let (step, actuator, requested) = match self {
             Rejection::WrongShape { len, .. } => (0, None, *len as f64),
-            Rejection::NonFiniteTarget {
-                step,
-                actuator,
-                value,
-                ..
-            } => (*step, Some(*actuator), *value),
-            Rejection::NonFiniteMeasured { actuator, value }
-            | Rejection::NonFinitePrevious { actuator, value } => (0, Some(*actuator), *value),
+            Rejection::NonFiniteTarget { step, actuator, value, .. } => (*step, Some(*actuator), *value),
+            Rejection::NonFiniteMeasured { actuator, value } | Rejection::NonFinitePrevious { actuator, value } => {
+                (0, Some(*actuator), *value)
+            }
             Rejection::Collision(_) => (0, None, f64::NAN),
         };
-        Intervention {
-            step,
-            kind: InterventionKind::Rejected,
-            actuator,
-            requested,
-            applied: f64::NAN,
-        }
+        Intervention { step, kind: InterventionKind::Rejected, actuator, requested, applied: f64::NAN }
     }
 }

@@ -58,43 +58,28 @@ impl ActuatorMap {
         let mut position: [Option<usize>; ACTUATOR_COUNT] = [None; ACTUATOR_COUNT];
         for (index, name) in names.iter().enumerate() {
             let name = name.as_ref();
-            let actuator = Actuator::from_name(name).ok_or_else(|| ActuatorMapError::Unknown {
-                index,
-                name: name.to_owned(),
-            })?;
+            let actuator = Actuator::from_name(name).ok_or_else(|| ActuatorMapError::Unknown { index, name: name.to_owned() })?;
             let slot = &mut position[actuator.index()];
             if let Some(first) = *slot {
-                return Err(ActuatorMapError::Duplicate {
-                    name: name.to_owned(),
-                    first,
-                    second: index,
-                });
+                return Err(ActuatorMapError::Duplicate { name: name.to_owned(), first, second: index });
             }
             *slot = Some(index);
         }
         let mut hand_to_spec = [0usize; ACTUATOR_COUNT];
         let mut spec_to_hand = Actuator::ALL;
         for actuator in Actuator::ALL {
-            let spec = position[actuator.index()].ok_or(ActuatorMapError::Missing {
-                name: actuator.name(),
-            })?;
+            let spec = position[actuator.index()].ok_or(ActuatorMapError::Missing { name: actuator.name() })?;
             hand_to_spec[actuator.index()] = spec;
             // With no unknowns, no duplicates and none missing there are exactly
             // 13 names, so every spec index is < 13.
             spec_to_hand[spec] = actuator;
         }
-        Ok(Self {
-            spec_to_hand,
-            hand_to_spec,
-        })
+        Ok(Self { spec_to_hand, hand_to_spec })
     }
 
     /// The identity map: declared order is Shadow's controller order.
     pub fn hand_order() -> Self {
-        Self {
-            spec_to_hand: Actuator::ALL,
-            hand_to_spec: std::array::from_fn(|i| i),
-        }
+        Self { spec_to_hand: Actuator::ALL, hand_to_spec: std::array::from_fn(|i| i) }
     }
 
     /// Number of declared actuators (always 13 for a valid map).
@@ -142,10 +127,7 @@ impl ActuatorMap {
 mod tests {
     use super::*;
 
-    const SHUFFLED: [&str; 13] = [
-        "THJ5", "FFJ4", "FFJ3", "FFJ0", "MFJ4", "MFJ3", "MFJ0", "RFJ4", "RFJ3", "RFJ0", "THJ4",
-        "THJ2", "THJ1",
-    ];
+    const SHUFFLED: [&str; 13] = ["THJ5", "FFJ4", "FFJ3", "FFJ0", "MFJ4", "MFJ3", "MFJ0", "RFJ4", "RFJ3", "RFJ0", "THJ4", "THJ2", "THJ1"];
 
     #[test]
     fn maps_any_order() {
@@ -166,10 +148,7 @@ mod tests {
     #[test]
     fn hand_order_is_identity() {
         let names = Actuator::ALL.map(Actuator::name);
-        assert_eq!(
-            ActuatorMap::from_names(&names),
-            Ok(ActuatorMap::hand_order())
-        );
+        assert_eq!(ActuatorMap::from_names(&names), Ok(ActuatorMap::hand_order()));
     }
 
     #[test]
@@ -177,13 +156,7 @@ mod tests {
         let mut names = SHUFFLED.map(str::to_owned);
         names[4] = "LFJ4".to_owned();
         let err = ActuatorMap::from_names(&names).unwrap_err();
-        assert_eq!(
-            err,
-            ActuatorMapError::Unknown {
-                index: 4,
-                name: "LFJ4".into()
-            }
-        );
+        assert_eq!(err, ActuatorMapError::Unknown { index: 4, name: "LFJ4".into() });
         assert!(err.to_string().contains("\"LFJ4\""));
     }
 
@@ -191,10 +164,7 @@ mod tests {
     fn refuses_case_variants() {
         let mut names = SHUFFLED;
         names[0] = "thj5";
-        assert!(matches!(
-            ActuatorMap::from_names(&names),
-            Err(ActuatorMapError::Unknown { index: 0, .. })
-        ));
+        assert!(matches!(ActuatorMap::from_names(&names), Err(ActuatorMapError::Unknown { index: 0, .. })));
     }
 
     #[test]
@@ -202,14 +172,7 @@ mod tests {
         let mut names = SHUFFLED;
         names[12] = "FFJ0";
         let err = ActuatorMap::from_names(&names).unwrap_err();
-        assert_eq!(
-            err,
-            ActuatorMapError::Duplicate {
-                name: "FFJ0".into(),
-                first: 3,
-                second: 12
-            }
-        );
+        assert_eq!(err, ActuatorMapError::Duplicate { name: "FFJ0".into(), first: 3, second: 12 });
         assert!(err.to_string().contains("FFJ0"));
     }
 
@@ -218,19 +181,13 @@ mod tests {
         let err = ActuatorMap::from_names(&SHUFFLED[..12]).unwrap_err();
         assert_eq!(err, ActuatorMapError::Missing { name: "THJ1" });
         assert!(err.to_string().contains("THJ1"));
-        assert!(matches!(
-            ActuatorMap::from_names::<&str>(&[]),
-            Err(ActuatorMapError::Missing { name: "FFJ0" })
-        ));
+        assert!(matches!(ActuatorMap::from_names::<&str>(&[]), Err(ActuatorMapError::Missing { name: "FFJ0" })));
     }
 
     #[test]
     fn too_many_names_is_a_duplicate() {
         let mut names = SHUFFLED.to_vec();
         names.push("MFJ3");
-        assert!(matches!(
-            ActuatorMap::from_names(&names),
-            Err(ActuatorMapError::Duplicate { second: 13, .. })
-        ));
+        assert!(matches!(ActuatorMap::from_names(&names), Err(ActuatorMapError::Duplicate { second: 13, .. })));
     }
 }

@@ -77,31 +77,11 @@ const J0_VELOCITY: f64 = 2.0;
 
 const fn direct(actuator: Actuator, name: &'static str, motor: u8, joint: Joint) -> ActuatorInfo {
     let info = joint.info();
-    ActuatorInfo {
-        actuator,
-        name,
-        motor,
-        drive: Drive::Direct(joint),
-        limits: info.limits,
-        velocity: info.velocity,
-    }
+    ActuatorInfo { actuator, name, motor, drive: Drive::Direct(joint), limits: info.limits, velocity: info.velocity }
 }
 
-const fn coupled(
-    actuator: Actuator,
-    name: &'static str,
-    motor: u8,
-    distal: Joint,
-    middle: Joint,
-) -> ActuatorInfo {
-    ActuatorInfo {
-        actuator,
-        name,
-        motor,
-        drive: Drive::Coupled { distal, middle },
-        limits: J0_LIMITS,
-        velocity: J0_VELOCITY,
-    }
+const fn coupled(actuator: Actuator, name: &'static str, motor: u8, distal: Joint, middle: Joint) -> ActuatorInfo {
+    ActuatorInfo { actuator, name, motor, drive: Drive::Coupled { distal, middle }, limits: J0_LIMITS, velocity: J0_VELOCITY }
 }
 
 /// The actuator table, indexed by `Actuator as usize`.
@@ -166,23 +146,13 @@ impl Actuator {
 
     /// Looks an actuator up by its exact (case-sensitive) Shadow name.
     pub fn from_name(name: &str) -> Option<Actuator> {
-        ACTUATOR_TABLE
-            .iter()
-            .find(|r| r.name == name)
-            .map(|r| r.actuator)
+        ACTUATOR_TABLE.iter().find(|r| r.name == name).map(|r| r.actuator)
     }
 }
 
 /// The joints driven through a J0 coupling (each finger's J2 and J1): the
 /// only joints whose values depend on how a J0 command splits.
-pub const COUPLED_JOINTS: [Joint; 6] = [
-    Joint::FFJ2,
-    Joint::FFJ1,
-    Joint::MFJ2,
-    Joint::MFJ1,
-    Joint::RFJ2,
-    Joint::RFJ1,
-];
+pub const COUPLED_JOINTS: [Joint; 6] = [Joint::FFJ2, Joint::FFJ1, Joint::MFJ2, Joint::MFJ1, Joint::RFJ2, Joint::RFJ1];
 
 /// The hand's actuator limits in [`Actuator::ALL`] order.
 pub fn actuator_limits() -> [Limits; ACTUATOR_COUNT] {
@@ -259,13 +229,7 @@ mod tests {
             assert_eq!(Actuator::from_name(r.name), Some(r.actuator));
         }
         let names: Vec<&str> = Actuator::ALL.iter().map(|a| a.name()).collect();
-        assert_eq!(
-            names,
-            [
-                "FFJ0", "FFJ3", "FFJ4", "MFJ0", "MFJ3", "MFJ4", "RFJ0", "RFJ3", "RFJ4", "THJ1",
-                "THJ2", "THJ4", "THJ5"
-            ]
-        );
+        assert_eq!(names, ["FFJ0", "FFJ3", "FFJ4", "MFJ0", "MFJ3", "MFJ4", "RFJ0", "RFJ3", "RFJ4", "THJ1", "THJ2", "THJ4", "THJ5"]);
         let motors: Vec<u8> = ACTUATOR_TABLE.iter().map(|r| r.motor).collect();
         assert_eq!(motors, [5, 6, 15, 2, 3, 4, 1, 0, 10, 14, 13, 12, 11]);
     }

@@ -81,18 +81,11 @@ pub struct LinkInfo {
 }
 
 const fn sphere(radius: f64) -> Primitive {
-    Primitive::Sphere {
-        center: [0.0, 0.0, 0.0],
-        radius,
-    }
+    Primitive::Sphere { center: [0.0, 0.0, 0.0], radius }
 }
 
 const fn capsule_z(z0: f64, z1: f64, radius: f64) -> Primitive {
-    Primitive::Capsule {
-        a: [0.0, 0.0, z0],
-        b: [0.0, 0.0, z1],
-        radius,
-    }
+    Primitive::Capsule { a: [0.0, 0.0, z0], b: [0.0, 0.0, z1], radius }
 }
 
 const fn cuboid(center: [f64; 3], size: [f64; 3]) -> Primitive {
@@ -120,13 +113,7 @@ const TH_MIDDLE: &[Primitive] = &[capsule_z(0.0, 0.032, 0.011)];
 /// The thumb's tactile tip.
 const TH_DISTAL: &[Primitive] = &[capsule_z(0.0, 0.0265, 0.012)];
 
-const fn link(
-    link: LinkName,
-    name: &'static str,
-    frame: Frame,
-    parent: Option<LinkName>,
-    primitives: &'static [Primitive],
-) -> LinkInfo {
+const fn link(link: LinkName, name: &'static str, frame: Frame, parent: Option<LinkName>, primitives: &'static [Primitive]) -> LinkInfo {
     let digit = match name.as_bytes() {
         [b'f', b'f', ..] => Some(Finger::First),
         [b'm', b'f', ..] => Some(Finger::Middle),
@@ -134,14 +121,7 @@ const fn link(
         [b't', b'h', ..] => Some(Finger::Thumb),
         _ => None,
     };
-    LinkInfo {
-        link,
-        name,
-        frame,
-        digit,
-        parent,
-        primitives,
-    }
+    LinkInfo { link, name, frame, digit, parent, primitives }
 }
 
 /// The collision bodies, indexed by `LinkName as usize`.
@@ -149,123 +129,28 @@ pub const LINK_TABLE: [LinkInfo; LINK_COUNT] = {
     use LinkName as L;
     [
         link(L::Palm, "palm", Frame::Palm, None, PALM),
-        link(
-            L::FfKnuckle,
-            "ffknuckle",
-            Frame::FfKnuckle,
-            Some(L::Palm),
-            KNUCKLE,
-        ),
-        link(
-            L::FfProximal,
-            "ffproximal",
-            Frame::FfProximal,
-            Some(L::FfKnuckle),
-            PROXIMAL,
-        ),
-        link(
-            L::FfMiddle,
-            "ffmiddle",
-            Frame::FfMiddle,
-            Some(L::FfProximal),
-            MIDDLE,
-        ),
-        link(
-            L::FfDistal,
-            "ffdistal",
-            Frame::FfDistal,
-            Some(L::FfMiddle),
-            DISTAL,
-        ),
-        link(
-            L::MfKnuckle,
-            "mfknuckle",
-            Frame::MfKnuckle,
-            Some(L::Palm),
-            KNUCKLE,
-        ),
-        link(
-            L::MfProximal,
-            "mfproximal",
-            Frame::MfProximal,
-            Some(L::MfKnuckle),
-            PROXIMAL,
-        ),
-        link(
-            L::MfMiddle,
-            "mfmiddle",
-            Frame::MfMiddle,
-            Some(L::MfProximal),
-            MIDDLE,
-        ),
-        link(
-            L::MfDistal,
-            "mfdistal",
-            Frame::MfDistal,
-            Some(L::MfMiddle),
-            DISTAL,
-        ),
-        link(
-            L::RfKnuckle,
-            "rfknuckle",
-            Frame::RfKnuckle,
-            Some(L::Palm),
-            KNUCKLE,
-        ),
-        link(
-            L::RfProximal,
-            "rfproximal",
-            Frame::RfProximal,
-            Some(L::RfKnuckle),
-            PROXIMAL,
-        ),
-        link(
-            L::RfMiddle,
-            "rfmiddle",
-            Frame::RfMiddle,
-            Some(L::RfProximal),
-            MIDDLE,
-        ),
-        link(
-            L::RfDistal,
-            "rfdistal",
-            Frame::RfDistal,
-            Some(L::RfMiddle),
-            DISTAL,
-        ),
+        link(L::FfKnuckle, "ffknuckle", Frame::FfKnuckle, Some(L::Palm), KNUCKLE),
+        link(L::FfProximal, "ffproximal", Frame::FfProximal, Some(L::FfKnuckle), PROXIMAL),
+        link(L::FfMiddle, "ffmiddle", Frame::FfMiddle, Some(L::FfProximal), MIDDLE),
+        link(L::FfDistal, "ffdistal", Frame::FfDistal, Some(L::FfMiddle), DISTAL),
+        link(L::MfKnuckle, "mfknuckle", Frame::MfKnuckle, Some(L::Palm), KNUCKLE),
+        link(L::MfProximal, "mfproximal", Frame::MfProximal, Some(L::MfKnuckle), PROXIMAL),
+        link(L::MfMiddle, "mfmiddle", Frame::MfMiddle, Some(L::MfProximal), MIDDLE),
+        link(L::MfDistal, "mfdistal", Frame::MfDistal, Some(L::MfMiddle), DISTAL),
+        link(L::RfKnuckle, "rfknuckle", Frame::RfKnuckle, Some(L::Palm), KNUCKLE),
+        link(L::RfProximal, "rfproximal", Frame::RfProximal, Some(L::RfKnuckle), PROXIMAL),
+        link(L::RfMiddle, "rfmiddle", Frame::RfMiddle, Some(L::RfProximal), MIDDLE),
+        link(L::RfDistal, "rfdistal", Frame::RfDistal, Some(L::RfMiddle), DISTAL),
         link(L::ThBase, "thbase", Frame::ThBase, Some(L::Palm), TH_BASE),
-        link(
-            L::ThProximal,
-            "thproximal",
-            Frame::ThProximal,
-            Some(L::ThBase),
-            TH_PROXIMAL,
-        ),
-        link(
-            L::ThMiddle,
-            "thmiddle",
-            Frame::ThMiddle,
-            Some(L::ThProximal),
-            TH_MIDDLE,
-        ),
-        link(
-            L::ThDistal,
-            "thdistal",
-            Frame::ThDistal,
-            Some(L::ThMiddle),
-            TH_DISTAL,
-        ),
+        link(L::ThProximal, "thproximal", Frame::ThProximal, Some(L::ThBase), TH_PROXIMAL),
+        link(L::ThMiddle, "thmiddle", Frame::ThMiddle, Some(L::ThProximal), TH_MIDDLE),
+        link(L::ThDistal, "thdistal", Frame::ThDistal, Some(L::ThMiddle), TH_DISTAL),
     ]
 };
 
 /// Bodies whose pair with the palm is skipped besides the palm's children:
 /// every proximal, because its joint axes cross the palm boxes.
-pub const PALM_EXEMPT: [LinkName; 4] = [
-    LinkName::FfProximal,
-    LinkName::MfProximal,
-    LinkName::RfProximal,
-    LinkName::ThProximal,
-];
+pub const PALM_EXEMPT: [LinkName; 4] = [LinkName::FfProximal, LinkName::MfProximal, LinkName::RfProximal, LinkName::ThProximal];
 
 impl LinkName {
     /// All bodies in table order.
@@ -294,8 +179,7 @@ impl LinkName {
         if a == b || a.info().parent == Some(b) || b.info().parent == Some(a) {
             return true;
         }
-        (a == LinkName::Palm && PALM_EXEMPT.contains(&b))
-            || (b == LinkName::Palm && PALM_EXEMPT.contains(&a))
+        (a == LinkName::Palm && PALM_EXEMPT.contains(&b)) || (b == LinkName::Palm && PALM_EXEMPT.contains(&a))
     }
 }
 

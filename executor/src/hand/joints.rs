@@ -60,12 +60,7 @@ const J1: Limits = Limits::new(0.0, 1.570796);
 const FINGER_VELOCITY: f64 = 2.0;
 
 const fn row(joint: Joint, name: &'static str, limits: Limits, velocity: f64) -> JointInfo {
-    JointInfo {
-        joint,
-        name,
-        limits,
-        velocity,
-    }
+    JointInfo { joint, name, limits, velocity }
 }
 
 /// The joint table, indexed by `Joint as usize`.
@@ -160,8 +155,8 @@ mod tests {
         assert_eq!(
             names,
             [
-                "FFJ4", "FFJ3", "FFJ2", "FFJ1", "MFJ4", "MFJ3", "MFJ2", "MFJ1", "RFJ4", "RFJ3",
-                "RFJ2", "RFJ1", "THJ5", "THJ4", "THJ2", "THJ1"
+                "FFJ4", "FFJ3", "FFJ2", "FFJ1", "MFJ4", "MFJ3", "MFJ2", "MFJ1", "RFJ4", "RFJ3", "RFJ2", "RFJ1", "THJ5", "THJ4", "THJ2",
+                "THJ1"
             ]
         );
     }

@@ -94,103 +94,31 @@ struct FrameSpec {
 const ZERO: [f64; 3] = [0.0, 0.0, 0.0];
 const X: [f64; 3] = [1.0, 0.0, 0.0];
 
-const fn moving(
-    frame: Frame,
-    parent: Frame,
-    xyz: [f64; 3],
-    joint: Joint,
-    axis: [f64; 3],
-) -> FrameSpec {
-    FrameSpec {
-        frame,
-        parent,
-        xyz,
-        rpy: ZERO,
-        joint: Some((joint, axis)),
-    }
+const fn moving(frame: Frame, parent: Frame, xyz: [f64; 3], joint: Joint, axis: [f64; 3]) -> FrameSpec {
+    FrameSpec { frame, parent, xyz, rpy: ZERO, joint: Some((joint, axis)) }
 }
 
 const fn fixed(frame: Frame, parent: Frame, xyz: [f64; 3]) -> FrameSpec {
-    FrameSpec {
-        frame,
-        parent,
-        xyz,
-        rpy: ZERO,
-        joint: None,
-    }
+    FrameSpec { frame, parent, xyz, rpy: ZERO, joint: None }
 }
 
 /// The tree in topological order (every parent before its children).
 const FRAME_TABLE: [FrameSpec; FRAME_COUNT - 1] = [
-    moving(
-        Frame::FfKnuckle,
-        Frame::Palm,
-        [0.033, 0.0, 0.095],
-        Joint::FFJ4,
-        [0.0, -1.0, 0.0],
-    ),
+    moving(Frame::FfKnuckle, Frame::Palm, [0.033, 0.0, 0.095], Joint::FFJ4, [0.0, -1.0, 0.0]),
     moving(Frame::FfProximal, Frame::FfKnuckle, ZERO, Joint::FFJ3, X),
-    moving(
-        Frame::FfMiddle,
-        Frame::FfProximal,
-        [0.0, 0.0, 0.045],
-        Joint::FFJ2,
-        X,
-    ),
-    moving(
-        Frame::FfDistal,
-        Frame::FfMiddle,
-        [0.0, 0.0, 0.025],
-        Joint::FFJ1,
-        X,
-    ),
+    moving(Frame::FfMiddle, Frame::FfProximal, [0.0, 0.0, 0.045], Joint::FFJ2, X),
+    moving(Frame::FfDistal, Frame::FfMiddle, [0.0, 0.0, 0.025], Joint::FFJ1, X),
     fixed(Frame::FfTip, Frame::FfDistal, [0.0, 0.0, 0.026]),
-    moving(
-        Frame::MfKnuckle,
-        Frame::Palm,
-        [0.011, 0.0, 0.099],
-        Joint::MFJ4,
-        [0.0, -1.0, 0.0],
-    ),
+    moving(Frame::MfKnuckle, Frame::Palm, [0.011, 0.0, 0.099], Joint::MFJ4, [0.0, -1.0, 0.0]),
     moving(Frame::MfProximal, Frame::MfKnuckle, ZERO, Joint::MFJ3, X),
-    moving(
-        Frame::MfMiddle,
-        Frame::MfProximal,
-        [0.0, 0.0, 0.045],
-        Joint::MFJ2,
-        X,
-    ),
-    moving(
-        Frame::MfDistal,
-        Frame::MfMiddle,
-        [0.0, 0.0, 0.025],
-        Joint::MFJ1,
-        X,
-    ),
+    moving(Frame::MfMiddle, Frame::MfProximal, [0.0, 0.0, 0.045], Joint::MFJ2, X),
+    moving(Frame::MfDistal, Frame::MfMiddle, [0.0, 0.0, 0.025], Joint::MFJ1, X),
     fixed(Frame::MfTip, Frame::MfDistal, [0.0, 0.0, 0.026]),
     // The ring finger's J4 axis is +y: spreading is negative on both sides.
-    moving(
-        Frame::RfKnuckle,
-        Frame::Palm,
-        [-0.011, 0.0, 0.095],
-        Joint::RFJ4,
-        [0.0, 1.0, 0.0],
-    ),
+    moving(Frame::RfKnuckle, Frame::Palm, [-0.011, 0.0, 0.095], Joint::RFJ4, [0.0, 1.0, 0.0]),
     moving(Frame::RfProximal, Frame::RfKnuckle, ZERO, Joint::RFJ3, X),
-    moving(
-        Frame::RfMiddle,
-        Frame::RfProximal,
-        [0.0, 0.0, 0.045],
-        Joint::RFJ2,
-        X,
-    ),
-    moving(
-        Frame::RfDistal,
-        Frame::RfMiddle,
-        [0.0, 0.0, 0.025],
-        Joint::RFJ1,
-        X,
-    ),
+    moving(Frame::RfMiddle, Frame::RfProximal, [0.0, 0.0, 0.045], Joint::RFJ2, X),
+    moving(Frame::RfDistal, Frame::RfMiddle, [0.0, 0.0, 0.025], Joint::RFJ1, X),
     fixed(Frame::RfTip, Frame::RfDistal, [0.0, 0.0, 0.026]),
     FrameSpec {
         frame: Frame::ThBase,
@@ -199,23 +127,11 @@ const FRAME_TABLE: [FrameSpec; FRAME_COUNT - 1] = [
         rpy: [-FRAC_PI_4, 0.0, -2.0 * FRAC_PI_4],
         joint: Some((Joint::THJ5, [0.0, 0.0, -1.0])),
     },
-    moving(
-        Frame::ThProximal,
-        Frame::ThBase,
-        ZERO,
-        Joint::THJ4,
-        [0.0, 1.0, 0.0],
-    ),
+    moving(Frame::ThProximal, Frame::ThBase, ZERO, Joint::THJ4, [0.0, 1.0, 0.0]),
     // THJ3 is fixed on the Lite.
     fixed(Frame::ThHub, Frame::ThProximal, [0.0, 0.0, 0.038]),
     moving(Frame::ThMiddle, Frame::ThHub, ZERO, Joint::THJ2, X),
-    moving(
-        Frame::ThDistal,
-        Frame::ThMiddle,
-        [0.0, 0.0, 0.032],
-        Joint::THJ1,
-        X,
-    ),
+    moving(Frame::ThDistal, Frame::ThMiddle, [0.0, 0.0, 0.032], Joint::THJ1, X),
     fixed(Frame::ThTip, Frame::ThDistal, [0.0, 0.0, 0.0275]),
 ];
 
@@ -261,16 +177,8 @@ impl Kinematics {
             Step {
                 frame: spec.frame as usize,
                 parent: spec.parent as usize,
-                origin: Isometry3::from_parts(
-                    Translation3::new(spec.xyz[0], spec.xyz[1], spec.xyz[2]),
-                    rpy_rotation(spec.rpy),
-                ),
-                joint: spec.joint.map(|(joint, axis)| {
-                    (
-                        joint.index(),
-                        Unit::new_normalize(Vector3::new(axis[0], axis[1], axis[2])),
-                    )
-                }),
+                origin: Isometry3::from_parts(Translation3::new(spec.xyz[0], spec.xyz[1], spec.xyz[2]), rpy_rotation(spec.rpy)),
+                joint: spec.joint.map(|(joint, axis)| (joint.index(), Unit::new_normalize(Vector3::new(axis[0], axis[1], axis[2])))),
                 chain,
                 origin_unrotated: spec.rpy == ZERO,
             }
@@ -281,9 +189,7 @@ impl Kinematics {
     /// True when `frame` moves with any of `joints` (a joint on its chain).
     pub fn depends_on(&self, frame: Frame, joints: &[Joint]) -> bool {
         let mask = joint_mask(joints);
-        self.steps
-            .iter()
-            .any(|s| s.frame == frame as usize && s.chain & mask != 0)
+        self.steps.iter().any(|s| s.frame == frame as usize && s.chain & mask != 0)
     }
 
     /// Recomputes, in place, only the frames downstream of the `changed`
@@ -318,10 +224,9 @@ impl Step {
     fn local(&self, q: &JointVector) -> Isometry3<f64> {
         match self.joint {
             // Every joint origin but THJ5's has no rotation: skip the product.
-            Some((joint, axis)) if self.origin_unrotated => Isometry3::from_parts(
-                self.origin.translation,
-                UnitQuaternion::from_axis_angle(&axis, q[joint]),
-            ),
+            Some((joint, axis)) if self.origin_unrotated => {
+                Isometry3::from_parts(self.origin.translation, UnitQuaternion::from_axis_angle(&axis, q[joint]))
+            }
             Some((joint, axis)) => self.origin * UnitQuaternion::from_axis_angle(&axis, q[joint]),
             None => self.origin,
         }
@@ -331,10 +236,7 @@ impl Step {
 /// The palm frame in the forearm frame: (0, -0.015, 0.149), rpy (-40 deg, 0, 0).
 /// The palm is fixed to the forearm on the Lite (no wrist).
 pub fn palm_in_forearm() -> Isometry3<f64> {
-    Isometry3::from_parts(
-        Translation3::new(0.0, -0.015, 0.149),
-        rpy_rotation([(-40.0f64).to_radians(), 0.0, 0.0]),
-    )
+    Isometry3::from_parts(Translation3::new(0.0, -0.015, 0.149), rpy_rotation([(-40.0f64).to_radians(), 0.0, 0.0]))
 }
 
 /// Every frame of the hand for one joint configuration, in the palm frame.
@@ -378,13 +280,7 @@ mod tests {
         for (finger, want) in Finger::ALL.into_iter().zip(expected) {
             let got = pose.fingertip(finger);
             for axis in 0..3 {
-                assert!(
-                    (got[axis] - want[axis]).abs() < 1e-6,
-                    "{} tip: got {:?}, want {:?}",
-                    finger.prefix(),
-                    got,
-                    want
-                );
+                assert!((got[axis] - want[axis]).abs() < 1e-6, "{} tip: got {:?}, want {:?}", finger.prefix(), got, want);
             }
         }
     }
@@ -392,15 +288,7 @@ mod tests {
     /// Doc FK vector 1: all joints zero.
     #[test]
     fn fk_all_zero() {
-        assert_tips(
-            &[0.0; JOINT_COUNT],
-            [
-                [0.033, 0.0, 0.191],
-                [0.011, 0.0, 0.195],
-                [-0.011, 0.0, 0.191],
-                [0.102943, -0.00858, 0.097943],
-            ],
-        );
+        assert_tips(&[0.0; JOINT_COUNT], [[0.033, 0.0, 0.191], [0.011, 0.0, 0.195], [-0.011, 0.0, 0.191], [0.102943, -0.00858, 0.097943]]);
     }
 
     /// Doc FK vector 2: fingers curled (J1=J2=J3=1.5707), thumb opposed.
@@ -414,12 +302,7 @@ mod tests {
         }
         assert_tips(
             &q_from(&pairs),
-            [
-                [0.033, -0.019005, 0.069997],
-                [0.011, -0.019005, 0.073997],
-                [-0.011, -0.019005, 0.069997],
-                [0.01413, -0.068405, 0.081108],
-            ],
+            [[0.033, -0.019005, 0.069997], [0.011, -0.019005, 0.073997], [-0.011, -0.019005, 0.069997], [0.01413, -0.068405, 0.081108]],
         );
     }
 
@@ -477,17 +360,8 @@ mod tests {
         let mut pose = k.forward(&q0);
         k.update(&mut pose, &q1, &[Joint::MFJ2, Joint::MFJ1, Joint::RFJ1]);
         let want = k.forward(&q1);
-        for f in [
-            Frame::MfTip,
-            Frame::RfTip,
-            Frame::MfMiddle,
-            Frame::FfTip,
-            Frame::ThTip,
-        ] {
-            assert!(
-                (pose.frame(f).translation.vector - want.frame(f).translation.vector).norm()
-                    < 1e-15
-            );
+        for f in [Frame::MfTip, Frame::RfTip, Frame::MfMiddle, Frame::FfTip, Frame::ThTip] {
+            assert!((pose.frame(f).translation.vector - want.frame(f).translation.vector).norm() < 1e-15);
             assert!(pose.frame(f).rotation.angle_to(&want.frame(f).rotation) < 1e-12);
         }
     }

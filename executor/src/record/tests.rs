@@ -2,14 +2,9 @@ use super::*;
 
 use std::sync::atomic::{AtomicU32, Ordering};
 
-const JOINT_NAMES: [&str; 16] = [
-    "FFJ1", "FFJ2", "FFJ3", "FFJ4", "MFJ1", "MFJ2", "MFJ3", "MFJ4", "RFJ1", "RFJ2", "RFJ3", "RFJ4",
-    "THJ1", "THJ2", "THJ4", "THJ5",
-];
-const ACTUATOR_NAMES: [&str; 13] = [
-    "FFJ0", "FFJ3", "FFJ4", "MFJ0", "MFJ3", "MFJ4", "RFJ0", "RFJ3", "RFJ4", "THJ1", "THJ2", "THJ4",
-    "THJ5",
-];
+const JOINT_NAMES: [&str; 16] =
+    ["FFJ1", "FFJ2", "FFJ3", "FFJ4", "MFJ1", "MFJ2", "MFJ3", "MFJ4", "RFJ1", "RFJ2", "RFJ3", "RFJ4", "THJ1", "THJ2", "THJ4", "THJ5"];
+const ACTUATOR_NAMES: [&str; 13] = ["FFJ0", "FFJ3", "FFJ4", "MFJ0", "MFJ3", "MFJ4", "RFJ0", "RFJ3", "RFJ4", "THJ1", "THJ2", "THJ4", "THJ5"];
 
 /// A fresh path in the temp dir, removed on drop.
 struct TempPath(PathBuf);
@@ -18,10 +13,7 @@ impl TempPath {
     fn new(tag: &str) -> Self {
         static NEXT: AtomicU32 = AtomicU32::new(0);
         let n = NEXT.fetch_add(1, Ordering::Relaxed);
-        Self(std::env::temp_dir().join(format!(
-            "tacsushi-record-{}-{tag}-{n}.mcap",
-            std::process::id()
-        )))
+        Self(std::env::temp_dir().join(format!("tacsushi-record-{}-{tag}-{n}.mcap", std::process::id())))
     }
 }
 
@@ -101,15 +93,7 @@ fn write_all(rec: &mut Recorder, n: u64, t0: u64) {
             },
         )
         .unwrap();
-        rec.deadline_miss(
-            t,
-            &DeadlineMissRecord {
-                step_index: i,
-                waited_ms: 42.5,
-                detail: "server slow".to_owned(),
-            },
-        )
-        .unwrap();
+        rec.deadline_miss(t, &DeadlineMissRecord { step_index: i, waited_ms: 42.5, detail: "server slow".to_owned() }).unwrap();
         rec.event(t, "hold", "holding last safe target").unwrap();
     }
 }
@@ -152,23 +136,15 @@ fn record_round_trip_counts_and_metadata() {
     let run = &inspection.metadata[RUN_METADATA];
     assert_eq!(run["model_id"], "tacsushi-v1");
     assert_eq!(run["model_hash"], "sha256:abc123");
-    assert_eq!(
-        serde_json::from_str::<Value>(&run["config"]).unwrap(),
-        config()
-    );
+    assert_eq!(serde_json::from_str::<Value>(&run["config"]).unwrap(), config());
     let start: u64 = run["start_unix_ns"].parse().unwrap();
     // Wall-clock anchored: after 2020, and log times are start + t.
     assert!(start > 1_577_836_800_000_000_000);
-    assert_eq!(
-        inspection.log_time_range,
-        Some((start, start + ms(1_040).as_nanos() as u64))
-    );
+    assert_eq!(inspection.log_time_range, Some((start, start + ms(1_040).as_nanos() as u64)));
 
     // The mcap crate's own indexed view agrees (summary + footer are valid).
     let bytes = std::fs::read(&path.0).unwrap();
-    let mcap_summary = mcap::Summary::read(&bytes)
-        .unwrap()
-        .expect("summary present");
+    let mcap_summary = mcap::Summary::read(&bytes).unwrap().expect("summary present");
     let stats = mcap_summary.stats.expect("statistics");
     assert_eq!(stats.message_count, 12 * 9);
     assert_eq!(stats.metadata_count, 1);
@@ -194,17 +170,10 @@ fn record_payloads_are_json_matching_channels() {
         let body: Value = serde_json::from_slice(&message.data).unwrap();
         assert_eq!(message.log_time, message.publish_time);
         let ts = &body["timestamp"];
-        assert_eq!(
-            ts["sec"].as_u64().unwrap() * 1_000_000_000 + ts["nsec"].as_u64().unwrap(),
-            message.log_time
-        );
+        assert_eq!(ts["sec"].as_u64().unwrap() * 1_000_000_000 + ts["nsec"].as_u64().unwrap(), message.log_time);
         assert!(message.log_time >= start + ms(500).as_nanos() as u64);
         for key in schema["required"].as_array().unwrap() {
-            assert!(
-                body.get(key.as_str().unwrap()).is_some(),
-                "{}: missing {key}",
-                channel.topic
-            );
+            assert!(body.get(key.as_str().unwrap()).is_some(), "{}: missing {key}", channel.topic);
         }
         match channel.topic.as_str() {
             topics::JOINTS => {
@@ -224,17 +193,12 @@ fn record_payloads_are_json_matching_channels() {
             topics::DEADLINE_MISS => assert_eq!(body["waited_ms"], 42.5),
             topics::EVENT => assert_eq!(body["kind"], "hold"),
             topic => {
-                let name = topic
-                    .strip_prefix(topics::CAMERA_PREFIX)
-                    .expect("camera topic");
+                let name = topic.strip_prefix(topics::CAMERA_PREFIX).expect("camera topic");
                 assert_eq!(schema["title"], "foxglove.CompressedImage");
                 assert_eq!(body["frame_id"], name);
                 assert_eq!(body["format"], "jpeg");
-                let jpeg = base64::engine::general_purpose::STANDARD
-                    .decode(body["data"].as_str().unwrap())
-                    .unwrap();
-                let img =
-                    image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg).unwrap();
+                let jpeg = base64::engine::general_purpose::STANDARD.decode(body["data"].as_str().unwrap()).unwrap();
+                let img = image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg).unwrap();
                 let want = if name == "wrist" { (32, 24) } else { (16, 8) };
                 assert_eq!((img.width(), img.height()), want);
                 // Lossy, but the gradient survives: left edge dark red, right edge bright.
@@ -295,12 +259,7 @@ fn record_killed_after_flush_keeps_flushed_messages() {
     // A torn tail (kill during the flush write) loses at most the torn
     // chunk; everything before it still reads.
     assert!(first_flush_len + 100 < at_flush.len());
-    for len in [
-        at_flush.len() - 1,
-        at_flush.len() - 7,
-        first_flush_len + 100,
-        first_flush_len,
-    ] {
+    for len in [at_flush.len() - 1, at_flush.len() - 7, first_flush_len + 100, first_flush_len] {
         std::fs::write(&copy.0, &at_flush[..len]).unwrap();
         let inspection = inspect(&copy.0).unwrap();
         assert!(!inspection.complete);
@@ -325,24 +284,12 @@ fn record_rejects_mismatched_input() {
     let path = TempPath::new("invalid");
     let mut rec = Recorder::create(&path.0, &config(), "m", "h").unwrap();
     let joints = [0.0; 16];
-    assert!(matches!(
-        rec.joints(ms(0), &joints, &JOINT_NAMES[..15]),
-        Err(RecordError::Invalid(_))
-    ));
+    assert!(matches!(rec.joints(ms(0), &joints, &JOINT_NAMES[..15]), Err(RecordError::Invalid(_))));
     // No names is fine.
     rec.joints(ms(0), &joints, &[]).unwrap();
-    assert!(matches!(
-        rec.target(ms(0), 0, &[0.0; 13], &JOINT_NAMES),
-        Err(RecordError::Invalid(_))
-    ));
-    assert!(matches!(
-        rec.camera(ms(0), "wrist", 4, 4, &[0; 47]),
-        Err(RecordError::Invalid(_))
-    ));
-    assert!(matches!(
-        rec.camera(ms(0), "", 4, 4, &[0; 48]),
-        Err(RecordError::Invalid(_))
-    ));
+    assert!(matches!(rec.target(ms(0), 0, &[0.0; 13], &JOINT_NAMES), Err(RecordError::Invalid(_))));
+    assert!(matches!(rec.camera(ms(0), "wrist", 4, 4, &[0; 47]), Err(RecordError::Invalid(_))));
+    assert!(matches!(rec.camera(ms(0), "", 4, 4, &[0; 48]), Err(RecordError::Invalid(_))));
     // A rejected camera frame registers no channel.
     let mut want = BTreeMap::new();
     for topic in FIXED_TOPICS {

@@ -24,10 +24,7 @@ pub(crate) fn clamp_targets(targets: &ActuatorVector) -> Result<ActuatorVector, 
     for (i, a) in Actuator::ALL.into_iter().enumerate() {
         let v = targets[i];
         if !v.is_finite() {
-            return Err(DriverError::NonFiniteTarget {
-                actuator: a.name(),
-                value: v,
-            });
+            return Err(DriverError::NonFiniteTarget { actuator: a.name(), value: v });
         }
         out[i] = a.limits().clamp(v);
     }
@@ -37,11 +34,7 @@ pub(crate) fn clamp_targets(targets: &ActuatorVector) -> Result<ActuatorVector, 
 impl Actuators {
     /// At rest at `initial` (already clamped by the caller), targets equal to it.
     pub(crate) fn new(initial: ActuatorVector, tau: [f64; ACTUATOR_COUNT]) -> Self {
-        Self {
-            position: initial,
-            target: initial,
-            tau,
-        }
+        Self { position: initial, target: initial, tau }
     }
 
     /// Advances by `h` seconds (`h > 0`).

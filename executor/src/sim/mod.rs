@@ -41,13 +41,9 @@ use std::time::{Duration, Instant};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
-use crate::driver::{
-    Camera, CameraFrame, DriverError, HandDriver, SensorReading, TACTILE_CHANNELS, TACTILE_TIPS,
-    TIP_OK,
-};
+use crate::driver::{Camera, CameraFrame, DriverError, HandDriver, SensorReading, TACTILE_CHANNELS, TACTILE_TIPS, TIP_OK};
 use crate::hand::{
-    ACTUATOR_COUNT, ActuatorVector, HandPose, JOINT_COUNT, Joint, JointVector, Kinematics,
-    SplitPolicy, actuators_to_joints,
+    ACTUATOR_COUNT, ActuatorVector, HandPose, JOINT_COUNT, Joint, JointVector, Kinematics, SplitPolicy, actuators_to_joints,
 };
 
 use dynamics::{Actuators, clamp_targets};
@@ -144,15 +140,8 @@ impl SimConfig {
     /// Refuses values the simulation cannot run with.
     pub fn validate(&self) -> Result<(), DriverError> {
         let bad = |what: &str| Err(DriverError::InvalidConfig(what.to_owned()));
-        if let Some(i) = self
-            .time_constants
-            .iter()
-            .position(|t| !(t.is_finite() && *t > 0.0))
-        {
-            return bad(&format!(
-                "time_constants[{i}] = {} (must be finite and > 0)",
-                self.time_constants[i]
-            ));
+        if let Some(i) = self.time_constants.iter().position(|t| !(t.is_finite() && *t > 0.0)) {
+            return bad(&format!("time_constants[{i}] = {} (must be finite and > 0)", self.time_constants[i]));
         }
         if let Some(i) = self.initial_actuators.iter().position(|a| !a.is_finite()) {
             return bad(&format!("initial_actuators[{i}] is not finite"));
@@ -341,10 +330,7 @@ impl SimWorld {
 
     /// A fresh ball at the configured place (dents gone).
     pub fn reset_ball(&mut self) {
-        self.ball = Ball::new(
-            Point3::from(self.config.ball_centre),
-            self.config.ball_radius,
-        );
+        self.ball = Ball::new(Point3::from(self.config.ball_centre), self.config.ball_radius);
         self.update_contacts();
     }
 
@@ -386,12 +372,7 @@ impl SimWorld {
     pub fn sense(&mut self) -> SensorReading {
         let mut tactile = [0.0; TACTILE_CHANNELS];
         self.tactile.read(&self.contacts, &mut tactile);
-        SensorReading {
-            timestamp: self.timestamp(),
-            joints: self.joints(),
-            tactile,
-            tip_status: self.tip_status,
-        }
+        SensorReading { timestamp: self.timestamp(), joints: self.joints(), tactile, tip_status: self.tip_status }
     }
 
     /// Fault injection: the status a tip reports (-1 absent, 0 ok, > 0 error).
@@ -416,30 +397,17 @@ impl SimWorld {
     }
 
     /// Renders the current state (allocates a renderer; [`SimCamera`] keeps one).
-    pub fn render(
-        &self,
-        view: &CameraView,
-        width: u32,
-        height: u32,
-    ) -> Result<CameraFrame, DriverError> {
+    pub fn render(&self, view: &CameraView, width: u32, height: u32) -> Result<CameraFrame, DriverError> {
         check_frame_size("sim-render", width, height)?;
         let mut rgb = Vec::new();
         Renderer::default().render(view, &self.scene(), width, height, &mut rgb);
-        Ok(CameraFrame {
-            timestamp: self.timestamp(),
-            width,
-            height,
-            rgb,
-        })
+        Ok(CameraFrame { timestamp: self.timestamp(), width, height, rgb })
     }
 
     fn scene(&self) -> Scene {
         Scene {
             pose: self.pose(),
-            ball: self
-                .config
-                .ball_enabled
-                .then_some((self.ball.centre, self.ball.radius)),
+            ball: self.config.ball_enabled.then_some((self.ball.centre, self.ball.radius)),
             tip_force: self.contacts.map(|c| c.force),
         }
     }
@@ -461,12 +429,7 @@ fn check_frame_size(camera: &str, width: u32, height: u32) -> Result<(), DriverE
     } else {
         return Ok(());
     };
-    Err(DriverError::InvalidFrameSize {
-        camera: camera.to_owned(),
-        width,
-        height,
-        reason,
-    })
+    Err(DriverError::InvalidFrameSize { camera: camera.to_owned(), width, height, reason })
 }
 
 /// A world shared by a [`SimHand`] and any number of [`SimCamera`]s.
@@ -490,17 +453,12 @@ pub struct SimHand {
 impl SimHand {
     /// A hand in a new world.
     pub fn new(config: SimConfig) -> Result<Self, DriverError> {
-        Ok(Self::from_world(Arc::new(Mutex::new(SimWorld::new(
-            config,
-        )?))))
+        Ok(Self::from_world(Arc::new(Mutex::new(SimWorld::new(config)?))))
     }
 
     /// A hand driving an existing world.
     pub fn from_world(world: SharedWorld) -> Self {
-        Self {
-            world,
-            name: "sim-hand".to_owned(),
-        }
+        Self { world, name: "sim-hand".to_owned() }
     }
 
     /// The shared world (for cameras, fault injection, ground truth).
@@ -517,10 +475,7 @@ impl SimHand {
         if world.connected() {
             Ok(())
         } else {
-            Err(DriverError::Disconnected {
-                driver: self.name.clone(),
-                detail: "simulated link down (fault injection)".to_owned(),
-            })
+            Err(DriverError::Disconnected { driver: self.name.clone(), detail: "simulated link down (fault injection)".to_owned() })
         }
     }
 }
@@ -558,12 +513,7 @@ pub struct SimCamera {
 impl SimCamera {
     /// A camera on `world` looking from `view`.
     pub fn new(world: SharedWorld, view: CameraView) -> Self {
-        Self {
-            world,
-            view,
-            name: "sim-top".to_owned(),
-            renderer: Renderer::default(),
-        }
+        Self { world, view, name: "sim-top".to_owned(), renderer: Renderer::default() }
     }
 
     /// The view.
@@ -586,14 +536,8 @@ impl Camera for SimCamera {
             (world.scene(), world.timestamp())
         };
         let mut rgb = Vec::new();
-        self.renderer
-            .render(&self.view, &scene, width, height, &mut rgb);
-        Ok(CameraFrame {
-            timestamp,
-            width,
-            height,
-            rgb,
-        })
+        self.renderer.render(&self.view, &scene, width, height, &mut rgb);
+        Ok(CameraFrame { timestamp, width, height, rgb })
     }
 
     fn name(&self) -> &str {

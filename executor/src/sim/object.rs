@@ -35,12 +35,7 @@ pub struct TipGeometry {
 }
 
 /// The distal (tactile) link of each digit, FF, MF, RF, TH.
-pub(crate) const DISTAL_LINKS: [LinkName; TACTILE_TIPS] = [
-    LinkName::FfDistal,
-    LinkName::MfDistal,
-    LinkName::RfDistal,
-    LinkName::ThDistal,
-];
+pub(crate) const DISTAL_LINKS: [LinkName; TACTILE_TIPS] = [LinkName::FfDistal, LinkName::MfDistal, LinkName::RfDistal, LinkName::ThDistal];
 
 impl TipGeometry {
     /// The four tips, FF, MF, RF, TH, from the hand's collision table and
@@ -49,9 +44,7 @@ impl TipGeometry {
         let pose = kinematics.forward(&[0.0; crate::hand::JOINT_COUNT]);
         std::array::from_fn(|i| {
             let link = DISTAL_LINKS[i].info();
-            let tip_in_distal: Isometry3<f64> = pose
-                .frame(link.frame)
-                .inv_mul(pose.fingertip_frame(Finger::ALL[i]));
+            let tip_in_distal: Isometry3<f64> = pose.frame(link.frame).inv_mul(pose.fingertip_frame(Finger::ALL[i]));
             let (a, b, radius) = link
                 .primitives
                 .iter()
@@ -61,30 +54,20 @@ impl TipGeometry {
                 })
                 .unwrap_or(([0.0; 3], [0.0; 3], 0.01));
             let to_tip = |p: [f64; 3]| tip_in_distal.inverse_transform_point(&Point3::from(p));
-            TipGeometry {
-                a: to_tip(a),
-                b: to_tip(b),
-                radius,
-            }
+            TipGeometry { a: to_tip(a), b: to_tip(b), radius }
         })
     }
 
     /// Unit vector along the capsule axis (from `a` to `b`).
     pub fn axis(&self) -> Vector3<f64> {
-        (self.b - self.a)
-            .try_normalize(1e-12)
-            .unwrap_or_else(Vector3::z)
+        (self.b - self.a).try_normalize(1e-12).unwrap_or_else(Vector3::z)
     }
 
     /// Closest point of the axis segment to `p` (tip frame).
     pub fn closest_on_axis(&self, p: &Point3<f64>) -> Point3<f64> {
         let ab = self.b - self.a;
         let len2 = ab.norm_squared();
-        let t = if len2 > 0.0 {
-            ((p - self.a).dot(&ab) / len2).clamp(0.0, 1.0)
-        } else {
-            0.0
-        };
+        let t = if len2 > 0.0 { ((p - self.a).dot(&ab) / len2).clamp(0.0, 1.0) } else { 0.0 };
         self.a + ab * t
     }
 }
@@ -156,12 +139,7 @@ fn dent_weight(dir: &Vector3<f64>, dent_dir: &Vector3<f64>) -> f64 {
 
 impl Ball {
     pub(crate) fn new(centre: Point3<f64>, radius: f64) -> Self {
-        Self {
-            centre,
-            radius,
-            dents: [0.0; TACTILE_TIPS],
-            dent_directions: [Vector3::z(); TACTILE_TIPS],
-        }
+        Self { centre, radius, dents: [0.0; TACTILE_TIPS], dent_directions: [Vector3::z(); TACTILE_TIPS] }
     }
 
     /// Contacts for `pose`, updating dents and pushing the ball; returns the
@@ -201,14 +179,7 @@ impl Ball {
                 continue;
             }
             let force = params.stiffness * elastic;
-            contacts[i] = TipContact {
-                penetration,
-                elastic,
-                force,
-                point: on_axis + normal * tip.radius,
-                normal,
-                normal_palm,
-            };
+            contacts[i] = TipContact { penetration, elastic, force, point: on_axis + normal * tip.radius, normal, normal_palm };
             net += normal_palm * force;
             touching += 1;
         }

@@ -76,12 +76,8 @@ impl CameraView {
 
     /// Orthonormal camera basis (right, down, forward), palm frame.
     fn basis(&self) -> [Vector3<f64>; 3] {
-        let fwd = (-self.toward_camera)
-            .try_normalize(1e-12)
-            .unwrap_or_else(Vector3::y);
-        let up = (self.up - fwd * self.up.dot(&fwd))
-            .try_normalize(1e-9)
-            .unwrap_or_else(|| fwd.cross(&Vector3::x()).normalize());
+        let fwd = (-self.toward_camera).try_normalize(1e-12).unwrap_or_else(Vector3::y);
+        let up = (self.up - fwd * self.up.dot(&fwd)).try_normalize(1e-9).unwrap_or_else(|| fwd.cross(&Vector3::x()).normalize());
         let right = fwd.cross(&up);
         [right, -up, fwd]
     }
@@ -97,20 +93,9 @@ pub(crate) struct Scene {
 
 #[derive(Debug, Clone, Copy)]
 enum Shape {
-    Sphere {
-        c: [f32; 3],
-        r: f32,
-    },
-    Capsule {
-        a: [f32; 3],
-        b: [f32; 3],
-        r: f32,
-    },
-    Cuboid {
-        c: [f32; 3],
-        axes: [[f32; 3]; 3],
-        half: [f32; 3],
-    },
+    Sphere { c: [f32; 3], r: f32 },
+    Capsule { a: [f32; 3], b: [f32; 3], r: f32 },
+    Cuboid { c: [f32; 3], axes: [[f32; 3]; 3], half: [f32; 3] },
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -152,32 +137,17 @@ impl Projection {
         ]
     }
     fn direction(&self, v: &Vector3<f64>) -> [f32; 3] {
-        [
-            v.dot(&self.basis[0]) as f32,
-            v.dot(&self.basis[1]) as f32,
-            v.dot(&self.basis[2]) as f32,
-        ]
+        [v.dot(&self.basis[0]) as f32, v.dot(&self.basis[1]) as f32, v.dot(&self.basis[2]) as f32]
     }
 }
 
 fn mix(a: [f32; 3], b: [f32; 3], t: f32) -> [f32; 3] {
-    [
-        a[0] + (b[0] - a[0]) * t,
-        a[1] + (b[1] - a[1]) * t,
-        a[2] + (b[2] - a[2]) * t,
-    ]
+    [a[0] + (b[0] - a[0]) * t, a[1] + (b[1] - a[1]) * t, a[2] + (b[2] - a[2]) * t]
 }
 
 impl Renderer {
     /// Renders `scene` into `rgb` (resized to `width * height * 3`).
-    pub(crate) fn render(
-        &mut self,
-        view: &CameraView,
-        scene: &Scene,
-        width: u32,
-        height: u32,
-        rgb: &mut Vec<u8>,
-    ) {
+    pub(crate) fn render(&mut self, view: &CameraView, scene: &Scene, width: u32, height: u32, rgb: &mut Vec<u8>) {
         let (w, h) = (width as usize, height as usize);
         let ext_w = view.extent[0].max(1e-6);
         let ext_h = view.extent[1].max(1e-6);
@@ -202,9 +172,7 @@ impl Renderer {
             match item.shape {
                 Shape::Sphere { c, r } => self.capsule(rgb, w, h, c, c, r, item.color),
                 Shape::Capsule { a, b, r } => self.capsule(rgb, w, h, a, b, r, item.color),
-                Shape::Cuboid { c, axes, half } => {
-                    self.cuboid(rgb, w, h, c, axes, half, item.color)
-                }
+                Shape::Cuboid { c, axes, half } => self.cuboid(rgb, w, h, c, axes, half, item.color),
             }
         }
         self.items = items;
@@ -226,10 +194,9 @@ impl Renderer {
             };
             for prim in info.primitives {
                 let shape = match *prim {
-                    Primitive::Sphere { center, radius } => Shape::Sphere {
-                        c: proj.point(&(frame * Point3::from(center))),
-                        r: radius as f32 * s,
-                    },
+                    Primitive::Sphere { center, radius } => {
+                        Shape::Sphere { c: proj.point(&(frame * Point3::from(center))), r: radius as f32 * s }
+                    }
                     Primitive::Capsule { a, b, radius } => Shape::Capsule {
                         a: proj.point(&(frame * Point3::from(a))),
                         b: proj.point(&(frame * Point3::from(b))),
@@ -237,8 +204,7 @@ impl Renderer {
                     },
                     Primitive::Box { center, size } => Shape::Cuboid {
                         c: proj.point(&(frame * Point3::from(center))),
-                        axes: [Vector3::x(), Vector3::y(), Vector3::z()]
-                            .map(|v| proj.direction(&(frame.rotation * v))),
+                        axes: [Vector3::x(), Vector3::y(), Vector3::z()].map(|v| proj.direction(&(frame.rotation * v))),
                         half: size.map(|v| 0.5 * v as f32 * s),
                     },
                 };
@@ -246,39 +212,17 @@ impl Renderer {
             }
         }
         if let Some((centre, radius)) = scene.ball {
-            self.items.push(Item {
-                shape: Shape::Sphere {
-                    c: proj.point(&centre),
-                    r: radius as f32 * s,
-                },
-                color: BALL_COLOR,
-            });
+            self.items.push(Item { shape: Shape::Sphere { c: proj.point(&centre), r: radius as f32 * s }, color: BALL_COLOR });
         }
     }
 
     /// A sphere-swept segment (a sphere when `a == b`).
     #[allow(clippy::too_many_arguments)]
-    fn capsule(
-        &mut self,
-        rgb: &mut [u8],
-        w: usize,
-        h: usize,
-        a: [f32; 3],
-        b: [f32; 3],
-        r: f32,
-        color: [f32; 3],
-    ) {
+    fn capsule(&mut self, rgb: &mut [u8], w: usize, h: usize, a: [f32; 3], b: [f32; 3], r: f32, color: [f32; 3]) {
         if r <= 0.0 {
             return;
         }
-        let Some((x0, x1, y0, y1)) = bbox(
-            a[0].min(b[0]) - r,
-            a[0].max(b[0]) + r,
-            a[1].min(b[1]) - r,
-            a[1].max(b[1]) + r,
-            w,
-            h,
-        ) else {
+        let Some((x0, x1, y0, y1)) = bbox(a[0].min(b[0]) - r, a[0].max(b[0]) + r, a[1].min(b[1]) - r, a[1].max(b[1]) + r, w, h) else {
             return;
         };
         let (ex, ey, ez) = (b[0] - a[0], b[1] - a[1], b[2] - a[2]);
@@ -311,22 +255,11 @@ impl Renderer {
 
     /// An oriented box, ray-cast per pixel (slabs) along the view direction.
     #[allow(clippy::too_many_arguments)]
-    fn cuboid(
-        &mut self,
-        rgb: &mut [u8],
-        w: usize,
-        h: usize,
-        c: [f32; 3],
-        axes: [[f32; 3]; 3],
-        half: [f32; 3],
-        color: [f32; 3],
-    ) {
+    fn cuboid(&mut self, rgb: &mut [u8], w: usize, h: usize, c: [f32; 3], axes: [[f32; 3]; 3], half: [f32; 3], color: [f32; 3]) {
         // Image-plane half extent of the box around its centre.
         let ext_x: f32 = (0..3).map(|i| (axes[i][0] * half[i]).abs()).sum();
         let ext_y: f32 = (0..3).map(|i| (axes[i][1] * half[i]).abs()).sum();
-        let Some((x0, x1, y0, y1)) =
-            bbox(c[0] - ext_x, c[0] + ext_x, c[1] - ext_y, c[1] + ext_y, w, h)
-        else {
+        let Some((x0, x1, y0, y1)) = bbox(c[0] - ext_x, c[0] + ext_x, c[1] - ext_y, c[1] + ext_y, w, h) else {
             return;
         };
         // Per axis i, the signed distance of the box centre from the ray
@@ -392,14 +325,7 @@ impl Renderer {
 
 /// Pixel range `[x0, x1) x [y0, y1)` covering the given extent, or `None`
 /// when it misses the image.
-fn bbox(
-    xmin: f32,
-    xmax: f32,
-    ymin: f32,
-    ymax: f32,
-    w: usize,
-    h: usize,
-) -> Option<(usize, usize, usize, usize)> {
+fn bbox(xmin: f32, xmax: f32, ymin: f32, ymax: f32, w: usize, h: usize) -> Option<(usize, usize, usize, usize)> {
     if !(xmax >= 0.0 && ymax >= 0.0 && xmin < w as f32 && ymin < h as f32) {
         return None;
     }

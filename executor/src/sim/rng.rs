@@ -11,9 +11,7 @@ impl SplitMix64 {
     /// A generator for `seed`; `stream` separates independent sequences
     /// drawn from the same seed (offsets vs noise).
     pub(crate) fn new(seed: u64, stream: u64) -> Self {
-        let mut g = Self {
-            state: seed ^ stream.wrapping_mul(0xD1B5_4A32_D192_ED03),
-        };
+        let mut g = Self { state: seed ^ stream.wrapping_mul(0xD1B5_4A32_D192_ED03) };
         // Decorrelate nearby seeds.
         g.next_u64();
         g

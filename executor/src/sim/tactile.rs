@@ -20,10 +20,7 @@ use nalgebra::{Point3, Vector3};
 
 use super::object::{TipContact, TipGeometry};
 use super::rng::SplitMix64;
-use crate::driver::{
-    TACTILE_AXES, TACTILE_CHANNELS, TACTILE_MAX, TACTILE_MIN, TACTILE_TIPS, TAXELS_PER_TIP,
-    tactile_index,
-};
+use crate::driver::{TACTILE_AXES, TACTILE_CHANNELS, TACTILE_MAX, TACTILE_MIN, TACTILE_TIPS, TAXELS_PER_TIP, tactile_index};
 
 /// Taxel positions and outward normals of one tip, in its fingertip frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -51,9 +48,7 @@ impl TaxelLayout {
     pub fn for_tip(tip: &TipGeometry) -> Self {
         let axis = tip.axis();
         let minus_y = -Vector3::y();
-        let pad = (minus_y - axis * axis.dot(&minus_y))
-            .try_normalize(1e-9)
-            .unwrap_or_else(|| axis.cross(&Vector3::x()).normalize());
+        let pad = (minus_y - axis * axis.dot(&minus_y)).try_normalize(1e-9).unwrap_or_else(|| axis.cross(&Vector3::x()).normalize());
         let side = axis.cross(&pad);
         let around = |deg: f64| {
             let (s, c) = deg.to_radians().sin_cos();
@@ -100,15 +95,9 @@ pub(crate) struct TactileModel {
 }
 
 impl TactileModel {
-    pub(crate) fn new(
-        tips: &[TipGeometry; TACTILE_TIPS],
-        params: TactileParams,
-        offset_range: f64,
-        seed: u64,
-    ) -> Self {
+    pub(crate) fn new(tips: &[TipGeometry; TACTILE_TIPS], params: TactileParams, offset_range: f64, seed: u64) -> Self {
         let mut offsets_rng = SplitMix64::new(seed, 1);
-        let offsets =
-            std::array::from_fn(|_| (offset_range * offsets_rng.symmetric()).round() as f32);
+        let offsets = std::array::from_fn(|_| (offset_range * offsets_rng.symmetric()).round() as f32);
         Self {
             layouts: std::array::from_fn(|i| TaxelLayout::for_tip(&tips[i])),
             tip_radius: std::array::from_fn(|i| tips[i].radius),
@@ -119,11 +108,7 @@ impl TactileModel {
     }
 
     /// The noise-free contact signal (counts, before offsets), into `out`.
-    pub(crate) fn signal(
-        &self,
-        contacts: &[TipContact; TACTILE_TIPS],
-        out: &mut [f32; TACTILE_CHANNELS],
-    ) {
+    pub(crate) fn signal(&self, contacts: &[TipContact; TACTILE_TIPS], out: &mut [f32; TACTILE_CHANNELS]) {
         out.fill(0.0);
         for (tip, contact) in contacts.iter().enumerate() {
             if !contact.touching() {
@@ -151,11 +136,7 @@ impl TactileModel {
     }
 
     /// A raw reading: offsets + signal + noise, whole counts, 12-bit clamp.
-    pub(crate) fn read(
-        &mut self,
-        contacts: &[TipContact; TACTILE_TIPS],
-        out: &mut [f32; TACTILE_CHANNELS],
-    ) {
+    pub(crate) fn read(&mut self, contacts: &[TipContact; TACTILE_TIPS], out: &mut [f32; TACTILE_CHANNELS]) {
         self.signal(contacts, out);
         for (v, off) in out.iter_mut().zip(self.offsets.iter()) {
             let noise = self.params.noise * self.noise.triangular();

@@ -21,14 +21,7 @@ fn actuators(pairs: &[(Actuator, f64)]) -> ActuatorVector {
 /// FF, MF and RF all at `J3 = j3`, `J0 = j0`; thumb and J4 at 0.
 fn fingers(j3: f64, j0: f64) -> ActuatorVector {
     use Actuator::*;
-    actuators(&[
-        (FFJ3, j3),
-        (FFJ0, j0),
-        (MFJ3, j3),
-        (MFJ0, j0),
-        (RFJ3, j3),
-        (RFJ0, j0),
-    ])
+    actuators(&[(FFJ3, j3), (FFJ0, j0), (MFJ3, j3), (MFJ0, j0), (RFJ3, j3), (RFJ0, j0)])
 }
 
 /// Only the first finger flexed.
@@ -44,9 +37,7 @@ fn run(w: &mut SimWorld, seconds: f64) {
 }
 
 fn max_tip_magnitude(tactile: &[f32; TACTILE_CHANNELS], tip: usize) -> f32 {
-    (0..17)
-        .map(|k| taxel_magnitude(tactile, tip, k))
-        .fold(0.0, f32::max)
+    (0..17).map(|k| taxel_magnitude(tactile, tip, k)).fold(0.0, f32::max)
 }
 
 #[test]
@@ -67,9 +58,7 @@ fn step_response_has_the_configured_time_constant() {
     }
     // The substep size does not change the response (exact exponential).
     let mut coarse = world();
-    coarse
-        .set_targets(&actuators(&[(Actuator::THJ2, 0.05)]))
-        .unwrap();
+    coarse.set_targets(&actuators(&[(Actuator::THJ2, 0.05)])).unwrap();
     coarse.step(0.05);
     let frac = coarse.actuators()[Actuator::THJ2.index()] / 0.05;
     assert!((frac - 0.632).abs() < 0.01, "{frac}");
@@ -78,11 +67,7 @@ fn step_response_has_the_configured_time_constant() {
 #[test]
 fn velocity_is_capped_at_the_actuator_limits() {
     let mut w = world();
-    let target = actuators(&[
-        (Actuator::FFJ3, 1.5),
-        (Actuator::THJ1, 1.5),
-        (Actuator::RFJ0, 3.0),
-    ]);
+    let target = actuators(&[(Actuator::FFJ3, 1.5), (Actuator::THJ1, 1.5), (Actuator::RFJ0, 3.0)]);
     w.set_targets(&target).unwrap();
     let mut prev = w.actuators();
     for _ in 0..100 {
@@ -108,11 +93,7 @@ fn velocity_is_capped_at_the_actuator_limits() {
 #[test]
 fn targets_are_clamped_and_non_finite_ones_rejected() {
     let mut w = world();
-    let wild = actuators(&[
-        (Actuator::FFJ0, 9.0),
-        (Actuator::FFJ4, -2.0),
-        (Actuator::THJ4, -1.0),
-    ]);
+    let wild = actuators(&[(Actuator::FFJ0, 9.0), (Actuator::FFJ4, -2.0), (Actuator::THJ4, -1.0)]);
     w.set_targets(&wild).unwrap();
     let t = w.targets();
     assert_eq!(t[Actuator::FFJ0.index()], std::f64::consts::PI);
@@ -121,13 +102,7 @@ fn targets_are_clamped_and_non_finite_ones_rejected() {
     let mut bad = fingers(0.5, 0.5);
     bad[Actuator::MFJ3.index()] = f64::NAN;
     let err = w.set_targets(&bad).unwrap_err();
-    assert!(matches!(
-        err,
-        DriverError::NonFiniteTarget {
-            actuator: "MFJ3",
-            ..
-        }
-    ));
+    assert!(matches!(err, DriverError::NonFiniteTarget { actuator: "MFJ3", .. }));
     assert_eq!(w.targets(), t, "a rejected command changes nothing");
     bad[Actuator::MFJ3.index()] = f64::INFINITY;
     assert!(w.set_targets(&bad).is_err());
@@ -171,10 +146,7 @@ fn j0_splits_equally_and_joints_stay_in_limits() {
 #[test]
 fn initial_pose_is_open_or_configured() {
     assert_eq!(world().joints(), [0.0; JOINT_COUNT]);
-    let config = SimConfig {
-        initial_actuators: actuators(&[(Actuator::FFJ0, 1.0), (Actuator::THJ4, 5.0)]),
-        ..SimConfig::default()
-    };
+    let config = SimConfig { initial_actuators: actuators(&[(Actuator::FFJ0, 1.0), (Actuator::THJ4, 5.0)]), ..SimConfig::default() };
     let w = SimWorld::new(config).unwrap();
     let q = w.joints();
     assert_eq!(q[Joint::FFJ1.index()], 0.5);
@@ -200,29 +172,16 @@ fn ball_placement_checked_with_forward_kinematics() {
     // J3 = 0.8, J0 = 1.2: first and middle fingertips on the ball, with the pad.
     w.set_actuators(&fingers(0.8, 1.2)).unwrap();
     let c = *w.contacts();
-    assert!(
-        (c[0].penetration - 0.0020).abs() < 0.0002,
-        "{}",
-        c[0].penetration
-    );
-    assert!(
-        (c[1].penetration - 0.0016).abs() < 0.0002,
-        "{}",
-        c[1].penetration
-    );
+    assert!((c[0].penetration - 0.0020).abs() < 0.0002, "{}", c[0].penetration);
+    assert!((c[1].penetration - 0.0016).abs() < 0.0002, "{}", c[1].penetration);
     assert!(!c[2].touching() && !c[3].touching());
     for tip in &c[..2] {
         assert!(-tip.normal.y > 0.8, "pad faces the ball: {:?}", tip.normal);
     }
     // The thumb reaches it with its pad.
-    w.set_actuators(&actuators(&[(Actuator::THJ5, 0.4), (Actuator::THJ4, 1.1)]))
-        .unwrap();
+    w.set_actuators(&actuators(&[(Actuator::THJ5, 0.4), (Actuator::THJ4, 1.1)])).unwrap();
     let th = w.contacts()[3];
-    assert!(
-        (th.penetration - 0.002).abs() < 0.0003,
-        "{}",
-        th.penetration
-    );
+    assert!((th.penetration - 0.002).abs() < 0.0003, "{}", th.penetration);
     assert!(-th.normal.y > 0.9);
 }
 
@@ -231,8 +190,7 @@ fn at_rest_readings_are_offsets_plus_noise_and_tare_to_zero() {
     let mut w = world();
     let offsets = *w.tactile_offsets();
     assert!(offsets.iter().all(|o| o.abs() <= 60.0 && o.fract() == 0.0));
-    let spread = offsets.iter().cloned().fold(f32::MIN, f32::max)
-        - offsets.iter().cloned().fold(f32::MAX, f32::min);
+    let spread = offsets.iter().cloned().fold(f32::MIN, f32::max) - offsets.iter().cloned().fold(f32::MAX, f32::min);
     assert!(spread > 90.0, "offsets vary per channel: {spread}");
     let mut readings = Vec::new();
     let mut noise_seen = false;
@@ -292,19 +250,12 @@ fn pressing_the_first_finger_grows_its_signal_only() {
             continue;
         }
         touched += 1;
-        assert!(
-            c.penetration > last.0 && peak > last.1,
-            "j0 {j0}: {c:?} {peak}"
-        );
+        assert!(c.penetration > last.0 && peak > last.1, "j0 {j0}: {c:?} {peak}");
         assert!(c.penetration < 0.004, "stays elastic in this sweep");
         // Raw reading carries it too (noise is tiny against it).
         assert!((max_tip_magnitude(&tared, 0) - peak).abs() < 12.0);
         // The signal is the force on the tip: into the tip, along the normal.
-        let k_peak = (0..17)
-            .max_by(|&a, &b| {
-                taxel_magnitude(&signal, 0, a).total_cmp(&taxel_magnitude(&signal, 0, b))
-            })
-            .unwrap();
+        let k_peak = (0..17).max_by(|&a, &b| taxel_magnitude(&signal, 0, a).total_cmp(&taxel_magnitude(&signal, 0, b))).unwrap();
         let i = crate::driver::tactile_index(0, k_peak, 0);
         let v = nalgebra::Vector3::new(signal[i], signal[i + 1], signal[i + 2]).cast::<f64>();
         assert!(v.normalize().dot(&c.normal) < -0.999);
@@ -342,41 +293,25 @@ fn ball_dents_beyond_yield_and_slides_when_pushed_hard() {
     // Back to the 2 mm pose: the dent is still there, so less force.
     w.set_actuators(&first_finger(0.8, 1.2)).unwrap();
     assert!(w.contacts()[0].force < fresh - 0.1, "{fresh}");
-    assert_eq!(
-        (w.ball().centre - rest).norm(),
-        0.0,
-        "one finger never slides it"
-    );
+    assert_eq!((w.ball().centre - rest).norm(), 0.0, "one finger never slides it");
     // Two fingers curled deep together exceed the slip force: the ball moves.
     w.reset_ball();
     w.set_targets(&fingers(0.9, 1.4)).unwrap();
     run(&mut w, 1.0);
     assert!((w.ball().centre - rest).norm() > 0.001);
     // A fixed ball does not.
-    let mut fixed = SimWorld::new(SimConfig {
-        ball_slip_force: f64::INFINITY,
-        ..SimConfig::default()
-    })
-    .unwrap();
+    let mut fixed = SimWorld::new(SimConfig { ball_slip_force: f64::INFINITY, ..SimConfig::default() }).unwrap();
     fixed.set_targets(&fingers(0.9, 1.4)).unwrap();
     run(&mut fixed, 1.0);
     assert_eq!(fixed.ball().centre, rest);
     // No ball: no contact.
-    let mut none = SimWorld::new(SimConfig {
-        ball_enabled: false,
-        ..SimConfig::default()
-    })
-    .unwrap();
+    let mut none = SimWorld::new(SimConfig { ball_enabled: false, ..SimConfig::default() }).unwrap();
     none.set_actuators(&fingers(0.9, 1.4)).unwrap();
     assert!(none.contacts().iter().all(|c| !c.touching()));
 }
 
 fn differing_pixels(a: &CameraFrame, b: &CameraFrame) -> usize {
-    a.rgb
-        .chunks(3)
-        .zip(b.rgb.chunks(3))
-        .filter(|(p, q)| p != q)
-        .count()
+    a.rgb.chunks(3).zip(b.rgb.chunks(3)).filter(|(p, q)| p != q).count()
 }
 
 #[test]
@@ -385,10 +320,7 @@ fn camera_frames_have_the_size_asked_and_follow_the_hand() {
     for view in [CameraView::top(), CameraView::palm(), CameraView::side()] {
         w.set_actuators(&[0.0; ACTUATOR_COUNT]).unwrap();
         let open = w.render(&view, 128, 96).unwrap();
-        assert_eq!(
-            (open.width, open.height, open.rgb.len()),
-            (128, 96, 128 * 96 * 3)
-        );
+        assert_eq!((open.width, open.height, open.rgb.len()), (128, 96, 128 * 96 * 3));
         let bg = view.background;
         let background = open.rgb.chunks(3).filter(|p| *p == bg).count();
         assert!(background > 128 * 96 / 4 && background < 128 * 96 * 9 / 10);
@@ -403,38 +335,18 @@ fn camera_frames_have_the_size_asked_and_follow_the_hand() {
     }
     // The ball is visible: rice-white pixels.
     let f = w.render(&CameraView::top(), 160, 120).unwrap();
-    assert!(
-        f.rgb
-            .chunks(3)
-            .filter(|p| p[0] > 200 && p[1] > 200 && p[2] > 190)
-            .count()
-            > 100
-    );
+    assert!(f.rgb.chunks(3).filter(|p| p[0] > 200 && p[1] > 200 && p[2] > 190).count() > 100);
     for (wd, ht) in [(0, 10), (10, 0), (5000, 10)] {
-        assert!(matches!(
-            w.render(&CameraView::top(), wd, ht),
-            Err(DriverError::InvalidFrameSize { .. })
-        ));
+        assert!(matches!(w.render(&CameraView::top(), wd, ht), Err(DriverError::InvalidFrameSize { .. })));
     }
 }
 
 #[test]
 fn same_seed_same_run_other_seed_other_offsets() {
     let script = |seed: u64| {
-        let mut w = SimWorld::new(SimConfig {
-            seed,
-            ..SimConfig::default()
-        })
-        .unwrap();
+        let mut w = SimWorld::new(SimConfig { seed, ..SimConfig::default() }).unwrap();
         let mut out = Vec::new();
-        for (i, t) in [
-            fingers(0.8, 1.25),
-            first_finger(0.2, 0.3),
-            fingers(0.9, 1.4),
-        ]
-        .iter()
-        .enumerate()
-        {
+        for (i, t) in [fingers(0.8, 1.25), first_finger(0.2, 0.3), fingers(0.9, 1.4)].iter().enumerate() {
             w.set_targets(t).unwrap();
             for _ in 0..30 {
                 w.step(0.01 + 0.001 * i as f64);
@@ -459,23 +371,11 @@ fn config_validation_and_serde() {
     for bad in [
         SimConfig::default().with_time_constant(0.0),
         SimConfig::default().with_time_constant(f64::NAN),
-        SimConfig {
-            ball_radius: -1.0,
-            ..SimConfig::default()
-        },
-        SimConfig {
-            tactile_noise: f64::INFINITY,
-            ..SimConfig::default()
-        },
-        SimConfig {
-            max_substep: 0.0,
-            ..SimConfig::default()
-        },
+        SimConfig { ball_radius: -1.0, ..SimConfig::default() },
+        SimConfig { tactile_noise: f64::INFINITY, ..SimConfig::default() },
+        SimConfig { max_substep: 0.0, ..SimConfig::default() },
     ] {
-        assert!(matches!(
-            SimWorld::new(bad),
-            Err(DriverError::InvalidConfig(_))
-        ));
+        assert!(matches!(SimWorld::new(bad), Err(DriverError::InvalidConfig(_))));
     }
     let c: SimConfig = serde_json::from_str(r#"{"seed": 5, "tactile_noise": 0.0}"#).unwrap();
     assert_eq!(c.seed, 5);
@@ -520,23 +420,13 @@ fn faults_reach_the_caller() {
     world.lock().unwrap().set_tip_status(2, 3);
     assert_eq!(hand.read().unwrap().tip_status, [0, 0, 3, 0]);
     assert!(matches!(
-        Tare::capture(
-            &mut hand,
-            &TareConfig {
-                samples: 3,
-                interval: Duration::ZERO,
-                ..TareConfig::default()
-            }
-        ),
+        Tare::capture(&mut hand, &TareConfig { samples: 3, interval: Duration::ZERO, ..TareConfig::default() }),
         Err(TareError::TipStatus { tip: 2, status: 3 })
     ));
     world.lock().unwrap().set_tip_status(2, 0);
     world.lock().unwrap().set_connected(false);
     assert!(matches!(hand.read(), Err(DriverError::Disconnected { .. })));
-    assert!(matches!(
-        hand.command(&[0.0; ACTUATOR_COUNT]),
-        Err(DriverError::Disconnected { .. })
-    ));
+    assert!(matches!(hand.command(&[0.0; ACTUATOR_COUNT]), Err(DriverError::Disconnected { .. })));
     world.lock().unwrap().set_connected(true);
     assert!(hand.read().is_ok());
     // A thread that panics holding the lock poisons it: an error, not a panic.
@@ -547,40 +437,21 @@ fn faults_reach_the_caller() {
     })
     .join();
     assert!(matches!(hand.read(), Err(DriverError::Internal { .. })));
-    assert!(matches!(
-        hand.command(&[0.0; ACTUATOR_COUNT]),
-        Err(DriverError::Internal { .. })
-    ));
+    assert!(matches!(hand.command(&[0.0; ACTUATOR_COUNT]), Err(DriverError::Internal { .. })));
     let mut camera = hand.camera(CameraView::top());
-    assert!(matches!(
-        camera.capture(8, 8),
-        Err(DriverError::Internal { .. })
-    ));
+    assert!(matches!(camera.capture(8, 8), Err(DriverError::Internal { .. })));
 }
 
 #[test]
 fn tare_capture_through_the_driver() {
     let mut hand = SimHand::new(SimConfig::default()).unwrap();
-    let config = TareConfig {
-        samples: 20,
-        interval: Duration::from_micros(200),
-        ..TareConfig::default()
-    };
+    let config = TareConfig { samples: 20, interval: Duration::from_micros(200), ..TareConfig::default() };
     let tare = Tare::capture(&mut hand, &config).unwrap();
     assert_eq!(tare.samples(), 20);
     let mut t = hand.read().unwrap().tactile;
     tare.apply(&mut t);
     assert!(t.iter().all(|v| v.abs() <= 6.0));
-    assert!(matches!(
-        Tare::capture(
-            &mut hand,
-            &TareConfig {
-                samples: 0,
-                ..config
-            }
-        ),
-        Err(TareError::NoSamples)
-    ));
+    assert!(matches!(Tare::capture(&mut hand, &TareConfig { samples: 0, ..config }), Err(TareError::NoSamples)));
 }
 
 /// Writes PPM images of a few poses to `$SIM_RENDER_DIR` (for eyeballing).
@@ -594,18 +465,11 @@ fn dump_renders() {
     let poses = [
         ("open", [0.0; ACTUATOR_COUNT]),
         ("touch", fingers(0.8, 1.2)),
-        (
-            "thumb",
-            actuators(&[(Actuator::THJ5, 0.4), (Actuator::THJ4, 1.1)]),
-        ),
+        ("thumb", actuators(&[(Actuator::THJ5, 0.4), (Actuator::THJ4, 1.1)])),
     ];
     for (name, a) in poses {
         w.set_actuators(&a).unwrap();
-        for (vname, view) in [
-            ("top", CameraView::top()),
-            ("palm", CameraView::palm()),
-            ("side", CameraView::side()),
-        ] {
+        for (vname, view) in [("top", CameraView::top()), ("palm", CameraView::palm()), ("side", CameraView::side())] {
             let f = w.render(&view, 224, 224).unwrap();
             let mut ppm = format!("P6\n{} {}\n255\n", f.width, f.height).into_bytes();
             ppm.extend_from_slice(&f.rgb);

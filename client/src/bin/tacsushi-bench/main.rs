@@ -39,12 +39,7 @@ struct Cli {
 #[command(next_help_heading = "Connection")]
 struct ConnArgs {
     /// Server URL (http://host:port, or https://host:port with --tls-ca).
-    #[arg(
-        long,
-        global = true,
-        env = "TACSUSHI_SERVER",
-        default_value = "http://127.0.0.1:50051"
-    )]
+    #[arg(long, global = true, env = "TACSUSHI_SERVER", default_value = "http://127.0.0.1:50051")]
     server: String,
 
     /// TLS and bearer token (--tls-ca, --tls-cert, --tls-key, --tls-server-name,
@@ -64,10 +59,7 @@ struct ConnArgs {
 
 impl ConnArgs {
     fn options(&self) -> Result<ConnectOptions, ClientError> {
-        self.security.apply(ConnectOptions {
-            connect_timeout: Duration::from_millis(self.connect_timeout_ms),
-            ..ConnectOptions::default()
-        })
+        self.security.apply(ConnectOptions { connect_timeout: Duration::from_millis(self.connect_timeout_ms), ..ConnectOptions::default() })
     }
 }
 
@@ -88,16 +80,12 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
         )
         .with_writer(std::io::stderr)
         .init();
 
-    let runtime = match tokio::runtime::Builder::new_multi_thread()
-        .enable_all()
-        .build()
-    {
+    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
         Ok(rt) => rt,
         Err(e) => {
             eprintln!("error: cannot start the async runtime: {e}");
@@ -165,12 +153,7 @@ fn report_fatal(url: &str, err: &anyhow::Error, json: bool) {
             "{e}. Is the policy server running? Start it with `make demo` or `tacsushi-server` \
              (or point --server / TACSUSHI_SERVER at it)."
         ),
-        Some(
-            e @ ClientError::Status {
-                code: tonic::Code::Unavailable,
-                ..
-            },
-        ) => format!(
+        Some(e @ ClientError::Status { code: tonic::Code::Unavailable, .. }) => format!(
             "{url} is unavailable ({e}). Is the policy server running? Start it with `make demo` \
              or `tacsushi-server`."
         ),

@@ -7,9 +7,7 @@ use anyhow::Context as _;
 use clap::Args;
 use serde::Serialize;
 use tacsushi_client::proto::{Chunk, FusionKind, ModelSpec, StageDurations};
-use tacsushi_client::{
-    ClientError, ImageFormat, PayloadGenerator, PolicyConnection, SessionEvent, SessionHandle,
-};
+use tacsushi_client::{ClientError, ImageFormat, PayloadGenerator, PolicyConnection, SessionEvent, SessionHandle};
 
 use crate::stats::{RttSummary, StageMedians};
 
@@ -213,11 +211,7 @@ impl PathStats {
 /// Runs the probe; `Ok(false)` when some call failed (the report says which).
 pub async fn run(conn: &PolicyConnection, args: &ProbeArgs) -> anyhow::Result<bool> {
     let spec = conn.spec().await.context("GetSpec failed")?;
-    let format = if args.jpeg {
-        ImageFormat::Jpeg
-    } else {
-        ImageFormat::Raw
-    };
+    let format = if args.jpeg { ImageFormat::Jpeg } else { ImageFormat::Raw };
     let mut payload = PayloadGenerator::new(spec.clone(), args.seed).with_image_format(format);
     if let Some(text) = &args.instruction {
         payload = payload.with_instruction(text.clone());
@@ -227,32 +221,10 @@ pub async fn run(conn: &PolicyConnection, args: &ProbeArgs) -> anyhow::Result<bo
     let mut errors = Vec::new();
     let mut first_chunk = None;
 
-    let window = spec
-        .tactile
-        .as_ref()
-        .map_or(1, |t| t.window.max(1) as usize);
+    let window = spec.tactile.as_ref().map_or(1, |t| t.window.max(1) as usize);
     let n_tactile = args.tactile_samples.unwrap_or(window);
-    let predict = run_predicts(
-        conn,
-        &payload,
-        args.predicts,
-        n_tactile,
-        timeout,
-        clock,
-        &mut first_chunk,
-        &mut errors,
-    )
-    .await;
-    let session = run_session(
-        conn,
-        &payload,
-        args,
-        timeout,
-        clock,
-        &mut first_chunk,
-        &mut errors,
-    )
-    .await;
+    let predict = run_predicts(conn, &payload, args.predicts, n_tactile, timeout, clock, &mut first_chunk, &mut errors).await;
+    let session = run_session(conn, &payload, args, timeout, clock, &mut first_chunk, &mut errors).await;
 
     let report = ProbeReport {
         server: conn.url().to_owned(),
@@ -285,12 +257,7 @@ fn first_rows(path: &'static str, spec: &ModelSpec, chunk: &Chunk) -> FirstChunk
         step_index: chunk.step_index,
         model_hash: chunk.model_hash.clone(),
         actuators: spec.actuators.iter().map(|a| a.name.clone()).collect(),
-        rows: chunk
-            .targets
-            .chunks(dim)
-            .take(3)
-            .map(<[f32]>::to_vec)
-            .collect(),
+        rows: chunk.targets.chunks(dim).take(3).map(<[f32]>::to_vec).collect(),
     }
 }
 
@@ -342,10 +309,7 @@ async fn run_session(
     if args.chunks == 0 {
         return report;
     }
-    let mut session = match conn
-        .open_session(payload.instruction(), payload.actuator_names())
-        .await
-    {
+    let mut session = match conn.open_session(payload.instruction(), payload.actuator_names()).await {
         Ok(s) => s,
         Err(e) => {
             errors.push(format!("session open: {e}"));
@@ -371,16 +335,11 @@ async fn run_session(
         match tokio::time::timeout(timeout, session.chunk(payload.chunk_request(last))).await {
             Err(_elapsed) => {
                 stats.failure(true);
-                errors.push(format!(
-                    "session chunk step {last}: no answer within {timeout:?}"
-                ));
+                errors.push(format!("session chunk step {last}: no answer within {timeout:?}"));
             }
             Ok(Ok(chunk)) if chunk.step_index != last => {
                 stats.failure(false);
-                errors.push(format!(
-                    "session chunk step mismatch: requested step {last}, chunk answers step {}",
-                    chunk.step_index
-                ));
+                errors.push(format!("session chunk step mismatch: requested step {last}, chunk answers step {}", chunk.step_index));
                 break;
             }
             Ok(Ok(chunk)) => {
@@ -410,10 +369,9 @@ async fn run_session(
 fn note_events(events: Vec<SessionEvent>, errors: &mut Vec<String>) {
     for event in events {
         match event {
-            SessionEvent::Error(e) => errors.push(format!(
-                "session: server refused step {} ({}): {}: {}",
-                e.step_index, e.code, e.field, e.message
-            )),
+            SessionEvent::Error(e) => {
+                errors.push(format!("session: server refused step {} ({}): {}: {}", e.step_index, e.code, e.field, e.message))
+            }
             SessionEvent::Chunk(c) => {
                 tracing::debug!(step = c.step_index, "late chunk answer after its timeout");
             }
@@ -425,9 +383,7 @@ async fn close_session(session: SessionHandle, timeout: Duration, errors: &mut V
     match tokio::time::timeout(timeout, session.close()).await {
         Ok(Ok(events)) => note_events(events, errors),
         Ok(Err(e)) => errors.push(format!("session close: {e}")),
-        Err(_) => errors.push(format!(
-            "session close: server did not end the stream within {timeout:?}"
-        )),
+        Err(_) => errors.push(format!("session close: server did not end the stream within {timeout:?}")),
     }
 }
 
@@ -447,25 +403,9 @@ fn spec_report(spec: &ModelSpec) -> SpecReport {
         model_hash: spec.model_hash.clone(),
         horizon: spec.horizon,
         action_dim: spec.action_dim,
-        actuators: spec
-            .actuators
-            .iter()
-            .map(|a| ActuatorReport {
-                name: a.name.clone(),
-                lower: a.lower,
-                upper: a.upper,
-            })
-            .collect(),
+        actuators: spec.actuators.iter().map(|a| ActuatorReport { name: a.name.clone(), lower: a.lower, upper: a.upper }).collect(),
         joint_names: spec.joint_names.clone(),
-        cameras: spec
-            .cameras
-            .iter()
-            .map(|c| CameraReport {
-                name: c.name.clone(),
-                height: c.height,
-                width: c.width,
-            })
-            .collect(),
+        cameras: spec.cameras.iter().map(|c| CameraReport { name: c.name.clone(), height: c.height, width: c.width }).collect(),
         tactile: spec.tactile.as_ref().map(|t| TactileReport {
             tips: t.tips.clone(),
             taxels_per_tip: t.taxels_per_tip,
@@ -487,11 +427,7 @@ fn render_human(r: &ProbeReport) -> String {
     let s = &r.spec;
     // Writing to a String cannot fail.
     let _ = writeln!(out, "server      {}", r.server);
-    let _ = writeln!(
-        out,
-        "model       {} (contract v{})",
-        s.model_id, s.contract_version
-    );
+    let _ = writeln!(out, "model       {} (contract v{})", s.model_id, s.contract_version);
     let _ = writeln!(out, "hash        {}", s.model_hash);
     let _ = writeln!(
         out,
@@ -501,32 +437,12 @@ fn render_human(r: &ProbeReport) -> String {
         s.step_period_s * 1e3,
         s.default_exec_steps
     );
-    let _ = writeln!(
-        out,
-        "fusion      {}, provider {}",
-        s.fusion, s.execution_provider
-    );
-    let acts: Vec<String> = s
-        .actuators
-        .iter()
-        .map(|a| format!("{} [{:.3}, {:.3}]", a.name, a.lower, a.upper))
-        .collect();
+    let _ = writeln!(out, "fusion      {}, provider {}", s.fusion, s.execution_provider);
+    let acts: Vec<String> = s.actuators.iter().map(|a| format!("{} [{:.3}, {:.3}]", a.name, a.lower, a.upper)).collect();
     let _ = writeln!(out, "actuators   {}", acts.join(", "));
     let _ = writeln!(out, "joints      {}", s.joint_names.join(" "));
-    let cams: Vec<String> = s
-        .cameras
-        .iter()
-        .map(|c| format!("{} {}x{}", c.name, c.width, c.height))
-        .collect();
-    let _ = writeln!(
-        out,
-        "cameras     {}",
-        if cams.is_empty() {
-            "(none)".into()
-        } else {
-            cams.join(", ")
-        }
-    );
+    let cams: Vec<String> = s.cameras.iter().map(|c| format!("{} {}x{}", c.name, c.width, c.height)).collect();
+    let _ = writeln!(out, "cameras     {}", if cams.is_empty() { "(none)".into() } else { cams.join(", ") });
     match &s.tactile {
         Some(t) => {
             let _ = writeln!(
@@ -547,20 +463,8 @@ fn render_human(r: &ProbeReport) -> String {
     let _ = writeln!(out, "instruction max {} bytes", s.max_instruction_bytes);
 
     if let Some(fc) = &r.first_chunk {
-        let _ = writeln!(
-            out,
-            "\nfirst chunk ({} path, step {}), first {} rows (rad):",
-            fc.path,
-            fc.step_index,
-            fc.rows.len()
-        );
-        let width = fc
-            .actuators
-            .iter()
-            .map(String::len)
-            .max()
-            .unwrap_or(0)
-            .max(7);
+        let _ = writeln!(out, "\nfirst chunk ({} path, step {}), first {} rows (rad):", fc.path, fc.step_index, fc.rows.len());
+        let width = fc.actuators.iter().map(String::len).max().unwrap_or(0).max(7);
         let _ = write!(out, "{:>5}", "step");
         for name in &fc.actuators {
             let _ = write!(out, " {name:>width$}");
@@ -596,11 +500,7 @@ fn render_human(r: &ProbeReport) -> String {
         "batch"
     );
     for (name, p) in [("predict", &r.predict), ("session", &r.session.path)] {
-        let _ = write!(
-            out,
-            "{:<8} {:>5} {:>4} {:>6} {:>5} |",
-            name, p.calls, p.ok, p.failed, p.deadline_misses
-        );
+        let _ = write!(out, "{:<8} {:>5} {:>4} {:>6} {:>5} |", name, p.calls, p.ok, p.failed, p.deadline_misses);
         match &p.rtt_ms {
             Some(rtt) => {
                 let _ = write!(out, " {:>8.2} {:>8.2} {:>8.2} |", rtt.p50, rtt.p90, rtt.max);
@@ -614,14 +514,7 @@ fn render_human(r: &ProbeReport) -> String {
                 let _ = writeln!(
                     out,
                     "                  {:>6} {:>6} {:>8} {:>7} {:>6} {:>6} {:>7} {:>5}",
-                    t.queue,
-                    t.preprocess,
-                    t.backbone,
-                    t.tactile_encoder,
-                    t.fusion,
-                    t.head,
-                    t.total,
-                    t.batch_size
+                    t.queue, t.preprocess, t.backbone, t.tactile_encoder, t.fusion, t.head, t.total, t.batch_size
                 );
             }
             None => {
@@ -630,11 +523,7 @@ fn render_human(r: &ProbeReport) -> String {
         }
     }
     if let Some(id) = &r.session.session_id {
-        let _ = writeln!(
-            out,
-            "session id  {id}, {} samples sent",
-            r.session.samples_sent
-        );
+        let _ = writeln!(out, "session id  {id}, {} samples sent", r.session.samples_sent);
     }
     let _ = writeln!(out, "result      {}", if r.ok { "ok" } else { "FAILED" });
     out
@@ -652,15 +541,9 @@ mod tests {
             step_index: 0,
             horizon: spec.horizon,
             action_dim: spec.action_dim,
-            targets: (0..spec.horizon * spec.action_dim)
-                .map(|i| i as f32 * 0.01)
-                .collect(),
+            targets: (0..spec.horizon * spec.action_dim).map(|i| i as f32 * 0.01).collect(),
             model_hash: spec.model_hash.clone(),
-            timings: Some(StageDurations {
-                total_us: 1234,
-                batch_size: 1,
-                ..Default::default()
-            }),
+            timings: Some(StageDurations { total_us: 1234, batch_size: 1, ..Default::default() }),
         };
         let mut stats = PathStats::default();
         stats.success(Duration::from_millis(3), &chunk);

@@ -29,11 +29,7 @@ impl RttSummary {
     pub fn of(samples: &[Duration]) -> Option<Self> {
         let mut ms: Vec<f64> = samples.iter().map(|d| d.as_secs_f64() * 1e3).collect();
         ms.sort_by(f64::total_cmp);
-        Some(RttSummary {
-            p50: percentile(&ms, 0.5)?,
-            p90: percentile(&ms, 0.9)?,
-            max: *ms.last()?,
-        })
+        Some(RttSummary { p50: percentile(&ms, 0.5)?, p90: percentile(&ms, 0.9)?, max: *ms.last()? })
     }
 }
 
@@ -57,10 +53,7 @@ mod tests {
 
     #[test]
     fn rtt_summary() {
-        let d: Vec<Duration> = [3, 1, 2]
-            .iter()
-            .map(|&ms| Duration::from_millis(ms))
-            .collect();
+        let d: Vec<Duration> = [3, 1, 2].iter().map(|&ms| Duration::from_millis(ms)).collect();
         let s = RttSummary::of(&d).unwrap();
         assert_eq!((s.p50, s.max), (2.0, 3.0));
         assert!(RttSummary::of(&[]).is_none());

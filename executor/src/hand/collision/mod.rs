@@ -96,11 +96,7 @@ impl CollisionModel {
         let prims = Primitives::new(&kinematics);
         let world = prims.place(&kinematics.forward(&[0.0; Joint::ALL.len()]));
         let table = PairTable::new(&prims, &world);
-        Self {
-            kinematics,
-            prims,
-            table,
-        }
+        Self { kinematics, prims, table }
     }
 
     /// The kinematics the model uses (for callers that also want frames).
@@ -116,11 +112,7 @@ impl CollisionModel {
 
     /// Checks one joint configuration (observation order). A pair collides
     /// when its signed distance is below `margin` (m).
-    pub fn check(
-        &self,
-        joints: &JointVector,
-        margin: f64,
-    ) -> Result<CollisionReport, CollisionError> {
+    pub fn check(&self, joints: &JointVector, margin: f64) -> Result<CollisionReport, CollisionError> {
         validate_margin(margin)?;
         validate_joints(joints)?;
         let world = self.prims.place(&self.kinematics.forward(joints));
@@ -129,11 +121,7 @@ impl CollisionModel {
 
     /// Checks an actuator configuration (hand order) at both ends of every
     /// finger's J1/J2 split: equal and middle-first.
-    pub fn check_actuators(
-        &self,
-        actuators: &ActuatorVector,
-        margin: f64,
-    ) -> Result<SplitReport, CollisionError> {
+    pub fn check_actuators(&self, actuators: &ActuatorVector, margin: f64) -> Result<SplitReport, CollisionError> {
         validate_margin(margin)?;
         validate_actuators(actuators)?;
         let margin = to_mm(margin);
@@ -144,30 +132,19 @@ impl CollisionModel {
         let equal = sweep::sweep(&self.table, &world, margin);
         // The two ends coincide when every J0 is 0.
         if q_equal == q_middle {
-            return Ok(SplitReport {
-                middle_first: equal.clone(),
-                equal,
-            });
+            return Ok(SplitReport { middle_first: equal.clone(), equal });
         }
-        self.kinematics
-            .update(&mut pose, &q_middle, &COUPLED_JOINTS);
+        self.kinematics.update(&mut pose, &q_middle, &COUPLED_JOINTS);
         self.prims.replace_split_dependent(&mut world, &pose);
         let middle_first = sweep::sweep(&self.table, &world, margin);
-        Ok(SplitReport {
-            equal,
-            middle_first,
-        })
+        Ok(SplitReport { equal, middle_first })
     }
 
     /// True when either end of the J1/J2 split has a pair closer than
     /// `margin` (m). Same answer as `check_actuators(..)?.collides()`, but
     /// stops at the first such pair and never computes the minimum, so a
     /// free configuration costs only culling tests: the guard's per-step query.
-    pub fn collides_actuators(
-        &self,
-        actuators: &ActuatorVector,
-        margin: f64,
-    ) -> Result<bool, CollisionError> {
+    pub fn collides_actuators(&self, actuators: &ActuatorVector, margin: f64) -> Result<bool, CollisionError> {
         validate_margin(margin)?;
         validate_actuators(actuators)?;
         let margin = to_mm(margin);
@@ -181,20 +158,14 @@ impl CollisionModel {
         if q_middle == q_equal {
             return Ok(false);
         }
-        self.kinematics
-            .update(&mut pose, &q_middle, &COUPLED_JOINTS);
+        self.kinematics.update(&mut pose, &q_middle, &COUPLED_JOINTS);
         self.prims.replace_split_dependent(&mut world, &pose);
         Ok(sweep::any_closer_than(&self.table, &world, margin))
     }
 
     /// Signed distance between two bodies, no culling (for tests and tools).
     /// Returns `None` for a skipped pair.
-    pub fn distance_between(
-        &self,
-        joints: &JointVector,
-        a: LinkName,
-        b: LinkName,
-    ) -> Result<Option<f64>, CollisionError> {
+    pub fn distance_between(&self, joints: &JointVector, a: LinkName, b: LinkName) -> Result<Option<f64>, CollisionError> {
         validate_joints(joints)?;
         if LinkName::is_skipped_pair(a, b) {
             return Ok(None);
@@ -209,11 +180,7 @@ fn to_mm(margin_m: f64) -> f32 {
 }
 
 fn validate_margin(margin: f64) -> Result<(), CollisionError> {
-    if margin.is_finite() && margin >= 0.0 {
-        Ok(())
-    } else {
-        Err(CollisionError::InvalidMargin(margin))
-    }
+    if margin.is_finite() && margin >= 0.0 { Ok(()) } else { Err(CollisionError::InvalidMargin(margin)) }
 }
 
 fn validate_actuators(actuators: &ActuatorVector) -> Result<(), CollisionError> {

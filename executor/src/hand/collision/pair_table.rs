@@ -47,9 +47,7 @@ type PairsAtZero = Vec<(f32, LinkName, LinkName)>;
 
 /// 0 for the palm, 1.. for the digits in [`Finger::ALL`] order.
 fn digit_key(link: LinkName) -> usize {
-    link.info().digit.map_or(0, |d| {
-        1 + Finger::ALL.iter().position(|&f| f == d).unwrap_or(0)
-    })
+    link.info().digit.map_or(0, |d| 1 + Finger::ALL.iter().position(|&f| f == d).unwrap_or(0))
 }
 
 /// Exact link-pair distance (mm): minimum over primitive pairs, no pruning.
@@ -75,16 +73,9 @@ impl PairTable {
                 if LinkName::is_skipped_pair(a, b) {
                     continue;
                 }
-                let (a, b) = if digit_key(a) <= digit_key(b) {
-                    (a, b)
-                } else {
-                    (b, a)
-                };
+                let (a, b) = if digit_key(a) <= digit_key(b) { (a, b) } else { (b, a) };
                 let d = link_distance(prims, world_at_zero, a, b);
-                by_digits
-                    .entry((digit_key(a), digit_key(b)))
-                    .or_default()
-                    .push((d, a, b));
+                by_digits.entry((digit_key(a), digit_key(b))).or_default().push((d, a, b));
             }
         }
         let mut groups: Vec<((usize, usize), PairsAtZero)> = by_digits.into_iter().collect();
@@ -95,11 +86,7 @@ impl PairTable {
             let first = |g: &PairsAtZero| g.first().map_or(f32::INFINITY, |p| p.0);
             first(&x.1).total_cmp(&first(&y.1))
         });
-        let mut table = PairTable {
-            pairs: Vec::new(),
-            entries: Vec::new(),
-            blocks: Vec::new(),
-        };
+        let mut table = PairTable { pairs: Vec::new(), entries: Vec::new(), blocks: Vec::new() };
         for ((da, db), pairs) in groups {
             let start = table.entries.len();
             let (mut a_links, mut b_links) = (0u32, 0u32);
@@ -113,21 +100,11 @@ impl PairTable {
                 let (b0, b1) = prims.link_range[b as usize];
                 for i in a0..a1 {
                     for j in b0..b1 {
-                        table.entries.push(Entry {
-                            i: i as u8,
-                            j: j as u8,
-                            pair,
-                        });
+                        table.entries.push(Entry { i: i as u8, j: j as u8, pair });
                     }
                 }
             }
-            table.blocks.push(Block {
-                a_links,
-                b_links,
-                within_digit: da == db,
-                start,
-                end: table.entries.len(),
-            });
+            table.blocks.push(Block { a_links, b_links, within_digit: da == db, start, end: table.entries.len() });
         }
         table
     }

@@ -78,9 +78,7 @@ pub(super) struct WorldPrimitive {
 
 const IDENTITY: Isometry3<f32> = Isometry3 {
     rotation: UnitQuaternion::new_unchecked(Quaternion::new(1.0, 0.0, 0.0, 0.0)),
-    translation: Translation3 {
-        vector: Vector3::new(0.0, 0.0, 0.0),
-    },
+    translation: Translation3 { vector: Vector3::new(0.0, 0.0, 0.0) },
 };
 
 impl WorldPrimitive {
@@ -100,22 +98,15 @@ impl WorldPrimitive {
     /// `-inf` (a collision): fail safe, never fail open.
     pub fn distance(&self, other: &WorldPrimitive) -> f32 {
         let core = match (&self.core, &other.core) {
-            (WorldCore::Point(p), WorldCore::Point(q)) => {
-                (p.translation.vector - q.translation.vector).norm()
-            }
-            (WorldCore::Point(p), WorldCore::Segment(seg))
-            | (WorldCore::Segment(seg), WorldCore::Point(p)) => {
+            (WorldCore::Point(p), WorldCore::Point(q)) => (p.translation.vector - q.translation.vector).norm(),
+            (WorldCore::Point(p), WorldCore::Segment(seg)) | (WorldCore::Segment(seg), WorldCore::Point(p)) => {
                 seg.distance_to_local_point(&Point3::from(p.translation.vector), true)
             }
             (WorldCore::Segment(s1), WorldCore::Segment(s2)) => {
-                let (l1, l2) = closest_points_segment_segment_with_locations_nD(
-                    (&s1.a, &s1.b),
-                    (&s2.a, &s2.b),
-                );
+                let (l1, l2) = closest_points_segment_segment_with_locations_nD((&s1.a, &s1.b), (&s2.a, &s2.b));
                 (s1.point_at(&l1) - s2.point_at(&l2)).norm()
             }
-            (WorldCore::Point(p), WorldCore::Cuboid(iso, cuboid))
-            | (WorldCore::Cuboid(iso, cuboid), WorldCore::Point(p)) => {
+            (WorldCore::Point(p), WorldCore::Cuboid(iso, cuboid)) | (WorldCore::Cuboid(iso, cuboid), WorldCore::Point(p)) => {
                 let local = iso.inverse_transform_point(&Point3::from(p.translation.vector));
                 cuboid.distance_to_local_point(&local, true)
             }
@@ -130,11 +121,7 @@ impl WorldPrimitive {
         };
         let signed = core - self.radius - other.radius;
         // A NaN would compare as "not closer" everywhere: fail safe instead.
-        if signed.is_nan() {
-            f32::NEG_INFINITY
-        } else {
-            signed
-        }
+        if signed.is_nan() { f32::NEG_INFINITY } else { signed }
     }
 }
 
@@ -155,12 +142,7 @@ pub(super) fn fmin(a: f32, b: f32) -> f32 {
 /// Squared Euclidean gap between two AABBs, a lower bound on the squared
 /// distance between anything inside them; `None` when they overlap (then
 /// there is no bound: the shapes may penetrate).
-pub(super) fn aabb_gap_squared(
-    a_lo: &[f32; 3],
-    a_hi: &[f32; 3],
-    b_lo: &[f32; 3],
-    b_hi: &[f32; 3],
-) -> Option<f32> {
+pub(super) fn aabb_gap_squared(a_lo: &[f32; 3], a_hi: &[f32; 3], b_lo: &[f32; 3], b_hi: &[f32; 3]) -> Option<f32> {
     let mut sq = 0.0f32;
     for k in 0..3 {
         let g = fmax(fmax(b_lo[k] - a_hi[k], a_lo[k] - b_hi[k]), 0.0);
@@ -192,11 +174,7 @@ pub(super) struct Primitives {
 
 impl Primitives {
     pub fn new(kinematics: &Kinematics) -> Self {
-        let mut local = [LocalPrimitive {
-            link: 0,
-            core: LocalCore::Point(Point3::origin()),
-            radius_mm: 0.0,
-        }; PRIMITIVE_COUNT];
+        let mut local = [LocalPrimitive { link: 0, core: LocalCore::Point(Point3::origin()), radius_mm: 0.0 }; PRIMITIVE_COUNT];
         let mut link_range = [(0, 0); LINK_COUNT];
         let mut n = 0;
         for (link, row) in LINK_TABLE.iter().enumerate() {
@@ -205,31 +183,16 @@ impl Primitives {
                 let v = |p: &[f64; 3]| Point3::new(p[0], p[1], p[2]);
                 let (core, radius) = match prim {
                     Primitive::Sphere { center, radius } => (LocalCore::Point(v(center)), *radius),
-                    Primitive::Capsule { a, b, radius } => {
-                        (LocalCore::Segment(v(a), v(b)), *radius)
-                    }
-                    Primitive::Box { center, size } => (
-                        LocalCore::Cuboid(v(center), Vector3::new(size[0], size[1], size[2]) * 0.5),
-                        0.0,
-                    ),
+                    Primitive::Capsule { a, b, radius } => (LocalCore::Segment(v(a), v(b)), *radius),
+                    Primitive::Box { center, size } => (LocalCore::Cuboid(v(center), Vector3::new(size[0], size[1], size[2]) * 0.5), 0.0),
                 };
-                local[n] = LocalPrimitive {
-                    link,
-                    core,
-                    radius_mm: (radius * MM_PER_M) as f32,
-                };
+                local[n] = LocalPrimitive { link, core, radius_mm: (radius * MM_PER_M) as f32 };
                 n += 1;
             }
             link_range[link] = (start, n);
         }
-        let split_dependent =
-            local.map(|p| kinematics.depends_on(LINK_TABLE[p.link].frame, &COUPLED_JOINTS));
-        let mut table = Self {
-            local,
-            link_range,
-            fixed: [None; PRIMITIVE_COUNT],
-            split_dependent,
-        };
+        let split_dependent = local.map(|p| kinematics.depends_on(LINK_TABLE[p.link].frame, &COUPLED_JOINTS));
+        let mut table = Self { local, link_range, fixed: [None; PRIMITIVE_COUNT], split_dependent };
         let world = table.place(&kinematics.forward(&[0.0; 16]));
         for (k, prim) in table.local.iter().enumerate() {
             if LINK_TABLE[prim.link].frame == Frame::Palm {
@@ -245,11 +208,7 @@ impl Primitives {
             Some(placed) => placed,
             None => self.place_one(k, pose),
         });
-        let mut world = World {
-            prims,
-            link_lo: [[0.0; 3]; LINK_COUNT],
-            link_hi: [[0.0; 3]; LINK_COUNT],
-        };
+        let mut world = World { prims, link_lo: [[0.0; 3]; LINK_COUNT], link_hi: [[0.0; 3]; LINK_COUNT] };
         for link in 0..LINK_COUNT {
             self.update_link_aabb(&mut world, link);
         }

@@ -45,11 +45,7 @@ pub(super) fn sweep(table: &PairTable, world: &World, margin: f32) -> CollisionR
             return;
         };
         if pair_min < margin {
-            colliding.push(PairDistance {
-                a,
-                b,
-                distance: metres(pair_min),
-            });
+            colliding.push(PairDistance { a, b, distance: metres(pair_min) });
         }
         if pair_min < *best {
             *best = pair_min;
@@ -62,10 +58,7 @@ pub(super) fn sweep(table: &PairTable, world: &World, margin: f32) -> CollisionR
         if !block.within_digit {
             let (a_lo, a_hi) = union(world, block.a_links);
             let (b_lo, b_hi) = union(world, block.b_links);
-            if beyond(
-                aabb_gap_squared(&a_lo, &a_hi, &b_lo, &b_hi),
-                fmax(best, margin),
-            ) {
+            if beyond(aabb_gap_squared(&a_lo, &a_hi, &b_lo, &b_hi), fmax(best, margin)) {
                 continue;
             }
         }
@@ -76,25 +69,15 @@ pub(super) fn sweep(table: &PairTable, world: &World, margin: f32) -> CollisionR
                 current = pair;
                 pair_min = f32::INFINITY;
             }
-            let (a, b) = (
-                &world.prims[usize::from(entry.i)],
-                &world.prims[usize::from(entry.j)],
-            );
-            if beyond(
-                aabb_gap_squared(&a.lo, &a.hi, &b.lo, &b.hi),
-                fmin(fmax(best, margin), pair_min),
-            ) {
+            let (a, b) = (&world.prims[usize::from(entry.i)], &world.prims[usize::from(entry.j)]);
+            if beyond(aabb_gap_squared(&a.lo, &a.hi, &b.lo, &b.hi), fmin(fmax(best, margin), pair_min)) {
                 continue;
             }
             pair_min = fmin(pair_min, a.distance(b));
         }
     }
     finish(current, pair_min, &mut best);
-    CollisionReport {
-        min_distance: metres(best),
-        closest_pair: best_pair,
-        colliding_pairs: colliding,
-    }
+    CollisionReport { min_distance: metres(best), closest_pair: best_pair, colliding_pairs: colliding }
 }
 
 /// True as soon as any checked pair is closer than `margin` (mm). Cheaper
@@ -110,10 +93,7 @@ pub(super) fn any_closer_than(table: &PairTable, world: &World, margin: f32) -> 
             }
         }
         for entry in &table.entries[block.start..block.end] {
-            let (a, b) = (
-                &world.prims[usize::from(entry.i)],
-                &world.prims[usize::from(entry.j)],
-            );
+            let (a, b) = (&world.prims[usize::from(entry.i)], &world.prims[usize::from(entry.j)]);
             if beyond(aabb_gap_squared(&a.lo, &a.hi, &b.lo, &b.hi), margin) {
                 continue;
             }

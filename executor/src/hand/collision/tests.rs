@@ -14,11 +14,7 @@ use crate::hand::joints::JOINT_COUNT;
 /// The model's primitives as full parry shapes (`Capsule`, `Ball`, `Cuboid`)
 /// in the palm frame, every length multiplied by `scale`, for cross-checking
 /// the core decomposition against parry's own shapes in tests.
-fn full_shapes(
-    model: &CollisionModel,
-    joints: &JointVector,
-    scale: f64,
-) -> Vec<(usize, Isometry3<f32>, Box<dyn Shape>)> {
+fn full_shapes(model: &CollisionModel, joints: &JointVector, scale: f64) -> Vec<(usize, Isometry3<f32>, Box<dyn Shape>)> {
     let pose = model.kinematics.forward(joints);
     let s = |p: &Point3<f64>| {
         let p = p * scale;
@@ -36,22 +32,13 @@ fn full_shapes(
             let (local, shape): (Isometry3<f32>, Box<dyn Shape>) = match prim.core {
                 LocalCore::Point(c) => {
                     let c = s(&c);
-                    (
-                        Isometry3::translation(c.x, c.y, c.z),
-                        Box::new(Ball::new(r)),
-                    )
+                    (Isometry3::translation(c.x, c.y, c.z), Box::new(Ball::new(r)))
                 }
-                LocalCore::Segment(a, b) => (
-                    Isometry3::identity(),
-                    Box::new(Capsule::new(s(&a), s(&b), r)),
-                ),
+                LocalCore::Segment(a, b) => (Isometry3::identity(), Box::new(Capsule::new(s(&a), s(&b), r))),
                 LocalCore::Cuboid(c, h) => {
                     let c = s(&c);
                     let h = (h * scale).cast::<f32>();
-                    (
-                        Isometry3::translation(c.x, c.y, c.z),
-                        Box::new(Cuboid::new(h)),
-                    )
+                    (Isometry3::translation(c.x, c.y, c.z), Box::new(Cuboid::new(h)))
                 }
             };
             (prim.link, iso * local, shape)
@@ -73,17 +60,11 @@ fn q_from(pairs: &[(Joint, f64)]) -> JointVector {
 }
 
 fn dist(model: &CollisionModel, q: &JointVector, a: L, b: L) -> f64 {
-    model
-        .distance_between(q, a, b)
-        .expect("finite")
-        .expect("checked pair")
+    model.distance_between(q, a, b).expect("finite").expect("checked pair")
 }
 
 fn has_pair(report: &CollisionReport, a: L, b: L) -> bool {
-    report
-        .colliding_pairs
-        .iter()
-        .any(|p| (p.a == a && p.b == b) || (p.a == b && p.b == a))
+    report.colliding_pairs.iter().any(|p| (p.a == a && p.b == b) || (p.a == b && p.b == a))
 }
 
 #[test]
@@ -108,10 +89,7 @@ fn zero_pose_is_free() {
 #[test]
 fn zero_pose_neighbour_clearances() {
     let model = CollisionModel::new();
-    for (a, b) in [
-        (L::FfProximal, L::MfProximal),
-        (L::MfProximal, L::RfProximal),
-    ] {
+    for (a, b) in [(L::FfProximal, L::MfProximal), (L::MfProximal, L::RfProximal)] {
         let d = dist(&model, &ZERO, a, b);
         assert!((d - 0.0040).abs() < 1e-4, "{a}-{b}: {d}");
     }
@@ -123,10 +101,7 @@ fn zero_pose_neighbour_clearances() {
     let report = model.check(&ZERO, MARGIN).expect("valid");
     assert!((report.min_distance - 0.0028).abs() < 1e-4, "{report:?}");
     let (a, b) = report.closest_pair;
-    assert!(matches!(
-        (a, b),
-        (L::FfDistal, L::MfDistal) | (L::MfDistal, L::RfDistal)
-    ));
+    assert!(matches!((a, b), (L::FfDistal, L::MfDistal) | (L::MfDistal, L::RfDistal)));
 }
 
 /// Doc sanity: FFJ4 = +20 deg with the rest at 0 hits the middle finger.
@@ -136,10 +111,7 @@ fn ffj4_20_degrees_hits_middle_finger() {
     let q = q_from(&[(Joint::FFJ4, 20f64.to_radians())]);
     let report = model.check(&q, 0.0).expect("valid");
     assert!(report.collides());
-    assert!(
-        has_pair(&report, L::FfProximal, L::MfProximal),
-        "{report:?}"
-    );
+    assert!(has_pair(&report, L::FfProximal, L::MfProximal), "{report:?}");
     assert!(report.colliding_pairs.iter().all(|p| p.distance < 0.0));
     let (a, b) = report.closest_pair;
     let names = [a.name(), b.name()];
@@ -155,21 +127,10 @@ fn ffj4_20_degrees_hits_middle_finger() {
 #[test]
 fn thumb_reaches_palm() {
     let model = CollisionModel::new();
-    let q = q_from(&[
-        (Joint::THJ5, 0.7),
-        (Joint::THJ4, 1.2),
-        (Joint::THJ2, 0.6),
-        (Joint::THJ1, 1.5),
-    ]);
+    let q = q_from(&[(Joint::THJ5, 0.7), (Joint::THJ4, 1.2), (Joint::THJ2, 0.6), (Joint::THJ1, 1.5)]);
     let report = model.check(&q, MARGIN).expect("valid");
     assert!(has_pair(&report, L::Palm, L::ThDistal), "{report:?}");
-    assert!(
-        report
-            .colliding_pairs
-            .iter()
-            .all(|p| p.a == L::Palm || p.b == L::Palm),
-        "{report:?}"
-    );
+    assert!(report.colliding_pairs.iter().all(|p| p.a == L::Palm || p.b == L::Palm), "{report:?}");
     assert!(report.min_distance < 0.0);
     assert!(report.closest_pair == (L::Palm, L::ThDistal));
 }
@@ -180,12 +141,7 @@ fn thumb_reaches_palm() {
 #[test]
 fn thumb_reaches_first_finger() {
     let model = CollisionModel::new();
-    let q = q_from(&[
-        (Joint::THJ5, -0.17),
-        (Joint::THJ4, 0.0),
-        (Joint::THJ2, 0.69),
-        (Joint::THJ1, 1.0),
-    ]);
+    let q = q_from(&[(Joint::THJ5, -0.17), (Joint::THJ4, 0.0), (Joint::THJ2, 0.69), (Joint::THJ1, 1.0)]);
     let report = model.check(&q, MARGIN).expect("valid");
     assert!(has_pair(&report, L::FfProximal, L::ThDistal), "{report:?}");
 }
@@ -195,12 +151,7 @@ fn thumb_reaches_first_finger() {
 /// with clamping); for a segment core, the distance from its point at
 /// parameter s is convex in s, so a ternary search over s converges to
 /// the exact minimum.
-fn oracle_core_distance(
-    a: &LocalCore,
-    fa: &Isometry3<f64>,
-    b: &LocalCore,
-    fb: &Isometry3<f64>,
-) -> f64 {
+fn oracle_core_distance(a: &LocalCore, fa: &Isometry3<f64>, b: &LocalCore, fb: &Isometry3<f64>) -> f64 {
     fn point_to(p: &Point3<f64>, core: &LocalCore, f: &Isometry3<f64>) -> f64 {
         let local = f.inverse_transform_point(p);
         match core {
@@ -212,12 +163,7 @@ fn oracle_core_distance(
             }
             LocalCore::Cuboid(c, h) => {
                 let r = local - c;
-                Vector3::new(
-                    (r.x.abs() - h.x).max(0.0),
-                    (r.y.abs() - h.y).max(0.0),
-                    (r.z.abs() - h.z).max(0.0),
-                )
-                .norm()
+                Vector3::new((r.x.abs() - h.x).max(0.0), (r.y.abs() - h.y).max(0.0), (r.z.abs() - h.z).max(0.0)).norm()
             }
         }
     }
@@ -276,10 +222,7 @@ fn agrees_with_independent_oracle() {
                 }
             }
             let got = dist(&model, q, a, b);
-            assert!(
-                (got - want).abs() < 1e-6,
-                "{a}-{b}: got {got}, oracle {want}, q {q:?}"
-            );
+            assert!((got - want).abs() < 1e-6, "{a}-{b}: got {got}, oracle {want}, q {q:?}");
         }
     }
 }
@@ -310,10 +253,7 @@ fn agrees_with_parry_full_shapes() {
             let got = dist(&model, q, a, b);
             if want > 1e-4 {
                 let tolerance = 1e-7 + 2e-3 * want;
-                assert!(
-                    (got - want).abs() < tolerance,
-                    "{a}-{b}: core {got} vs parry {want}"
-                );
+                assert!((got - want).abs() < tolerance, "{a}-{b}: core {got} vs parry {want}");
                 compared += 1;
             } else {
                 // parry reports 0 for any overlap; ours is signed.
@@ -331,11 +271,8 @@ fn sweep_matches_exhaustive() {
     let model = CollisionModel::new();
     for (k, q) in spread_poses(300, 0.754_877, 0.569_840).iter().enumerate() {
         let world = model.prims.place(&model.kinematics.forward(q));
-        let all: Vec<((L, L), f64)> = model
-            .checked_pairs()
-            .iter()
-            .map(|&(a, b)| ((a, b), metres(link_distance(&model.prims, &world, a, b))))
-            .collect();
+        let all: Vec<((L, L), f64)> =
+            model.checked_pairs().iter().map(|&(a, b)| ((a, b), metres(link_distance(&model.prims, &world, a, b)))).collect();
         let min = all.iter().map(|p| p.1).fold(f64::INFINITY, f64::min);
         for margin in [0.0, MARGIN, 0.005] {
             let report = model.check(q, margin).expect("valid");
@@ -365,8 +302,7 @@ fn both_split_ends_are_evaluated() {
     assert!(!report.equal.collides(), "{report:?}");
     assert!(report.middle_first.collides(), "{report:?}");
     assert!(
-        has_pair(&report.middle_first, L::FfDistal, L::MfDistal)
-            || has_pair(&report.middle_first, L::FfDistal, L::MfMiddle),
+        has_pair(&report.middle_first, L::FfDistal, L::MfDistal) || has_pair(&report.middle_first, L::FfDistal, L::MfMiddle),
         "{report:?}"
     );
     assert!(report.collides());
@@ -385,23 +321,11 @@ fn both_split_ends_are_evaluated() {
 fn rejects_non_finite_input_and_bad_margin() {
     let model = CollisionModel::new();
     let q = q_from(&[(Joint::MFJ3, f64::NAN)]);
-    assert!(matches!(
-        model.check(&q, MARGIN),
-        Err(CollisionError::NonFiniteJoint {
-            joint: Joint::MFJ3,
-            ..
-        })
-    ));
-    assert_eq!(
-        model.check(&ZERO, -0.001),
-        Err(CollisionError::InvalidMargin(-0.001))
-    );
+    assert!(matches!(model.check(&q, MARGIN), Err(CollisionError::NonFiniteJoint { joint: Joint::MFJ3, .. })));
+    assert_eq!(model.check(&ZERO, -0.001), Err(CollisionError::InvalidMargin(-0.001)));
     let mut act = [0.0; ACTUATOR_COUNT];
     act[3] = f64::INFINITY;
-    assert!(matches!(
-        model.check_actuators(&act, MARGIN),
-        Err(CollisionError::NonFiniteActuator { index: 3, .. })
-    ));
+    assert!(matches!(model.check_actuators(&act, MARGIN), Err(CollisionError::NonFiniteActuator { index: 3, .. })));
 }
 
 /// The shared-frame evaluation of the second split equals two full checks.
@@ -412,9 +336,7 @@ fn split_sharing_matches_full_checks() {
         let act = joints_to_actuators(q);
         let report = model.check_actuators(&act, MARGIN).expect("valid");
         for policy in SplitPolicy::BOTH {
-            let direct = model
-                .check(&actuators_to_joints(&act, policy), MARGIN)
-                .expect("valid");
+            let direct = model.check(&actuators_to_joints(&act, policy), MARGIN).expect("valid");
             assert_eq!(report.get(policy), &direct, "pose {k} {}", policy.name());
         }
     }
@@ -429,10 +351,7 @@ fn collides_actuators_matches_check_actuators() {
     for q in spread_poses(300, 0.447_213, 0.316_227) {
         let act = joints_to_actuators(&q);
         for margin in [0.0, MARGIN, 0.004] {
-            let full = model
-                .check_actuators(&act, margin)
-                .expect("valid")
-                .collides();
+            let full = model.check_actuators(&act, margin).expect("valid").collides();
             let fast = model.collides_actuators(&act, margin).expect("valid");
             disagreements += usize::from(full != fast);
             collided += usize::from(full);
