@@ -17,32 +17,21 @@ ROBOTS=${ROBOTS:-8,16}
 ROBOT_DURATION=${ROBOT_DURATION:-20s}
 BATCHES=${BATCHES:-1 8}
 OUT=out/fleet
-BIN=target/release
 mkdir -p "$OUT"
-[[ -d $MODEL ]] || { echo "bench-fleet: no model package at $MODEL (run scripts/setup.sh --small)" >&2; exit 2; }
-for b in tacsushi-server tacsushi-bench; do
-  [[ -x $BIN/$b ]] || { echo "bench-fleet: $BIN/$b missing (cargo build --release -p tacsushi-server -p tacsushi-client)" >&2; exit 2; }
-done
-
-free_port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
+source scripts/lib/bench.sh
+need_model "$MODEL"
+need_bins tacsushi-server tacsushi-bench
 
 for mb in $BATCHES; do
-  port=$(free_port)
-  log=$OUT/server-batch$mb.log
-  echo "== server --max-batch $mb on 127.0.0.1:$port ($MODEL), log $log" >&2
-  "$BIN/tacsushi-server" --listen "127.0.0.1:$port" --model-dir "$MODEL" --max-batch "$mb" \
-    --metrics-listen off 2>"$log" &
-  pid=$!
-  trap 'kill $pid 2>/dev/null || true' EXIT
-  url=http://127.0.0.1:$port
+  start_server "$OUT/server-batch$mb.log" --model-dir "$MODEL" --max-batch "$mb" --metrics-listen off
+  echo "== server --max-batch $mb at $SERVER_URL ($MODEL), log $OUT/server-batch$mb.log" >&2
   echo "== concurrency $LEVELS" >&2
-  "$BIN/tacsushi-bench" --server "$url" --wait-ready 120 concurrency --levels "$LEVELS" \
+  "$BIN/tacsushi-bench" --server "$SERVER_URL" --wait-ready 120 concurrency --levels "$LEVELS" \
     --timeout 10s --quiet --json --plot "$OUT/concurrency-batch$mb.svg" > "$OUT/concurrency-batch$mb.json" || true
   echo "== robots $ROBOTS (async, $ROBOT_DURATION each)" >&2
-  "$BIN/tacsushi-bench" --server "$url" robot --robots "$ROBOTS" --duration "$ROBOT_DURATION" \
+  "$BIN/tacsushi-bench" --server "$SERVER_URL" robot --robots "$ROBOTS" --duration "$ROBOT_DURATION" \
     --timeout 10s --quiet --json > "$OUT/robot-batch$mb.json" || true
-  kill "$pid"; wait "$pid" 2>/dev/null || true
-  trap - EXIT
+  stop_server
 done
 
 python3 - "$OUT" $BATCHES <<'PY'

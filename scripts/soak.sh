@@ -15,20 +15,16 @@ MODEL=${1:-models/generated/small}
 DURATION=${2:-600s}
 ROBOTS=${3:-8}
 OUT=out/soak
-BIN=target/release
 mkdir -p "$OUT"
-[[ -d $MODEL ]] || { echo "soak: no model package at $MODEL (run scripts/setup.sh --small)" >&2; exit 2; }
-for b in tacsushi-server tacsushi-bench; do
-  [[ -x $BIN/$b ]] || { echo "soak: $BIN/$b missing (cargo build --release -p tacsushi-server -p tacsushi-client)" >&2; exit 2; }
-done
-free_port() { python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])'; }
-port=$(free_port); mport=$(free_port)
-"$BIN/tacsushi-server" --listen "127.0.0.1:$port" --model-dir "$MODEL" --metrics-listen "127.0.0.1:$mport" 2>"$OUT/server.log" &
-pid=$!
-trap 'kill $pid 2>/dev/null || true' EXIT
+source scripts/lib/bench.sh
+need_model "$MODEL"
+need_bins tacsushi-server tacsushi-bench
+mport=$(free_port)
+start_server "$OUT/server.log" --model-dir "$MODEL" --metrics-listen "127.0.0.1:$mport"
+pid=$SERVER_PID
 rss() { awk '/VmRSS/ {print $2}' "/proc/$pid/status"; }
 scrape() { python3 -c 'import sys,urllib.request; print(urllib.request.urlopen(sys.argv[1]).read().decode())' "http://127.0.0.1:$mport/metrics"; }
-"$BIN/tacsushi-bench" --server "http://127.0.0.1:$port" --wait-ready 120 probe > /dev/null
+"$BIN/tacsushi-bench" --server "$SERVER_URL" --wait-ready 120 probe > /dev/null
 start_rss=$(rss)
 echo "seconds,rss_kib" > "$OUT/rss.csv"
 echo "0,$start_rss" >> "$OUT/rss.csv"
@@ -36,15 +32,14 @@ echo "== soak: $ROBOTS robots for $DURATION on $MODEL (server pid $pid, RSS afte
 ( t=0; while kill -0 "$pid" 2>/dev/null; do sleep 30; t=$((t + 30)); r=$(rss 2>/dev/null) || break; echo "$t,$r" >> "$OUT/rss.csv"; done ) &
 sampler=$!
 set +e
-"$BIN/tacsushi-bench" --server "http://127.0.0.1:$port" robot --robots "$ROBOTS" --duration "$DURATION" \
+"$BIN/tacsushi-bench" --server "$SERVER_URL" robot --robots "$ROBOTS" --duration "$DURATION" \
   --timeout 10s --json --plot "$OUT/robot.svg" > "$OUT/robot.json"
 bench_rc=$?
 set -e
 end_rss=$(rss)
 scrape > "$OUT/metrics-end.txt"
 kill "$sampler" 2>/dev/null || true
-kill "$pid"; wait "$pid" 2>/dev/null || true
-trap - EXIT
+stop_server
 python3 - "$OUT" "$start_rss" "$end_rss" "$bench_rc" <<'PY'
 import json, sys
 out, start, end, rc = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])

@@ -103,6 +103,11 @@ pub struct CommonArgs {
     #[cfg(feature = "inproc")]
     #[arg(long, default_value = "3s", value_parser = parse_duration, value_name = "DUR")]
     pub floor_duration: Duration,
+    /// Intra-op threads of the in-process floor; match the server's
+    /// `--intra-threads` (0, the default of both: one per core).
+    #[cfg(feature = "inproc")]
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    pub floor_threads: usize,
 }
 
 /// Arrival process of `rate` mode.
@@ -330,7 +335,7 @@ pub async fn execute(conn: &PolicyConnection, cmd: &LoadCommand) -> anyhow::Resu
             let args = InprocArgs {
                 model_dir: dir.clone(),
                 ort_lib: std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from),
-                threads: 1,
+                threads: common.floor_threads,
                 duration: common.floor_duration,
                 common: CommonArgs { fail_if: Vec::new(), csv: None, plot: None, floor: None, ..common.clone() },
             };

@@ -176,7 +176,8 @@ async fn robot_loop(
                 }
                 sample_idx += 1;
             }
-            _ = tokio::time::sleep_until(wake.into()), if pending.is_none() && next_request_at.is_some() => {
+            _ = tokio::time::sleep_until(before(wake).into()), if pending.is_none() && next_request_at.is_some() => {
+                until(wake).await;
                 let intended = wake;
                 let step = match last_sample {
                     Some(s) => s,
@@ -328,4 +329,22 @@ pub(crate) async fn run_robots(
         levels.push(level);
     }
     Ok((levels, warmup))
+}
+
+/// tokio's timer fires up to one tick (1 ms) late. A robot whose requests
+/// left that late would charge the bench's own timer to the server (corrected
+/// latency counts from the intended time), so request times are met by
+/// sleeping until [`TIMER_SLACK`] before and yielding the rest, the way the
+/// executor's servo thread meets its ticks.
+const TIMER_SLACK: Duration = Duration::from_millis(2);
+
+fn before(t: Instant) -> Instant {
+    t.checked_sub(TIMER_SLACK).unwrap_or(t)
+}
+
+/// Returns at `t` (within a scheduler yield), after [`before`]`(t)` has passed.
+async fn until(t: Instant) {
+    while Instant::now() < t {
+        tokio::task::yield_now().await;
+    }
 }
