@@ -7,17 +7,20 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 PORT=${TACSUSHI_DEMO_PORT:-50051}
+METRICS_PORT=${TACSUSHI_DEMO_METRICS_PORT:-9464}
 MODEL=${TACSUSHI_DEMO_MODEL:-models/generated/tiny}
 BIN=target/release
 LOG=$(mktemp -t tacsushi-server.XXXXXX.log)
 
-if (exec 3<>"/dev/tcp/127.0.0.1/$PORT") 2>/dev/null; then
-  echo "demo: port $PORT on 127.0.0.1 is in use; set TACSUSHI_DEMO_PORT to a free port" >&2
-  exit 1
-fi
+for p in "$PORT:TACSUSHI_DEMO_PORT" "$METRICS_PORT:TACSUSHI_DEMO_METRICS_PORT"; do
+  if (exec 3<>"/dev/tcp/127.0.0.1/${p%%:*}") 2>/dev/null; then
+    echo "demo: port ${p%%:*} on 127.0.0.1 is in use; set ${p#*:} to a free port" >&2
+    exit 1
+  fi
+done
 
 echo "== starting tacsushi-server on 127.0.0.1:$PORT with $MODEL (log: $LOG)"
-"$BIN/tacsushi-server" --listen "127.0.0.1:$PORT" --model-dir "$MODEL" 2>"$LOG" &
+"$BIN/tacsushi-server" --listen "127.0.0.1:$PORT" --model-dir "$MODEL" --metrics-listen "127.0.0.1:$METRICS_PORT" 2>"$LOG" &
 SERVER=$!
 trap 'kill -TERM $SERVER 2>/dev/null || true; wait $SERVER 2>/dev/null || true' EXIT
 
@@ -31,6 +34,13 @@ echo "== executor: simulated hand, async receding horizon, ${TACSUSHI_DEMO_DURAT
 "$BIN/tacsushi-executor" run --server "http://127.0.0.1:$PORT" --instruction "shape the rice ball" \
   --hand sim --mode async --duration "${TACSUSHI_DEMO_DURATION:-10s}" --record "$ROLLOUT"
 echo "== rollout recorded: $ROLLOUT (open it in Foxglove)"
+
+echo
+echo "== server metrics (GET http://127.0.0.1:$METRICS_PORT/metrics), request counts and batches:"
+exec 3<>"/dev/tcp/127.0.0.1/$METRICS_PORT"
+printf 'GET /metrics HTTP/1.1\r\nHost: demo\r\nConnection: close\r\n\r\n' >&3
+grep -E '^tacsushi_(requests_total|batch_size_count|open_sessions|model_info)' <&3 || true
+exec 3<&-
 
 kill -TERM $SERVER
 wait $SERVER
