@@ -1041,7 +1041,7 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
     row1("  paired per-round overhead, median (ms)", models, |m| ms(m.res.paired_overhead.median()));
     row1("  paired per-round overhead, p90 (ms)", models, |m| ms(m.res.paired_overhead.p90()));
     row1("  compute-matched overhead (ms) [1]", models, |m| ms(compute_matched_us(m)));
-    row1("  round trip, executor-style client, median (ms) [2]", models, |m| ms(m.res.rpc_current_thread.median()));
+    row1("  round trip, executor-style client (ms) [2]", models, |m| ms(m.res.rpc_current_thread.median()));
     row1("  overhead, executor-style client (ms) [2]", models, |m| ms(overhead_executor_us(m)));
     for m in models.iter().filter(|m| m.name == "tiny") {
         let verdict = |o: f64| if o < TARGET_MS { "MET" } else { "NOT MET" };
