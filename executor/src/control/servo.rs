@@ -514,6 +514,10 @@ impl Loop {
                 ));
             }
         }
+        let command = match &self.link {
+            Some(link) => link.guard.slew(&self.command, &command, link.ticks_per_step),
+            None => command,
+        };
         self.command = command;
         self.driver.command(&command)?;
         if self.record.enabled() {
