@@ -47,7 +47,7 @@ fn observation(pkg: &ModelPackage, seed: u64) -> Prepared {
         m.cameras.iter().map(|c| (0..c.height as usize * c.width as usize * 3).map(|_| (rng.next() >> 56) as u8).collect()).collect();
     let images: Vec<ImageData<'_>> =
         m.cameras.iter().zip(&pixels).map(|(c, data)| ImageData::Rgb8 { width: c.width, height: c.height, data }).collect();
-    pkg.prepare(ObservationRef { instruction, joints: &joints, tactile: &tactile, images: &images })
+    pkg.prepare(ObservationRef { instruction: instruction.into(), joints: &joints, tactile: &tactile, images: &images })
         .unwrap_or_else(|e| panic!("prepare: {e}"))
 }
 

@@ -21,8 +21,9 @@ fn prepare_normalises_joints_pads_tokens_and_computes_tactile_features() {
     let rgb = vec![255u8; (cam.width * cam.height * 3) as usize];
     let images = [ImageData::Rgb8 { width: cam.width, height: cam.height, data: &rgb }];
     let samples: [&[f32]; 2] = [&old, &now];
-    let p =
-        pkg.prepare(ObservationRef { instruction: "Shape the rice ball", joints: &joints, tactile: &samples, images: &images }).unwrap();
+    let p = pkg
+        .prepare(ObservationRef { instruction: "Shape the rice ball".into(), joints: &joints, tactile: &samples, images: &images })
+        .unwrap();
 
     for (k, v) in p.joints.iter().enumerate() {
         assert!((v - k as f32).abs() < 1e-4, "joint {k}: {v}");

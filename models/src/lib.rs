@@ -24,7 +24,7 @@ pub mod worker;
 pub use camera::ImageData;
 pub use error::{InputError, LoadError, PackageError, RunError, RuntimeError};
 pub use manifest::{Fusion, Manifest};
-pub use package::{ModelPackage, ObservationRef, Prepared};
+pub use package::{Instruction, ModelPackage, ObservationRef, Prepared};
 pub use pipeline::{BatchOutput, Pipeline, StageTimes};
 pub use runtime::{Device, Runtime, RuntimeConfig};
 pub use worker::{

@@ -43,14 +43,31 @@ pub struct Prepared {
 /// (counts, finiteness, camera order) done by the caller.
 #[derive(Debug, Clone, Copy)]
 pub struct ObservationRef<'a> {
-    /// Instruction text.
-    pub instruction: &'a str,
+    /// The instruction, as text or already tokenized.
+    pub instruction: Instruction<'a>,
     /// Joint positions, radians, manifest order.
     pub joints: &'a [f32],
     /// Raw tactile samples, oldest first, the last one current.
     pub tactile: &'a [&'a [f32]],
     /// One image per camera, manifest order.
     pub images: &'a [ImageData<'a>],
+}
+
+/// An instruction as a caller has it: text, or ids from this package's
+/// tokenizer (a session tokenizes its instruction once, at open, instead of on
+/// every chunk request).
+#[derive(Debug, Clone, Copy)]
+pub enum Instruction<'a> {
+    /// Text, tokenized by [`ModelPackage::prepare`].
+    Text(&'a str),
+    /// `max_tokens` ids from [`crate::text::InstructionTokenizer::encode`].
+    Tokens(&'a [i64]),
+}
+
+impl<'a> From<&'a str> for Instruction<'a> {
+    fn from(text: &'a str) -> Self {
+        Instruction::Text(text)
+    }
 }
 
 impl ModelPackage {
@@ -143,7 +160,13 @@ impl ModelPackage {
         if obs.tactile.is_empty() {
             return Err(InputError::new("tactile", "at least one tactile sample is required"));
         }
-        self.tokenizer.encode_into(obs.instruction, "instruction", &mut out.tokens)?;
+        match obs.instruction {
+            Instruction::Text(text) => self.tokenizer.encode_into(text, "instruction", &mut out.tokens)?,
+            Instruction::Tokens(ids) if ids.len() == out.tokens.len() => out.tokens.copy_from_slice(ids),
+            Instruction::Tokens(ids) => {
+                return Err(InputError::new("instruction", format!("expected {} token ids, got {}", out.tokens.len(), ids.len())));
+            }
+        }
         let norm = &self.manifest.normalization;
         for (i, ((dst, q), (mean, std))) in
             out.joints.iter_mut().zip(obs.joints).zip(norm.joint_mean.iter().zip(&norm.joint_std)).enumerate()

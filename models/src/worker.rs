@@ -403,8 +403,10 @@ impl Worker {
     fn drop_hopeless(&self, ready: &mut VecDeque<Job>) {
         let now = Instant::now();
         let run = self.cost.estimate(bucket_for(&self.buckets, ready.len().min(self.config.max_batch)));
-        let mut kept = VecDeque::with_capacity(ready.capacity());
-        for job in ready.drain(..) {
+        // One pass in place (order kept, no allocation): each job leaves the
+        // front and either goes to the back or is answered.
+        for _ in 0..ready.len() {
+            let Some(job) = ready.pop_front() else { break };
             if job.reply.is_closed() {
                 self.observer.dropped(DropReason::Cancelled);
             } else if let Some(deadline) = job.deadline.filter(|&d| now + run > d) {
@@ -412,10 +414,9 @@ impl Worker {
                 let left = deadline.saturating_duration_since(now);
                 let _ = job.reply.send(Err(RunError::DeadlineExceeded { needed: run, left }));
             } else {
-                kept.push_back(job);
+                ready.push_back(job);
             }
         }
-        *ready = kept;
     }
 
     fn run_batch(&self, pipeline: &mut Pipeline, jobs: Vec<Job>, chunk_len: usize) {

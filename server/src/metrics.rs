@@ -66,8 +66,41 @@ pub struct Metrics {
     queue_depth: Gauge,
     open_sessions: Gauge<i64, AtomicI64>,
     batch_size: Histogram,
-    stages: HistogramFamily<StageLabels>,
+    /// One histogram per [`Stage`], resolved once so that recording a stage
+    /// is no label lookup on the request path.
+    stages: [Histogram; Stage::ALL.len()],
     info: Family<InfoLabels, Gauge>,
+}
+
+/// The `stage` label values of `tacsushi_stage_seconds`.
+#[derive(Debug, Clone, Copy)]
+enum Stage {
+    Queue,
+    Preprocess,
+    Total,
+    Backbone,
+    TactileEncoder,
+    Fusion,
+    Head,
+    Batch,
+}
+
+impl Stage {
+    const ALL: [Stage; 8] =
+        [Stage::Queue, Stage::Preprocess, Stage::Total, Stage::Backbone, Stage::TactileEncoder, Stage::Fusion, Stage::Head, Stage::Batch];
+
+    fn label(self) -> &'static str {
+        match self {
+            Stage::Queue => "queue",
+            Stage::Preprocess => "preprocess",
+            Stage::Total => "total",
+            Stage::Backbone => "backbone",
+            Stage::TactileEncoder => "tactile_encoder",
+            Stage::Fusion => "fusion",
+            Stage::Head => "head",
+            Stage::Batch => "batch",
+        }
+    }
 }
 
 /// Latency buckets: 50 µs doubling to about 0.8 s, enough for a tiny model on
@@ -91,13 +124,14 @@ impl Metrics {
         registry.register("open_sessions", "Session streams currently open", open_sessions.clone());
         let batch_size = Histogram::new((1..=max_batch.max(1)).map(|b| b as f64));
         registry.register("batch_size", "Jobs per batch run by a worker", batch_size.clone());
-        let stages: HistogramFamily<StageLabels> = Family::new_with_constructor(latency_histogram);
+        let family: HistogramFamily<StageLabels> = Family::new_with_constructor(latency_histogram);
         registry.register_with_unit(
             "stage",
             "Time per stage: per request queue, preprocess and total; per batch the four graphs and the whole batch",
             prometheus_client::registry::Unit::Seconds,
-            stages.clone(),
+            family.clone(),
         );
+        let stages = Stage::ALL.map(|s| family.get_or_create(&StageLabels { stage: s.label() }).clone());
         let info = Family::<InfoLabels, Gauge>::default();
         registry.register("model_info", "The model being served (value 1)", info.clone());
         Self { registry, requests, dropped, queue_depth, open_sessions, batch_size, stages, info }
@@ -123,9 +157,9 @@ impl Metrics {
     pub fn chunk(&self, chunk: &Chunk) {
         if let Some(t) = &chunk.timings {
             let us = |v: u64| v as f64 * 1e-6;
-            self.stage("queue", us(t.queue_us));
-            self.stage("preprocess", us(t.preprocess_us));
-            self.stage("total", us(t.total_us));
+            self.stage(Stage::Queue, us(t.queue_us));
+            self.stage(Stage::Preprocess, us(t.preprocess_us));
+            self.stage(Stage::Total, us(t.total_us));
         }
     }
 
@@ -135,8 +169,8 @@ impl Metrics {
         OpenSession(self.clone())
     }
 
-    fn stage(&self, stage: &'static str, seconds: f64) {
-        self.stages.get_or_create(&StageLabels { stage }).observe(seconds);
+    fn stage(&self, stage: Stage, seconds: f64) {
+        self.stages[stage as usize].observe(seconds);
     }
 
     /// The text exposition of every metric, with the queue depth read now.
@@ -155,11 +189,11 @@ impl WorkerObserver for Metrics {
     fn batch(&self, report: &BatchReport) {
         self.batch_size.observe(report.size as f64);
         let s = |d: Duration| d.as_secs_f64();
-        self.stage("backbone", s(report.times.backbone));
-        self.stage("tactile_encoder", s(report.times.tactile));
-        self.stage("fusion", s(report.times.fusion));
-        self.stage("head", s(report.times.head));
-        self.stage("batch", s(report.took));
+        self.stage(Stage::Backbone, s(report.times.backbone));
+        self.stage(Stage::TactileEncoder, s(report.times.tactile));
+        self.stage(Stage::Fusion, s(report.times.fusion));
+        self.stage(Stage::Head, s(report.times.head));
+        self.stage(Stage::Batch, s(report.took));
     }
 
     fn dropped(&self, reason: DropReason) {
@@ -227,4 +261,24 @@ pub async fn serve(
 /// The address the metrics endpoint is bound to, for logs.
 pub fn describe(addr: SocketAddr) -> String {
     format!("http://{addr}/metrics")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_stage_indexes_its_own_histogram() {
+        for (i, stage) in Stage::ALL.iter().enumerate() {
+            assert_eq!(*stage as usize, i, "{stage:?} is listed out of declaration order in Stage::ALL");
+        }
+        let m = Metrics::new(8);
+        m.stage(Stage::Head, 0.001);
+        let text = m.render(None);
+        let count = |stage: &str| {
+            text.lines().find(|l| l.starts_with(&format!("tacsushi_stage_seconds_count{{stage=\"{stage}\"}}"))).map(|l| l.to_owned())
+        };
+        assert_eq!(count("head").as_deref(), Some(r#"tacsushi_stage_seconds_count{stage="head"} 1"#));
+        assert_eq!(count("fusion").as_deref(), Some(r#"tacsushi_stage_seconds_count{stage="fusion"} 0"#));
+    }
 }

@@ -3,7 +3,7 @@
 //! tests and the benchmarks' in-process floor all go through here, so the
 //! floor measures exactly what a Predict does before inference.
 
-use tacsushi_model::{InputError, ModelPackage, ObservationRef, Prepared};
+use tacsushi_model::{InputError, Instruction, ModelPackage, ObservationRef, Prepared};
 use tacsushi_proto::v1::{Image, Observation};
 
 use crate::validate;
@@ -19,7 +19,7 @@ pub fn observation(package: &ModelPackage, prefix: &str, obs: &Observation) -> R
     validate::finite_vector(&field("joint_positions"), &obs.joint_positions, joints, "one per joint in ModelSpec.joint_names")?;
     validate::tactile_samples(&field("tactile"), &obs.tactile, channels, window)?;
     let samples: Vec<&[f32]> = obs.tactile.chunks_exact(channels).collect();
-    parts(package, prefix, &obs.instruction, &obs.joint_positions, &samples, &obs.images)
+    parts(package, prefix, Instruction::Text(&obs.instruction), &obs.joint_positions, &samples, &obs.images)
 }
 
 /// Preprocesses already-checked joints and tactile samples with the wire
@@ -27,7 +27,7 @@ pub fn observation(package: &ModelPackage, prefix: &str, obs: &Observation) -> R
 pub fn parts(
     package: &ModelPackage,
     prefix: &str,
-    instruction: &str,
+    instruction: Instruction<'_>,
     joints: &[f32],
     tactile: &[&[f32]],
     images: &[Image],

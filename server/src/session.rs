@@ -8,7 +8,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
-use tacsushi_model::{InputError, Pending};
+use tacsushi_model::{InputError, Instruction, Pending};
 use tacsushi_proto::v1::session_request::Message as In;
 use tacsushi_proto::v1::session_response::Message as Out;
 use tacsushi_proto::v1::{ChunkRequest, MessageError, SensorSample, SessionOpen, SessionReady, SessionRequest, SessionResponse};
@@ -36,6 +36,8 @@ enum Reply {
 /// Per-session state kept between messages.
 struct State {
     instruction: String,
+    /// `instruction`, tokenized once at open.
+    tokens: Vec<i64>,
     history: VecDeque<Vec<f32>>,
     joints: Vec<f32>,
     last_step: Option<u64>,
@@ -127,7 +129,8 @@ fn open_session(core: &Core, open: SessionOpen) -> Result<State, Status> {
     }
     validate::instruction("open.instruction", &open.instruction, core.package.tokenizer().max_bytes()).map_err(|e| status::invalid(&e))?;
     let window = core.package.tactile().window();
-    Ok(State { instruction: open.instruction, history: VecDeque::with_capacity(window), joints: Vec::new(), last_step: None })
+    let tokens = core.package.tokenizer().encode(&open.instruction, "open.instruction").map_err(|e| status::invalid(&e))?;
+    Ok(State { instruction: open.instruction, tokens, history: VecDeque::with_capacity(window), joints: Vec::new(), last_step: None })
 }
 
 fn handle(core: &Core, state: &mut State, message: In) -> Option<Reply> {
@@ -189,7 +192,14 @@ fn chunk_request(core: &Core, state: &State, request: ChunkRequest) -> Reply {
     let ticket = core.inference.announce();
     let t = Instant::now();
     let samples: Vec<&[f32]> = state.history.iter().map(Vec::as_slice).collect();
-    let prepared = match prepare::parts(&core.package, "chunk_request", &state.instruction, &state.joints, &samples, &request.images) {
+    let prepared = match prepare::parts(
+        &core.package,
+        "chunk_request",
+        Instruction::Tokens(&state.tokens),
+        &state.joints,
+        &samples,
+        &request.images,
+    ) {
         Ok(p) => p,
         Err(e) => return Reply::Now(error(step, Code::InvalidArgument, &e.field, &e.message)),
     };
