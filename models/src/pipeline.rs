@@ -321,15 +321,20 @@ impl Pipeline {
         self.bindings.is_some()
     }
 
-    /// Runs every graph once per batch size in `sizes` on neutral inputs, so the
-    /// first real request does not pay for lazy initialisation.
-    pub fn warm_up(&mut self, sizes: &[usize]) -> Result<(), RunError> {
+    /// Runs every graph twice per batch size in `sizes` on neutral inputs, so
+    /// the first real request does not pay for lazy initialisation. Returns
+    /// each size with the wall time of its second (warm) run.
+    pub fn warm_up(&mut self, sizes: &[usize]) -> Result<Vec<(usize, Duration)>, RunError> {
         let zero = self.package.empty_prepared();
+        let mut warm = Vec::with_capacity(sizes.len());
         for &n in sizes {
             let batch: Vec<&Prepared> = std::iter::repeat_n(&zero, n.max(1)).collect();
             self.run(&batch)?;
+            let t = Instant::now();
+            self.run(&batch)?;
+            warm.push((n, t.elapsed()));
         }
-        Ok(())
+        Ok(warm)
     }
 
     /// Runs one batch. Every item must come from this package's

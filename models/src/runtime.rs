@@ -3,7 +3,7 @@
 //! execution provider without any silent fallback to CPU.
 
 use std::fmt;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::str::FromStr;
 use std::sync::Mutex;
 
@@ -111,7 +111,7 @@ impl Runtime {
     }
 
     fn build(config: &RuntimeConfig) -> Result<Self, RuntimeError> {
-        let path = absolute(&config.library);
+        let path = std::path::absolute(&config.library).unwrap_or_else(|_| config.library.clone());
         if !path.is_file() {
             return Err(RuntimeError::Library { path, message: "no such file".into() });
         }
@@ -198,10 +198,6 @@ impl Runtime {
     fn provider_err(&self, message: String) -> RuntimeError {
         RuntimeError::Provider { device: self.device.to_string(), message }
     }
-}
-
-fn absolute(path: &Path) -> PathBuf {
-    if path.is_absolute() { path.to_owned() } else { std::env::current_dir().map(|d| d.join(path)).unwrap_or_else(|_| path.to_owned()) }
 }
 
 #[cfg(test)]

@@ -80,8 +80,6 @@ pub enum DropReason {
 pub struct BatchReport {
     /// Jobs in the batch.
     pub size: usize,
-    /// Queue time of each job is reported per job; this is the longest.
-    pub longest_queue: Duration,
     /// Per-graph times.
     pub times: StageTimes,
     /// Wall time of the whole run.
@@ -134,7 +132,6 @@ impl Pending {
 #[derive(Clone)]
 pub struct InferenceHandle {
     tx: Sender<Message>,
-    package: Arc<ModelPackage>,
     /// Requests announced with a [`Ticket`] and not yet submitted.
     preparing: Arc<AtomicUsize>,
     /// Run time per bucket, for refusing jobs that cannot meet their deadline.
@@ -197,9 +194,12 @@ impl WorkerPool {
         let mut threads = Vec::with_capacity(workers);
         for i in 0..workers {
             let mut pipeline = Pipeline::load(package.clone(), runtime)?;
-            warm_up(&mut pipeline, &sizes, &cost).map_err(|e| {
+            let warm = pipeline.warm_up(&sizes).map_err(|e| {
                 LoadError::Package(PackageError::Graph { path: package.dir().to_owned(), message: format!("warm-up failed: {e}") })
             })?;
+            for (n, took) in warm {
+                cost.observe(n, took);
+            }
             let worker = Worker {
                 index: i,
                 rx: rx.clone(),
@@ -215,7 +215,7 @@ impl WorkerPool {
                 .map_err(|e| LoadError::Runtime(RuntimeError::Environment(format!("cannot spawn worker: {e}"))))?;
             threads.push(thread);
         }
-        let handle = InferenceHandle { tx, package, preparing, cost, lanes: workers, max_batch: config.max_batch };
+        let handle = InferenceHandle { tx, preparing, cost, lanes: workers, max_batch: config.max_batch };
         Ok(Self { handle, threads })
     }
 
@@ -238,11 +238,6 @@ impl WorkerPool {
 }
 
 impl InferenceHandle {
-    /// The package the workers run.
-    pub fn package(&self) -> &Arc<ModelPackage> {
-        &self.package
-    }
-
     /// Jobs currently waiting.
     pub fn queue_depth(&self) -> usize {
         self.tx.len()
@@ -285,29 +280,6 @@ impl InferenceHandle {
         })?;
         Ok(Pending(rx))
     }
-
-    /// Blocking form of [`infer`](Self::infer) without a deadline, for callers
-    /// outside an async runtime. Waits for room in the queue instead of failing.
-    pub fn infer_blocking(&self, prepared: Prepared) -> Result<JobOutput, RunError> {
-        let (reply, rx) = oneshot::channel();
-        let job = Job { prepared, submitted: Instant::now(), deadline: None, span: tracing::Span::current(), reply };
-        self.tx.send(Message::Job(job)).map_err(|_| RunError::WorkerGone)?;
-        rx.blocking_recv().map_err(|_| RunError::WorkerGone)?
-    }
-}
-
-/// Runs every bucket twice on neutral inputs (the first run pays for lazy
-/// initialisation) and times the second.
-fn warm_up(pipeline: &mut Pipeline, sizes: &[usize], cost: &CostModel) -> Result<(), RunError> {
-    let zero = pipeline.package().empty_prepared();
-    for &n in sizes {
-        let batch: Vec<&Prepared> = std::iter::repeat_n(&zero, n).collect();
-        pipeline.run(&batch)?;
-        let t = Instant::now();
-        pipeline.run(&batch)?;
-        cost.observe(n, t.elapsed());
-    }
-    Ok(())
 }
 
 /// How often a worker waiting for announced requests re-reads the count (a
@@ -430,11 +402,10 @@ impl Worker {
         let batch: Vec<&Prepared> = jobs.iter().map(|j| &j.prepared).collect();
         let result = pipeline.run(&batch);
         let took = started.elapsed();
-        let longest_queue = jobs.iter().map(|j| started.saturating_duration_since(j.submitted)).max().unwrap_or_default();
         match result {
             Ok(out) => {
                 self.cost.observe(n, took);
-                self.observer.batch(&BatchReport { size: n, longest_queue, times: out.times, took });
+                self.observer.batch(&BatchReport { size: n, times: out.times, took });
                 for (i, job) in jobs.into_iter().enumerate() {
                     let actions = out.actions[i * chunk_len..(i + 1) * chunk_len].to_vec();
                     let queue = started.saturating_duration_since(job.submitted);
@@ -442,7 +413,7 @@ impl Worker {
                 }
             }
             Err(e) => {
-                self.observer.batch(&BatchReport { size: n, longest_queue, times: StageTimes::default(), took });
+                self.observer.batch(&BatchReport { size: n, times: StageTimes::default(), took });
                 tracing::error!(error = %e, batch = n, "inference failed");
                 let message = e.to_string();
                 for job in jobs {
