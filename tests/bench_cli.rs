@@ -88,9 +88,14 @@ async fn concurrency_mode_sweeps_levels_in_windows() {
     let levels: Vec<f64> = o.report.levels.iter().map(|l| l.level).collect();
     assert_eq!(levels, [1.0, 2.0]);
     for l in &o.report.levels {
+        // Stable: two successive windows agreed, at or before the cap; not
+        // stable: the level ran into the cap of 3.
         let w = l.windows.unwrap();
-        assert!((2..=3).contains(&w), "windows {w}");
-        assert!(l.stable.is_some());
+        match l.stable {
+            Some(true) => assert!((2..=3).contains(&w), "stable after {w} windows"),
+            Some(false) => assert_eq!(w, 3, "unstable level stopped before --max-windows"),
+            None => panic!("a concurrency level reports whether it was stable"),
+        }
         assert!(l.ok > 0 && l.throughput_rps > 0.0);
         assert_eq!(l.misses, 0);
     }

@@ -202,7 +202,7 @@ async fn tls_serves_the_client_library_and_refuses_plain_text() {
     // A plain-text client gets nowhere.
     let plain = ConnectOptions { connect_timeout: Duration::from_secs(5), ..ConnectOptions::default() };
     let err = tokio::time::timeout(Duration::from_secs(20), first_call(&url(&server), plain)).await.expect("bounded").unwrap_err();
-    assert!(err.is_unavailable() || err.code().is_some(), "{err}");
+    assert!(err.is_unavailable() || matches!(err.code(), Some(Code::Unknown | Code::Cancelled | Code::Internal)), "{err}");
 
     // https:// without a CA, and TLS options with http://, are refused before connecting.
     let err = PolicyConnection::connect(&https, ConnectOptions::default()).await.unwrap_err();

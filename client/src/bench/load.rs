@@ -10,21 +10,20 @@ use super::report::{LevelReport, Warmup};
 use super::stats::{Outcome, Recorder};
 use super::{Arrivals, ConcurrencyArgs, Pool, Progress, RateArgs, Rng};
 use crate::PolicyConnection;
-use crate::proto::ModelSpec;
+use crate::proto::{ModelSpec, Observation};
 
-/// One Predict, recorded into `rec`.
+/// One Predict of `obs` (built before `intended`, so the payload copy is not
+/// timed), recorded into `rec`.
 #[allow(clippy::too_many_arguments)]
 async fn one_predict(
     conn: &PolicyConnection,
-    pool: &Pool,
-    i: u64,
+    obs: Observation,
     timeout: Duration,
     origin: Instant,
     intended: Instant,
     rec: &Mutex<Recorder>,
     progress: &Progress,
 ) {
-    let obs = pool.get(i);
     let sent = Instant::now();
     progress.sent.fetch_add(1, Ordering::Relaxed);
     let result = conn.predict(obs, Some(timeout)).await;
@@ -67,15 +66,15 @@ pub(crate) async fn run_rate(
         let sem = Arc::new(Semaphore::new(args.max_in_flight as usize));
         let mut intended = origin;
         while intended < end {
+            let obs = pool.get(next_index);
+            next_index += 1;
             tokio::time::sleep_until(intended.into()).await;
             let permit = Arc::clone(&sem).acquire_owned().await?;
-            let (conn, pool, progress) = (conn.clone(), Arc::clone(&pool), Arc::clone(progress));
+            let (conn, progress) = (conn.clone(), Arc::clone(progress));
             let target = if intended < measure_start { Arc::clone(&warm_rec) } else { Arc::clone(&rec) };
-            let i = next_index;
-            next_index += 1;
             let at = intended;
             tokio::spawn(async move {
-                one_predict(&conn, &pool, i, timeout, origin, at, &target, &progress).await;
+                one_predict(&conn, obs, timeout, origin, at, &target, &progress).await;
                 drop(permit);
             });
             let gap = match args.arrivals {
@@ -131,9 +130,9 @@ pub(crate) async fn run_concurrency(
             let (current, stop, counter) = (Arc::clone(&current), Arc::clone(&stop), Arc::clone(&counter));
             workers.push(tokio::spawn(async move {
                 while !stop.load(Ordering::Relaxed) {
-                    let i = counter.fetch_add(1, Ordering::Relaxed);
+                    let obs = pool.get(counter.fetch_add(1, Ordering::Relaxed));
                     let t0 = Instant::now();
-                    one_predict(&conn, &pool, i, timeout, origin, t0, &current, &progress).await;
+                    one_predict(&conn, obs, timeout, origin, t0, &current, &progress).await;
                 }
             }));
         }

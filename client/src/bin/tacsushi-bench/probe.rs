@@ -331,17 +331,16 @@ async fn run_session(
             }
             report.samples_sent += 1;
         }
+        // Rendering the camera images is not part of the round trip.
+        let request = payload.chunk_request(last);
         let t0 = Instant::now();
-        match tokio::time::timeout(timeout, session.chunk(payload.chunk_request(last))).await {
+        match tokio::time::timeout(timeout, session.chunk(request)).await {
             Err(_elapsed) => {
                 stats.failure(true);
                 errors.push(format!("session chunk step {last}: no answer within {timeout:?}"));
             }
-            Ok(Ok(chunk)) if chunk.step_index != last => {
-                stats.failure(false);
-                errors.push(format!("session chunk step mismatch: requested step {last}, chunk answers step {}", chunk.step_index));
-                break;
-            }
+            // SessionHandle::chunk already refuses a chunk for another step
+            // (ClientError::Protocol, below).
             Ok(Ok(chunk)) => {
                 stats.success(t0.elapsed(), &chunk);
                 if first_chunk.is_none() {
