@@ -126,11 +126,14 @@ async fn non_finite_chunks_are_rejected_and_the_hand_holds() {
     server.stop().await.unwrap();
 }
 
-/// A policy server that answers every chunk request correctly but late.
+/// A policy server that answers every chunk request late, and with
+/// `declared_horizon` set, with a chunk of that many steps instead of the
+/// spec's (well-formed in itself, wrong for the contract).
 #[derive(Clone)]
 struct SlowPolicy {
     spec: ModelSpec,
     delay: Duration,
+    declared_horizon: Option<u32>,
 }
 
 type SessionStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<SessionResponse, Status>> + Send>>;
@@ -159,11 +162,12 @@ impl Policy for SlowPolicy {
                         tokio::time::sleep(this.delay).await;
                         // A chunk at the middle of every range: valid, just late.
                         let row: Vec<f32> = this.spec.actuators.iter().map(|a| (0.5 * (a.lower + a.upper)) as f32 * 0.1).collect();
+                        let horizon = this.declared_horizon.unwrap_or(this.spec.horizon);
                         Out::Chunk(Chunk {
                             step_index: r.step_index,
-                            horizon: this.spec.horizon,
+                            horizon,
                             action_dim: this.spec.action_dim,
-                            targets: row.iter().copied().cycle().take(row.len() * this.spec.horizon as usize).collect(),
+                            targets: row.iter().copied().cycle().take(row.len() * horizon as usize).collect(),
                             model_hash: this.spec.model_hash.clone(),
                             timings: Some(StageDurations::default()),
                         })
@@ -183,7 +187,7 @@ impl Policy for SlowPolicy {
 async fn a_slow_server_produces_counted_deadline_misses_with_the_hand_holding() {
     let spec = tacsushi_server::spec::model_spec(&package("tiny"), "cpu");
     // 12 steps of 68.75 ms with a 4-step prefetch leave 275 ms; answer in 600 ms.
-    let slow = SlowPolicy { spec, delay: Duration::from_millis(600) };
+    let slow = SlowPolicy { spec, delay: Duration::from_millis(600), declared_horizon: None };
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
     let serve = tokio::spawn(
@@ -201,7 +205,11 @@ async fn a_slow_server_produces_counted_deadline_misses_with_the_hand_holding() 
     let (s, _) = {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
-        let slow = SlowPolicy { spec: tacsushi_server::spec::model_spec(&package("tiny"), "cpu"), delay: Duration::from_millis(400) };
+        let slow = SlowPolicy {
+            spec: tacsushi_server::spec::model_spec(&package("tiny"), "cpu"),
+            delay: Duration::from_millis(400),
+            declared_horizon: None,
+        };
         let serve = tokio::spawn(
             tonic::transport::Server::builder()
                 .add_service(PolicyServer::new(slow))
@@ -212,4 +220,25 @@ async fn a_slow_server_produces_counted_deadline_misses_with_the_hand_holding() 
         out
     };
     assert!(s.deadline_misses >= 1, "sync requests past the 275 ms deadline are misses: {s:#?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_chunk_whose_horizon_differs_from_the_spec_is_rejected_whole() {
+    // 12 steps of 13 targets: consistent in itself and exactly the 12 steps a
+    // sync executor runs, but the spec promised 16. Nothing may execute.
+    let spec = tacsushi_server::spec::model_spec(&package("tiny"), "cpu");
+    let policy = SlowPolicy { spec, delay: Duration::ZERO, declared_horizon: Some(12) };
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let serve = tokio::spawn(
+        tonic::transport::Server::builder()
+            .add_service(PolicyServer::new(policy))
+            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+    );
+    let (s, last) = join(spawn_rollout(config(&format!("http://{addr}"), Mode::Sync, 1.5))).await;
+    serve.abort();
+    assert!(s.chunks_received >= 2, "{s:#?}");
+    assert_eq!(s.chunks_executed, 0, "a chunk of the wrong horizon was executed: {s:#?}");
+    assert_eq!(s.interventions.rejected_chunk, s.chunks_received, "{s:#?}");
+    assert!(last.iter().all(|v| v.abs() < 1e-9), "the open hand holds where it started: {last:?}");
 }

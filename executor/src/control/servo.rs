@@ -6,6 +6,7 @@ use std::time::{Duration, Instant};
 
 use crossbeam_channel::Receiver;
 use tacsushi_client::proto::{Chunk, ChunkRequest, Image, ImageEncoding, ModelSpec, SensorSample};
+use tacsushi_client::validate_chunk;
 use tokio::sync::mpsc;
 
 use super::link::{self, FromLink, LinkConfig, ToLink};
@@ -14,7 +15,7 @@ use super::recording::{Record, RecordingHandle};
 use super::summary::{InterventionSummary, Percentiles, RunSummary};
 use super::{Mode, Progress, RunConfig};
 use crate::driver::{Camera, DriverError, HandDriver, SensorReading, Tare, TareConfig, TareError};
-use crate::guard::{Guard, GuardConfig, Intervention, InterventionKind};
+use crate::guard::{Guard, GuardConfig, Intervention, InterventionKind, Rejection};
 use crate::hand::{Actuator, ActuatorVector, Joint, actuator_limits, joints_to_actuators};
 use crate::record::{ChunkRecord, DeadlineMissRecord, InterventionRecord, ServerTimings};
 
@@ -386,19 +387,29 @@ impl Loop {
             return;
         }
         let measured = self.reading.as_ref().map(|r| joints_to_actuators(&r.joints)).unwrap_or(self.command);
-        // A malformed chunk goes to the guard whole, which rejects it for its shape.
-        let well_formed = chunk.targets.len() == horizon * dim && dim == link.spec.action_dim as usize;
-        let rows = match chunk.targets.get(skip * dim..exec_end * dim) {
-            Some(rows) if well_formed => rows,
-            _ => &chunk.targets[..],
+        // The client library's shape check (horizon and action_dim as in the
+        // spec, and their product of targets); only then are the steps to
+        // execute sliced out for the guard.
+        let rows = match validate_chunk(&link.spec, &chunk) {
+            Ok(()) => chunk.targets.get(skip * dim..exec_end * dim),
+            Err(_) => None,
         };
-        match link.guard.filter_chunk(rows, exec_end - skip, &measured, Some(&self.command)) {
+        let guarded = match rows {
+            Some(rows) => link.guard.filter_chunk(rows, exec_end - skip, &measured, Some(&self.command)),
+            None => Err(Rejection::WrongShape {
+                len: chunk.targets.len(),
+                horizon,
+                max_horizon: link.spec.horizon as usize,
+                action_dim: link.spec.action_dim as usize,
+            }),
+        };
+        match guarded {
             Err(rejection) => {
                 self.retry_tick = retry;
                 self.stats.interventions.rejected_chunk += 1;
                 let i = rejection.intervention();
                 self.record.send(Record::Chunk(t, record));
-                self.record.send(Record::Intervention(t, intervention_record(chunk.step_index, &i, &rejection.to_string())));
+                self.record.send(Record::Intervention(t, intervention_record(chunk.step_index, skip, &i, &rejection.to_string())));
             }
             Ok(guarded) => {
                 for i in &guarded.interventions {
@@ -408,7 +419,7 @@ impl Loop {
                         InterventionKind::CollisionCut { .. } => self.stats.interventions.collision_cut += 1,
                         InterventionKind::Rejected => self.stats.interventions.rejected_chunk += 1,
                     }
-                    self.record.send(Record::Intervention(t, intervention_record(chunk.step_index, i, "")));
+                    self.record.send(Record::Intervention(t, intervention_record(chunk.step_index, skip, i, "")));
                 }
                 record.accepted = !guarded.targets.is_empty();
                 self.record.send(Record::Chunk(t, record));
@@ -564,7 +575,8 @@ fn server_timings(chunk: &Chunk) -> ServerTimings {
     }
 }
 
-fn intervention_record(step_index: u64, i: &Intervention, detail: &str) -> InterventionRecord {
+/// `first_step`: the chunk step the guard's step 0 is (the steps skipped in async).
+fn intervention_record(step_index: u64, first_step: usize, i: &Intervention, detail: &str) -> InterventionRecord {
     let kind = match i.kind {
         InterventionKind::Clamp => "clamp",
         InterventionKind::RateLimit => "rate_limit",
@@ -577,6 +589,6 @@ fn intervention_record(step_index: u64, i: &Intervention, detail: &str) -> Inter
         actuator: i.actuator.map(|a| a.name().to_owned()),
         requested: i.requested.is_finite().then_some(i.requested),
         applied: i.applied.is_finite().then_some(i.applied),
-        detail: if detail.is_empty() { format!("{:?} at chunk step {}", i.kind, i.step) } else { detail.to_owned() },
+        detail: if detail.is_empty() { format!("{:?} at chunk step {}", i.kind, first_step + i.step) } else { detail.to_owned() },
     }
 }
