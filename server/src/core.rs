@@ -4,8 +4,11 @@
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use tacsushi_model::{InferenceHandle, JobOutput, ModelPackage};
+use tacsushi_model::{InferenceHandle, JobOutput, ModelPackage, Pending};
 use tacsushi_proto::v1::{Chunk, ModelSpec, StageDurations};
+use tonic::Status;
+
+use crate::status;
 
 /// Shared, read-only serving state.
 pub struct Core {
@@ -23,6 +26,17 @@ impl Core {
     /// Raw tactile channels per sample.
     pub fn channels(&self) -> usize {
         self.package.tactile().channels()
+    }
+
+    /// Waits for a submitted job. With a deadline, answers DEADLINE_EXCEEDED
+    /// when it passes; dropping `pending` then tells the worker to skip the
+    /// job if it has not started.
+    pub async fn wait(pending: Pending, deadline: Option<Instant>) -> Result<JobOutput, Status> {
+        let result = match deadline {
+            Some(d) => tokio::time::timeout_at(d.into(), pending.wait()).await.map_err(|_| status::deadline_passed())?,
+            None => pending.wait().await,
+        };
+        result.map_err(|e| status::run_error(&e))
     }
 
     /// The reply for `step_index`.

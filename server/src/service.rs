@@ -50,13 +50,7 @@ impl PolicyService {
         let prepared = prepare::observation(&core.package, "observation", &obs).map_err(|e| status::invalid(&e))?;
         let preprocess = t.elapsed();
         let pending = ticket.submit(prepared, deadline).map_err(|e| status::run_error(&e))?;
-        let out = match deadline {
-            // Answer DEADLINE_EXCEEDED ourselves; dropping `pending` tells the
-            // worker to skip the job if it has not started.
-            Some(d) => tokio::time::timeout_at(d.into(), pending.wait()).await.map_err(|_| status::deadline_passed())?,
-            None => pending.wait().await,
-        }
-        .map_err(|e| status::run_error(&e))?;
+        let out = Core::wait(pending, deadline).await?;
         let chunk = core.chunk(obs.step_index, out, preprocess, received);
         self.metrics.chunk(&chunk);
         Ok(chunk)

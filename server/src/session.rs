@@ -222,16 +222,10 @@ async fn write_in_order(
     while let Some(reply) = replies.recv().await {
         let message = match reply {
             Reply::Now(m) => m,
-            Reply::Later { step_index, pending, preprocess, received, deadline } => {
-                let result = match deadline {
-                    Some(d) => tokio::time::timeout_at(d.into(), pending.wait()).await.map_err(|_| status::deadline_passed()),
-                    None => Ok(pending.wait().await),
-                };
-                match result.and_then(|r| r.map_err(|e| status::run_error(&e))) {
-                    Ok(output) => Out::Chunk(core.chunk(step_index, output, preprocess, received)),
-                    Err(s) => error(step_index, s.code(), "chunk_request", s.message()),
-                }
-            }
+            Reply::Later { step_index, pending, preprocess, received, deadline } => match Core::wait(pending, deadline).await {
+                Ok(output) => Out::Chunk(core.chunk(step_index, output, preprocess, received)),
+                Err(s) => error(step_index, s.code(), "chunk_request", s.message()),
+            },
         };
         count(&metrics, &message);
         if out.send(Ok(SessionResponse { message: Some(message) })).await.is_err() {
