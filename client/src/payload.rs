@@ -415,9 +415,19 @@ fn truncate_utf8(s: &str, max_bytes: usize) -> String {
 /// synthetic sensor data. Keyed by (seed, stream tag, index) so each value is
 /// independent of call order.
 #[derive(Debug, Clone)]
-struct SplitMix64(u64);
+pub(crate) struct SplitMix64(u64);
 
 impl SplitMix64 {
+    /// A plain stream from `seed` (the bench's arrivals and phases).
+    pub(crate) fn seeded(seed: u64) -> Self {
+        SplitMix64(seed ^ 0x9E37_79B9_7F4A_7C15)
+    }
+
+    /// Uniform in [0, 1).
+    pub(crate) fn next_f64(&mut self) -> f64 {
+        self.uniform(0.0, 1.0)
+    }
+
     fn keyed(seed: u64, tag: u64, index: u64) -> Self {
         let k = mix(seed ^ mix(tag.wrapping_mul(0xA24B_AED4_963E_E407) ^ mix(index.wrapping_add(0x9FB2_1C65_1E98_DF25))));
         SplitMix64(k)

@@ -8,8 +8,9 @@ use tokio::sync::Semaphore;
 
 use super::report::{LevelReport, Warmup};
 use super::stats::{Outcome, Recorder};
-use super::{Arrivals, ConcurrencyArgs, Pool, Progress, RateArgs, Rng};
+use super::{Arrivals, ConcurrencyArgs, Pool, Progress, RateArgs};
 use crate::PolicyConnection;
+use crate::payload::SplitMix64;
 use crate::proto::{ModelSpec, Observation};
 
 /// One Predict of `obs` (built before `intended`, so the payload copy is not
@@ -51,7 +52,7 @@ pub(crate) async fn run_rate(
     anyhow::ensure!(args.rate.iter().all(|r| r.is_finite() && *r > 0.0), "--rate must be positive");
     let pool = Arc::new(Pool::new(spec, &args.common)?);
     let timeout = args.common.timeout;
-    let mut rng = Rng::new(args.common.seed);
+    let mut rng = SplitMix64::seeded(args.common.seed);
     let mut levels = Vec::new();
     let mut warmup = Warmup::default();
     let mut next_index = 0u64;

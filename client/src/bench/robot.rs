@@ -7,8 +7,10 @@ use std::time::{Duration, Instant};
 use anyhow::Context as _;
 
 use super::report::{DelayStats, LevelReport, RobotStats, SlackStats, Warmup};
+use super::stats::percentile;
 use super::stats::{Outcome, Recorder};
-use super::{Feed, Phases, Progress, Rng, RobotArgs, RobotMode};
+use super::{Feed, Phases, Progress, RobotArgs, RobotMode};
+use crate::payload::SplitMix64;
 use crate::proto::{ChunkRequest, Image, ModelSpec};
 use crate::{ClientError, ImageFormat, PayloadGenerator, PolicyConnection, SessionEvent, SessionHandle};
 
@@ -223,11 +225,7 @@ async fn robot_loop(
 }
 
 fn pct(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return 0.0;
-    }
-    let rank = (q.clamp(0.0, 1.0) * sorted.len() as f64).ceil() as usize;
-    sorted[rank.saturating_sub(1).min(sorted.len() - 1)]
+    percentile(sorted, q).unwrap_or(0.0)
 }
 
 /// Runs each robot count for `--duration`.
@@ -254,7 +252,7 @@ pub(crate) async fn run_robots(
     };
     let format = if args.common.jpeg { ImageFormat::Jpeg } else { ImageFormat::Raw };
     let replay = super::load_replay(spec, &args.common)?;
-    let mut rng = Rng::new(args.common.seed ^ 0xA5A5);
+    let mut rng = SplitMix64::seeded(args.common.seed ^ 0xA5A5);
     let mut levels = Vec::new();
     let mut warmup = Warmup::default();
     for (li, &n) in args.robots.iter().enumerate() {

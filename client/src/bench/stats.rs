@@ -240,13 +240,19 @@ pub struct StageMedians {
     pub batch_size: u64,
 }
 
-/// Median of a slice of values (nearest rank), `None` when empty.
-pub fn median_u64(mut v: Vec<u64>) -> Option<u64> {
-    if v.is_empty() {
+/// Nearest-rank percentile of a sorted slice (`q` in 0..=1), `None` when empty.
+pub fn percentile<T: Copy>(sorted: &[T], q: f64) -> Option<T> {
+    if sorted.is_empty() {
         return None;
     }
+    let rank = (q.clamp(0.0, 1.0) * sorted.len() as f64).ceil() as usize;
+    Some(sorted[rank.saturating_sub(1).min(sorted.len() - 1)])
+}
+
+/// Median of a slice of values (nearest rank), `None` when empty.
+pub fn median_u64(mut v: Vec<u64>) -> Option<u64> {
     v.sort_unstable();
-    Some(v[(v.len() - 1) / 2])
+    percentile(&v, 0.5)
 }
 
 impl StageMedians {
@@ -290,6 +296,20 @@ pub fn parse_duration(s: &str) -> Result<Duration, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn nearest_rank() {
+        let v: Vec<u32> = (1..=10).collect();
+        assert_eq!(percentile(&v, 0.5), Some(5));
+        assert_eq!(percentile(&v, 0.9), Some(9));
+        assert_eq!(percentile(&v, 1.0), Some(10));
+        assert_eq!(percentile(&v, 0.0), Some(1));
+        assert_eq!(percentile::<u32>(&[], 0.5), None);
+        assert_eq!(percentile(&[7], 0.9), Some(7));
+        // The median of an even count is the lower middle value.
+        assert_eq!(median_u64(vec![4, 1, 3, 2]), Some(2));
+        assert_eq!(median_u64(vec![]), None);
+    }
 
     #[test]
     fn corrected_includes_the_wait_before_sending() {

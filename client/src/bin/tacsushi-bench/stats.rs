@@ -4,14 +4,7 @@ use std::time::Duration;
 
 use serde::Serialize;
 
-/// Nearest-rank percentile of a sorted slice (`q` in 0..=1).
-pub fn percentile<T: Copy>(sorted: &[T], q: f64) -> Option<T> {
-    if sorted.is_empty() {
-        return None;
-    }
-    let rank = (q.clamp(0.0, 1.0) * sorted.len() as f64).ceil() as usize;
-    Some(sorted[rank.saturating_sub(1).min(sorted.len() - 1)])
-}
+use tacsushi_client::bench::stats::percentile;
 
 /// Client round-trip summary in milliseconds.
 #[derive(Debug, Clone, Copy, Serialize)]
@@ -39,17 +32,6 @@ pub use tacsushi_client::bench::stats::StageMedians;
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn nearest_rank() {
-        let v: Vec<u32> = (1..=10).collect();
-        assert_eq!(percentile(&v, 0.5), Some(5));
-        assert_eq!(percentile(&v, 0.9), Some(9));
-        assert_eq!(percentile(&v, 1.0), Some(10));
-        assert_eq!(percentile(&v, 0.0), Some(1));
-        assert_eq!(percentile::<u32>(&[], 0.5), None);
-        assert_eq!(percentile(&[7], 0.9), Some(7));
-    }
 
     #[test]
     fn rtt_summary() {
