@@ -149,11 +149,20 @@ async fn a_deadline_shorter_than_the_queue_wait_is_refused_without_compute() {
             tokio::spawn(async move { client.predict(obs, None).await })
         })
         .collect();
-    tokio::time::sleep(Duration::from_millis(10)).await;
+    // Wait until they are queued (one runs, the others wait), so the queue is
+    // known to hold at least two model runs of ~45 ms before the next call.
+    let queued = Instant::now();
+    while sample(&scrape(&server).await, "tacsushi_queue_depth").unwrap_or(0.0) < 2.0 {
+        assert!(queued.elapsed() < Duration::from_secs(10), "the four calls never queued");
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+    // 30 ms: far below the queue's wait, yet long enough that receiving the
+    // request on a loaded machine does not use it up (tonic would then cancel
+    // the call itself, before the handler runs).
     let t = Instant::now();
-    let late = client.predict(payload.observation(50, 1), Some(Duration::from_millis(5))).await;
+    let late = client.predict(payload.observation(50, 1), Some(Duration::from_millis(30))).await;
     let took = t.elapsed();
-    let err = late.expect_err("a 5 ms deadline behind four slow runs cannot be met");
+    let err = late.expect_err("a 30 ms deadline behind two or more slow runs cannot be met");
     assert_eq!(err.code(), Some(Code::DeadlineExceeded), "{err}");
     assert!(err.to_string().contains("not computed"), "the message says it was not computed: {err}");
     for b in busy {
