@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # One-time, idempotent set-up of everything the project needs beyond cargo:
 #   .ort/lib/libonnxruntime.so  ONNX Runtime from the pinned PyPI wheel (sha256-checked)
-#   .venv/                      Python with the pinned generator packages
+#   .venv/                      Python with the pinned generator and interop-test packages
 #   models/generated/{tiny,small,...}   reference model packages (seeded random weights;
 #                               tiny-* are test variants: concat, nan, static-batch, slow)
 # Called by `make demo`, `make test` and `make bench`; safe to run again.
@@ -44,12 +44,14 @@ PY
 }
 
 install_python() {
-  local req=models/generator/requirements.txt stamp=.venv/.requirements
-  if [[ -f $stamp ]] && cmp -s "$req" "$stamp"; then return; fi
-  say "Python venv .venv with $(tr '\n' ' ' < "$req")"
+  # Every package pinned, transitive ones included: the generator's (onnx, numpy)
+  # and the interop test's generic gRPC client (grpcio, grpcio-reflection).
+  local reqs=(models/generator/requirements.txt tests/interop/requirements.txt) stamp=.venv/.requirements
+  if [[ -f $stamp ]] && cmp -s <(cat "${reqs[@]}") "$stamp"; then return; fi
+  say "Python venv .venv with $(cat "${reqs[@]}" | tr '\n' ' ')"
   "$PYTHON" -m venv .venv
-  .venv/bin/pip install --quiet --disable-pip-version-check -r "$req"
-  cp "$req" "$stamp"
+  .venv/bin/pip install --quiet --disable-pip-version-check "${reqs[@]/#/-r}"
+  cat "${reqs[@]}" > "$stamp"
 }
 
 generate() {

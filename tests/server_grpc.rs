@@ -10,28 +10,13 @@ use tacsushi_proto::v1::session_response::Message as Out;
 use tacsushi_proto::v1::{
     GetSpecRequest, Image, ImageEncoding, ModelSpec, Observation, PredictRequest, SessionOpen, SessionRequest, SessionResponse,
 };
-use tacsushi_tests::{package, runtime, serve_and_connect, server_options, start_server, url, wait_serving};
+use tacsushi_tests::{assert_close, in_process, package, runtime, serve_and_connect, server_options, start_server, url, wait_serving};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::Code;
 
-const TOL: f32 = 1e-5;
-
 fn workers() -> WorkerConfig {
     WorkerConfig { workers: 1, max_batch: 8, queue_capacity: 64, ..WorkerConfig::default() }
-}
-
-/// The in-process pipeline's chunk for a wire observation, preprocessed by
-/// the same function Predict uses.
-fn in_process(pipeline: &mut Pipeline, pkg: &ModelPackage, obs: &Observation) -> Vec<f32> {
-    let prepared = tacsushi_server::prepare::observation(pkg, "observation", obs).unwrap();
-    pipeline.run(&[&prepared]).unwrap().actions
-}
-
-fn assert_close(a: &[f32], b: &[f32], what: &str) {
-    assert_eq!(a.len(), b.len(), "{what}: lengths");
-    let max = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
-    assert!(max <= TOL, "{what}: max abs difference {max} > {TOL}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -186,14 +186,19 @@ async fn serve_prepared(
     health.set_service_status("", ServingStatus::NotServing).await;
     health.set_service_status(SERVICE_NAME, ServingStatus::NotServing).await;
 
-    let reflection = tonic_reflection::server::Builder::configure()
-        .register_encoded_file_descriptor_set(tacsushi_proto::FILE_DESCRIPTOR_SET)
-        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
-        .build_v1()
-        .map_err(|e| ServerError::Join(format!("reflection: {e}")))?;
+    // Both reflection versions: grpcurl asks v1 first, while Python's
+    // grpcio-reflection client (and older tools) only speak v1alpha.
+    let reflection = || {
+        tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(tacsushi_proto::FILE_DESCRIPTOR_SET)
+            .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+    };
+    let reflection_v1 = reflection().build_v1().map_err(|e| ServerError::Join(format!("reflection v1: {e}")))?;
+    let reflection_v1alpha = reflection().build_v1alpha().map_err(|e| ServerError::Join(format!("reflection v1alpha: {e}")))?;
     // The token guards the policy and reflection; health stays open for probes (see `security`).
     let auth = options.security.authenticator();
-    let reflection = InterceptedService::new(reflection, auth.clone());
+    let reflection_v1 = InterceptedService::new(reflection_v1, auth.clone());
+    let reflection_v1alpha = InterceptedService::new(reflection_v1alpha, auth.clone());
 
     let core_slot: Arc<OnceLock<Arc<core::Core>>> = Arc::new(OnceLock::new());
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
@@ -297,7 +302,8 @@ async fn serve_prepared(
         // cut per-request syscalls (measured in tests/benches/serving.rs).
         .max_frame_size(Some(1 << 20))
         .add_service(health_service)
-        .add_service(reflection)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
         .add_service(policy)
         // Nagle plus delayed ACKs would add tens of milliseconds to small replies.
         .serve_with_incoming_shutdown(TcpIncoming::from(listener).with_nodelay(Some(true)), async move {

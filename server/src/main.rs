@@ -16,7 +16,7 @@ use tracing_subscriber::EnvFilter;
 ///
 /// The server answers `tacsushi.policy.v1.Policy` (GetSpec, Predict, Session),
 /// standard `grpc.health.v1` health (NOT_SERVING until every worker is warm)
-/// and server reflection, so `grpcurl -plaintext 127.0.0.1:50051 list` works.
+/// and server reflection (v1 and v1alpha), so `grpcurl -plaintext 127.0.0.1:50051 list` works.
 ///
 /// Security: --tls-cert/--tls-key serve TLS, --tls-client-ca adds mutual TLS,
 /// --token-file or TACSUSHI_TOKEN requires `authorization: Bearer <token>` on

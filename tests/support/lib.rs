@@ -6,8 +6,9 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
+use tacsushi_client::proto::Observation;
 use tacsushi_client::{ConnectOptions, PolicyConnection};
-use tacsushi_model::{ModelPackage, Runtime, RuntimeConfig, WorkerConfig};
+use tacsushi_model::{ModelPackage, Pipeline, Runtime, RuntimeConfig, WorkerConfig};
 use tacsushi_server::{RunningServer, ServerOptions};
 
 /// The workspace root.
@@ -89,4 +90,28 @@ pub async fn serve_and_connect(name: &str, workers: WorkerConfig) -> (RunningSer
     wait_serving(&server).await;
     let client = PolicyConnection::connect(&url(&server), ConnectOptions::default()).await.unwrap_or_else(|e| panic!("connect: {e}"));
     (server, client)
+}
+
+/// Tolerance between a served chunk and the in-process pipeline's.
+pub const CHUNK_TOL: f32 = 1e-5;
+
+/// The in-process pipeline's chunk for a wire observation, preprocessed by
+/// the same function Predict uses.
+pub fn in_process(pipeline: &mut Pipeline, pkg: &ModelPackage, obs: &Observation) -> Vec<f32> {
+    let prepared = tacsushi_server::prepare::observation(pkg, "observation", obs).unwrap_or_else(|e| panic!("prepare: {e}"));
+    pipeline.run(&[&prepared]).unwrap_or_else(|e| panic!("run: {e}")).actions
+}
+
+/// Asserts equal lengths and a largest absolute difference within [`CHUNK_TOL`].
+pub fn assert_close(a: &[f32], b: &[f32], what: &str) {
+    assert_eq!(a.len(), b.len(), "{what}: lengths");
+    let max = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+    assert!(max <= CHUNK_TOL, "{what}: max abs difference {max} > {CHUNK_TOL}");
+}
+
+/// The project's Python (the venv `make test` creates), for interop clients.
+pub fn python() -> PathBuf {
+    let path = workspace().join(".venv/bin/python");
+    assert!(path.is_file(), "Python venv not found at {}: run `make test` (or `scripts/setup.sh`) to create it", path.display());
+    path
 }
