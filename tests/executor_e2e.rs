@@ -116,24 +116,40 @@ async fn a_killed_server_makes_the_hand_hold_and_the_executor_reconnects() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn non_finite_chunks_are_rejected_and_the_hand_holds() {
-    let server = start_server(server_options("tiny-nan", workers())).await;
-    wait_serving(&server).await;
-    let (s, last) = join(spawn_rollout(config(&url(&server), Mode::Async, 1.5))).await;
+    // Our server withholds NaN chunks itself; the executor must not rely on
+    // that, so a fake server sends them anyway.
+    let spec = tacsushi_server::spec::model_spec(&package("tiny"), "cpu");
+    let (url, serve) = serve_fake(SlowPolicy { spec, delay: Duration::ZERO, declared_horizon: None, poison: true }).await;
+    let (s, last) = join(spawn_rollout(config(&url, Mode::Async, 1.5))).await;
+    serve.abort();
     assert!(s.chunks_received >= 2, "{s:#?}");
     assert_eq!(s.interventions.rejected_chunk, s.chunks_received, "every NaN chunk is rejected: {s:#?}");
     assert_eq!(s.chunks_executed, 0, "{s:#?}");
     assert!(last.iter().all(|v| v.is_finite() && v.abs() < 1e-9), "the open hand holds where it started: {last:?}");
-    server.stop().await.unwrap();
+}
+
+/// Serves `policy` on 127.0.0.1:0; returns its URL and the server task.
+async fn serve_fake(policy: SlowPolicy) -> (String, tokio::task::JoinHandle<Result<(), tonic::transport::Error>>) {
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let serve = tokio::spawn(
+        tonic::transport::Server::builder()
+            .add_service(PolicyServer::new(policy))
+            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
+    );
+    (format!("http://{addr}"), serve)
 }
 
 /// A policy server that answers every chunk request late, and with
 /// `declared_horizon` set, with a chunk of that many steps instead of the
-/// spec's (well-formed in itself, wrong for the contract).
+/// spec's (well-formed in itself, wrong for the contract); with `poison`,
+/// every target is NaN.
 #[derive(Clone)]
 struct SlowPolicy {
     spec: ModelSpec,
     delay: Duration,
     declared_horizon: Option<u32>,
+    poison: bool,
 }
 
 type SessionStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<SessionResponse, Status>> + Send>>;
@@ -161,7 +177,12 @@ impl Policy for SlowPolicy {
                     Some(In::ChunkRequest(r)) => {
                         tokio::time::sleep(this.delay).await;
                         // A chunk at the middle of every range: valid, just late.
-                        let row: Vec<f32> = this.spec.actuators.iter().map(|a| (0.5 * (a.lower + a.upper)) as f32 * 0.1).collect();
+                        let row: Vec<f32> = this
+                            .spec
+                            .actuators
+                            .iter()
+                            .map(|a| if this.poison { f32::NAN } else { (0.5 * (a.lower + a.upper)) as f32 * 0.1 })
+                            .collect();
                         let horizon = this.declared_horizon.unwrap_or(this.spec.horizon);
                         Out::Chunk(Chunk {
                             step_index: r.step_index,
@@ -187,15 +208,8 @@ impl Policy for SlowPolicy {
 async fn a_slow_server_produces_counted_deadline_misses_with_the_hand_holding() {
     let spec = tacsushi_server::spec::model_spec(&package("tiny"), "cpu");
     // 12 steps of 68.75 ms with a 4-step prefetch leave 275 ms; answer in 600 ms.
-    let slow = SlowPolicy { spec, delay: Duration::from_millis(600), declared_horizon: None };
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let serve = tokio::spawn(
-        tonic::transport::Server::builder()
-            .add_service(PolicyServer::new(slow))
-            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
-    );
-    let (s, _) = join(spawn_rollout(config(&format!("http://{addr}"), Mode::Async, 4.0))).await;
+    let (url, serve) = serve_fake(SlowPolicy { spec, delay: Duration::from_millis(600), declared_horizon: None, poison: false }).await;
+    let (s, _) = join(spawn_rollout(config(&url, Mode::Async, 4.0))).await;
     assert!(s.chunks_executed >= 2, "{s:#?}");
     assert!(s.deadline_misses >= 1, "{s:#?}");
     assert!(s.stall_fraction > 0.05, "the hand held while waiting: {s:#?}");
@@ -203,19 +217,9 @@ async fn a_slow_server_produces_counted_deadline_misses_with_the_hand_holding() 
     serve.abort();
 
     let (s, _) = {
-        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        let addr = listener.local_addr().unwrap();
-        let slow = SlowPolicy {
-            spec: tacsushi_server::spec::model_spec(&package("tiny"), "cpu"),
-            delay: Duration::from_millis(400),
-            declared_horizon: None,
-        };
-        let serve = tokio::spawn(
-            tonic::transport::Server::builder()
-                .add_service(PolicyServer::new(slow))
-                .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
-        );
-        let out = join(spawn_rollout(config(&format!("http://{addr}"), Mode::Sync, 3.0))).await;
+        let spec = tacsushi_server::spec::model_spec(&package("tiny"), "cpu");
+        let (url, serve) = serve_fake(SlowPolicy { spec, delay: Duration::from_millis(400), declared_horizon: None, poison: false }).await;
+        let out = join(spawn_rollout(config(&url, Mode::Sync, 3.0))).await;
         serve.abort();
         out
     };
@@ -227,15 +231,8 @@ async fn a_chunk_whose_horizon_differs_from_the_spec_is_rejected_whole() {
     // 12 steps of 13 targets: consistent in itself and exactly the 12 steps a
     // sync executor runs, but the spec promised 16. Nothing may execute.
     let spec = tacsushi_server::spec::model_spec(&package("tiny"), "cpu");
-    let policy = SlowPolicy { spec, delay: Duration::ZERO, declared_horizon: Some(12) };
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let serve = tokio::spawn(
-        tonic::transport::Server::builder()
-            .add_service(PolicyServer::new(policy))
-            .serve_with_incoming(tokio_stream::wrappers::TcpListenerStream::new(listener)),
-    );
-    let (s, last) = join(spawn_rollout(config(&format!("http://{addr}"), Mode::Sync, 1.5))).await;
+    let (url, serve) = serve_fake(SlowPolicy { spec, delay: Duration::ZERO, declared_horizon: Some(12), poison: false }).await;
+    let (s, last) = join(spawn_rollout(config(&url, Mode::Sync, 1.5))).await;
     serve.abort();
     assert!(s.chunks_received >= 2, "{s:#?}");
     assert_eq!(s.chunks_executed, 0, "a chunk of the wrong horizon was executed: {s:#?}");

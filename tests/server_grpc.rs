@@ -123,6 +123,25 @@ fn bad_cases() -> Vec<Case> {
             field: "observation.images[0].width",
             mutate: |o, s| o.images[0] = rgb(s, 64, 64, 64 * 64 * 3),
         },
+        Case {
+            name: "RGB8 of the wrong height only",
+            field: "observation.images[0].height",
+            mutate: |o, s| o.images[0] = rgb(s, 128, 95, 128 * 95 * 3),
+        },
+        // 6.2 MB: over tonic's 4 MiB default, so it must reach the field check.
+        Case {
+            name: "a whole 1080p RGB8 frame",
+            field: "observation.images[0].width",
+            mutate: |o, s| o.images[0] = rgb(s, 1920, 1080, 1920 * 1080 * 3),
+        },
+        Case {
+            name: "JPEG declaring another width",
+            field: "observation.images[0].width",
+            mutate: |o, _| {
+                o.images[0].encoding = ImageEncoding::Jpeg as i32;
+                o.images[0].width = 640;
+            },
+        },
         Case { name: "RGB8 with too few bytes", field: "observation.images[0].data", mutate: |o, s| o.images[0] = rgb(s, 128, 96, 100) },
         Case { name: "unspecified encoding", field: "observation.images[0].encoding", mutate: |o, _| o.images[0].encoding = 0 },
         Case {
@@ -308,6 +327,28 @@ async fn session_refuses_bad_messages_one_by_one_and_goes_on() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_message_over_the_transport_limit_ends_the_session_with_its_status_not_ok() {
+    let (server, client) = serve_and_connect("tiny", workers()).await;
+    let spec = client.spec().await.unwrap();
+    let payload = PayloadGenerator::new(spec.clone(), 5);
+    let mut s = RawSession::open(&client, session_open(&spec)).await.unwrap();
+    assert!(matches!(s.next().await.unwrap(), Out::Ready(_)));
+    s.send(In::Sample(payload.sensor_sample(1))).await;
+    s.send(In::ChunkRequest(payload.chunk_request(1))).await;
+    let mut huge = payload.chunk_request(1);
+    huge.images[0].data = vec![0; 33 << 20];
+    s.send(In::ChunkRequest(huge)).await;
+    // The chunk already owed comes first, then the stream ends with the cause.
+    assert!(matches!(s.next().await.unwrap(), Out::Chunk(c) if c.step_index == 1));
+    let end = s.next().await.unwrap_err();
+    assert_eq!(end.code(), Code::OutOfRange, "{end:?}");
+    assert!(end.message().starts_with("session ended"), "{}", end.message());
+    // The server goes on.
+    assert!(client.predict(payload.observation(2, 1), None).await.is_ok());
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_is_not_serving_until_warm_up_has_run() {
     let (gate_tx, gate_rx) = tokio::sync::oneshot::channel();
     let mut options = server_options("tiny", workers());
@@ -349,7 +390,7 @@ async fn reflection_lists_the_policy_and_health_services() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn concat_fusion_and_poisoned_packages_serve_as_exported() {
+async fn concat_fusion_serves_as_exported_and_a_nan_model_is_withheld() {
     let (server, client) = serve_and_connect("tiny-concat", workers()).await;
     let spec = client.spec().await.unwrap();
     assert_eq!(spec.fusion, tacsushi_proto::v1::FusionKind::Concat as i32);
@@ -360,11 +401,29 @@ async fn concat_fusion_and_poisoned_packages_serve_as_exported() {
     assert_close(&chunk.targets, &in_process(&mut pipeline, &pkg, &obs), "concat");
     server.stop().await.unwrap();
 
-    // The server reports what the model computed; the executor owns safety.
+    // A model that computes NaN: every chunk is withheld with INTERNAL naming
+    // the step and actuator, on both paths, and the server goes on.
     let (server, client) = serve_and_connect("tiny-nan", workers()).await;
     let spec = client.spec().await.unwrap();
-    let chunk = client.predict(PayloadGenerator::new(spec, 2).observation(3, 1), None).await.unwrap();
-    assert!(chunk.targets.iter().all(|v| v.is_nan()));
+    let payload = PayloadGenerator::new(spec.clone(), 2);
+    let want = format!("NaN for actuator '{}' at chunk step 0", spec.actuators[0].name);
+    for step in [3, 4] {
+        let status = client.raw().predict(PredictRequest { observation: Some(payload.observation(step, 1)) }).await.unwrap_err();
+        assert_eq!(status.code(), Code::Internal, "{status:?}");
+        assert!(status.message().contains(&want), "{}", status.message());
+    }
+    let mut s = RawSession::open(&client, session_open(&spec)).await.unwrap();
+    assert!(matches!(s.next().await.unwrap(), Out::Ready(_)));
+    s.send(In::Sample(payload.sensor_sample(5))).await;
+    s.send(In::ChunkRequest(payload.chunk_request(5))).await;
+    match s.next().await.unwrap() {
+        Out::Error(e) => {
+            assert_eq!((e.code, e.step_index, e.field.as_str()), (Code::Internal as i32, 5, "chunk_request"), "{e:?}");
+            assert!(e.message.contains(&want), "{e:?}");
+        }
+        other => panic!("expected the chunk to be withheld, got {other:?}"),
+    }
+    assert!(client.spec().await.is_ok());
     server.stop().await.unwrap();
 }
 

@@ -39,10 +39,17 @@ impl Core {
         result.map_err(|e| status::run_error(&e))
     }
 
-    /// The reply for `step_index`.
-    pub fn chunk(&self, step_index: u64, out: JobOutput, preprocess: Duration, received: Instant) -> Chunk {
+    /// The reply for `step_index`, or INTERNAL when a target is not finite:
+    /// a NaN or infinite action is a model fault (an fp16 overflow, a bad
+    /// export), never an answer to hand to a robot.
+    pub fn chunk(&self, step_index: u64, out: JobOutput, preprocess: Duration, received: Instant) -> Result<Chunk, Status> {
+        if let Some(i) = out.actions.iter().position(|v| !v.is_finite()) {
+            let dim = (self.spec.action_dim as usize).max(1);
+            let actuator = self.spec.actuators.get(i % dim).map_or("?", |a| a.name.as_str());
+            return Err(status::non_finite(i / dim, actuator, out.actions[i]));
+        }
         let us = |d: Duration| d.as_micros() as u64;
-        Chunk {
+        Ok(Chunk {
             step_index,
             horizon: self.spec.horizon,
             action_dim: self.spec.action_dim,
@@ -58,6 +65,6 @@ impl Core {
                 total_us: us(received.elapsed()),
                 batch_size: out.batch_size as u32,
             }),
-        }
+        })
     }
 }

@@ -1,10 +1,12 @@
 //! The TacSushi policy server: the `tacsushi.policy.v1.Policy` gRPC service in
 //! front of the ONNX Runtime pipeline, with standard health and reflection.
 //!
-//! Start-up order matters for robots: the ONNX Runtime library and the package
-//! are checked first (a bad path or package is a one-line error), then the
-//! port opens with health NOT_SERVING, then every worker loads and warms up,
-//! and only then health turns SERVING.
+//! Start-up order matters for robots: the ONNX Runtime library, the execution
+//! provider and the package files are checked first (a bad path or package is
+//! a one-line error), then the port serves with health NOT_SERVING while every
+//! worker loads its sessions (where each graph's tensors are checked against
+//! the manifest; a mismatch ends the server with that error) and warms up, and
+//! only then health turns SERVING.
 
 mod core;
 mod deadline;
@@ -331,11 +333,14 @@ async fn serve_prepared(
     Ok(())
 }
 
-/// Largest request accepted: every camera as raw RGB8, twice over, plus room
-/// for the tactile window and joints. Above tonic's 4 MiB default only when the
-/// cameras need it.
+/// Transport limit on one message: a backstop against memory abuse, not the
+/// validation. It sits well above what a valid request needs (every camera as
+/// raw RGB8 four times over, at least 32 MiB, so a whole 4K frame sent by
+/// mistake still fits), so that likely mistakes reach the field checks and get
+/// INVALID_ARGUMENT naming the field. Only a message over it is refused by
+/// tonic itself, with OUT_OF_RANGE, before it is read.
 fn max_message_bytes(package: &ModelPackage) -> usize {
-    let images: usize = package.cameras().iter().map(|c| c.width as usize * c.height as usize * 3 * 2).sum();
+    let images: usize = package.cameras().iter().map(|c| c.width as usize * c.height as usize * 3 * 4).sum();
     let tactile = package.tactile().channels() * package.tactile().window() * 5;
-    (images + tactile + (64 << 10)).max(4 << 20)
+    (images + tactile + (64 << 10)).max(32 << 20)
 }

@@ -5,6 +5,7 @@
 //! |---|---|---|
 //! | `tacsushi_requests_total` | counter | `method` (`Predict`, `GetSpec`, `Session.chunk`), `code` (gRPC code name) |
 //! | `tacsushi_dropped_total` | counter | `reason` (`cancelled`, `deadline_exceeded`): jobs skipped before compute |
+//! | `tacsushi_withheld_chunks_total` | counter | chunks computed with a non-finite target and answered INTERNAL instead |
 //! | `tacsushi_queue_depth` | gauge | jobs waiting for a worker, read at scrape time |
 //! | `tacsushi_open_sessions` | gauge | Session streams open |
 //! | `tacsushi_batch_size` | histogram | jobs per batch run |
@@ -63,6 +64,7 @@ pub struct Metrics {
     registry: Registry,
     requests: Family<RequestLabels, Counter>,
     dropped: Family<DropLabels, Counter>,
+    withheld: Counter,
     queue_depth: Gauge,
     open_sessions: Gauge<i64, AtomicI64>,
     batch_size: Histogram,
@@ -118,6 +120,8 @@ impl Metrics {
         registry.register("requests", "Calls answered, by method and gRPC status code", requests.clone());
         let dropped = Family::<DropLabels, Counter>::default();
         registry.register("dropped", "Jobs skipped before compute, by reason", dropped.clone());
+        let withheld = Counter::default();
+        registry.register("withheld_chunks", "Chunks computed with a non-finite target, answered INTERNAL instead", withheld.clone());
         let queue_depth = Gauge::default();
         registry.register("queue_depth", "Jobs waiting for an inference worker", queue_depth.clone());
         let open_sessions = Gauge::<i64, AtomicI64>::default();
@@ -134,7 +138,7 @@ impl Metrics {
         let stages = Stage::ALL.map(|s| family.get_or_create(&StageLabels { stage: s.label() }).clone());
         let info = Family::<InfoLabels, Gauge>::default();
         registry.register("model_info", "The model being served (value 1)", info.clone());
-        Self { registry, requests, dropped, queue_depth, open_sessions, batch_size, stages, info }
+        Self { registry, requests, dropped, withheld, queue_depth, open_sessions, batch_size, stages, info }
     }
 
     /// Records the model being served, once it is warm.
@@ -160,6 +164,14 @@ impl Metrics {
             self.stage(Stage::Queue, us(t.queue_us));
             self.stage(Stage::Preprocess, us(t.preprocess_us));
             self.stage(Stage::Total, us(t.total_us));
+        }
+    }
+
+    /// Counts a chunk withheld because a target was not finite. The first one
+    /// is also logged as an error: the model, not a client, is at fault.
+    pub fn withheld(&self) {
+        if self.withheld.inc() == 0 {
+            tracing::error!("the model produced a non-finite action; chunks are withheld (tacsushi_withheld_chunks_total counts them)");
         }
     }
 

@@ -51,7 +51,7 @@ impl PolicyService {
         let preprocess = t.elapsed();
         let pending = ticket.submit(prepared, deadline).map_err(|e| status::run_error(&e))?;
         let out = Core::wait(pending, deadline).await?;
-        let chunk = core.chunk(obs.step_index, out, preprocess, received);
+        let chunk = core.chunk(obs.step_index, out, preprocess, received).inspect_err(|_| self.metrics.withheld())?;
         self.metrics.chunk(&chunk);
         Ok(chunk)
     }

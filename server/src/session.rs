@@ -85,6 +85,10 @@ pub async fn run(
     let (ordered_tx, ordered_rx) = mpsc::channel::<Reply>(ORDERED_REPLIES);
     let writer = tokio::spawn(write_in_order(core.clone(), ordered_rx, out.clone(), metrics));
     let mut shutting_down = *shutdown.borrow();
+    // A message the transport could not read (over the size limit, not valid
+    // protobuf) breaks the stream itself: it ends with that status, after the
+    // replies already owed, so the client learns why instead of seeing OK.
+    let mut broken: Option<Status> = None;
     while !shutting_down {
         let message = tokio::select! {
             m = inbound.message() => m,
@@ -100,7 +104,8 @@ pub async fn run(
             }
             Ok(None) => break,
             Err(status) => {
-                tracing::debug!(session = %id, %status, "session stream error");
+                tracing::info!(session = %id, %status, "session stream broken");
+                broken = Some(status);
                 break;
             }
         };
@@ -112,7 +117,9 @@ pub async fn run(
     }
     drop(ordered_tx);
     let _ = writer.await;
-    if shutting_down {
+    if let Some(status) = broken {
+        let _ = out.send(Err(status::stream_broken(&status))).await;
+    } else if shutting_down {
         let _ = out.send(Err(status::shutting_down())).await;
     }
     tracing::info!(session = %id, "session closed");
@@ -223,7 +230,13 @@ async fn write_in_order(
         let message = match reply {
             Reply::Now(m) => m,
             Reply::Later { step_index, pending, preprocess, received, deadline } => match Core::wait(pending, deadline).await {
-                Ok(output) => Out::Chunk(core.chunk(step_index, output, preprocess, received)),
+                Ok(output) => match core.chunk(step_index, output, preprocess, received) {
+                    Ok(chunk) => Out::Chunk(chunk),
+                    Err(s) => {
+                        metrics.withheld();
+                        error(step_index, s.code(), "chunk_request", s.message())
+                    }
+                },
                 Err(s) => error(step_index, s.code(), "chunk_request", s.message()),
             },
         };

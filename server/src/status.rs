@@ -33,6 +33,21 @@ pub fn shutting_down() -> Status {
     Status::unavailable("server is shutting down; reconnect to another instance")
 }
 
+/// A Session stream the transport could not read on (a message over the size
+/// limit is OUT_OF_RANGE, one that is not valid protobuf INTERNAL): the code
+/// is kept, the message says the session is over.
+pub fn stream_broken(cause: &Status) -> Status {
+    Status::new(cause.code(), format!("session ended: a message could not be read ({}); open a new session", cause.message()))
+}
+
+/// A chunk the model computed with a non-finite target: withheld, because no
+/// client should receive it as a valid answer.
+pub fn non_finite(step: usize, actuator: &str, value: f32) -> Status {
+    Status::internal(format!(
+        "the model produced {value} for actuator '{actuator}' at chunk step {step}; the chunk is withheld (check the model's numerics)"
+    ))
+}
+
 /// The numeric code of a status, for `MessageError.code`.
 pub fn code_number(code: Code) -> i32 {
     code as i32

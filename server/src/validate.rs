@@ -81,18 +81,13 @@ pub fn images<'a>(prefix: &str, images: &'a [Image], package: &ModelPackage) -> 
         let raw_len = cam.width as usize * cam.height as usize * 3;
         let data = match ImageEncoding::try_from(img.encoding) {
             Ok(ImageEncoding::Rgb8) => {
-                if img.width != cam.width || img.height != cam.height {
-                    return Err(InputError::new(
-                        format!("{field}.width"),
-                        format!(
-                            "camera '{}' expects {}x{} (width x height), got {}x{}",
-                            cam.name, cam.width, cam.height, img.width, img.height
-                        ),
-                    ));
-                }
+                declared_size(&field, img, cam, true)?;
                 ImageData::Rgb8 { width: img.width, height: img.height, data: &img.data }
             }
             Ok(enc @ (ImageEncoding::Jpeg | ImageEncoding::Png)) => {
+                // Optional for encoded images; when given, they must be the
+                // camera's size (the decoder checks the file against it too).
+                declared_size(&field, img, cam, false)?;
                 let limit = (raw_len * ENCODED_SLACK).max(ENCODED_MIN_LIMIT);
                 if img.data.len() > limit {
                     return Err(InputError::new(
@@ -113,6 +108,20 @@ pub fn images<'a>(prefix: &str, images: &'a [Image], package: &ModelPackage) -> 
     }
     // Every slot is filled: as many images as cameras, none twice.
     Ok(slots.into_iter().flatten().collect())
+}
+
+/// Checks `img.width` and `img.height` against the camera, naming the one at
+/// fault. `required`: zero is an error (RGB8); otherwise zero means "not given".
+fn declared_size(field: &str, img: &Image, cam: &tacsushi_model::camera::CameraPreprocess, required: bool) -> Result<(), InputError> {
+    for (name, got, want) in [("width", img.width, cam.width), ("height", img.height, cam.height)] {
+        if got != want && (required || got != 0) {
+            return Err(InputError::new(
+                format!("{field}.{name}"),
+                format!("camera '{}' expects {}x{} (width x height), got {}x{}", cam.name, cam.width, cam.height, img.width, img.height),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// Prefixes an error's field with `prefix.` (for errors raised on a sub-message).
