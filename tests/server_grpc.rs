@@ -371,6 +371,18 @@ async fn health_is_not_serving_until_warm_up_has_run() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_stopped_during_warm_up_stops_at_once() {
+    // The gate is never opened: warm-up would wait forever (as a long engine
+    // build would keep it busy); stopping must not wait for it.
+    let (_gate_tx, gate_rx) = tokio::sync::oneshot::channel::<()>();
+    let mut options = server_options("tiny", workers());
+    options.warmup_gate = Some(gate_rx);
+    let server = start_server(options).await;
+    let stopped = tokio::time::timeout(Duration::from_secs(10), server.stop()).await;
+    assert!(matches!(stopped, Ok(Ok(()))), "{stopped:?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn reflection_lists_the_policy_and_health_services() {
     use tonic_reflection::pb::v1::ServerReflectionRequest;
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;

@@ -322,8 +322,16 @@ async fn serve_prepared(
     };
     drop(server);
     drop(core_slot);
-    if let Ok(Some(pool)) = warm.await {
-        let _ = tokio::task::spawn_blocking(move || pool.shutdown()).await;
+    if warm.is_finished() {
+        if let Ok(Some(pool)) = warm.await {
+            let _ = tokio::task::spawn_blocking(move || pool.shutdown()).await;
+        }
+    } else {
+        // Stopped during warm-up (for TensorRT that can be minutes of engine
+        // building): exit now rather than wait for it. A session load already
+        // running on a blocking thread is left to finish or die with the process.
+        tracing::warn!("stopping before warm-up finished");
+        warm.abort();
     }
     result?;
     if let Some(e) = failure.lock().ok().and_then(|mut f| f.take()) {

@@ -150,7 +150,7 @@ fn run(args: Args) -> anyhow::Result<()> {
         .enable_all()
         .build()
         .context("cannot start the async runtime")?;
-    runtime.block_on(async {
+    let result = runtime.block_on(async {
         let options = ServerOptions::new(
             args.model_dir,
             RuntimeConfig { library: args.ort_lib, device: args.device, intra_threads: args.intra_threads },
@@ -163,7 +163,11 @@ fn run(args: Args) -> anyhow::Result<()> {
             .with_context(|| format!("cannot listen on {} (is another server running? pick another --listen)", args.listen))?;
         tacsushi_server::serve(options, listener, shutdown_signal()).await?;
         Ok(())
-    })
+    });
+    // Dropping the runtime would wait for every blocking task, including a
+    // worker still loading its sessions when a signal came during warm-up.
+    runtime.shutdown_timeout(std::time::Duration::from_secs(1));
+    result
 }
 
 /// `--tls-*`, `--token-file` / TACSUSHI_TOKEN and `--insecure`, read and checked.
