@@ -144,3 +144,80 @@ fn broken_tokenizer_is_named() {
     let msg = ModelPackage::load(&dir).unwrap_err().to_string();
     assert!(msg.contains("tokenizer.json"), "{msg}");
 }
+
+/// Loads the package, which must be refused before any graph is opened; returns the message.
+fn manifest_refusal(dir: &Path) -> String {
+    let err = ModelPackage::load(dir).unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(err, PackageError::Invalid { .. }), "{msg}");
+    msg
+}
+
+#[test]
+fn a_backbone_input_named_twice_is_refused_naming_both_entries() {
+    // A second camera fed into the first camera's tensor.
+    let (_tmp, dir) = copy_package("tiny");
+    let wrist = "[[cameras]]\nname = \"wrist\"\nheight = 96\nwidth = 128\ninput = \"image_workspace\"\nresize = [64, 64]\n\
+                 mean = [0.485, 0.456, 0.406]\nstd = [0.229, 0.224, 0.225]\n\n[tokenizer]";
+    edit_manifest(&dir, "[tokenizer]", wrist);
+    let msg = manifest_refusal(&dir);
+    assert!(msg.contains("manifest.toml") && msg.contains("[cameras]") && msg.contains("'image_workspace'"), "{msg}");
+    assert!(msg.contains("cameras[0].input (camera 'workspace')") && msg.contains("cameras[1].input (camera 'wrist')"), "{msg}");
+
+    // A camera fed into the token tensor.
+    let (_tmp, dir) = copy_package("tiny");
+    edit_manifest(&dir, "input = \"image_workspace\"", "input = \"tokens\"");
+    let msg = manifest_refusal(&dir);
+    assert!(msg.contains("manifest.toml") && msg.contains("'tokens'"), "{msg}");
+    assert!(msg.contains("cameras[0].input (camera 'workspace')") && msg.contains("graphs.backbone.tokens"), "{msg}");
+
+    // Tokens and joints in one tensor, and the two fusion inputs in one.
+    for (from, to, first, second) in [
+        ("joints = \"joints\"", "joints = \"tokens\"", "graphs.backbone.tokens", "graphs.backbone.joints"),
+        ("tactile = \"h_tau\"", "tactile = \"h_v\"", "graphs.fusion.visual", "graphs.fusion.tactile"),
+    ] {
+        let (_tmp, dir) = copy_package("tiny");
+        edit_manifest(&dir, from, to);
+        let msg = manifest_refusal(&dir);
+        assert!(msg.contains("manifest.toml") && msg.contains(first) && msg.contains(second), "{to}: {msg}");
+    }
+}
+
+#[test]
+fn files_outside_the_package_directory_are_refused() {
+    for to in ["file = \"../tokenizer.json\"", "file = \"/tmp/tokenizer.json\"", "file = \".tokenizer.json\""] {
+        let (_tmp, dir) = copy_package("tiny");
+        edit_manifest(&dir, "file = \"tokenizer.json\"", to);
+        let msg = manifest_refusal(&dir);
+        assert!(
+            msg.contains("manifest.toml") && msg.contains("[tokenizer]") && msg.contains("inside the package directory"),
+            "{to}: {msg}"
+        );
+    }
+}
+
+#[test]
+fn the_hash_covers_external_weights_but_not_dotfiles() {
+    let reference = ModelPackage::load(package_dir("tiny")).unwrap();
+    let (_tmp, dir) = copy_package("tiny");
+    assert_eq!(ModelPackage::load(&dir).unwrap().hash(), reference.hash(), "a copy has the same hash");
+    // What torch.onnx.export writes beside a model over 2 GB: external data, by relative location.
+    let weights = dir.join("backbone.onnx.data");
+    std::fs::write(&weights, [7u8; 4096]).unwrap();
+    let with_weights = ModelPackage::load(&dir).unwrap().hash().to_owned();
+    assert_ne!(with_weights, reference.hash());
+    let mut bytes = std::fs::read(&weights).unwrap();
+    bytes[1234] ^= 1;
+    std::fs::write(&weights, &bytes).unwrap();
+    assert_ne!(ModelPackage::load(&dir).unwrap().hash(), with_weights, "one byte of the external data");
+    // In a subdirectory too.
+    std::fs::create_dir(dir.join("weights")).unwrap();
+    std::fs::rename(&weights, dir.join("weights/backbone.bin")).unwrap();
+    let moved = ModelPackage::load(&dir).unwrap().hash().to_owned();
+    assert_ne!(moved, reference.hash());
+    std::fs::remove_dir_all(dir.join("weights")).unwrap();
+    // Dotfiles such as the generator's record of its arguments are not part of the package.
+    std::fs::write(dir.join(".generator-args"), "--size small\n").unwrap();
+    std::fs::write(dir.join(".notes"), "anything").unwrap();
+    assert_eq!(ModelPackage::load(&dir).unwrap().hash(), reference.hash());
+}

@@ -1,6 +1,7 @@
 //! Preprocessing of a whole observation with the `tiny` package's own
 //! statistics: joint normalisation, tokens, tactile features, image layout.
 
+use tacsushi_model::text::InstructionTokenizer;
 use tacsushi_model::{ImageData, ObservationRef};
 use tacsushi_tests::package;
 
@@ -51,14 +52,48 @@ fn prepare_normalises_joints_pads_tokens_and_computes_tactile_features() {
 }
 
 #[test]
-fn unknown_words_map_to_unk_and_long_instructions_are_truncated() {
+fn unknown_words_map_to_unk_and_long_instructions_are_refused_unless_truncation_is_on() {
     let pkg = package("tiny");
     let ids = pkg.tokenizer().encode("zzzqx rice", "instruction").unwrap();
     assert_eq!(ids[0], 1, "[UNK] is id 1 in the reference tokenizer");
     let long = "rice ".repeat(40);
-    let ids = pkg.tokenizer().encode(&long, "instruction").unwrap();
+    let err = pkg.tokenizer().encode(&long, "instruction").unwrap_err();
+    assert_eq!(err.field, "instruction");
+    assert!(err.message.contains("40 tokens, the model takes at most 16"), "{err}");
+    // Through `prepare`, as a Predict does.
+    let m = pkg.manifest();
+    let cam = &m.cameras[0];
+    let rgb = vec![0u8; (cam.width * cam.height * 3) as usize];
+    let images = [ImageData::Rgb8 { width: cam.width, height: cam.height, data: &rgb }];
+    let joints = m.normalization.joint_mean.clone();
+    let sample = vec![0.0f32; 204];
+    let samples: [&[f32]; 1] = [&sample];
+    let obs = ObservationRef { instruction: long.as_str().into(), joints: &joints, tactile: &samples, images: &images };
+    assert_eq!(pkg.prepare(obs).unwrap_err(), err);
+
+    let mut section = m.tokenizer.clone();
+    assert!(!section.truncate, "truncation is off unless the manifest asks for it");
+    section.truncate = true;
+    let truncating = InstructionTokenizer::load(&pkg.file(&section.file), &section).unwrap();
+    let ids = truncating.encode(&long, "instruction").unwrap();
     assert_eq!(ids.len(), 16);
-    assert!(ids.iter().all(|t| *t != 0), "truncated to L, no padding");
+    assert!(ids.iter().all(|t| *t == ids[0] && *t > 1), "truncated to L, no padding: {ids:?}");
+}
+
+/// The reference tokenizer has no post-processor, so the default
+/// `add_special_tokens = true` gives the ids the generator's packages were made with.
+#[test]
+fn special_tokens_do_not_change_the_reference_tokenizer_ids() {
+    let pkg = package("tiny");
+    let section = &pkg.manifest().tokenizer;
+    assert!(section.add_special_tokens, "the default follows Hugging Face");
+    let mut without = section.clone();
+    without.add_special_tokens = false;
+    let without = InstructionTokenizer::load(&pkg.file(&section.file), &without).unwrap();
+    for text in ["Shape the rice ball", "zzzqx rice", "place the fish on top, then press gently", "rice ".repeat(16).as_str()] {
+        let a = pkg.tokenizer().encode(text, "instruction").unwrap();
+        assert_eq!(a, without.encode(text, "instruction").unwrap(), "{text}");
+    }
 }
 
 #[test]

@@ -44,6 +44,7 @@ async fn get_spec_describes_the_package() {
     assert_eq!(spec.default_exec_steps, 12);
     assert_eq!(spec.fusion, tacsushi_proto::v1::FusionKind::Gate as i32);
     assert_eq!(spec.execution_provider, "cpu");
+    assert_eq!((spec.max_instruction_bytes, spec.max_instruction_tokens, spec.truncates_long_instructions), (512, 16, false));
     server.stop().await.unwrap();
 }
 
@@ -162,6 +163,12 @@ fn bad_cases() -> Vec<Case> {
         },
         Case { name: "empty instruction", field: "observation.instruction", mutate: |o, _| o.instruction = "  ".into() },
         Case { name: "instruction too long", field: "observation.instruction", mutate: |o, _| o.instruction = "rice ".repeat(103) },
+        // 200 bytes, under the byte limit: 40 tokens where the model takes 16.
+        Case {
+            name: "instruction of too many tokens",
+            field: "observation.instruction",
+            mutate: |o, _| o.instruction = "rice ".repeat(40),
+        },
     ]
 }
 
@@ -313,6 +320,16 @@ async fn session_refuses_bad_messages_one_by_one_and_goes_on() {
         Out::Chunk(c) => assert_eq!(c.step_index, 10),
         other => panic!("expected chunk, got {other:?}"),
     }
+
+    // An instruction of more tokens than the model takes is refused at open, never cut.
+    let mut wordy = session_open(&spec);
+    wordy.instruction = "rice ".repeat(40);
+    let status = match RawSession::open(&client, wordy).await {
+        Err(status) => status,
+        Ok(mut s) => s.next().await.unwrap_err(),
+    };
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(status.message().starts_with("open.instruction: instruction is 40 tokens, the model takes at most 16"), "{}", status.message());
 
     // A client whose actuator order differs from the model's is refused at open.
     let mut swapped = session_open(&spec);

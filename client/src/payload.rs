@@ -495,6 +495,8 @@ pub fn example_spec() -> ModelSpec {
         fusion: FusionKind::Gate as i32,
         execution_provider: "cpu".into(),
         max_instruction_bytes: 256,
+        max_instruction_tokens: 16,
+        truncates_long_instructions: false,
     }
 }
 

@@ -2,7 +2,7 @@
 //! checks that need no ONNX Runtime. Checks against the graphs live in
 //! [`crate::graphs`].
 
-use std::path::Path;
+use std::path::{Component, Path};
 
 use serde::Deserialize;
 
@@ -109,9 +109,22 @@ pub struct CameraSection {
 #[serde(deny_unknown_fields)]
 pub struct TokenizerSection {
     pub file: String,
+    /// L, the backbone's token length.
     pub max_tokens: usize,
     pub pad_id: i64,
     pub max_instruction_bytes: usize,
+    /// Run the tokenizer file's post-processor (BERT's `[CLS]`/`[SEP]`, CLIP's and
+    /// T5's BOS/EOS), as Hugging Face does by default. Default `true`.
+    #[serde(default = "yes")]
+    pub add_special_tokens: bool,
+    /// Cut an instruction longer than `max_tokens` to fit (special tokens kept)
+    /// instead of refusing it. Default `false`.
+    #[serde(default)]
+    pub truncate: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 /// `[tactile]`.
@@ -261,6 +274,48 @@ impl Manifest {
         if t.max_tokens == 0 || t.max_instruction_bytes == 0 {
             return Err(bad("tokenizer", "max_tokens and max_instruction_bytes must be positive".into()));
         }
+        let g = &self.graphs;
+        for (section, name) in [
+            ("tokenizer", &t.file),
+            ("graphs.backbone", &g.backbone.file),
+            ("graphs.tactile", &g.tactile.file),
+            ("graphs.fusion", &g.fusion.file),
+            ("graphs.head", &g.head.file),
+        ] {
+            if package_path(name).is_none() {
+                return Err(bad(
+                    section,
+                    format!(
+                        "file '{name}' must be a relative path inside the package directory, with no '..' and no name starting \
+                         with '.' (the content hash covers only such files)"
+                    ),
+                ));
+            }
+        }
+        // Each input of a graph is fed by name, so two entries naming the same tensor
+        // would only fail later, inside ONNX Runtime.
+        let mut backbone: Vec<(&str, String, &str)> = self
+            .cameras
+            .iter()
+            .enumerate()
+            .map(|(i, cam)| ("cameras", format!("cameras[{i}].input (camera '{}')", cam.name), cam.input.as_str()))
+            .collect();
+        backbone.push(("graphs.backbone", "graphs.backbone.tokens".into(), &g.backbone.tokens));
+        backbone.push(("graphs.backbone", "graphs.backbone.joints".into(), &g.backbone.joints));
+        let fusion = [
+            ("graphs.fusion", "graphs.fusion.visual".to_owned(), g.fusion.visual.as_str()),
+            ("graphs.fusion", "graphs.fusion.tactile".to_owned(), g.fusion.tactile.as_str()),
+        ];
+        for (graph, inputs) in [("backbone", &backbone[..]), ("fusion", &fusion[..])] {
+            for (j, (section, second, name)) in inputs.iter().enumerate() {
+                if let Some((_, first, _)) = inputs[..j].iter().find(|(_, _, n)| n == name) {
+                    return Err(bad(
+                        section,
+                        format!("{graph} input '{name}' is named twice, by {first} and by {second}; each input needs its own tensor name"),
+                    ));
+                }
+            }
+        }
         let tac = &self.tactile;
         if tac.tips.is_empty() || tac.taxels_per_tip == 0 || tac.axes == 0 || tac.window == 0 {
             return Err(bad("tactile", "tips, taxels_per_tip, axes and window must be positive".into()));
@@ -278,6 +333,27 @@ impl Manifest {
         }
         Ok(())
     }
+}
+
+/// `name`, a file named by the manifest, as a `/`-separated path relative to the
+/// package directory; `None` when it is absolute, climbs out with `..`, or passes
+/// through a name starting with `.` (which the content hash skips).
+pub(crate) fn package_path(name: &str) -> Option<String> {
+    let mut parts = Vec::new();
+    for component in Path::new(name).components() {
+        match component {
+            Component::CurDir => {}
+            Component::Normal(part) => {
+                let part = part.to_str()?;
+                if part.starts_with('.') {
+                    return None;
+                }
+                parts.push(part);
+            }
+            Component::ParentDir | Component::RootDir | Component::Prefix(_) => return None,
+        }
+    }
+    (!parts.is_empty()).then(|| parts.join("/"))
 }
 
 /// Returns the first name that appears twice.

@@ -2,13 +2,15 @@
 //! preprocessing it implies, and the content hash. Loading a package touches
 //! no ONNX Runtime; [`crate::pipeline`] opens the graphs.
 
+use std::collections::BTreeMap;
+use std::io::Read;
 use std::path::{Path, PathBuf};
 
 use sha2::{Digest, Sha256};
 
 use crate::camera::{CameraPreprocess, ImageData};
 use crate::error::{InputError, PackageError};
-use crate::manifest::Manifest;
+use crate::manifest::{self, Manifest};
 use crate::tactile::TactileFeatures;
 use crate::text::InstructionTokenizer;
 
@@ -77,19 +79,24 @@ impl ModelPackage {
         let manifest_path = dir.join(MANIFEST_FILE);
         let text = read_to_string(&manifest_path)?;
         let manifest = Manifest::parse(&manifest_path, &text)?;
-        let tokenizer_path = dir.join(&manifest.tokenizer.file);
-        let graph_files =
-            [&manifest.graphs.backbone.file, &manifest.graphs.tactile.file, &manifest.graphs.fusion.file, &manifest.graphs.head.file];
-        let mut hasher = Sha256::new();
-        for path in std::iter::once(manifest_path.clone())
-            .chain(graph_files.iter().map(|f| dir.join(f)))
-            .chain(std::iter::once(tokenizer_path.clone()))
-        {
-            let bytes = std::fs::read(&path).map_err(|source| PackageError::Io { path: path.clone(), source })?;
-            hasher.update((bytes.len() as u64).to_le_bytes());
-            hasher.update(&bytes);
+        let files = package_files(&dir)?;
+        let g = &manifest.graphs;
+        for (section, name) in [
+            ("graphs.backbone", &g.backbone.file),
+            ("graphs.tactile", &g.tactile.file),
+            ("graphs.fusion", &g.fusion.file),
+            ("graphs.head", &g.head.file),
+            ("tokenizer", &manifest.tokenizer.file),
+        ] {
+            // `Manifest::parse` has checked that the name is such a path.
+            if !manifest::package_path(name).is_some_and(|rel| files.contains_key(&rel)) {
+                let path = dir.join(name);
+                let message = format!("no such regular file (named by [{section}] file in {MANIFEST_FILE})");
+                return Err(PackageError::Io { path, source: std::io::Error::new(std::io::ErrorKind::NotFound, message) });
+            }
         }
-        let hash = hex::encode(hasher.finalize());
+        let hash = content_hash(&files)?;
+        let tokenizer_path = dir.join(&manifest.tokenizer.file);
         let tokenizer = InstructionTokenizer::load(&tokenizer_path, &manifest.tokenizer)?;
         let cameras = manifest.cameras.iter().map(CameraPreprocess::new).collect();
         let tactile = TactileFeatures::new(&manifest.tactile);
@@ -106,7 +113,7 @@ impl ModelPackage {
         &self.manifest
     }
 
-    /// Hex sha256 of the package contents (see `models/FORMAT.md`).
+    /// Hex sha256 of every file in the package directory but dotfiles (see "Content hash" in `models/FORMAT.md`).
     pub fn hash(&self) -> &str {
         &self.hash
     }
@@ -202,6 +209,132 @@ impl ModelPackage {
     }
 }
 
+/// Deepest directory nesting [`package_files`] follows (a guard against symlink loops).
+const MAX_DEPTH: usize = 16;
+
+/// Every regular file under `dir`, by `/`-separated relative path (sorted), following
+/// symbolic links; names starting with `.` (files and directories) are skipped.
+fn package_files(dir: &Path) -> Result<BTreeMap<String, PathBuf>, PackageError> {
+    let io = |path: &Path| {
+        let path = path.to_owned();
+        move |source| PackageError::Io { path, source }
+    };
+    let refuse = |path: PathBuf, message: &str| PackageError::Io {
+        path,
+        source: std::io::Error::new(std::io::ErrorKind::InvalidData, format!("{message} (see \"Content hash\" in models/FORMAT.md)")),
+    };
+    let mut files = BTreeMap::new();
+    let mut pending = vec![(dir.to_owned(), String::new(), 0)];
+    while let Some((path, prefix, depth)) = pending.pop() {
+        for entry in std::fs::read_dir(&path).map_err(io(&path))? {
+            let child = entry.map_err(io(&path))?.path();
+            let Some(name) = child.file_name().and_then(|n| n.to_str()) else {
+                return Err(refuse(child, "file name is not UTF-8, which the content hash needs"));
+            };
+            if name.starts_with('.') {
+                continue;
+            }
+            let rel = format!("{prefix}{name}");
+            let meta = std::fs::metadata(&child).map_err(io(&child))?;
+            if meta.is_dir() {
+                if depth == MAX_DEPTH {
+                    return Err(refuse(child, "directories nested too deep (a symbolic link loop?)"));
+                }
+                pending.push((child, format!("{rel}/"), depth + 1));
+            } else if meta.is_file() {
+                files.insert(rel, child);
+            } else {
+                return Err(refuse(child, "neither a regular file nor a directory"));
+            }
+        }
+    }
+    Ok(files)
+}
+
+/// Hex sha256 over `files` in order: for each, the relative path's length (u64
+/// little-endian) and UTF-8 bytes, then the content's length and bytes.
+fn content_hash(files: &BTreeMap<String, PathBuf>) -> Result<String, PackageError> {
+    let mut hasher = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    for (rel, path) in files {
+        let io = |source| PackageError::Io { path: path.clone(), source };
+        let mut file = std::fs::File::open(path).map_err(io)?;
+        let len = file.metadata().map_err(io)?.len();
+        hasher.update((rel.len() as u64).to_le_bytes());
+        hasher.update(rel.as_bytes());
+        hasher.update(len.to_le_bytes());
+        let mut read = 0u64;
+        loop {
+            let n = match file.read(&mut buf) {
+                Ok(0) => break,
+                Ok(n) => n,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => continue,
+                Err(e) => return Err(io(e)),
+            };
+            hasher.update(&buf[..n]);
+            read += n as u64;
+        }
+        if read != len {
+            return Err(io(std::io::Error::other(format!("changed while being hashed ({len} bytes, then {read})"))));
+        }
+    }
+    Ok(hex::encode(hasher.finalize()))
+}
+
 fn read_to_string(path: &Path) -> Result<String, PackageError> {
     std::fs::read_to_string(path).map_err(|source| PackageError::Io { path: path.to_owned(), source })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn hash_of(dir: &Path) -> String {
+        content_hash(&package_files(dir).unwrap()).unwrap()
+    }
+
+    fn write(dir: &Path, rel: &str, bytes: &[u8]) {
+        let path = dir.join(rel);
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        std::fs::write(path, bytes).unwrap();
+    }
+
+    #[test]
+    fn the_hash_covers_every_file_and_its_path_but_not_dotfiles() {
+        let files: [(&str, &[u8]); 4] =
+            [("manifest.toml", b"m"), ("backbone.onnx", b"graph"), ("backbone.onnx.data", b"weights"), ("weights/w1.bin", b"more")];
+        // Same files written in opposite orders: the listing order does not matter.
+        let a = tempfile::tempdir().unwrap();
+        let b = tempfile::tempdir().unwrap();
+        for (rel, bytes) in files {
+            write(a.path(), rel, bytes);
+        }
+        for (rel, bytes) in files.iter().rev() {
+            write(b.path(), rel, bytes);
+        }
+        let base = hash_of(a.path());
+        assert_eq!(base, hash_of(b.path()));
+        // Dotfiles and dot-directories are skipped.
+        write(b.path(), ".generator-args", b"--size tiny");
+        write(b.path(), ".cache/x", b"x");
+        assert_eq!(base, hash_of(b.path()));
+        // One byte of an external-data file, in the top directory or below it.
+        write(b.path(), "backbone.onnx.data", b"weightz");
+        assert_ne!(base, hash_of(b.path()));
+        write(b.path(), "backbone.onnx.data", b"weights");
+        write(b.path(), "weights/w1.bin", b"mora");
+        assert_ne!(base, hash_of(b.path()));
+        write(b.path(), "weights/w1.bin", b"more");
+        assert_eq!(base, hash_of(b.path()));
+        // A renamed file, or bytes moved from one file to the next, is another package.
+        std::fs::rename(b.path().join("weights/w1.bin"), b.path().join("weights/w2.bin")).unwrap();
+        assert_ne!(base, hash_of(b.path()));
+        std::fs::rename(b.path().join("weights/w2.bin"), b.path().join("weights/w1.bin")).unwrap();
+        write(b.path(), "backbone.onnx", b"graphw");
+        write(b.path(), "backbone.onnx.data", b"eights");
+        assert_ne!(base, hash_of(b.path()));
+        // A new file is part of the package too.
+        write(a.path(), "README.md", b"notes");
+        assert_ne!(base, hash_of(a.path()));
+    }
 }

@@ -31,5 +31,7 @@ pub fn model_spec(package: &ModelPackage, provider: &str) -> ModelSpec {
         } as i32,
         execution_provider: provider.to_owned(),
         max_instruction_bytes: m.tokenizer.max_instruction_bytes as u32,
+        max_instruction_tokens: m.tokenizer.max_tokens as u32,
+        truncates_long_instructions: m.tokenizer.truncate,
     }
 }
