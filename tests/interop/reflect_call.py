@@ -12,7 +12,8 @@ the spec it was given. It prints one JSON object on stdout:
 the in-process pipeline on the very request bytes printed here.
 
 Usage: reflect_call.py HOST:PORT    (bearer token, if any, in TACSUSHI_TOKEN)
-Exit codes: 0 ok, 1 a call failed (the gRPC status is printed on stderr).
+Exit codes: 0 ok, 1 a call failed (the gRPC status is printed on stderr), 2 no
+connection (or bad usage).
 """
 
 import argparse
@@ -70,7 +71,11 @@ def main():
     metadata = [("authorization", f"Bearer {token}")] if token else None
     # Loopback only: never route through an HTTP proxy taken from the environment.
     with grpc.insecure_channel(args.target, options=[("grpc.enable_http_proxy", 0)]) as channel:
-        grpc.channel_ready_future(channel).result(timeout=10)
+        try:
+            grpc.channel_ready_future(channel).result(timeout=10)
+        except grpc.FutureTimeoutError:
+            print(f"reflect_call: cannot connect to {args.target} within 10 s; is the server running?", file=sys.stderr)
+            return 2
         # The reflection client sends no call metadata of its own; a token
         # reaches it through an interceptor.
         reflection = grpc.intercept_channel(channel, _Metadata(metadata)) if metadata else channel
