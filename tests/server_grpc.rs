@@ -109,6 +109,9 @@ fn bad_cases() -> Vec<Case> {
         Case { name: "no tactile", field: "observation.tactile", mutate: |o, _| o.tactile.clear() },
         Case { name: "more tactile samples than the window", field: "observation.tactile", mutate: |o, _| o.tactile = vec![0.0; 204 * 9] },
         Case { name: "infinite tactile", field: "observation.tactile[100]", mutate: |o, _| o.tactile[100] = f32::INFINITY },
+        // Finite, but the taxel magnitude (a sum of squares) overflows: the input's fault, not INTERNAL.
+        Case { name: "absurd tactile value", field: "observation.tactile", mutate: |o, _| o.tactile[100] = 1e30 },
+        Case { name: "absurd joint value", field: "observation.joint_positions[2]", mutate: |o, _| o.joint_positions[2] = f32::MAX },
         Case { name: "no image", field: "observation.images", mutate: |o, _| o.images.clear() },
         Case {
             name: "two images",

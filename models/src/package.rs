@@ -182,11 +182,19 @@ impl ModelPackage {
                 return Err(InputError::new(format!("joint_positions[{i}]"), format!("{} ({}) is not finite", q, joints[i])));
             }
             *dst = (q - mean) / std;
+            // A finite but absurd reading (a glitching sensor's 1e38) can still
+            // overflow; it is the input's fault, not the model's.
+            if !dst.is_finite() {
+                return Err(InputError::new(format!("joint_positions[{i}]"), format!("{q} ({}) is out of any plausible range", joints[i])));
+            }
         }
         for (i, cam) in self.cameras.iter().enumerate() {
             cam.process(obs.images[i], &format!("images[{i}]"), &mut out.images[i])?;
         }
         self.tactile.compute(obs.tactile.iter().copied(), &mut out.tactile);
+        if out.tactile.iter().any(|v| !v.is_finite()) {
+            return Err(InputError::new("tactile", "values so large that the taxel magnitudes overflow; check the sensor's units"));
+        }
         Ok(())
     }
 

@@ -89,7 +89,7 @@ pub struct BatchReport {
 /// Receives what the workers do, for metrics. Called on the worker threads:
 /// keep it cheap (atomic counters, histograms).
 pub trait WorkerObserver: Send + Sync + 'static {
-    /// A batch ran (successfully or not).
+    /// A batch ran successfully.
     fn batch(&self, report: &BatchReport);
     /// A job was dropped before compute.
     fn dropped(&self, reason: DropReason);
@@ -326,10 +326,13 @@ impl Worker {
         }
     }
 
-    /// Moves jobs already in the queue into `ready`, up to `max_batch`.
+    /// Moves jobs already in the queue into `ready`, up to the bucket they
+    /// fill together (at most `max_batch`). Taking more would leave jobs this
+    /// worker cannot run now stuck in its own queue while another worker idles.
     /// Returns true when a stop message was taken.
     fn take_waiting(&self, ready: &mut VecDeque<Job>) -> bool {
-        while ready.len() < self.config.max_batch {
+        let fill = bucket_for(&self.buckets, (ready.len() + self.rx.len()).min(self.config.max_batch)).max(ready.len());
+        while ready.len() < fill {
             match self.rx.try_recv() {
                 Ok(Message::Job(job)) => ready.push_back(job),
                 Ok(Message::Stop) => return true,
@@ -371,17 +374,26 @@ impl Worker {
     }
 
     /// Skips abandoned jobs and answers those that would finish after their
-    /// deadline, before any compute is spent on them.
+    /// deadline even at the bucket's fastest run, before any compute is spent
+    /// on them. (On the average instead, one slow run could doom every later
+    /// job, and jobs never run never bring the average back down.)
     fn drop_hopeless(&self, ready: &mut VecDeque<Job>) {
         let now = Instant::now();
-        let run = self.cost.estimate(bucket_for(&self.buckets, ready.len().min(self.config.max_batch)));
+        ready.retain(|job| {
+            let gone = job.reply.is_closed();
+            if gone {
+                // A caller whose deadline passed stops waiting too; say which it was.
+                let late = job.deadline.is_some_and(|d| now >= d);
+                self.observer.dropped(if late { DropReason::DeadlineExceeded } else { DropReason::Cancelled });
+            }
+            !gone
+        });
+        let run = self.cost.fastest(bucket_for(&self.buckets, ready.len().min(self.config.max_batch)));
         // One pass in place (order kept, no allocation): each job leaves the
         // front and either goes to the back or is answered.
         for _ in 0..ready.len() {
             let Some(job) = ready.pop_front() else { break };
-            if job.reply.is_closed() {
-                self.observer.dropped(DropReason::Cancelled);
-            } else if let Some(deadline) = job.deadline.filter(|&d| now + run > d) {
+            if let Some(deadline) = job.deadline.filter(|&d| now + run > d) {
                 self.observer.dropped(DropReason::DeadlineExceeded);
                 let left = deadline.saturating_duration_since(now);
                 let _ = job.reply.send(Err(RunError::DeadlineExceeded { needed: run, left }));
@@ -413,7 +425,8 @@ impl Worker {
                 }
             }
             Err(e) => {
-                self.observer.batch(&BatchReport { size: n, times: StageTimes::default(), took });
+                // Not reported as a batch: its stage times do not exist, and zeros
+                // would drag the stage histograms down. The callers count the errors.
                 tracing::error!(error = %e, batch = n, "inference failed");
                 let message = e.to_string();
                 for job in jobs {

@@ -6,13 +6,39 @@
 use std::time::{Duration, Instant};
 
 use tonic::metadata::MetadataMap;
+use tonic::{Request, Status};
 
-/// The instant by which the call must be answered, counted from `received`;
-/// `None` when the client set no deadline or the header is malformed (tonic
-/// itself ignores a malformed header too).
+/// When a call's headers arrived, stamped by [`stamp_received`].
+#[derive(Debug, Clone, Copy)]
+pub struct Received(pub Instant);
+
+/// Interceptor that records [`Received`] in the request's extensions. It runs
+/// on the headers, before the body is read: the client's deadline counts from
+/// there (as tonic's own timer does), not from the end of a large upload.
+pub fn stamp_received(mut request: Request<()>) -> Result<Request<()>, Status> {
+    request.extensions_mut().insert(Received(Instant::now()));
+    Ok(request)
+}
+
+/// The header-arrival time of `request`, or now when it was not stamped.
+pub fn received<T>(request: &Request<T>) -> Instant {
+    request.extensions().get::<Received>().map_or_else(Instant::now, |r| r.0)
+}
+
+/// Longest head start the server takes on the client's deadline.
+const MARGIN: Duration = Duration::from_millis(1);
+
+/// The instant by which the server gives up on the call: the client's
+/// deadline counted from `received`, less a margin (1 ms, or a tenth of a
+/// shorter timeout). tonic's transport also times the call and would answer
+/// CANCELLED; giving up just before it lets DEADLINE_EXCEEDED, the status the
+/// contract promises, reach the client, who could not use a later answer
+/// anyway. `None` when the client set no deadline or the header is malformed
+/// (tonic itself ignores a malformed header too).
 pub fn from_metadata(metadata: &MetadataMap, received: Instant) -> Option<Instant> {
     let value = metadata.get("grpc-timeout")?.to_str().ok()?;
-    received.checked_add(parse(value)?)
+    let timeout = parse(value)?;
+    received.checked_add(timeout - MARGIN.min(timeout / 10))
 }
 
 /// Parses a `grpc-timeout` value.
@@ -37,6 +63,18 @@ pub fn parse(value: &str) -> Option<Duration> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_deadline_counts_from_receipt_less_a_margin() {
+        let t0 = Instant::now();
+        let cases = [("100m", 99_000), ("5m", 4_500), ("0n", 0)];
+        for (value, want_us) in cases {
+            let mut m = MetadataMap::new();
+            m.insert("grpc-timeout", value.parse().unwrap());
+            assert_eq!(from_metadata(&m, t0), Some(t0 + Duration::from_micros(want_us)), "{value}");
+        }
+        assert_eq!(from_metadata(&MetadataMap::new(), t0), None);
+    }
 
     #[test]
     fn parses_every_unit_and_refuses_malformed_values() {

@@ -113,7 +113,9 @@ pub struct RunningServer {
 }
 
 impl RunningServer {
-    /// Stops the server gracefully and waits for it.
+    /// Stops the server gracefully and waits for it, at most the drain time
+    /// for calls in flight; calls still running then are not waited for (their
+    /// connections live on the runtime until they close).
     pub async fn stop(mut self) -> Result<(), ServerError> {
         if let Some(stop) = self.stop.take() {
             let _ = stop.send(());
@@ -219,7 +221,8 @@ async fn serve_prepared(
         tracing::info!(%at, "metrics");
     }
     let max_message = max_message_bytes(&package);
-    let policy = InterceptedService::new(PolicyServer::new(policy).max_decoding_message_size(max_message), auth);
+    let policy = PolicyServer::new(policy).max_decoding_message_size(max_message);
+    let policy = InterceptedService::new(InterceptedService::new(policy, deadline::stamp_received), auth);
 
     // Warm-up runs beside the listening server, so health can say NOT_SERVING meanwhile.
     let (failed_tx, failed_rx) = oneshot::channel::<ServerError>();
@@ -316,7 +319,7 @@ async fn serve_prepared(
     let result = tokio::select! {
         r = &mut server => r,
         _ = async { let _ = drained_rx.await; tokio::time::sleep(options.drain).await } => {
-            tracing::warn!("drain deadline passed; closing remaining calls");
+            tracing::warn!("drain deadline passed; not waiting for the remaining calls (they end with their connections, or with the process)");
             Ok(())
         }
     };

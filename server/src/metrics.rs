@@ -3,7 +3,7 @@
 //!
 //! | metric | type | labels |
 //! |---|---|---|
-//! | `tacsushi_requests_total` | counter | `method` (`Predict`, `GetSpec`, `Session.chunk`), `code` (gRPC code name) |
+//! | `tacsushi_requests_total` | counter | `method` (`Predict`, `GetSpec`, `Session.chunk`, `Session.message` for refused samples and opens-in-session), `code` (gRPC code name; a Predict whose caller went away counts as CANCELLED) |
 //! | `tacsushi_dropped_total` | counter | `reason` (`cancelled`, `deadline_exceeded`): jobs skipped before compute |
 //! | `tacsushi_withheld_chunks_total` | counter | chunks computed with a non-finite target and answered INTERNAL instead |
 //! | `tacsushi_queue_depth` | gauge | jobs waiting for a worker, read at scrape time |

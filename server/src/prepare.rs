@@ -33,6 +33,6 @@ pub fn parts(
     images: &[Image],
 ) -> Result<Prepared, InputError> {
     let images = validate::images(&format!("{prefix}.images"), images, package)?;
-    let obs = ObservationRef { instruction, joints, tactile, images: &images };
-    package.prepare(obs).map_err(|e| validate::within(prefix, e))
+    let obs = ObservationRef { instruction, joints, tactile, images: &images.images };
+    package.prepare(obs).map_err(|e| validate::within(prefix, images.wire_field(e)))
 }

@@ -68,10 +68,11 @@ impl Policy for PolicyService {
     }
 
     async fn predict(&self, request: Request<PredictRequest>) -> Result<Response<Chunk>, Status> {
-        let received = Instant::now();
+        let received = deadline::received(&request);
         let span = tracing::info_span!("predict", peer = ?request.remote_addr());
+        let call = Counted::new(&self.metrics, "Predict");
         let result = self.predict_chunk(request, received).instrument(span).await;
-        self.metrics.request("Predict", result.as_ref().map_or_else(Status::code, |_| Code::Ok));
+        call.answered(result.as_ref().map_or_else(Status::code, |_| Code::Ok));
         result.map(Response::new)
     }
 
@@ -84,5 +85,33 @@ impl Policy for PolicyService {
         let task = session::run(core, request.into_inner(), tx, self.shutdown.clone(), self.metrics.clone());
         tokio::spawn(task.instrument(tracing::info_span!("session", peer = ?peer)));
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+}
+
+/// Counts one call in `tacsushi_requests_total` exactly once: with its code
+/// when answered, or as CANCELLED when its future is dropped first (the client
+/// cancelled, or the transport's own deadline timer ended the call).
+struct Counted<'a> {
+    metrics: &'a Metrics,
+    method: &'static str,
+    answered: bool,
+}
+
+impl<'a> Counted<'a> {
+    fn new(metrics: &'a Metrics, method: &'static str) -> Self {
+        Self { metrics, method, answered: false }
+    }
+
+    fn answered(mut self, code: Code) {
+        self.answered = true;
+        self.metrics.request(self.method, code);
+    }
+}
+
+impl Drop for Counted<'_> {
+    fn drop(&mut self) {
+        if !self.answered {
+            self.metrics.request(self.method, Code::Cancelled);
+        }
     }
 }

@@ -59,7 +59,10 @@ pub async fn run(
     let id = format!("s{}", SESSION_IDS.fetch_add(1, Ordering::Relaxed));
     let first = tokio::select! {
         m = inbound.message() => m,
-        _ = shutdown.changed() => return,
+        _ = shutdown.changed() => {
+            let _ = out.send(Err(status::shutting_down())).await;
+            return;
+        }
     };
     let mut state = match first {
         Ok(Some(SessionRequest { message: Some(In::Open(open)) })) => match open_session(&core, open) {
@@ -73,7 +76,12 @@ pub async fn run(
             let _ = out.send(Err(Status::failed_precondition("open: the first message of a session must be `open`"))).await;
             return;
         }
-        Ok(None) | Err(_) => return,
+        // The client closed before opening: nothing to answer.
+        Ok(None) => return,
+        Err(status) => {
+            let _ = out.send(Err(status::stream_broken(&status))).await;
+            return;
+        }
     };
     let ready = SessionResponse { message: Some(Out::Ready(SessionReady { session_id: id.clone(), spec: Some(core.spec.clone()) })) };
     if out.send(Ok(ready)).await.is_err() {
@@ -110,8 +118,14 @@ pub async fn run(
             }
         };
         if let Some(reply) = reply {
-            if ordered_tx.send(reply).await.is_err() {
-                break;
+            // A client that stops reading fills the ordered queue; shutdown
+            // must still reach it rather than wait out the drain.
+            tokio::select! {
+                sent = ordered_tx.send(reply) => if sent.is_err() { break },
+                _ = shutdown.changed() => {
+                    shutting_down = true;
+                    break;
+                }
             }
         }
     }

@@ -53,9 +53,29 @@ pub fn instruction(field: &str, text: &str, max_bytes: usize) -> Result<(), Inpu
     Ok(())
 }
 
+/// The wire images in the package's camera order, and for each the index it
+/// had on the wire (clients may send cameras in any order).
+pub struct CameraImages<'a> {
+    pub images: Vec<ImageData<'a>>,
+    pub wire_index: Vec<usize>,
+}
+
+impl CameraImages<'_> {
+    /// Renames a preprocessing error about `images[slot]` (the package's
+    /// camera order) to the wire index the client sent that image at.
+    pub fn wire_field(&self, e: InputError) -> InputError {
+        let Some(rest) = e.field.strip_prefix("images[") else { return e };
+        let Some((slot, tail)) = rest.split_once(']') else { return e };
+        match slot.parse::<usize>().ok().and_then(|s| self.wire_index.get(s)) {
+            Some(wire) => InputError { field: format!("images[{wire}]{tail}"), message: e.message },
+            None => e,
+        }
+    }
+}
+
 /// Maps the wire images onto the package's cameras, in manifest order.
 /// `prefix` is the path of the repeated field, e.g. `observation.images`.
-pub fn images<'a>(prefix: &str, images: &'a [Image], package: &ModelPackage) -> Result<Vec<ImageData<'a>>, InputError> {
+pub fn images<'a>(prefix: &str, images: &'a [Image], package: &ModelPackage) -> Result<CameraImages<'a>, InputError> {
     let cameras = package.cameras();
     if images.len() != cameras.len() {
         let names: Vec<&str> = cameras.iter().map(|c| c.name.as_str()).collect();
@@ -64,7 +84,7 @@ pub fn images<'a>(prefix: &str, images: &'a [Image], package: &ModelPackage) -> 
             format!("expected {} image(s), one per camera ({}), got {}", cameras.len(), names.join(", "), images.len()),
         ));
     }
-    let mut slots: Vec<Option<ImageData<'a>>> = vec![None; cameras.len()];
+    let mut slots: Vec<Option<(usize, ImageData<'a>)>> = vec![None; cameras.len()];
     for (i, img) in images.iter().enumerate() {
         let field = format!("{prefix}[{i}]");
         let Some(slot) = cameras.iter().position(|c| c.name == img.camera) else {
@@ -104,10 +124,11 @@ pub fn images<'a>(prefix: &str, images: &'a [Image], package: &ModelPackage) -> 
                 ));
             }
         };
-        slots[slot] = Some(data);
+        slots[slot] = Some((i, data));
     }
     // Every slot is filled: as many images as cameras, none twice.
-    Ok(slots.into_iter().flatten().collect())
+    let (wire_index, images) = slots.into_iter().flatten().unzip();
+    Ok(CameraImages { images, wire_index })
 }
 
 /// Checks `img.width` and `img.height` against the camera, naming the one at
@@ -127,4 +148,27 @@ fn declared_size(field: &str, img: &Image, cam: &tacsushi_model::camera::CameraP
 /// Prefixes an error's field with `prefix.` (for errors raised on a sub-message).
 pub fn within(prefix: &str, e: InputError) -> InputError {
     InputError { field: format!("{prefix}.{}", e.field), message: e.message }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn preprocessing_errors_name_the_wire_index_of_the_image() {
+        // Cameras [front, wrist]; the client sent [wrist, front].
+        let sent = CameraImages { images: Vec::new(), wire_index: vec![1, 0] };
+        let cases = [
+            ("images[0].data", "images[1].data"),
+            ("images[1]", "images[0]"),
+            ("images[7].data", "images[7].data"),
+            ("tactile", "tactile"),
+            ("images[x]", "images[x]"),
+        ];
+        for (model_field, want) in cases {
+            let e = sent.wire_field(InputError::new(model_field, "m"));
+            assert_eq!(e.field, want, "{model_field}");
+            assert_eq!(e.message, "m");
+        }
+    }
 }
