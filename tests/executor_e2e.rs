@@ -40,17 +40,67 @@ fn config(server: &str, mode: Mode, seconds: f64) -> RunConfig {
 /// Runs a rollout on a fresh simulated hand in its own thread (the control
 /// loop blocks); returns the summary and the hand's final actuator command.
 fn spawn_rollout(config: RunConfig) -> std::thread::JoinHandle<(RunSummary, [f64; 13])> {
+    spawn_rollout_with(config, None, Duration::ZERO)
+}
+
+/// As [`spawn_rollout`]; `log` receives every command the driver got, with
+/// when it got it, and every camera capture blocks the servo thread `stall`.
+fn spawn_rollout_with(config: RunConfig, log: Option<CommandLog>, stall: Duration) -> std::thread::JoinHandle<(RunSummary, [f64; 13])> {
     std::thread::spawn(move || {
         let hand = SimHand::new(SimConfig::default()).expect("simulated hand");
-        let camera = hand.camera(CameraView::top());
+        let camera = StallingCamera { inner: hand.camera(CameraView::top()), stall };
         let world = hand.world();
-        let driver: Box<dyn HandDriver> = Box::new(hand);
+        let driver: Box<dyn HandDriver> = match log {
+            Some(log) => Box::new(LoggingHand { inner: hand, log }),
+            None => Box::new(hand),
+        };
         let camera: Box<dyn Camera> = Box::new(camera);
         let summary =
             control::run(config, driver, camera, Arc::new(AtomicBool::new(false)), None).unwrap_or_else(|e| panic!("rollout failed: {e}"));
         let last = world.lock().expect("sim world").targets();
         (summary, last)
     })
+}
+
+type CommandLog = Arc<std::sync::Mutex<Vec<(std::time::Instant, [f64; 13])>>>;
+
+/// A hand that logs each command with the time it arrived.
+struct LoggingHand<H> {
+    inner: H,
+    log: CommandLog,
+}
+
+impl<H: HandDriver> HandDriver for LoggingHand<H> {
+    fn read(&mut self) -> Result<tacsushi_executor::driver::SensorReading, tacsushi_executor::driver::DriverError> {
+        self.inner.read()
+    }
+    fn command(&mut self, targets: &[f64; 13]) -> Result<(), tacsushi_executor::driver::DriverError> {
+        self.log.lock().expect("log").push((std::time::Instant::now(), *targets));
+        self.inner.command(targets)
+    }
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+}
+
+/// A camera whose capture blocks (a slow USB camera on the servo thread).
+struct StallingCamera<C> {
+    inner: C,
+    stall: Duration,
+}
+
+impl<C: Camera> Camera for StallingCamera<C> {
+    fn capture(
+        &mut self,
+        width: u32,
+        height: u32,
+    ) -> Result<tacsushi_executor::driver::CameraFrame, tacsushi_executor::driver::DriverError> {
+        std::thread::sleep(self.stall);
+        self.inner.capture(width, height)
+    }
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
 }
 
 async fn join(handle: std::thread::JoinHandle<(RunSummary, [f64; 13])>) -> (RunSummary, [f64; 13]) {
@@ -84,13 +134,15 @@ async fn rollouts_in_both_modes_execute_chunks_and_record_them() {
         let counts = tacsushi_executor::record::read_counts(&path).unwrap();
         assert_eq!(counts.get("/policy/chunk").copied(), Some(s.chunks_received), "{m}: {counts:?}");
         assert_eq!(counts.get("/camera/workspace").copied(), Some(s.chunks_requested), "{m}: {counts:?}");
-        let interventions = s.interventions.clamp + s.interventions.rate_limit + s.interventions.collision_cut;
+        let interventions =
+            s.interventions.clamp + s.interventions.rate_limit + s.interventions.collision_cut + s.interventions.command_held;
         assert_eq!(counts.get("/executor/intervention").copied().unwrap_or(0), interventions, "{m}: {counts:?}");
         for topic in ["/hand/joints", "/hand/tactile", "/executor/target"] {
             let n = counts.get(topic).copied().unwrap_or(0);
             assert!(n > 0 && n <= s.ticks, "{m}: {topic} has {n} messages for {} ticks", s.ticks);
         }
         assert_eq!(s.record_messages, counts, "{m}: the summary reports what the file holds");
+        assert_eq!(s.stopped_because, None, "{m}");
     }
     server.stop().await.unwrap();
 }
@@ -119,7 +171,7 @@ async fn non_finite_chunks_are_rejected_and_the_hand_holds() {
     // Our server withholds NaN chunks itself; the executor must not rely on
     // that, so a fake server sends them anyway.
     let spec = tacsushi_server::spec::model_spec(&package("tiny"), "cpu");
-    let (url, serve) = serve_fake(SlowPolicy { spec, delay: Duration::ZERO, declared_horizon: None, poison: true }).await;
+    let (url, serve) = serve_fake(SlowPolicy { poison: true, ..SlowPolicy::new(spec) }).await;
     let (s, last) = join(spawn_rollout(config(&url, Mode::Async, 1.5))).await;
     serve.abort();
     assert!(s.chunks_received >= 2, "{s:#?}");
@@ -150,6 +202,35 @@ struct SlowPolicy {
     delay: Duration,
     declared_horizon: Option<u32>,
     poison: bool,
+    /// End every session with this status at its first chunk request (what
+    /// the server does with a message it cannot read).
+    break_with: Option<tonic::Code>,
+    /// Spec of every GetSpec and session after the first; with it set, each
+    /// session ends (UNAVAILABLE, a restart) after three chunks.
+    later_spec: Option<ModelSpec>,
+    spec_calls: Arc<std::sync::atomic::AtomicUsize>,
+}
+
+impl SlowPolicy {
+    fn new(spec: ModelSpec) -> Self {
+        Self {
+            spec,
+            delay: Duration::ZERO,
+            declared_horizon: None,
+            poison: false,
+            break_with: None,
+            later_spec: None,
+            spec_calls: Arc::default(),
+        }
+    }
+
+    /// The spec of the `n`-th GetSpec call (0-based).
+    fn spec_for(&self, n: usize) -> ModelSpec {
+        match &self.later_spec {
+            Some(later) if n > 0 => later.clone(),
+            _ => self.spec.clone(),
+        }
+    }
 }
 
 type SessionStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<SessionResponse, Status>> + Send>>;
@@ -157,7 +238,8 @@ type SessionStream = Pin<Box<dyn tokio_stream::Stream<Item = Result<SessionRespo
 #[tonic::async_trait]
 impl Policy for SlowPolicy {
     async fn get_spec(&self, _: Request<GetSpecRequest>) -> Result<Response<ModelSpec>, Status> {
-        Ok(Response::new(self.spec.clone()))
+        let n = self.spec_calls.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+        Ok(Response::new(self.spec_for(n)))
     }
 
     async fn predict(&self, _: Request<PredictRequest>) -> Result<Response<Chunk>, Status> {
@@ -170,10 +252,22 @@ impl Policy for SlowPolicy {
         let mut inbound = request.into_inner();
         let (tx, rx) = mpsc::channel(64);
         let this = self.clone();
+        // The session runs against the spec its client last fetched.
+        let session_spec = this.spec_for(this.spec_calls.load(std::sync::atomic::Ordering::SeqCst).saturating_sub(1));
         tokio::spawn(async move {
+            let mut chunks = 0;
             while let Ok(Some(m)) = inbound.message().await {
                 let reply = match m.message {
-                    Some(In::Open(_)) => Out::Ready(SessionReady { session_id: "slow".into(), spec: Some(this.spec.clone()) }),
+                    Some(In::Open(_)) => Out::Ready(SessionReady { session_id: "slow".into(), spec: Some(session_spec.clone()) }),
+                    Some(In::ChunkRequest(_)) if this.later_spec.is_some() && chunks >= 3 => {
+                        let _ = tx.send(Err(Status::unavailable("restarting"))).await;
+                        break;
+                    }
+                    Some(In::ChunkRequest(_)) if this.break_with.is_some() => {
+                        let code = this.break_with.unwrap_or(tonic::Code::Internal);
+                        let _ = tx.send(Err(Status::new(code, "cannot read the message"))).await;
+                        break;
+                    }
                     Some(In::ChunkRequest(r)) => {
                         tokio::time::sleep(this.delay).await;
                         // A chunk at the middle of every range: valid, just late.
@@ -184,6 +278,7 @@ impl Policy for SlowPolicy {
                             .map(|a| if this.poison { f32::NAN } else { (0.5 * (a.lower + a.upper)) as f32 * 0.1 })
                             .collect();
                         let horizon = this.declared_horizon.unwrap_or(this.spec.horizon);
+                        chunks += 1;
                         Out::Chunk(Chunk {
                             step_index: r.step_index,
                             horizon,
@@ -208,7 +303,7 @@ impl Policy for SlowPolicy {
 async fn a_slow_server_produces_counted_deadline_misses_with_the_hand_holding() {
     let spec = tacsushi_server::spec::model_spec(&package("tiny"), "cpu");
     // 12 steps of 68.75 ms with a 4-step prefetch leave 275 ms; answer in 600 ms.
-    let (url, serve) = serve_fake(SlowPolicy { spec, delay: Duration::from_millis(600), declared_horizon: None, poison: false }).await;
+    let (url, serve) = serve_fake(SlowPolicy { delay: Duration::from_millis(600), ..SlowPolicy::new(spec) }).await;
     let (s, _) = join(spawn_rollout(config(&url, Mode::Async, 4.0))).await;
     assert!(s.chunks_executed >= 2, "{s:#?}");
     assert!(s.deadline_misses >= 1, "{s:#?}");
@@ -218,7 +313,7 @@ async fn a_slow_server_produces_counted_deadline_misses_with_the_hand_holding() 
 
     let (s, _) = {
         let spec = tacsushi_server::spec::model_spec(&package("tiny"), "cpu");
-        let (url, serve) = serve_fake(SlowPolicy { spec, delay: Duration::from_millis(400), declared_horizon: None, poison: false }).await;
+        let (url, serve) = serve_fake(SlowPolicy { delay: Duration::from_millis(400), ..SlowPolicy::new(spec) }).await;
         let out = join(spawn_rollout(config(&url, Mode::Sync, 3.0))).await;
         serve.abort();
         out
@@ -231,11 +326,156 @@ async fn a_chunk_whose_horizon_differs_from_the_spec_is_rejected_whole() {
     // 12 steps of 13 targets: consistent in itself and exactly the 12 steps a
     // sync executor runs, but the spec promised 16. Nothing may execute.
     let spec = tacsushi_server::spec::model_spec(&package("tiny"), "cpu");
-    let (url, serve) = serve_fake(SlowPolicy { spec, delay: Duration::ZERO, declared_horizon: Some(12), poison: false }).await;
+    let (url, serve) = serve_fake(SlowPolicy { declared_horizon: Some(12), ..SlowPolicy::new(spec) }).await;
     let (s, last) = join(spawn_rollout(config(&url, Mode::Sync, 1.5))).await;
     serve.abort();
     assert!(s.chunks_received >= 2, "{s:#?}");
     assert_eq!(s.chunks_executed, 0, "a chunk of the wrong horizon was executed: {s:#?}");
     assert_eq!(s.interventions.rejected_chunk, s.chunks_received, "{s:#?}");
     assert!(last.iter().all(|v| v.abs() < 1e-9), "the open hand holds where it started: {last:?}");
+}
+
+/// URDF velocity limits from the hand doc ("finger joints 2.0 rad/s, THJ5 and
+/// THJ4 4 rad/s, THJ2 2, THJ1 4"; a J0 moves finger joints), in the
+/// executor's actuator order FFJ0, FFJ3, FFJ4, MFJ0, MFJ3, MFJ4, RFJ0, RFJ3,
+/// RFJ4, THJ1, THJ2, THJ4, THJ5.
+const DOC_VELOCITY: [f64; 13] = [2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 2.0, 4.0, 2.0, 4.0, 4.0];
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stalled_servo_never_moves_the_hand_faster_than_its_velocity_limits() {
+    // Every chunk request's camera capture blocks the servo thread 150 ms
+    // (15 ticks); the late ticks then run back-to-back. With the rate limit
+    // set far above the URDF velocities, the doc's velocities are what bind:
+    // between any two commands the hand may move at most v * (wall time).
+    let server = start_server(server_options("tiny", workers())).await;
+    wait_serving(&server).await;
+    let log = CommandLog::default();
+    let mut cfg = config(&url(&server), Mode::Async, 3.0);
+    cfg.max_rate_rad_s = 100.0;
+    let (s, _) = join(spawn_rollout_with(cfg, Some(log.clone()), Duration::from_millis(150))).await;
+    server.stop().await.unwrap();
+    assert!(s.chunks_executed >= 2, "{s:#?}");
+    assert!(s.servo_overruns >= 5, "the stalls made late ticks: {s:#?}");
+    let log = log.lock().unwrap();
+    let mut fastest = 0.0f64;
+    for pair in log.windows(2) {
+        let ((t0, a), (t1, b)) = (pair[0], pair[1]);
+        let dt = t1.duration_since(t0).as_secs_f64();
+        for i in 0..13 {
+            let moved = (b[i] - a[i]).abs();
+            assert!(moved <= DOC_VELOCITY[i] * dt + 1e-9, "actuator {i} moved {moved} rad in {dt} s");
+            if dt > 0.0 {
+                fastest = fastest.max(moved / dt / DOC_VELOCITY[i]);
+            }
+        }
+    }
+    // The hand did move (random-weights chunks ask for far targets).
+    assert!(fastest > 0.5, "the rate limit never bound: {fastest}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_model_that_computes_nan_is_held_counted_and_stops_the_run() {
+    // The real server withholds NaN chunks with MessageError INTERNAL (13) on
+    // "chunk_request". The executor holds, counts the refusals by code (and,
+    // in sync, as deadline misses), and stops after 5 in a row.
+    let server = start_server(server_options("tiny-nan", workers())).await;
+    wait_serving(&server).await;
+    for mode in [Mode::Sync, Mode::Async] {
+        let m = mode.as_str();
+        let cfg = RunConfig { max_internal_rejections: 5, ..config(&url(&server), mode, 20.0) };
+        let (s, last) = join(spawn_rollout(cfg)).await;
+        let why = s.stopped_because.clone().unwrap_or_default();
+        assert!(why.contains("5 chunk requests in a row with INTERNAL"), "{m}: {s:#?}");
+        assert!(s.duration_s < 10.0, "{m}: stopped early, not at the end: {s:#?}");
+        assert_eq!(s.rejections_by_code.get("INTERNAL").copied(), Some(5), "{m}: {s:#?}");
+        assert_eq!(s.server_rejections, 5, "{m}");
+        assert_eq!((s.chunks_received, s.chunks_executed), (0, 0), "{m}");
+        if mode == Mode::Sync {
+            assert!(s.deadline_misses >= 5, "{m}: every refused sync request is a miss: {s:#?}");
+        }
+        assert!(last.iter().all(|v| v.is_finite() && v.abs() < 1e-9), "{m}: the open hand holds where it started: {last:?}");
+    }
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_that_keeps_breaking_sessions_stops_the_run_instead_of_a_reconnect_storm() {
+    let spec = tacsushi_server::spec::model_spec(&package("tiny"), "cpu");
+    let (url, serve) = serve_fake(SlowPolicy { break_with: Some(tonic::Code::OutOfRange), ..SlowPolicy::new(spec) }).await;
+    let mut cfg = config(&url, Mode::Async, 20.0);
+    cfg.max_stream_errors = 3;
+    let (s, _) = join(spawn_rollout(cfg)).await;
+    serve.abort();
+    let why = s.stopped_because.clone().unwrap_or_default();
+    assert!(why.contains("3 sessions in a row") && why.contains("OutOfRange"), "{s:#?}");
+    assert_eq!(s.sessions, 3, "{s:#?}");
+    assert!(s.duration_s < 10.0, "{s:#?}");
+    assert_eq!(s.chunks_executed, 0);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_different_spec_after_reconnect_is_a_fatal_stop_naming_the_field() {
+    // The first session runs three chunks, then the server "restarts" with
+    // another step period (same hand, same names): the executor must not go on.
+    let spec = tacsushi_server::spec::model_spec(&package("tiny"), "cpu");
+    let changed = ModelSpec { step_period_s: spec.step_period_s * 2.0, ..spec.clone() };
+    let (url, serve) = serve_fake(SlowPolicy { later_spec: Some(changed), ..SlowPolicy::new(spec) }).await;
+    let (s, _) = join(spawn_rollout(config(&url, Mode::Async, 20.0))).await;
+    serve.abort();
+    let why = s.stopped_because.clone().unwrap_or_default();
+    assert!(why.contains("spec changed on reconnect: step_period_s: was"), "{s:#?}");
+    assert!(s.duration_s < 10.0, "{s:#?}");
+    assert_eq!(s.sessions, 1, "{s:#?}");
+    assert!(s.chunks_executed >= 1, "{s:#?}");
+}
+
+/// A hand whose reads time out on the calls `from..to` (0-based).
+struct FlakyHand {
+    inner: SimHand,
+    reads: usize,
+    from: usize,
+    to: usize,
+}
+
+impl HandDriver for FlakyHand {
+    fn read(&mut self) -> Result<tacsushi_executor::driver::SensorReading, tacsushi_executor::driver::DriverError> {
+        self.reads += 1;
+        if (self.from..self.to).contains(&(self.reads - 1)) {
+            return Err(tacsushi_executor::driver::DriverError::Timeout {
+                driver: "flaky".into(),
+                what: "sensor sample",
+                waited: Duration::from_millis(1),
+            });
+        }
+        self.inner.read()
+    }
+    fn command(&mut self, targets: &[f64; 13]) -> Result<(), tacsushi_executor::driver::DriverError> {
+        self.inner.command(targets)
+    }
+    fn name(&self) -> &str {
+        "flaky"
+    }
+}
+
+#[test]
+fn transient_driver_timeouts_are_retried_a_bounded_number_of_times() {
+    // No server (nothing listens on port 1): the hand just holds. 21 reads
+    // go to the tare and the first reading; timeouts start well after.
+    let run = |from: usize, to: usize| {
+        let hand = SimHand::new(SimConfig::default()).expect("simulated hand");
+        let camera: Box<dyn Camera> = Box::new(hand.camera(CameraView::top()));
+        let driver: Box<dyn HandDriver> = Box::new(FlakyHand { inner: hand, reads: 0, from, to });
+        let cfg = RunConfig { max_driver_timeouts: 3, ..config("http://127.0.0.1:1", Mode::Async, 1.0) };
+        control::run(cfg, driver, camera, Arc::new(AtomicBool::new(false)), None).expect("the run starts")
+    };
+    // Three in a row: retried, holding, and the run goes on to the end.
+    let s = run(40, 43);
+    assert_eq!((s.driver_retries, s.stopped_because.as_deref()), (3, None), "{s:#?}");
+    assert!(s.ticks >= 99, "{s:#?}");
+    // A hand that stops answering: three retries, then a stop with the reason.
+    let s = run(40, usize::MAX);
+    assert_eq!(s.driver_retries, 3, "{s:#?}");
+    let why = s.stopped_because.clone().unwrap_or_default();
+    assert!(why.contains("no sensor sample"), "{s:#?}");
+    assert!(s.ticks < 40, "{s:#?}");
 }

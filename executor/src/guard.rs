@@ -20,18 +20,22 @@
 //!
 //! Clamps, rate limits, cuts and rejections are counted and recorded.
 //!
-//! Between steps, [`Guard::slew`] limits every servo tick's command to the
-//! same velocity, so switching chunks mid-step cannot speed the hand up.
+//! Between steps, [`CommandFilter`] checks every servo tick's final command:
+//! limits, the same velocity measured in wall time (so late ticks cannot
+//! burst), and self-collision (interpolated and blended commands are not step
+//! targets, so they are checked on their own).
 //!
 //! Known limitation: a hand that is *already* inside the margin (after a
 //! contact, or with a margin set above a pose's clearance) gets every chunk
 //! cut at step 0 until it is moved out by other means; the guard does not
 //! try to tell an escaping motion from an approaching one.
 
+mod command;
 mod config;
 mod intervention;
 mod rejection;
 
+pub use command::{CommandDecision, CommandFilter, HoldReason};
 pub use config::{
     DEFAULT_COLLISION_MARGIN_M, DEFAULT_HORIZON, DEFAULT_MAX_RATE_RAD_S, DEFAULT_STEP_PERIOD_S, GuardConfig, GuardConfigError,
     PAPER_LOW_PASS_ALPHA,
@@ -126,7 +130,9 @@ impl Guard {
         &self.max_step
     }
 
-    /// The last line of the rate limit, on every servo tick: moves from
+    /// A tick-counted slew (kept for callers on a fixed schedule; the servo
+    /// loop uses [`CommandFilter`] instead, which limits by wall time so late
+    /// ticks cannot burst, and collision-checks the result): moves from
     /// `prev` (the last command sent) towards `target` by at most
     /// `max_step / ticks_per_step` per actuator, that is at most
     /// `min(max_rate, URDF velocity)` over one tick.

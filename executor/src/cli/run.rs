@@ -17,9 +17,12 @@ Example:
   tacsushi-executor run --server http://127.0.0.1:50051 --instruction \"shape the rice ball\" \\
       --hand sim --mode async --duration 10s --record rollout.mcap
 
-Exit status: 0 the rollout ran to the end; 1 it stopped early (server spec not
-usable by this hand, driver failure); 2 usage error; 4 it ran but had deadline
-misses and --fail-on-miss was given.";
+Exit status: 0 the rollout ran to the end (or was interrupted by Ctrl-C); 1 it
+could not start, or stopped early: the summary is still printed and its
+stopped_because says why (server spec not usable by this hand, spec changed on
+reconnect, the model kept failing with INTERNAL, the server kept breaking the
+session, driver failure, the network thread died); 2 usage error; 4 it ran but
+had deadline misses (a refused sync request counts) and --fail-on-miss was given.";
 
 /// Which hand to drive.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -155,7 +158,16 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
     if live {
         eprintln!();
     }
-    let summary = summary.with_context(|| format!("rollout against {}", args.server))?;
+    // A run that could not start (bad rate, tare or first read failed) has no
+    // summary; it is still "stopped early", the documented exit 1, not the
+    // generic failure code.
+    let summary = match summary {
+        Ok(summary) => summary,
+        Err(e) => {
+            eprintln!("tacsushi-executor: rollout against {} could not start: {e}", args.server);
+            return Ok(1);
+        }
+    };
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

@@ -49,6 +49,11 @@ pub enum FromLink {
     Rejected {
         /// Step index (servo tick) of the refused sample or request.
         step_index: u64,
+        /// gRPC status code number the server gave (3 = INVALID_ARGUMENT,
+        /// 13 = INTERNAL, ...). Kept because it says whose fault it is: 13 on
+        /// a chunk request means the model computed non-finite targets, which
+        /// no retry will fix.
+        code: i32,
         /// Field at fault, e.g. `"sample.joint_positions"`; a `chunk_request*`
         /// field means the chunk request itself was refused.
         field: String,
@@ -77,10 +82,81 @@ pub struct LinkConfig {
     /// Instruction sent in `SessionOpen`.
     pub instruction: String,
     /// First wait before reconnecting; doubled after each failed try and
-    /// reset once a session has been open.
+    /// reset only after a session was healthy (delivered a chunk): a server
+    /// that opens sessions and breaks them at once must not be hammered.
     pub backoff_min: Duration,
     /// Upper bound on the reconnect wait.
     pub backoff_max: Duration,
+    /// Longest wait for any one network step (connect, spec, session open,
+    /// SessionReady, queueing a message to the server). Without it a server
+    /// that accepts the connection and then says nothing would block the
+    /// link thread forever, and with it the servo thread's shutdown.
+    pub io_timeout: Duration,
+    /// Stop fatally after this many sessions in a row ended with the same
+    /// non-transient status code ([`NON_TRANSIENT_CODES`]): such a server
+    /// will break every new session the same way, so reconnecting forever
+    /// only hides the fault.
+    pub max_stream_errors: u32,
+}
+
+/// Stream-end codes that a reconnect will not cure: the server could not read
+/// our messages (OUT_OF_RANGE, INTERNAL), refused them (INVALID_ARGUMENT,
+/// FAILED_PRECONDITION) or us (UNAUTHENTICATED, PERMISSION_DENIED).
+/// UNAVAILABLE and CANCELLED (server restart, network loss) stay retryable.
+pub const NON_TRANSIENT_CODES: [tonic::Code; 6] = [
+    tonic::Code::OutOfRange,
+    tonic::Code::Internal,
+    tonic::Code::InvalidArgument,
+    tonic::Code::FailedPrecondition,
+    tonic::Code::Unauthenticated,
+    tonic::Code::PermissionDenied,
+];
+
+/// How often a blocked await looks at the stop flag.
+const STOP_POLL: Duration = Duration::from_millis(20);
+
+/// One spec field that matters for safety or meaning, as text to compare and
+/// to print.
+type SpecField = (&'static str, fn(&ModelSpec) -> String);
+
+/// The spec fields that must not change between sessions of one run: the
+/// model (hash), the chunk contract (horizon, action_dim, step period),
+/// the actuator order and limits, the joint order, the tactile layout and the
+/// cameras. A server restarted with another model or package mid-run would
+/// otherwise be driven with the first one's guard, recording and timing.
+fn safety_fields() -> [SpecField; 12] {
+    fn tactile(s: &ModelSpec, f: fn(&tacsushi_client::proto::TactileLayout) -> String) -> String {
+        s.tactile.as_ref().map_or_else(|| "none".to_owned(), f)
+    }
+    [
+        ("model_hash", |s| s.model_hash.clone()),
+        ("horizon", |s| s.horizon.to_string()),
+        ("action_dim", |s| s.action_dim.to_string()),
+        ("step_period_s", |s| format!("{:?}", s.step_period_s)),
+        ("actuators", |s| {
+            let rows: Vec<String> = s.actuators.iter().map(|a| format!("{} [{:?}, {:?}]", a.name, a.lower, a.upper)).collect();
+            format!("[{}]", rows.join(", "))
+        }),
+        ("joint_names", |s| format!("[{}]", s.joint_names.join(", "))),
+        ("tactile.tips", |s| tactile(s, |t| format!("[{}]", t.tips.join(", ")))),
+        ("tactile.taxels_per_tip", |s| tactile(s, |t| t.taxels_per_tip.to_string())),
+        ("tactile.axes", |s| tactile(s, |t| t.axes.to_string())),
+        ("tactile.channels", |s| tactile(s, |t| t.channels.to_string())),
+        ("tactile.window", |s| tactile(s, |t| t.window.to_string())),
+        ("cameras", |s| {
+            let rows: Vec<String> = s.cameras.iter().map(|c| format!("{} {}x{}", c.name, c.width, c.height)).collect();
+            format!("[{}]", rows.join(", "))
+        }),
+    ]
+}
+
+/// The first safety-relevant field in which `now` differs from `first`, as
+/// "field: was A, now B"; `None` when they agree on all of them.
+pub fn spec_difference(first: &ModelSpec, now: &ModelSpec) -> Option<String> {
+    safety_fields().into_iter().find_map(|(name, get)| {
+        let (a, b) = (get(first), get(now));
+        (a != b).then(|| format!("{name}: was {a}, now {b}"))
+    })
 }
 
 /// Checks the spec against the hand: joint order and actuator names.
@@ -97,17 +173,33 @@ pub fn check_spec(spec: &ModelSpec) -> Result<ActuatorMap, String> {
 pub async fn run(config: LinkConfig, mut from_servo: mpsc::Receiver<ToLink>, to_servo: Sender<FromLink>, stop: Arc<AtomicBool>) {
     let mut backoff = config.backoff_min;
     let mut announced_down = false;
+    // The first session's spec: every later session must match it.
+    let mut first_spec: Option<Arc<ModelSpec>> = None;
+    let mut streak = CodeStreak::default();
     while !stop.load(Ordering::Relaxed) {
-        match session(&config, &mut from_servo, &to_servo, &stop).await {
+        match session(&config, &mut from_servo, &to_servo, &stop, &mut first_spec).await {
             Outcome::Stopped => return,
             Outcome::Fatal(reason) => {
                 let _ = to_servo.send(FromLink::Fatal { reason });
                 return;
             }
-            Outcome::Lost { reason, was_open } => {
-                if was_open {
-                    backoff = config.backoff_min;
+            Outcome::Lost { reason, opened, healthy, code } => {
+                // The servo saw `Connected`: it must see the loss too.
+                if opened {
                     announced_down = false;
+                }
+                // Only a session that delivered a chunk earns a fast retry; one
+                // the server opens and breaks again backs off like a failed connect.
+                if healthy {
+                    backoff = config.backoff_min;
+                }
+                if let Some(n) = streak.push(code)
+                    && n >= config.max_stream_errors.max(1)
+                {
+                    let code = code.map_or_else(String::new, |c| format!("{c:?}"));
+                    let reason = format!("the server ended {n} sessions in a row with {code}; not retrying: {reason}");
+                    let _ = to_servo.send(FromLink::Fatal { reason });
+                    return;
                 }
                 if !announced_down {
                     tracing::warn!(%reason, "policy server unreachable; holding and reconnecting");
@@ -120,60 +212,159 @@ pub async fn run(config: LinkConfig, mut from_servo: mpsc::Receiver<ToLink>, to_
         while from_servo.try_recv().is_ok() {}
         let deadline = Instant::now() + backoff;
         while Instant::now() < deadline && !stop.load(Ordering::Relaxed) {
-            tokio::time::sleep(Duration::from_millis(20)).await;
+            tokio::time::sleep(STOP_POLL).await;
         }
         backoff = (backoff * 2).min(config.backoff_max);
+    }
+}
+
+/// Consecutive session ends with the same non-transient code.
+#[derive(Debug, Default)]
+struct CodeStreak {
+    last: Option<tonic::Code>,
+    count: u32,
+}
+
+impl CodeStreak {
+    /// Adds one session end; returns the streak length when `code` is
+    /// non-transient, `None` (and a reset) otherwise.
+    fn push(&mut self, code: Option<tonic::Code>) -> Option<u32> {
+        match code.filter(|c| NON_TRANSIENT_CODES.contains(c)) {
+            Some(c) => {
+                self.count = if self.last == Some(c) { self.count + 1 } else { 1 };
+                self.last = Some(c);
+                Some(self.count)
+            }
+            None => {
+                *self = Self::default();
+                None
+            }
+        }
     }
 }
 
 enum Outcome {
     Stopped,
     Fatal(String),
-    Lost { reason: String, was_open: bool },
+    Lost {
+        reason: String,
+        /// `Connected` was sent for this session.
+        opened: bool,
+        /// The session delivered at least one chunk.
+        healthy: bool,
+        /// The gRPC status the stream (or its opening) ended with, if any.
+        code: Option<tonic::Code>,
+    },
 }
 
-async fn session(config: &LinkConfig, from_servo: &mut mpsc::Receiver<ToLink>, to_servo: &Sender<FromLink>, stop: &AtomicBool) -> Outcome {
-    let lost = |reason: String| Outcome::Lost { reason, was_open: false };
-    let conn = match PolicyConnection::connect(&config.url, config.options.clone()).await {
-        Ok(c) => c,
-        Err(e) => return lost(e.to_string()),
+/// Awaits `f`, unless `stop` is set first (`Err(Outcome::Stopped)`) or
+/// `timeout` passes (`Err(Outcome::Lost)` naming `what`). Every await of the
+/// link thread on the server goes through here, so Ctrl-C never waits on a
+/// silent server.
+async fn bounded<F: std::future::Future>(stop: &AtomicBool, timeout: Duration, what: &str, f: F) -> Result<F::Output, Outcome> {
+    let watch = async {
+        while !stop.load(Ordering::Relaxed) {
+            tokio::time::sleep(STOP_POLL).await;
+        }
     };
-    let spec = match conn.spec().await {
-        Ok(s) => s,
-        Err(e) => return lost(e.to_string()),
-    };
-    let map = match check_spec(&spec) {
-        Ok(m) => m,
-        Err(reason) => return Outcome::Fatal(reason),
-    };
+    tokio::select! {
+        out = f => Ok(out),
+        () = watch => Err(Outcome::Stopped),
+        () = tokio::time::sleep(timeout) => {
+            Err(Outcome::Lost { reason: format!("{what}: no answer within {timeout:?}"), opened: false, healthy: false, code: None })
+        }
+    }
+}
+
+fn lost(reason: String, code: Option<tonic::Code>) -> Outcome {
+    Outcome::Lost { reason, opened: false, healthy: false, code }
+}
+
+async fn session(
+    config: &LinkConfig,
+    from_servo: &mut mpsc::Receiver<ToLink>,
+    to_servo: &Sender<FromLink>,
+    stop: &AtomicBool,
+    first_spec: &mut Option<Arc<ModelSpec>>,
+) -> Outcome {
+    match open(config, to_servo, stop, first_spec).await {
+        Ok((tx, inbound)) => serve(config, from_servo, to_servo, stop, tx, inbound).await,
+        Err(outcome) => outcome,
+    }
+}
+
+type InboundStream = tonic::Streaming<tacsushi_client::proto::SessionResponse>;
+
+/// Connects, checks the spec (against this hand and against the run's first
+/// session), opens the session and waits for `SessionReady`; on success the
+/// servo has been sent `Connected`.
+async fn open(
+    config: &LinkConfig,
+    to_servo: &Sender<FromLink>,
+    stop: &AtomicBool,
+    first_spec: &mut Option<Arc<ModelSpec>>,
+) -> Result<(mpsc::Sender<SessionRequest>, InboundStream), Outcome> {
+    let t = config.io_timeout;
+    let conn = bounded(stop, t, "connect", PolicyConnection::connect(&config.url, config.options.clone()))
+        .await?
+        .map_err(|e| lost(e.to_string(), None))?;
+    let spec = bounded(stop, t, "GetSpec", conn.spec()).await?.map_err(|e| lost(e.to_string(), None))?;
+    let map = check_spec(&spec).map_err(Outcome::Fatal)?;
+    if let Some(first) = first_spec.as_deref()
+        && let Some(diff) = spec_difference(first, &spec)
+    {
+        return Err(Outcome::Fatal(format!("the server's spec changed on reconnect: {diff}")));
+    }
     let (tx, rx) = mpsc::channel::<SessionRequest>(256);
     let open =
         SessionOpen { instruction: config.instruction.clone(), actuator_names: spec.actuators.iter().map(|a| a.name.clone()).collect() };
     if tx.send(SessionRequest { message: Some(Outbound::Open(open)) }).await.is_err() {
-        return lost("session queue closed".into());
+        return Err(lost("session queue closed".into(), None));
     }
-    let mut inbound = match conn.raw().session(ReceiverStream::new(rx)).await {
+    let mut inbound = match bounded(stop, t, "session", conn.raw().session(ReceiverStream::new(rx))).await? {
         Ok(r) => r.into_inner(),
         Err(status) if status.code() == tonic::Code::InvalidArgument => {
-            return Outcome::Fatal(format!("server refused the session: {}", status.message()));
+            return Err(Outcome::Fatal(format!("server refused the session: {}", status.message())));
         }
-        Err(status) => return lost(format!("session: {status}")),
+        Err(status) => return Err(lost(format!("session: {status}"), Some(status.code()))),
     };
-    let session_id = match inbound.message().await {
+    let ready = match bounded(stop, t, "SessionReady", inbound.message()).await? {
         Ok(Some(r)) => match r.message {
-            Some(Inbound::Ready(ready)) => ready.session_id,
-            other => return lost(format!("expected SessionReady, got {other:?}")),
+            Some(Inbound::Ready(ready)) => ready,
+            other => return Err(lost(format!("expected SessionReady, got {other:?}"), None)),
         },
-        Ok(None) => return lost("server closed the session at open".into()),
+        Ok(None) => return Err(lost("server closed the session at open".into(), None)),
         Err(status) if status.code() == tonic::Code::InvalidArgument => {
-            return Outcome::Fatal(format!("server refused the session: {}", status.message()));
+            return Err(Outcome::Fatal(format!("server refused the session: {}", status.message())));
         }
-        Err(status) => return lost(format!("session open: {status}")),
+        Err(status) => return Err(lost(format!("session open: {status}"), Some(status.code()))),
     };
-    tracing::info!(%session_id, model = %spec.model_id, "session open");
-    if to_servo.send(FromLink::Connected { spec: spec.clone(), session_id, map }).is_err() {
-        return Outcome::Stopped;
+    // The session runs against the spec in SessionReady: it must be the one
+    // GetSpec gave (and so the first session's).
+    if let Some(ready_spec) = &ready.spec
+        && let Some(diff) = spec_difference(&spec, ready_spec)
+    {
+        return Err(Outcome::Fatal(format!("SessionReady.spec differs from GetSpec: {diff}")));
     }
+    first_spec.get_or_insert_with(|| spec.clone());
+    tracing::info!(session_id = %ready.session_id, model = %spec.model_id, "session open");
+    if to_servo.send(FromLink::Connected { spec, session_id: ready.session_id, map }).is_err() {
+        return Err(Outcome::Stopped);
+    }
+    Ok((tx, inbound))
+}
+
+/// Forwards servo messages and server replies until the session ends.
+async fn serve(
+    config: &LinkConfig,
+    from_servo: &mut mpsc::Receiver<ToLink>,
+    to_servo: &Sender<FromLink>,
+    stop: &AtomicBool,
+    tx: mpsc::Sender<SessionRequest>,
+    mut inbound: InboundStream,
+) -> Outcome {
+    let mut healthy = false;
+    let ended = |reason: String, healthy: bool, code: Option<tonic::Code>| Outcome::Lost { reason, opened: true, healthy, code };
     let mut tick = tokio::time::interval(Duration::from_millis(50));
     loop {
         tokio::select! {
@@ -183,19 +374,28 @@ async fn session(config: &LinkConfig, from_servo: &mut mpsc::Receiver<ToLink>, t
                     Some(ToLink::Request(r)) => Outbound::ChunkRequest(r),
                     None => return Outcome::Stopped,
                 };
-                if tx.send(SessionRequest { message: Some(message) }).await.is_err() {
-                    return Outcome::Lost { reason: "session stream closed".into(), was_open: true };
+                // A server that stops reading fills the queue; do not wait on it forever.
+                match bounded(stop, config.io_timeout, "sending to the server", tx.send(SessionRequest { message: Some(message) })).await {
+                    Ok(Ok(())) => {}
+                    Ok(Err(_)) => return ended("session stream closed".into(), healthy, None),
+                    Err(Outcome::Lost { reason, .. }) => return ended(reason, healthy, None),
+                    Err(other) => return other,
                 }
             }
             reply = inbound.message() => {
                 let event = match reply {
                     Ok(Some(r)) => match r.message {
-                        Some(Inbound::Chunk(chunk)) => FromLink::Chunk { chunk, received: Instant::now() },
-                        Some(Inbound::Error(e)) => FromLink::Rejected { step_index: e.step_index, field: e.field, message: e.message },
+                        Some(Inbound::Chunk(chunk)) => {
+                            healthy = true;
+                            FromLink::Chunk { chunk, received: Instant::now() }
+                        }
+                        Some(Inbound::Error(e)) => {
+                            FromLink::Rejected { step_index: e.step_index, code: e.code, field: e.field, message: e.message }
+                        }
                         Some(Inbound::Ready(_)) | None => continue,
                     },
-                    Ok(None) => return Outcome::Lost { reason: "server ended the session".into(), was_open: true },
-                    Err(status) => return Outcome::Lost { reason: format!("session: {status}"), was_open: true },
+                    Ok(None) => return ended("server ended the session".into(), healthy, None),
+                    Err(status) => return ended(format!("session: {status}"), healthy, Some(status.code())),
                 };
                 if to_servo.send(event).is_err() {
                     return Outcome::Stopped;
@@ -206,6 +406,65 @@ async fn session(config: &LinkConfig, from_servo: &mut mpsc::Receiver<ToLink>, t
                     return Outcome::Stopped;
                 }
             }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tacsushi_client::example_spec;
+
+    /// Each safety field, changed on its own, is named with both values.
+    #[test]
+    fn every_safety_field_change_is_named() {
+        type Change = (&'static str, fn(&mut ModelSpec));
+        let changes: [Change; 12] = [
+            ("model_hash", |s| s.model_hash = "other".into()),
+            ("horizon", |s| s.horizon += 1),
+            ("action_dim", |s| s.action_dim += 1),
+            ("step_period_s", |s| s.step_period_s *= 2.0),
+            ("actuators", |s| s.actuators[0].upper -= 0.1),
+            ("joint_names", |s| s.joint_names.swap(0, 1)),
+            ("tactile.tips", |s| s.tactile.as_mut().map_or((), |t| t.tips.reverse())),
+            ("tactile.taxels_per_tip", |s| s.tactile.as_mut().map_or((), |t| t.taxels_per_tip += 1)),
+            ("tactile.axes", |s| s.tactile.as_mut().map_or((), |t| t.axes += 1)),
+            ("tactile.channels", |s| s.tactile.as_mut().map_or((), |t| t.channels += 1)),
+            ("tactile.window", |s| s.tactile.as_mut().map_or((), |t| t.window += 1)),
+            ("cameras", |s| s.cameras[0].width += 1),
+        ];
+        let first = example_spec();
+        assert!(first.tactile.is_some() && !first.cameras.is_empty() && first.actuators.len() > 1);
+        assert_eq!(spec_difference(&first, &first.clone()), None);
+        for (field, change) in changes {
+            let mut now = first.clone();
+            change(&mut now);
+            let diff = spec_difference(&first, &now).unwrap_or_else(|| panic!("{field} change not detected"));
+            assert!(diff.starts_with(&format!("{field}: was ")), "{field}: {diff}");
+            assert!(diff.contains(", now "), "{diff}");
+        }
+        // Fields that do not change what the executor does are not compared.
+        let mut now = first.clone();
+        now.execution_provider = "cuda:0".into();
+        now.default_exec_steps += 1;
+        assert_eq!(spec_difference(&first, &now), None);
+    }
+
+    #[test]
+    fn only_repeated_non_transient_codes_build_a_streak() {
+        use tonic::Code;
+        let mut s = CodeStreak::default();
+        assert_eq!(s.push(Some(Code::OutOfRange)), Some(1));
+        assert_eq!(s.push(Some(Code::OutOfRange)), Some(2));
+        assert_eq!(s.push(Some(Code::Internal)), Some(1), "a different code starts over");
+        assert_eq!(s.push(Some(Code::Internal)), Some(2));
+        assert_eq!(s.push(Some(Code::Unavailable)), None, "UNAVAILABLE is transient and resets");
+        assert_eq!(s.push(Some(Code::Internal)), Some(1));
+        assert_eq!(s.push(Some(Code::Cancelled)), None);
+        assert_eq!(s.push(None), None);
+        for code in [Code::InvalidArgument, Code::FailedPrecondition, Code::Unauthenticated, Code::PermissionDenied] {
+            let mut s = CodeStreak::default();
+            assert_eq!((s.push(Some(code)), s.push(Some(code))), (Some(1), Some(2)), "{code:?}");
         }
     }
 }

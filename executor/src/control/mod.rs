@@ -86,10 +86,26 @@ pub struct RunConfig {
     /// MCAP file to record to.
     pub record: Option<PathBuf>,
     /// Reconnect backoff: first wait after a lost session (doubled on each
-    /// failed try, reset once a session opens).
+    /// failed try, reset only after a session delivered a chunk).
     pub backoff_min: Duration,
     /// Reconnect backoff: the longest wait between tries.
     pub backoff_max: Duration,
+    /// Sync: a chunk whose request is older than this when it arrives is
+    /// dropped and requested again (the hand waited; the observation it
+    /// answers is stale). `None` = `sync_deadline`.
+    pub max_chunk_age: Option<Duration>,
+    /// Stop after this many consecutive chunk requests refused with INTERNAL
+    /// (the model computes non-finite targets: holding forever would hide it).
+    pub max_internal_rejections: u32,
+    /// Stop after this many sessions in a row end with the same
+    /// non-transient status (see [`link::NON_TRANSIENT_CODES`]).
+    pub max_stream_errors: u32,
+    /// Longest wait for one network step of the link thread (connect,
+    /// GetSpec, session open, SessionReady, queueing a message).
+    pub link_timeout: Duration,
+    /// Consecutive transient driver failures (timeouts) retried, holding,
+    /// before the run stops.
+    pub max_driver_timeouts: u32,
 }
 
 impl Default for RunConfig {
@@ -112,6 +128,11 @@ impl Default for RunConfig {
             record: None,
             backoff_min: Duration::from_millis(100),
             backoff_max: Duration::from_secs(2),
+            max_chunk_age: None,
+            max_internal_rejections: 5,
+            max_stream_errors: 3,
+            link_timeout: Duration::from_secs(5),
+            max_driver_timeouts: 3,
         }
     }
 }

@@ -15,7 +15,7 @@ use super::recording::{Record, RecordingHandle};
 use super::summary::{InterventionSummary, Percentiles, RunSummary};
 use super::{Mode, Progress, RunConfig};
 use crate::driver::{Camera, DriverError, HandDriver, SensorReading, Tare, TareConfig, TareError};
-use crate::guard::{Guard, GuardConfig, Intervention, InterventionKind, Rejection};
+use crate::guard::{CommandDecision, CommandFilter, Guard, GuardConfig, Intervention, InterventionKind, Rejection};
 use crate::hand::{Actuator, ActuatorVector, Joint, actuator_limits, joints_to_actuators};
 use crate::record::{ChunkRecord, DeadlineMissRecord, InterventionRecord, ServerTimings};
 
@@ -41,6 +41,10 @@ pub enum RunError {
     /// The network (link) thread could not be spawned.
     #[error("cannot start the network thread: {0}")]
     Thread(std::io::Error),
+    /// The run had to stop for a reason found while running (the model keeps
+    /// failing, the network thread died): holding forever would hide it.
+    #[error("{0}")]
+    Stopped(String),
 }
 
 /// The chunk request in flight.
@@ -81,6 +85,14 @@ struct Loop {
     stats: Stats,
     first_spec: Option<Arc<ModelSpec>>,
     stopped_because: Option<String>,
+    /// Limits, wall-time rate limit and collision check of every command.
+    filter: CommandFilter,
+    /// When the last command was handed to the driver (after it returned).
+    last_sent: Instant,
+    /// Consecutive chunk requests refused with INTERNAL.
+    internal_streak: u32,
+    /// Consecutive ticks that ended in a transient driver failure.
+    driver_streak: u32,
 }
 
 #[derive(Default)]
@@ -105,6 +117,39 @@ struct Stats {
     sessions: u64,
     samples_dropped: u64,
     last_latency_ms: f64,
+    rejections_by_code: std::collections::BTreeMap<String, u64>,
+    chunks_too_old: u64,
+    servo_overruns: u64,
+    driver_retries: u64,
+}
+
+/// gRPC status code names by number (the `MessageError.code` field), for the
+/// summary and the recording.
+const CODE_NAMES: [&str; 17] = [
+    "OK",
+    "CANCELLED",
+    "UNKNOWN",
+    "INVALID_ARGUMENT",
+    "DEADLINE_EXCEEDED",
+    "NOT_FOUND",
+    "ALREADY_EXISTS",
+    "PERMISSION_DENIED",
+    "RESOURCE_EXHAUSTED",
+    "FAILED_PRECONDITION",
+    "ABORTED",
+    "OUT_OF_RANGE",
+    "UNIMPLEMENTED",
+    "INTERNAL",
+    "UNAVAILABLE",
+    "DATA_LOSS",
+    "UNAUTHENTICATED",
+];
+
+/// gRPC code number 13: on a chunk request, the model computed non-finite targets.
+const CODE_INTERNAL: i32 = 13;
+
+fn code_name(code: i32) -> String {
+    usize::try_from(code).ok().and_then(|i| CODE_NAMES.get(i)).map_or_else(|| format!("CODE_{code}"), |n| (*n).to_owned())
 }
 
 pub(super) fn run(
@@ -118,12 +163,16 @@ pub(super) fn run(
         return Err(RunError::Config(format!("servo rate {} Hz must be in (0, 2000]", config.servo_hz)));
     }
     let period = Duration::from_secs_f64(1.0 / config.servo_hz);
+    let filter = CommandFilter::new(config.max_rate_rad_s, config.collision_margin_m, actuator_limits())?;
     // Tare with the hand open and free, before anything moves.
     let tare_config = TareConfig { samples: config.tare_samples.max(1), interval: period, ..TareConfig::default() };
     let tare = Tare::capture(driver.as_mut(), &tare_config)?;
     let first = driver.read()?;
-    let command = joints_to_actuators(&first.joints);
+    // Hold where the hand is, but never a target outside the limits (a noisy
+    // reading can lie just outside them).
+    let command = filter.clamp(&joints_to_actuators(&first.joints));
     driver.command(&command)?;
+    let last_sent = Instant::now();
 
     let (to_link, link_rx) = mpsc::channel::<ToLink>(1024);
     let (link_tx, from_link) = crossbeam_channel::unbounded::<FromLink>();
@@ -133,6 +182,8 @@ pub(super) fn run(
         instruction: config.instruction.clone(),
         backoff_min: config.backoff_min,
         backoff_max: config.backoff_max,
+        io_timeout: config.link_timeout,
+        max_stream_errors: config.max_stream_errors,
     };
     let link_stop = Arc::new(AtomicBool::new(false));
     let net = {
@@ -168,18 +219,40 @@ pub(super) fn run(
         stats: Stats::default(),
         first_spec: None,
         stopped_because: None,
+        filter,
+        last_sent,
+        internal_streak: 0,
+        driver_streak: 0,
     };
-    let result = lp.control(&stop, &mut progress);
+    // Once the loop has started, every ending produces a summary: an error
+    // becomes `stopped_because` (the CLI maps it to exit 1) instead of
+    // discarding what the run did and the recording's counts.
+    if let Err(e) = lp.control(&stop, &mut progress) {
+        let reason = match e {
+            RunError::Config(reason) | RunError::Stopped(reason) => reason,
+            other => other.to_string(),
+        };
+        let t = lp.since_start();
+        lp.record.send(Record::Event(t, "stopped".into(), reason.clone()));
+        lp.stopped_because = Some(reason);
+    }
     // Whatever happened, the hand holds its last safe target.
     let hold = lp.command;
     let _ = lp.driver.command(&hold);
     link_stop.store(true, Ordering::Relaxed);
     let elapsed = lp.t0.elapsed();
-    let Loop { record, stats, first_spec, config, stopped_because, to_link, .. } = lp;
+    let Loop { record, stats, first_spec, config, mut stopped_because, to_link, .. } = lp;
     drop(to_link);
+    // The recording first: it must be complete even if the link thread is
+    // slow to notice the stop.
+    let record_messages = match record.finish() {
+        Ok(counts) => counts,
+        Err(e) => {
+            stopped_because.get_or_insert_with(|| format!("recording: {e}"));
+            Default::default()
+        }
+    };
     let _ = net.join();
-    let record_messages = record.finish()?;
-    result?;
     let spec = first_spec.as_deref();
     Ok(RunSummary {
         mode: config.mode.as_str().into(),
@@ -193,6 +266,10 @@ pub(super) fn run(
         chunks_dropped_late: stats.chunks_dropped_late,
         chunks_stale: stats.chunks_stale,
         server_rejections: stats.server_rejections,
+        rejections_by_code: stats.rejections_by_code,
+        chunks_too_old: stats.chunks_too_old,
+        servo_overruns: stats.servo_overruns,
+        driver_retries: stats.driver_retries,
         request_timeouts: stats.request_timeouts,
         deadline_misses: stats.deadline_misses,
         longest_miss_streak: stats.longest_miss_streak,
@@ -224,29 +301,28 @@ impl Loop {
             if due > now {
                 std::thread::sleep(due - now);
             }
-            self.stats.lateness_us.push(Instant::now().saturating_duration_since(due).as_secs_f64() * 1e6);
-            self.stats.ticks += 1;
-            if let Err(e) = self.tick(tick) {
-                if let RunError::Config(reason) = &e {
-                    self.stopped_because = Some(reason.clone());
-                }
-                return Err(e);
+            let late = Instant::now().saturating_duration_since(due);
+            self.stats.lateness_us.push(late.as_secs_f64() * 1e6);
+            // Late ticks run back-to-back to catch up with the tick timeline
+            // (plans are laid out in ticks); the command filter rate-limits
+            // on wall time, so they cannot move the hand faster. Counted.
+            if late > self.period {
+                self.stats.servo_overruns += 1;
             }
-            if let Some(p) = progress.as_mut() {
-                if last_progress.elapsed() >= Duration::from_millis(250) {
-                    last_progress = Instant::now();
-                    p(&Progress {
-                        elapsed_s: self.t0.elapsed().as_secs_f64(),
-                        connected: self.link.is_some(),
-                        chunks_executed: self.stats.chunks_executed,
-                        deadline_misses: self.stats.deadline_misses,
-                        interventions: {
-                            let i = &self.stats.interventions;
-                            i.clamp + i.rate_limit + i.collision_cut + i.rejected_chunk
-                        },
-                        last_latency_ms: self.stats.last_latency_ms,
-                    });
-                }
+            self.stats.ticks += 1;
+            self.tick(tick)?;
+            if let Some(p) = progress.as_mut()
+                && last_progress.elapsed() >= Duration::from_millis(250)
+            {
+                last_progress = Instant::now();
+                p(&Progress {
+                    elapsed_s: self.t0.elapsed().as_secs_f64(),
+                    connected: self.link.is_some(),
+                    chunks_executed: self.stats.chunks_executed,
+                    deadline_misses: self.stats.deadline_misses,
+                    interventions: self.stats.interventions.total(),
+                    last_latency_ms: self.stats.last_latency_ms,
+                });
             }
         }
         Ok(())
@@ -256,8 +332,25 @@ impl Loop {
         self.t0.elapsed()
     }
 
+    /// A transient driver failure (a timeout) is retried on the next tick, up
+    /// to `max_driver_timeouts` in a row: nothing new is commanded meanwhile,
+    /// so the hand holds its last target. Anything else, or too many in a
+    /// row, ends the run.
+    fn driver_failed(&mut self, e: DriverError) -> Result<(), RunError> {
+        if e.is_transient() && self.driver_streak < self.config.max_driver_timeouts {
+            self.driver_streak += 1;
+            self.stats.driver_retries += 1;
+            self.record.send(Record::Event(self.since_start(), "driver_retry".into(), e.to_string()));
+            return Ok(());
+        }
+        Err(e.into())
+    }
+
     fn tick(&mut self, tick: u64) -> Result<(), RunError> {
-        let mut reading = self.driver.read()?;
+        let mut reading = match self.driver.read() {
+            Ok(r) => r,
+            Err(e) => return self.driver_failed(e),
+        };
         self.tare.apply(&mut reading.tactile);
         let t = self.since_start();
         if self.record.enabled() {
@@ -278,12 +371,42 @@ impl Loop {
         }
         self.reading = Some(reading);
 
-        while let Ok(event) = self.from_link.try_recv() {
-            self.on_link_event(tick, event)?;
+        loop {
+            match self.from_link.try_recv() {
+                Ok(event) => self.on_link_event(tick, event)?,
+                Err(crossbeam_channel::TryRecvError::Empty) => break,
+                // The link thread is gone without saying why (it panicked):
+                // no chunk can come any more. Hold, and end the run.
+                Err(crossbeam_channel::TryRecvError::Disconnected) => {
+                    self.on_link_event(tick, FromLink::Disconnected { reason: "the network thread ended".into() })?;
+                    return Err(RunError::Stopped("the network thread ended unexpectedly; holding".into()));
+                }
+            }
         }
         self.maybe_request(tick)?;
-        self.step_command(tick)?;
-        Ok(())
+        match self.step_command(tick) {
+            Ok(()) => {
+                self.driver_streak = 0;
+                Ok(())
+            }
+            Err(RunError::Driver(e)) => self.driver_failed(e),
+            Err(e) => Err(e),
+        }
+    }
+
+    /// Counts one deadline miss for the outstanding request, once.
+    fn count_miss(&mut self, detail: &str) {
+        let t = self.since_start();
+        let Some(out) = self.outstanding.as_mut() else { return };
+        if out.miss_counted {
+            return;
+        }
+        out.miss_counted = true;
+        self.stats.deadline_misses += 1;
+        self.stats.miss_streak += 1;
+        self.stats.longest_miss_streak = self.stats.longest_miss_streak.max(self.stats.miss_streak);
+        let record = DeadlineMissRecord { step_index: out.tick, waited_ms: out.sent.elapsed().as_secs_f64() * 1e3, detail: detail.into() };
+        self.record.send(Record::DeadlineMiss(t, record));
     }
 
     fn on_link_event(&mut self, tick: u64, event: FromLink) -> Result<(), RunError> {
@@ -332,12 +455,31 @@ impl Loop {
                 self.record.send(Record::Event(t, "fatal".into(), reason.clone()));
                 return Err(RunError::Config(reason));
             }
-            FromLink::Rejected { step_index, field, message } => {
-                self.record.send(Record::Event(t, "server_rejected".into(), format!("step {step_index}: {field}: {message}")));
+            FromLink::Rejected { step_index, code, field, message } => {
+                let name = code_name(code);
+                self.record.send(Record::Event(t, "server_rejected".into(), format!("step {step_index}: {name}: {field}: {message}")));
+                *self.stats.rejections_by_code.entry(name.clone()).or_default() += 1;
                 if self.outstanding.as_ref().is_some_and(|o| o.tick == step_index) && field.starts_with("chunk_request") {
                     self.stats.server_rejections += 1;
+                    // The hand waits for this chunk in sync mode: a refusal
+                    // is a miss, so --fail-on-miss sees it.
+                    if self.config.mode == Mode::Sync {
+                        self.count_miss(&format!("chunk request refused ({name}); holding the last safe target"));
+                    }
                     self.outstanding = None;
                     self.retry_tick = tick + self.link.as_ref().map_or(1, |l| l.ticks_per_step.ceil() as u64);
+                    if code == CODE_INTERNAL {
+                        self.internal_streak += 1;
+                        let max = self.config.max_internal_rejections.max(1);
+                        if self.internal_streak >= max {
+                            return Err(RunError::Stopped(format!(
+                                "the server refused {max} chunk requests in a row with INTERNAL (the model computes non-finite \
+                                 actions): {field}: {message}"
+                            )));
+                        }
+                    } else {
+                        self.internal_streak = 0;
+                    }
                 }
             }
             FromLink::Chunk { chunk, received } => self.on_chunk(tick, chunk, received),
@@ -345,6 +487,10 @@ impl Loop {
         Ok(())
     }
 
+    /// A chunk for the outstanding request. Checked in this order, so that a
+    /// malformed chunk is never counted or scheduled by its own claims: the
+    /// shape against the spec (horizon, action_dim, length); in sync mode its
+    /// age; the steps already elapsed (async); then the guard.
     fn on_chunk(&mut self, tick: u64, chunk: Chunk, received: Instant) {
         let t = self.since_start();
         let Some(out) = self.outstanding.take_if(|o| o.tick == chunk.step_index) else {
@@ -353,20 +499,23 @@ impl Loop {
         };
         let Some(link) = self.link.as_mut() else { return };
         self.stats.chunks_received += 1;
+        // The server answered with a chunk: the model is not (or no longer) failing.
+        self.internal_streak = 0;
         let latency = received.saturating_duration_since(out.sent);
         let latency_ms = latency.as_secs_f64() * 1e3;
         self.stats.latency_ms.push(latency_ms);
         self.stats.last_latency_ms = latency_ms;
-        let horizon = chunk.horizon as usize;
-        let dim = chunk.action_dim as usize;
+        // The spec's shape, never the chunk's own declaration.
+        let horizon = link.spec.horizon as usize;
+        let dim = link.spec.action_dim as usize;
         let exec_end = link.exec_steps.min(horizon);
+        let valid = validate_chunk(&link.spec, &chunk).is_ok();
         // Steps that elapsed since the observation: skipped in async; in sync
         // the hand waited, so the chunk starts now from step 0.
         let (anchor, skip) = match self.config.mode {
             Mode::Sync => (tick, 0),
             Mode::Async => (chunk.step_index, Plan::elapsed_steps(chunk.step_index, tick, link.ticks_per_step)),
         };
-        self.stats.delay_steps.push(skip as f64);
         let mut record = ChunkRecord {
             step_index: chunk.step_index,
             received_step: tick,
@@ -379,6 +528,34 @@ impl Loop {
             skipped_steps: skip as u32,
         };
         let retry = tick + link.ticks_per_step.ceil() as u64;
+        if !valid {
+            self.retry_tick = retry;
+            self.stats.interventions.rejected_chunk += 1;
+            let rejection =
+                Rejection::WrongShape { len: chunk.targets.len(), horizon: chunk.horizon as usize, max_horizon: horizon, action_dim: dim };
+            let i = rejection.intervention();
+            self.record.send(Record::Chunk(t, record));
+            self.record.send(Record::Intervention(t, intervention_record(chunk.step_index, 0, &i, &rejection.to_string())));
+            self.record.send(Record::Flush);
+            return;
+        }
+        // Sync: the hand waited; an answer to an observation this old is not
+        // executed (it could be up to request_timeout old). Ask again now.
+        let max_age = self.config.max_chunk_age.unwrap_or(self.config.sync_deadline);
+        let age = out.sent.elapsed();
+        if self.config.mode == Mode::Sync && age > max_age {
+            self.stats.chunks_too_old += 1;
+            self.retry_tick = 0;
+            self.record.send(Record::Chunk(t, record));
+            self.record.send(Record::Event(t, "too_old".into(), format!("step {}: {age:?} old, max {max_age:?}", chunk.step_index)));
+            if !out.miss_counted {
+                self.outstanding = Some(out);
+                self.count_miss("chunk older than the maximum age; dropped, holding the last safe target");
+                self.outstanding = None;
+            }
+            return;
+        }
+        self.stats.delay_steps.push(skip as f64);
         if skip >= exec_end {
             self.retry_tick = 0;
             self.stats.chunks_dropped_late += 1;
@@ -387,21 +564,10 @@ impl Loop {
             return;
         }
         let measured = self.reading.as_ref().map(|r| joints_to_actuators(&r.joints)).unwrap_or(self.command);
-        // The client library's shape check (horizon and action_dim as in the
-        // spec, and their product of targets); only then are the steps to
-        // execute sliced out for the guard.
-        let rows = match validate_chunk(&link.spec, &chunk) {
-            Ok(()) => chunk.targets.get(skip * dim..exec_end * dim),
-            Err(_) => None,
-        };
-        let guarded = match rows {
+        let Some(link) = self.link.as_mut() else { return };
+        let guarded = match chunk.targets.get(skip * dim..exec_end * dim) {
             Some(rows) => link.guard.filter_chunk(rows, exec_end - skip, &measured, Some(&self.command)),
-            None => Err(Rejection::WrongShape {
-                len: chunk.targets.len(),
-                horizon,
-                max_horizon: link.spec.horizon as usize,
-                action_dim: link.spec.action_dim as usize,
-            }),
+            None => Err(Rejection::WrongShape { len: chunk.targets.len(), horizon, max_horizon: horizon, action_dim: dim }),
         };
         match guarded {
             Err(rejection) => {
@@ -494,7 +660,7 @@ impl Loop {
             Some(plan) => plan.target_at(tick),
             None => PlanTarget::Exhausted(self.command),
         };
-        let (command, holding) = match target {
+        let (target, holding) = match target {
             PlanTarget::Active { target, .. } => (target, false),
             PlanTarget::Exhausted(hold) => (hold, true),
         };
@@ -505,32 +671,40 @@ impl Loop {
         // A miss: the hand ran out of valid targets (async), or a sync request
         // is older than its deadline. Counted once per request.
         let t = self.since_start();
-        if let Some(out) = self.outstanding.as_mut() {
+        if let Some(out) = self.outstanding.as_ref() {
             let late = match self.config.mode {
                 Mode::Async => waiting && self.plan.is_some(),
                 Mode::Sync => out.sent.elapsed() > self.config.sync_deadline,
             };
-            if late && !out.miss_counted {
-                out.miss_counted = true;
-                self.stats.deadline_misses += 1;
-                self.stats.miss_streak += 1;
-                self.stats.longest_miss_streak = self.stats.longest_miss_streak.max(self.stats.miss_streak);
-                self.record.send(Record::DeadlineMiss(
-                    t,
-                    DeadlineMissRecord {
-                        step_index: out.tick,
-                        waited_ms: out.sent.elapsed().as_secs_f64() * 1e3,
-                        detail: "no valid chunk in time; holding the last safe target".into(),
-                    },
-                ));
+            if late {
+                self.count_miss("no valid chunk in time; holding the last safe target");
             }
         }
-        let command = match &self.link {
-            Some(link) => link.guard.slew(&self.command, &command, link.ticks_per_step),
-            None => command,
+        // Every command is filtered here, whatever produced it: limits, the
+        // rate limit over the wall time since the last command, and the
+        // collision check. An unsafe one is not sent; the hand holds.
+        let dt = Instant::now().saturating_duration_since(self.last_sent);
+        let command = match self.filter.next(&self.command, &target, dt, self.period) {
+            CommandDecision::Send(command) => command,
+            CommandDecision::Hold { hold, reason } => {
+                self.stats.interventions.command_held += 1;
+                let record = InterventionRecord {
+                    kind: "command_held".into(),
+                    step_index: tick,
+                    actuator: None,
+                    requested: None,
+                    applied: None,
+                    detail: format!("{}: the tick's command was not sent; holding the previous one", reason.as_str()),
+                };
+                self.record.send(Record::Intervention(t, record));
+                // Nothing to send: the driver already holds `hold`.
+                self.command = hold;
+                return Ok(());
+            }
         };
-        self.command = command;
         self.driver.command(&command)?;
+        self.last_sent = Instant::now();
+        self.command = command;
         if self.record.enabled() {
             self.record.send(Record::Target(t, tick, command));
         }

@@ -41,6 +41,17 @@ pub struct InterventionSummary {
     pub collision_cut: u64,
     /// Chunks the guard refused whole (bad shape or non-finite values).
     pub rejected_chunk: u64,
+    /// Servo ticks whose final command (an interpolated or blended target,
+    /// after the per-tick rate limit) self-collided or was not finite, so it
+    /// was not sent and the previous command was held.
+    pub command_held: u64,
+}
+
+impl InterventionSummary {
+    /// All kinds together.
+    pub fn total(&self) -> u64 {
+        self.clamp + self.rate_limit + self.collision_cut + self.rejected_chunk + self.command_held
+    }
 }
 
 /// The end-of-run summary (`--json` prints this object; fields are stable).
@@ -69,6 +80,19 @@ pub struct RunSummary {
     pub chunks_stale: u64,
     /// Requests the server refused (MessageError).
     pub server_rejections: u64,
+    /// Every MessageError the server sent (sample and chunk request refusals),
+    /// by gRPC code name (`"INTERNAL"`, `"INVALID_ARGUMENT"`, ...): the code
+    /// says whether the fault is ours (3) or the model's (13).
+    pub rejections_by_code: std::collections::BTreeMap<String, u64>,
+    /// Sync: chunks that arrived after the maximum chunk age and were
+    /// dropped (and requested again) instead of executed.
+    pub chunks_too_old: u64,
+    /// Servo ticks that started more than one servo period late (a stall,
+    /// e.g. a slow camera capture); the rate limit runs on wall time, so
+    /// these cannot speed the hand up.
+    pub servo_overruns: u64,
+    /// Driver calls that timed out and were retried (the hand held).
+    pub driver_retries: u64,
     /// Requests that got no answer within the request timeout.
     pub request_timeouts: u64,
     /// Times the hand ran out of valid targets and held.
@@ -109,7 +133,7 @@ impl RunSummary {
              chunks: {} requested, {} received, {} executed, {} dropped late, {} stale, {} refused by server, {} timed out\n\
              latency ms: p50 {:.2}  p99 {:.2}  max {:.2}   delay steps p50 {:.0} max {:.0}\n\
              deadline misses {} (longest streak {}), stall {:.1}% of ticks\n\
-             interventions: clamp {}, rate limit {}, collision cut {}, rejected chunk {}\n\
+             interventions: clamp {}, rate limit {}, collision cut {}, rejected chunk {}, command held {}\n\
              servo lateness us: p50 {:.0}  p99 {:.0}  max {:.0}",
             self.mode,
             self.model_id,
@@ -137,10 +161,21 @@ impl RunSummary {
             i.rate_limit,
             i.collision_cut,
             i.rejected_chunk,
+            i.command_held,
             self.servo_lateness_us.p50,
             self.servo_lateness_us.p99,
             self.servo_lateness_us.max,
         );
+        if !self.rejections_by_code.is_empty() {
+            let codes: Vec<String> = self.rejections_by_code.iter().map(|(c, n)| format!("{c} {n}")).collect();
+            s.push_str(&format!("\nserver refusals by code: {}", codes.join(", ")));
+        }
+        if self.chunks_too_old + self.servo_overruns + self.driver_retries > 0 {
+            s.push_str(&format!(
+                "\nchunks too old {}, servo overruns {}, driver retries {}",
+                self.chunks_too_old, self.servo_overruns, self.driver_retries
+            ));
+        }
         if let Some(path) = &self.record_path {
             let total: u64 = self.record_messages.values().sum();
             s.push_str(&format!("\nrecording: {path} ({total} messages)"));

@@ -7,6 +7,8 @@
 pub mod actuator_map;
 pub mod actuators;
 pub mod collision;
+#[cfg(test)]
+mod doc_tables;
 pub mod geometry;
 pub mod joints;
 pub mod kinematics;
