@@ -79,7 +79,9 @@ pub async fn run(
         // The client closed before opening: nothing to answer.
         Ok(None) => return,
         Err(status) => {
-            let _ = out.send(Err(status::stream_broken(&status))).await;
+            if status::is_unreadable_message(&status) {
+                let _ = out.send(Err(status::stream_broken(&status))).await;
+            }
             return;
         }
     };
@@ -111,9 +113,15 @@ pub async fn run(
                 Some(Reply::Now(error(0, Code::InvalidArgument, "message", "empty SessionRequest: set open, sample or chunk_request")))
             }
             Ok(None) => break,
-            Err(status) => {
-                tracing::info!(session = %id, %status, "session stream broken");
+            Err(status) if status::is_unreadable_message(&status) => {
+                tracing::info!(session = %id, code = ?status.code(), message = status.message(), "session message unreadable; ending the session");
                 broken = Some(status);
+                break;
+            }
+            // The connection went away (the client exited or reset the
+            // stream): nobody is left to tell.
+            Err(status) => {
+                tracing::debug!(session = %id, %status, "session connection ended");
                 break;
             }
         };

@@ -40,6 +40,13 @@ pub fn stream_broken(cause: &Status) -> Status {
     Status::new(cause.code(), format!("session ended: a message could not be read ({}); open a new session", cause.message()))
 }
 
+/// True for the errors tonic's decoder raises on a message it cannot read
+/// (over the size limit: OUT_OF_RANGE; not valid protobuf: INTERNAL), as
+/// opposed to the connection itself going away (UNKNOWN, CANCELLED, ...).
+pub fn is_unreadable_message(status: &Status) -> bool {
+    matches!(status.code(), Code::OutOfRange | Code::Internal)
+}
+
 /// A chunk the model computed with a non-finite target: withheld, because no
 /// client should receive it as a valid answer.
 pub fn non_finite(step: usize, actuator: &str, value: f32) -> Status {
