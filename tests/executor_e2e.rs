@@ -180,6 +180,23 @@ async fn non_finite_chunks_are_rejected_and_the_hand_holds() {
     assert!(last.iter().all(|v| v.is_finite() && v.abs() < 1e-9), "the open hand holds where it started: {last:?}");
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_that_never_answers_cannot_keep_the_run_from_ending() {
+    // The session is accepted and never answered nor ended: every await of
+    // the network thread must give way to the stop at the end of the run.
+    let spec = tacsushi_server::spec::model_spec(&package("tiny"), "cpu");
+    let (url, serve) = serve_fake(SlowPolicy { mute: true, ..SlowPolicy::new(spec) }).await;
+    let cfg = RunConfig { link_timeout: Duration::from_secs(30), ..config(&url, Mode::Async, 1.0) };
+    let started = std::time::Instant::now();
+    let (s, last) = tokio::time::timeout(Duration::from_secs(10), join(spawn_rollout(cfg)))
+        .await
+        .expect("the run did not end within 10 s of a 1 s rollout: the network thread blocked the stop");
+    serve.abort();
+    assert!(started.elapsed() < Duration::from_secs(5), "{:?}", started.elapsed());
+    assert_eq!((s.chunks_received, s.chunks_executed), (0, 0), "{s:#?}");
+    assert!(last.iter().all(|v| v.abs() < 1e-9), "the open hand holds where it started: {last:?}");
+}
+
 /// Serves `policy` on 127.0.0.1:0; returns its URL and the server task.
 async fn serve_fake(policy: SlowPolicy) -> (String, tokio::task::JoinHandle<Result<(), tonic::transport::Error>>) {
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
@@ -208,6 +225,9 @@ struct SlowPolicy {
     /// Spec of every GetSpec and session after the first; with it set, each
     /// session ends (UNAVAILABLE, a restart) after three chunks.
     later_spec: Option<ModelSpec>,
+    /// Accept sessions but never answer them, and never end them: a hung
+    /// server whose connection stays up.
+    mute: bool,
     spec_calls: Arc<std::sync::atomic::AtomicUsize>,
 }
 
@@ -220,6 +240,7 @@ impl SlowPolicy {
             poison: false,
             break_with: None,
             later_spec: None,
+            mute: false,
             spec_calls: Arc::default(),
         }
     }
@@ -255,6 +276,12 @@ impl Policy for SlowPolicy {
         // The session runs against the spec its client last fetched.
         let session_spec = this.spec_for(this.spec_calls.load(std::sync::atomic::Ordering::SeqCst).saturating_sub(1));
         tokio::spawn(async move {
+            if this.mute {
+                // Read everything, answer nothing, keep the stream open.
+                while let Ok(Some(_)) = inbound.message().await {}
+                drop(tx);
+                return;
+            }
             let mut chunks = 0;
             while let Ok(Some(m)) = inbound.message().await {
                 let reply = match m.message {
