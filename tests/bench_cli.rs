@@ -491,3 +491,79 @@ async fn a_recording_that_does_not_fit_is_one_clear_error() {
     assert!(bench::parse_command(["rate", "--rate", "5", "--replay", "x.mcap", "--jpeg"]).is_err());
     assert!(bench::parse_command(["rate", "--rate", "5", "--replay", "x.mcap", "--payloads", "3"]).is_err());
 }
+
+// ---- review fixes: usage errors, fast refusals, empty thresholds ---------
+
+#[test]
+fn out_of_range_values_are_usage_errors() {
+    let bad: &[&[&str]] = &[
+        &["rate", "--rate", "0"],
+        &["rate", "--rate", "1e-30"],
+        &["rate", "--rate", "inf"],
+        &["rate", "--rate", "5", "--timeout", "1e20"],
+        &["rate", "--rate", "5", "--duration", "inf"],
+        &["concurrency", "--levels", "0"],
+        &["concurrency", "--levels", "1,0"],
+        &["concurrency", "--window", "0"],
+        &["robot", "--robots", "0"],
+        &["robot", "--sensor-hz", "0"],
+        &["robot", "--sensor-hz", "1e10"],
+        &["robot", "--step-period", "0s"],
+        // Robot-only metrics outside robot mode.
+        &["rate", "--rate", "5", "--fail-if", "stall-fraction<0.1"],
+        &["concurrency", "--fail-if", "deadline-miss-rate<0.01"],
+        &["rate", "--rate", "5", "--fail-if", "slack-min>1ms"],
+    ];
+    for args in bad {
+        match bench::parse_command(args.iter().copied()) {
+            Ok(cmd) => panic!("{args:?} parsed: {cmd:?}"),
+            Err(e) => assert_eq!(e.exit_code(), i32::from(bench::EXIT_USAGE), "{args:?}: {e}"),
+        }
+    }
+    assert!(bench::parse_command(["robot", "--fail-if", "stall-fraction<0.1", "--fail-if", "slack-min>1ms"]).is_ok());
+    assert!(bench::parse_command(["rate", "--rate", "0.5,1000"]).is_ok());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn fast_refusals_count_at_the_deadline_not_when_they_failed() {
+    // tiny-slow takes more than 5 ms per chunk, so with a 3 ms deadline every
+    // request misses; the server may refuse them at once. Each miss is
+    // recorded at its deadline at least, so the percentiles cannot drop
+    // below the timeout however fast the refusal came.
+    let (_server, conn) = serve_and_connect("tiny-slow", slow_workers()).await;
+    let o =
+        run(&conn, &["rate", "--rate", "40", "--duration", "500ms", "--warmup", "0s", "--timeout", "3ms", "--fail-if", "p50<3ms"]).await;
+    let l = &o.report.levels[0];
+    assert_eq!(l.errors, 0, "{:?}", l.error_messages);
+    assert!(l.misses > 0 && l.ok == 0, "{l:?}");
+    let (c, u) = (l.latency_ms.corrected.unwrap(), l.latency_ms.uncorrected.unwrap());
+    assert!(c.p50 >= 3.0 && u.p50 >= 3.0, "corrected {c:?} uncorrected {u:?}");
+    assert!(!o.report.thresholds[0].ok, "{:?}", o.report.thresholds);
+    assert_eq!(o.exit_code, EXIT_THRESHOLD);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_threshold_without_samples_fails_and_errors_are_keyed_without_the_step() {
+    // tiny-nan: every chunk withheld (INTERNAL), so no latency samples.
+    let (_server, conn) = serve_and_connect("tiny-nan", workers()).await;
+    let o = run(&conn, &["rate", "--rate", "50", "--duration", "300ms", "--warmup", "0s", "--fail-if", "p99<10s"]).await;
+    let l = &o.report.levels[0];
+    assert!(l.errors > 0 && l.ok == 0, "{l:?}");
+    assert!(l.latency_ms.corrected.is_none());
+    let t = &o.report.thresholds[0];
+    assert!(!t.ok && t.worst.is_none(), "{t:?}");
+    assert_eq!(t.note.as_deref(), Some("no samples at level 50"));
+    assert_eq!(o.report.verdict, "errors");
+    assert_eq!(o.exit_code, bench::EXIT_ERRORS);
+    let json = serde_json::to_value(&o.report).unwrap();
+    assert_eq!(json["thresholds"][0]["note"], "no samples at level 50");
+
+    // Robot mode: one Session error per step, one breakdown entry.
+    let o = run(&conn, &["robot", "--robots", "1", "--duration", "600ms", "--warmup", "0s", "--step-period", "10ms", "--exec-steps", "2"])
+        .await;
+    let l = &o.report.levels[0];
+    assert!(l.errors > 2, "{l:?}");
+    assert_eq!(l.error_messages.len(), 1, "{:?}", l.error_messages);
+    let key = l.error_messages.keys().next().unwrap();
+    assert!(key.contains("NaN") && !key.contains("step 1"), "{key}");
+}

@@ -73,15 +73,30 @@ pub enum ClientError {
 impl ClientError {
     /// True when the call missed its deadline.
     ///
-    /// tonic reports a server-side timeout as `CANCELLED` and a client-side
-    /// one as `DEADLINE_EXCEEDED` (or `CANCELLED` from its own timeout layer),
-    /// so both count as a miss. A session `MessageError` carrying either code
-    /// counts as well.
+    /// The server answers `DEADLINE_EXCEEDED` when it cannot (or did not)
+    /// answer in time: it stamps a request's receipt when its headers arrive,
+    /// so its answer comes about 1 ms before the client's own deadline, and it
+    /// refuses a request that cannot make its deadline at once. `CANCELLED`
+    /// (tonic's "Timeout expired") means the client's own timer fired first,
+    /// or the call was cancelled; it counts as a miss too. A session
+    /// `MessageError` carrying either code counts as well.
     pub fn is_deadline_miss(&self) -> bool {
         match self {
             ClientError::Status { code, .. } => is_deadline_code(*code),
             ClientError::Rejected { code, .. } => is_deadline_code(Code::from_i32(*code)),
             _ => false,
+        }
+    }
+
+    /// A key for counting errors by kind: the message without the step index
+    /// (for [`ClientError::Rejected`]: code, field and message), so a failure
+    /// that repeats on every step is one entry, not one per step.
+    pub fn breakdown_key(&self) -> String {
+        match self {
+            ClientError::Rejected { field, message, code, .. } => {
+                format!("server rejected a step ({}): {field}: {message}", Code::from_i32(*code).description())
+            }
+            other => other.to_string(),
         }
     }
 
@@ -150,6 +165,16 @@ mod tests {
             step_index: 3,
         };
         assert!(rejected.is_deadline_miss());
+    }
+
+    #[test]
+    fn breakdown_key_leaves_out_the_step_index() {
+        let at = |step_index| ClientError::Rejected { field: "session".into(), message: "model produced NaN".into(), code: 13, step_index };
+        assert_eq!(at(3).breakdown_key(), at(4).breakdown_key());
+        assert!(at(3).breakdown_key().contains("session: model produced NaN"), "{}", at(3).breakdown_key());
+        assert_ne!(at(3).to_string(), at(4).to_string());
+        let other = ClientError::Rejected { field: "session".into(), message: "model produced NaN".into(), code: 3, step_index: 3 };
+        assert_ne!(other.breakdown_key(), at(3).breakdown_key());
     }
 
     #[test]

@@ -21,8 +21,10 @@
 //!   [`SessionHandle`] check it, so latency is measured on the client's clock
 //!   only and stale or misordered chunks are caught.
 //! * **Precise failures.** Errors are a typed [`ClientError`] that keeps the
-//!   gRPC code and the field at fault. A server-side timeout in tonic arrives
-//!   as `CANCELLED`, a client-side one as `DEADLINE_EXCEEDED`;
+//!   gRPC code and the field at fault. A request the server cannot answer in
+//!   time comes back as `DEADLINE_EXCEEDED` (about 1 ms before the client's
+//!   deadline, or at once when it is hopeless); `CANCELLED` means the
+//!   client's own timer fired (or the call was cancelled);
 //!   [`ClientError::is_deadline_miss`] counts both.
 //! * **Receive limit.** tonic's 4 MiB default decode limit is raised to
 //!   16 MiB ([`ConnectOptions::max_decode_bytes`]).

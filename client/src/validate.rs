@@ -8,8 +8,8 @@ use tacsushi_proto::v1::{Chunk, ModelSpec};
 use crate::error::{ClientError, Result};
 
 /// Checks that a `ModelSpec` is usable: contract version this client speaks,
-/// non-empty chunk shape, one actuator per chunk column, and a consistent
-/// tactile layout.
+/// non-empty chunk shape, one actuator per chunk column, a finite positive
+/// step period, and a consistent tactile layout.
 ///
 /// Returns [`ClientError::Protocol`] naming the offending field.
 pub fn validate_spec(spec: &ModelSpec) -> Result<()> {
@@ -31,6 +31,12 @@ pub fn validate_spec(spec: &ModelSpec) -> Result<()> {
             "ModelSpec.actuators has {} entries but action_dim is {}",
             spec.actuators.len(),
             spec.action_dim
+        )));
+    }
+    if !spec.step_period_s.is_finite() || spec.step_period_s <= 0.0 {
+        return Err(ClientError::protocol(format!(
+            "ModelSpec.step_period_s is {}; it must be a finite number of seconds > 0",
+            spec.step_period_s
         )));
     }
     let Some(tactile) = spec.tactile.as_ref() else {
@@ -141,5 +147,11 @@ mod tests {
             t.channels = 200;
         }
         assert!(matches!(validate_spec(&spec), Err(ClientError::Protocol(_))));
+        for bad in [f64::INFINITY, f64::NAN, 0.0, -0.05] {
+            let mut spec = example_spec();
+            spec.step_period_s = bad;
+            let err = validate_spec(&spec).unwrap_err();
+            assert!(matches!(err, ClientError::Protocol(ref m) if m.contains("step_period_s")), "{bad}: {err}");
+        }
     }
 }

@@ -86,8 +86,8 @@ pub(crate) fn run_inproc(args: &InprocArgs) -> anyhow::Result<(String, String, V
         let done = Instant::now();
         let target = if t0 < measure_start { &mut warm } else { &mut rec };
         match res {
-            Ok(t) => target.record(origin, t0, t0, done, Outcome::Ok, Some(t), None),
-            Err(e) => target.record(origin, t0, t0, done, Outcome::Error, None, Some(format!("{e:#}"))),
+            Ok(t) => target.record(origin, t0, t0, done, None, Outcome::Ok, Some(t), None),
+            Err(e) => target.record(origin, t0, t0, done, None, Outcome::Error, None, Some(format!("{e:#}"))),
         }
     }
     let warmup = Warmup { requests: warm.requests, seconds: args.common.warmup.as_secs_f64() };

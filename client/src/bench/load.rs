@@ -34,11 +34,11 @@ async fn one_predict(
         Ok(chunk) => (Outcome::Ok, chunk.timings, None),
         Err(e) => {
             progress.failed.fetch_add(1, Ordering::Relaxed);
-            (Outcome::of(&e), None, Some(e.to_string()))
+            (Outcome::of(&e), None, Some(e.breakdown_key()))
         }
     };
     if let Ok(mut r) = rec.lock() {
-        r.record(origin, intended, sent, done, outcome, timings, msg);
+        r.record(origin, intended, sent, done, Some(sent + timeout), outcome, timings, msg);
     }
 }
 
@@ -49,7 +49,13 @@ pub(crate) async fn run_rate(
     args: &RateArgs,
     progress: &Arc<Progress>,
 ) -> anyhow::Result<(Vec<LevelReport>, Warmup)> {
-    anyhow::ensure!(args.rate.iter().all(|r| r.is_finite() && *r > 0.0), "--rate must be positive");
+    // The command line bounds these (usage errors); this guards other callers.
+    anyhow::ensure!(
+        !args.rate.is_empty() && args.rate.iter().all(|r| (super::RATE_MIN..=super::RATE_MAX).contains(r)),
+        "--rate must be between {} and {}",
+        super::RATE_MIN,
+        super::RATE_MAX
+    );
     let pool = Arc::new(Pool::new(spec, &args.common)?);
     let timeout = args.common.timeout;
     let mut rng = SplitMix64::seeded(args.common.seed);
@@ -69,7 +75,7 @@ pub(crate) async fn run_rate(
         while intended < end {
             let obs = pool.get(next_index);
             next_index += 1;
-            tokio::time::sleep_until(intended.into()).await;
+            super::sleep_until_precise(intended).await;
             let permit = Arc::clone(&sem).acquire_owned().await?;
             let (conn, progress) = (conn.clone(), Arc::clone(progress));
             let target = if intended < measure_start { Arc::clone(&warm_rec) } else { Arc::clone(&rec) };

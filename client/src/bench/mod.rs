@@ -23,10 +23,10 @@ use std::io::IsTerminal as _;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
-use clap::{Args, Parser, Subcommand, ValueEnum};
+use clap::{Args, CommandFactory as _, Parser, Subcommand, ValueEnum};
 
 use crate::proto::{Image, ModelSpec, Observation, SensorSample};
 use crate::replay::Replay;
@@ -34,14 +34,34 @@ use crate::{ImageFormat, PayloadGenerator, PolicyConnection};
 #[cfg(feature = "inproc")]
 pub use inproc::InprocArgs;
 pub use report::{LevelReport, Report, Threshold};
-use stats::parse_duration;
+use stats::{parse_bounded_f64, parse_duration, parse_positive_duration};
 
-/// Exit code: every request succeeded and every threshold held.
+/// Exit code: no request ended in an error and every `--fail-if` threshold
+/// held. Deadline misses and shed requests are not errors: gate them with
+/// `--fail-if miss-rate<..` / `shed-rate<..` (a latency threshold on a level
+/// with no latency samples, such as one where everything was shed, fails).
 pub const EXIT_OK: u8 = 0;
 /// Exit code: a request ended in an error (not a miss or shed), or the connection failed.
 pub const EXIT_ERRORS: u8 = 1;
-/// Exit code: usage error (from clap).
+/// Exit code: usage error (from clap, or [`LoadCommand::validate`]).
 pub const EXIT_USAGE: u8 = 2;
+
+/// Lowest `--rate` (req/s).
+pub const RATE_MIN: f64 = 1e-3;
+/// Highest `--rate` (req/s).
+pub const RATE_MAX: f64 = 1e6;
+/// Lowest `--sensor-hz`.
+pub const SENSOR_HZ_MIN: f64 = 1e-2;
+/// Highest `--sensor-hz`.
+pub const SENSOR_HZ_MAX: f64 = 1e5;
+
+fn parse_rate(s: &str) -> Result<f64, String> {
+    parse_bounded_f64(s, RATE_MIN, RATE_MAX)
+}
+
+fn parse_sensor_hz(s: &str) -> Result<f64, String> {
+    parse_bounded_f64(s, SENSOR_HZ_MIN, SENSOR_HZ_MAX)
+}
 /// Exit code: a `--fail-if` threshold was violated.
 pub const EXIT_THRESHOLD: u8 = 3;
 
@@ -64,7 +84,10 @@ pub struct CommonArgs {
     /// Threshold that must hold, e.g. `p99<50ms`; repeatable. Exit 3 when violated.
     #[arg(long = "fail-if", value_name = "EXPR", value_parser = Threshold::parse)]
     pub fail_if: Vec<Threshold>,
-    /// Per-request deadline (sent as grpc-timeout).
+    /// Per-request deadline. rate and concurrency: sent as grpc-timeout on
+    /// each Predict. robot: not sent (chunk deadlines come from the control
+    /// clock); only how long a robot waits for a chunk before giving up (at
+    /// least one horizon of steps).
     #[arg(long, default_value = "1s", value_parser = parse_duration, value_name = "DUR")]
     pub timeout: Duration,
     /// Warm-up before measuring (excluded from the levels).
@@ -123,7 +146,7 @@ pub enum Arrivals {
 #[derive(Debug, Clone, Args)]
 pub struct RateArgs {
     /// Request rate(s) in requests per second; a list runs one level each.
-    #[arg(long, required = true, value_delimiter = ',', value_name = "R[,R..]")]
+    #[arg(long, required = true, value_delimiter = ',', value_parser = parse_rate, value_name = "R[,R..]")]
     pub rate: Vec<f64>,
     /// Measured time per level.
     #[arg(long, default_value = "10s", value_parser = parse_duration, value_name = "DUR")]
@@ -143,10 +166,10 @@ pub struct RateArgs {
 #[derive(Debug, Clone, Args)]
 pub struct ConcurrencyArgs {
     /// Concurrency levels (requests kept in flight).
-    #[arg(long, value_delimiter = ',', default_value = "1,2,4,8", value_name = "N[,N..]")]
+    #[arg(long, value_delimiter = ',', default_value = "1,2,4,8", value_name = "N[,N..]", value_parser = clap::value_parser!(u32).range(1..))]
     pub levels: Vec<u32>,
     /// Length of one measurement window.
-    #[arg(long, default_value = "1s", value_parser = parse_duration, value_name = "DUR")]
+    #[arg(long, default_value = "1s", value_parser = parse_positive_duration, value_name = "DUR")]
     pub window: Duration,
     /// Two successive windows agree when p50 and throughput differ by at most this (percent).
     #[arg(long, default_value = "10", value_parser = parse_percent, value_name = "PCT")]
@@ -181,7 +204,7 @@ pub enum Phases {
 #[derive(Debug, Clone, Args)]
 pub struct RobotArgs {
     /// Number(s) of robots; a list runs one level each.
-    #[arg(long, value_delimiter = ',', default_value = "1", value_name = "N[,N..]")]
+    #[arg(long, value_delimiter = ',', default_value = "1", value_name = "N[,N..]", value_parser = clap::value_parser!(u32).range(1..))]
     pub robots: Vec<u32>,
     /// Measured time per level.
     #[arg(long, default_value = "10s", value_parser = parse_duration, value_name = "DUR")]
@@ -193,13 +216,13 @@ pub struct RobotArgs {
     #[arg(long, value_name = "K")]
     pub exec_steps: Option<u32>,
     /// Control step period [default: spec.step_period_s].
-    #[arg(long, value_parser = parse_duration, value_name = "DUR")]
+    #[arg(long, value_parser = parse_positive_duration, value_name = "DUR")]
     pub step_period: Option<Duration>,
     /// Async: request the next chunk this many steps before the switch.
     #[arg(long, default_value_t = 4)]
     pub prefetch_steps: u32,
     /// Sensor samples per second streamed on each session.
-    #[arg(long, default_value_t = 100.0)]
+    #[arg(long, default_value_t = 100.0, value_parser = parse_sensor_hz, value_name = "HZ")]
     pub sensor_hz: f64,
     /// Start phases.
     #[arg(long, value_enum, default_value_t = Phases::Random)]
@@ -279,7 +302,9 @@ where
     T: Into<std::ffi::OsString> + Clone,
 {
     let all = std::iter::once(std::ffi::OsString::from("tacsushi-bench")).chain(args.into_iter().map(Into::into));
-    Wrapper::try_parse_from(all).map(|w| w.cmd)
+    let cmd = Wrapper::try_parse_from(all)?.cmd;
+    cmd.validate()?;
+    Ok(cmd)
 }
 
 fn parse_percent(s: &str) -> Result<f64, String> {
@@ -291,6 +316,20 @@ fn parse_percent(s: &str) -> Result<f64, String> {
 }
 
 impl LoadCommand {
+    /// Checks what clap cannot: a `--fail-if` metric that only robot mode
+    /// measures (`stall-fraction`, `deadline-miss-rate`, `slack-min`) in
+    /// another mode. The error is a usage error (exit 2 with `Error::exit`).
+    pub fn validate(&self) -> Result<(), clap::Error> {
+        if matches!(self, LoadCommand::Robot(_)) {
+            return Ok(());
+        }
+        if let Some(t) = self.common().fail_if.iter().find(|t| t.is_robot_only()) {
+            let msg = format!("--fail-if {:?}: this metric is measured in robot mode only, not in {} mode", t.expr(), self.mode());
+            return Err(clap::Error::raw(clap::error::ErrorKind::ArgumentConflict, msg).format(&mut Wrapper::command()));
+        }
+        Ok(())
+    }
+
     /// The shared options.
     pub fn common(&self) -> &CommonArgs {
         match self {
@@ -326,6 +365,7 @@ pub struct RunOutcome {
 /// Prints nothing on stdout (see [`print`]); a progress line goes to stderr
 /// when it is a terminal.
 pub async fn execute(conn: &PolicyConnection, cmd: &LoadCommand) -> anyhow::Result<RunOutcome> {
+    cmd.validate().map_err(|e| anyhow::anyhow!("{}", e.to_string().trim_end()))?;
     let spec = conn.spec().await.context("GetSpec failed")?;
     let common = cmd.common();
     let progress = Progress::start(!common.quiet && std::io::stderr().is_terminal());
@@ -501,6 +541,31 @@ impl Feed {
             Feed::Replay { replay, offset } => replay.images_at_sample(sample.wrapping_add(*offset)),
         }
     }
+}
+
+/// tokio's timer fires up to one tick (1 ms) late. A robot whose requests
+/// left that late would charge the bench's own timer to the server (corrected
+/// latency counts from the intended time), so request times are met by
+/// sleeping until [`TIMER_SLACK`] before and yielding the rest, the way the
+/// executor's servo thread meets its ticks.
+pub(crate) const TIMER_SLACK: Duration = Duration::from_millis(2);
+
+pub(crate) fn before(t: Instant) -> Instant {
+    t.checked_sub(TIMER_SLACK).unwrap_or(t)
+}
+
+/// Returns at `t` (within a scheduler yield), after [`before`]`(t)` has passed.
+pub(crate) async fn until(t: Instant) {
+    while Instant::now() < t {
+        tokio::task::yield_now().await;
+    }
+}
+
+/// Sleeps until `t` without tokio's up-to-1-ms lateness: [`before`] on the
+/// timer, then [`until`].
+pub(crate) async fn sleep_until_precise(t: Instant) {
+    tokio::time::sleep_until(before(t).into()).await;
+    until(t).await;
 }
 
 /// Counters behind the progress line.

@@ -191,6 +191,10 @@ pub struct ThresholdResult {
     pub ok: bool,
     /// The worst value seen (over levels), in the expression's unit.
     pub worst: Option<f64>,
+    /// Why it failed without a value: `no samples` when a level (or the
+    /// run) had nothing to measure it on (for example every request shed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
 }
 
 impl LevelReport {
@@ -308,13 +312,32 @@ impl Threshold {
         }
     }
 
-    /// Evaluates against every level.
+    /// True for a metric only robot mode measures (`stall-fraction`,
+    /// `deadline-miss-rate`, `slack-min`).
+    pub fn is_robot_only(&self) -> bool {
+        matches!(self.metric.as_str(), "stall-fraction" | "deadline-miss-rate" | "slack-min")
+    }
+
+    /// The expression as given.
+    pub fn expr(&self) -> &str {
+        &self.expr
+    }
+
+    /// Evaluates against every level. A level without a value for the
+    /// metric (no latency samples: everything shed or failed) violates it,
+    /// as does a run without levels.
     pub fn evaluate(&self, levels: &[LevelReport]) -> ThresholdResult {
         let mut ok = true;
         let mut worst: Option<f64> = None;
+        let mut empty: Vec<String> = Vec::new();
         let higher_is_worse = matches!(self.op, Op::Lt | Op::Le);
+        if levels.is_empty() {
+            return ThresholdResult { expr: self.expr.clone(), ok: false, worst: None, note: Some("no samples (no levels ran)".into()) };
+        }
         for l in levels {
             let Some(v) = metric_value(&self.metric, l) else {
+                ok = false;
+                empty.push(trim_level(l.level));
                 continue;
             };
             ok &= self.holds(v);
@@ -324,7 +347,8 @@ impl Threshold {
                 Some(w) => w.min(v),
             });
         }
-        ThresholdResult { expr: self.expr.clone(), ok, worst }
+        let note = (!empty.is_empty()).then(|| format!("no samples at level {}", empty.join(", ")));
+        ThresholdResult { expr: self.expr.clone(), ok, worst, note }
     }
 }
 
@@ -457,7 +481,8 @@ pub fn render_human(r: &Report) -> String {
         }
     }
     for t in &r.thresholds {
-        let _ = writeln!(out, "threshold {:<24} {} (worst {})", t.expr, if t.ok { "ok" } else { "VIOLATED" }, f(t.worst));
+        let note = t.note.as_deref().map_or_else(String::new, |n| format!(", {n}"));
+        let _ = writeln!(out, "threshold {:<24} {} (worst {}{note})", t.expr, if t.ok { "ok" } else { "VIOLATED" }, f(t.worst));
     }
     let _ = writeln!(out, "verdict: {}", r.verdict);
     out
@@ -674,7 +699,7 @@ mod tests {
         let t0 = Instant::now();
         for i in 1..=100u64 {
             let done = t0 + Duration::from_millis(i);
-            r.record(t0, t0, t0, done, super::super::stats::Outcome::Ok, None, None);
+            r.record(t0, t0, t0, done, None, super::super::stats::Outcome::Ok, None, None);
         }
         LevelReport::from_recorder(1.0, &r, 1.0)
     }
@@ -689,6 +714,30 @@ mod tests {
         assert!(Threshold::parse("throughput>=100").unwrap().evaluate(&l).ok);
         assert!(Threshold::parse("bogus<1").is_err());
         assert!(Threshold::parse("p99").is_err());
+    }
+
+    #[test]
+    fn a_missing_value_violates_the_threshold() {
+        // Every request shed: no latency samples at all.
+        let mut r = Recorder::new();
+        let t0 = Instant::now();
+        r.record(t0, t0, t0, t0, None, super::super::stats::Outcome::Shed, None, Some("busy".into()));
+        let shed = vec![LevelReport::from_recorder(40.0, &r, 1.0)];
+        let t = Threshold::parse("p99<50ms").unwrap().evaluate(&shed);
+        assert!(!t.ok, "{t:?}");
+        assert_eq!(t.worst, None);
+        assert_eq!(t.note.as_deref(), Some("no samples at level 40"));
+        // One level with samples and one without: still violated.
+        let mixed = vec![level(), shed[0].clone()];
+        let t = Threshold::parse("p99<1s").unwrap().evaluate(&mixed);
+        assert!(!t.ok && t.worst.is_some(), "{t:?}");
+        // Robot-only metrics have no value outside robot mode.
+        let rm = Threshold::parse("stall-fraction<0.1").unwrap();
+        assert!(rm.is_robot_only());
+        assert!(!rm.evaluate(&[level()]).ok);
+        assert!(Threshold::parse("slack-min>1ms").unwrap().is_robot_only());
+        assert!(!Threshold::parse("miss-rate<0.1").unwrap().is_robot_only());
+        assert!(!Threshold::parse("p99<1s").unwrap().evaluate(&[]).ok);
     }
 
     #[test]

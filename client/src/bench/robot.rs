@@ -9,10 +9,13 @@ use anyhow::Context as _;
 use super::report::{DelayStats, LevelReport, RobotStats, SlackStats, Warmup};
 use super::stats::percentile;
 use super::stats::{Outcome, Recorder};
-use super::{Feed, Phases, Progress, RobotArgs, RobotMode};
+use super::{Feed, Phases, Progress, RobotArgs, RobotMode, before, until};
 use crate::payload::SplitMix64;
 use crate::proto::{ChunkRequest, Image, ModelSpec};
 use crate::{ClientError, ImageFormat, PayloadGenerator, PolicyConnection, SessionEvent, SessionHandle};
+
+/// Longest control step period taken from a spec.
+const MAX_SPEC_PERIOD: Duration = Duration::from_secs(60);
 
 /// Per-robot timing constants.
 #[derive(Debug, Clone, Copy)]
@@ -113,7 +116,7 @@ async fn robot_loop(
                                 streak = 0;
                             }
                             let outcome = if late { Outcome::Miss } else { Outcome::Ok };
-                            res.rec.record(origin, q.intended, q.sent, a, outcome, chunk.timings, None);
+                            res.rec.record(origin, q.intended, q.sent, a, Some(q.deadline), outcome, chunk.timings, None);
                         } else {
                             res.warm_chunks += 1;
                         }
@@ -136,7 +139,7 @@ async fn robot_loop(
                     Ok(Some(SessionEvent::Error(e))) => {
                         if session.outstanding() > 0 {
                             // A refused sample, not the answer: keep waiting.
-                            res.rec.record(origin, a, a, a, Outcome::Error, None,
+                            res.rec.record(origin, a, a, a, None, Outcome::Error, None,
                                 Some(format!("sample refused: {}: {}", e.field, e.message)));
                             pending = Some(q);
                             continue;
@@ -144,19 +147,19 @@ async fn robot_loop(
                         progress.failed.fetch_add(1, Ordering::Relaxed);
                         let err = ClientError::Rejected { field: e.field, message: e.message, code: e.code, step_index: e.step_index };
                         if !q.startup && q.intended >= measure_start {
-                            res.rec.record(origin, q.intended, q.sent, a, Outcome::of(&err), None, Some(err.to_string()));
+                            res.rec.record(origin, q.intended, q.sent, a, Some(q.deadline), Outcome::of(&err), None, Some(err.breakdown_key()));
                         }
                         // Retry at the next control step.
                         let next = a + p;
                         next_request_at = (next < end).then_some(next);
                     }
                     Ok(None) => {
-                        res.rec.record(origin, q.intended, q.sent, a, Outcome::Error, None,
+                        res.rec.record(origin, q.intended, q.sent, a, None, Outcome::Error, None,
                             Some("session ended by the server".into()));
                         break;
                     }
                     Err(e) => {
-                        res.rec.record(origin, q.intended, q.sent, a, Outcome::of(&e), None, Some(e.to_string()));
+                        res.rec.record(origin, q.intended, q.sent, a, Some(q.deadline), Outcome::of(&e), None, Some(e.breakdown_key()));
                         break;
                     }
                 }
@@ -171,7 +174,7 @@ async fn robot_loop(
                     }
                     Ok(false) => res.samples_dropped += 1,
                     Err(e) => {
-                        res.rec.record(origin, Instant::now(), Instant::now(), Instant::now(),
+                        res.rec.record(origin, Instant::now(), Instant::now(), Instant::now(), None,
                             Outcome::Error, None, Some(format!("sample: {e}")));
                         break;
                     }
@@ -199,7 +202,7 @@ async fn robot_loop(
                 req_no += 1;
                 let sent = Instant::now();
                 if let Err(e) = session.request_chunk(request).await {
-                    res.rec.record(origin, intended, sent, sent, Outcome::Error, None, Some(e.to_string()));
+                    res.rec.record(origin, intended, sent, sent, None, Outcome::Error, None, Some(e.to_string()));
                     break;
                 }
                 progress.sent.fetch_add(1, Ordering::Relaxed);
@@ -213,7 +216,7 @@ async fn robot_loop(
             }
             _ = tokio::time::sleep_until(give_up.into()), if pending.is_some() => {
                 if let Some(q) = pending.take() {
-                    res.rec.record(origin, q.intended, q.sent, Instant::now(), Outcome::Error, None,
+                    res.rec.record(origin, q.intended, q.sent, Instant::now(), None, Outcome::Error, None,
                         Some(format!("no chunk within {:?}", give_up - q.sent)));
                 }
                 break;
@@ -235,9 +238,28 @@ pub(crate) async fn run_robots(
     args: &RobotArgs,
     progress: &Arc<Progress>,
 ) -> anyhow::Result<(Vec<LevelReport>, Warmup)> {
+    // The command line bounds these (usage errors); this guards other callers.
     anyhow::ensure!(args.robots.iter().all(|&n| n > 0), "--robots must be positive");
-    anyhow::ensure!(args.sensor_hz > 0.0 && args.sensor_hz.is_finite(), "--sensor-hz must be positive");
-    let period = args.step_period.unwrap_or_else(|| Duration::from_secs_f64(spec.step_period_s.max(1e-4)));
+    anyhow::ensure!(
+        (super::SENSOR_HZ_MIN..=super::SENSOR_HZ_MAX).contains(&args.sensor_hz),
+        "--sensor-hz must be between {} and {}",
+        super::SENSOR_HZ_MIN,
+        super::SENSOR_HZ_MAX
+    );
+    anyhow::ensure!(args.step_period.is_none_or(|p| !p.is_zero()), "--step-period must be > 0");
+    let period = match args.step_period {
+        Some(p) => p,
+        // validate_spec refused a non-finite or non-positive period; a huge one is refused here.
+        None => {
+            Duration::try_from_secs_f64(spec.step_period_s).ok().filter(|p| !p.is_zero() && *p <= MAX_SPEC_PERIOD).with_context(|| {
+                format!(
+                    "ModelSpec.step_period_s is {} s; robot mode needs 0 < period <= {} s (or --step-period)",
+                    spec.step_period_s,
+                    MAX_SPEC_PERIOD.as_secs()
+                )
+            })?
+        }
+    };
     let horizon = spec.horizon.max(1);
     let exec = args.exec_steps.unwrap_or(spec.default_exec_steps).clamp(1, horizon);
     let clock = Clock {
@@ -327,22 +349,4 @@ pub(crate) async fn run_robots(
         levels.push(level);
     }
     Ok((levels, warmup))
-}
-
-/// tokio's timer fires up to one tick (1 ms) late. A robot whose requests
-/// left that late would charge the bench's own timer to the server (corrected
-/// latency counts from the intended time), so request times are met by
-/// sleeping until [`TIMER_SLACK`] before and yielding the rest, the way the
-/// executor's servo thread meets its ticks.
-const TIMER_SLACK: Duration = Duration::from_millis(2);
-
-fn before(t: Instant) -> Instant {
-    t.checked_sub(TIMER_SLACK).unwrap_or(t)
-}
-
-/// Returns at `t` (within a scheduler yield), after [`before`]`(t)` has passed.
-async fn until(t: Instant) {
-    while Instant::now() < t {
-        tokio::task::yield_now().await;
-    }
 }

@@ -112,7 +112,13 @@ impl Recorder {
 
     /// Records one request: intended send time, actual send time, completion,
     /// outcome. `origin` is the run's clock origin (for the timeline).
-    /// Latency is recorded for `Ok` and `Miss` (a miss at the time it failed).
+    ///
+    /// Latency is recorded for `Ok` and `Miss`. A miss is recorded no earlier
+    /// than `deadline`, the instant the request's deadline expired (for
+    /// Predict: the actual send time plus the timeout): a robot that got no
+    /// chunk waited at least that long, even when the server refused the
+    /// request at once (DEADLINE_EXCEEDED for a hopeless request). Without
+    /// this, fast refusals under overload would pull the percentiles down.
     #[allow(clippy::too_many_arguments)]
     pub fn record(
         &mut self,
@@ -120,6 +126,7 @@ impl Recorder {
         intended: Instant,
         sent: Instant,
         done: Instant,
+        deadline: Option<Instant>,
         outcome: Outcome,
         timings: Option<StageDurations>,
         error: Option<String>,
@@ -140,8 +147,12 @@ impl Recorder {
             *self.error_messages.entry(msg).or_insert(0) += 1;
         }
         if matches!(outcome, Outcome::Ok | Outcome::Miss) {
-            let c = done.saturating_duration_since(intended);
-            let u = done.saturating_duration_since(sent);
+            let at = match (outcome, deadline) {
+                (Outcome::Miss, Some(d)) => done.max(d),
+                _ => done,
+            };
+            let c = at.saturating_duration_since(intended);
+            let u = at.saturating_duration_since(sent);
             let _ = self.corrected.record(us(c));
             let _ = self.uncorrected.record(us(u));
             self.timeline_seen += 1;
@@ -290,7 +301,33 @@ pub fn parse_duration(s: &str) -> Result<Duration, String> {
     if !v.is_finite() || v < 0.0 {
         return Err(format!("invalid duration {s:?}: must be >= 0"));
     }
-    Ok(Duration::from_secs_f64(v * mult))
+    let d = Duration::try_from_secs_f64(v * mult).map_err(|_| format!("invalid duration {s:?}: too long"))?;
+    if d > MAX_DURATION {
+        return Err(format!("invalid duration {s:?}: at most {} s", MAX_DURATION.as_secs()));
+    }
+    Ok(d)
+}
+
+/// Longest duration [`parse_duration`] accepts: one week (far beyond any
+/// bench run, and small enough that adding it to an `Instant` cannot overflow).
+pub const MAX_DURATION: Duration = Duration::from_secs(7 * 24 * 3600);
+
+/// Like [`parse_duration`], but zero is refused.
+pub fn parse_positive_duration(s: &str) -> Result<Duration, String> {
+    let d = parse_duration(s)?;
+    if d.is_zero() {
+        return Err(format!("invalid duration {s:?}: must be > 0"));
+    }
+    Ok(d)
+}
+
+/// Parses a finite number in `min..=max` (for rates and frequencies).
+pub fn parse_bounded_f64(s: &str, min: f64, max: f64) -> Result<f64, String> {
+    let v: f64 = s.trim().parse().map_err(|_| format!("invalid number {s:?}"))?;
+    if !v.is_finite() || !(min..=max).contains(&v) {
+        return Err(format!("{s:?} is out of range: must be between {min} and {max}"));
+    }
+    Ok(v)
 }
 
 #[cfg(test)]
@@ -317,12 +354,12 @@ mod tests {
         let t0 = Instant::now();
         let sent = t0 + Duration::from_millis(40);
         let done = sent + Duration::from_millis(10);
-        r.record(t0, t0, sent, done, Outcome::Ok, None, None);
+        r.record(t0, t0, sent, done, None, Outcome::Ok, None, None);
         let c = Percentiles::of(&r.corrected).unwrap();
         let u = Percentiles::of(&r.uncorrected).unwrap();
         assert!((c.p50 - 50.0).abs() < 0.1, "{c:?}");
         assert!((u.p50 - 10.0).abs() < 0.1, "{u:?}");
-        r.record(t0, t0, t0, done, Outcome::Shed, None, Some("busy".into()));
+        r.record(t0, t0, t0, done, None, Outcome::Shed, None, Some("busy".into()));
         assert_eq!((r.requests, r.ok, r.shed), (2, 1, 1));
         assert_eq!(r.error_messages["busy"], 1);
     }
@@ -334,5 +371,44 @@ mod tests {
         assert_eq!(parse_duration("2").unwrap(), Duration::from_secs(2));
         assert_eq!(parse_duration("1m").unwrap(), Duration::from_secs(60));
         assert!(parse_duration("x").is_err());
+        // Out of range is an error, not a panic.
+        assert!(parse_duration("1e20").is_err());
+        assert!(parse_duration("inf").is_err());
+        assert!(parse_duration("1e300m").is_err());
+        assert!(parse_duration("8d").is_err());
+        assert!(parse_positive_duration("0s").is_err());
+        assert_eq!(parse_positive_duration("1ms").unwrap(), Duration::from_millis(1));
+        assert!(parse_bounded_f64("0", 1e-3, 1e6).is_err());
+        assert!(parse_bounded_f64("NaN", 1e-3, 1e6).is_err());
+        assert!(parse_bounded_f64("1e10", 1e-3, 1e6).is_err());
+        assert_eq!(parse_bounded_f64("40", 1e-3, 1e6).unwrap(), 40.0);
+    }
+
+    #[test]
+    fn a_fast_refusal_does_not_lower_the_percentiles() {
+        // Ten chunks at 20 ms, then ten misses refused 1 ms after sending with
+        // a 100 ms timeout: the misses count at the deadline, not at 1 ms.
+        let mut r = Recorder::new();
+        let t0 = Instant::now();
+        let timeout = Duration::from_millis(100);
+        for i in 0..10u64 {
+            let sent = t0 + Duration::from_millis(i);
+            r.record(t0, sent, sent, sent + Duration::from_millis(20), Some(sent + timeout), Outcome::Ok, None, None);
+        }
+        let before = Percentiles::of(&r.corrected).unwrap();
+        for i in 0..10u64 {
+            let sent = t0 + Duration::from_millis(i);
+            r.record(t0, sent, sent, sent + Duration::from_millis(1), Some(sent + timeout), Outcome::Miss, None, None);
+        }
+        let after = Percentiles::of(&r.corrected).unwrap();
+        let u = Percentiles::of(&r.uncorrected).unwrap();
+        assert!(after.p50 >= before.p50, "before {before:?} after {after:?}");
+        assert!((after.p99 - 100.0).abs() < 0.2, "{after:?}");
+        assert!(u.p99 >= 99.9, "{u:?}");
+        assert_eq!((r.requests, r.ok, r.misses), (20, 10, 10));
+        // A miss measured past its deadline keeps its measured time.
+        let mut r = Recorder::new();
+        r.record(t0, t0, t0, t0 + Duration::from_millis(300), Some(t0 + timeout), Outcome::Miss, None, None);
+        assert!((Percentiles::of(&r.corrected).unwrap().p50 - 300.0).abs() < 0.5);
     }
 }

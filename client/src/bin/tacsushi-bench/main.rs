@@ -9,7 +9,7 @@ mod stats;
 use std::process::ExitCode;
 use std::time::Duration;
 
-use clap::{Args, Parser, Subcommand};
+use clap::{Args, CommandFactory as _, Parser, Subcommand};
 use tacsushi_client::{ClientError, ConnectOptions, PolicyConnection};
 
 /// Exercise a TacSushi policy server over gRPC and report what a robot would see.
@@ -21,9 +21,11 @@ use tacsushi_client::{ClientError, ConnectOptions, PolicyConnection};
 /// with `--replay FILE.mcap`, a rollout recorded by `tacsushi-executor run
 /// --record`.
 ///
-/// Exit status: 0 everything succeeded; 1 a call failed (connection, RPC,
-/// contract violation, step-index mismatch); 2 usage error; 3 a `--fail-if`
-/// threshold was violated (load modes).
+/// Exit status: 0 no call failed (load modes: deadline misses and shed
+/// requests are not failures, gate them with `--fail-if`) and every threshold
+/// held; 1 a call failed (connection, RPC, contract violation, step-index
+/// mismatch); 2 usage error; 3 a `--fail-if` threshold was violated, or had
+/// no samples to be checked on (load modes).
 #[derive(Debug, Parser)]
 #[command(name = "tacsushi-bench", version, propagate_version = true)]
 struct Cli {
@@ -53,8 +55,15 @@ struct ConnArgs {
 
     /// Wait up to this many seconds for the server to come up and finish its
     /// warm-up (retrying refused connections and UNAVAILABLE) before starting.
-    #[arg(long, global = true, env = "TACSUSHI_WAIT_READY", default_value_t = 0.0, value_name = "SECS")]
+    #[arg(long, global = true, env = "TACSUSHI_WAIT_READY", default_value_t = 0.0, value_name = "SECS", value_parser = parse_wait_ready)]
     wait_ready: f64,
+}
+
+/// Longest `--wait-ready`: one day.
+const MAX_WAIT_READY_S: f64 = 86_400.0;
+
+fn parse_wait_ready(s: &str) -> Result<f64, String> {
+    tacsushi_client::bench::stats::parse_bounded_f64(s, 0.0, MAX_WAIT_READY_S)
 }
 
 impl ConnArgs {
@@ -78,6 +87,11 @@ enum Command {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
+    if let Command::Load(load) = &cli.command
+        && let Err(e) = load.validate()
+    {
+        e.format(&mut Cli::command()).exit();
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
@@ -129,7 +143,8 @@ async fn run(cli: &Cli) -> anyhow::Result<u8> {
 /// Connects and fetches the spec, retrying while the server is starting
 /// (connection refused, or UNAVAILABLE during warm-up) for `--wait-ready`.
 async fn connect_when_ready(args: &ConnArgs) -> Result<PolicyConnection, ClientError> {
-    let deadline = std::time::Instant::now() + Duration::from_secs_f64(args.wait_ready.max(0.0));
+    let wait = Duration::try_from_secs_f64(args.wait_ready.clamp(0.0, MAX_WAIT_READY_S)).unwrap_or(Duration::ZERO);
+    let deadline = std::time::Instant::now() + wait;
     loop {
         let attempt = async {
             let conn = PolicyConnection::connect(&args.server, args.options()?).await?;

@@ -32,7 +32,8 @@ With --json, one JSON object is printed on stdout instead of the tables:
                        cameras [{name, height, width}],
                        tactile {tips, taxels_per_tip, axes, channels, window},
                        step_period_s, default_exec_steps, fusion (\"gate\"|\"concat\"|...),
-                       execution_provider, max_instruction_bytes
+                       execution_provider, max_instruction_bytes,
+                       max_instruction_tokens, truncates_long_instructions
   first_chunk          null, or {path (\"predict\"|\"session\"), step_index, model_hash,
                        actuators [names], rows [[f32; action_dim]; up to 3]}
   predict              {calls, ok, failed, deadline_misses,
@@ -42,8 +43,9 @@ With --json, one JSON object is printed on stdout instead of the tables:
   session              same fields as predict, plus session_id (string|null),
                        samples_sent
   errors               [string], one per failure
-deadline_misses counts both DEADLINE_EXCEEDED and CANCELLED (tonic reports a \
-server-side timeout as CANCELLED). A connection failure prints \
+deadline_misses counts both DEADLINE_EXCEEDED (the server could not answer \
+in time; it answers about 1 ms before the client's deadline) and CANCELLED \
+(the client's own timer fired). A connection failure prints \
 {server, ok: false, errors} only.
 
 Exit status: 0 all calls succeeded, 1 a call failed, 2 usage error.";
@@ -115,6 +117,8 @@ struct SpecReport {
     fusion: String,
     execution_provider: String,
     max_instruction_bytes: u32,
+    max_instruction_tokens: u32,
+    truncates_long_instructions: bool,
 }
 
 #[derive(Debug, Serialize)]
@@ -417,6 +421,8 @@ fn spec_report(spec: &ModelSpec) -> SpecReport {
         fusion: fusion_name(spec.fusion),
         execution_provider: spec.execution_provider.clone(),
         max_instruction_bytes: spec.max_instruction_bytes,
+        max_instruction_tokens: spec.max_instruction_tokens,
+        truncates_long_instructions: spec.truncates_long_instructions,
     }
 }
 
@@ -459,7 +465,13 @@ fn render_human(r: &ProbeReport) -> String {
             let _ = writeln!(out, "tactile     (none)");
         }
     }
-    let _ = writeln!(out, "instruction max {} bytes", s.max_instruction_bytes);
+    let _ = writeln!(
+        out,
+        "instruction max {} bytes, {} tokens ({})",
+        s.max_instruction_bytes,
+        s.max_instruction_tokens,
+        if s.truncates_long_instructions { "longer ones truncated" } else { "longer ones refused" }
+    );
 
     if let Some(fc) = &r.first_chunk {
         let _ = writeln!(out, "\nfirst chunk ({} path, step {}), first {} rows (rad):", fc.path, fc.step_index, fc.rows.len());
@@ -566,5 +578,8 @@ mod tests {
         assert_eq!(json["first_chunk"]["rows"].as_array().unwrap().len(), 3);
         assert_eq!(json["session"]["samples_sent"], 0);
         assert_eq!(json["spec"]["fusion"], "gate");
+        assert_eq!(json["spec"]["max_instruction_tokens"], 16);
+        assert_eq!(json["spec"]["truncates_long_instructions"], false);
+        assert!(text.contains("16 tokens (longer ones refused)"), "{text}");
     }
 }
