@@ -72,6 +72,9 @@ pub struct SessionHandle {
     ended: bool,
 }
 
+/// Longest wait for the final status of a stream the server has ended.
+const CAUSE_WAIT: Duration = Duration::from_secs(1);
+
 /// A cloneable sender of sensor samples for a session, for feeding samples
 /// from a sensor task while another task owns the [`SessionHandle`].
 ///
@@ -187,6 +190,10 @@ impl SessionHandle {
     /// Queues one sensor sample. Returns at once unless the bounded queue
     /// ([`crate::ConnectOptions::session_buffer`]) is full, in which case it
     /// waits for room (back-pressure from the connection).
+    ///
+    /// [`ClientError::SessionClosed`] means the server ended the stream; its
+    /// status (why) comes from [`Self::next_event`], or from the next
+    /// [`Self::request_chunk`] / [`Self::chunk`], which read it.
     pub async fn send_sample(&self, sample: SensorSample) -> Result<()> {
         self.sender()?.send(sample_msg(sample)).await.map_err(|_| ClientError::SessionClosed)
     }
@@ -205,10 +212,9 @@ impl SessionHandle {
 
     async fn enqueue_request(&mut self, request: ChunkRequest) -> Result<u64> {
         let step_index = request.step_index;
-        self.sender()?
-            .send(SessionRequest { message: Some(Outbound::ChunkRequest(request)) })
-            .await
-            .map_err(|_| ClientError::SessionClosed)?;
+        if self.sender()?.send(SessionRequest { message: Some(Outbound::ChunkRequest(request)) }).await.is_err() {
+            return Err(self.closed_cause().await);
+        }
         let ticket = self.next_ticket;
         self.next_ticket += 1;
         self.pending.push_back(Pending { ticket, step_index });
@@ -255,6 +261,25 @@ impl SessionHandle {
     /// without waiting.
     pub fn take_buffered(&mut self) -> Vec<SessionEvent> {
         self.buffered.drain(..).collect()
+    }
+
+    /// Why the request stream is closed: the server ended the call, and its
+    /// final status (for example OUT_OF_RANGE "session ended: a message could
+    /// not be read") is still unread in the inbound stream. Reads up to it,
+    /// keeping any replies before it for [`Self::next_event`]; plain
+    /// [`ClientError::SessionClosed`] if the stream ended cleanly or the
+    /// status does not come within [`CAUSE_WAIT`].
+    async fn closed_cause(&mut self) -> ClientError {
+        let drain = async {
+            loop {
+                match self.receive().await {
+                    Ok(Some((_, event))) => self.buffered.push_back(event),
+                    Ok(None) => return ClientError::SessionClosed,
+                    Err(e) => return e,
+                }
+            }
+        };
+        tokio::time::timeout(CAUSE_WAIT, drain).await.unwrap_or(ClientError::SessionClosed)
     }
 
     /// Reads one message from the stream and does the bookkeeping. Returns the

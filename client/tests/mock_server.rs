@@ -31,6 +31,9 @@ enum Fault {
     NoReady,
     /// Predict waits 300 ms.
     Slow,
+    /// The first sample ends the session with OUT_OF_RANGE (what the server
+    /// does with a message it cannot read).
+    BreakOnSample,
 }
 
 struct Mock {
@@ -113,6 +116,10 @@ impl Policy for Mock {
                         Resp::Chunk(chunk_for(&spec, 0, (spec.horizon * spec.action_dim) as usize))
                     }
                     Some(Req::Open(_)) => Resp::Ready(SessionReady { session_id: "s-1".into(), spec: Some(spec.clone()) }),
+                    Some(Req::Sample(_)) if fault == Fault::BreakOnSample => {
+                        let _ = tx.send(Err(Status::out_of_range("session ended: a message could not be read"))).await;
+                        break;
+                    }
                     Some(Req::Sample(s)) => {
                         if s.joint_positions.len() != spec.joint_names.len() {
                             Resp::Error(MessageError {
@@ -294,6 +301,32 @@ async fn wrong_step_in_session_is_a_protocol_error() {
     session.send_sample(g.sensor_sample(0)).await.unwrap();
     let err = session.chunk(g.chunk_request(0)).await.unwrap_err();
     assert!(matches!(err, ClientError::Protocol(ref m) if m.contains("in order")), "{err:?}");
+}
+
+#[tokio::test]
+async fn a_session_the_server_ended_reports_its_status_not_just_closed() {
+    let s = serve(Fault::BreakOnSample, None).await;
+    let conn = connect(&s).await;
+    let g = PayloadGenerator::new(conn.spec().await.unwrap(), 3);
+    let mut session = conn.open_session(g.instruction(), g.actuator_names()).await.unwrap();
+    session.send_sample(g.sensor_sample(0)).await.unwrap();
+    // Requests may still be queued until the closed stream is noticed; the
+    // first one refused must carry the server's status.
+    let mut refused = None;
+    for step in 0..200 {
+        match session.request_chunk(g.chunk_request(step)).await {
+            Ok(()) => tokio::time::sleep(std::time::Duration::from_millis(5)).await,
+            Err(e) => {
+                refused = Some(e);
+                break;
+            }
+        }
+    }
+    let err = refused.expect("the ended session kept accepting chunk requests for 1 s");
+    assert!(
+        matches!(err, ClientError::Status { code: tonic::Code::OutOfRange, ref message } if message.contains("could not be read")),
+        "{err:?}"
+    );
 }
 
 #[tokio::test]
