@@ -9,12 +9,10 @@ use tacsushi_client::{ClientError, PayloadGenerator, PolicyConnection};
 use tacsushi_model::{Pipeline, WorkerConfig};
 use tacsushi_proto::v1::Chunk;
 use tacsushi_server::RunningServer;
-use tacsushi_tests::{package, runtime, server_options, start_server, url, wait_serving};
+use tacsushi_tests::{assert_close, in_process, package, runtime, server_options, start_server, url, wait_serving};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tonic::Code;
 use tonic_health::pb::health_check_response::ServingStatus;
-
-const TOL: f32 = 1e-5;
 
 fn workers(max_batch: usize, queue_capacity: usize, max_wait: Duration) -> WorkerConfig {
     WorkerConfig { workers: 1, max_batch, queue_capacity, max_wait }
@@ -87,10 +85,8 @@ async fn concurrent_requests_form_batches_equal_to_unbatched_inference() {
         for (i, (r, _)) in results.into_iter().enumerate() {
             let chunk = r.unwrap_or_else(|e| panic!("round {round} call {i}: {e}"));
             let obs = payload.observation(100 + i as u64, 1 + i % 8);
-            let prepared = tacsushi_server::prepare::observation(&pkg, "observation", &obs).unwrap();
-            let alone = pipeline.run(&[&prepared]).unwrap().actions;
-            let max = chunk.targets.iter().zip(&alone).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-            assert!(max <= TOL, "call {i}: batched result differs from unbatched by {max}");
+            let alone = in_process(&mut pipeline, &pkg, &obs);
+            assert_close(&chunk.targets, &alone, &format!("call {i}: batched against unbatched"));
             largest = largest.max(chunk.timings.unwrap().batch_size);
         }
     }

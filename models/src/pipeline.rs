@@ -362,12 +362,17 @@ impl Pipeline {
         };
         let want = b * m.chunk.horizon * m.chunk.action_dim;
         let head_name = self.head.name;
-        let check_len = |len: usize| {
-            if len == want {
-                Ok(())
-            } else {
-                Err(RunError::Onnx { graph: head_name, message: format!("returned {len} values for a batch of {b}, expected {want}") })
+        let package = &self.package;
+        // The head's output, checked for length and un-normalised (both paths).
+        let actions_of = |out: &DynValue| {
+            let (_, data) = out.try_extract_tensor::<f32>().map_err(onnx(head_name))?;
+            if data.len() != want {
+                let message = format!("returned {} values for a batch of {b}, expected {want}", data.len());
+                return Err(RunError::Onnx { graph: head_name, message });
             }
+            let mut actions = data.to_vec();
+            package.denormalize_actions(&mut actions);
+            Ok(actions)
         };
 
         let actions = if let Some(bind) = self.bindings.as_mut() {
@@ -402,11 +407,8 @@ impl Pipeline {
             let out =
                 run_bound(&mut self.head, &mut bind.head, &g.head.output, &bind.host, |io| io.bind_input(g.head.input.as_str(), &h_f))?;
             drop(h_f);
-            let (_, data) = out.try_extract_tensor::<f32>().map_err(onnx(self.head.name))?;
-            check_len(data.len())?;
-            let mut actions = data.to_vec();
+            let actions = actions_of(&out)?;
             drop(out);
-            self.package.denormalize_actions(&mut actions);
             times.head = t.elapsed();
             actions
         } else {
@@ -454,11 +456,8 @@ impl Pipeline {
             let t = Instant::now();
             let outputs = self.head.session.run(ort::inputs![g.head.input.as_str() => h_f]).map_err(onnx(self.head.name))?;
             let out = outputs.get(&g.head.output).ok_or_else(|| missing(self.head.name, &g.head.output))?;
-            let (_, data) = out.try_extract_tensor::<f32>().map_err(onnx(self.head.name))?;
-            check_len(data.len())?;
-            let mut actions = data.to_vec();
+            let actions = actions_of(out)?;
             drop(outputs);
-            self.package.denormalize_actions(&mut actions);
             times.head = t.elapsed();
             actions
         };

@@ -84,11 +84,12 @@ impl InstructionTokenizer {
     /// `pad_id`. An instruction of more than `max_tokens` ids (special tokens
     /// included) is refused, or cut to fit where the manifest sets `truncate`.
     pub fn encode_into(&self, text: &str, field: &str, out: &mut [i64]) -> Result<(), InputError> {
-        if text.len() > self.max_bytes {
-            return Err(InputError::new(field, format!("instruction is {} bytes, at most {} allowed", text.len(), self.max_bytes)));
-        }
+        // Same checks, in the same order, as the server's `validate::instruction`.
         if text.trim().is_empty() {
             return Err(InputError::new(field, "instruction is empty"));
+        }
+        if text.len() > self.max_bytes {
+            return Err(InputError::new(field, format!("instruction is {} bytes, at most {} allowed", text.len(), self.max_bytes)));
         }
         let encoding =
             self.inner.encode(text, self.add_special_tokens).map_err(|e| InputError::new(field, format!("cannot tokenize: {e}")))?;

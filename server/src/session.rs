@@ -156,7 +156,7 @@ fn open_session(core: &Core, open: SessionOpen) -> Result<State, Status> {
             spec_names.join(", ")
         )));
     }
-    validate::instruction("open.instruction", &open.instruction, core.package.tokenizer().max_bytes()).map_err(|e| status::invalid(&e))?;
+    // The tokenizer checks emptiness and the byte limit before tokenizing.
     let window = core.package.tactile().window();
     let tokens = core.package.tokenizer().encode(&open.instruction, "open.instruction").map_err(|e| status::invalid(&e))?;
     Ok(State { instruction: open.instruction, tokens, history: VecDeque::with_capacity(window), joints: Vec::new(), last_step: None })
