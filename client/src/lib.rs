@@ -81,6 +81,7 @@ pub use payload::{ImageFormat, PayloadGenerator, example_spec};
 pub use session::{SampleSender, SessionEvent, SessionHandle};
 pub use validate::{validate_chunk, validate_spec};
 
+pub use tacsushi_proto::code_name;
 /// The generated contract types, re-exported so users need not depend on
 /// `tacsushi-proto` directly.
 pub use tacsushi_proto::v1 as proto;

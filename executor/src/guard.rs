@@ -130,26 +130,6 @@ impl Guard {
         &self.max_step
     }
 
-    /// A tick-counted slew (kept for callers on a fixed schedule; the servo
-    /// loop uses [`CommandFilter`] instead, which limits by wall time so late
-    /// ticks cannot burst, and collision-checks the result): moves from
-    /// `prev` (the last command sent) towards `target` by at most
-    /// `max_step / ticks_per_step` per actuator, that is at most
-    /// `min(max_rate, URDF velocity)` over one tick.
-    ///
-    /// Chunk steps are rate-limited one step period apart, but a receding
-    /// horizon switches to a new chunk in the middle of a step, so the first
-    /// stretch of a new plan can be much shorter than a step; without this the
-    /// hand would cover a full step's change in that stretch.
-    pub fn slew(&self, prev: &ActuatorVector, target: &ActuatorVector, ticks_per_step: f64) -> ActuatorVector {
-        let mut out = *target;
-        for (a, o) in out.iter_mut().enumerate() {
-            let max = self.max_step[a] / ticks_per_step.max(1.0);
-            *o = prev[a] + (target[a] - prev[a]).clamp(-max, max);
-        }
-        out
-    }
-
     /// Cumulative counts since this guard was built (rejections included).
     pub fn counts(&self) -> InterventionCounts {
         self.counts
@@ -319,23 +299,6 @@ mod tests {
     }
 
     const REST: ActuatorVector = [0.0; D];
-
-    #[test]
-    fn every_servo_tick_moves_at_most_the_rate_limit() {
-        // The paper's timing (16 steps of 68.75 ms) at a 100 Hz servo, and the
-        // 1 rad/s of Shadow's MoveIt template: at most 1 rad/s * 10 ms = 0.01 rad
-        // per tick, whatever the plan asks.
-        let g = guard();
-        let ticks_per_step = 0.06875 * 100.0;
-        let far = [0.071; D];
-        let moved = g.slew(&REST, &far, ticks_per_step);
-        assert!(moved.iter().all(|&v| (v - 0.01).abs() < 1e-12), "{moved:?}");
-        let back = g.slew(&REST, &[-0.5; D], ticks_per_step);
-        assert!(back.iter().all(|&v| (v + 0.01).abs() < 1e-12), "{back:?}");
-        // A move within the limit passes unchanged.
-        let near = [-0.004; D];
-        assert_eq!(g.slew(&REST, &near, ticks_per_step), near);
-    }
 
     #[test]
     fn nan_chunk_is_rejected_whole() {

@@ -31,6 +31,8 @@ use tacsushi_proto::v1::{Chunk, ModelSpec};
 use tokio::net::TcpListener;
 use tonic::Code;
 
+use tacsushi_proto::code_name;
+
 use crate::core::Core;
 
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
@@ -223,29 +225,6 @@ pub struct OpenSession(Arc<Metrics>);
 impl Drop for OpenSession {
     fn drop(&mut self) {
         self.0.open_sessions.dec();
-    }
-}
-
-/// The gRPC code name, as gRPC documents it (`OK`, `RESOURCE_EXHAUSTED`, ...).
-fn code_name(code: Code) -> &'static str {
-    match code {
-        Code::Ok => "OK",
-        Code::Cancelled => "CANCELLED",
-        Code::Unknown => "UNKNOWN",
-        Code::InvalidArgument => "INVALID_ARGUMENT",
-        Code::DeadlineExceeded => "DEADLINE_EXCEEDED",
-        Code::NotFound => "NOT_FOUND",
-        Code::AlreadyExists => "ALREADY_EXISTS",
-        Code::PermissionDenied => "PERMISSION_DENIED",
-        Code::ResourceExhausted => "RESOURCE_EXHAUSTED",
-        Code::FailedPrecondition => "FAILED_PRECONDITION",
-        Code::Aborted => "ABORTED",
-        Code::OutOfRange => "OUT_OF_RANGE",
-        Code::Unimplemented => "UNIMPLEMENTED",
-        Code::Internal => "INTERNAL",
-        Code::Unavailable => "UNAVAILABLE",
-        Code::DataLoss => "DATA_LOSS",
-        Code::Unauthenticated => "UNAUTHENTICATED",
     }
 }
 

@@ -123,33 +123,13 @@ struct Stats {
     driver_retries: u64,
 }
 
-/// gRPC status code names by number (the `MessageError.code` field), for the
-/// summary and the recording.
-const CODE_NAMES: [&str; 17] = [
-    "OK",
-    "CANCELLED",
-    "UNKNOWN",
-    "INVALID_ARGUMENT",
-    "DEADLINE_EXCEEDED",
-    "NOT_FOUND",
-    "ALREADY_EXISTS",
-    "PERMISSION_DENIED",
-    "RESOURCE_EXHAUSTED",
-    "FAILED_PRECONDITION",
-    "ABORTED",
-    "OUT_OF_RANGE",
-    "UNIMPLEMENTED",
-    "INTERNAL",
-    "UNAVAILABLE",
-    "DATA_LOSS",
-    "UNAUTHENTICATED",
-];
-
-/// gRPC code number 13: on a chunk request, the model computed non-finite targets.
-const CODE_INTERNAL: i32 = 13;
-
-fn code_name(code: i32) -> String {
-    usize::try_from(code).ok().and_then(|i| CODE_NAMES.get(i)).map_or_else(|| format!("CODE_{code}"), |n| (*n).to_owned())
+/// The name of a `MessageError.code` number (for the summary and the
+/// recording); a number outside gRPC's codes is kept as `CODE_<n>`.
+fn code_label(code: i32) -> String {
+    match code {
+        0..=16 => tacsushi_client::code_name(tonic::Code::from_i32(code)).to_owned(),
+        _ => format!("CODE_{code}"),
+    }
 }
 
 pub(super) fn run(
@@ -456,7 +436,7 @@ impl Loop {
                 return Err(RunError::Config(reason));
             }
             FromLink::Rejected { step_index, code, field, message } => {
-                let name = code_name(code);
+                let name = code_label(code);
                 self.record.send(Record::Event(t, "server_rejected".into(), format!("step {step_index}: {name}: {field}: {message}")));
                 *self.stats.rejections_by_code.entry(name.clone()).or_default() += 1;
                 if self.outstanding.as_ref().is_some_and(|o| o.tick == step_index) && field.starts_with("chunk_request") {
@@ -468,7 +448,7 @@ impl Loop {
                     }
                     self.outstanding = None;
                     self.retry_tick = tick + self.link.as_ref().map_or(1, |l| l.ticks_per_step.ceil() as u64);
-                    if code == CODE_INTERNAL {
+                    if tonic::Code::from_i32(code) == tonic::Code::Internal {
                         self.internal_streak += 1;
                         let max = self.config.max_internal_rejections.max(1);
                         if self.internal_streak >= max {

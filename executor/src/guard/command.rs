@@ -99,9 +99,8 @@ impl CommandFilter {
 
     /// True when `v` is finite and clear of self-collision by the margin.
     pub fn is_safe(&self, v: &ActuatorVector) -> Result<(), HoldReason> {
-        if !v.iter().all(|x| x.is_finite()) {
-            return Err(HoldReason::NonFinite);
-        }
+        // The collision check refuses non-finite values itself (its only error
+        // here: the margin was checked in `new`).
         match self.model.collides_actuators(v, self.margin_m) {
             Ok(false) => Ok(()),
             Ok(true) => Err(HoldReason::Collision),
