@@ -3,7 +3,9 @@
 //! Run: `cargo bench -p tacsushi-executor`. Prints median and p99 over
 //! 2000 timed iterations after a warm-up, for three chunks: a free-space
 //! grasp approach (the common case), the open hand at rest (every pair near
-//! its q = 0 clearance), and a chunk cut at step 8 by a collision.
+//! its q = 0 clearance), a chunk cut at step 8 by a collision, and a slow
+//! approach to a near-pinch where only the interior of the J1/J2 split
+//! interval collides (the interval search's hard case).
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -58,6 +60,24 @@ fn cut_chunk() -> (Vec<f32>, ActuatorVector) {
     (chunk, [0.0; ACTUATOR_COUNT])
 }
 
+/// The review's near-pinch (both split ends 1.001 mm clear, an interior FF
+/// split colliding with the thumb tip), approached over 16 steps from 0.1 rad
+/// further open: the interval search works hardest near such poses.
+fn pinch_chunk() -> (Vec<f32>, ActuatorVector) {
+    const PINCH: ActuatorVector = [
+        1.534249, 0.975435, -0.120586, 0.766188, 0.937229, 0.167678, 2.102556, 1.167729, -0.158456, 0.66466, 0.217258, 0.942569, -0.012371,
+    ];
+    let at = |k: usize| -> ActuatorVector {
+        let open = 0.1 * (H - k) as f64 / H as f64;
+        let mut a = PINCH;
+        a[Actuator::FFJ0.index()] -= open;
+        a[Actuator::THJ4.index()] -= open;
+        a
+    };
+    let chunk = (1..=H).flat_map(|k| at(k).map(|v| v as f32)).collect();
+    (chunk, at(0))
+}
+
 fn report(name: &str, mut samples: Vec<Duration>) {
     samples.sort();
     let pct = |p: f64| samples[((samples.len() - 1) as f64 * p).round() as usize];
@@ -85,7 +105,9 @@ fn time(mut f: impl FnMut()) -> Vec<Duration> {
 
 fn main() {
     let model = CollisionModel::new();
-    for (name, (chunk, measured)) in [("approach", approach_chunk()), ("rest", rest_chunk()), ("cut at step 8", cut_chunk())] {
+    for (name, (chunk, measured)) in
+        [("approach", approach_chunk()), ("rest", rest_chunk()), ("cut at step 8", cut_chunk()), ("near pinch", pinch_chunk())]
+    {
         let mut guard = match Guard::new(GuardConfig::default(), ActuatorMap::hand_order()) {
             Ok(g) => g,
             Err(e) => panic!("default config refused: {e}"),
@@ -101,9 +123,9 @@ fn main() {
         let rows: Vec<ActuatorVector> = chunk.chunks_exact(ACTUATOR_COUNT).map(|r| std::array::from_fn(|i| f64::from(r[i]))).collect();
         let samples = time(|| {
             for row in &rows {
-                black_box(model.check_actuators(black_box(row), 0.001).map(|r| r.collides()).ok());
+                black_box(model.collides_actuators(black_box(row), 0.001).ok());
             }
         });
-        report(&format!("16 x check_actuators, {name}"), samples);
+        report(&format!("16 x collides_actuators, {name}"), samples);
     }
 }

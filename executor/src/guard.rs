@@ -43,16 +43,17 @@ pub use config::{
 pub use intervention::{Intervention, InterventionCounts, InterventionKind};
 pub use rejection::Rejection;
 
-use crate::hand::{ACTUATOR_COUNT, Actuator, ActuatorMap, ActuatorVector, CollisionModel, LinkName, SplitPolicy};
+use crate::hand::{ACTUATOR_COUNT, Actuator, ActuatorMap, ActuatorVector, CollisionModel, LinkName};
 
 /// Where and why a chunk was cut.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct CollisionCut {
     /// The first colliding step (not executed; neither are later ones).
     pub step: usize,
-    /// The split end at which it collides (the worse one).
-    pub split: SplitPolicy,
-    /// The closest pair at that end.
+    /// J2 of FF, MF and RF at the worst split of the step's J1/J2 interval
+    /// (J1 = J0 - J2).
+    pub middle_joints: [f64; 3],
+    /// The closest pair at that split.
     pub pair: (LinkName, LinkName),
     /// Its signed distance (m).
     pub distance: f64,
@@ -260,11 +261,12 @@ impl Guard {
             // Fast boolean check per step; the full report only for the cut.
             if self.model.collides_actuators(&target, self.config.collision_margin_m)? {
                 let report = self.model.check_actuators(&target, self.config.collision_margin_m)?;
-                let (split, worst) = report.worse();
-                let cut = CollisionCut { step, split, pair: worst.closest_pair, distance: worst.min_distance };
+                let worst = &report.worst;
+                let middle_joints = report.worst_middle_joints();
+                let cut = CollisionCut { step, middle_joints, pair: worst.closest_pair, distance: worst.min_distance };
                 let i = Intervention {
                     step,
-                    kind: InterventionKind::CollisionCut { pair: cut.pair, split },
+                    kind: InterventionKind::CollisionCut { pair: cut.pair, middle_joints },
                     actuator: None,
                     requested: cut.distance,
                     applied: self.config.collision_margin_m,
@@ -457,7 +459,7 @@ mod tests {
         // Every kept step is clear; the last kept one is what the executor holds.
         for t in &out.targets {
             let r = CollisionModel::new().check_actuators(t, g.config().collision_margin_m).expect("valid");
-            assert!(!r.collides());
+            assert!(!r.collides);
         }
         assert_eq!(out.last_target().map(|t| t[Actuator::MFJ3.index()]), Some(f64::from(0.04f32)));
         assert!(out.targets.iter().all(|t| t[Actuator::FFJ4.index()] == 0.0));
@@ -483,8 +485,9 @@ mod tests {
         assert!(out.targets.is_empty() && out.last_target().is_none());
     }
 
-    /// The collision check sees both J1/J2 split ends: a configuration that
-    /// is clear with the equal split but collides middle-first is cut.
+    /// The collision check sees the J1/J2 split interval: a configuration
+    /// that is clear with the equal split but collides middle-first is cut,
+    /// and the cut names the split it collides at.
     #[test]
     fn cut_uses_the_worse_split() {
         let mut g =
@@ -497,7 +500,9 @@ mod tests {
         row[Actuator::MFJ4.index()] = -0.14;
         let out = g.filter_chunk(&constant_chunk(&row, 2), 2, &row, None).expect("valid");
         let cut = out.cut.expect("cut");
-        assert_eq!((cut.step, cut.split), (0, SplitPolicy::MiddleFirst));
+        assert_eq!(cut.step, 0);
+        // FF's worst split is towards middle-first (J2 up to 1.2), not equal (0.6).
+        assert!(cut.middle_joints[0] > 0.9, "{cut:?}");
     }
 
     #[test]

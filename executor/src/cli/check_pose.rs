@@ -30,10 +30,19 @@ Reads one pose per line on stdin, as JSON:
                                RFJ4 THJ1 THJ2 THJ4 THJ5 (rad; J0 = J1 + J2)
   {\"joints\": [16 numbers]} or {\"actuators\": [13 numbers]}
 
-Writes one JSON object per pose on stdout: line, input, split (actuator input), min_distance
-(m, signed; negative = penetration), closest_pair, colliding_pairs (closer than the margin),
-fingertips (ff, mf, rf, th fingertip frame origins in the palm frame, m), limit_violations,
-collides. A malformed line writes {\"line\", \"error\", \"expected\"} to stderr and is skipped.
+An actuator pose leaves each finger's J1/J2 split free: the tendon allows every
+J2 in [J0/2, min(J0, pi/2)] with J1 = J0 - J2. By default (--split interval) the whole
+interval of every finger is checked, as the executor's guard does; the reported distances
+and fingertips are those of the worst split found. A joint pose must have J1 <= J2 in every
+finger (the tendon keeps it so); one that does not is refused as an invalid line.
+
+Writes one JSON object per pose on stdout: line, input, split (actuator input: interval,
+equal or middle-first), split_j2 (J2 of ff, mf, rf at the evaluated split), min_distance
+(m, signed; negative = penetration), min_distance_lower_bound (interval: a proven bound over
+the whole interval), closest_pair, colliding_pairs (closer than the margin), fingertips
+(ff, mf, rf, th fingertip frame origins in the palm frame, m), limit_violations, collides.
+A malformed or unreachable line writes {\"line\", \"error\", \"expected\"} to stderr and is
+skipped.
 
 Exit status: 0 if every line parsed and none collides, 1 if any pose collides, 2 if any line
 was malformed (or on a usage error), 3 if stdin or stdout failed.";
@@ -47,7 +56,7 @@ Examples:
   # FFJ4 = +20 deg (actuator order) drives the first finger into the middle one, exit 1.
   echo '{\"actuators\":[0,0,0.349, 0,0,0, 0,0,0, 0,0,0,0]}' | tacsushi-executor check-pose
 
-  # A stricter margin, evaluating only the equal J1/J2 split.
+  # A stricter margin, evaluating only the equal J1/J2 split (a diagnostic: not conservative).
   tacsushi-executor check-pose --margin 0.002 --split equal < poses.jsonl";
 
 /// Options of `check-pose`.
@@ -58,9 +67,10 @@ pub struct CheckPoseArgs {
     #[arg(long, env = "TACSUSHI_COLLISION_MARGIN", default_value_t = DEFAULT_COLLISION_MARGIN_M, value_parser = parse_margin)]
     pub margin: f64,
 
-    /// For actuator input: which J1/J2 split of each J0 to evaluate. `both`
-    /// checks the equal and the middle-first end and reports the worse.
-    #[arg(long, value_enum, default_value_t = SplitArg::Both)]
+    /// For actuator input: which J1/J2 splits of each J0 to evaluate.
+    /// `interval` checks every reachable split and reports the worst;
+    /// `equal` and `middle-first` evaluate one end only (not conservative).
+    #[arg(long, value_enum, default_value_t = SplitArg::Interval)]
     pub split: SplitArg,
 }
 
@@ -71,8 +81,9 @@ pub enum SplitArg {
     Equal,
     /// J2 = min(J0, pi/2), J1 = J0 - J2.
     MiddleFirst,
-    /// Both ends; report the worse.
-    Both,
+    /// The whole interval between the two ends; report the worst split.
+    #[value(alias = "both")]
+    Interval,
 }
 
 fn parse_margin(text: &str) -> Result<f64, String> {
@@ -103,7 +114,28 @@ fn numbers<const N: usize>(values: &[Value], what: &str) -> Result<[f64; N], Str
     Ok(out)
 }
 
+/// Refuses a joint pose the coupling cannot reach: J1 > J2 in a finger.
+fn reachable(pose: Pose) -> Result<Pose, String> {
+    if let Pose::Joints(q) = &pose {
+        for (j2, j1) in [(Joint::FFJ2, Joint::FFJ1), (Joint::MFJ2, Joint::MFJ1), (Joint::RFJ2, Joint::RFJ1)] {
+            let (v2, v1) = (q[j2.index()], q[j1.index()]);
+            if v1 > v2 {
+                return Err(format!(
+                    "{} {v1} > {} {v2}: unreachable, the tendon keeps J1 <= J2 (give actuators to check every split of J0 = J1 + J2)",
+                    j1.name(),
+                    j2.name()
+                ));
+            }
+        }
+    }
+    Ok(pose)
+}
+
 fn parse_line(text: &str) -> Result<Pose, String> {
+    parse_json(text).and_then(reachable)
+}
+
+fn parse_json(text: &str) -> Result<Pose, String> {
     let value: Value = serde_json::from_str(text).map_err(|e| format!("not JSON: {e}"))?;
     match &value {
         Value::Array(values) => match values.len() {
@@ -131,6 +163,13 @@ struct PairOut {
 }
 
 #[derive(Debug, Serialize)]
+struct SplitOut {
+    ff: f64,
+    mf: f64,
+    rf: f64,
+}
+
+#[derive(Debug, Serialize)]
 struct Fingertips {
     ff: [f64; 3],
     mf: [f64; 3],
@@ -151,7 +190,10 @@ struct PoseOut {
     line: usize,
     input: &'static str,
     split: Option<&'static str>,
+    split_j2: Option<SplitOut>,
     min_distance: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    min_distance_lower_bound: Option<f64>,
     closest_pair: [&'static str; 2],
     colliding_pairs: Vec<PairOut>,
     fingertips: Fingertips,
@@ -166,29 +208,41 @@ struct LineErrorOut<'a> {
     expected: &'a str,
 }
 
-/// Evaluates one pose: the report, the joints it was evaluated at, the split.
-fn evaluate(
-    model: &CollisionModel,
-    pose: &Pose,
-    args: &CheckPoseArgs,
-) -> anyhow::Result<(CollisionReport, JointVector, Option<SplitPolicy>)> {
-    let single = |q: JointVector| model.check(&q, args.margin).map(|r| (r, q));
-    Ok(match (pose, args.split) {
-        (Pose::Joints(q), _) => {
-            let (r, q) = single(*q)?;
-            (r, q, None)
-        }
+/// What one pose was evaluated to.
+struct Evaluated {
+    report: CollisionReport,
+    /// The joints the report is for.
+    joints: JointVector,
+    /// The split mode, for actuator input.
+    split: Option<&'static str>,
+    /// Interval mode: the proven lower bound over the interval (m).
+    lower_bound: Option<f64>,
+    collides: bool,
+}
+
+/// Evaluates one pose.
+fn evaluate(model: &CollisionModel, pose: &Pose, args: &CheckPoseArgs) -> anyhow::Result<Evaluated> {
+    let single = |q: JointVector, split: Option<&'static str>| -> anyhow::Result<Evaluated> {
+        let report = model.check(&q, args.margin)?;
+        Ok(Evaluated { collides: report.collides(), report, joints: q, split, lower_bound: None })
+    };
+    match (pose, args.split) {
+        (Pose::Joints(q), _) => single(*q, None),
         (Pose::Actuators(a), SplitArg::Equal | SplitArg::MiddleFirst) => {
             let policy = if args.split == SplitArg::Equal { SplitPolicy::Equal } else { SplitPolicy::MiddleFirst };
-            let (r, q) = single(actuators_to_joints(a, policy))?;
-            (r, q, Some(policy))
+            single(actuators_to_joints(a, policy), Some(policy.name()))
         }
-        (Pose::Actuators(a), SplitArg::Both) => {
-            let report = model.check_actuators(a, args.margin)?;
-            let (policy, worst) = report.worse();
-            (worst.clone(), actuators_to_joints(a, policy), Some(policy))
+        (Pose::Actuators(a), SplitArg::Interval) => {
+            let r = model.check_actuators(a, args.margin)?;
+            Ok(Evaluated {
+                collides: r.collides,
+                joints: r.worst_joints,
+                split: Some("interval"),
+                lower_bound: Some(r.lower_bound),
+                report: r.worst,
+            })
         }
-    })
+    }
 }
 
 fn limit_violations(pose: &Pose) -> Vec<LimitViolation> {
@@ -224,7 +278,7 @@ const DISTANCE_PER_M: f64 = 1e8;
 const POSITION_PER_M: f64 = 1e9;
 
 fn pose_output(line: usize, model: &CollisionModel, pose: &Pose, args: &CheckPoseArgs) -> anyhow::Result<PoseOut> {
-    let (report, q, split) = evaluate(model, pose, args)?;
+    let Evaluated { report, joints: q, split, lower_bound, collides } = evaluate(model, pose, args)?;
     let frames = model.kinematics().forward(&q);
     let tip = |f: Finger| {
         let p = frames.fingertip(f);
@@ -236,8 +290,10 @@ fn pose_output(line: usize, model: &CollisionModel, pose: &Pose, args: &CheckPos
             Pose::Joints(_) => "joints",
             Pose::Actuators(_) => "actuators",
         },
-        split: split.map(SplitPolicy::name),
+        split,
+        split_j2: split.map(|_| SplitOut { ff: q[Joint::FFJ2.index()], mf: q[Joint::MFJ2.index()], rf: q[Joint::RFJ2.index()] }),
         min_distance: round_to(report.min_distance, DISTANCE_PER_M),
+        min_distance_lower_bound: lower_bound.map(|d| round_to(d, DISTANCE_PER_M)),
         closest_pair: [report.closest_pair.0.name(), report.closest_pair.1.name()],
         colliding_pairs: report
             .colliding_pairs
@@ -246,7 +302,7 @@ fn pose_output(line: usize, model: &CollisionModel, pose: &Pose, args: &CheckPos
             .collect(),
         fingertips: Fingertips { ff: tip(Finger::First), mf: tip(Finger::Middle), rf: tip(Finger::Ring), th: tip(Finger::Thumb) },
         limit_violations: limit_violations(pose),
-        collides: report.collides(),
+        collides,
     })
 }
 
@@ -327,7 +383,7 @@ mod tests {
 
     #[test]
     fn open_hand_is_free() {
-        let (code, out, err) = run_text("[0,0,0,0, 0,0,0,0, 0,0,0,0, 0,0,0,0]\n", SplitArg::Both);
+        let (code, out, err) = run_text("[0,0,0,0, 0,0,0,0, 0,0,0,0, 0,0,0,0]\n", SplitArg::Interval);
         assert_eq!(code, 0);
         assert!(err.is_empty());
         let o = &out[0];
@@ -348,7 +404,7 @@ mod tests {
     #[test]
     fn collision_sets_exit_one_and_names_the_pair() {
         let text = "{\"actuators\":[0,0,0.349, 0,0,0, 0,0,0, 0,0,0,0]}\n";
-        let (code, out, _) = run_text(text, SplitArg::Both);
+        let (code, out, _) = run_text(text, SplitArg::Interval);
         assert_eq!(code, 1);
         assert_eq!(out[0]["collides"], true);
         assert_eq!(out[0]["input"], "actuators");
@@ -367,14 +423,43 @@ mod tests {
         assert_eq!((code, out[0]["split"].as_str()), (0, Some("equal")));
         let (code, out, _) = run_text(text, SplitArg::MiddleFirst);
         assert_eq!((code, out[0]["split"].as_str()), (1, Some("middle-first")));
-        let (code, out, _) = run_text(text, SplitArg::Both);
-        assert_eq!((code, out[0]["split"].as_str()), (1, Some("middle-first")));
+        let (code, out, _) = run_text(text, SplitArg::Interval);
+        assert_eq!((code, out[0]["split"].as_str()), (1, Some("interval")));
+        assert!(out[0]["split_j2"]["ff"].as_f64().expect("number") > 0.9, "{:?}", out[0]);
+    }
+
+    /// The review's pose: both split ends clear the margin (1.001 mm), an
+    /// interior split collides; the default mode catches it.
+    #[test]
+    fn interior_split_collision_exits_one() {
+        let text = "{\"actuators\":[1.534249, 0.975435, -0.120586, 0.766188, 0.937229, 0.167678, 2.102556, 1.167729, -0.158456, 0.66466, 0.217258, 0.942569, -0.012371]}\n";
+        for end in [SplitArg::Equal, SplitArg::MiddleFirst] {
+            assert_eq!(run_text(text, end).0, 0);
+        }
+        let (code, out, _) = run_text(text, SplitArg::Interval);
+        assert_eq!(code, 1, "{out:?}");
+        assert_eq!(out[0]["closest_pair"], serde_json::json!(["ffdistal", "thdistal"]));
+        let j2 = out[0]["split_j2"]["ff"].as_f64().expect("number");
+        assert!(j2 > 0.82 && j2 < 1.52, "{j2}");
+        assert!(out[0]["min_distance_lower_bound"].as_f64().expect("number") <= out[0]["min_distance"].as_f64().expect("number"));
+    }
+
+    /// A joint pose with J1 > J2 cannot be reached: refused, exit 2.
+    #[test]
+    fn unreachable_joint_pose_is_refused() {
+        let text = "[0,0,0.2,1.0, 0,0,0,0, 0,0,0,0, 0,0,0,0]\n"; // FFJ2 0.2, FFJ1 1.0
+        let (code, out, err) = run_text(text, SplitArg::Interval);
+        assert_eq!((code, out.len(), err.len()), (2, 0, 1));
+        let message = err[0]["error"].as_str().expect("string");
+        assert!(message.contains("FFJ1 1 > FFJ2 0.2") && message.contains("J1 <= J2"), "{message}");
+        // J1 == J2 is reachable.
+        assert_eq!(run_text("[0,0,0.5,0.5, 0,0,0,0, 0,0,0,0, 0,0,0,0]\n", SplitArg::Interval).0, 0);
     }
 
     #[test]
     fn malformed_lines_are_reported_and_win_the_exit_code() {
         let text = "[0,0,0,0, 0,0,0,0, 0,0,0,0, 0,0,0,0]\n\n[1,2]\n{\"actuators\":[0,0,0.349, 0,0,0, 0,0,0, 0,0,0,0]}\n";
-        let (code, out, err) = run_text(text, SplitArg::Both);
+        let (code, out, err) = run_text(text, SplitArg::Interval);
         assert_eq!(code, 2);
         assert_eq!(out.len(), 2);
         assert_eq!(out[1]["line"], 4);
@@ -387,7 +472,7 @@ mod tests {
     #[test]
     fn limit_violations_are_listed() {
         let text = "[0,0,0,0, 0,0,0,0, 0,0,0,0, 0,1.5,0,0]\n"; // THJ4 > 1.22173
-        let (_, out, _) = run_text(text, SplitArg::Both);
+        let (_, out, _) = run_text(text, SplitArg::Interval);
         let v = out[0]["limit_violations"].as_array().expect("array");
         assert_eq!(v.len(), 1);
         assert_eq!(v[0]["name"], "THJ4");

@@ -1,6 +1,6 @@
 //! Records of what the guard changed, for the executor's logs.
 
-use crate::hand::{Actuator, LinkName, SplitPolicy};
+use crate::hand::{Actuator, LinkName};
 
 /// What kind of change the guard made.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -9,13 +9,14 @@ pub enum InterventionKind {
     Clamp,
     /// A step larger than the rate limit allows was shortened.
     RateLimit,
-    /// The step's configuration is closer than the margin at one end of the
-    /// J1/J2 split; the chunk was cut here (this step and later ones dropped).
+    /// The step's configuration is closer than the margin somewhere in its
+    /// J1/J2 split interval; the chunk was cut here (this step and later ones
+    /// dropped).
     CollisionCut {
-        /// The closest colliding pair.
+        /// The closest pair at the worst split.
         pair: (LinkName, LinkName),
-        /// The split end at which it collides (the worse one).
-        split: SplitPolicy,
+        /// J2 of FF, MF and RF at the worst split (J1 = J0 - J2).
+        middle_joints: [f64; 3],
     },
     /// The whole chunk was refused (see [`super::Rejection`]).
     Rejected,
@@ -97,7 +98,7 @@ mod tests {
         c.record(&InterventionKind::Clamp);
         c.record(&InterventionKind::RateLimit);
         c.record(&InterventionKind::Rejected);
-        c.record(&InterventionKind::CollisionCut { pair: (LinkName::FfProximal, LinkName::MfProximal), split: SplitPolicy::Equal });
+        c.record(&InterventionKind::CollisionCut { pair: (LinkName::FfProximal, LinkName::MfProximal), middle_joints: [0.0; 3] });
         let mut total = InterventionCounts::default();
         total.add(&c);
         total.add(&c);

@@ -192,6 +192,16 @@ impl Kinematics {
         self.steps.iter().any(|s| s.frame == frame as usize && s.chain & mask != 0)
     }
 
+    /// The axis of `joint` in its child frame (the frame it moves), unit.
+    pub fn joint_axis(&self, joint: Joint) -> Option<Unit<Vector3<f64>>> {
+        self.steps.iter().find_map(|s| s.joint.filter(|&(j, _)| j == joint.index()).map(|(_, axis)| axis))
+    }
+
+    /// The constant origin of the frame that `joint` moves, in its parent's frame.
+    pub fn joint_origin(&self, joint: Joint) -> Option<Isometry3<f64>> {
+        self.steps.iter().find(|s| s.joint.is_some_and(|(j, _)| j == joint.index())).map(|s| s.origin)
+    }
+
     /// Recomputes, in place, only the frames downstream of the `changed`
     /// joints, taking the other frames from `pose`. With `pose` computed for
     /// a `q` that differs from the new one only in `changed`, the result

@@ -16,7 +16,7 @@ pub mod limits;
 
 pub use actuator_map::{ActuatorMap, ActuatorMapError};
 pub use actuators::{ACTUATOR_COUNT, Actuator, ActuatorVector, SplitPolicy, actuator_limits, actuators_to_joints, joints_to_actuators};
-pub use collision::{CollisionError, CollisionModel, CollisionReport, PairDistance, SplitReport};
+pub use collision::{CollisionError, CollisionModel, CollisionReport, IntervalReport, PairDistance};
 pub use geometry::LinkName;
 pub use joints::{JOINT_COUNT, Joint, JointVector};
 pub use kinematics::{Finger, Frame, HandPose, Kinematics};

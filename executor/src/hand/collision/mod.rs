@@ -26,12 +26,19 @@
 //! placed once), then walk a precomputed pair table grouped by digit pair and
 //! ordered closest-first at q = 0, with AABB lower bounds that skip digit
 //! pairs and primitive pairs which can neither collide nor beat the current
-//! minimum (branch and bound, so `min_distance` is still exact). The second
-//! J1/J2 split reuses every frame and primitive that does not depend on the
-//! split. [`CollisionModel::collides_actuators`] answers only "closer than
-//! the margin?" and stops at the first such pair: the guard's per-step query.
-//! Nothing is allocated unless a pair collides.
+//! minimum (branch and bound, so `min_distance` is still exact).
+//!
+//! Actuator configurations leave each coupled finger's J1/J2 split free
+//! within an interval; [`interval`] covers all of it with a proven bound on
+//! how fast distances change with the split, refining only the pairs that
+//! the bound cannot clear. [`CollisionModel::collides_actuators`] answers
+//! only "closer than the margin somewhere in the interval?": the guard's
+//! per-step query.
+//! Neither query allocates unless a pair collides.
 
+mod interval;
+#[cfg(test)]
+mod interval_tests;
 mod pair_table;
 mod placed;
 mod report;
@@ -41,9 +48,10 @@ mod tests;
 
 use thiserror::Error;
 
-pub use report::{CollisionReport, PairDistance, SplitReport};
+pub use interval::IntervalReport;
+pub use report::{CollisionReport, PairDistance};
 
-use crate::hand::actuators::{ActuatorVector, COUPLED_JOINTS, SplitPolicy, actuators_to_joints};
+use crate::hand::actuators::ActuatorVector;
 use crate::hand::geometry::LinkName;
 use crate::hand::joints::{Joint, JointVector};
 use crate::hand::kinematics::Kinematics;
@@ -81,6 +89,7 @@ pub struct CollisionModel {
     kinematics: Kinematics,
     prims: Primitives,
     table: PairTable,
+    split_bound: interval::SplitBound,
 }
 
 impl Default for CollisionModel {
@@ -96,7 +105,8 @@ impl CollisionModel {
         let prims = Primitives::new(&kinematics);
         let world = prims.place(&kinematics.forward(&[0.0; Joint::ALL.len()]));
         let table = PairTable::new(&prims, &world);
-        Self { kinematics, prims, table }
+        let split_bound = interval::SplitBound::new(&kinematics, &prims);
+        Self { kinematics, prims, table, split_bound }
     }
 
     /// The kinematics the model uses (for callers that also want frames).
@@ -119,48 +129,27 @@ impl CollisionModel {
         Ok(sweep::sweep(&self.table, &world, to_mm(margin)))
     }
 
-    /// Checks an actuator configuration (hand order) at both ends of every
-    /// finger's J1/J2 split: equal and middle-first.
-    pub fn check_actuators(&self, actuators: &ActuatorVector, margin: f64) -> Result<SplitReport, CollisionError> {
+    /// Checks an actuator configuration (hand order) over the whole J1/J2
+    /// split interval of every coupled finger (see the `interval` module):
+    /// the verdict, and the report at the worst split found. Slower than
+    /// [`Self::collides_actuators`] (it searches for the minimum): for
+    /// tools and for explaining a cut, not for every step.
+    pub fn check_actuators(&self, actuators: &ActuatorVector, margin: f64) -> Result<IntervalReport, CollisionError> {
         validate_margin(margin)?;
         validate_actuators(actuators)?;
-        let margin = to_mm(margin);
-        let q_equal = actuators_to_joints(actuators, SplitPolicy::Equal);
-        let q_middle = actuators_to_joints(actuators, SplitPolicy::MiddleFirst);
-        let mut pose = self.kinematics.forward(&q_equal);
-        let mut world = self.prims.place(&pose);
-        let equal = sweep::sweep(&self.table, &world, margin);
-        // The two ends coincide when every J0 is 0.
-        if q_equal == q_middle {
-            return Ok(SplitReport { middle_first: equal.clone(), equal });
-        }
-        self.kinematics.update(&mut pose, &q_middle, &COUPLED_JOINTS);
-        self.prims.replace_split_dependent(&mut world, &pose);
-        let middle_first = sweep::sweep(&self.table, &world, margin);
-        Ok(SplitReport { equal, middle_first })
+        Ok(interval::interval_report(self, actuators, to_mm(margin)))
     }
 
-    /// True when either end of the J1/J2 split has a pair closer than
-    /// `margin` (m). Same answer as `check_actuators(..)?.collides()`, but
-    /// stops at the first such pair and never computes the minimum, so a
-    /// free configuration costs only culling tests: the guard's per-step query.
+    /// True when some split of the J1/J2 interval may be closer than
+    /// `margin` (m): proven clear otherwise. Same verdict as
+    /// `check_actuators(..)?.collides`, without the search for the minimum:
+    /// the guard's per-step and per-command query. Fails safe: a
+    /// configuration it cannot certify within its resolution (25 um) or its
+    /// evaluation budget counts as colliding.
     pub fn collides_actuators(&self, actuators: &ActuatorVector, margin: f64) -> Result<bool, CollisionError> {
         validate_margin(margin)?;
         validate_actuators(actuators)?;
-        let margin = to_mm(margin);
-        let q_equal = actuators_to_joints(actuators, SplitPolicy::Equal);
-        let mut pose = self.kinematics.forward(&q_equal);
-        let mut world = self.prims.place(&pose);
-        if sweep::any_closer_than(&self.table, &world, margin) {
-            return Ok(true);
-        }
-        let q_middle = actuators_to_joints(actuators, SplitPolicy::MiddleFirst);
-        if q_middle == q_equal {
-            return Ok(false);
-        }
-        self.kinematics.update(&mut pose, &q_middle, &COUPLED_JOINTS);
-        self.prims.replace_split_dependent(&mut world, &pose);
-        Ok(sweep::any_closer_than(&self.table, &world, margin))
+        Ok(interval::interval_collides(self, actuators, to_mm(margin)))
     }
 
     /// Signed distance between two bodies, no culling (for tests and tools).

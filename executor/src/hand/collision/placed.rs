@@ -7,7 +7,7 @@ use parry3d::query::details::closest_points_segment_segment_with_locations_nD;
 use parry3d::query::{self, PointQuery};
 use parry3d::shape::{Ball, Cuboid, Segment, Shape};
 
-use crate::hand::actuators::COUPLED_JOINTS;
+use super::interval::COUPLED_FINGERS;
 use crate::hand::geometry::{LINK_COUNT, LINK_TABLE, Primitive};
 use crate::hand::kinematics::{Frame, HandPose, Kinematics};
 
@@ -97,31 +97,78 @@ impl WorldPrimitive {
     /// `query::distance` (GJK). If parry ever refused a shape pair, report
     /// `-inf` (a collision): fail safe, never fail open.
     pub fn distance(&self, other: &WorldPrimitive) -> f32 {
-        let core = match (&self.core, &other.core) {
-            (WorldCore::Point(p), WorldCore::Point(q)) => (p.translation.vector - q.translation.vector).norm(),
-            (WorldCore::Point(p), WorldCore::Segment(seg)) | (WorldCore::Segment(seg), WorldCore::Point(p)) => {
-                seg.distance_to_local_point(&Point3::from(p.translation.vector), true)
-            }
-            (WorldCore::Segment(s1), WorldCore::Segment(s2)) => {
-                let (l1, l2) = closest_points_segment_segment_with_locations_nD((&s1.a, &s1.b), (&s2.a, &s2.b));
-                (s1.point_at(&l1) - s2.point_at(&l2)).norm()
-            }
-            (WorldCore::Point(p), WorldCore::Cuboid(iso, cuboid)) | (WorldCore::Cuboid(iso, cuboid), WorldCore::Point(p)) => {
-                let local = iso.inverse_transform_point(&Point3::from(p.translation.vector));
-                cuboid.distance_to_local_point(&local, true)
-            }
-            _ => {
-                let (ia, sa) = self.parry_core();
-                let (ib, sb) = other.parry_core();
-                match query::distance(&ia, sa, &ib, sb) {
-                    Ok(d) => d,
-                    Err(_) => return f32::NEG_INFINITY,
+        let core = if let Some((a, b)) = self.round_closest(other) {
+            (a - b).norm()
+        } else {
+            match (&self.core, &other.core) {
+                (WorldCore::Point(p), WorldCore::Cuboid(iso, cuboid)) | (WorldCore::Cuboid(iso, cuboid), WorldCore::Point(p)) => {
+                    let local = iso.inverse_transform_point(&Point3::from(p.translation.vector));
+                    cuboid.distance_to_local_point(&local, true)
+                }
+                _ => {
+                    let (ia, sa) = self.parry_core();
+                    let (ib, sb) = other.parry_core();
+                    match query::distance(&ia, sa, &ib, sb) {
+                        Ok(d) => d,
+                        Err(_) => return f32::NEG_INFINITY,
+                    }
                 }
             }
         };
         let signed = core - self.radius - other.radius;
         // A NaN would compare as "not closer" everywhere: fail safe instead.
         if signed.is_nan() { f32::NEG_INFINITY } else { signed }
+    }
+
+    /// Closest points of the cores (self's, other's) when both are round
+    /// (points and segments, parry's closed forms); `None` with a box.
+    fn round_closest(&self, other: &WorldPrimitive) -> Option<(Point3<f32>, Point3<f32>)> {
+        let at = |iso: &Isometry3<f32>| Point3::from(iso.translation.vector);
+        match (&self.core, &other.core) {
+            (WorldCore::Point(p), WorldCore::Point(q)) => Some((at(p), at(q))),
+            (WorldCore::Point(p), WorldCore::Segment(seg)) => Some((at(p), seg.project_local_point(&at(p), true).point)),
+            (WorldCore::Segment(seg), WorldCore::Point(p)) => Some((seg.project_local_point(&at(p), true).point, at(p))),
+            (WorldCore::Segment(s1), WorldCore::Segment(s2)) => {
+                let (l1, l2) = closest_points_segment_segment_with_locations_nD((&s1.a, &s1.b), (&s2.a, &s2.b));
+                Some((s1.point_at(&l1), s2.point_at(&l2)))
+            }
+            _ => None,
+        }
+    }
+
+    /// Unit vector from `other`'s core to this one's, along their closest
+    /// points; `None` with a box or when the cores (nearly) touch.
+    pub fn closest_direction(&self, other: &WorldPrimitive) -> Option<Vector3<f32>> {
+        let (a, b) = self.round_closest(other)?;
+        let v = a - b;
+        let norm = v.norm();
+        (norm > 1e-3).then(|| v / norm)
+    }
+
+    /// The core's extent along unit `n`: `(min, max)` of `x . n` over the
+    /// core, for round cores (`None` for a box).
+    fn extent_along(&self, n: &Vector3<f32>) -> Option<(f32, f32)> {
+        match &self.core {
+            WorldCore::Point(p) => {
+                let v = p.translation.vector.dot(n);
+                Some((v, v))
+            }
+            WorldCore::Segment(seg) => {
+                let (a, b) = (seg.a.coords.dot(n), seg.b.coords.dot(n));
+                Some((fmin(a, b), fmax(a, b)))
+            }
+            WorldCore::Cuboid(..) => None,
+        }
+    }
+
+    /// Signed separation of the two rounded shapes along unit `n` (pointing
+    /// from `other` towards self): the gap between their projections on `n`
+    /// minus both radii. A lower bound on [`Self::distance`] for any `n`
+    /// (projection onto a line never lengthens a distance); `None` with a box.
+    pub fn separation_along(&self, other: &WorldPrimitive, n: &Vector3<f32>) -> Option<f32> {
+        let (self_min, _) = self.extent_along(n)?;
+        let (_, other_max) = other.extent_along(n)?;
+        Some(self_min - other_max - self.radius - other.radius)
     }
 }
 
@@ -167,9 +214,9 @@ pub(super) struct Primitives {
     pub link_range: [(usize, usize); LINK_COUNT],
     /// Primitives on the palm frame never move: placed once.
     fixed: [Option<WorldPrimitive>; PRIMITIVE_COUNT],
-    /// Primitives that move when a J0 splits differently (finger middle and
-    /// distal links).
-    split_dependent: [bool; PRIMITIVE_COUNT],
+    /// For a split-dependent primitive, the index in [`COUPLED_FINGERS`] of
+    /// the finger whose split moves it.
+    pub coupled_finger: [Option<usize>; PRIMITIVE_COUNT],
 }
 
 impl Primitives {
@@ -191,8 +238,9 @@ impl Primitives {
             }
             link_range[link] = (start, n);
         }
-        let split_dependent = local.map(|p| kinematics.depends_on(LINK_TABLE[p.link].frame, &COUPLED_JOINTS));
-        let mut table = Self { local, link_range, fixed: [None; PRIMITIVE_COUNT], split_dependent };
+        let coupled_finger =
+            local.map(|p| COUPLED_FINGERS.iter().position(|f| kinematics.depends_on(LINK_TABLE[p.link].frame, &f.joints())));
+        let mut table = Self { local, link_range, fixed: [None; PRIMITIVE_COUNT], coupled_finger };
         let world = table.place(&kinematics.forward(&[0.0; 16]));
         for (k, prim) in table.local.iter().enumerate() {
             if LINK_TABLE[prim.link].frame == Frame::Palm {
@@ -215,11 +263,11 @@ impl Primitives {
         world
     }
 
-    /// Re-places, in `world`, only the primitives that depend on the J1/J2
-    /// split, for `pose` (which differs from `world`'s only in those joints).
-    pub fn replace_split_dependent(&self, world: &mut World, pose: &HandPose) {
+    /// Re-places only the primitives moved by coupled finger `finger`'s split
+    /// (index in [`COUPLED_FINGERS`]), for `pose`.
+    pub fn replace_finger(&self, world: &mut World, pose: &HandPose, finger: usize) {
         for k in 0..PRIMITIVE_COUNT {
-            if self.split_dependent[k] {
+            if self.coupled_finger[k] == Some(finger) {
                 world.prims[k] = self.place_one(k, pose);
                 self.update_link_aabb(world, self.local[k].link);
             }

@@ -13,7 +13,7 @@ use crate::hand::geometry::LinkName;
 
 /// True when AABBs with squared gap `gap_sq` (None: overlapping) cannot hold
 /// anything closer than `bound` (mm).
-fn beyond(gap_sq: Option<f32>, bound: f32) -> bool {
+pub(super) fn beyond(gap_sq: Option<f32>, bound: f32) -> bool {
     match gap_sq {
         Some(g) => bound <= 0.0 || g >= bound * bound,
         None => false,
@@ -21,7 +21,7 @@ fn beyond(gap_sq: Option<f32>, bound: f32) -> bool {
 }
 
 /// Union AABB of the links in `mask`.
-fn union(world: &World, mut mask: u32) -> ([f32; 3], [f32; 3]) {
+pub(super) fn union(world: &World, mut mask: u32) -> ([f32; 3], [f32; 3]) {
     let mut lo = [f32::INFINITY; 3];
     let mut hi = [f32::NEG_INFINITY; 3];
     while mask != 0 {
@@ -78,29 +78,4 @@ pub(super) fn sweep(table: &PairTable, world: &World, margin: f32) -> CollisionR
     }
     finish(current, pair_min, &mut best);
     CollisionReport { min_distance: metres(best), closest_pair: best_pair, colliding_pairs: colliding }
-}
-
-/// True as soon as any checked pair is closer than `margin` (mm). Cheaper
-/// than [`sweep`]: the bound is the margin throughout, so neighbouring
-/// fingers a few millimetres apart are culled without an exact query.
-pub(super) fn any_closer_than(table: &PairTable, world: &World, margin: f32) -> bool {
-    for block in &table.blocks {
-        if !block.within_digit {
-            let (a_lo, a_hi) = union(world, block.a_links);
-            let (b_lo, b_hi) = union(world, block.b_links);
-            if beyond(aabb_gap_squared(&a_lo, &a_hi, &b_lo, &b_hi), margin) {
-                continue;
-            }
-        }
-        for entry in &table.entries[block.start..block.end] {
-            let (a, b) = (&world.prims[usize::from(entry.i)], &world.prims[usize::from(entry.j)]);
-            if beyond(aabb_gap_squared(&a.lo, &a.hi, &b.lo, &b.hi), margin) {
-                continue;
-            }
-            if a.distance(b) < margin {
-                return true;
-            }
-        }
-    }
-    false
 }

@@ -7,7 +7,7 @@ use parry3d::shape::{Ball, Capsule, Cuboid, Shape};
 
 use super::placed::{LocalCore, MM_PER_M, PRIMITIVE_COUNT, metres};
 use super::*;
-use crate::hand::actuators::{ACTUATOR_COUNT, Actuator, joints_to_actuators};
+use crate::hand::actuators::ACTUATOR_COUNT;
 use crate::hand::geometry::LINK_TABLE;
 use crate::hand::joints::JOINT_COUNT;
 
@@ -48,10 +48,10 @@ fn full_shapes(model: &CollisionModel, joints: &JointVector, scale: f64) -> Vec<
 
 use LinkName as L;
 
-const ZERO: JointVector = [0.0; JOINT_COUNT];
-const MARGIN: f64 = 0.001;
+pub(super) const ZERO: JointVector = [0.0; JOINT_COUNT];
+pub(super) const MARGIN: f64 = 0.001;
 
-fn q_from(pairs: &[(Joint, f64)]) -> JointVector {
+pub(super) fn q_from(pairs: &[(Joint, f64)]) -> JointVector {
     let mut q = ZERO;
     for &(j, v) in pairs {
         q[j.index()] = v;
@@ -63,7 +63,7 @@ fn dist(model: &CollisionModel, q: &JointVector, a: L, b: L) -> f64 {
     model.distance_between(q, a, b).expect("finite").expect("checked pair")
 }
 
-fn has_pair(report: &CollisionReport, a: L, b: L) -> bool {
+pub(super) fn has_pair(report: &CollisionReport, a: L, b: L) -> bool {
     report.colliding_pairs.iter().any(|p| (p.a == a && p.b == b) || (p.a == b && p.b == a))
 }
 
@@ -188,7 +188,7 @@ fn oracle_core_distance(a: &LocalCore, fa: &Isometry3<f64>, b: &LocalCore, fb: &
     }
 }
 
-fn spread_poses(count: u32, a: f64, b: f64) -> Vec<JointVector> {
+pub(super) fn spread_poses(count: u32, a: f64, b: f64) -> Vec<JointVector> {
     (0..count)
         .map(|k| {
             std::array::from_fn(|i| {
@@ -286,37 +286,6 @@ fn sweep_matches_exhaustive() {
     }
 }
 
-/// Both ends of the J1/J2 split are evaluated. First finger FFJ3 0.1,
-/// FFJ0 1.2; middle finger MFJ3 0.8, MFJ4 -0.14 (leaning toward the first
-/// finger). Equal split (J1 = J2 = 0.6) clears the middle finger;
-/// middle-first (J2 = 1.2, J1 = 0) drives the first fingertip into it.
-#[test]
-fn both_split_ends_are_evaluated() {
-    let model = CollisionModel::new();
-    let mut act = [0.0; ACTUATOR_COUNT];
-    act[Actuator::FFJ3.index()] = 0.1;
-    act[Actuator::FFJ0.index()] = 1.2;
-    act[Actuator::MFJ3.index()] = 0.8;
-    act[Actuator::MFJ4.index()] = -0.14;
-    let report = model.check_actuators(&act, MARGIN).expect("valid");
-    assert!(!report.equal.collides(), "{report:?}");
-    assert!(report.middle_first.collides(), "{report:?}");
-    assert!(
-        has_pair(&report.middle_first, L::FfDistal, L::MfDistal) || has_pair(&report.middle_first, L::FfDistal, L::MfMiddle),
-        "{report:?}"
-    );
-    assert!(report.collides());
-    let (policy, worst) = report.worse();
-    assert_eq!(policy, SplitPolicy::MiddleFirst);
-    assert!(worst.collides());
-    // Each end matches a direct joint-space check of that split.
-    for policy in SplitPolicy::BOTH {
-        let q = actuators_to_joints(&act, policy);
-        assert_eq!(&model.check(&q, MARGIN).expect("valid"), report.get(policy));
-        assert_eq!(joints_to_actuators(&q), act);
-    }
-}
-
 #[test]
 fn rejects_non_finite_input_and_bad_margin() {
     let model = CollisionModel::new();
@@ -326,38 +295,4 @@ fn rejects_non_finite_input_and_bad_margin() {
     let mut act = [0.0; ACTUATOR_COUNT];
     act[3] = f64::INFINITY;
     assert!(matches!(model.check_actuators(&act, MARGIN), Err(CollisionError::NonFiniteActuator { index: 3, .. })));
-}
-
-/// The shared-frame evaluation of the second split equals two full checks.
-#[test]
-fn split_sharing_matches_full_checks() {
-    let model = CollisionModel::new();
-    for (k, q) in spread_poses(150, 0.381_966, 0.732_050).iter().enumerate() {
-        let act = joints_to_actuators(q);
-        let report = model.check_actuators(&act, MARGIN).expect("valid");
-        for policy in SplitPolicy::BOTH {
-            let direct = model.check(&actuators_to_joints(&act, policy), MARGIN).expect("valid");
-            assert_eq!(report.get(policy), &direct, "pose {k} {}", policy.name());
-        }
-    }
-}
-
-/// The fast boolean query agrees with the full report, at both splits.
-#[test]
-fn collides_actuators_matches_check_actuators() {
-    let model = CollisionModel::new();
-    let mut disagreements = 0;
-    let mut collided = 0;
-    for q in spread_poses(300, 0.447_213, 0.316_227) {
-        let act = joints_to_actuators(&q);
-        for margin in [0.0, MARGIN, 0.004] {
-            let full = model.check_actuators(&act, margin).expect("valid").collides();
-            let fast = model.collides_actuators(&act, margin).expect("valid");
-            disagreements += usize::from(full != fast);
-            collided += usize::from(full);
-        }
-    }
-    assert_eq!(disagreements, 0);
-    // The sample must exercise both answers.
-    assert!(collided > 50 && collided < 850, "{collided}");
 }
