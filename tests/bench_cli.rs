@@ -223,6 +223,25 @@ async fn thresholds_set_the_exit_code_and_files_are_written() {
     assert!(bench::parse_command(["rate", "--rate", "5", "--fail-if", "p99<<3"]).is_err());
 }
 
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn unwritable_output_files_are_refused_before_the_load_starts() {
+    // A 60 s load would find out only at its end; the check comes first.
+    let (_server, conn) = serve_and_connect("tiny", workers()).await;
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("absent");
+    for (flag, file) in [("--plot", "x.svg"), ("--csv", "x.csv")] {
+        let path = missing.join(file);
+        let args = ["rate", "--rate", "5", "--duration", "60s", "--warmup", "0s", "--quiet", flag, path.to_str().unwrap()];
+        let cmd = bench::parse_command(args).unwrap();
+        let started = std::time::Instant::now();
+        let err = format!("{:#}", bench::execute(&conn, &cmd).await.unwrap_err());
+        assert!(started.elapsed() < std::time::Duration::from_secs(5), "{flag}: refused only after {:?}", started.elapsed());
+        assert!(err.starts_with(&format!("{flag} {}: cannot be written", path.display())), "{err}");
+        assert_eq!(err.matches("No such file").count(), 1, "one line, the cause once: {err}");
+    }
+    assert!(!missing.exists());
+}
+
 #[test]
 fn inproc_mode_runs_the_pipeline_without_a_server() {
     let dir = tacsushi_tests::package_dir("tiny");

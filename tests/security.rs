@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use rcgen::{BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair, KeyUsagePurpose};
 use tacsushi_client::proto::ModelSpec;
-use tacsushi_client::{BearerAuth, ClientError, ClientIdentity, ConnectOptions, PayloadGenerator, PolicyConnection};
+use tacsushi_client::{BearerAuth, ClientError, ClientIdentity, ConnectOptions, PayloadGenerator, PolicyConnection, TlsFault};
 use tacsushi_model::WorkerConfig;
 use tacsushi_server::security::{BearerToken, SecurityError, TlsOptions, Transport, check_exposure};
 use tacsushi_server::{RunningServer, SecurityOptions};
@@ -193,16 +193,27 @@ async fn tls_serves_the_client_library_and_refuses_plain_text() {
     let (conn, spec) = first_call(&https, tls(&pki.ca, None, Some("localhost"))).await.unwrap_or_else(|e| panic!("{e}"));
     predict_once(&conn, &spec).await;
 
-    // A name the certificate does not carry, and a CA that did not sign it.
+    // A name the certificate does not carry, and a CA that did not sign it:
+    // TLS errors that say what to pass, not "is the server running?".
     let err = first_call(&https, tls(&pki.ca, None, Some("robot.example"))).await.unwrap_err();
-    assert!(err.is_unavailable() && err.to_string().contains("not valid for name"), "{err}");
+    assert_tls(&err, TlsFault::ServerNameMismatch, &["not valid for the name", "--tls-server-name", "robot.example"]);
     let err = first_call(&https, tls(&pki.rogue_ca, None, None)).await.unwrap_err();
-    assert!(err.is_unavailable() && err.to_string().contains("UnknownIssuer"), "{err}");
+    assert_tls(&err, TlsFault::UntrustedServerCertificate, &["not signed by the CA given with --tls-ca", "UnknownIssuer"]);
 
-    // A plain-text client gets nowhere.
-    let plain = ConnectOptions { connect_timeout: Duration::from_secs(5), ..ConnectOptions::default() };
-    let err = tokio::time::timeout(Duration::from_secs(20), first_call(&url(&server), plain)).await.expect("bounded").unwrap_err();
-    assert!(err.is_unavailable() || matches!(err.code(), Some(Code::Unknown | Code::Cancelled | Code::Internal)), "{err}");
+    // A plain-text client gets nowhere, and is told to use https:// (the
+    // transport's own error is a racy mix of CANCELLED, UNKNOWN "transport
+    // error" and INTERNAL "h2 protocol error": the probe decides). Several
+    // tries, since the race differs each time.
+    for _ in 0..5 {
+        let plain = ConnectOptions { connect_timeout: Duration::from_secs(5), ..ConnectOptions::default() };
+        let err = tokio::time::timeout(Duration::from_secs(20), first_call(&url(&server), plain)).await.expect("bounded").unwrap_err();
+        assert_tls(&err, TlsFault::ServerRequiresTls, &["speaks TLS", "use https://", "--tls-ca"]);
+    }
+    // And a TLS client to a plain-text server.
+    let plain_server = start_secured(SecurityOptions::default()).await;
+    let err = first_call(&format!("https://{}", plain_server.addr), tls(&pki.ca, None, None)).await.unwrap_err();
+    assert_tls(&err, TlsFault::ServerNotTls, &["use http://"]);
+    plain_server.stop().await.unwrap();
 
     // https:// without a CA, and TLS options with http://, are refused before connecting.
     let err = PolicyConnection::connect(&https, ConnectOptions::default()).await.unwrap_err();
@@ -224,18 +235,46 @@ async fn mutual_tls_requires_a_certificate_from_the_client_ca() {
     predict_once(&conn, &spec).await;
 
     // Without a certificate, or with one from another CA: the handshake fails
-    // (with TLS 1.3 the client learns it on its first call).
-    for (what, identity) in [("no certificate", None), ("rogue certificate", Some((pki.rogue_cert.as_str(), pki.rogue_key.as_str())))] {
-        let result =
-            tokio::time::timeout(Duration::from_secs(20), first_call(&https, tls(&pki.ca, identity, None))).await.expect("bounded");
-        // The transport fails: refused connection, UNAVAILABLE, or the call
-        // cancelled when the server's alert arrives mid-request.
-        match result {
-            Ok(_) => panic!("{what}: the server accepted the client"),
-            Err(err) => assert!(err.is_unavailable() || matches!(err.code(), Some(Code::Unknown | Code::Cancelled)), "{what}: {err}"),
+    // (with TLS 1.3 the client learns it on its first call). The error says
+    // so and names --tls-cert, whether the server's alert arrived (certain)
+    // or the connection just closed after the handshake (the alert lost to
+    // a reset: likely, not certain). Several tries, since the race differs.
+    let cases = [
+        ("no certificate", None, TlsFault::ClientCertificateRequired, false),
+        ("rogue certificate", Some((pki.rogue_cert.as_str(), pki.rogue_key.as_str())), TlsFault::ClientCertificateRefused, true),
+    ];
+    for (what, identity, certain, sent) in cases {
+        for _ in 0..5 {
+            let result =
+                tokio::time::timeout(Duration::from_secs(20), first_call(&https, tls(&pki.ca, identity, None))).await.expect("bounded");
+            let err = match result {
+                Ok(_) => panic!("{what}: the server accepted the client"),
+                Err(err) => err,
+            };
+            match &err {
+                ClientError::Tls { fault, .. } => {
+                    assert!(*fault == certain || *fault == TlsFault::ClosedAfterHandshake { client_certificate: sent }, "{what}: {err}");
+                    assert_eq!(err.is_permanent(), *fault == certain, "{what}: {err}");
+                    assert!(err.to_string().contains("--tls-cert") && err.to_string().contains("--tls-client-ca"), "{what}: {err}");
+                }
+                other => panic!("{what}: expected a TLS error, got {other}"),
+            }
         }
     }
     server.stop().await.unwrap();
+}
+
+/// `err` is [`ClientError::Tls`] with `fault`, permanent, and its message holds every one of `words`.
+fn assert_tls(err: &ClientError, fault: TlsFault, words: &[&str]) {
+    match err {
+        ClientError::Tls { fault: f, .. } if *f == fault => {}
+        other => panic!("expected {fault:?}, got {other}"),
+    }
+    assert!(err.is_permanent() && !err.is_unavailable(), "{err}");
+    let msg = err.to_string();
+    for w in words {
+        assert!(msg.contains(w), "{msg:?} should contain {w:?}");
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -16,7 +16,7 @@ use tonic::service::Interceptor;
 use tonic::service::interceptor::InterceptedService;
 use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 
-use crate::error::{BoxError, ClientError, Result};
+use crate::error::{BoxError, ClientError, Result, TlsFault, tls_fault};
 use crate::session::{self, SessionHandle};
 use crate::validate::{validate_chunk, validate_spec};
 use tacsushi_proto::v1::Chunk;
@@ -245,6 +245,20 @@ pub struct PolicyConnection {
     spec: Arc<OnceCell<Arc<ModelSpec>>>,
     session_buffer: usize,
     session_open_timeout: Duration,
+    /// How the connection was made, for explaining a first call that the
+    /// transport breaks ([`Self::spec`]).
+    transport: Transport,
+}
+
+/// The transport of a connection, as far as this client chose it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Transport {
+    /// Made with [`PolicyConnection::from_channel`]: unknown.
+    Unknown,
+    /// `http://`.
+    Plain,
+    /// `https://`, with or without a client certificate.
+    Tls { client_certificate: bool },
 }
 
 impl PolicyConnection {
@@ -254,7 +268,9 @@ impl PolicyConnection {
     /// Fails with [`ClientError::InvalidUrl`] for a malformed URL, an
     /// unsupported scheme or `https` without TLS options, with
     /// [`ClientError::InvalidOptions`] for TLS options with `http` or with
-    /// unusable PEM content, and with
+    /// unusable PEM content, with [`ClientError::Tls`] when the TLS handshake
+    /// fails for a known reason (the server's certificate is untrusted or
+    /// for another name, the server speaks plain text), and with
     /// [`ClientError::Connect`] when the server cannot be reached within
     /// `opts.connect_timeout`. The spec is not fetched here; see [`Self::spec`].
     pub async fn connect(url: &str, opts: ConnectOptions) -> Result<Self> {
@@ -262,6 +278,9 @@ impl PolicyConnection {
         let channel = match tokio::time::timeout(opts.connect_timeout, endpoint.connect()).await {
             Ok(Ok(channel)) => channel,
             Ok(Err(source)) => {
+                if let Some((fault, detail)) = tls_fault(&source) {
+                    return Err(ClientError::Tls { url: url.to_owned(), fault, detail });
+                }
                 return Err(ClientError::Connect { url: url.to_owned(), source: Box::new(source) });
             }
             Err(_elapsed) => {
@@ -270,7 +289,12 @@ impl PolicyConnection {
                 return Err(ClientError::Connect { url: url.to_owned(), source });
             }
         };
-        Self::from_channel(channel, url, &opts)
+        let mut conn = Self::from_channel(channel, url, &opts)?;
+        conn.transport = match &opts.tls {
+            None => Transport::Plain,
+            Some(tls) => Transport::Tls { client_certificate: tls.client_identity.is_some() },
+        };
+        Ok(conn)
     }
 
     /// Wraps an existing tonic [`Channel`] (for example one built with
@@ -286,6 +310,7 @@ impl PolicyConnection {
             spec: Arc::new(OnceCell::new()),
             session_buffer: opts.session_buffer.max(1),
             session_open_timeout: opts.session_open_timeout,
+            transport: Transport::Unknown,
         })
     }
 
@@ -303,17 +328,48 @@ impl PolicyConnection {
     /// The served model's spec. Fetched with `GetSpec` on first use, checked
     /// with [`validate_spec`], then cached for the life of the connection (and
     /// its clones).
+    ///
+    /// When the transport breaks this first call (no status from the server),
+    /// the failure is explained where it can be ([`ClientError::Tls`]): a
+    /// TLS alert from the server about the client certificate, a TLS server
+    /// behind an `http://` URL (found by a one-off probe of the port), or a
+    /// TLS connection closed right after its handshake.
     pub async fn spec(&self) -> Result<Arc<ModelSpec>> {
         let spec = self
             .spec
             .get_or_try_init(|| async {
                 let mut client = self.client.clone();
-                let spec = client.get_spec(GetSpecRequest {}).await?.into_inner();
+                let spec = match client.get_spec(GetSpecRequest {}).await {
+                    Ok(reply) => reply.into_inner(),
+                    Err(status) => return Err(self.explain_transport_failure(status).await),
+                };
                 validate_spec(&spec)?;
                 Ok::<_, ClientError>(Arc::new(spec))
             })
             .await?;
         Ok(Arc::clone(spec))
+    }
+
+    /// A [`ClientError`] for a failed first call: [`ClientError::Tls`] when
+    /// the transport failed for a TLS reason, else the status as it is.
+    async fn explain_transport_failure(&self, status: tonic::Status) -> ClientError {
+        // A status the server sent carries no source; the transport's own
+        // failures (connection closed, broken pipe, h2 error) do.
+        let Some(source) = std::error::Error::source(&status) else {
+            return status.into();
+        };
+        let url = self.url.to_string();
+        if let Some((fault, detail)) = tls_fault(source) {
+            return ClientError::Tls { url, fault, detail };
+        }
+        let detail = crate::error::root_cause(source);
+        match self.transport {
+            Transport::Plain if speaks_tls(&self.url).await => ClientError::Tls { url, fault: TlsFault::ServerRequiresTls, detail },
+            Transport::Tls { client_certificate } => {
+                ClientError::Tls { url, fault: TlsFault::ClosedAfterHandshake { client_certificate }, detail }
+            }
+            Transport::Plain | Transport::Unknown => status.into(),
+        }
     }
 
     /// Stateless inference: one observation in, one chunk out.
@@ -355,6 +411,39 @@ impl PolicyConnection {
         let open = SessionOpen { instruction: instruction.into(), actuator_names };
         session::open(self.client.clone(), open, self.session_buffer, self.session_open_timeout).await
     }
+}
+
+/// Checks `url` and `opts` the way [`PolicyConnection::connect`] does,
+/// without connecting: a scheme (`http://` or `https://`), a host, TLS
+/// options exactly with `https://`, usable PEM content. For refusing a
+/// configuration before anything else starts (a robot before it moves).
+pub fn check_target(url: &str, opts: &ConnectOptions) -> Result<()> {
+    endpoint(url, opts).map(|_| ())
+}
+
+/// Whether the server at `url` (host and port) answers an HTTP/2 preface
+/// with a TLS record (an alert): that is, it expects TLS. A one-off probe,
+/// used only to explain a failed plain-text call; any doubt is `false`.
+async fn speaks_tls(url: &str) -> bool {
+    let Ok(uri) = url.parse::<tonic::codegen::http::Uri>() else { return false };
+    let Some(host) = uri.host().map(str::to_owned) else { return false };
+    let port = uri.port_u16().unwrap_or(80);
+    let probe = move || -> std::io::Result<bool> {
+        use std::io::{Read, Write};
+        use std::net::ToSocketAddrs;
+        let limit = Duration::from_secs(1);
+        let Some(addr) = (host.as_str(), port).to_socket_addrs()?.next() else { return Ok(false) };
+        let mut stream = std::net::TcpStream::connect_timeout(&addr, limit)?;
+        stream.set_read_timeout(Some(limit))?;
+        stream.set_write_timeout(Some(limit))?;
+        // The client preface and an empty SETTINGS frame.
+        stream.write_all(b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n\x00\x00\x00\x04\x00\x00\x00\x00\x00")?;
+        let mut head = [0u8; 2];
+        stream.read_exact(&mut head)?;
+        // A TLS record: content type 21 (alert), then major version 3.
+        Ok(head == [0x15, 0x03])
+    };
+    tokio::task::spawn_blocking(probe).await.ok().and_then(|r| r.ok()).unwrap_or(false)
 }
 
 /// Parses and checks `url` and applies the transport options.

@@ -36,6 +36,21 @@ pub enum ClientError {
         source: BoxError,
     },
 
+    /// TLS failed, or one side speaks TLS and the other plain text: the
+    /// message says which side is at fault and what to pass. Found at
+    /// connect (the server's certificate, a plain-text server behind
+    /// `https://`) or at the first call, `GetSpec` (the server refused or
+    /// wanted a client certificate, a TLS server behind `http://`).
+    #[error("{url}: {}: {detail}; {}", fault.problem(), fault.fix())]
+    Tls {
+        /// The URL we tried.
+        url: String,
+        /// What is wrong.
+        fault: TlsFault,
+        /// The transport's own words (the innermost error).
+        detail: String,
+    },
+
     /// The server (or the transport) answered a call with a non-OK gRPC status.
     #[error("server returned {code:?}: {message}")]
     Status {
@@ -70,7 +85,92 @@ pub enum ClientError {
     SessionClosed,
 }
 
+/// What went wrong between TLS and the connection, as far as the client can tell.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TlsFault {
+    /// The server's certificate is not signed by a CA given with `--tls-ca`.
+    UntrustedServerCertificate,
+    /// The server's certificate does not carry the name connected to.
+    ServerNameMismatch,
+    /// The server's certificate was refused for another reason (expired,
+    /// wrong key usage, ...).
+    InvalidServerCertificate,
+    /// `https://` to a server that answered the TLS handshake in plain text.
+    ServerNotTls,
+    /// `http://` to a server that answered in TLS (checked by a probe).
+    ServerRequiresTls,
+    /// The server said it requires a client certificate and none was sent.
+    ClientCertificateRequired,
+    /// The server refused the client certificate that was sent.
+    ClientCertificateRefused,
+    /// The server closed the TLS connection at the first call, after a
+    /// handshake that looked fine to the client and without a TLS alert
+    /// reaching it: what a server requiring mutual TLS does to a client
+    /// whose certificate is missing or refused, when its alert is lost.
+    /// Not certain (a server shutting down at that moment looks the same).
+    ClosedAfterHandshake {
+        /// Whether a client certificate was sent.
+        client_certificate: bool,
+    },
+}
+
+impl TlsFault {
+    /// True when the cause is known for sure, so no retry can cure it
+    /// (every fault but [`TlsFault::ClosedAfterHandshake`]).
+    pub fn is_certain(self) -> bool {
+        !matches!(self, TlsFault::ClosedAfterHandshake { .. })
+    }
+
+    /// What is wrong, in words.
+    pub fn problem(self) -> &'static str {
+        match self {
+            TlsFault::UntrustedServerCertificate => "the server's certificate is not signed by the CA given with --tls-ca",
+            TlsFault::ServerNameMismatch => "the server's certificate is not valid for the name connected to",
+            TlsFault::InvalidServerCertificate => "the server's certificate was refused",
+            TlsFault::ServerNotTls => "the server does not speak TLS (it answered the TLS handshake in plain text)",
+            TlsFault::ServerRequiresTls => "the server speaks TLS, but the URL is plain text (http://)",
+            TlsFault::ClientCertificateRequired => "the server requires a client certificate (mutual TLS) and none was sent",
+            TlsFault::ClientCertificateRefused => "the server refused the client certificate",
+            TlsFault::ClosedAfterHandshake { .. } => "the server closed the TLS connection at the first call, without an answer",
+        }
+    }
+
+    /// What to pass to fix it.
+    pub fn fix(self) -> &'static str {
+        match self {
+            TlsFault::UntrustedServerCertificate => "pass the CA that signed the server's certificate with --tls-ca (TACSUSHI_TLS_CA)",
+            TlsFault::ServerNameMismatch => "connect by a name the certificate carries, or give that name with --tls-server-name",
+            TlsFault::InvalidServerCertificate => "check the server's --tls-cert (validity dates, key usage serverAuth)",
+            TlsFault::ServerNotTls => "use http:// (and no --tls-ca) for a plain-text server",
+            TlsFault::ServerRequiresTls => {
+                "use https:// with --tls-ca (the CA that signed the server's certificate), and --tls-cert/--tls-key if it requires mutual TLS"
+            }
+            TlsFault::ClientCertificateRequired | TlsFault::ClosedAfterHandshake { client_certificate: false } => {
+                "a server that requires mutual TLS does this: pass --tls-cert and --tls-key (a certificate signed by the CA in the \
+                 server's --tls-client-ca)"
+            }
+            TlsFault::ClientCertificateRefused | TlsFault::ClosedAfterHandshake { client_certificate: true } => {
+                "pass a --tls-cert/--tls-key signed by the CA in the server's --tls-client-ca"
+            }
+        }
+    }
+}
+
 impl ClientError {
+    /// True when retrying the same call with the same options cannot
+    /// succeed: the URL or the options are unusable, TLS failed for a known
+    /// reason ([`TlsFault::is_certain`]), or the server refused the
+    /// credentials (`UNAUTHENTICATED`, `PERMISSION_DENIED`). A controller
+    /// should stop and say so instead of reconnecting forever.
+    pub fn is_permanent(&self) -> bool {
+        match self {
+            ClientError::InvalidUrl { .. } | ClientError::InvalidOptions(_) => true,
+            ClientError::Tls { fault, .. } => fault.is_certain(),
+            ClientError::Status { code, .. } => matches!(code, Code::Unauthenticated | Code::PermissionDenied),
+            _ => false,
+        }
+    }
+
     /// True when the call missed its deadline.
     ///
     /// The server answers `DEADLINE_EXCEEDED` when it cannot (or did not)
@@ -140,6 +240,54 @@ pub(crate) fn root_cause(err: &(dyn std::error::Error + 'static)) -> String {
         cur = next;
     }
     cur.to_string()
+}
+
+/// The TLS fault that `err` (a transport error and its causes) shows, with
+/// the innermost message; `None` when it shows none.
+///
+/// rustls errors reach us two ways: typed, inside the `io::Error` of a
+/// failed handshake (`io::Error::source` skips its payload, so each
+/// `io::Error` is opened with `get_ref`), or as text ("received fatal alert:
+/// UnknownCA") when the alert arrives during a call.
+pub(crate) fn tls_fault(err: &(dyn std::error::Error + 'static)) -> Option<(TlsFault, String)> {
+    use rustls::{CertificateError as Cert, Error as Tls};
+    // Alerts by name: typed (Debug of `AlertDescription`) or in the text.
+    fn from_alert(alert: &str) -> Option<TlsFault> {
+        match alert {
+            "CertificateRequired" => Some(TlsFault::ClientCertificateRequired),
+            "UnknownCA"
+            | "BadCertificate"
+            | "CertificateUnknown"
+            | "UnsupportedCertificate"
+            | "CertificateExpired"
+            | "CertificateRevoked"
+            | "AccessDenied" => Some(TlsFault::ClientCertificateRefused),
+            _ => None,
+        }
+    }
+    let detail = root_cause(err);
+    let mut cur = Some(err);
+    while let Some(e) = cur {
+        let inner = e.downcast_ref::<std::io::Error>().and_then(|io| io.get_ref()).map(|x| x as &(dyn std::error::Error + 'static));
+        for candidate in [Some(e), inner].into_iter().flatten() {
+            let fault = match candidate.downcast_ref::<Tls>() {
+                Some(Tls::InvalidCertificate(Cert::UnknownIssuer)) => Some(TlsFault::UntrustedServerCertificate),
+                Some(Tls::InvalidCertificate(Cert::NotValidForName | Cert::NotValidForNameContext { .. })) => {
+                    Some(TlsFault::ServerNameMismatch)
+                }
+                Some(Tls::InvalidCertificate(_)) => Some(TlsFault::InvalidServerCertificate),
+                Some(Tls::InvalidMessage(rustls::InvalidMessage::InvalidContentType)) => Some(TlsFault::ServerNotTls),
+                Some(Tls::AlertReceived(alert)) => from_alert(&format!("{alert:?}")),
+                Some(_) => None,
+                None => candidate.to_string().strip_prefix("received fatal alert: ").and_then(from_alert),
+            };
+            if let Some(fault) = fault {
+                return Some((fault, detail));
+            }
+        }
+        cur = e.source();
+    }
+    None
 }
 
 /// Result alias for this crate.

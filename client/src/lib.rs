@@ -69,14 +69,15 @@ pub mod bench;
 pub mod connect;
 pub mod connect_args;
 pub mod error;
+pub mod paths;
 pub mod payload;
 pub mod replay;
 pub mod session;
 pub mod validate;
 
-pub use connect::{BearerAuth, ClientIdentity, ConnectOptions, PolicyConnection, RawClient, TlsOptions};
+pub use connect::{BearerAuth, ClientIdentity, ConnectOptions, PolicyConnection, RawClient, TlsOptions, check_target};
 pub use connect_args::ConnectArgs;
-pub use error::{ClientError, Result};
+pub use error::{ClientError, Result, TlsFault};
 pub use payload::{ImageFormat, PayloadGenerator, example_spec};
 pub use session::{SampleSender, SessionEvent, SessionHandle};
 pub use validate::{validate_chunk, validate_spec};

@@ -366,6 +366,7 @@ pub struct RunOutcome {
 /// when it is a terminal.
 pub async fn execute(conn: &PolicyConnection, cmd: &LoadCommand) -> anyhow::Result<RunOutcome> {
     cmd.validate().map_err(|e| anyhow::anyhow!("{}", e.to_string().trim_end()))?;
+    check_output_paths(cmd.common())?;
     let spec = conn.spec().await.context("GetSpec failed")?;
     let common = cmd.common();
     let progress = Progress::start(!common.quiet && std::io::stderr().is_terminal());
@@ -410,6 +411,7 @@ pub async fn execute(conn: &PolicyConnection, cmd: &LoadCommand) -> anyhow::Resu
 /// Runs `inproc` (no server); writes `--csv` / `--plot` files like [`execute`].
 #[cfg(feature = "inproc")]
 pub fn execute_inproc(args: &InprocArgs) -> anyhow::Result<RunOutcome> {
+    check_output_paths(&args.common)?;
     let (model, hash, levels, warmup) = inproc::run_inproc(args)?;
     finish("inproc", "in-process", &model, &hash, levels, warmup, &args.common)
 }
@@ -448,6 +450,17 @@ fn finish(
     };
     write_files(&report, common)?;
     Ok(RunOutcome { report, exit_code })
+}
+
+/// `--csv` and `--plot` must be writable before the load starts, not found
+/// unwritable after it.
+fn check_output_paths(common: &CommonArgs) -> anyhow::Result<()> {
+    for (flag, path) in [("--csv", &common.csv), ("--plot", &common.plot)] {
+        if let Some(path) = path {
+            crate::paths::check_writable(flag, path)?;
+        }
+    }
+    Ok(())
 }
 
 fn write_files(report: &Report, common: &CommonArgs) -> anyhow::Result<()> {
