@@ -163,7 +163,60 @@ async fn a_killed_server_makes_the_hand_hold_and_the_executor_reconnects() {
     assert!(s.sessions >= 2, "the executor did not reconnect: {s:#?}");
     assert!(s.stall_fraction > 0.1, "the hand should have held during the outage: {s:#?}");
     assert!(s.chunks_executed >= 3, "{s:#?}");
+    // The outage (1.2 s down, plus the reconnect) counts as missed control
+    // steps of 68.75 ms, for the summary and --fail-on-miss.
+    assert!(s.outage_steps >= 15, "{s:#?}");
+    assert!(s.missed() >= s.outage_steps, "{s:#?}");
+    assert!(s.link_error.is_some(), "{s:#?}");
+    assert_eq!(s.failure(), None, "a healed outage is not a failure: {s:#?}");
     server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn async_chunks_commit_k_exec_steps_on_a_fast_server() {
+    // The next chunk is asked for 4 steps early but takes over only after
+    // the current one ran its 12 steps: as many chunks as sync, not more.
+    let server = start_server(server_options("tiny", workers())).await;
+    wait_serving(&server).await;
+    let (s, _) = join(spawn_rollout(config(&url(&server), Mode::Async, 4.0))).await;
+    server.stop().await.unwrap();
+    assert_eq!(s.interventions.collision_cut, 0, "a cut chunk is shorter by design: {s:#?}");
+    let e = s.executed_steps;
+    assert!(e.chunks >= 3, "{s:#?}");
+    assert_eq!((e.min, e.max), (12, 12), "every chunk executes K_exec steps: {s:#?}");
+    // 4 s of 68.75 ms steps is 58 steps: at most 5 chunks of 12.
+    assert!(s.chunks_executed <= 6, "{s:#?}");
+    assert_eq!(s.deadline_misses, 0, "{s:#?}");
+    assert!(s.delay_steps.max <= 1.0, "a fast server's chunks arrive within a step: {s:#?}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_never_reachable_fails_the_run_and_bad_settings_stop_it_before_the_hand_moves() {
+    // Nothing listens on port 1: the hand holds for the whole run, which fails.
+    let (s, _) = join(spawn_rollout(config("http://127.0.0.1:1", Mode::Async, 1.0))).await;
+    assert_eq!((s.chunks_received, s.sessions, s.stopped_because.as_deref()), (0, 0, None), "{s:#?}");
+    let why = s.failure().unwrap_or_default();
+    assert!(why.contains("no chunk received") && why.contains("cannot connect to http://127.0.0.1:1"), "{why}");
+
+    // A URL without a scheme and an unwritable recording: refused before the
+    // tare, so the driver is never commanded.
+    let dir = tempfile::tempdir().unwrap();
+    let cases = [
+        (config("127.0.0.1:50051", Mode::Async, 1.0), "missing scheme; expected http://host:port"),
+        (RunConfig { record: Some(dir.path().join("absent/rollout.mcap")), ..config("http://127.0.0.1:1", Mode::Async, 1.0) }, "--record"),
+    ];
+    for (cfg, wanted) in cases {
+        let hand = SimHand::new(SimConfig::default()).expect("simulated hand");
+        let camera: Box<dyn Camera> = Box::new(hand.camera(CameraView::top()));
+        let log = CommandLog::default();
+        let driver: Box<dyn HandDriver> = Box::new(LoggingHand { inner: hand, log: log.clone() });
+        let err = match control::run(cfg, driver, camera, Arc::new(AtomicBool::new(false)), None) {
+            Err(e) => e.to_string(),
+            Ok(s) => panic!("{wanted}: the run started: {s:#?}"),
+        };
+        assert!(err.contains(wanted), "{err}");
+        assert!(log.lock().unwrap().is_empty(), "{wanted}: the hand was commanded");
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

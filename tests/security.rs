@@ -277,6 +277,60 @@ fn assert_tls(err: &ClientError, fault: TlsFault, words: &[&str]) {
     }
 }
 
+/// Runs the executor on the simulated hand against `server` for `seconds`.
+async fn rollout(server: &str, connect: ConnectOptions, seconds: f64) -> tacsushi_executor::control::RunSummary {
+    use tacsushi_executor::control::{self, RunConfig};
+    use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
+    let config = RunConfig {
+        server: server.to_owned(),
+        connect,
+        duration: Duration::from_secs_f64(seconds),
+        backoff_min: Duration::from_millis(50),
+        backoff_max: Duration::from_millis(200),
+        ..RunConfig::default()
+    };
+    tokio::task::spawn_blocking(move || {
+        let hand = SimHand::new(SimConfig::default()).unwrap();
+        let camera = Box::new(hand.camera(CameraView::top()));
+        let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+        control::run(config, Box::new(hand), camera, stop, None).unwrap_or_else(|e| panic!("{e}"))
+    })
+    .await
+    .unwrap()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_executor_stops_at_once_on_credentials_and_tls_it_cannot_use() {
+    // Each of these used to hold and reconnect for the whole run, then exit 0.
+    let pki = pki();
+    let tls_options = TlsOptions::from_pem(pki.server_cert.as_str(), pki.server_key.as_str(), Some(pki.ca.as_bytes().to_vec())).unwrap();
+    let server = start_secured(SecurityOptions { tls: Some(tls_options), ..token_security() }).await;
+    let https = https(&server);
+    let identity = Some((pki.client_cert.as_str(), pki.client_key.as_str()));
+    ready(&https, ConnectOptions { token: Some(TOKEN.into()), ..tls(&pki.ca, identity, None) }).await;
+    let cases = [
+        ("no token", tls(&pki.ca, identity, None), &["UNAUTHENTICATED", "--token-file"][..]),
+        ("wrong token", ConnectOptions { token: Some("guess".into()), ..tls(&pki.ca, identity, None) }, &["UNAUTHENTICATED"][..]),
+        ("untrusted server", ConnectOptions { token: Some(TOKEN.into()), ..tls(&pki.rogue_ca, identity, None) }, &["--tls-ca"][..]),
+        ("no client certificate", ConnectOptions { token: Some(TOKEN.into()), ..tls(&pki.ca, None, None) }, &["--tls-cert"][..]),
+    ];
+    for (what, connect, words) in cases {
+        let s = rollout(&https, connect, 20.0).await;
+        let why = s.stopped_because.clone().unwrap_or_default();
+        for w in words {
+            assert!(why.contains(w), "{what}: {why:?} should contain {w:?}");
+        }
+        // At once (a missing client certificate whose alert got lost is
+        // only likely, so it stops after 3 such connections in a row).
+        assert!(s.duration_s < 5.0, "{what}: {s:#?}");
+        assert_eq!((s.chunks_received, s.sessions), (0, 0), "{what}");
+        assert!(s.failure().is_some(), "{what}");
+    }
+    let s = rollout(&https, ConnectOptions { token: Some(TOKEN.into()), ..tls(&pki.ca, identity, None) }, 1.5).await;
+    assert!(s.chunks_executed >= 1 && s.failure().is_none(), "{s:#?}");
+    server.stop().await.unwrap();
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tls_and_token_together() {
     let pki = pki();

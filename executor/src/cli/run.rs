@@ -18,11 +18,14 @@ Example:
       --hand sim --mode async --duration 10s --record rollout.mcap
 
 Exit status: 0 the rollout ran to the end (or was interrupted by Ctrl-C); 1 it
-could not start, or stopped early: the summary is still printed and its
-stopped_because says why (server spec not usable by this hand, spec changed on
+could not start (unusable --server URL or TLS files, --record not writable), it
+never received a chunk, or it stopped early: the summary is still printed and its
+stopped_because says why (token or client certificate refused, server
+certificate not trusted, server spec not usable by this hand, spec changed on
 reconnect, the model kept failing with INTERNAL, the server kept breaking the
 session, driver failure, the network thread died); 2 usage error; 4 it ran but
-had deadline misses (a refused sync request counts) and --fail-on-miss was given.";
+had deadline misses (a refused sync request counts) or held through an outage
+(outage_steps), and --fail-on-miss was given.";
 
 /// Which hand to drive.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -173,10 +176,13 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
     } else {
         println!("{}", summary.human());
     }
-    if summary.stopped_because.as_deref().is_some_and(|w| w != "interrupted") {
+    if let Some(why) = summary.failure() {
+        if args.json {
+            eprintln!("tacsushi-executor: {why}");
+        }
         return Ok(1);
     }
-    if args.fail_on_miss && summary.deadline_misses > 0 {
+    if args.fail_on_miss && summary.missed() > 0 {
         return Ok(4);
     }
     Ok(0)

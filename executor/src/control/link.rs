@@ -2,6 +2,14 @@
 //! the policy server, forwards samples and chunk requests from the servo
 //! thread, and hands chunks back. When the server goes away it reports it
 //! (the servo thread holds the hand) and reconnects with backoff.
+//!
+//! What a reconnect cannot cure stops the run at once ([`FromLink::Fatal`]):
+//! a malformed URL, TLS that fails for a known reason (an untrusted or
+//! misnamed server certificate, a refused or missing client certificate, TLS
+//! against plain text), and credentials the server refuses
+//! (UNAUTHENTICATED, PERMISSION_DENIED), at connect, GetSpec or session
+//! open. Everything else (refused connections, timeouts, UNAVAILABLE) is
+//! held through and retried with a jittered, doubling backoff.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -11,7 +19,7 @@ use crossbeam_channel::Sender;
 use tacsushi_client::proto::session_request::Message as Outbound;
 use tacsushi_client::proto::session_response::Message as Inbound;
 use tacsushi_client::proto::{Chunk, ChunkRequest, ModelSpec, SensorSample, SessionOpen, SessionRequest};
-use tacsushi_client::{ConnectOptions, PolicyConnection};
+use tacsushi_client::{ClientError, ConnectOptions, PolicyConnection, TlsFault};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
@@ -176,6 +184,7 @@ pub async fn run(config: LinkConfig, mut from_servo: mpsc::Receiver<ToLink>, to_
     // The first session's spec: every later session must match it.
     let mut first_spec: Option<Arc<ModelSpec>> = None;
     let mut streak = CodeStreak::default();
+    let mut jitter = Jitter::new();
     while !stop.load(Ordering::Relaxed) {
         match session(&config, &mut from_servo, &to_servo, &stop, &mut first_spec).await {
             Outcome::Stopped => return,
@@ -193,11 +202,10 @@ pub async fn run(config: LinkConfig, mut from_servo: mpsc::Receiver<ToLink>, to_
                 if healthy {
                     backoff = config.backoff_min;
                 }
-                if let Some(n) = streak.push(code)
+                if let Some((n, label)) = streak.push(code)
                     && n >= config.max_stream_errors.max(1)
                 {
-                    let code = code.map_or_else(String::new, |c| format!("{c:?}"));
-                    let reason = format!("the server ended {n} sessions in a row with {code}; not retrying: {reason}");
+                    let reason = format!("the server ended {n} sessions in a row with {label}; not retrying: {reason}");
                     let _ = to_servo.send(FromLink::Fatal { reason });
                     return;
                 }
@@ -210,7 +218,9 @@ pub async fn run(config: LinkConfig, mut from_servo: mpsc::Receiver<ToLink>, to_
         }
         // Drop what the servo queued while disconnected: stale samples and requests.
         while from_servo.try_recv().is_ok() {}
-        let deadline = Instant::now() + backoff;
+        // Jittered, so that a fleet does not reconnect in lock-step after a
+        // server restart.
+        let deadline = Instant::now() + jitter.apply(backoff);
         while Instant::now() < deadline && !stop.load(Ordering::Relaxed) {
             tokio::time::sleep(STOP_POLL).await;
         }
@@ -218,22 +228,62 @@ pub async fn run(config: LinkConfig, mut from_servo: mpsc::Receiver<ToLink>, to_
     }
 }
 
-/// Consecutive session ends with the same non-transient code.
+/// Spreads reconnect waits over [backoff / 2, backoff) ("equal jitter"):
+/// never shorter than half the backoff, and different for every executor.
+struct Jitter(crate::sim::rng::SplitMix64);
+
+impl Jitter {
+    /// Seeded from the process's random hash keys (no extra dependency).
+    fn new() -> Self {
+        use std::hash::{BuildHasher, Hasher};
+        let seed = std::collections::hash_map::RandomState::new().build_hasher().finish();
+        Self(crate::sim::rng::SplitMix64::new(seed, 0x6a69_7474_6572))
+    }
+
+    fn apply(&mut self, backoff: Duration) -> Duration {
+        jittered(backoff, self.0.next_f64())
+    }
+}
+
+/// `backoff` scaled by `0.5 + 0.5 * unit`, for `unit` in [0, 1).
+fn jittered(backoff: Duration, unit: f64) -> Duration {
+    backoff.mul_f64(0.5 + 0.5 * unit.clamp(0.0, 1.0))
+}
+
+/// How a session (or a connection attempt) ended, for [`CodeStreak`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum EndCause {
+    /// A gRPC status code.
+    Code(tonic::Code),
+    /// A TLS failure whose cause is not certain (counted, not fatal at once).
+    Tls(TlsFault),
+}
+
+/// Consecutive session ends with the same non-transient cause.
 #[derive(Debug, Default)]
 struct CodeStreak {
-    last: Option<tonic::Code>,
+    last: Option<EndCause>,
     count: u32,
 }
 
 impl CodeStreak {
-    /// Adds one session end; returns the streak length when `code` is
-    /// non-transient, `None` (and a reset) otherwise.
-    fn push(&mut self, code: Option<tonic::Code>) -> Option<u32> {
-        match code.filter(|c| NON_TRANSIENT_CODES.contains(c)) {
+    /// Adds one session end; returns the streak length and the cause's name
+    /// when it is non-transient (a code of [`NON_TRANSIENT_CODES`], or a TLS
+    /// failure), `None` (and a reset) otherwise.
+    fn push(&mut self, cause: Option<EndCause>) -> Option<(u32, String)> {
+        let non_transient = cause.filter(|c| match c {
+            EndCause::Code(code) => NON_TRANSIENT_CODES.contains(code),
+            EndCause::Tls(_) => true,
+        });
+        match non_transient {
             Some(c) => {
                 self.count = if self.last == Some(c) { self.count + 1 } else { 1 };
                 self.last = Some(c);
-                Some(self.count)
+                let label = match c {
+                    EndCause::Code(code) => format!("{code:?}"),
+                    EndCause::Tls(fault) => format!("a TLS failure ({})", fault.problem()),
+                };
+                Some((self.count, label))
             }
             None => {
                 *self = Self::default();
@@ -252,8 +302,9 @@ enum Outcome {
         opened: bool,
         /// The session delivered at least one chunk.
         healthy: bool,
-        /// The gRPC status the stream (or its opening) ended with, if any.
-        code: Option<tonic::Code>,
+        /// The gRPC status the stream (or its opening) ended with, or the
+        /// uncertain TLS failure, if any.
+        code: Option<EndCause>,
     },
 }
 
@@ -277,7 +328,49 @@ async fn bounded<F: std::future::Future>(stop: &AtomicBool, timeout: Duration, w
 }
 
 fn lost(reason: String, code: Option<tonic::Code>) -> Outcome {
-    Outcome::Lost { reason, opened: false, healthy: false, code }
+    Outcome::Lost { reason, opened: false, healthy: false, code: code.map(EndCause::Code) }
+}
+
+/// A failed connect or GetSpec: [`Outcome::Fatal`] when no retry can cure it
+/// ([`ClientError::is_permanent`]), else lost, with its code for the streak.
+fn connect_failed(e: ClientError) -> Outcome {
+    if e.is_permanent() {
+        return Outcome::Fatal(permanent_reason(&e));
+    }
+    let code = match &e {
+        ClientError::Tls { fault, .. } => Some(EndCause::Tls(*fault)),
+        other => other.code().map(EndCause::Code),
+    };
+    Outcome::Lost { reason: e.to_string(), opened: false, healthy: false, code }
+}
+
+/// A status on the session call or its first reply: the refusals no retry
+/// cures are fatal; the rest is lost (and retried).
+fn session_failed(what: &str, status: tonic::Status) -> Outcome {
+    if status.code() == tonic::Code::InvalidArgument {
+        return Outcome::Fatal(format!("server refused the session: {}", status.message()));
+    }
+    let code = status.code();
+    let e = ClientError::from(status);
+    if e.is_permanent() {
+        return Outcome::Fatal(permanent_reason(&e));
+    }
+    lost(format!("{what}: {e}"), Some(code))
+}
+
+/// Why the run stops for a permanent error, with what to pass.
+fn permanent_reason(e: &ClientError) -> String {
+    match e {
+        ClientError::Status { code: tonic::Code::Unauthenticated, message } => format!(
+            "the policy server refused the credentials (UNAUTHENTICATED: {message}); pass its token with --token-file \
+             (or TACSUSHI_TOKEN_FILE / TACSUSHI_TOKEN); not retrying"
+        ),
+        ClientError::Status { code: tonic::Code::PermissionDenied, message } => format!(
+            "the policy server does not allow this client (PERMISSION_DENIED: {message}); check the token and client \
+             certificate it was given; not retrying"
+        ),
+        other => format!("{other}; not retrying"),
+    }
 }
 
 async fn session(
@@ -305,10 +398,9 @@ async fn open(
     first_spec: &mut Option<Arc<ModelSpec>>,
 ) -> Result<(mpsc::Sender<SessionRequest>, InboundStream), Outcome> {
     let t = config.io_timeout;
-    let conn = bounded(stop, t, "connect", PolicyConnection::connect(&config.url, config.options.clone()))
-        .await?
-        .map_err(|e| lost(e.to_string(), None))?;
-    let spec = bounded(stop, t, "GetSpec", conn.spec()).await?.map_err(|e| lost(e.to_string(), None))?;
+    let conn =
+        bounded(stop, t, "connect", PolicyConnection::connect(&config.url, config.options.clone())).await?.map_err(connect_failed)?;
+    let spec = bounded(stop, t, "GetSpec", conn.spec()).await?.map_err(connect_failed)?;
     let map = check_spec(&spec).map_err(Outcome::Fatal)?;
     if let Some(first) = first_spec.as_deref()
         && let Some(diff) = spec_difference(first, &spec)
@@ -323,10 +415,7 @@ async fn open(
     }
     let mut inbound = match bounded(stop, t, "session", conn.raw().session(ReceiverStream::new(rx))).await? {
         Ok(r) => r.into_inner(),
-        Err(status) if status.code() == tonic::Code::InvalidArgument => {
-            return Err(Outcome::Fatal(format!("server refused the session: {}", status.message())));
-        }
-        Err(status) => return Err(lost(format!("session: {status}"), Some(status.code()))),
+        Err(status) => return Err(session_failed("session", status)),
     };
     let ready = match bounded(stop, t, "SessionReady", inbound.message()).await? {
         Ok(Some(r)) => match r.message {
@@ -334,10 +423,7 @@ async fn open(
             other => return Err(lost(format!("expected SessionReady, got {other:?}"), None)),
         },
         Ok(None) => return Err(lost("server closed the session at open".into(), None)),
-        Err(status) if status.code() == tonic::Code::InvalidArgument => {
-            return Err(Outcome::Fatal(format!("server refused the session: {}", status.message())));
-        }
-        Err(status) => return Err(lost(format!("session open: {status}"), Some(status.code()))),
+        Err(status) => return Err(session_failed("session open", status)),
     };
     // The session runs against the spec in SessionReady: it must be the one
     // GetSpec gave (and so the first session's).
@@ -364,7 +450,12 @@ async fn serve(
     mut inbound: InboundStream,
 ) -> Outcome {
     let mut healthy = false;
-    let ended = |reason: String, healthy: bool, code: Option<tonic::Code>| Outcome::Lost { reason, opened: true, healthy, code };
+    let ended = |reason: String, healthy: bool, code: Option<tonic::Code>| Outcome::Lost {
+        reason,
+        opened: true,
+        healthy,
+        code: code.map(EndCause::Code),
+    };
     let mut tick = tokio::time::interval(Duration::from_millis(50));
     loop {
         tokio::select! {
@@ -454,17 +545,70 @@ mod tests {
     fn only_repeated_non_transient_codes_build_a_streak() {
         use tonic::Code;
         let mut s = CodeStreak::default();
-        assert_eq!(s.push(Some(Code::OutOfRange)), Some(1));
-        assert_eq!(s.push(Some(Code::OutOfRange)), Some(2));
-        assert_eq!(s.push(Some(Code::Internal)), Some(1), "a different code starts over");
-        assert_eq!(s.push(Some(Code::Internal)), Some(2));
-        assert_eq!(s.push(Some(Code::Unavailable)), None, "UNAVAILABLE is transient and resets");
-        assert_eq!(s.push(Some(Code::Internal)), Some(1));
-        assert_eq!(s.push(Some(Code::Cancelled)), None);
-        assert_eq!(s.push(None), None);
+        let mut push = |c: Option<Code>| s.push(c.map(EndCause::Code)).map(|(n, _)| n);
+        assert_eq!(push(Some(Code::OutOfRange)), Some(1));
+        assert_eq!(push(Some(Code::OutOfRange)), Some(2));
+        assert_eq!(push(Some(Code::Internal)), Some(1), "a different code starts over");
+        assert_eq!(push(Some(Code::Internal)), Some(2));
+        assert_eq!(push(Some(Code::Unavailable)), None, "UNAVAILABLE is transient and resets");
+        assert_eq!(push(Some(Code::Internal)), Some(1));
+        assert_eq!(push(Some(Code::Cancelled)), None);
+        assert_eq!(push(None), None);
         for code in [Code::InvalidArgument, Code::FailedPrecondition, Code::Unauthenticated, Code::PermissionDenied] {
             let mut s = CodeStreak::default();
-            assert_eq!((s.push(Some(code)), s.push(Some(code))), (Some(1), Some(2)), "{code:?}");
+            let c = Some(EndCause::Code(code));
+            assert_eq!((s.push(c).map(|x| x.0), s.push(c).map(|x| x.0)), (Some(1), Some(2)), "{code:?}");
         }
+        // An uncertain TLS failure (a connection closed after its handshake) counts too.
+        let mut s = CodeStreak::default();
+        let tls = Some(EndCause::Tls(TlsFault::ClosedAfterHandshake { client_certificate: false }));
+        assert_eq!(s.push(tls).map(|x| x.0), Some(1));
+        let (n, label) = s.push(tls).unwrap();
+        assert!(n == 2 && label.contains("TLS"), "{label}");
+    }
+
+    #[test]
+    fn permanent_connect_failures_are_fatal_with_the_fix_and_transient_ones_are_retried() {
+        let fatal = |e: ClientError| match connect_failed(e) {
+            Outcome::Fatal(reason) => reason,
+            _ => panic!("not fatal"),
+        };
+        let why = fatal(tonic::Status::unauthenticated("missing `authorization`").into());
+        assert!(why.contains("UNAUTHENTICATED") && why.contains("--token-file"), "{why}");
+        let why = fatal(tonic::Status::permission_denied("no").into());
+        assert!(why.contains("PERMISSION_DENIED"), "{why}");
+        let why = fatal(ClientError::InvalidUrl { url: "127.0.0.1:1".into(), reason: "missing scheme; expected http://host:port".into() });
+        assert!(why.contains("missing scheme"), "{why}");
+        let why = fatal(ClientError::Tls { url: "https://x:1".into(), fault: TlsFault::UntrustedServerCertificate, detail: "d".into() });
+        assert!(why.contains("--tls-ca"), "{why}");
+        for e in [
+            ClientError::from(tonic::Status::unavailable("warming up")),
+            ClientError::Connect { url: "http://x:1".into(), source: "refused".into() },
+            ClientError::Tls {
+                url: "https://x:1".into(),
+                fault: TlsFault::ClosedAfterHandshake { client_certificate: false },
+                detail: "d".into(),
+            },
+        ] {
+            assert!(matches!(connect_failed(e), Outcome::Lost { .. }));
+        }
+        let session = session_failed("session", tonic::Status::unauthenticated("wrong token"));
+        assert!(matches!(session, Outcome::Fatal(why) if why.contains("UNAUTHENTICATED")));
+        assert!(matches!(session_failed("session", tonic::Status::unavailable("x")), Outcome::Lost { .. }));
+    }
+
+    #[test]
+    fn reconnect_waits_are_jittered_between_half_and_all_of_the_backoff() {
+        let b = Duration::from_millis(800);
+        assert_eq!(jittered(b, 0.0), Duration::from_millis(400));
+        assert_eq!(jittered(b, 0.5), Duration::from_millis(600));
+        let mut j = Jitter::new();
+        let waits: Vec<Duration> = (0..64).map(|_| j.apply(b)).collect();
+        assert!(waits.iter().all(|w| *w >= b / 2 && *w < b), "{waits:?}");
+        let (lo, hi) = (waits.iter().min().unwrap(), waits.iter().max().unwrap());
+        assert!(*hi - *lo > Duration::from_millis(200), "spread over the range: {lo:?}..{hi:?}");
+        // Two executors do not share a sequence.
+        let (mut a, mut c) = (Jitter::new(), Jitter::new());
+        assert_ne!((0..4).map(|_| a.apply(b)).collect::<Vec<_>>(), (0..4).map(|_| c.apply(b)).collect::<Vec<_>>());
     }
 }

@@ -9,10 +9,13 @@
 //!
 //! Two modes, as in the paper and its real-time successors:
 //! - `sync`: stop, observe, request, wait (holding), execute `K_exec` steps;
-//! - `async`: request the next chunk while the current one still runs; when
-//!   it arrives, skip the steps that elapsed since its observation (counted
-//!   in servo ticks, never by comparing clocks) and blend into it; a chunk
-//!   that arrives after its executable steps is dropped and counted.
+//! - `async`: request the next chunk `prefetch_steps` before the current one
+//!   runs out; it takes over when the current plan has executed its `K_exec`
+//!   steps (at once if the guard cut the plan short, or the plan already ran
+//!   out), skipping the steps that elapsed since its observation (counted in
+//!   servo ticks, never by comparing clocks), runs its next `K_exec` steps
+//!   and blends into them; a chunk that arrives after `K_exec` of its steps
+//!   have passed is dropped and counted.
 
 pub mod link;
 pub mod plan;
@@ -27,7 +30,7 @@ use std::time::Duration;
 
 pub use plan::{Plan, PlanTarget};
 pub use servo::RunError;
-pub use summary::{Percentiles, RunSummary};
+pub use summary::{Percentiles, RunSummary, StepCounts};
 
 use crate::driver::{Camera, HandDriver};
 use tacsushi_client::ConnectOptions;

@@ -57,6 +57,17 @@ impl Plan {
         self.anchor_tick as f64 + (step as f64 + 1.0) * self.ticks_per_step
     }
 
+    /// The first chunk step this plan executes (the steps skipped before it).
+    pub fn first_step(&self) -> usize {
+        self.first_step
+    }
+
+    /// How many of the plan's steps are due at or before `tick` (reached):
+    /// what the plan executed if it is replaced at `tick`.
+    pub fn steps_reached(&self, tick: u64) -> usize {
+        (self.first_step..self.end_step()).take_while(|&step| self.due_tick(step) <= tick as f64).count()
+    }
+
     /// One past the last chunk step this plan executes.
     pub fn end_step(&self) -> usize {
         self.first_step + self.targets.len()
@@ -129,6 +140,15 @@ mod tests {
             other => panic!("{other:?}"),
         }
         assert_eq!(plan.end_step(), 4);
+    }
+
+    #[test]
+    fn steps_reached_counts_due_steps() {
+        // Steps 2, 3, 4 of a chunk anchored at 0, 10 ticks per step: due at 30, 40, 50.
+        let plan = Plan::new(0, 10.0, 2, vec![v(1.0), v(2.0), v(3.0)], v(0.0), 25);
+        assert_eq!((plan.steps_reached(29), plan.steps_reached(30), plan.steps_reached(49)), (0, 1, 2));
+        assert_eq!((plan.steps_reached(50), plan.steps_reached(500)), (3, 3));
+        assert_eq!(plan.first_step(), 2);
     }
 
     #[test]

@@ -12,7 +12,7 @@ use tokio::sync::mpsc;
 use super::link::{self, FromLink, LinkConfig, ToLink};
 use super::plan::{Plan, PlanTarget};
 use super::recording::{Record, RecordingHandle};
-use super::summary::{InterventionSummary, Percentiles, RunSummary};
+use super::summary::{InterventionSummary, Percentiles, RunSummary, StepCounts};
 use super::{Mode, Progress, RunConfig};
 use crate::driver::{Camera, DriverError, HandDriver, SensorReading, Tare, TareConfig, TareError};
 use crate::guard::{CommandDecision, CommandFilter, Guard, GuardConfig, Intervention, InterventionKind, Rejection};
@@ -54,6 +54,13 @@ struct Outstanding {
     miss_counted: bool,
 }
 
+/// A chunk that arrived while the current plan still runs (async): it takes
+/// over at the plan's end, so each chunk commits its `K_exec` steps.
+struct Pending {
+    chunk: Chunk,
+    record: ChunkRecord,
+}
+
 /// Per-connection facts from the spec.
 struct Link {
     spec: Arc<ModelSpec>,
@@ -74,6 +81,11 @@ struct Loop {
     period: Duration,
     link: Option<Link>,
     plan: Option<Plan>,
+    /// The guard cut the current plan short (a colliding step): the next
+    /// chunk takes over as soon as it arrives.
+    plan_cut: bool,
+    /// Async: the next chunk, waiting for the current plan to end.
+    pending: Option<Pending>,
     outstanding: Option<Outstanding>,
     /// After an unusable answer, the next request waits until this tick (one
     /// step), so a server that keeps failing is not asked on every tick.
@@ -121,6 +133,13 @@ struct Stats {
     chunks_too_old: u64,
     servo_overruns: u64,
     driver_retries: u64,
+    /// Servo ticks of the outage in progress (a session had been open).
+    outage_ticks: u64,
+    outage_steps: u64,
+    /// Chunk steps each finished plan executed.
+    executed_steps: Vec<u64>,
+    /// Why the last session was lost or could not be opened.
+    link_error: Option<String>,
 }
 
 /// The name of a `MessageError.code` number (for the summary and the
@@ -143,6 +162,13 @@ pub(super) fn run(
         return Err(RunError::Config(format!("servo rate {} Hz must be in (0, 2000]", config.servo_hz)));
     }
     let period = Duration::from_secs_f64(1.0 / config.servo_hz);
+    // What will not work anyway is refused before the hand is touched: a
+    // server URL or TLS options the client cannot use, a recording file that
+    // cannot be written.
+    tacsushi_client::check_target(&config.server, &config.connect).map_err(|e| RunError::Config(e.to_string()))?;
+    if let Some(path) = &config.record {
+        tacsushi_client::paths::check_writable("--record", path).map_err(|e| RunError::Config(e.to_string()))?;
+    }
     let filter = CommandFilter::new(config.max_rate_rad_s, config.collision_margin_m, actuator_limits())?;
     // Tare with the hand open and free, before anything moves.
     let tare_config = TareConfig { samples: config.tare_samples.max(1), interval: period, ..TareConfig::default() };
@@ -191,6 +217,8 @@ pub(super) fn run(
         period,
         link: None,
         plan: None,
+        plan_cut: false,
+        pending: None,
         outstanding: None,
         retry_tick: 0,
         last_sample_tick: None,
@@ -215,6 +243,13 @@ pub(super) fn run(
         let t = lp.since_start();
         lp.record.send(Record::Event(t, "stopped".into(), reason.clone()));
         lp.stopped_because = Some(reason);
+    }
+    lp.close_outage();
+    // A plan the end of the run cut short says nothing about commitment.
+    if let Some(plan) = &lp.plan
+        && matches!(plan.target_at(lp.stats.ticks), PlanTarget::Exhausted(_))
+    {
+        lp.stats.executed_steps.push(plan.end_step().saturating_sub(plan.first_step()) as u64);
     }
     // Whatever happened, the hand holds its last safe target.
     let hold = lp.command;
@@ -252,6 +287,9 @@ pub(super) fn run(
         driver_retries: stats.driver_retries,
         request_timeouts: stats.request_timeouts,
         deadline_misses: stats.deadline_misses,
+        outage_steps: stats.outage_steps,
+        executed_steps: StepCounts::of(&stats.executed_steps),
+        link_error: stats.link_error,
         longest_miss_streak: stats.longest_miss_streak,
         stall_fraction: if stats.ticks == 0 { 0.0 } else { stats.stall_ticks as f64 / stats.ticks as f64 },
         latency_ms: Percentiles::of(&stats.latency_ms),
@@ -363,6 +401,10 @@ impl Loop {
                 }
             }
         }
+        if self.link.is_none() && self.first_spec.is_some() {
+            self.stats.outage_ticks += 1;
+        }
+        self.maybe_switch(tick);
         self.maybe_request(tick)?;
         match self.step_command(tick) {
             Ok(()) => {
@@ -372,6 +414,45 @@ impl Loop {
             Err(RunError::Driver(e)) => self.driver_failed(e),
             Err(e) => Err(e),
         }
+    }
+
+    /// Ends the outage in progress, if any: its held ticks count as control
+    /// steps (rounded up, so any outage counts) in `outage_steps`.
+    fn close_outage(&mut self) {
+        let ticks = std::mem::take(&mut self.stats.outage_ticks);
+        if ticks == 0 {
+            return;
+        }
+        // One spec per run (a changed one stops it), so one step period.
+        let ticks_per_step = self.first_spec.as_ref().map_or(1.0, |s| s.step_period_s * self.config.servo_hz).max(1e-9);
+        self.stats.outage_steps += (ticks as f64 / ticks_per_step).ceil() as u64;
+    }
+
+    /// Counts the steps the current plan executed by `tick`, before it is
+    /// replaced or dropped.
+    fn finish_plan(&mut self, tick: u64) {
+        if let Some(plan) = self.plan.take() {
+            self.stats.executed_steps.push(plan.steps_reached(tick) as u64);
+        }
+        self.plan_cut = false;
+    }
+
+    /// Async: the pending chunk takes over when the current plan has run its
+    /// steps (step `K_exec` of its chunk, counted on the tick timeline), at
+    /// once when there is no plan, it was cut by the guard, or it already ran
+    /// out (the hand holds, so waiting gains nothing).
+    fn maybe_switch(&mut self, tick: u64) {
+        if self.pending.is_none() || self.plan_running(tick) {
+            return;
+        }
+        if let Some(pending) = self.pending.take() {
+            self.adopt(tick, pending);
+        }
+    }
+
+    /// The current plan still has steps to run and was not cut by the guard.
+    fn plan_running(&self, tick: u64) -> bool {
+        !self.plan_cut && self.plan.as_ref().is_some_and(|p| matches!(p.target_at(tick), PlanTarget::Active { .. }))
     }
 
     /// Counts one deadline miss for the outstanding request, once.
@@ -419,16 +500,20 @@ impl Loop {
                     }
                 }
                 self.stats.sessions += 1;
+                self.close_outage();
+                self.pending = None;
                 self.record.send(Record::Event(t, "connected".into(), format!("session {session_id}, model {}", spec.model_hash)));
                 self.link = Some(Link { spec, guard, ticks_per_step, exec_steps });
                 self.outstanding = None;
             }
             FromLink::Disconnected { reason } => {
                 self.stats.disconnects += 1;
-                self.record.send(Record::Event(t, "disconnected".into(), reason));
+                self.record.send(Record::Event(t, "disconnected".into(), reason.clone()));
+                self.stats.link_error = Some(reason);
                 // Hold where we are: no plan survives the loss of its server.
                 self.link = None;
-                self.plan = None;
+                self.finish_plan(tick);
+                self.pending = None;
                 self.outstanding = None;
             }
             FromLink::Fatal { reason } => {
@@ -470,7 +555,8 @@ impl Loop {
     /// A chunk for the outstanding request. Checked in this order, so that a
     /// malformed chunk is never counted or scheduled by its own claims: the
     /// shape against the spec (horizon, action_dim, length); in sync mode its
-    /// age; the steps already elapsed (async); then the guard.
+    /// age. Then it is adopted ([`Self::adopt`]), in async mode only once the
+    /// current plan has run its steps ([`Self::maybe_switch`]).
     fn on_chunk(&mut self, tick: u64, chunk: Chunk, received: Instant) {
         let t = self.since_start();
         let Some(out) = self.outstanding.take_if(|o| o.tick == chunk.step_index) else {
@@ -488,15 +574,14 @@ impl Loop {
         // The spec's shape, never the chunk's own declaration.
         let horizon = link.spec.horizon as usize;
         let dim = link.spec.action_dim as usize;
-        let exec_end = link.exec_steps.min(horizon);
         let valid = validate_chunk(&link.spec, &chunk).is_ok();
-        // Steps that elapsed since the observation: skipped in async; in sync
-        // the hand waited, so the chunk starts now from step 0.
-        let (anchor, skip) = match self.config.mode {
-            Mode::Sync => (tick, 0),
-            Mode::Async => (chunk.step_index, Plan::elapsed_steps(chunk.step_index, tick, link.ticks_per_step)),
+        // Steps that elapsed since the observation when it arrived (async;
+        // in sync the hand waited, so the chunk starts from step 0).
+        let arrival_skip = match self.config.mode {
+            Mode::Sync => 0,
+            Mode::Async => Plan::elapsed_steps(chunk.step_index, tick, link.ticks_per_step),
         };
-        let mut record = ChunkRecord {
+        let record = ChunkRecord {
             step_index: chunk.step_index,
             received_step: tick,
             latency_us: latency.as_micros() as u64,
@@ -505,11 +590,10 @@ impl Loop {
             action_dim: chunk.action_dim,
             targets: chunk.targets.clone(),
             accepted: false,
-            skipped_steps: skip as u32,
+            skipped_steps: arrival_skip as u32,
         };
-        let retry = tick + link.ticks_per_step.ceil() as u64;
         if !valid {
-            self.retry_tick = retry;
+            self.retry_tick = tick + link.ticks_per_step.ceil() as u64;
             self.stats.interventions.rejected_chunk += 1;
             let rejection =
                 Rejection::WrongShape { len: chunk.targets.len(), horizon: chunk.horizon as usize, max_horizon: horizon, action_dim: dim };
@@ -535,18 +619,48 @@ impl Loop {
             }
             return;
         }
-        self.stats.delay_steps.push(skip as f64);
-        if skip >= exec_end {
+        self.stats.delay_steps.push(arrival_skip as f64);
+        let pending = Pending { chunk, record };
+        // Prefetching hides the latency; it must not shorten the current
+        // chunk's commitment: the new one waits for the plan's end.
+        if self.config.mode == Mode::Async && self.plan_running(tick) {
+            self.pending = Some(pending);
+            return;
+        }
+        self.adopt(tick, pending);
+    }
+
+    /// Makes `pending` the plan from `tick`: skips the chunk steps already
+    /// due (async: counted in ticks from its observation), guards the next
+    /// `K_exec` of them (fewer when the horizon ends first) and blends into
+    /// them from the current command. A chunk with no committed step left
+    /// (`K_exec` steps elapsed) is dropped as late.
+    fn adopt(&mut self, tick: u64, pending: Pending) {
+        let Pending { chunk, mut record } = pending;
+        let t = self.since_start();
+        let Some(link) = self.link.as_ref() else { return };
+        let horizon = link.spec.horizon as usize;
+        let dim = link.spec.action_dim as usize;
+        let exec = link.exec_steps.min(horizon);
+        let retry = tick + link.ticks_per_step.ceil() as u64;
+        let (anchor, skip) = match self.config.mode {
+            Mode::Sync => (tick, 0),
+            Mode::Async => (chunk.step_index, Plan::elapsed_steps(chunk.step_index, tick, link.ticks_per_step)),
+        };
+        record.skipped_steps = skip as u32;
+        if skip >= exec {
             self.retry_tick = 0;
             self.stats.chunks_dropped_late += 1;
             self.record.send(Record::Chunk(t, record));
             self.record.send(Record::Event(t, "dropped_late".into(), format!("step {}: {skip} steps elapsed", chunk.step_index)));
             return;
         }
+        let end = (skip + exec).min(horizon);
         let measured = self.reading.as_ref().map(|r| joints_to_actuators(&r.joints)).unwrap_or(self.command);
+        let ticks_per_step = link.ticks_per_step;
         let Some(link) = self.link.as_mut() else { return };
-        let guarded = match chunk.targets.get(skip * dim..exec_end * dim) {
-            Some(rows) => link.guard.filter_chunk(rows, exec_end - skip, &measured, Some(&self.command)),
+        let guarded = match chunk.targets.get(skip * dim..end * dim) {
+            Some(rows) => link.guard.filter_chunk(rows, end - skip, &measured, Some(&self.command)),
             None => Err(Rejection::WrongShape { len: chunk.targets.len(), horizon, max_horizon: horizon, action_dim: dim }),
         };
         match guarded {
@@ -569,13 +683,14 @@ impl Loop {
                 }
                 record.accepted = !guarded.targets.is_empty();
                 self.record.send(Record::Chunk(t, record));
+                self.finish_plan(tick);
                 if guarded.targets.is_empty() {
                     // Cut at its first step: hold, and ask again after a step.
-                    self.plan = None;
                     self.retry_tick = retry;
                 } else {
                     self.stats.chunks_executed += 1;
-                    self.plan = Some(Plan::new(anchor, link.ticks_per_step, skip, guarded.targets, self.command, tick));
+                    self.plan_cut = guarded.targets.len() < end - skip;
+                    self.plan = Some(Plan::new(anchor, ticks_per_step, skip, guarded.targets, self.command, tick));
                 }
                 self.stats.miss_streak = 0;
             }
@@ -585,6 +700,10 @@ impl Loop {
 
     fn maybe_request(&mut self, tick: u64) -> Result<(), RunError> {
         let Some(link) = self.link.as_ref() else { return Ok(()) };
+        // The next chunk is here already, waiting for the current plan's end.
+        if self.pending.is_some() {
+            return Ok(());
+        }
         if let Some(out) = &self.outstanding {
             if out.sent.elapsed() < self.config.request_timeout {
                 return Ok(());

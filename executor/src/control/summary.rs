@@ -28,6 +28,30 @@ impl Percentiles {
     }
 }
 
+/// Count, mean, smallest and largest of a per-chunk count.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
+pub struct StepCounts {
+    /// Number of chunks summarised.
+    pub chunks: usize,
+    /// Mean; 0 when `chunks` is 0.
+    pub mean: f64,
+    /// Smallest; 0 when `chunks` is 0.
+    pub min: u64,
+    /// Largest; 0 when `chunks` is 0.
+    pub max: u64,
+}
+
+impl StepCounts {
+    /// Summary of `values` (one per chunk).
+    pub fn of(values: &[u64]) -> Self {
+        let (Some(&min), Some(&max)) = (values.iter().min(), values.iter().max()) else {
+            return Self::default();
+        };
+        let mean = values.iter().sum::<u64>() as f64 / values.len() as f64;
+        Self { chunks: values.len(), mean, min, max }
+    }
+}
+
 /// Interventions by kind, over the whole run.
 #[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, Eq)]
 pub struct InterventionSummary {
@@ -97,6 +121,21 @@ pub struct RunSummary {
     pub request_timeouts: u64,
     /// Times the hand ran out of valid targets and held.
     pub deadline_misses: u64,
+    /// Control steps (of the spec's step period) the hand held because the
+    /// session was lost, from the loss until a new session opened, rounded
+    /// up per outage; the wait for the first session at start is not an
+    /// outage. Counted apart from `deadline_misses` (no request was
+    /// outstanding), but `--fail-on-miss` counts both ([`Self::missed`]).
+    pub outage_steps: u64,
+    /// Chunk steps each chunk executed before the next one took over, the
+    /// session was lost, or its plan ended (`K_exec`, 12, when every chunk
+    /// runs its commitment; fewer for a chunk cut by the guard or one that
+    /// arrived so late that its horizon ended first). A plan still running
+    /// when the run ends is left out.
+    pub executed_steps: StepCounts,
+    /// Why the last session was lost or could not be opened (the first
+    /// failure of each outage), if one was.
+    pub link_error: Option<String>,
     /// Longest run of consecutive missed chunks.
     pub longest_miss_streak: u64,
     /// Fraction of ticks spent holding while waiting for a chunk.
@@ -124,6 +163,30 @@ pub struct RunSummary {
 }
 
 impl RunSummary {
+    /// What `--fail-on-miss` counts: deadline misses plus the control steps
+    /// held during outages.
+    pub fn missed(&self) -> u64 {
+        self.deadline_misses + self.outage_steps
+    }
+
+    /// Why the run failed (the CLI exits 1), if it did: it stopped early for
+    /// any reason but Ctrl-C, or it never received a chunk (the server was
+    /// never reachable, or never answered).
+    pub fn failure(&self) -> Option<String> {
+        if let Some(why) = self.stopped_because.as_deref().filter(|w| *w != "interrupted") {
+            return Some(why.to_owned());
+        }
+        if self.chunks_received == 0 {
+            let cause = match &self.link_error {
+                Some(e) => format!("last connection error: {e}"),
+                None if self.sessions == 0 => "no session opened".to_owned(),
+                None => "the server answered no chunk request".to_owned(),
+            };
+            return Some(format!("no chunk received from the policy server in {:.1} s ({cause})", self.duration_s));
+        }
+        None
+    }
+
     /// The human summary printed at the end of `run`.
     pub fn human(&self) -> String {
         let i = &self.interventions;
@@ -132,8 +195,10 @@ impl RunSummary {
              ran {:.1} s, {} ticks; sessions {}, disconnects {}\n\
              chunks: {} requested, {} received, {} executed, {} dropped late, {} stale, {} refused by server, {} timed out\n\
              latency ms: p50 {:.2}  p99 {:.2}  max {:.2}   delay steps p50 {:.0} max {:.0}\n\
-             deadline misses {} (longest streak {}), stall {:.1}% of ticks\n\
-             interventions: clamp {}, rate limit {}, collision cut {}, rejected chunk {}, command held {}\n\
+             deadline misses {} (longest streak {}), outage steps {}, stall {:.1}% of ticks\n\
+             executed steps per chunk: mean {:.1} min {} max {} ({} chunks)\n\
+             interventions: clamp {}, rate limit {} (steps farther than --max-rate allows, shortened), collision cut {}, \
+             rejected chunk {}, command held {}\n\
              servo lateness us: p50 {:.0}  p99 {:.0}  max {:.0}",
             self.mode,
             self.model_id,
@@ -156,7 +221,12 @@ impl RunSummary {
             self.delay_steps.max,
             self.deadline_misses,
             self.longest_miss_streak,
+            self.outage_steps,
             self.stall_fraction * 100.0,
+            self.executed_steps.mean,
+            self.executed_steps.min,
+            self.executed_steps.max,
+            self.executed_steps.chunks,
             i.clamp,
             i.rate_limit,
             i.collision_cut,
@@ -182,6 +252,8 @@ impl RunSummary {
         }
         if let Some(why) = &self.stopped_because {
             s.push_str(&format!("\nstopped early: {why}"));
+        } else if let Some(why) = self.failure() {
+            s.push_str(&format!("\nfailed: {why}"));
         }
         s
     }
@@ -198,5 +270,21 @@ mod tests {
         assert_eq!((p.count, p.p50, p.p99, p.max), (100, 50.0, 99.0, 100.0));
         assert_eq!(Percentiles::of(&[]), Percentiles::default());
         assert_eq!(Percentiles::of(&[3.0]).p99, 3.0);
+    }
+
+    #[test]
+    fn step_counts_and_failures() {
+        assert_eq!(StepCounts::of(&[12, 12, 6]), StepCounts { chunks: 3, mean: 10.0, min: 6, max: 12 });
+        assert_eq!(StepCounts::of(&[]), StepCounts::default());
+        let ok = RunSummary { chunks_received: 3, ..RunSummary::default() };
+        assert_eq!(ok.failure(), None);
+        let interrupted = RunSummary { stopped_because: Some("interrupted".into()), ..ok.clone() };
+        assert_eq!(interrupted.failure(), None);
+        let never = RunSummary { link_error: Some("cannot connect to http://127.0.0.1:1: refused".into()), ..RunSummary::default() };
+        let why = never.failure().unwrap_or_default();
+        assert!(why.starts_with("no chunk received") && why.contains("refused"), "{why}");
+        assert!(never.human().contains("failed: no chunk received"), "{}", never.human());
+        let outage = RunSummary { deadline_misses: 1, outage_steps: 40, ..ok };
+        assert_eq!(outage.missed(), 41);
     }
 }

@@ -29,7 +29,7 @@
 pub mod dynamics;
 pub mod object;
 pub mod render;
-mod rng;
+pub(crate) mod rng;
 pub mod tactile;
 
 #[cfg(test)]
