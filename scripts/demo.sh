@@ -33,6 +33,9 @@ echo
 echo "== executor: simulated hand, async receding horizon, ${TACSUSHI_DEMO_DURATION:-10s}, recording to $ROLLOUT"
 "$BIN/tacsushi-executor" run --server "http://127.0.0.1:$PORT" --instruction "shape the rice ball" \
   --hand sim --mode async --duration "${TACSUSHI_DEMO_DURATION:-10s}" --record "$ROLLOUT"
+echo "== about the interventions above: the tiny reference model has seeded random weights, so it asks"
+echo "   for jumps far beyond the 1 rad/s rate limit; the guard shortens them (counted as 'rate limit')."
+echo "   That is the guard working on a random policy, not a fault; a trained policy needs few."
 echo "== rollout recorded: $ROLLOUT (open it in Foxglove)"
 
 echo

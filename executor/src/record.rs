@@ -137,6 +137,15 @@ pub enum RecordError {
     /// The arguments do not fit (names vs. values, image size vs. bytes).
     #[error("invalid recording input: {0}")]
     Invalid(String),
+    /// The file is not an MCAP file (it does not start with the MCAP magic
+    /// bytes, or is empty).
+    #[error("{path} is not an MCAP file: {reason}")]
+    NotMcap {
+        /// The file.
+        path: PathBuf,
+        /// What was found instead.
+        reason: String,
+    },
     /// The file ends before its summary and footer (e.g. the recording
     /// process was killed); `messages` counts what could be read.
     #[error("recording {path} is incomplete ({reason}); {} messages readable", messages.values().sum::<u64>())]
@@ -576,10 +585,31 @@ pub fn inspect(path: &Path) -> Result<Inspection, RecordError> {
     let mut out = Inspection::default();
     let mut topics: HashMap<u16, String> = HashMap::new();
     let mut past_data_end = false;
+    // Records read, and bytes read since the last one: a file that ends with
+    // nothing after its last complete record was cut between records (a
+    // killed recorder leaves that), not in the middle of one.
+    let mut records = 0u64;
+    let mut read_since_record = 0usize;
     loop {
         let record = match reader.next_event() {
             None => {
                 out.complete = true;
+                break;
+            }
+            Some(Err(err)) if records == 0 => {
+                let reason = match err {
+                    _ if len == 0 => "the file is empty".to_owned(),
+                    mcap::McapError::BadMagic => "it does not start with the MCAP magic bytes".to_owned(),
+                    other => other.to_string(),
+                };
+                return Err(RecordError::NotMcap { path: path.to_owned(), reason });
+            }
+            Some(Err(mcap::McapError::UnexpectedEof)) if read_since_record == 0 => {
+                out.truncation = Some(
+                    "the file ends after its last complete record, without the summary and footer of a finished recording \
+                     (the recorder did not finish it: killed or crashed)"
+                        .to_owned(),
+                );
                 break;
             }
             Some(Err(err)) => {
@@ -588,11 +618,16 @@ pub fn inspect(path: &Path) -> Result<Inspection, RecordError> {
             }
             Some(Ok(LinearReadEvent::ReadRequest(need))) => {
                 let read = read_retrying(&mut file, reader.insert(need))?;
+                read_since_record += read;
                 reader.notify_read(read);
                 continue;
             }
             Some(Ok(LinearReadEvent::Record { data, opcode })) => match mcap::parse_record(opcode, data) {
-                Ok(record) => record,
+                Ok(record) => {
+                    records += 1;
+                    read_since_record = 0;
+                    record
+                }
                 Err(err) => {
                     out.truncation = Some(err.to_string());
                     break;

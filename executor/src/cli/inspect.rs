@@ -17,9 +17,15 @@ pub struct InspectArgs {
 }
 
 /// Exit 0 for a complete file, 1 for a truncated one (readable up to the cut;
-/// `mcap recover` rebuilds its index), 3 when it cannot be read at all.
+/// `mcap recover` rebuilds its index), 3 when it cannot be read at all (not
+/// an MCAP file, unreadable).
 pub fn run(args: &InspectArgs) -> anyhow::Result<u8> {
-    let info = record::inspect(&args.file).with_context(|| format!("cannot read {}", args.file.display()))?;
+    let info = match record::inspect(&args.file) {
+        Ok(info) => info,
+        // Names the file already.
+        Err(e @ record::RecordError::NotMcap { .. }) => return Err(e.into()),
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", args.file.display())),
+    };
     if args.json {
         let obj = serde_json::json!({
             "file": args.file.display().to_string(),
@@ -33,7 +39,7 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<u8> {
     } else {
         println!("{}: {}", args.file.display(), if info.complete { "complete" } else { "truncated" });
         if let Some(why) = &info.truncation {
-            println!("  stopped reading at: {why} (run `mcap recover` to rebuild the index)");
+            println!("  stopped reading: {why}; what was read is below (`mcap recover` rebuilds a complete file)");
         }
         if let Some((a, b)) = info.log_time_range {
             println!("  span {:.3} s", (b.saturating_sub(a)) as f64 / 1e9);

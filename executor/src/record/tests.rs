@@ -235,7 +235,9 @@ fn record_killed_after_flush_keeps_flushed_messages() {
     for file in [&path.0, &copy.0] {
         let inspection = inspect(file).unwrap();
         assert!(!inspection.complete);
-        assert!(inspection.truncation.is_some());
+        // The kill left whole records: the file is not cut inside one.
+        let why = inspection.truncation.clone().unwrap_or_default();
+        assert!(why.contains("ends after its last complete record") && !why.contains("middle"), "{why}");
         assert_eq!(inspection.messages, expected(6));
         assert_eq!(inspection.metadata[RUN_METADATA]["model_id"], "m");
         match read_counts(file) {
@@ -263,8 +265,27 @@ fn record_killed_after_flush_keeps_flushed_messages() {
         std::fs::write(&copy.0, &at_flush[..len]).unwrap();
         let inspection = inspect(&copy.0).unwrap();
         assert!(!inspection.complete);
+        if len != first_flush_len {
+            let why = inspection.truncation.clone().unwrap_or_default();
+            assert!(why.contains("middle of a record"), "cut to {len}: {why}");
+        }
         for (topic, &n) in &inspection.messages {
             assert!((4..=6).contains(&n), "{topic}: {n} after cutting to {len}");
+        }
+    }
+}
+
+#[test]
+fn inspect_refuses_files_that_are_not_mcap() {
+    let path = TempPath::new("not-mcap");
+    for (content, wanted) in [(&b"hello, not mcap\n"[..], "does not start with the MCAP magic"), (&b""[..], "empty")] {
+        std::fs::write(&path.0, content).unwrap();
+        match inspect(&path.0) {
+            Err(e @ RecordError::NotMcap { .. }) => {
+                let msg = e.to_string();
+                assert!(msg.contains("is not an MCAP file") && msg.contains(wanted) && !msg.contains("recover"), "{msg}");
+            }
+            other => panic!("expected NotMcap, got {other:?}"),
         }
     }
 }
