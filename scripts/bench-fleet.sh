@@ -26,7 +26,7 @@ for mb in $BATCHES; do
   start_server "$OUT/server-batch$mb.log" --model-dir "$MODEL" --max-batch "$mb" --metrics-listen off
   echo "== server --max-batch $mb at $SERVER_URL ($MODEL), log $OUT/server-batch$mb.log" >&2
   echo "== concurrency $LEVELS" >&2
-  "$BIN/tacsushi-bench" --server "$SERVER_URL" --wait-ready 120 concurrency --levels "$LEVELS" \
+  "$BIN/tacsushi-bench" --server "$SERVER_URL" --wait-ready 120s concurrency --levels "$LEVELS" \
     --timeout 10s --quiet --json --plot "$OUT/concurrency-batch$mb.svg" > "$OUT/concurrency-batch$mb.json" || true
   echo "== robots $ROBOTS (async, $ROBOT_DURATION each)" >&2
   "$BIN/tacsushi-bench" --server "$SERVER_URL" robot --robots "$ROBOTS" --duration "$ROBOT_DURATION" \

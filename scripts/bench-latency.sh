@@ -26,7 +26,7 @@ for m in "${MODELS[@]}"; do
   need_model "$dir"
   start_server "$OUT/server-$m.log" --model-dir "$dir" --metrics-listen off
   echo "== $m: server at $SERVER_URL" >&2
-  "$BIN/tacsushi-bench" --server "$SERVER_URL" --wait-ready 120 concurrency --levels 1 --floor "$dir" \
+  "$BIN/tacsushi-bench" --server "$SERVER_URL" --wait-ready 120s concurrency --levels 1 --floor "$dir" \
     --quiet --json > "$OUT/predict-$m.json"
   for mode in async sync; do
     echo "== $m: robots $ROBOTS, $mode" >&2

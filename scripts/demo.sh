@@ -25,7 +25,7 @@ SERVER=$!
 trap 'kill -TERM $SERVER 2>/dev/null || true; wait $SERVER 2>/dev/null || true' EXIT
 
 echo "== probing: GetSpec, 20 Predict calls, one Session with 20 chunk requests"
-"$BIN/tacsushi-bench" --server "http://127.0.0.1:$PORT" --wait-ready 30 probe --predicts 20 --chunks 20 "$@"
+"$BIN/tacsushi-bench" --server "http://127.0.0.1:$PORT" --wait-ready 30s probe --predicts 20 --chunks 20 "$@"
 
 ROLLOUT=${TACSUSHI_DEMO_RECORD:-out/rollout.mcap}
 mkdir -p "$(dirname "$ROLLOUT")"

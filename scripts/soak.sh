@@ -24,7 +24,7 @@ start_server "$OUT/server.log" --model-dir "$MODEL" --metrics-listen "127.0.0.1:
 pid=$SERVER_PID
 rss() { awk '/VmRSS/ {print $2}' "/proc/$pid/status"; }
 scrape() { python3 -c 'import sys,urllib.request; print(urllib.request.urlopen(sys.argv[1]).read().decode())' "http://127.0.0.1:$mport/metrics"; }
-"$BIN/tacsushi-bench" --server "$SERVER_URL" --wait-ready 120 probe > /dev/null
+"$BIN/tacsushi-bench" --server "$SERVER_URL" --wait-ready 120s probe > /dev/null
 start_rss=$(rss)
 echo "seconds,rss_kib" > "$OUT/rss.csv"
 echo "0,$start_rss" >> "$OUT/rss.csv"

@@ -521,6 +521,8 @@ fn out_of_range_values_are_usage_errors() {
         &["rate", "--rate", "inf"],
         &["rate", "--rate", "5", "--timeout", "1e20"],
         &["rate", "--rate", "5", "--duration", "inf"],
+        // A duration needs a unit, as on the server and the executor.
+        &["rate", "--rate", "5", "--duration", "10"],
         &["concurrency", "--levels", "0"],
         &["concurrency", "--levels", "1,0"],
         &["concurrency", "--window", "0"],

@@ -68,6 +68,7 @@
 pub mod bench;
 pub mod connect;
 pub mod connect_args;
+pub mod duration;
 pub mod error;
 pub mod paths;
 pub mod payload;

@@ -27,7 +27,7 @@ pub struct InprocArgs {
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
     /// Measured time.
-    #[arg(long, default_value = "10s", value_parser = super::stats::parse_duration, value_name = "DUR")]
+    #[arg(long, default_value = "10s", value_parser = crate::duration::parse_duration, value_name = "DUR")]
     pub duration: Duration,
     #[command(flatten)]
     #[allow(missing_docs)]

@@ -28,13 +28,14 @@ use std::time::{Duration, Instant};
 use anyhow::Context as _;
 use clap::{Args, CommandFactory as _, Parser, Subcommand, ValueEnum};
 
+use crate::duration::{parse_duration, parse_positive_duration};
 use crate::proto::{Image, ModelSpec, Observation, SensorSample};
 use crate::replay::Replay;
 use crate::{ImageFormat, PayloadGenerator, PolicyConnection};
 #[cfg(feature = "inproc")]
 pub use inproc::InprocArgs;
 pub use report::{LevelReport, Report, Threshold};
-use stats::{parse_bounded_f64, parse_duration, parse_positive_duration};
+use stats::parse_bounded_f64;
 
 /// Exit code: no request ended in an error and every `--fail-if` threshold
 /// held. Deadline misses and shed requests are not errors: gate them with

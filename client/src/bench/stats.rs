@@ -283,44 +283,6 @@ impl StageMedians {
     }
 }
 
-/// Parses a duration: `250ms`, `1.5s`, `2m`, `800us`, or a bare number of seconds.
-pub fn parse_duration(s: &str) -> Result<Duration, String> {
-    let s = s.trim();
-    let (num, mult) = if let Some(n) = s.strip_suffix("ms") {
-        (n, 1e-3)
-    } else if let Some(n) = s.strip_suffix("us") {
-        (n, 1e-6)
-    } else if let Some(n) = s.strip_suffix('s') {
-        (n, 1.0)
-    } else if let Some(n) = s.strip_suffix('m') {
-        (n, 60.0)
-    } else {
-        (s, 1.0)
-    };
-    let v: f64 = num.trim().parse().map_err(|_| format!("invalid duration {s:?} (examples: 250ms, 1.5s, 2m)"))?;
-    if !v.is_finite() || v < 0.0 {
-        return Err(format!("invalid duration {s:?}: must be >= 0"));
-    }
-    let d = Duration::try_from_secs_f64(v * mult).map_err(|_| format!("invalid duration {s:?}: too long"))?;
-    if d > MAX_DURATION {
-        return Err(format!("invalid duration {s:?}: at most {} s", MAX_DURATION.as_secs()));
-    }
-    Ok(d)
-}
-
-/// Longest duration [`parse_duration`] accepts: one week (far beyond any
-/// bench run, and small enough that adding it to an `Instant` cannot overflow).
-pub const MAX_DURATION: Duration = Duration::from_secs(7 * 24 * 3600);
-
-/// Like [`parse_duration`], but zero is refused.
-pub fn parse_positive_duration(s: &str) -> Result<Duration, String> {
-    let d = parse_duration(s)?;
-    if d.is_zero() {
-        return Err(format!("invalid duration {s:?}: must be > 0"));
-    }
-    Ok(d)
-}
-
 /// Parses a finite number in `min..=max` (for rates and frequencies).
 pub fn parse_bounded_f64(s: &str, min: f64, max: f64) -> Result<f64, String> {
     let v: f64 = s.trim().parse().map_err(|_| format!("invalid number {s:?}"))?;
@@ -365,19 +327,7 @@ mod tests {
     }
 
     #[test]
-    fn durations_parse() {
-        assert_eq!(parse_duration("250ms").unwrap(), Duration::from_millis(250));
-        assert_eq!(parse_duration("1.5s").unwrap(), Duration::from_millis(1500));
-        assert_eq!(parse_duration("2").unwrap(), Duration::from_secs(2));
-        assert_eq!(parse_duration("1m").unwrap(), Duration::from_secs(60));
-        assert!(parse_duration("x").is_err());
-        // Out of range is an error, not a panic.
-        assert!(parse_duration("1e20").is_err());
-        assert!(parse_duration("inf").is_err());
-        assert!(parse_duration("1e300m").is_err());
-        assert!(parse_duration("8d").is_err());
-        assert!(parse_positive_duration("0s").is_err());
-        assert_eq!(parse_positive_duration("1ms").unwrap(), Duration::from_millis(1));
+    fn bounded_numbers_parse() {
         assert!(parse_bounded_f64("0", 1e-3, 1e6).is_err());
         assert!(parse_bounded_f64("NaN", 1e-3, 1e6).is_err());
         assert!(parse_bounded_f64("1e10", 1e-3, 1e6).is_err());

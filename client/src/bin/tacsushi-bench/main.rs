@@ -10,6 +10,7 @@ use std::process::ExitCode;
 use std::time::Duration;
 
 use clap::{Args, CommandFactory as _, Parser, Subcommand};
+use tacsushi_client::duration::{parse_duration, parse_positive_duration};
 use tacsushi_client::{ClientError, ConnectOptions, PolicyConnection};
 
 /// Exercise a TacSushi policy server over gRPC and report what a robot would see.
@@ -49,26 +50,19 @@ struct ConnArgs {
     #[command(flatten)]
     security: tacsushi_client::ConnectArgs,
 
-    /// Connection timeout in milliseconds.
-    #[arg(long, global = true, default_value_t = 5000, value_name = "MS")]
-    connect_timeout_ms: u64,
+    /// Connection timeout (e.g. `5s`, `500ms`).
+    #[arg(long, global = true, env = "TACSUSHI_CONNECT_TIMEOUT", default_value = "5s", value_name = "DUR", value_parser = parse_positive_duration)]
+    connect_timeout: Duration,
 
-    /// Wait up to this many seconds for the server to come up and finish its
-    /// warm-up (retrying refused connections and UNAVAILABLE) before starting.
-    #[arg(long, global = true, env = "TACSUSHI_WAIT_READY", default_value_t = 0.0, value_name = "SECS", value_parser = parse_wait_ready)]
-    wait_ready: f64,
-}
-
-/// Longest `--wait-ready`: one day.
-const MAX_WAIT_READY_S: f64 = 86_400.0;
-
-fn parse_wait_ready(s: &str) -> Result<f64, String> {
-    tacsushi_client::bench::stats::parse_bounded_f64(s, 0.0, MAX_WAIT_READY_S)
+    /// Wait up to this long (e.g. `30s`) for the server to come up and finish
+    /// its warm-up (retrying refused connections and UNAVAILABLE) before starting.
+    #[arg(long, global = true, env = "TACSUSHI_WAIT_READY", default_value = "0s", value_name = "DUR", value_parser = parse_duration)]
+    wait_ready: Duration,
 }
 
 impl ConnArgs {
     fn options(&self) -> Result<ConnectOptions, ClientError> {
-        self.security.apply(ConnectOptions { connect_timeout: Duration::from_millis(self.connect_timeout_ms), ..ConnectOptions::default() })
+        self.security.apply(ConnectOptions { connect_timeout: self.connect_timeout, ..ConnectOptions::default() })
     }
 }
 
@@ -143,7 +137,7 @@ async fn run(cli: &Cli) -> anyhow::Result<u8> {
 /// Connects and fetches the spec, retrying while the server is starting
 /// (connection refused, or UNAVAILABLE during warm-up) for `--wait-ready`.
 async fn connect_when_ready(args: &ConnArgs) -> Result<PolicyConnection, ClientError> {
-    let wait = Duration::try_from_secs_f64(args.wait_ready.clamp(0.0, MAX_WAIT_READY_S)).unwrap_or(Duration::ZERO);
+    let wait = args.wait_ready;
     let deadline = std::time::Instant::now() + wait;
     loop {
         let attempt = async {

@@ -81,9 +81,9 @@ pub struct ProbeArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
 
-    /// Per-call timeout in milliseconds (Predict and each Session chunk).
-    #[arg(long, default_value_t = 5000, value_name = "MS")]
-    pub timeout_ms: u64,
+    /// Per-call timeout (Predict and each Session chunk), e.g. `5s`.
+    #[arg(long, default_value = "5s", value_name = "DUR", value_parser = tacsushi_client::duration::parse_positive_duration)]
+    pub timeout: Duration,
 
     /// Instruction text [default: one chosen by the seed].
     #[arg(long)]
@@ -220,7 +220,7 @@ pub async fn run(conn: &PolicyConnection, args: &ProbeArgs) -> anyhow::Result<bo
     if let Some(text) = &args.instruction {
         payload = payload.with_instruction(text.clone());
     }
-    let timeout = Duration::from_millis(args.timeout_ms);
+    let timeout = args.timeout;
     let clock = Instant::now();
     let mut errors = Vec::new();
     let mut first_chunk = None;
