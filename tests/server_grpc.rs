@@ -309,6 +309,17 @@ async fn session_refuses_bad_messages_one_by_one_and_goes_on() {
     nan.tactile[7] = f32::NAN;
     s.send(In::Sample(nan)).await;
     expect_error(s.next().await.unwrap(), "sample.tactile[7]", Code::InvalidArgument);
+    // Finite but absurd readings are refused with the sample that carries them
+    // (they used to be kept, and every later chunk request failed naming a
+    // `chunk_request.joint_positions[2]` that does not exist).
+    let mut absurd_joint = payload.sensor_sample(13);
+    absurd_joint.joint_positions[2] = 3e38;
+    s.send(In::Sample(absurd_joint)).await;
+    expect_error(s.next().await.unwrap(), "sample.joint_positions[2]", Code::InvalidArgument);
+    let mut absurd_taxel = payload.sensor_sample(14);
+    absurd_taxel.tactile[100] = 1e30;
+    s.send(In::Sample(absurd_taxel)).await;
+    expect_error(s.next().await.unwrap(), "sample.tactile[99]", Code::InvalidArgument);
     s.send(In::ChunkRequest(payload.chunk_request(9))).await;
     expect_error(s.next().await.unwrap(), "chunk_request.step_index", Code::InvalidArgument);
     let mut no_image = payload.chunk_request(10);

@@ -174,19 +174,8 @@ impl ModelPackage {
                 return Err(InputError::new("instruction", format!("expected {} token ids, got {}", out.tokens.len(), ids.len())));
             }
         }
-        let norm = &self.manifest.normalization;
-        for (i, ((dst, q), (mean, std))) in
-            out.joints.iter_mut().zip(obs.joints).zip(norm.joint_mean.iter().zip(&norm.joint_std)).enumerate()
-        {
-            if !q.is_finite() {
-                return Err(InputError::new(format!("joint_positions[{i}]"), format!("{} ({}) is not finite", q, joints[i])));
-            }
-            *dst = (q - mean) / std;
-            // A finite but absurd reading (a glitching sensor's 1e38) can still
-            // overflow; it is the input's fault, not the model's.
-            if !dst.is_finite() {
-                return Err(InputError::new(format!("joint_positions[{i}]"), format!("{q} ({}) is out of any plausible range", joints[i])));
-            }
+        for (i, (dst, &q)) in out.joints.iter_mut().zip(obs.joints).enumerate() {
+            *dst = self.normalize_joint(i, q)?;
         }
         for (i, cam) in self.cameras.iter().enumerate() {
             cam.process(obs.images[i], &format!("images[{i}]"), &mut out.images[i])?;
@@ -196,6 +185,34 @@ impl ModelPackage {
             return Err(InputError::new("tactile", "values so large that the taxel magnitudes overflow; check the sensor's units"));
         }
         Ok(())
+    }
+
+    /// Checks that every joint reading can be normalised, as
+    /// [`prepare_into`](Self::prepare_into) would: a client that keeps state
+    /// (a session) checks each reading when it arrives, so that an absurd one is
+    /// blamed on the message that carried it. Errors name `joint_positions[i]`;
+    /// the caller checks the length.
+    pub fn check_joints(&self, joints: &[f32]) -> Result<(), InputError> {
+        joints.iter().enumerate().try_for_each(|(i, &q)| self.normalize_joint(i, q).map(drop))
+    }
+
+    /// `(q - mean) / std` for joint `i`, refusing a reading that is not finite
+    /// or that overflows: a finite but absurd reading (a glitching sensor's
+    /// 1e38) is the input's fault, not the model's.
+    fn normalize_joint(&self, i: usize, q: f32) -> Result<f32, InputError> {
+        let norm = &self.manifest.normalization;
+        let name = self.manifest.robot.joint_names.get(i).map_or("?", String::as_str);
+        if !q.is_finite() {
+            return Err(InputError::new(format!("joint_positions[{i}]"), format!("{q} ({name}) is not finite")));
+        }
+        let (Some(mean), Some(std)) = (norm.joint_mean.get(i), norm.joint_std.get(i)) else {
+            return Err(InputError::new(format!("joint_positions[{i}]"), "more values than joints"));
+        };
+        let v = (q - mean) / std;
+        if !v.is_finite() {
+            return Err(InputError::new(format!("joint_positions[{i}]"), format!("{q} ({name}) is out of any plausible range")));
+        }
+        Ok(v)
     }
 
     /// Allocating form of [`prepare_into`](Self::prepare_into).

@@ -1,6 +1,7 @@
 //! Causal tactile features: per-taxel magnitude now, and its peak and mean over
 //! the window of samples at or before now (paper, Method; `models/FORMAT.md`).
 
+use crate::error::InputError;
 use crate::manifest::TactileSection;
 
 /// Computes the tactile feature vector the tactile encoder consumes.
@@ -85,6 +86,27 @@ impl TactileFeatures {
         }
     }
 
+    /// Checks that one raw sample (of [`channels`](Self::channels) finite
+    /// values) cannot make [`compute`](Self::compute) overflow, even when it
+    /// fills the whole window: each taxel's magnitude (a sum of squares), its
+    /// sum over W samples and its scaled value stay finite, with a factor of 2
+    /// to spare for rounding. Errors name `tactile[c]`, the first channel of
+    /// the taxel.
+    pub fn check_sample(&self, sample: &[f32]) -> Result<(), InputError> {
+        let summed = (2 * self.window.max(1)) as f32;
+        let scaled = 2.0 * self.scale.abs();
+        for k in 0..self.taxels.min(sample.len() / self.axes.max(1)) {
+            let m = self.magnitude(sample, k);
+            if !(m * summed).is_finite() || !(m * scaled).is_finite() {
+                return Err(InputError::new(
+                    format!("tactile[{}]", k * self.axes),
+                    format!("taxel {k} reads values so large that its magnitude overflows; check the sensor's units"),
+                ));
+            }
+        }
+        Ok(())
+    }
+
     fn magnitude(&self, sample: &[f32], taxel: usize) -> f32 {
         let start = taxel * self.axes;
         let raw = &sample[start..start + self.axes];
@@ -148,5 +170,36 @@ mod tests {
         let f = features(1, 2, 0.5, None);
         let out = run(&f, &[vec![0.0, 0.0, 2.0], vec![0.0, 0.0, 4.0]]);
         assert_eq!(out, vec![2.0, 2.0, 1.5]);
+    }
+
+    #[test]
+    fn a_sample_that_passes_the_check_never_overflows_a_full_window() {
+        // (scale, raw value on one axis = the magnitude, accepted?)
+        let cases = [
+            (1.0, 1.0, true),
+            (1.0, 1e19, true),
+            // Its square overflows.
+            (1.0, 2e19, false),
+            (1e-3, 1e19, true),
+            // The scaled features overflow, not the magnitude.
+            (1e36, 100.0, true),
+            (1e36, 1000.0, false),
+        ];
+        for (scale, value, ok) in cases {
+            let f = features(2, 8, scale, None);
+            let sample = vec![value, 0.0, 0.0, 1.0, 2.0, 2.0];
+            let checked = f.check_sample(&sample);
+            assert_eq!(checked.is_ok(), ok, "scale {scale}, value {value}: {checked:?}");
+            let out = run(&f, &vec![sample; 8]);
+            if ok {
+                assert!(out.iter().all(|v| v.is_finite()), "scale {scale}, value {value}: {out:?}");
+            } else {
+                assert_eq!(checked.unwrap_err().field, "tactile[0]");
+                assert!(out.iter().any(|v| !v.is_finite()), "refused, yet the window is finite: scale {scale}, value {value}");
+            }
+        }
+        // The taxel at fault is named by its first channel.
+        let f = features(2, 8, 1.0, None);
+        assert_eq!(f.check_sample(&[0.0, 0.0, 0.0, 0.0, 1e30, 0.0]).unwrap_err().field, "tactile[3]");
     }
 }

@@ -184,6 +184,11 @@ fn add_sample(core: &Core, state: &mut State, sample: SensorSample) -> Result<()
     }
     validate::finite_vector("sample.joint_positions", &sample.joint_positions, core.joints(), "one per joint in ModelSpec.joint_names")?;
     validate::finite_vector("sample.tactile", &sample.tactile, core.channels(), "one raw sample, TactileLayout.channels")?;
+    // Finite but absurd values would fail every later chunk request (the
+    // joints until the next sample, tactile for the whole window): refuse them
+    // here, blamed on this sample.
+    core.package.check_joints(&sample.joint_positions).map_err(|e| validate::within("sample", e))?;
+    core.package.tactile().check_sample(&sample.tactile).map_err(|e| validate::within("sample", e))?;
     let window = core.package.tactile().window();
     let slot = if state.history.len() == window { state.history.pop_front() } else { None };
     let mut buf = slot.unwrap_or_default();
