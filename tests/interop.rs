@@ -22,8 +22,13 @@ fn workers() -> WorkerConfig {
 
 /// Runs the Python client against `addr`, with `token` in `TACSUSHI_TOKEN`.
 async fn reflect_call(addr: std::net::SocketAddr, token: Option<&str>) -> Output {
+    python_script("reflect_call.py", addr, token).await
+}
+
+/// Runs `tests/interop/SCRIPT HOST:PORT` with the venv's Python (bounded: 60 s).
+async fn python_script(script: &str, addr: std::net::SocketAddr, token: Option<&str>) -> Output {
     let mut command = std::process::Command::new(python());
-    command.arg(workspace().join("tests/interop/reflect_call.py")).arg(addr.to_string()).env_remove("TACSUSHI_TOKEN");
+    command.arg(workspace().join("tests/interop").join(script)).arg(addr.to_string()).env_remove("TACSUSHI_TOKEN");
     if let Some(token) = token {
         command.env("TACSUSHI_TOKEN", token);
     }
@@ -97,5 +102,29 @@ async fn the_token_guards_v1alpha_reflection_as_well() {
 
     let allowed = reflect_call(server.addr, Some(TOKEN)).await;
     assert!(allowed.status.success(), "with the token: {}", String::from_utf8_lossy(&allowed.stderr));
+    server.stop().await.unwrap();
+}
+
+/// A stock grpcio client (default limits) gets the server's INVALID_ARGUMENT
+/// for names of a megabyte, not RESOURCE_EXHAUSTED: the status message echoes
+/// a cut of them and stays under 4 KiB.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn python_grpcio_gets_invalid_argument_with_a_short_message_for_huge_names() {
+    let server = start_server(server_options("tiny", workers())).await;
+    wait_serving(&server).await;
+    let output = python_script("long_echo.py", server.addr, None).await;
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "long_echo.py failed ({}):\n{stderr}", output.status);
+    let out: Value = serde_json::from_slice(&output.stdout).unwrap_or_else(|e| panic!("not JSON ({e}): {stderr}"));
+    for (case, field) in
+        [("predict_unknown_camera", "observation.images[0].camera: unknown camera"), ("session_actuator_names", "open.actuator_names")]
+    {
+        let got = &out[case];
+        assert_eq!(got["code"], "INVALID_ARGUMENT", "{case}: {got}");
+        let bytes = got["details_bytes"].as_u64().expect("details_bytes");
+        assert!(bytes < 4096, "{case}: {bytes} bytes of status message: {got}");
+        let details = got["details"].as_str().expect("details");
+        assert!(details.starts_with(field), "{case}: {details}");
+    }
     server.stop().await.unwrap();
 }

@@ -326,6 +326,17 @@ async fn session_refuses_bad_messages_one_by_one_and_goes_on() {
     no_image.images.clear();
     s.send(In::ChunkRequest(no_image)).await;
     expect_error(s.next().await.unwrap(), "chunk_request.images", Code::InvalidArgument);
+    // A client's megabyte of camera name is echoed cut, in a short message.
+    let mut huge_name = payload.chunk_request(10);
+    huge_name.images[0].camera = "c".repeat(1 << 20);
+    s.send(In::ChunkRequest(huge_name)).await;
+    match s.next().await.unwrap() {
+        Out::Error(e) => {
+            assert_eq!(e.field, "chunk_request.images[0].camera", "{e:?}");
+            assert!(e.message.len() < 4096 && e.message.contains("(1048576 bytes)"), "{} bytes: {:.200}", e.message.len(), e.message);
+        }
+        other => panic!("expected an error, got {other:?}"),
+    }
     s.send(In::Open(session_open(&spec))).await;
     expect_error(s.next().await.unwrap(), "open", Code::FailedPrecondition);
     // Still alive: a good request gets its chunk.

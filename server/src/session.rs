@@ -150,11 +150,13 @@ pub async fn run(
 fn open_session(core: &Core, open: SessionOpen) -> Result<State, Status> {
     let spec_names: Vec<&str> = core.spec.actuators.iter().map(|a| a.name.as_str()).collect();
     if open.actuator_names != spec_names {
-        return Err(Status::invalid_argument(format!(
+        // The client's names are echoed cut (`status::echo_list`): they are
+        // its input, and a status message must stay small.
+        return Err(Status::invalid_argument(status::bounded(format!(
             "open.actuator_names: client order [{}] differs from the model's [{}]; map your actuators to the model's order",
-            open.actuator_names.join(", "),
+            status::echo_list(&open.actuator_names),
             spec_names.join(", ")
-        )));
+        ))));
     }
     // The tokenizer checks emptiness and the byte limit before tokenizing.
     let window = core.package.tactile().window();
@@ -291,5 +293,6 @@ fn count(metrics: &Metrics, message: &Out) {
 }
 
 fn error(step_index: u64, code: Code, field: &str, message: &str) -> Out {
-    Out::Error(MessageError { step_index, code: status::code_number(code), field: field.to_owned(), message: message.to_owned() })
+    let message = status::bounded(message.to_owned());
+    Out::Error(MessageError { step_index, code: status::code_number(code), field: field.to_owned(), message })
 }

@@ -3,9 +3,79 @@
 use tacsushi_model::{InputError, RunError};
 use tonic::{Code, Status};
 
+/// Longest echo of one client-supplied string in a message, in characters.
+pub const ECHO_CHARS: usize = 64;
+
+/// Most client-supplied values one message echoes.
+pub const ECHO_ITEMS: usize = 16;
+
+/// Longest message the server puts in a status (bytes). A status message
+/// travels as the `grpc-message` header, percent-encoded (up to 3 bytes per
+/// byte), and common clients refuse headers over 8 KiB (grpcio's default) or
+/// 16 KiB: 1 KiB keeps every message under 4 KiB on the wire.
+pub const MAX_MESSAGE_BYTES: usize = 1024;
+
+/// A client-supplied string as messages quote it: at most [`ECHO_CHARS`]
+/// characters (then `…` and the full length), control characters escaped.
+pub fn echo(value: &str) -> String {
+    let mut out: String = value.chars().take(ECHO_CHARS).flat_map(Escaped::new).collect();
+    let shown = value.char_indices().nth(ECHO_CHARS).map_or(value.len(), |(i, _)| i);
+    if shown < value.len() {
+        out.push_str(&format!("…({} bytes)", value.len()));
+    }
+    out
+}
+
+/// Client-supplied values as messages list them: the first [`ECHO_ITEMS`],
+/// each through [`echo`], then how many more there were.
+pub fn echo_list(values: &[String]) -> String {
+    let mut out = values.iter().take(ECHO_ITEMS).map(|v| echo(v)).collect::<Vec<_>>().join(", ");
+    if values.len() > ECHO_ITEMS {
+        out.push_str(&format!(", … ({} more)", values.len() - ECHO_ITEMS));
+    }
+    out
+}
+
+/// `message` cut to at most [`MAX_MESSAGE_BYTES`] (on a character boundary):
+/// the backstop behind [`echo`], for every message that can carry client input.
+pub fn bounded(message: String) -> String {
+    const CUT: &str = "… (message truncated)";
+    if message.len() <= MAX_MESSAGE_BYTES {
+        return message;
+    }
+    let mut end = MAX_MESSAGE_BYTES - CUT.len();
+    while !message.is_char_boundary(end) {
+        end -= 1;
+    }
+    format!("{}{CUT}", &message[..end])
+}
+
+/// A character, or its escape when it is a control character (a client's
+/// newline or escape sequence must not reach logs and terminals raw).
+enum Escaped {
+    Plain(Option<char>),
+    Control(std::char::EscapeDebug),
+}
+
+impl Escaped {
+    fn new(c: char) -> Self {
+        if c.is_control() { Escaped::Control(c.escape_debug()) } else { Escaped::Plain(Some(c)) }
+    }
+}
+
+impl Iterator for Escaped {
+    type Item = char;
+    fn next(&mut self) -> Option<char> {
+        match self {
+            Escaped::Plain(c) => c.take(),
+            Escaped::Control(e) => e.next(),
+        }
+    }
+}
+
 /// An input field at fault: INVALID_ARGUMENT with the field path first.
 pub fn invalid(e: &InputError) -> Status {
-    Status::invalid_argument(e.to_string())
+    Status::invalid_argument(bounded(e.to_string()))
 }
 
 /// An inference failure.
@@ -37,7 +107,7 @@ pub fn shutting_down() -> Status {
 /// limit is OUT_OF_RANGE, one that is not valid protobuf INTERNAL): the code
 /// is kept, the message says the session is over.
 pub fn stream_broken(cause: &Status) -> Status {
-    Status::new(cause.code(), format!("session ended: a message could not be read ({}); open a new session", cause.message()))
+    Status::new(cause.code(), bounded(format!("session ended: a message could not be read ({}); open a new session", cause.message())))
 }
 
 /// True for the errors tonic's decoder raises on a message it cannot read
@@ -58,4 +128,33 @@ pub fn non_finite(step: usize, actuator: &str, value: f32) -> Status {
 /// The numeric code of a status, for `MessageError.code`.
 pub fn code_number(code: Code) -> i32 {
     code as i32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn echoes_are_cut_escaped_and_counted() {
+        assert_eq!(echo("front"), "front");
+        let long = "é".repeat(100);
+        assert_eq!(echo(&long), format!("{}…(200 bytes)", "é".repeat(64)));
+        assert_eq!(echo(&"x".repeat(64)), "x".repeat(64), "exactly the limit is not cut");
+        assert_eq!(echo("a\nb\u{1b}[31m"), "a\\nb\\u{1b}[31m");
+        let names: Vec<String> = (0..20).map(|i| format!("n{i}")).collect();
+        assert_eq!(echo_list(&names[..2]), "n0, n1");
+        let listed = echo_list(&names);
+        assert!(listed.starts_with("n0, n1,") && listed.ends_with("n15, … (4 more)"), "{listed}");
+    }
+
+    #[test]
+    fn messages_are_bounded_on_a_character_boundary() {
+        assert_eq!(bounded("short".into()), "short");
+        for filler in ["a", "é", "寿"] {
+            let m = bounded(filler.repeat(5000));
+            assert!(m.len() <= MAX_MESSAGE_BYTES && m.ends_with("(message truncated)"), "{} bytes", m.len());
+        }
+        let worst = echo_list(&vec!["寿".repeat(10_000); 10_000]);
+        assert!(worst.len() <= ECHO_ITEMS * (ECHO_CHARS * 3 + 20) + 20, "{} bytes", worst.len());
+    }
 }

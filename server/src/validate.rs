@@ -5,6 +5,8 @@
 use tacsushi_model::{ImageData, InputError, ModelPackage};
 use tacsushi_proto::v1::{Image, ImageEncoding};
 
+use crate::status;
+
 /// Largest encoded (JPEG/PNG) image accepted, relative to the raw RGB8 size.
 /// Encoded images are smaller than raw in practice; this bounds abuse.
 const ENCODED_SLACK: usize = 2;
@@ -91,11 +93,11 @@ pub fn images<'a>(prefix: &str, images: &'a [Image], package: &ModelPackage) -> 
             let names: Vec<&str> = cameras.iter().map(|c| c.name.as_str()).collect();
             return Err(InputError::new(
                 format!("{field}.camera"),
-                format!("unknown camera '{}', expected one of: {}", img.camera, names.join(", ")),
+                format!("unknown camera '{}', expected one of: {}", status::echo(&img.camera), names.join(", ")),
             ));
         };
         if slots[slot].is_some() {
-            return Err(InputError::new(format!("{field}.camera"), format!("camera '{}' sent twice", img.camera)));
+            return Err(InputError::new(format!("{field}.camera"), format!("camera '{}' sent twice", status::echo(&img.camera))));
         }
         let cam = &cameras[slot];
         let raw_len = cam.width as usize * cam.height as usize * 3;
