@@ -1,7 +1,7 @@
 //! Security end to end on 127.0.0.1:0 with the `tiny` package: bearer tokens
 //! (policy and reflection guarded, health open), TLS and mutual TLS through
 //! the client library with throw-away certificates from rcgen, and the
-//! exposure rule. The server binary's refusal of an exposed address is tested
+//! exposure rule; silent connections and the connection cap. The server binary's refusal of an exposed address is tested
 //! in `server/tests/cli_security.rs`, where Cargo provides the binary's path.
 
 use std::path::Path;
@@ -13,8 +13,10 @@ use tacsushi_client::proto::ModelSpec;
 use tacsushi_client::{BearerAuth, ClientError, ClientIdentity, ConnectOptions, PayloadGenerator, PolicyConnection};
 use tacsushi_model::WorkerConfig;
 use tacsushi_server::security::{BearerToken, SecurityError, TlsOptions, Transport, check_exposure};
-use tacsushi_server::{RunningServer, SecurityOptions};
-use tacsushi_tests::{server_options, start_server, url, wait_serving};
+use tacsushi_server::{ConnectionLimits, RunningServer, SecurityOptions};
+use tacsushi_tests::{sample, scrape, server_options, start_server, url, wait_serving};
+use tokio::io::AsyncReadExt;
+use tokio::net::TcpStream;
 use tonic::Code;
 
 const TOKEN: &str = "correct-horse-battery-staple";
@@ -351,4 +353,101 @@ fn bad_files_and_tokens_are_named_precisely() {
     let err = args.to_options().unwrap_err().to_string();
     assert!(err.contains(&format!("--tls-key file {}", garbage.display())), "{err}");
     let _ = std::fs::remove_file(truncated);
+}
+
+/// A server with `limits` and metrics on 127.0.0.1:0, SERVING, with no
+/// connection of the health check left open.
+async fn start_limited(limits: ConnectionLimits) -> RunningServer {
+    let mut options = server_options("tiny", workers());
+    options.connections = limits;
+    options.metrics_listen = Some("127.0.0.1:0".parse().unwrap());
+    let server = start_server(options).await;
+    wait_serving(&server).await;
+    wait_for_metric(&server, "tacsushi_open_connections", 0.0).await;
+    server
+}
+
+/// Waits (at most 10 s) until the metric `name` reads `want`.
+async fn wait_for_metric(server: &RunningServer, name: &str, want: f64) {
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    loop {
+        let got = sample(&scrape(server).await, name);
+        if got == Some(want) {
+            return;
+        }
+        assert!(std::time::Instant::now() < deadline, "{name} is {got:?}, not {want}, after 10 s");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// Opens `n` connections that never send a byte.
+async fn silent_connections(server: &RunningServer, n: usize) -> Vec<TcpStream> {
+    let mut out = Vec::with_capacity(n);
+    for _ in 0..n {
+        out.push(TcpStream::connect(server.addr).await.expect("connect"));
+    }
+    out
+}
+
+/// Reads (and discards the server's SETTINGS) until the server closes the
+/// connection; false if it is still open after `limit`.
+async fn closed_by_server(stream: &mut TcpStream, limit: Duration) -> bool {
+    let mut buf = [0u8; 1024];
+    tokio::time::timeout(limit, async {
+        loop {
+            match stream.read(&mut buf).await {
+                Ok(0) | Err(_) => return,
+                Ok(_) => {}
+            }
+        }
+    })
+    .await
+    .is_ok()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn silent_plaintext_connections_are_closed_after_the_handshake_timeout() {
+    let timeout = Duration::from_millis(500);
+    let server = start_limited(ConnectionLimits { handshake_timeout: timeout, ..ConnectionLimits::default() }).await;
+    let started = std::time::Instant::now();
+    let mut silent = silent_connections(&server, 20).await;
+    for (i, stream) in silent.iter_mut().enumerate() {
+        assert!(closed_by_server(stream, Duration::from_secs(10)).await, "silent connection {i} still open after 10 s");
+    }
+    assert!(started.elapsed() >= timeout - Duration::from_millis(50), "closed before the deadline: {:?}", started.elapsed());
+    wait_for_metric(&server, "tacsushi_handshake_timeouts_total", 20.0).await;
+    wait_for_metric(&server, "tacsushi_open_connections", 0.0).await;
+
+    // A client that sent its preface may then stay quiet past the timeout.
+    let client = PolicyConnection::connect(&url(&server), ConnectOptions::default()).await.expect("connect");
+    client.spec().await.expect("first call");
+    tokio::time::sleep(timeout * 3).await;
+    client.spec().await.expect("call after a quiet spell");
+    let text = scrape(&server).await;
+    assert_eq!(sample(&text, "tacsushi_handshake_timeouts_total"), Some(20.0), "the real client was never cut");
+    assert_eq!(sample(&text, "tacsushi_open_connections"), Some(1.0));
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_beyond_max_connections_are_closed_at_once_and_counted() {
+    let limits = ConnectionLimits { max_connections: 3, handshake_timeout: Duration::from_secs(60) };
+    let server = start_limited(limits).await;
+    let mut silent = silent_connections(&server, 3).await;
+    wait_for_metric(&server, "tacsushi_open_connections", 3.0).await;
+    let mut extra = silent_connections(&server, 2).await;
+    for (i, stream) in extra.iter_mut().enumerate() {
+        assert!(closed_by_server(stream, Duration::from_secs(5)).await, "connection {} beyond the cap was kept", i + 4);
+    }
+    wait_for_metric(&server, "tacsushi_connections_refused_total", 2.0).await;
+    // The three admitted ones are still open (the handshake timeout is a minute).
+    for (i, stream) in silent.iter_mut().enumerate() {
+        assert!(!closed_by_server(stream, Duration::from_millis(200)).await, "admitted connection {i} was closed");
+    }
+    // Once they go, a real client gets in.
+    drop(silent);
+    wait_for_metric(&server, "tacsushi_open_connections", 0.0).await;
+    let client = PolicyConnection::connect(&url(&server), ConnectOptions::default()).await.expect("connect after the cap freed up");
+    client.spec().await.expect("GetSpec");
+    server.stop().await.unwrap();
 }

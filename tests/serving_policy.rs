@@ -9,8 +9,7 @@ use tacsushi_client::{ClientError, PayloadGenerator, PolicyConnection};
 use tacsushi_model::{Pipeline, WorkerConfig};
 use tacsushi_proto::v1::Chunk;
 use tacsushi_server::RunningServer;
-use tacsushi_tests::{assert_close, in_process, package, runtime, server_options, start_server, url, wait_serving};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tacsushi_tests::{assert_close, in_process, package, runtime, sample, scrape, server_options, start_server, url, wait_serving};
 use tonic::Code;
 use tonic_health::pb::health_check_response::ServingStatus;
 
@@ -51,22 +50,6 @@ async fn predict_all(
         out.push(c.await.expect("call task"));
     }
     out
-}
-
-/// `GET /metrics` over a plain HTTP/1.1 connection.
-async fn scrape(server: &RunningServer) -> String {
-    let addr = server.metrics_addr.expect("metrics are served");
-    let mut stream = tokio::net::TcpStream::connect(addr).await.expect("connect to metrics");
-    stream.write_all(b"GET /metrics HTTP/1.1\r\nHost: test\r\nConnection: close\r\n\r\n").await.expect("send");
-    let mut response = String::new();
-    stream.read_to_string(&mut response).await.expect("read");
-    assert!(response.starts_with("HTTP/1.1 200"), "metrics answered: {}", response.lines().next().unwrap_or(""));
-    response
-}
-
-/// The value of the sample line `name` (with its labels, as exposed).
-fn sample(text: &str, name: &str) -> Option<f64> {
-    text.lines().find_map(|l| l.strip_prefix(name).and_then(|rest| rest.strip_prefix(' ')).and_then(|v| v.trim().parse().ok()))
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

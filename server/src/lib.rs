@@ -8,6 +8,7 @@
 //! the manifest; a mismatch ends the server with that error) and warms up, and
 //! only then health turns SERVING.
 
+pub mod connections;
 mod core;
 mod deadline;
 pub mod metrics;
@@ -30,9 +31,9 @@ use tacsushi_proto::v1::policy_server::PolicyServer;
 use tokio::net::TcpListener;
 use tokio::sync::{oneshot, watch};
 use tonic::service::interceptor::InterceptedService;
-use tonic::transport::server::TcpIncoming;
 use tonic_health::ServingStatus;
 
+pub use connections::ConnectionLimits;
 pub use security::{SecurityError, SecurityOptions};
 pub use service::PolicyService;
 
@@ -62,6 +63,8 @@ pub struct ServerOptions {
     /// After a shutdown signal: how long in-flight calls get to finish before
     /// the remaining ones are closed.
     pub drain: Duration,
+    /// Cap on open connections and the handshake deadline ([`connections`]).
+    pub connections: ConnectionLimits,
 }
 
 impl ServerOptions {
@@ -77,6 +80,7 @@ impl ServerOptions {
             security: SecurityOptions::default(),
             metrics_listen: None,
             drain: DEFAULT_DRAIN,
+            connections: ConnectionLimits::default(),
         }
     }
 }
@@ -295,12 +299,17 @@ async fn serve_prepared(
     }
 
     let transport = options.security.transport();
-    tracing::info!(%addr, ?transport, token = options.security.token.is_some(), "listening");
+    tracing::info!(
+        %addr, ?transport, token = options.security.token.is_some(),
+        max_connections = options.connections.max_connections,
+        handshake_timeout = ?options.connections.handshake_timeout, "listening"
+    );
     let (drained_tx, drained_rx) = oneshot::channel::<()>();
     let mut builder = tonic::transport::Server::builder();
     if let Some(tls) = &options.security.tls {
-        builder = builder.tls_config(tls.server_config())?;
+        builder = builder.tls_config(tls.server_config(options.connections.handshake_timeout))?;
     }
+    let incoming = connections::incoming(listener, options.connections, options.security.tls.is_none(), metrics.clone());
     let server = builder
         .http2_keepalive_interval(Some(Duration::from_secs(10)))
         // A camera image spans several 16 KiB frames by default; larger frames
@@ -310,8 +319,7 @@ async fn serve_prepared(
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(policy)
-        // Nagle plus delayed ACKs would add tens of milliseconds to small replies.
-        .serve_with_incoming_shutdown(TcpIncoming::from(listener).with_nodelay(Some(true)), async move {
+        .serve_with_incoming_shutdown(incoming, async move {
             let _ = signal_rx.await;
             let _ = drained_tx.send(());
         });

@@ -9,6 +9,7 @@ use clap::Parser;
 use tacsushi_model::runtime::DEFAULT_ORT_LIB;
 use tacsushi_model::{Device, RuntimeConfig, WorkerConfig};
 use tacsushi_server::ServerOptions;
+use tacsushi_server::connections::{self, ConnectionLimits};
 use tacsushi_server::security::{self, BearerToken, SecurityError, SecurityOptions, TlsOptions};
 use tracing_subscriber::EnvFilter;
 
@@ -102,6 +103,17 @@ struct Args {
     #[arg(long, env = "TACSUSHI_DRAIN", default_value = "5s", value_parser = humantime::parse_duration)]
     drain: Duration,
 
+    /// Connections open at once on --listen; one more is closed at once (and
+    /// counted in tacsushi_connections_refused_total). Default: 256, or half
+    /// the open-file limit (`ulimit -n`) when that is lower.
+    #[arg(long, env = "TACSUSHI_MAX_CONNECTIONS", default_value_t = connections::default_max_connections(), value_parser = at_least_one)]
+    max_connections: usize,
+
+    /// Time a new connection gets to send the HTTP/2 preface (plain text) or
+    /// to finish the TLS handshake before it is closed (for example 10s).
+    #[arg(long, env = "TACSUSHI_HANDSHAKE_TIMEOUT", default_value = "10s", value_parser = positive_duration)]
+    handshake_timeout: Duration,
+
     /// Threads of the async gRPC runtime.
     #[arg(long, env = "TACSUSHI_IO_THREADS", default_value_t = 2)]
     io_threads: usize,
@@ -109,6 +121,24 @@ struct Args {
     /// Log format.
     #[arg(long, env = "TACSUSHI_LOG_FORMAT", value_enum, default_value = "text")]
     log_format: LogFormat,
+}
+
+/// A count that must be at least 1 (`--max-batch 0` would run no batch at all).
+fn at_least_one(value: &str) -> Result<usize, String> {
+    match value.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(format!("{e}; give a whole number of at least 1")),
+    }
+}
+
+/// A duration longer than zero, as humantime reads it (`500ms`, `10s`).
+fn positive_duration(value: &str) -> Result<Duration, String> {
+    match humantime::parse_duration(value) {
+        Ok(d) if d.is_zero() => Err("must be longer than 0".into()),
+        Ok(d) => Ok(d),
+        Err(e) => Err(format!("{e}; give a duration such as 10s or 500ms")),
+    }
 }
 
 /// `--metrics-listen`: an address, or `off`.
@@ -157,7 +187,8 @@ fn run(args: Args) -> anyhow::Result<()> {
             WorkerConfig { workers: args.workers, max_batch: args.max_batch, queue_capacity: args.queue, max_wait: args.max_wait },
         );
         let options = ServerOptions { metrics_listen: args.metrics_listen.0, drain: args.drain, ..options };
-        let options = ServerOptions { security, ..options };
+        let connections = ConnectionLimits { max_connections: args.max_connections, handshake_timeout: args.handshake_timeout };
+        let options = ServerOptions { security, connections, ..options };
         let listener = tokio::net::TcpListener::bind(args.listen)
             .await
             .with_context(|| format!("cannot listen on {} (is another server running? pick another --listen)", args.listen))?;

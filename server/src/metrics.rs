@@ -8,6 +8,9 @@
 //! | `tacsushi_withheld_chunks_total` | counter | chunks computed with a non-finite target and answered INTERNAL instead |
 //! | `tacsushi_queue_depth` | gauge | jobs waiting for a worker, read at scrape time |
 //! | `tacsushi_open_sessions` | gauge | Session streams open |
+//! | `tacsushi_open_connections` | gauge | gRPC connections open (TLS handshakes in progress included) |
+//! | `tacsushi_connections_refused_total` | counter | connections closed at once because `--max-connections` were open |
+//! | `tacsushi_handshake_timeouts_total` | counter | connections closed for sending no HTTP/2 preface within `--handshake-timeout` (plain text) |
 //! | `tacsushi_batch_size` | histogram | jobs per batch run |
 //! | `tacsushi_stage_seconds` | histogram | `stage`: per request `queue`, `preprocess`, `total`; per batch `backbone`, `tactile_encoder`, `fusion`, `head`, `batch` |
 //! | `tacsushi_model_info` | gauge (1) | `model_id`, `model_hash`, `provider`, `contract` |
@@ -69,6 +72,9 @@ pub struct Metrics {
     withheld: Counter,
     queue_depth: Gauge,
     open_sessions: Gauge<i64, AtomicI64>,
+    open_connections: Gauge<i64, AtomicI64>,
+    connections_refused: Counter,
+    handshake_timeouts: Counter,
     batch_size: Histogram,
     /// One histogram per [`Stage`], resolved once so that recording a stage
     /// is no label lookup on the request path.
@@ -128,6 +134,20 @@ impl Metrics {
         registry.register("queue_depth", "Jobs waiting for an inference worker", queue_depth.clone());
         let open_sessions = Gauge::<i64, AtomicI64>::default();
         registry.register("open_sessions", "Session streams currently open", open_sessions.clone());
+        let open_connections = Gauge::<i64, AtomicI64>::default();
+        registry.register("open_connections", "gRPC connections currently open", open_connections.clone());
+        let connections_refused = Counter::default();
+        registry.register(
+            "connections_refused",
+            "Connections closed at once because --max-connections connections were open",
+            connections_refused.clone(),
+        );
+        let handshake_timeouts = Counter::default();
+        registry.register(
+            "handshake_timeouts",
+            "Plain-text connections closed for sending no HTTP/2 preface within --handshake-timeout",
+            handshake_timeouts.clone(),
+        );
         let batch_size = Histogram::new((1..=max_batch.max(1)).map(|b| b as f64));
         registry.register("batch_size", "Jobs per batch run by a worker", batch_size.clone());
         let family: HistogramFamily<StageLabels> = Family::new_with_constructor(latency_histogram);
@@ -140,7 +160,20 @@ impl Metrics {
         let stages = Stage::ALL.map(|s| family.get_or_create(&StageLabels { stage: s.label() }).clone());
         let info = Family::<InfoLabels, Gauge>::default();
         registry.register("model_info", "The model being served (value 1)", info.clone());
-        Self { registry, requests, dropped, withheld, queue_depth, open_sessions, batch_size, stages, info }
+        Self {
+            registry,
+            requests,
+            dropped,
+            withheld,
+            queue_depth,
+            open_sessions,
+            open_connections,
+            connections_refused,
+            handshake_timeouts,
+            batch_size,
+            stages,
+            info,
+        }
     }
 
     /// Records the model being served, once it is warm.
@@ -181,6 +214,22 @@ impl Metrics {
     pub fn session_opened(self: &Arc<Self>) -> OpenSession {
         self.open_sessions.inc();
         OpenSession(self.clone())
+    }
+
+    /// A guard that counts an open gRPC connection until dropped.
+    pub fn connection_opened(self: &Arc<Self>) -> OpenConnection {
+        self.open_connections.inc();
+        OpenConnection(self.clone())
+    }
+
+    /// Counts a connection refused at the `--max-connections` cap.
+    pub fn connection_refused(&self) {
+        self.connections_refused.inc();
+    }
+
+    /// Counts a connection closed for sending no preface in time.
+    pub fn handshake_timed_out(&self) {
+        self.handshake_timeouts.inc();
     }
 
     fn stage(&self, stage: Stage, seconds: f64) {
@@ -225,6 +274,15 @@ pub struct OpenSession(Arc<Metrics>);
 impl Drop for OpenSession {
     fn drop(&mut self) {
         self.0.open_sessions.dec();
+    }
+}
+
+/// Counts an open connection; decrements when dropped.
+pub struct OpenConnection(Arc<Metrics>);
+
+impl Drop for OpenConnection {
+    fn drop(&mut self) {
+        self.0.open_connections.dec();
     }
 }
 

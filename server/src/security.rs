@@ -47,9 +47,6 @@ use tonic::transport::{Certificate, Identity, ServerTlsConfig};
 /// Environment variable holding the bearer token itself (the alternative to a token file).
 pub const TOKEN_ENV: &str = "TACSUSHI_TOKEN";
 
-/// Longest a client may take for the TLS handshake.
-const TLS_HANDSHAKE_TIMEOUT: Duration = Duration::from_secs(10);
-
 /// Why the security configuration cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum SecurityError {
@@ -203,14 +200,16 @@ impl TlsOptions {
         let options = TlsOptions { cert_pem, key_pem, client_ca_pem, cert_origin, key_origin };
         // rustls checks that the key matches the certificate and that the CA
         // is usable; doing it here makes a bad pair fail before the port opens.
-        tonic::transport::Server::builder().tls_config(options.server_config()).map_err(|e| SecurityError::Tls {
-            cert: options.cert_origin.clone(),
-            key: options.key_origin.clone(),
-            reason: match root_cause(&e) {
-                r if r.contains("KeyMismatch") => "the private key does not belong to the certificate".to_owned(),
-                r => r,
+        tonic::transport::Server::builder().tls_config(options.server_config(crate::connections::DEFAULT_HANDSHAKE_TIMEOUT)).map_err(
+            |e| SecurityError::Tls {
+                cert: options.cert_origin.clone(),
+                key: options.key_origin.clone(),
+                reason: match root_cause(&e) {
+                    r if r.contains("KeyMismatch") => "the private key does not belong to the certificate".to_owned(),
+                    r => r,
+                },
             },
-        })?;
+        )?;
         Ok(options)
     }
 
@@ -219,9 +218,10 @@ impl TlsOptions {
         self.client_ca_pem.is_some()
     }
 
-    /// tonic's configuration for these files.
-    pub(crate) fn server_config(&self) -> ServerTlsConfig {
-        let mut config = ServerTlsConfig::new().identity(Identity::from_pem(&self.cert_pem, &self.key_pem)).timeout(TLS_HANDSHAKE_TIMEOUT);
+    /// tonic's configuration for these files; a client gets `handshake_timeout`
+    /// for the TLS handshake.
+    pub(crate) fn server_config(&self, handshake_timeout: Duration) -> ServerTlsConfig {
+        let mut config = ServerTlsConfig::new().identity(Identity::from_pem(&self.cert_pem, &self.key_pem)).timeout(handshake_timeout);
         if let Some(ca) = &self.client_ca_pem {
             config = config.client_ca_root(Certificate::from_pem(ca)).client_auth_optional(false);
         }

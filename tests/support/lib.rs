@@ -115,3 +115,20 @@ pub fn python() -> PathBuf {
     assert!(path.is_file(), "Python venv not found at {}: run `make test` (or `scripts/setup.sh`) to create it", path.display());
     path
 }
+
+/// `GET /metrics` over a plain HTTP/1.1 connection.
+pub async fn scrape(server: &RunningServer) -> String {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let addr = server.metrics_addr.expect("metrics are served");
+    let mut stream = tokio::net::TcpStream::connect(addr).await.expect("connect to metrics");
+    stream.write_all(b"GET /metrics HTTP/1.1\r\nHost: test\r\nConnection: close\r\n\r\n").await.expect("send");
+    let mut response = String::new();
+    stream.read_to_string(&mut response).await.expect("read");
+    assert!(response.starts_with("HTTP/1.1 200"), "metrics answered: {}", response.lines().next().unwrap_or(""));
+    response
+}
+
+/// The value of the sample line `name` (with its labels, as exposed).
+pub fn sample(text: &str, name: &str) -> Option<f64> {
+    text.lines().find_map(|l| l.strip_prefix(name).and_then(|rest| rest.strip_prefix(' ')).and_then(|v| v.trim().parse().ok()))
+}
