@@ -94,8 +94,15 @@ pub enum ServerError {
     Package(#[from] PackageError),
     #[error(transparent)]
     Load(#[from] LoadError),
-    #[error("cannot listen on {addr}: {source}")]
-    Bind { addr: String, source: std::io::Error },
+    // The OS error is part of the message and deliberately not a `source`:
+    // reports that print the chain would show it twice.
+    #[error("cannot listen on {addr}: {error}")]
+    Bind { addr: String, error: std::io::Error },
+    #[error(
+        "cannot serve metrics on {addr}: {error} (is another server running? pick another --metrics-listen, \
+         or `--metrics-listen off` to serve no metrics)"
+    )]
+    MetricsBind { addr: SocketAddr, error: std::io::Error },
     #[error(transparent)]
     Security(#[from] SecurityError),
     #[error("gRPC transport: {0}")]
@@ -137,7 +144,7 @@ impl RunningServer {
 /// background until [`RunningServer::stop`].
 pub async fn start(options: ServerOptions, listener: TcpListener) -> Result<RunningServer, ServerError> {
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
-    let addr = listener.local_addr().map_err(|source| ServerError::Bind { addr: "listener".into(), source })?;
+    let addr = listener.local_addr().map_err(|error| ServerError::Bind { addr: "listener".into(), error })?;
     options.security.check_exposure(addr)?;
     let prepared = prepare(&options).await?;
     let provider = prepared.runtime.device().to_string();
@@ -154,7 +161,7 @@ pub async fn serve(
     listener: TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServerError> {
-    let addr = listener.local_addr().map_err(|source| ServerError::Bind { addr: "listener".into(), source })?;
+    let addr = listener.local_addr().map_err(|error| ServerError::Bind { addr: "listener".into(), error })?;
     options.security.check_exposure(addr)?;
     let prepared = prepare(&options).await?;
     serve_prepared(options, prepared, listener, shutdown).await
@@ -168,16 +175,15 @@ struct Prepared {
 
 /// The checks that must fail before the port opens.
 async fn prepare(options: &ServerOptions) -> Result<Prepared, ServerError> {
+    // The cheapest check first: a taken metrics port fails before any loading.
+    let metrics_listener = match options.metrics_listen {
+        Some(addr) => Some(TcpListener::bind(addr).await.map_err(|error| ServerError::MetricsBind { addr, error })?),
+        None => None,
+    };
     let runtime = Runtime::init(&options.runtime)?;
     // Registering the provider once here makes a missing GPU fail before the port opens.
     runtime.session_builder()?;
     let package = Arc::new(ModelPackage::load(&options.model_dir)?);
-    let metrics_listener = match options.metrics_listen {
-        Some(addr) => {
-            Some(TcpListener::bind(addr).await.map_err(|source| ServerError::Bind { addr: format!("{addr} (metrics)"), source })?)
-        }
-        None => None,
-    };
     Ok(Prepared { runtime, package, metrics_listener })
 }
 
@@ -189,7 +195,7 @@ async fn serve_prepared(
 ) -> Result<(), ServerError> {
     let Prepared { runtime, package, metrics_listener } = prepared;
     let metrics = Arc::new(metrics::Metrics::new(options.workers.max_batch));
-    let addr = listener.local_addr().map_err(|source| ServerError::Bind { addr: "listener".into(), source })?;
+    let addr = listener.local_addr().map_err(|error| ServerError::Bind { addr: "listener".into(), error })?;
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_service_status("", ServingStatus::NotServing).await;
     health.set_service_status(SERVICE_NAME, ServingStatus::NotServing).await;

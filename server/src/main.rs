@@ -1,5 +1,6 @@
 //! `tacsushi-server`: serve a TacSushi model package over gRPC.
 
+use std::io::IsTerminal as _;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
@@ -77,15 +78,15 @@ struct Args {
     intra_threads: usize,
 
     /// Inference owner threads, each with its own copy of the four sessions.
-    #[arg(long, env = "TACSUSHI_WORKERS", default_value_t = 1)]
+    #[arg(long, env = "TACSUSHI_WORKERS", default_value_t = 1, value_parser = at_least_one)]
     workers: usize,
 
     /// Largest batch a worker takes from the queue at once.
-    #[arg(long, env = "TACSUSHI_MAX_BATCH", default_value_t = 8)]
+    #[arg(long, env = "TACSUSHI_MAX_BATCH", default_value_t = 8, value_parser = at_least_one)]
     max_batch: usize,
 
     /// Requests allowed to wait; beyond this the server answers RESOURCE_EXHAUSTED.
-    #[arg(long, env = "TACSUSHI_QUEUE", default_value_t = 64)]
+    #[arg(long, env = "TACSUSHI_QUEUE", default_value_t = 64, value_parser = at_least_one)]
     queue: usize,
 
     /// Longest a request waits for others to join its batch (for example 2ms;
@@ -243,7 +244,8 @@ async fn shutdown_signal() {
 
 fn init_tracing(format: LogFormat) {
     let filter = EnvFilter::try_from_env("TACSUSHI_LOG").unwrap_or_else(|_| EnvFilter::new("info,ort=warn"));
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    // Colour codes only for a terminal: redirected logs stay plain text.
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(std::io::stderr().is_terminal());
     match format {
         LogFormat::Text => builder.init(),
         LogFormat::Json => builder.json().init(),
