@@ -36,6 +36,13 @@ pub enum RuntimeError {
     /// The shared library is missing or is not a usable ONNX Runtime.
     #[error("cannot load ONNX Runtime from {path}: {message} (run `make setup` to install it, or pass --ort-lib / ORT_DYLIB_PATH)")]
     Library { path: PathBuf, message: String },
+    /// No library was given and none was found where one is looked for.
+    #[error(
+        "ONNX Runtime library not found: pass --ort-lib PATH or set ORT_DYLIB_PATH to a libonnxruntime.so, or run `make demo` \
+         (or `scripts/setup.sh`) in the checkout to install it in .ort/lib (looked for {})",
+        display_paths(searched)
+    )]
+    NoLibrary { searched: Vec<PathBuf> },
     /// `--device` could not be parsed.
     #[error("unknown device '{0}': expected cpu, cuda[:N] or tensorrt[:N]")]
     BadDevice(String),
@@ -48,6 +55,13 @@ pub enum RuntimeError {
     /// Creating the environment or thread pool failed.
     #[error("ONNX Runtime environment: {0}")]
     Environment(String),
+}
+
+fn display_paths(paths: &[PathBuf]) -> String {
+    if paths.is_empty() {
+        return "nothing: the running executable's path is unknown".into();
+    }
+    paths.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
 }
 
 /// Turning an observation into model inputs failed; `field` names the part at fault.

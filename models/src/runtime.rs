@@ -3,7 +3,7 @@
 //! execution provider without any silent fallback to CPU.
 
 use std::fmt;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::str::FromStr;
 use std::sync::Mutex;
 
@@ -14,7 +14,53 @@ use ort::session::builder::{GraphOptimizationLevel, SessionBuilder};
 use crate::error::RuntimeError;
 
 /// Where `make setup` puts the library, relative to the workspace root.
-pub const DEFAULT_ORT_LIB: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../.ort/lib/libonnxruntime.so");
+pub const WORKSPACE_ORT_LIB: &str = ".ort/lib/libonnxruntime.so";
+
+/// The library's file name, as looked for beside the binary.
+const ORT_LIB_NAME: &str = "libonnxruntime.so";
+
+/// The environment variable naming the library (ort's own convention).
+pub const ORT_LIB_ENV: &str = "ORT_DYLIB_PATH";
+
+/// Finds the ONNX Runtime library when none was given, at run time (a path
+/// baked in at build time would point into the build's checkout, which an
+/// installed or copied binary may not have, or worse, silently share):
+///
+/// 1. `ORT_DYLIB_PATH`, when set and not empty;
+/// 2. `libonnxruntime.so` beside the running executable;
+/// 3. `.ort/lib/libonnxruntime.so` in the nearest directory at or above the
+///    executable's (`target/release/x` finds the workspace's `.ort/lib`).
+///
+/// Returns the first that exists, or an error listing every place looked at.
+pub fn locate_library() -> Result<PathBuf, RuntimeError> {
+    let env = std::env::var_os(ORT_LIB_ENV).filter(|v| !v.is_empty()).map(PathBuf::from);
+    let exe = std::env::current_exe().ok();
+    locate_library_from(env, exe.as_deref())
+}
+
+fn locate_library_from(env: Option<PathBuf>, exe: Option<&Path>) -> Result<PathBuf, RuntimeError> {
+    // An explicit variable is used as given: a wrong one is an error about that
+    // path (raised when loading), not a reason to pick another library.
+    if let Some(path) = env {
+        return Ok(path);
+    }
+    let mut searched = Vec::new();
+    if let Some(dir) = exe.and_then(Path::parent) {
+        let beside = dir.join(ORT_LIB_NAME);
+        if beside.is_file() {
+            return Ok(beside);
+        }
+        searched.push(beside);
+        for ancestor in dir.ancestors() {
+            let candidate = ancestor.join(WORKSPACE_ORT_LIB);
+            if candidate.is_file() {
+                return Ok(candidate);
+            }
+            searched.push(candidate);
+        }
+    }
+    Err(RuntimeError::NoLibrary { searched })
+}
 
 /// An ONNX Runtime execution provider, as given to `--device`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -58,8 +104,8 @@ impl fmt::Display for Device {
 /// How to set up ONNX Runtime.
 #[derive(Debug, Clone)]
 pub struct RuntimeConfig {
-    /// Path of `libonnxruntime.so`.
-    pub library: PathBuf,
+    /// Path of `libonnxruntime.so`; `None`: found by [`locate_library`].
+    pub library: Option<PathBuf>,
     /// Execution provider.
     pub device: Device,
     /// Threads of the one intra-op pool shared by every session (0 = one per core).
@@ -68,7 +114,7 @@ pub struct RuntimeConfig {
 
 impl Default for RuntimeConfig {
     fn default() -> Self {
-        Self { library: PathBuf::from(DEFAULT_ORT_LIB), device: Device::Cpu, intra_threads: 0 }
+        Self { library: None, device: Device::Cpu, intra_threads: 0 }
     }
 }
 
@@ -78,11 +124,12 @@ pub struct Runtime {
     env: Environment,
     device: Device,
     version: String,
+    library: PathBuf,
 }
 
 impl fmt::Debug for Runtime {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.debug_struct("Runtime").field("device", &self.device).field("version", &self.version).finish()
+        f.debug_struct("Runtime").field("device", &self.device).field("version", &self.version).field("library", &self.library).finish()
     }
 }
 
@@ -95,6 +142,12 @@ impl Runtime {
     /// different configuration is an error.
     pub fn init(config: &RuntimeConfig) -> Result<Self, RuntimeError> {
         static PROCESS: Mutex<Option<(RuntimeConfig, Runtime)>> = Mutex::new(None);
+        let library = match &config.library {
+            Some(path) => path.clone(),
+            None => locate_library()?,
+        };
+        let library = std::path::absolute(&library).unwrap_or(library);
+        let config = &RuntimeConfig { library: Some(library), ..config.clone() };
         let mut process = PROCESS.lock().map_err(|_| RuntimeError::Environment("set-up panicked earlier".into()))?;
         if let Some((existing, runtime)) = process.as_ref() {
             // The provider is chosen per session, so only the library and the pool are shared.
@@ -110,8 +163,9 @@ impl Runtime {
         Ok(runtime)
     }
 
+    /// `config.library` is set (by [`init`](Self::init)) and absolute.
     fn build(config: &RuntimeConfig) -> Result<Self, RuntimeError> {
-        let path = std::path::absolute(&config.library).unwrap_or_else(|_| config.library.clone());
+        let path = config.library.clone().unwrap_or_default();
         if !path.is_file() {
             return Err(RuntimeError::Library { path, message: "no such file".into() });
         }
@@ -127,7 +181,12 @@ impl Runtime {
             .map_err(|e| RuntimeError::Environment(e.to_string()))?;
         let env =
             builder.with_name("tacsushi").with_global_thread_pool(pool).build().map_err(|e| RuntimeError::Environment(e.to_string()))?;
-        Ok(Self { env, device: config.device, version })
+        Ok(Self { env, device: config.device, version, library: path })
+    }
+
+    /// The library actually loaded (absolute), for start-up logs.
+    pub fn library(&self) -> &Path {
+        &self.library
     }
 
     /// The execution provider sessions run on.
@@ -218,8 +277,48 @@ mod tests {
 
     #[test]
     fn missing_library_is_an_error_naming_path_and_fix() {
-        let cfg = RuntimeConfig { library: "/nonexistent/libonnxruntime.so".into(), ..Default::default() };
+        let cfg = RuntimeConfig { library: Some("/nonexistent/libonnxruntime.so".into()), ..Default::default() };
         let msg = Runtime::init(&cfg).unwrap_err().to_string();
         assert!(msg.contains("/nonexistent/libonnxruntime.so") && msg.contains("make setup"), "{msg}");
+    }
+
+    /// A fake install: `root/target/release/server`, with the library wherever `lib` says.
+    fn layout(name: &str, lib: Option<&str>) -> (PathBuf, PathBuf) {
+        let root = std::env::temp_dir().join(format!("tacsushi-locate-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(root.join("target/release")).unwrap();
+        if let Some(lib) = lib {
+            std::fs::create_dir_all(root.join(lib).parent().unwrap()).unwrap();
+            std::fs::write(root.join(lib), b"not really a library").unwrap();
+        }
+        let exe = root.join("target/release/server");
+        (root, exe)
+    }
+
+    #[test]
+    fn the_library_is_found_from_the_running_binary_not_the_build_checkout() {
+        // The workspace the binary sits in.
+        let (root, exe) = layout("workspace", Some(".ort/lib/libonnxruntime.so"));
+        assert_eq!(locate_library_from(None, Some(&exe)).unwrap(), root.join(".ort/lib/libonnxruntime.so"));
+        // Beside the binary wins over the workspace's.
+        std::fs::write(root.join("target/release/libonnxruntime.so"), b"x").unwrap();
+        assert_eq!(locate_library_from(None, Some(&exe)).unwrap(), root.join("target/release/libonnxruntime.so"));
+        // The variable wins over both, as given, even when it does not exist
+        // (loading then fails naming it).
+        let env = PathBuf::from("/elsewhere/libonnxruntime.so");
+        assert_eq!(locate_library_from(Some(env.clone()), Some(&exe)).unwrap(), env);
+        let _ = std::fs::remove_dir_all(&root);
+    }
+
+    #[test]
+    fn no_library_anywhere_names_the_flag_the_variable_and_the_set_up() {
+        let (root, exe) = layout("none", None);
+        let msg = locate_library_from(None, Some(&exe)).unwrap_err().to_string();
+        for want in
+            ["--ort-lib", "ORT_DYLIB_PATH", "make demo", "scripts/setup.sh", &root.join(".ort/lib/libonnxruntime.so").display().to_string()]
+        {
+            assert!(msg.contains(want), "{want:?} missing from: {msg}");
+        }
+        let _ = std::fs::remove_dir_all(&root);
     }
 }

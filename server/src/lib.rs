@@ -181,6 +181,7 @@ async fn prepare(options: &ServerOptions) -> Result<Prepared, ServerError> {
         None => None,
     };
     let runtime = Runtime::init(&options.runtime)?;
+    tracing::info!(library = %runtime.library().display(), version = runtime.version(), "ONNX Runtime loaded");
     // Registering the provider once here makes a missing GPU fail before the port opens.
     runtime.session_builder()?;
     let package = Arc::new(ModelPackage::load(&options.model_dir)?);

@@ -7,7 +7,6 @@ use std::time::Duration;
 
 use anyhow::Context as _;
 use clap::Parser;
-use tacsushi_model::runtime::DEFAULT_ORT_LIB;
 use tacsushi_model::{Device, RuntimeConfig, WorkerConfig};
 use tacsushi_server::ServerOptions;
 use tacsushi_server::connections::{self, ConnectionLimits};
@@ -63,9 +62,12 @@ struct Args {
     #[arg(long, env = "TACSUSHI_MODEL_DIR")]
     model_dir: PathBuf,
 
-    /// ONNX Runtime shared library (`make setup` installs it in .ort/lib).
-    #[arg(long, env = "ORT_DYLIB_PATH", default_value = DEFAULT_ORT_LIB)]
-    ort_lib: PathBuf,
+    /// ONNX Runtime shared library. Default: libonnxruntime.so beside this
+    /// binary, else .ort/lib/libonnxruntime.so of the checkout the binary is in
+    /// (found from the binary's own path at run time; `make demo` or
+    /// scripts/setup.sh installs it there). The path loaded is logged at start-up.
+    #[arg(long, env = "ORT_DYLIB_PATH", value_name = "PATH")]
+    ort_lib: Option<PathBuf>,
 
     /// Execution provider: cpu, cuda[:N] or tensorrt[:N]. GPU providers need a
     /// build with `--features cuda` / `tensorrt`; a provider that cannot be

@@ -38,7 +38,7 @@ pub fn package_dir(name: &str) -> PathBuf {
 
 /// Runtime configuration for tests: CPU, the installed library, `threads` intra-op threads.
 pub fn runtime_config(threads: usize) -> RuntimeConfig {
-    RuntimeConfig { library: ort_library(), intra_threads: threads, ..RuntimeConfig::default() }
+    RuntimeConfig { library: Some(ort_library()), intra_threads: threads, ..RuntimeConfig::default() }
 }
 
 /// The process-wide ONNX Runtime.

@@ -20,7 +20,7 @@ pub struct InprocArgs {
     /// Model package directory.
     #[arg(long, env = "TACSUSHI_MODEL_DIR", value_name = "DIR")]
     pub model_dir: PathBuf,
-    /// ONNX Runtime shared library [default: the one `make setup` installs].
+    /// ONNX Runtime shared library [default: beside the binary, else .ort/lib of the checkout it is in].
     #[arg(long, env = "ORT_DYLIB_PATH", value_name = "FILE")]
     pub ort_lib: Option<PathBuf>,
     /// Intra-op threads (0: ONNX Runtime's default).
@@ -55,10 +55,7 @@ fn infer(package: &ModelPackage, pipeline: &mut Pipeline, obs: &Observation) -> 
 
 /// Runs the in-process floor; returns (model id, hash, level, warm-up).
 pub(crate) fn run_inproc(args: &InprocArgs) -> anyhow::Result<(String, String, Vec<LevelReport>, Warmup)> {
-    let mut config = RuntimeConfig { intra_threads: args.threads, ..RuntimeConfig::default() };
-    if let Some(lib) = &args.ort_lib {
-        config.library = lib.clone();
-    }
+    let config = RuntimeConfig { library: args.ort_lib.clone(), intra_threads: args.threads, ..RuntimeConfig::default() };
     let runtime = Runtime::init(&config).map_err(|e| anyhow::anyhow!("{e}"))?;
     let package = Arc::new(
         ModelPackage::load(&args.model_dir)
