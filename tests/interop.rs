@@ -125,6 +125,9 @@ async fn python_grpcio_gets_invalid_argument_with_a_short_message_for_huge_names
         assert!(bytes < 4096, "{case}: {bytes} bytes of status message: {got}");
         let details = got["details"].as_str().expect("details");
         assert!(details.starts_with(field), "{case}: {details}");
+        if case == "session_actuator_names" {
+            assert!(details.contains("[FFJ0, FFJ3, FFJ4,") && details.contains("THJ5]; map your actuators"), "{details}");
+        }
     }
     server.stop().await.unwrap();
 }

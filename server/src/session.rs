@@ -152,10 +152,13 @@ fn open_session(core: &Core, open: SessionOpen) -> Result<State, Status> {
     if open.actuator_names != spec_names {
         // The client's names are echoed cut (`status::echo_list`): they are
         // its input, and a status message must stay small.
+        // The model's order and the fix come first, so that cutting the
+        // message never hides them.
         return Err(Status::invalid_argument(status::bounded(format!(
-            "open.actuator_names: client order [{}] differs from the model's [{}]; map your actuators to the model's order",
-            status::echo_list(&open.actuator_names),
-            spec_names.join(", ")
+            "open.actuator_names: differs from the model's order [{}]; map your actuators to that order (got {} name(s): [{}])",
+            spec_names.join(", "),
+            open.actuator_names.len(),
+            status::echo_list(&open.actuator_names)
         ))));
     }
     // The tokenizer checks emptiness and the byte limit before tokenizing.
