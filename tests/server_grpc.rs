@@ -309,12 +309,34 @@ async fn session_refuses_bad_messages_one_by_one_and_goes_on() {
     nan.tactile[7] = f32::NAN;
     s.send(In::Sample(nan)).await;
     expect_error(s.next().await.unwrap(), "sample.tactile[7]", Code::InvalidArgument);
+    // Finite but absurd readings are refused with the sample that carries them
+    // (they used to be kept, and every later chunk request failed naming a
+    // `chunk_request.joint_positions[2]` that does not exist).
+    let mut absurd_joint = payload.sensor_sample(13);
+    absurd_joint.joint_positions[2] = 3e38;
+    s.send(In::Sample(absurd_joint)).await;
+    expect_error(s.next().await.unwrap(), "sample.joint_positions[2]", Code::InvalidArgument);
+    let mut absurd_taxel = payload.sensor_sample(14);
+    absurd_taxel.tactile[100] = 1e30;
+    s.send(In::Sample(absurd_taxel)).await;
+    expect_error(s.next().await.unwrap(), "sample.tactile[99]", Code::InvalidArgument);
     s.send(In::ChunkRequest(payload.chunk_request(9))).await;
     expect_error(s.next().await.unwrap(), "chunk_request.step_index", Code::InvalidArgument);
     let mut no_image = payload.chunk_request(10);
     no_image.images.clear();
     s.send(In::ChunkRequest(no_image)).await;
     expect_error(s.next().await.unwrap(), "chunk_request.images", Code::InvalidArgument);
+    // A client's megabyte of camera name is echoed cut, in a short message.
+    let mut huge_name = payload.chunk_request(10);
+    huge_name.images[0].camera = "c".repeat(1 << 20);
+    s.send(In::ChunkRequest(huge_name)).await;
+    match s.next().await.unwrap() {
+        Out::Error(e) => {
+            assert_eq!(e.field, "chunk_request.images[0].camera", "{e:?}");
+            assert!(e.message.len() < 4096 && e.message.contains("(1048576 bytes)"), "{} bytes: {:.200}", e.message.len(), e.message);
+        }
+        other => panic!("expected an error, got {other:?}"),
+    }
     s.send(In::Open(session_open(&spec))).await;
     expect_error(s.next().await.unwrap(), "open", Code::FailedPrecondition);
     // Still alive: a good request gets its chunk.

@@ -8,6 +8,7 @@
 //! the manifest; a mismatch ends the server with that error) and warms up, and
 //! only then health turns SERVING.
 
+pub mod connections;
 mod core;
 mod deadline;
 pub mod metrics;
@@ -30,9 +31,9 @@ use tacsushi_proto::v1::policy_server::PolicyServer;
 use tokio::net::TcpListener;
 use tokio::sync::{oneshot, watch};
 use tonic::service::interceptor::InterceptedService;
-use tonic::transport::server::TcpIncoming;
 use tonic_health::ServingStatus;
 
+pub use connections::ConnectionLimits;
 pub use security::{SecurityError, SecurityOptions};
 pub use service::PolicyService;
 
@@ -62,6 +63,8 @@ pub struct ServerOptions {
     /// After a shutdown signal: how long in-flight calls get to finish before
     /// the remaining ones are closed.
     pub drain: Duration,
+    /// Cap on open connections and the handshake deadline ([`connections`]).
+    pub connections: ConnectionLimits,
 }
 
 impl ServerOptions {
@@ -77,6 +80,7 @@ impl ServerOptions {
             security: SecurityOptions::default(),
             metrics_listen: None,
             drain: DEFAULT_DRAIN,
+            connections: ConnectionLimits::default(),
         }
     }
 }
@@ -90,8 +94,15 @@ pub enum ServerError {
     Package(#[from] PackageError),
     #[error(transparent)]
     Load(#[from] LoadError),
-    #[error("cannot listen on {addr}: {source}")]
-    Bind { addr: String, source: std::io::Error },
+    // The OS error is part of the message and deliberately not a `source`:
+    // reports that print the chain would show it twice.
+    #[error("cannot listen on {addr}: {error}")]
+    Bind { addr: String, error: std::io::Error },
+    #[error(
+        "cannot serve metrics on {addr}: {error} (is another server running? pick another --metrics-listen, \
+         or `--metrics-listen off` to serve no metrics)"
+    )]
+    MetricsBind { addr: SocketAddr, error: std::io::Error },
     #[error(transparent)]
     Security(#[from] SecurityError),
     #[error("gRPC transport: {0}")]
@@ -133,7 +144,7 @@ impl RunningServer {
 /// background until [`RunningServer::stop`].
 pub async fn start(options: ServerOptions, listener: TcpListener) -> Result<RunningServer, ServerError> {
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
-    let addr = listener.local_addr().map_err(|source| ServerError::Bind { addr: "listener".into(), source })?;
+    let addr = listener.local_addr().map_err(|error| ServerError::Bind { addr: "listener".into(), error })?;
     options.security.check_exposure(addr)?;
     let prepared = prepare(&options).await?;
     let provider = prepared.runtime.device().to_string();
@@ -150,7 +161,7 @@ pub async fn serve(
     listener: TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServerError> {
-    let addr = listener.local_addr().map_err(|source| ServerError::Bind { addr: "listener".into(), source })?;
+    let addr = listener.local_addr().map_err(|error| ServerError::Bind { addr: "listener".into(), error })?;
     options.security.check_exposure(addr)?;
     let prepared = prepare(&options).await?;
     serve_prepared(options, prepared, listener, shutdown).await
@@ -164,16 +175,16 @@ struct Prepared {
 
 /// The checks that must fail before the port opens.
 async fn prepare(options: &ServerOptions) -> Result<Prepared, ServerError> {
+    // The cheapest check first: a taken metrics port fails before any loading.
+    let metrics_listener = match options.metrics_listen {
+        Some(addr) => Some(TcpListener::bind(addr).await.map_err(|error| ServerError::MetricsBind { addr, error })?),
+        None => None,
+    };
     let runtime = Runtime::init(&options.runtime)?;
+    tracing::info!(library = %runtime.library().display(), version = runtime.version(), "ONNX Runtime loaded");
     // Registering the provider once here makes a missing GPU fail before the port opens.
     runtime.session_builder()?;
     let package = Arc::new(ModelPackage::load(&options.model_dir)?);
-    let metrics_listener = match options.metrics_listen {
-        Some(addr) => {
-            Some(TcpListener::bind(addr).await.map_err(|source| ServerError::Bind { addr: format!("{addr} (metrics)"), source })?)
-        }
-        None => None,
-    };
     Ok(Prepared { runtime, package, metrics_listener })
 }
 
@@ -185,7 +196,7 @@ async fn serve_prepared(
 ) -> Result<(), ServerError> {
     let Prepared { runtime, package, metrics_listener } = prepared;
     let metrics = Arc::new(metrics::Metrics::new(options.workers.max_batch));
-    let addr = listener.local_addr().map_err(|source| ServerError::Bind { addr: "listener".into(), source })?;
+    let addr = listener.local_addr().map_err(|error| ServerError::Bind { addr: "listener".into(), error })?;
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_service_status("", ServingStatus::NotServing).await;
     health.set_service_status(SERVICE_NAME, ServingStatus::NotServing).await;
@@ -295,12 +306,17 @@ async fn serve_prepared(
     }
 
     let transport = options.security.transport();
-    tracing::info!(%addr, ?transport, token = options.security.token.is_some(), "listening");
+    tracing::info!(
+        %addr, ?transport, token = options.security.token.is_some(),
+        max_connections = options.connections.max_connections,
+        handshake_timeout = ?options.connections.handshake_timeout, "listening"
+    );
     let (drained_tx, drained_rx) = oneshot::channel::<()>();
     let mut builder = tonic::transport::Server::builder();
     if let Some(tls) = &options.security.tls {
-        builder = builder.tls_config(tls.server_config())?;
+        builder = builder.tls_config(tls.server_config(options.connections.handshake_timeout))?;
     }
+    let incoming = connections::incoming(listener, options.connections, options.security.tls.is_none(), metrics.clone());
     let server = builder
         .http2_keepalive_interval(Some(Duration::from_secs(10)))
         // A camera image spans several 16 KiB frames by default; larger frames
@@ -310,8 +326,7 @@ async fn serve_prepared(
         .add_service(reflection_v1)
         .add_service(reflection_v1alpha)
         .add_service(policy)
-        // Nagle plus delayed ACKs would add tens of milliseconds to small replies.
-        .serve_with_incoming_shutdown(TcpIncoming::from(listener).with_nodelay(Some(true)), async move {
+        .serve_with_incoming_shutdown(incoming, async move {
             let _ = signal_rx.await;
             let _ = drained_tx.send(());
         });

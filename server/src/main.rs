@@ -1,14 +1,15 @@
 //! `tacsushi-server`: serve a TacSushi model package over gRPC.
 
+use std::io::IsTerminal as _;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context as _;
 use clap::Parser;
-use tacsushi_model::runtime::DEFAULT_ORT_LIB;
 use tacsushi_model::{Device, RuntimeConfig, WorkerConfig};
 use tacsushi_server::ServerOptions;
+use tacsushi_server::connections::{self, ConnectionLimits};
 use tacsushi_server::security::{self, BearerToken, SecurityError, SecurityOptions, TlsOptions};
 use tracing_subscriber::EnvFilter;
 
@@ -61,9 +62,12 @@ struct Args {
     #[arg(long, env = "TACSUSHI_MODEL_DIR")]
     model_dir: PathBuf,
 
-    /// ONNX Runtime shared library (`make setup` installs it in .ort/lib).
-    #[arg(long, env = "ORT_DYLIB_PATH", default_value = DEFAULT_ORT_LIB)]
-    ort_lib: PathBuf,
+    /// ONNX Runtime shared library. Default: libonnxruntime.so beside this
+    /// binary, else .ort/lib/libonnxruntime.so of the checkout the binary is in
+    /// (found from the binary's own path at run time; `make demo` or
+    /// scripts/setup.sh installs it there). The path loaded is logged at start-up.
+    #[arg(long, env = "ORT_DYLIB_PATH", value_name = "PATH")]
+    ort_lib: Option<PathBuf>,
 
     /// Execution provider: cpu, cuda[:N] or tensorrt[:N]. GPU providers need a
     /// build with `--features cuda` / `tensorrt`; a provider that cannot be
@@ -76,15 +80,15 @@ struct Args {
     intra_threads: usize,
 
     /// Inference owner threads, each with its own copy of the four sessions.
-    #[arg(long, env = "TACSUSHI_WORKERS", default_value_t = 1)]
+    #[arg(long, env = "TACSUSHI_WORKERS", default_value_t = 1, value_parser = at_least_one)]
     workers: usize,
 
     /// Largest batch a worker takes from the queue at once.
-    #[arg(long, env = "TACSUSHI_MAX_BATCH", default_value_t = 8)]
+    #[arg(long, env = "TACSUSHI_MAX_BATCH", default_value_t = 8, value_parser = at_least_one)]
     max_batch: usize,
 
     /// Requests allowed to wait; beyond this the server answers RESOURCE_EXHAUSTED.
-    #[arg(long, env = "TACSUSHI_QUEUE", default_value_t = 64)]
+    #[arg(long, env = "TACSUSHI_QUEUE", default_value_t = 64, value_parser = at_least_one)]
     queue: usize,
 
     /// Longest a request waits for others to join its batch (for example 2ms;
@@ -102,6 +106,17 @@ struct Args {
     #[arg(long, env = "TACSUSHI_DRAIN", default_value = "5s", value_parser = humantime::parse_duration)]
     drain: Duration,
 
+    /// Connections open at once on --listen; one more is closed at once (and
+    /// counted in tacsushi_connections_refused_total). Default: 256, or half
+    /// the open-file limit (`ulimit -n`) when that is lower.
+    #[arg(long, env = "TACSUSHI_MAX_CONNECTIONS", default_value_t = connections::default_max_connections(), value_parser = at_least_one)]
+    max_connections: usize,
+
+    /// Time a new connection gets to send the HTTP/2 preface (plain text) or
+    /// to finish the TLS handshake before it is closed (for example 10s).
+    #[arg(long, env = "TACSUSHI_HANDSHAKE_TIMEOUT", default_value = "10s", value_parser = positive_duration)]
+    handshake_timeout: Duration,
+
     /// Threads of the async gRPC runtime.
     #[arg(long, env = "TACSUSHI_IO_THREADS", default_value_t = 2)]
     io_threads: usize,
@@ -109,6 +124,24 @@ struct Args {
     /// Log format.
     #[arg(long, env = "TACSUSHI_LOG_FORMAT", value_enum, default_value = "text")]
     log_format: LogFormat,
+}
+
+/// A count that must be at least 1 (`--max-batch 0` would run no batch at all).
+fn at_least_one(value: &str) -> Result<usize, String> {
+    match value.parse::<usize>() {
+        Ok(0) => Err("must be at least 1".into()),
+        Ok(n) => Ok(n),
+        Err(e) => Err(format!("{e}; give a whole number of at least 1")),
+    }
+}
+
+/// A duration longer than zero, as humantime reads it (`500ms`, `10s`).
+fn positive_duration(value: &str) -> Result<Duration, String> {
+    match humantime::parse_duration(value) {
+        Ok(d) if d.is_zero() => Err("must be longer than 0".into()),
+        Ok(d) => Ok(d),
+        Err(e) => Err(format!("{e}; give a duration such as 10s or 500ms")),
+    }
 }
 
 /// `--metrics-listen`: an address, or `off`.
@@ -157,7 +190,8 @@ fn run(args: Args) -> anyhow::Result<()> {
             WorkerConfig { workers: args.workers, max_batch: args.max_batch, queue_capacity: args.queue, max_wait: args.max_wait },
         );
         let options = ServerOptions { metrics_listen: args.metrics_listen.0, drain: args.drain, ..options };
-        let options = ServerOptions { security, ..options };
+        let connections = ConnectionLimits { max_connections: args.max_connections, handshake_timeout: args.handshake_timeout };
+        let options = ServerOptions { security, connections, ..options };
         let listener = tokio::net::TcpListener::bind(args.listen)
             .await
             .with_context(|| format!("cannot listen on {} (is another server running? pick another --listen)", args.listen))?;
@@ -212,7 +246,8 @@ async fn shutdown_signal() {
 
 fn init_tracing(format: LogFormat) {
     let filter = EnvFilter::try_from_env("TACSUSHI_LOG").unwrap_or_else(|_| EnvFilter::new("info,ort=warn"));
-    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr);
+    // Colour codes only for a terminal: redirected logs stay plain text.
+    let builder = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(std::io::stderr().is_terminal());
     match format {
         LogFormat::Text => builder.init(),
         LogFormat::Json => builder.json().init(),

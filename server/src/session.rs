@@ -150,11 +150,16 @@ pub async fn run(
 fn open_session(core: &Core, open: SessionOpen) -> Result<State, Status> {
     let spec_names: Vec<&str> = core.spec.actuators.iter().map(|a| a.name.as_str()).collect();
     if open.actuator_names != spec_names {
-        return Err(Status::invalid_argument(format!(
-            "open.actuator_names: client order [{}] differs from the model's [{}]; map your actuators to the model's order",
-            open.actuator_names.join(", "),
-            spec_names.join(", ")
-        )));
+        // The client's names are echoed cut (`status::echo_list`): they are
+        // its input, and a status message must stay small.
+        // The model's order and the fix come first, so that cutting the
+        // message never hides them.
+        return Err(Status::invalid_argument(status::bounded(format!(
+            "open.actuator_names: differs from the model's order [{}]; map your actuators to that order (got {} name(s): [{}])",
+            spec_names.join(", "),
+            open.actuator_names.len(),
+            status::echo_list(&open.actuator_names)
+        ))));
     }
     // The tokenizer checks emptiness and the byte limit before tokenizing.
     let window = core.package.tactile().window();
@@ -184,6 +189,11 @@ fn add_sample(core: &Core, state: &mut State, sample: SensorSample) -> Result<()
     }
     validate::finite_vector("sample.joint_positions", &sample.joint_positions, core.joints(), "one per joint in ModelSpec.joint_names")?;
     validate::finite_vector("sample.tactile", &sample.tactile, core.channels(), "one raw sample, TactileLayout.channels")?;
+    // Finite but absurd values would fail every later chunk request (the
+    // joints until the next sample, tactile for the whole window): refuse them
+    // here, blamed on this sample.
+    core.package.check_joints(&sample.joint_positions).map_err(|e| validate::within("sample", e))?;
+    core.package.tactile().check_sample(&sample.tactile).map_err(|e| validate::within("sample", e))?;
     let window = core.package.tactile().window();
     let slot = if state.history.len() == window { state.history.pop_front() } else { None };
     let mut buf = slot.unwrap_or_default();
@@ -286,5 +296,6 @@ fn count(metrics: &Metrics, message: &Out) {
 }
 
 fn error(step_index: u64, code: Code, field: &str, message: &str) -> Out {
-    Out::Error(MessageError { step_index, code: status::code_number(code), field: field.to_owned(), message: message.to_owned() })
+    let message = status::bounded(message.to_owned());
+    Out::Error(MessageError { step_index, code: status::code_number(code), field: field.to_owned(), message })
 }
