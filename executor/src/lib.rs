@@ -12,3 +12,4 @@ pub mod guard;
 pub mod hand;
 pub mod record;
 pub mod sim;
+pub mod teleop;

@@ -1,0 +1,12 @@
+//! Teleoperated demonstrations: the operator as a source of targets.
+//!
+//! The paper collects demonstrations by bare-hand teleoperation: hand
+//! landmarks from a tracker ([`landmarks`]) are retargeted to the 13
+//! actuators with per-actuator gains and offsets ([`retarget`]), then each
+//! target passes the paper's filter at up to 10 Hz and is interpolated to the
+//! servo rate ([`filter`]). Everything after that (guard, driver, recording)
+//! is the executor's.
+
+pub mod filter;
+pub mod landmarks;
+pub mod retarget;
