@@ -10,3 +10,4 @@
 pub mod filter;
 pub mod landmarks;
 pub mod retarget;
+pub mod source;
