@@ -24,6 +24,7 @@ Usage: python check.py DIR [DIR ...]    (exit status 1 on any failure)
 from __future__ import annotations
 
 import json
+import math
 import re
 import sys
 import time
@@ -113,6 +114,10 @@ def check_manifest(m: dict):
     require(len(t["tips"]) * t["taxels_per_tip"] * t["axes"] == 204, "tactile channels != 204")
     if "baseline" in t:
         require(len(t["baseline"]) == 204, "tactile.baseline is not 204 long")
+    if "sample_rate_hz" in t:
+        rate = t["sample_rate_hz"]
+        require(isinstance(rate, (int, float)) and math.isfinite(rate) and rate > 0,
+                f"tactile.sample_rate_hz is {rate!r}, expected a positive number of Hz")
     require(len(m["cameras"]) >= 1, "no cameras")
 
 

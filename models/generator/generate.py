@@ -57,6 +57,9 @@ TAXELS_PER_TIP = 17
 TACTILE_AXES = 3
 TACTILE_FEATURES = 3 * len(TACTILE_TIPS) * TAXELS_PER_TIP  # 204: now, peak, mean of 68 taxels
 TACTILE_SCALE = 0.01
+# The paper logs every stream at 30 Hz, so a model trained on its logs reads the
+# tactile window as samples 1/30 s apart (`tactile.sample_rate_hz`, models/FORMAT.md).
+TACTILE_SAMPLE_RATE_HZ = 30.0
 PAD_ID = 0
 UNK_ID = 1
 MAX_INSTRUCTION_BYTES = 512
@@ -526,6 +529,7 @@ def manifest_toml(size: Size, model_id: str, fusion: str, baseline: list[int] | 
     kv("axes", TACTILE_AXES)
     kv("window", size.window)
     kv("scale", TACTILE_SCALE)
+    kv("sample_rate_hz", TACTILE_SAMPLE_RATE_HZ)
     if baseline is not None:
         kv("baseline", baseline)
 

@@ -138,6 +138,10 @@ pub struct TactileSection {
     pub scale: f32,
     #[serde(default)]
     pub baseline: Option<Vec<f32>>,
+    /// Rate of the samples in the window (the training logs' rate), Hz. `None`
+    /// (not declared): the window is the last `window` samples as sent.
+    #[serde(default)]
+    pub sample_rate_hz: Option<f64>,
 }
 
 impl TactileSection {
@@ -330,6 +334,14 @@ impl Manifest {
             if let Some(i) = b.iter().position(|x| !x.is_finite()) {
                 return Err(bad("tactile", format!("baseline[{i}] is not finite")));
             }
+        }
+        if let Some(rate) = tac.sample_rate_hz
+            && !(rate.is_finite() && rate > 0.0)
+        {
+            return Err(bad(
+                "tactile",
+                format!("sample_rate_hz must be a positive number of Hz (the rate of the training logs), got {rate}"),
+            ));
         }
         Ok(())
     }

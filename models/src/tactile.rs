@@ -11,6 +11,7 @@ pub struct TactileFeatures {
     window: usize,
     scale: f32,
     baseline: Option<Vec<f32>>,
+    sample_rate_hz: Option<f64>,
 }
 
 impl TactileFeatures {
@@ -22,7 +23,15 @@ impl TactileFeatures {
             window: section.window,
             scale: section.scale,
             baseline: section.baseline.clone(),
+            sample_rate_hz: section.sample_rate_hz,
         }
+    }
+
+    /// Rate the window's samples are at (`tactile.sample_rate_hz`), when the
+    /// package declares one; the caller builds the window at that rate
+    /// (`models/FORMAT.md`, "Tactile sample rate").
+    pub fn sample_rate_hz(&self) -> Option<f64> {
+        self.sample_rate_hz
     }
 
     /// Raw values per sample.
@@ -101,7 +110,15 @@ mod tests {
     use super::*;
 
     fn features(taxels_per_tip: usize, window: usize, scale: f32, baseline: Option<Vec<f32>>) -> TactileFeatures {
-        TactileFeatures::new(&TactileSection { tips: vec!["a".into()], taxels_per_tip, axes: 3, window, scale, baseline })
+        TactileFeatures::new(&TactileSection {
+            tips: vec!["a".into()],
+            taxels_per_tip,
+            axes: 3,
+            window,
+            scale,
+            baseline,
+            sample_rate_hz: None,
+        })
     }
 
     fn run(f: &TactileFeatures, samples: &[Vec<f32>]) -> Vec<f32> {
