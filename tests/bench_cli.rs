@@ -348,7 +348,17 @@ async fn every_mode_replays_a_recorded_rollout() {
     assert_eq!(replay.requests() as u64, counts["/camera/workspace"]);
     assert_eq!(replay.instruction(), tacsushi_executor::control::RunConfig::default().instruction);
     let obs = replay.observation(0, 3);
-    assert_eq!((obs.joint_positions.len(), obs.tactile.len()), (16, 3 * 204));
+    // The last request has history enough for 3 samples at the model's 30 Hz,
+    // taken from the 100 Hz recording by time (the first request, at the start,
+    // has fewer).
+    let last = replay.observation(replay.requests() as u64 - 1, 3);
+    assert_eq!((last.joint_positions.len(), last.tactile.len()), (16, 3 * 204));
+    let t = &last.tactile_timestamps_ns;
+    assert_eq!(t.len(), 3);
+    for (k, gap) in [(1, t[2] - t[1]), (2, t[2] - t[0])] {
+        let want = k as f64 * 1e9 / 30.0;
+        assert!((gap as f64 - want).abs() < want / (2.0 * k as f64), "sample {k} back is {gap} ns before the last, not {want}");
+    }
     let img = &obs.images[0];
     assert_eq!((img.camera.as_str(), img.width, img.height), ("workspace", spec.cameras[0].width, spec.cameras[0].height));
     assert_eq!(img.encoding, tacsushi_client::proto::ImageEncoding::Jpeg as i32);

@@ -66,6 +66,8 @@ async fn python_grpcio_discovers_the_contract_by_reflection_and_gets_the_pipelin
     assert_eq!(spec["action_dim"], 13);
     assert_eq!(spec["model_hash"], pkg.hash());
     assert_eq!(spec["joint_names"].as_array().map(Vec::len), Some(16));
+    // The tactile rate is discoverable, and Python's 30 Hz timestamps were accepted.
+    assert_eq!(spec["tactile"]["sample_rate_hz"], 30.0);
 
     // The chunk is the in-process pipeline's on the very bytes Python sent.
     let request = PredictRequest::decode(hex(out["request_hex"].as_str().expect("request_hex")).as_slice()).expect("PredictRequest");

@@ -22,7 +22,10 @@
 //!   `max_instruction_bytes`.
 //!
 //! Timestamps are virtual (`step_index` times a period); a caller driving a
-//! real loop may overwrite `timestamp_ns` with its monotonic clock.
+//! real loop may overwrite `timestamp_ns` with its monotonic clock. Sensor
+//! samples are one per step at 100 Hz by default ([`PayloadGenerator::with_sample_period`]);
+//! a Predict observation for a spec with a tactile sample rate takes its
+//! window from that stream at the model's rate, as a Session would.
 
 use std::f64::consts::{FRAC_PI_2, FRAC_PI_3, PI, TAU};
 use std::sync::Arc;
@@ -31,6 +34,7 @@ use std::time::Duration;
 use image::codecs::jpeg::JpegEncoder;
 use image::codecs::png::PngEncoder;
 use image::{ExtendedColorType, ImageEncoder};
+use tacsushi_proto::tactile::window_indices;
 use tacsushi_proto::v1::{
     Actuator, Camera, ChunkRequest, FusionKind, Image, ImageEncoding, ModelSpec, Observation, SensorSample, SessionOpen, TactileLayout,
 };
@@ -324,15 +328,31 @@ impl PayloadGenerator {
     /// A complete observation for `Predict` at `step_index`, with
     /// `n_tactile_samples` tactile samples (1..=window is what the server
     /// accepts) and one image per camera.
+    ///
+    /// When the spec declares `tactile.sample_rate_hz`, the samples are the
+    /// ones a Session streamed by [`sensor_sample`](Self::sensor_sample) would
+    /// have in its window at that rate, with their timestamps
+    /// (`tactile_timestamps_ns`); near step 0 there are fewer of them.
+    /// Otherwise they are the last `n_tactile_samples` steps (step 0 repeated
+    /// before the start), as [`tactile_window`](Self::tactile_window).
     pub fn observation(&self, step_index: u64, n_tactile_samples: usize) -> Observation {
         let period_ns = (self.spec.step_period_s * 1e9).max(0.0) as u64;
+        let rate = self.spec.tactile.as_ref().map_or(0.0, |t| t.sample_rate_hz);
+        let (tactile, tactile_timestamps_ns) = if rate > 0.0 && n_tactile_samples > 0 && self.sample_period_ns > 0 {
+            let time = |s: u64| s.saturating_mul(self.sample_period_ns);
+            let steps = window_at_rate(time, step_index, rate, n_tactile_samples);
+            (steps.iter().flat_map(|&s| self.tactile_sample(s)).collect(), steps.iter().map(|&s| time(s)).collect())
+        } else {
+            (self.tactile_window(step_index, n_tactile_samples), Vec::new())
+        };
         Observation {
             step_index,
             timestamp_ns: step_index.saturating_mul(period_ns),
             instruction: self.instruction.clone(),
             joint_positions: self.joint_positions(step_index),
-            tactile: self.tactile_window(step_index, n_tactile_samples),
+            tactile,
             images: self.images(step_index),
+            tactile_timestamps_ns,
         }
     }
 
@@ -361,6 +381,23 @@ fn encoded_or_empty(res: image::ImageResult<()>, buf: Vec<u8>, camera: &str) -> 
             Vec::new()
         }
     }
+}
+
+/// The samples, oldest first, of a stream whose sample `i` was taken at
+/// `time_ns(i)` (not decreasing) that make the tactile window of at most `n`
+/// samples at `rate_hz` ending at sample `newest`: the contract's rule
+/// ([`window_indices`]), applied to the part of the stream it can pick from.
+pub(crate) fn window_at_rate(time_ns: impl Fn(u64) -> u64, newest: u64, rate_hz: f64, n: usize) -> Vec<u64> {
+    let now = time_ns(newest);
+    let oldest_grid = now.saturating_sub((n.saturating_sub(1) as f64 * 1e9 / rate_hz) as u64);
+    // Nothing older than the newest sample at or before the oldest grid time
+    // can be picked, so the rule sees the same candidates as on the whole stream.
+    let mut first = newest;
+    while first > 0 && time_ns(first) > oldest_grid {
+        first -= 1;
+    }
+    let times: Vec<u64> = (first..=newest).map(&time_ns).collect();
+    window_indices(&times, rate_hz, n).into_iter().map(|i| first + i as u64).collect()
 }
 
 /// (channels, tips, taxels_per_tip) from the spec, zeros when absent.
@@ -489,6 +526,7 @@ pub fn example_spec() -> ModelSpec {
             axes: 3,
             channels: 204,
             window: 33,
+            sample_rate_hz: 30.0,
         }),
         step_period_s: 1.1 / 16.0,
         default_exec_steps: 12,
@@ -614,6 +652,31 @@ mod tests {
         // Varies per step.
         assert_ne!(d.sensor_sample(11), d.sensor_sample(12));
         assert_ne!(d.images(1), d.images(2));
+    }
+
+    #[test]
+    fn a_predict_window_at_the_spec_rate_is_the_sessions() {
+        let spec = spec();
+        let g = PayloadGenerator::new(spec.clone(), 3);
+        // 100 Hz steps, 30 Hz window ending at step 100 (1 s): 1000, 970, 930,
+        // 900, 870, 830, 800, 770 ms.
+        let obs = g.observation(100, 8);
+        let ms = |v: &[u64]| v.iter().map(|t| t / 1_000_000).collect::<Vec<_>>();
+        assert_eq!(ms(&obs.tactile_timestamps_ns), vec![770, 800, 830, 870, 900, 930, 970, 1000]);
+        assert_eq!(&obs.tactile[..204], g.tactile_sample(77).as_slice());
+        assert_eq!(&obs.tactile[7 * 204..], g.tactile_sample(100).as_slice());
+        // The same as the rule over the whole stream.
+        let all: Vec<u64> = (0..=100).map(|s| s * 10_000_000).collect();
+        let steps: Vec<u64> = window_indices(&all, 30.0, 8).into_iter().map(|i| i as u64 * 10_000_000).collect();
+        assert_eq!(obs.tactile_timestamps_ns, steps);
+        // Near the start there are fewer samples; without a rate, the last steps.
+        assert_eq!(g.observation(3, 8).tactile_timestamps_ns, vec![0, 30_000_000]);
+        assert_eq!(g.observation(2, 8).tactile_timestamps_ns, vec![20_000_000]);
+        let mut old = spec;
+        old.tactile.as_mut().unwrap().sample_rate_hz = 0.0;
+        let o = PayloadGenerator::new(old, 3).observation(100, 8);
+        assert!(o.tactile_timestamps_ns.is_empty());
+        assert_eq!(o.tactile, g.tactile_window(100, 8));
     }
 
     #[test]

@@ -15,7 +15,10 @@
 //! of the spec's first camera marks a **request**: the moment the executor
 //! asked for a chunk; a request's [`Observation`] holds the joints and the
 //! tactile window ending at the latest sample at or before it, and for every
-//! spec camera its latest frame at or before it.
+//! spec camera its latest frame at or before it. When the spec declares
+//! `tactile.sample_rate_hz`, that window is taken at the model's rate from the
+//! recorded samples by their log times (the rule a Session applies), with the
+//! times in `tactile_timestamps_ns`.
 //!
 //! [`Replay::load`] checks the recording against the served model's spec
 //! (joint names or count, tactile channels, every camera present at its size),
@@ -165,6 +168,8 @@ pub struct Replay {
     /// Per sample: the index into `requests` of the latest request at or before it.
     request_at: Vec<usize>,
     complete: bool,
+    /// `ModelSpec.tactile.sample_rate_hz` (0: not declared).
+    tactile_rate_hz: f64,
 }
 
 impl Replay {
@@ -203,18 +208,31 @@ impl Replay {
     }
 
     /// The observation of recorded request `i` (looping), with
-    /// `n_tactile_samples` tactile samples ending at the request's sample
-    /// (the first sample repeated before the recording starts). `step_index`
-    /// is `i`; `timestamp_ns` is the sample's time since the first message.
+    /// `n_tactile_samples` tactile samples ending at the request's sample:
+    /// at the spec's tactile rate when it declares one (fewer near the start
+    /// of the recording), else the last ones (the first sample repeated before
+    /// the recording starts). `step_index` is `i`; `timestamp_ns` and
+    /// `tactile_timestamps_ns` are times since the first message.
     pub fn observation(&self, i: u64, n_tactile_samples: usize) -> Observation {
         let request = &self.requests[(i % self.requests.len() as u64) as usize];
         let sample = &self.samples[request.sample];
-        let mut tactile = Vec::with_capacity(n_tactile_samples * sample.tactile.len());
-        for k in (0..n_tactile_samples).rev() {
-            let s = request.sample.saturating_sub(k);
+        let since_start = |s: usize| self.samples[s].t.saturating_sub(self.samples[0].t);
+        let picked: Vec<usize> = if self.tactile_rate_hz > 0.0 && n_tactile_samples > 0 {
+            let time = |s: u64| self.samples[s as usize].t;
+            crate::payload::window_at_rate(time, request.sample as u64, self.tactile_rate_hz, n_tactile_samples)
+                .into_iter()
+                .map(|s| s as usize)
+                .collect()
+        } else {
+            (0..n_tactile_samples).rev().map(|k| request.sample.saturating_sub(k)).collect()
+        };
+        let mut tactile = Vec::with_capacity(picked.len() * sample.tactile.len());
+        for &s in &picked {
             tactile.extend_from_slice(&self.samples[s].tactile);
         }
+        let tactile_timestamps_ns = if self.tactile_rate_hz > 0.0 { picked.iter().map(|&s| since_start(s)).collect() } else { Vec::new() };
         Observation {
+            tactile_timestamps_ns,
             step_index: i,
             timestamp_ns: sample.t.saturating_sub(self.samples[0].t),
             instruction: self.instruction.clone(),
@@ -393,7 +411,8 @@ impl Replay {
             .and_then(|c| c.get("instruction")?.as_str().map(str::to_owned))
             .filter(|s| !s.is_empty())
             .unwrap_or_else(|| DEFAULT_INSTRUCTION.to_owned());
-        Ok(Replay { path: path_buf, instruction, samples, requests, request_at, complete })
+        let tactile_rate_hz = spec.tactile.as_ref().map_or(0.0, |t| t.sample_rate_hz);
+        Ok(Replay { path: path_buf, instruction, samples, requests, request_at, complete, tactile_rate_hz })
     }
 }
 
@@ -594,7 +613,9 @@ mod tests {
 
     #[test]
     fn requests_pair_with_the_latest_sample_and_loop_in_order() {
-        let spec = example_spec();
+        let mut spec = example_spec();
+        // A package without a tactile rate: the window is the last samples.
+        spec.tactile.as_mut().unwrap().sample_rate_hz = 0.0;
         let path = write("ok", &rollout(), (224, 224));
         let r = Replay::load(&path, &spec).unwrap();
         assert_eq!((r.samples(), r.requests(), r.instruction(), r.complete()), (6, 2, "roll the nori", true));
@@ -615,6 +636,20 @@ mod tests {
         assert_eq!(r.sensor_sample(7).step_index, 7);
         assert_eq!(r.images_at_sample(0), r.observation(0, 1).images);
         assert_eq!(r.chunk_request(5).images, r.observation(1, 1).images);
+        let _ = std::fs::remove_file(path);
+    }
+
+    #[test]
+    fn the_tactile_window_is_taken_at_the_spec_rate() {
+        let mut spec = example_spec();
+        spec.tactile.as_mut().unwrap().sample_rate_hz = 50.0;
+        let path = write("rate", &rollout(), (224, 224));
+        let r = Replay::load(&path, &spec).unwrap();
+        // Request 1 at 45 ms: sample 4 (40 ms); at 50 Hz the grid is 40, 20, 0 ms.
+        let o = r.observation(1, 4);
+        let firsts: Vec<f32> = o.tactile.chunks(204).map(|c| c[0]).collect();
+        assert_eq!(firsts, [0.0, 20.0, 40.0]);
+        assert_eq!(o.tactile_timestamps_ns, [0, 20_000_000, 40_000_000]);
         let _ = std::fs::remove_file(path);
     }
 

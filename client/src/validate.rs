@@ -53,6 +53,12 @@ pub fn validate_spec(spec: &ModelSpec) -> Result<()> {
             product
         )));
     }
+    if !(tactile.sample_rate_hz.is_finite() && tactile.sample_rate_hz >= 0.0) {
+        return Err(ClientError::protocol(format!(
+            "ModelSpec.tactile.sample_rate_hz is {}; it must be a rate in Hz > 0, or 0 for a package that declares none",
+            tactile.sample_rate_hz
+        )));
+    }
     Ok(())
 }
 
@@ -153,5 +159,14 @@ mod tests {
             let err = validate_spec(&spec).unwrap_err();
             assert!(matches!(err, ClientError::Protocol(ref m) if m.contains("step_period_s")), "{bad}: {err}");
         }
+        for bad in [f64::INFINITY, f64::NAN, -30.0] {
+            let mut spec = example_spec();
+            spec.tactile.as_mut().unwrap().sample_rate_hz = bad;
+            let err = validate_spec(&spec).unwrap_err();
+            assert!(matches!(err, ClientError::Protocol(ref m) if m.contains("sample_rate_hz")), "{bad}: {err}");
+        }
+        let mut spec = example_spec();
+        spec.tactile.as_mut().unwrap().sample_rate_hz = 0.0;
+        validate_spec(&spec).unwrap();
     }
 }

@@ -51,6 +51,10 @@ def observation(request_cls, spec):
     obs.joint_positions.extend([0.01 * i for i in range(len(spec.joint_names))])
     samples = min(3, spec.tactile.window)
     obs.tactile.extend([((i * 37) % 101) / 101.0 for i in range(spec.tactile.channels * samples)])
+    if spec.tactile.sample_rate_hz > 0:
+        # Samples at the model's tactile rate, ending at the observation's time.
+        period_ns = 1e9 / spec.tactile.sample_rate_hz
+        obs.tactile_timestamps_ns.extend([obs.timestamp_ns - round(k * period_ns) for k in reversed(range(samples))])
     rgb8 = request_cls.DESCRIPTOR.file.pool.FindEnumTypeByName("tacsushi.policy.v1.ImageEncoding").values_by_name["IMAGE_ENCODING_RGB8"].number
     for cam in spec.cameras:
         image = obs.images.add()

@@ -228,7 +228,7 @@ pub async fn run(conn: &PolicyConnection, args: &ProbeArgs) -> anyhow::Result<bo
     let window = spec.tactile.as_ref().map_or(1, |t| t.window.max(1) as usize);
     let n_tactile = args.tactile_samples.unwrap_or(window);
     let predict = run_predicts(conn, &payload, args.predicts, n_tactile, timeout, clock, &mut first_chunk, &mut errors).await;
-    let session = run_session(conn, &payload, args, timeout, clock, &mut first_chunk, &mut errors).await;
+    let session = run_session(conn, &payload, args, timeout, &mut first_chunk, &mut errors).await;
 
     let report = ProbeReport {
         server: conn.url().to_owned(),
@@ -305,7 +305,6 @@ async fn run_session(
     payload: &PayloadGenerator,
     args: &ProbeArgs,
     timeout: Duration,
-    clock: Instant,
     first_chunk: &mut Option<FirstChunk>,
     errors: &mut Vec<String>,
 ) -> SessionReport {
@@ -327,8 +326,10 @@ async fn run_session(
         let mut last = 0;
         for k in 0..per_chunk {
             last = j * per_chunk + k;
-            let mut sample = payload.sensor_sample(last);
-            sample.timestamp_ns = now_ns(clock);
+            // The generator's virtual 100 Hz timestamps, not the send time: the
+            // samples leave in a burst, and a server that builds the tactile
+            // window at the model's rate by timestamp would see them as one.
+            let sample = payload.sensor_sample(last);
             if let Err(e) = session.send_sample(sample).await {
                 errors.push(format!("session sample {last}: {e}"));
                 break 'chunks;
