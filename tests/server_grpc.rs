@@ -39,7 +39,7 @@ async fn get_spec_describes_the_package() {
     assert_eq!(spec.cameras.len(), 1);
     assert_eq!((spec.cameras[0].name.as_str(), spec.cameras[0].height, spec.cameras[0].width), ("workspace", 96, 128));
     let t = spec.tactile.as_ref().unwrap();
-    assert_eq!((t.tips.len(), t.taxels_per_tip, t.axes, t.channels, t.window), (4, 17, 3, 204, 8));
+    assert_eq!((t.tips.len(), t.taxels_per_tip, t.axes, t.channels, t.window, t.sample_rate_hz), (4, 17, 3, 204, 8, 30.0));
     assert!((spec.step_period_s - 1.1 / 16.0).abs() < 1e-12);
     assert_eq!(spec.default_exec_steps, 12);
     assert_eq!(spec.fusion, tacsushi_proto::v1::FusionKind::Gate as i32);
@@ -164,6 +164,22 @@ fn bad_cases() -> Vec<Case> {
                 o.images[0].data = vec![0; 1 << 20];
             },
         },
+        Case {
+            name: "tactile samples at 100 Hz for a 30 Hz model",
+            field: "observation.tactile_timestamps_ns[6]",
+            mutate: |o, _| {
+                o.tactile = vec![0.0; 204 * 8];
+                o.tactile_timestamps_ns = (0..8).map(|k| k * 10_000_000).collect();
+            },
+        },
+        Case {
+            name: "tactile samples without their times",
+            field: "observation.tactile_timestamps_ns",
+            mutate: |o, _| {
+                o.tactile = vec![0.0; 204 * 3];
+                o.tactile_timestamps_ns.clear();
+            },
+        },
         Case { name: "empty instruction", field: "observation.instruction", mutate: |o, _| o.instruction = "  ".into() },
         Case { name: "instruction too long", field: "observation.instruction", mutate: |o, _| o.instruction = "rice ".repeat(103) },
         // 200 bytes, under the byte limit: 40 tokens where the model takes 16.
@@ -261,23 +277,253 @@ async fn session_answers_in_order_and_keeps_the_causal_tactile_history() {
         };
         assert_eq!(chunk.step_index, step, "answers come in request order");
         assert_eq!(chunk.targets.len(), 16 * 13);
-        // The same chunk from a stateless Predict with the last W samples, oldest first.
-        let first = (step + 1).saturating_sub(window as u64);
-        let tactile: Vec<f32> = (first..=step).flat_map(|k| payload.sensor_sample(k).tactile).collect();
+        // The same chunk from a stateless Predict over the window at the model's
+        // 30 Hz: samples arrive every 10 ms (step k at 10 k ms), and grid time
+        // t - j/30 s takes the nearest step, round(step - j * 10/3), back to the
+        // first grid time half a period (1.67 steps) or more before step 0.
+        let steps: Vec<u64> = (0..window)
+            .rev()
+            .map(|j| step as f64 - j as f64 * 10.0 / 3.0)
+            .filter(|&x| x > -5.0 / 3.0)
+            .map(|x| x.round().max(0.0) as u64)
+            .collect();
         let obs = Observation {
             step_index: step,
             timestamp_ns: 0,
             instruction: "shape the rice ball".into(),
             joint_positions: payload.sensor_sample(step).joint_positions,
-            tactile,
+            tactile: steps.iter().flat_map(|&k| payload.sensor_sample(k).tactile).collect(),
             images: payload.chunk_request(step).images,
+            tactile_timestamps_ns: steps.iter().map(|&k| payload.sensor_sample(k).timestamp_ns).collect(),
         };
+        assert_eq!(obs.tactile.len(), 204 * steps.len());
+        if step >= 24 {
+            assert_eq!(steps, [step - 23, step - 20, step - 17, step - 13, step - 10, step - 7, step - 3, step]);
+        }
         assert_close(&chunk.targets, &in_process(&mut pipeline, &pkg, &obs), &format!("session chunk {step}"));
     }
     // Closing the request stream ends the session cleanly.
     drop(s.tx);
     let end = tokio::time::timeout(Duration::from_secs(10), s.rx.message()).await.unwrap();
     assert!(matches!(end, Ok(None)), "expected a clean end, got {end:?}");
+    server.stop().await.unwrap();
+}
+
+/// Raw tactile counts of touch segment `n`: large, distinct per taxel and segment.
+fn touch(n: u64) -> Vec<f32> {
+    (0..204u64).map(|c| ((n * 37 + c * 11) % 200) as f32 * 4.0 - 400.0).collect()
+}
+
+/// The touch at `t_ns` of a history that changes every 1/30 s, half-way between
+/// the 30 Hz grid times of a window ending at 1 s: segment round(age * 30 Hz).
+fn touch_at(t_ns: u64) -> Vec<f32> {
+    touch(((1e9 - t_ns as f64) * 30.0 / 1e9).round() as u64)
+}
+
+/// Streams `times` (ns, the last one 1 s) on a new session with the same joints,
+/// then asks for a chunk with `images`; returns the chunk's targets.
+async fn session_chunk(
+    client: &tacsushi_client::PolicyConnection,
+    spec: &ModelSpec,
+    times: &[u64],
+    joints: &[f32],
+    images: &[Image],
+) -> Vec<f32> {
+    let mut s = RawSession::open(client, session_open(spec)).await.unwrap();
+    assert!(matches!(s.next().await.unwrap(), Out::Ready(_)));
+    for (i, &t) in times.iter().enumerate() {
+        let sample = tacsushi_proto::v1::SensorSample {
+            step_index: i as u64,
+            timestamp_ns: t,
+            joint_positions: joints.to_vec(),
+            tactile: touch_at(t),
+        };
+        s.send(In::Sample(sample)).await;
+    }
+    let last = times.len() as u64 - 1;
+    s.send(In::ChunkRequest(tacsushi_proto::v1::ChunkRequest { step_index: last, images: images.to_vec(), deadline_us: 0 })).await;
+    match s.next().await.unwrap() {
+        Out::Chunk(c) => c.targets,
+        other => panic!("expected a chunk, got {other:?}"),
+    }
+}
+
+/// Issue #11 item 6: the window is the model's 30 Hz whatever the client streams at.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn sessions_at_100_hz_and_30_hz_over_the_same_touch_give_the_same_window_and_chunk() {
+    let (server, client) = serve_and_connect("tiny", workers()).await;
+    let spec = client.spec().await.unwrap();
+    assert_eq!(spec.tactile.as_ref().unwrap().sample_rate_hz, 30.0);
+    let pkg = package("tiny");
+    let payload = PayloadGenerator::new(spec.clone(), 21).with_instruction("shape the rice ball");
+    let joints = payload.joint_positions(100);
+    let images = payload.images(100);
+    let ms = 1_000_000u64;
+    // The executor's servo rate, and the paper's logging rate, both ending at 1 s.
+    let at_100_hz: Vec<u64> = (0..=100).map(|i| i * 10 * ms).collect();
+    let at_30_hz: Vec<u64> = (0..=30).map(|i| 1_000 * ms - ((30 - i) as f64 * 1e9 / 30.0).round() as u64).collect();
+    let fast = session_chunk(&client, &spec, &at_100_hz, &joints, &images).await;
+    let slow = session_chunk(&client, &spec, &at_30_hz, &joints, &images).await;
+
+    // Both are the chunk of touch segments 7, 6, ..., 0 at 30 Hz, as a Predict gives it.
+    let window: Vec<u64> = (0..8).rev().map(|k| 1_000 * ms - (k as f64 * 1e9 / 30.0).round() as u64).collect();
+    let obs = Observation {
+        step_index: 0,
+        timestamp_ns: 1_000 * ms,
+        instruction: "shape the rice ball".into(),
+        joint_positions: joints.clone(),
+        tactile: (0..8).rev().flat_map(touch).collect(),
+        images: images.clone(),
+        tactile_timestamps_ns: window,
+    };
+    let mut pipeline = Pipeline::load(pkg.clone(), &runtime()).unwrap();
+    let want = in_process(&mut pipeline, &pkg, &obs);
+    assert_close(&fast, &want, "100 Hz session");
+    assert_close(&slow, &want, "30 Hz session");
+    let served = client.predict(obs, None).await.unwrap();
+    assert_close(&served.targets, &want, "30 Hz Predict");
+
+    // The last 8 samples at 100 Hz (80 ms of touch, what the window was before
+    // the rate) give another chunk: the test can tell the two apart.
+    let last8: Vec<Vec<f32>> = at_100_hz[93..].iter().map(|&t| touch_at(t)).collect();
+    let last8: Vec<&[f32]> = last8.iter().map(Vec::as_slice).collect();
+    let prepared = tacsushi_server::prepare::parts(
+        &pkg,
+        "observation",
+        tacsushi_model::Instruction::Text("shape the rice ball"),
+        &joints,
+        &last8,
+        &images,
+    )
+    .unwrap();
+    let old = pipeline.run(&[&prepared]).unwrap().actions;
+    let diff = old.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(diff > 1e-3, "the 100 Hz last-8 window gives the same chunk (max diff {diff}); the touch history does not matter");
+
+    // Timestamps drive the window, so they must increase.
+    let mut s = RawSession::open(&client, session_open(&spec)).await.unwrap();
+    assert!(matches!(s.next().await.unwrap(), Out::Ready(_)));
+    let mut sample = payload.sensor_sample(1);
+    s.send(In::Sample(sample.clone())).await;
+    sample.step_index = 2;
+    s.send(In::Sample(sample)).await;
+    match s.next().await.unwrap() {
+        Out::Error(e) => {
+            assert_eq!((e.field.as_str(), e.code), ("sample.timestamp_ns", Code::InvalidArgument as i32), "{e:?}");
+            assert!(e.message.contains("timestamps must increase"), "{}", e.message);
+        }
+        other => panic!("expected an error, got {other:?}"),
+    }
+    server.stop().await.unwrap();
+}
+
+/// Issue #11 item 6: a Predict's own samples must be at the model's rate.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn predict_with_samples_at_another_rate_is_refused_naming_the_field() {
+    let (server, client) = serve_and_connect("tiny", workers()).await;
+    let spec = client.spec().await.unwrap();
+    let payload = PayloadGenerator::new(spec.clone(), 4);
+    let mut raw = client.raw();
+    // Eight consecutive samples of the 100 Hz stream: 70 ms, not 233 ms.
+    let mut obs = payload.observation(100, 8);
+    obs.tactile = (93..=100).flat_map(|k| payload.tactile_sample(k)).collect();
+    obs.tactile_timestamps_ns = (93..=100).map(|k| k * 10_000_000).collect();
+    let status = raw.predict(PredictRequest { observation: Some(obs.clone()) }).await.unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    let m = status.message();
+    assert!(m.starts_with("observation.tactile_timestamps_ns[6]:"), "{m}");
+    assert!(m.contains("10.0 ms before the last") && m.contains("30 Hz") && m.contains("at 100.0 Hz"), "{m}");
+    // Several samples without their times.
+    obs.tactile_timestamps_ns.clear();
+    let status = raw.predict(PredictRequest { observation: Some(obs) }).await.unwrap_err();
+    assert_eq!(status.code(), Code::InvalidArgument);
+    assert!(status.message().starts_with("observation.tactile_timestamps_ns:"), "{}", status.message());
+    // At the rate it is served, and one sample needs no time.
+    client.predict(payload.observation(100, 8), None).await.unwrap();
+    let mut one = payload.observation(100, 1);
+    one.tactile_timestamps_ns.clear();
+    client.predict(one, None).await.unwrap();
+    server.stop().await.unwrap();
+}
+
+/// Log output, for the start-up warning (the server checks its package on the
+/// caller's task, so a thread-local subscriber sees it).
+#[derive(Clone, Default)]
+struct Logs(Arc<std::sync::Mutex<Vec<u8>>>);
+
+impl Logs {
+    fn text(&self) -> String {
+        String::from_utf8_lossy(&self.0.lock().unwrap()).into_owned()
+    }
+}
+
+impl std::io::Write for Logs {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        self.0.lock().unwrap().extend_from_slice(buf);
+        Ok(buf.len())
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        Ok(())
+    }
+}
+
+impl<'a> tracing_subscriber::fmt::MakeWriter<'a> for Logs {
+    type Writer = Logs;
+    fn make_writer(&'a self) -> Logs {
+        self.clone()
+    }
+}
+
+/// Issue #11 item 6: a package from before `sample_rate_hz` keeps its window of
+/// the last W samples as sent, timestamps unused, and the server says so.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_package_without_a_sample_rate_serves_the_last_samples_with_a_warning() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("tiny-no-rate");
+    std::fs::create_dir(&dir).unwrap();
+    for entry in std::fs::read_dir(tacsushi_tests::package_dir("tiny")).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), dir.join(entry.file_name())).unwrap();
+    }
+    let manifest = std::fs::read_to_string(dir.join("manifest.toml")).unwrap();
+    assert!(manifest.contains("\nsample_rate_hz = 30.0\n"), "the reference package declares its rate");
+    std::fs::write(dir.join("manifest.toml"), manifest.replace("\nsample_rate_hz = 30.0\n", "\n")).unwrap();
+
+    let logs = Logs::default();
+    let server = {
+        let subscriber = tracing_subscriber::fmt().with_writer(logs.clone()).with_ansi(false).finish();
+        let _guard = tracing::subscriber::set_default(subscriber);
+        start_server(tacsushi_server::ServerOptions::new(dir.clone(), tacsushi_tests::runtime_config(1), workers())).await
+    };
+    let text = logs.text();
+    assert!(text.contains("WARN") && text.contains("declares no tactile.sample_rate_hz"), "{text}");
+    wait_serving(&server).await;
+    let client = tacsushi_client::PolicyConnection::connect(&url(&server), Default::default()).await.unwrap();
+    let spec = client.spec().await.unwrap();
+    assert_eq!(spec.tactile.as_ref().unwrap().sample_rate_hz, 0.0);
+
+    // Session at 100 Hz: the chunk of its last 8 samples, as before the rate existed.
+    let pkg = Arc::new(ModelPackage::load(&dir).unwrap());
+    let mut pipeline = Pipeline::load(pkg.clone(), &runtime()).unwrap();
+    let payload = PayloadGenerator::new(spec.clone(), 21).with_instruction("shape the rice ball");
+    let joints = payload.joint_positions(100);
+    let images = payload.images(100);
+    let at_100_hz: Vec<u64> = (0..=100).map(|i| i * 10_000_000).collect();
+    let chunk = session_chunk(&client, &spec, &at_100_hz, &joints, &images).await;
+    let obs = Observation {
+        step_index: 0,
+        timestamp_ns: 0,
+        instruction: "shape the rice ball".into(),
+        joint_positions: joints,
+        tactile: at_100_hz[93..].iter().flat_map(|&t| touch_at(t)).collect(),
+        images,
+        tactile_timestamps_ns: Vec::new(),
+    };
+    let want = in_process(&mut pipeline, &pkg, &obs);
+    assert_close(&chunk, &want, "session without a rate");
+    // Predict: 8 samples without times are served.
+    let served = client.predict(obs, None).await.unwrap();
+    assert_close(&served.targets, &want, "Predict without a rate");
     server.stop().await.unwrap();
 }
 

@@ -17,6 +17,7 @@ mod service;
 mod session;
 pub mod spec;
 mod status;
+mod tactile_window;
 mod validate;
 
 use std::future::Future;
@@ -168,6 +169,7 @@ async fn prepare(options: &ServerOptions) -> Result<Prepared, ServerError> {
     // Registering the provider once here makes a missing GPU fail before the port opens.
     runtime.session_builder()?;
     let package = Arc::new(ModelPackage::load(&options.model_dir)?);
+    log_tactile_rate(&package);
     let metrics_listener = match options.metrics_listen {
         Some(addr) => {
             Some(TcpListener::bind(addr).await.map_err(|source| ServerError::Bind { addr: format!("{addr} (metrics)"), source })?)
@@ -175,6 +177,28 @@ async fn prepare(options: &ServerOptions) -> Result<Prepared, ServerError> {
         None => None,
     };
     Ok(Prepared { runtime, package, metrics_listener })
+}
+
+/// Says at which rate the tactile window is built; warns when the package does
+/// not declare one, since its window's length in time then follows the client.
+fn log_tactile_rate(package: &ModelPackage) {
+    let tactile = package.tactile();
+    match tactile.sample_rate_hz() {
+        Some(rate) => tracing::info!(
+            sample_rate_hz = rate,
+            window = tactile.window(),
+            "tactile window: {} samples at {rate} Hz ({:.1} ms apart), resampled from each session's stream by timestamp",
+            tactile.window(),
+            1e3 / rate
+        ),
+        None => tracing::warn!(
+            package = %package.dir().display(),
+            "the package declares no tactile.sample_rate_hz: the tactile window is the last {} samples as clients send them, so \
+             its length in time depends on each client's rate; add `sample_rate_hz` (the rate of the training logs) to the \
+             manifest's [tactile] section (models/FORMAT.md)",
+            tactile.window()
+        ),
+    }
 }
 
 async fn serve_prepared(

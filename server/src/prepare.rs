@@ -6,7 +6,7 @@
 use tacsushi_model::{InputError, Instruction, ModelPackage, ObservationRef, Prepared};
 use tacsushi_proto::v1::{Image, Observation};
 
-use crate::validate;
+use crate::{tactile_window, validate};
 
 /// Checks and preprocesses a Predict observation. `prefix` is its field path
 /// in errors (for example `observation`).
@@ -17,7 +17,8 @@ pub fn observation(package: &ModelPackage, prefix: &str, obs: &Observation) -> R
     let field = |f: &str| format!("{prefix}.{f}");
     validate::instruction(&field("instruction"), &obs.instruction, package.tokenizer().max_bytes())?;
     validate::finite_vector(&field("joint_positions"), &obs.joint_positions, joints, "one per joint in ModelSpec.joint_names")?;
-    validate::tactile_samples(&field("tactile"), &obs.tactile, channels, window)?;
+    let n = validate::tactile_samples(&field("tactile"), &obs.tactile, channels, window)?;
+    tactile_window::check_predict(&field("tactile_timestamps_ns"), &obs.tactile_timestamps_ns, n, package.tactile().sample_rate_hz())?;
     let samples: Vec<&[f32]> = obs.tactile.chunks_exact(channels).collect();
     parts(package, prefix, Instruction::Text(&obs.instruction), &obs.joint_positions, &samples, &obs.images)
 }

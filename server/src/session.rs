@@ -3,7 +3,6 @@
 //! images attached to the request. Replies leave in message order, while the
 //! reader keeps ingesting samples during inference.
 
-use std::collections::VecDeque;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -19,6 +18,7 @@ use crate::core::Core;
 use crate::metrics::Metrics;
 use crate::prepare;
 use crate::status;
+use crate::tactile_window::History;
 use crate::validate;
 
 /// Replies buffered between the reader and the writer; bounds a client that
@@ -38,7 +38,8 @@ struct State {
     instruction: String,
     /// `instruction`, tokenized once at open.
     tokens: Vec<i64>,
-    history: VecDeque<Vec<f32>>,
+    /// Tactile samples, kept for the window at the model's rate.
+    history: History,
     joints: Vec<f32>,
     last_step: Option<u64>,
 }
@@ -157,9 +158,10 @@ fn open_session(core: &Core, open: SessionOpen) -> Result<State, Status> {
         )));
     }
     // The tokenizer checks emptiness and the byte limit before tokenizing.
-    let window = core.package.tactile().window();
+    let tactile = core.package.tactile();
+    let history = History::new(tactile.window(), tactile.sample_rate_hz());
     let tokens = core.package.tokenizer().encode(&open.instruction, "open.instruction").map_err(|e| status::invalid(&e))?;
-    Ok(State { instruction: open.instruction, tokens, history: VecDeque::with_capacity(window), joints: Vec::new(), last_step: None })
+    Ok(State { instruction: open.instruction, tokens, history, joints: Vec::new(), last_step: None })
 }
 
 fn handle(core: &Core, state: &mut State, message: In) -> Option<Reply> {
@@ -184,12 +186,7 @@ fn add_sample(core: &Core, state: &mut State, sample: SensorSample) -> Result<()
     }
     validate::finite_vector("sample.joint_positions", &sample.joint_positions, core.joints(), "one per joint in ModelSpec.joint_names")?;
     validate::finite_vector("sample.tactile", &sample.tactile, core.channels(), "one raw sample, TactileLayout.channels")?;
-    let window = core.package.tactile().window();
-    let slot = if state.history.len() == window { state.history.pop_front() } else { None };
-    let mut buf = slot.unwrap_or_default();
-    buf.clear();
-    buf.extend_from_slice(&sample.tactile);
-    state.history.push_back(buf);
+    state.history.push("sample.timestamp_ns", sample.timestamp_ns, &sample.tactile)?;
     state.joints = sample.joint_positions;
     state.last_step = Some(sample.step_index);
     Ok(())
@@ -220,7 +217,7 @@ fn chunk_request(core: &Core, state: &State, request: ChunkRequest) -> Reply {
     }
     let ticket = core.inference.announce();
     let t = Instant::now();
-    let samples: Vec<&[f32]> = state.history.iter().map(Vec::as_slice).collect();
+    let samples = state.history.window();
     let prepared = match prepare::parts(
         &core.package,
         "chunk_request",

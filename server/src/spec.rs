@@ -22,6 +22,7 @@ pub fn model_spec(package: &ModelPackage, provider: &str) -> ModelSpec {
             axes: t.axes as u32,
             channels: t.channels() as u32,
             window: t.window as u32,
+            sample_rate_hz: t.sample_rate_hz.unwrap_or(0.0),
         }),
         step_period_s: m.chunk.step_period_s,
         default_exec_steps: m.chunk.default_exec_steps as u32,
