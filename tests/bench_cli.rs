@@ -251,6 +251,21 @@ fn inproc_mode_runs_the_pipeline_without_a_server() {
     assert!(o.report.warmup.requests > 0);
 }
 
+/// Issue #11 item 12: `inproc` and `--floor` run with the server's intra-op
+/// threads by default (one per core), so the floor is not a slower,
+/// one-thread pipeline compared with a served call that uses every core.
+#[test]
+fn inproc_and_the_floor_default_to_the_servers_intra_op_threads() {
+    let server = tacsushi_model::RuntimeConfig::default().intra_threads;
+    assert_eq!(server, 0, "the server's default: one per core");
+    let cmd = bench::parse_command(["inproc", "--model-dir", "models/generated/tiny"]).unwrap();
+    let bench::LoadCommand::Inproc(inproc) = &cmd else { panic!("not inproc: {cmd:?}") };
+    assert_eq!(inproc.threads, server, "inproc --threads");
+    let cmd = bench::parse_command(["concurrency", "--floor", "models/generated/tiny"]).unwrap();
+    let bench::LoadCommand::Concurrency(c) = &cmd else { panic!("not concurrency: {cmd:?}") };
+    assert_eq!(c.common.floor_threads, server, "--floor-threads");
+}
+
 // ---- a deliberately slow server (the `tiny-slow` test package) ------------
 
 /// One worker, batches of at most 2: `tiny-slow` then serves about 20 chunks/s.

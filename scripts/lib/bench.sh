@@ -1,14 +1,42 @@
 # Shared by the benchmark scripts (sourced, not run): release binaries, free
 # loopback ports, and a server that is stopped when the script exits.
 
+# Release binaries: built here by need_bins, unless BIN points elsewhere (binaries
+# built another way; they are then only checked).
 BIN=${BIN:-target/release}
+CARGO=${CARGO:-cargo}
 
-# need_bins NAME...: the release binaries must exist (the scripts do not build).
+# The bench with the in-process floor (`inproc`, `--floor`). A plain
+# `cargo build -p tacsushi-client` (as `make demo` did) links it without, so
+# the scripts build it themselves; cargo keeps both variants, so switching is
+# a re-link at most. One cargo call per binary: built together with the
+# executor, the feature would reach the executor's copy of the client library.
+BUILD_SERVER=(-p tacsushi-server)
+BUILD_BENCH=(-p tacsushi-client --features inproc --bin tacsushi-bench)
+
+# need_bins NAME...: builds (or, with BIN set, checks) the release binaries the
+# script runs; tacsushi-bench must have the `inproc` feature.
 need_bins() {
-  local b
+  local b args
+  if [[ $BIN == target/release ]]; then
+    for b in "$@"; do
+      case $b in
+        tacsushi-server) args=("${BUILD_SERVER[@]}") ;;
+        tacsushi-bench) args=("${BUILD_BENCH[@]}") ;;
+        *) echo "$(basename "$0"): need_bins: no build rule for $b" >&2; exit 2 ;;
+      esac
+      echo "== cargo build --release --locked ${args[*]}" >&2
+      "$CARGO" build --release --locked "${args[@]}" ||
+        { echo "$(basename "$0"): building $b failed (cargo build --release --locked ${args[*]})" >&2; exit 2; }
+    done
+  fi
   for b in "$@"; do
-    [[ -x $BIN/$b ]] || { echo "$(basename "$0"): $BIN/$b missing; build it with: cargo build --release -p tacsushi-server -p tacsushi-client --features tacsushi-client/inproc" >&2; exit 2; }
+    [[ -x $BIN/$b ]] || { echo "$(basename "$0"): $BIN/$b missing; build it with: cargo build --release ${BUILD_SERVER[*]} and cargo build --release ${BUILD_BENCH[*]}" >&2; exit 2; }
   done
+  if [[ " $* " == *" tacsushi-bench "* ]] && ! "$BIN/tacsushi-bench" inproc --help >/dev/null 2>&1; then
+    echo "$(basename "$0"): $BIN/tacsushi-bench was built without the inproc feature (no \`inproc\`, no --floor); rebuild it with: cargo build --release ${BUILD_BENCH[*]}" >&2
+    exit 2
+  fi
 }
 
 # need_model DIR: the model package must exist.

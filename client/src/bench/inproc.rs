@@ -23,8 +23,10 @@ pub struct InprocArgs {
     /// ONNX Runtime shared library [default: the one `make setup` installs].
     #[arg(long, env = "ORT_DYLIB_PATH", value_name = "FILE")]
     pub ort_lib: Option<PathBuf>,
-    /// Intra-op threads (0: ONNX Runtime's default).
-    #[arg(long, default_value_t = 1)]
+    /// Intra-op threads; match the server's `--intra-threads` (0, the default
+    /// of both and of `--floor-threads`: one per core), else the floor runs
+    /// with fewer threads than the served call it is compared with.
+    #[arg(long, default_value_t = 0, value_name = "N")]
     pub threads: usize,
     /// Measured time.
     #[arg(long, default_value = "10s", value_parser = super::stats::parse_duration, value_name = "DUR")]
