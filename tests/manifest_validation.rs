@@ -221,3 +221,13 @@ fn the_hash_covers_external_weights_but_not_dotfiles() {
     std::fs::write(dir.join(".notes"), "anything").unwrap();
     assert_eq!(ModelPackage::load(&dir).unwrap().hash(), reference.hash());
 }
+
+#[test]
+fn a_tactile_sample_rate_that_is_not_a_positive_number_is_refused() {
+    for bad in ["0.0", "-30.0", "nan", "inf"] {
+        let (_tmp, dir) = copy_package("tiny");
+        edit_manifest(&dir, "sample_rate_hz = 30.0", &format!("sample_rate_hz = {bad}"));
+        let msg = refusal(&dir);
+        assert!(msg.contains("tactile") && msg.contains("sample_rate_hz must be a positive number"), "{bad}: {msg}");
+    }
+}
