@@ -270,6 +270,21 @@ fn inproc_mode_runs_the_pipeline_without_a_server() {
     assert!(o.report.warmup.requests > 0);
 }
 
+/// Issue #11 item 12: `inproc` and `--floor` run with the server's intra-op
+/// threads by default (one per core), so the floor is not a slower,
+/// one-thread pipeline compared with a served call that uses every core.
+#[test]
+fn inproc_and_the_floor_default_to_the_servers_intra_op_threads() {
+    let server = tacsushi_model::RuntimeConfig::default().intra_threads;
+    assert_eq!(server, 0, "the server's default: one per core");
+    let cmd = bench::parse_command(["inproc", "--model-dir", "models/generated/tiny"]).unwrap();
+    let bench::LoadCommand::Inproc(inproc) = &cmd else { panic!("not inproc: {cmd:?}") };
+    assert_eq!(inproc.threads, server, "inproc --threads");
+    let cmd = bench::parse_command(["concurrency", "--floor", "models/generated/tiny"]).unwrap();
+    let bench::LoadCommand::Concurrency(c) = &cmd else { panic!("not concurrency: {cmd:?}") };
+    assert_eq!(c.common.floor_threads, server, "--floor-threads");
+}
+
 // ---- a deliberately slow server (the `tiny-slow` test package) ------------
 
 /// One worker, batches of at most 2: `tiny-slow` then serves about 20 chunks/s.
@@ -367,7 +382,17 @@ async fn every_mode_replays_a_recorded_rollout() {
     assert_eq!(replay.requests() as u64, counts["/camera/workspace"]);
     assert_eq!(replay.instruction(), tacsushi_executor::control::RunConfig::default().instruction);
     let obs = replay.observation(0, 3);
-    assert_eq!((obs.joint_positions.len(), obs.tactile.len()), (16, 3 * 204));
+    // The last request has history enough for 3 samples at the model's 30 Hz,
+    // taken from the 100 Hz recording by time (the first request, at the start,
+    // has fewer).
+    let last = replay.observation(replay.requests() as u64 - 1, 3);
+    assert_eq!((last.joint_positions.len(), last.tactile.len()), (16, 3 * 204));
+    let t = &last.tactile_timestamps_ns;
+    assert_eq!(t.len(), 3);
+    for (k, gap) in [(1, t[2] - t[1]), (2, t[2] - t[0])] {
+        let want = k as f64 * 1e9 / 30.0;
+        assert!((gap as f64 - want).abs() < want / (2.0 * k as f64), "sample {k} back is {gap} ns before the last, not {want}");
+    }
     let img = &obs.images[0];
     assert_eq!((img.camera.as_str(), img.width, img.height), ("workspace", spec.cameras[0].width, spec.cameras[0].height));
     assert_eq!(img.encoding, tacsushi_client::proto::ImageEncoding::Jpeg as i32);
