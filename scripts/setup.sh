@@ -4,6 +4,8 @@
 #   .venv/                      Python with the pinned generator and interop-test packages
 #   models/generated/{tiny,small,...}   reference model packages (seeded random weights;
 #                               tiny-* are test variants: concat, nan, static-batch, slow)
+#   ROS 1 (Debian packages)     roscore and rospy for the --hand shadow-ros test
+#                               (tests/ros_hand.rs), installed with apt-get when missing
 # Called by `make demo`, `make test` and `make bench`; safe to run again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -65,8 +67,35 @@ generate() {
   echo "$want" > "$stamp"
 }
 
+# Debian 12's ROS 1 (ros_comm 1.15, the Noetic series): a real master and rospy for
+# the fake Shadow hand of tests/ros_hand.rs. Installed only when something is missing.
+ROS_PACKAGES=(ros-core python3-rospy python3-genpy python3-std-msgs python3-sensor-msgs python3-trajectory-msgs)
+install_ros() {
+  local missing=() p
+  for p in "${ROS_PACKAGES[@]}"; do
+    dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+  done
+  if [[ ${#missing[@]} -eq 0 ]] && command -v roscore >/dev/null; then return; fi
+  local cmd="apt-get install -y --no-install-recommends ${missing[*]:-ros-core}"
+  if ! command -v apt-get >/dev/null; then
+    echo "setup: ROS 1 packages missing (${missing[*]}) and apt-get is not available; install them with your package manager: $cmd" >&2
+    exit 1
+  fi
+  local sudo=()
+  if [[ $(id -u) -ne 0 ]]; then
+    command -v sudo >/dev/null || { echo "setup: ROS 1 packages missing (${missing[*]}); run as root: $cmd" >&2; exit 1; }
+    sudo=(sudo)
+  fi
+  say "ROS 1 from Debian: ${missing[*]}"
+  "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends "${missing[@]}" >&2 \
+    || { "${sudo[@]}" apt-get update >&2 && "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends "${missing[@]}" >&2; } \
+    || { echo "setup: could not install ROS 1; run: $cmd" >&2; exit 1; }
+  command -v roscore >/dev/null || { echo "setup: roscore is still not on PATH after installing ros-core" >&2; exit 1; }
+}
+
 install_ort
 install_python
+install_ros
 generate tiny --size tiny
 generate tiny-concat --size tiny --fusion concat
 generate tiny-nan --size tiny --poison nan

@@ -8,7 +8,8 @@
 //! mapped to it by [`crate::hand::ActuatorMap`] before anything gets here).
 //! A [`Camera`] returns RGB8 frames at the size the caller asks for.
 //!
-//! Implementations: [`crate::sim::SimHand`] and [`crate::sim::SimCamera`].
+//! Implementations: [`crate::sim::SimHand`] and [`crate::sim::SimCamera`];
+//! [`crate::ros::RosHand`] for the real hand through Shadow's ROS 1 stack.
 //!
 //! # Tactile tare
 //!
@@ -148,6 +149,16 @@ pub enum DriverError {
         /// How long the call waited.
         waited: Duration,
     },
+    /// A sensor stream has delivered nothing new for too long (or its source
+    /// stopped answering); reading again may succeed. The loop commands
+    /// nothing meanwhile, so the hand holds.
+    #[error("{driver}: stale: {detail}")]
+    Stale {
+        /// The driver's name.
+        driver: String,
+        /// Which stream, and how old its last sample is.
+        detail: String,
+    },
     /// A target was NaN or infinite; nothing of that command was applied.
     /// (Finite targets outside the limits are clamped, not rejected.)
     #[error("command rejected: actuator {actuator} target {value} is not finite")]
@@ -192,10 +203,11 @@ pub enum DriverError {
 }
 
 impl DriverError {
-    /// True for failures that a later call may not repeat (a timeout); the
-    /// loop may retry within its step budget. Everything else needs action.
+    /// True for failures that a later call may not repeat (a timeout, a
+    /// stale stream); the loop may retry within its step budget. Everything
+    /// else needs action.
     pub fn is_transient(&self) -> bool {
-        matches!(self, DriverError::Timeout { .. })
+        matches!(self, DriverError::Timeout { .. } | DriverError::Stale { .. })
     }
 }
 
@@ -345,16 +357,29 @@ impl Tare {
     /// Reads `config.samples` readings from `driver`, `config.interval`
     /// apart, and averages them. The caller has commanded the hand open and
     /// waited for it to settle; nothing may touch the fingertips meanwhile.
+    /// A transient read failure ([`DriverError::is_transient`]: a timeout, a
+    /// stale stream) is skipped and read again, at most `samples` times in
+    /// all: a real hand's streams jitter, and one late sample must not
+    /// refuse the start. Any other failure refuses the tare.
     pub fn capture<D: HandDriver + ?Sized>(driver: &mut D, config: &TareConfig) -> Result<Self, TareError> {
         if config.samples == 0 {
             return Err(TareError::NoSamples);
         }
         let mut acc = TareAccumulator::new();
-        for i in 0..config.samples {
-            if i > 0 && !config.interval.is_zero() {
+        let mut retries = 0;
+        let mut taken = 0;
+        while taken < config.samples {
+            if (taken > 0 || retries > 0) && !config.interval.is_zero() {
                 std::thread::sleep(config.interval);
             }
-            acc.add(&driver.read()?)?;
+            match driver.read() {
+                Ok(r) => {
+                    acc.add(&r)?;
+                    taken += 1;
+                }
+                Err(e) if e.is_transient() && retries < config.samples => retries += 1,
+                Err(e) => return Err(e.into()),
+            }
         }
         acc.finish(config.max_spread)
     }
@@ -473,6 +498,38 @@ mod tests {
         let mut id = [16.0; TACTILE_CHANNELS];
         Tare::identity().apply(&mut id);
         assert_eq!(id, [16.0; TACTILE_CHANNELS]);
+    }
+
+    /// Fails every `every`-th read with a stale stream, `fail_all` every read.
+    struct Flaky {
+        n: usize,
+        every: usize,
+        fail_all: bool,
+    }
+
+    impl HandDriver for Flaky {
+        fn read(&mut self) -> Result<SensorReading, DriverError> {
+            self.n += 1;
+            if self.fail_all || self.n.is_multiple_of(self.every) {
+                return Err(DriverError::Stale { driver: "flaky".into(), detail: "late".into() });
+            }
+            Ok(reading([self.n as f32 % 2.0; TACTILE_CHANNELS]))
+        }
+        fn command(&mut self, _: &crate::hand::ActuatorVector) -> Result<(), DriverError> {
+            Ok(())
+        }
+        fn name(&self) -> &str {
+            "flaky"
+        }
+    }
+
+    #[test]
+    fn tare_retries_transient_reads_a_bounded_number_of_times() {
+        let config = TareConfig { samples: 10, interval: Duration::ZERO, max_spread: 40.0 };
+        let tare = Tare::capture(&mut Flaky { n: 0, every: 3, fail_all: false }, &config).unwrap();
+        assert_eq!(tare.samples(), 10);
+        let err = Tare::capture(&mut Flaky { n: 0, every: 1, fail_all: true }, &config).unwrap_err();
+        assert!(matches!(err, TareError::Driver(DriverError::Stale { .. })), "{err:?}");
     }
 
     #[test]

@@ -11,4 +11,5 @@ pub mod driver;
 pub mod guard;
 pub mod hand;
 pub mod record;
+pub mod ros;
 pub mod sim;

@@ -29,6 +29,9 @@ had deadline misses (a refused sync request counts) and --fail-on-miss was given
 pub enum HandKind {
     /// The built-in simulated hand (first-order actuators, a rice ball, tactile, top camera).
     Sim,
+    /// The real Shadow Hand Lite through Shadow's ROS 1 stack (see the --ros-* flags).
+    #[value(name = "shadow-ros")]
+    ShadowRos,
 }
 
 #[derive(Debug, Args)]
@@ -94,6 +97,10 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 0)]
     sim_seed: u64,
 
+    /// --hand shadow-ros settings.
+    #[command(flatten)]
+    ros: Box<super::ros_args::RosArgs>,
+
     /// Print the summary as one JSON object on stdout.
     #[arg(long)]
     json: bool,
@@ -104,7 +111,7 @@ pub struct RunArgs {
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
-    let config = RunConfig {
+    let mut config = RunConfig {
         server: args.server.clone(),
         connect: args.connect.to_options()?,
         instruction: args.instruction.clone(),
@@ -130,6 +137,13 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
                 Box::new(camera) as Box<dyn tacsushi_executor::driver::Camera>,
             )
         }
+        HandKind::ShadowRos => match super::ros_args::hand(&args.ros, args.servo_hz, &mut config)? {
+            Ok(pair) => pair,
+            Err(refusal) => {
+                eprintln!("tacsushi-executor: --hand shadow-ros cannot start: {refusal}");
+                return Ok(1);
+            }
+        },
     };
     let stop = Arc::new(AtomicBool::new(false));
     signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone()).context("cannot watch Ctrl-C")?;

@@ -1,0 +1,20 @@
+//! Generates the Rust types of the vendored ROS 1 message definitions in
+//! `msgs/` (one folder per package, each with a minimal `package.xml`) into
+//! `$OUT_DIR/ros_msgs.rs`, included by `src/ros/msgs.rs`. Only `msgs/` is
+//! searched, never `ROS_PACKAGE_PATH`: the build must not depend on what ROS
+//! happens to be installed.
+
+use std::path::PathBuf;
+
+fn main() {
+    let manifest = PathBuf::from(std::env::var_os("CARGO_MANIFEST_DIR").expect("cargo sets CARGO_MANIFEST_DIR"));
+    let msgs = manifest.join("msgs");
+    println!("cargo:rerun-if-changed={}", msgs.display());
+    let (tokens, inputs) = roslibrust_codegen::find_and_generate_ros_messages_without_ros_package_path(vec![msgs.clone()])
+        .unwrap_or_else(|e| panic!("cannot generate ROS message types from {}: {e}", msgs.display()));
+    for path in inputs {
+        println!("cargo:rerun-if-changed={}", path.display());
+    }
+    let out = PathBuf::from(std::env::var_os("OUT_DIR").expect("cargo sets OUT_DIR")).join("ros_msgs.rs");
+    std::fs::write(&out, tokens.to_string()).unwrap_or_else(|e| panic!("cannot write {}: {e}", out.display()));
+}

@@ -1,0 +1,5 @@
+Header header
+
+string format
+
+uint8[] data

@@ -1,0 +1,11 @@
+<?xml version="1.0"?>
+<!-- Minimal manifest so roslibrust's codegen finds this folder as the ROS 1 package "sr_robot_msgs"
+     (vendored message definitions; see ../README.md). -->
+<package format="2">
+  <name>sr_robot_msgs</name>
+  <version>0.0.0</version>
+  <description>Vendored sr_robot_msgs message definitions (the few the executor uses).</description>
+  <maintainer email="none@example.invalid">tacsushi</maintainer>
+  <license>BSD</license>
+  <buildtool_depend>catkin</buildtool_depend>
+</package>

@@ -1,0 +1,184 @@
+#!/usr/bin/env python3
+"""A fake Shadow Hand Lite on a real ROS 1 master, for tests/ros_hand.rs.
+
+Publishes what Shadow's stack publishes (see shared/docs/shadow-ros-interface.md):
+  /joint_states  sensor_msgs/JointState, 125 Hz, names in alphabetical order with
+                 extra joints, J1 and J2 but never J0;
+  /rh/tactile    sr_robot_msgs/MSTAll, 100 Hz, its type built at run time from the
+                 executor's vendored .msg text (Debian does not package sr_robot_msgs);
+  /calibrated    std_msgs/Bool, latched.
+Follows /rh_trajectory_controller/command (and the 13 position-controller topics)
+at the hand's velocity limits, and writes every command it receives to --log as one
+JSON object per line. Fault switches make it misbehave on purpose.
+
+Runs with Debian's system Python (/usr/bin/python3: rospy, genpy, *_msgs).
+"""
+
+import argparse
+import json
+import math
+import os
+import sys
+import threading
+import time
+
+import genpy.dynamic
+import rospy
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool, Float64
+from trajectory_msgs.msg import JointTrajectory
+
+LITE = ["FFJ1", "FFJ2", "FFJ3", "FFJ4", "MFJ1", "MFJ2", "MFJ3", "MFJ4",
+        "RFJ1", "RFJ2", "RFJ3", "RFJ4", "THJ1", "THJ2", "THJ4", "THJ5"]
+# Joints a real hand's /joint_states may carry besides the Lite's 16.
+EXTRA = ["WRJ1", "WRJ2"]
+# URDF velocity limits (rad/s).
+VELOCITY = {n: 2.0 for n in LITE}
+VELOCITY.update({"THJ5": 4.0, "THJ4": 4.0, "THJ2": 2.0, "THJ1": 4.0})
+ACTUATORS = ["ffj0", "ffj3", "ffj4", "mfj0", "mfj3", "mfj4", "rfj0", "rfj3", "rfj4",
+             "thj1", "thj2", "thj4", "thj5"]
+SLOTS = ["FF", "MF", "RF", "LF", "TH"]
+
+
+def mstall_class(msgs_dir):
+    """sr_robot_msgs/MSTAll from the executor's vendored definitions."""
+    def text(pkg, name):
+        with open(os.path.join(msgs_dir, pkg, "msg", name + ".msg")) as f:
+            return f.read()
+    sep = "\n" + "=" * 80 + "\n"
+    full = (text("sr_robot_msgs", "MSTAll") + sep + "MSG: sr_robot_msgs/MST\n" + text("sr_robot_msgs", "MST")
+            + sep + "MSG: geometry_msgs/Point\n" + text("geometry_msgs", "Point")
+            + sep + "MSG: std_msgs/Header\n" + text("std_msgs", "Header"))
+    classes = genpy.dynamic.generate_dynamic("sr_robot_msgs/MSTAll", full)
+    return classes["sr_robot_msgs/MSTAll"], classes["sr_robot_msgs/MST"], classes["geometry_msgs/Point"]
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--log", required=True, help="JSON-lines file of every command received")
+    p.add_argument("--msgs", required=True, help="the executor's msgs/ folder")
+    p.add_argument("--prefix", default="rh_")
+    p.add_argument("--missing-joint", default="", help="never publish this joint (e.g. rh_THJ4)")
+    p.add_argument("--tip-status", default="", help="SLOT=STATUS, e.g. TH=3 or MF=-1, from the start")
+    p.add_argument("--tip-fault-after", type=int, default=0,
+                   help="with --tip-status: apply it only after this many commands were received")
+    p.add_argument("--stop-joint-states-after", type=int, default=0,
+                   help="publish no joint states after this many commands were received")
+    p.add_argument("--calibrated", default="true", choices=["true", "false", "absent"])
+    p.add_argument("--moving", action="store_true", help="the hand is not at rest at start (FFJ3 oscillates)")
+    args = p.parse_args()
+
+    rospy.init_node("fake_shadow_hand", disable_signals=True)
+    MSTAll, MST, Point = mstall_class(args.msgs)
+    pre = args.prefix
+    q = {n: 0.0 for n in LITE + EXTRA}
+    q["THJ4"] = 0.3  # a pose away from zero, free of collisions
+    target = {}
+    lock = threading.Lock()
+    log = open(args.log, "a", buffering=1)
+    t0 = time.monotonic()
+    received = [0]
+
+    def record(obj):
+        received[0] += 1
+        obj["t"] = time.monotonic() - t0
+        log.write(json.dumps(obj) + "\n")
+
+    def on_trajectory(msg):
+        pts = [{"positions": list(pt.positions), "time_from_start": pt.time_from_start.to_sec()} for pt in msg.points]
+        record({"kind": "trajectory", "stamp": [msg.header.stamp.secs, msg.header.stamp.nsecs],
+                "joint_names": list(msg.joint_names), "points": pts})
+        if msg.points:
+            with lock:
+                for name, v in zip(msg.joint_names, msg.points[-1].positions):
+                    if name.startswith(pre):
+                        target[name[len(pre):]] = v
+
+    def on_position(actuator):
+        def cb(msg):
+            record({"kind": "position", "actuator": actuator, "data": msg.data})
+            with lock:
+                a = actuator.upper()
+                if a.endswith("J0"):
+                    j2 = min(msg.data, math.pi / 2)
+                    target[a[:2] + "J2"], target[a[:2] + "J1"] = j2, msg.data - j2
+                else:
+                    target[a] = msg.data
+        return cb
+
+    rospy.Subscriber("/rh_trajectory_controller/command", JointTrajectory, on_trajectory, queue_size=100)
+    for a in ACTUATORS:
+        rospy.Subscriber("/sh_%s%s_position_controller/command" % (pre, a), Float64, on_position(a), queue_size=100)
+    js = rospy.Publisher("/joint_states", JointState, queue_size=10)
+    tac = rospy.Publisher("/rh/tactile", MSTAll, queue_size=10)
+    if args.calibrated != "absent":
+        cal = rospy.Publisher("/calibrated", Bool, queue_size=1, latch=True)
+        cal.publish(Bool(data=args.calibrated == "true"))
+
+    fault_slot, fault_status = None, 0
+    if args.tip_status:
+        s, v = args.tip_status.split("=")
+        fault_slot, fault_status = SLOTS.index(s), int(v)
+
+    def tactile_loop():
+        rate = rospy.Rate(100)
+        while not rospy.is_shutdown():
+            now = time.monotonic() - t0
+            m = MSTAll()
+            m.header.stamp = rospy.Time.now()
+            tips = []
+            for slot in range(5):
+                t = MST()
+                t.timestamp = m.header.stamp
+                if slot == 3:
+                    t.status = -1
+                else:
+                    tip = [0, 1, 2, None, 3][slot]
+                    # A planted pattern: tip * 400 + taxel * 20 + axis, plus a small wobble.
+                    w = 0.5 * math.sin(now * 7.0)
+                    t.magnetic_data = [Point(x=tip * 400 + k * 20 + 0 + w, y=tip * 400 + k * 20 + 1 + w, z=tip * 400 + k * 20 + 2 + w)
+                                       for k in range(17)]
+                    t.temperature_data = [30.0] * 17
+                    t.status = 0
+                if slot == fault_slot and received[0] >= args.tip_fault_after:
+                    t.status = fault_status
+                tips.append(t)
+            m.tactiles = tips
+            tac.publish(m)
+            rate.sleep()
+
+    threading.Thread(target=tactile_loop, daemon=True).start()
+
+    names = sorted(pre + n for n in LITE + EXTRA if pre + n != args.missing_joint)
+    rate = rospy.Rate(125)
+    last = time.monotonic()
+    stopped = False
+    print("fake hand ready", flush=True)
+    while not rospy.is_shutdown():
+        now = time.monotonic()
+        dt, last = now - last, now
+        with lock:
+            for n, v in target.items():
+                step = VELOCITY.get(n, 2.0) * dt
+                q[n] += max(-step, min(step, v - q[n]))
+        if args.moving:
+            q["FFJ3"] = 0.2 + 0.2 * math.sin((now - t0) * 6.0)
+        if args.stop_joint_states_after and received[0] >= args.stop_joint_states_after and not stopped:
+            stopped = True
+            log.write(json.dumps({"kind": "event", "what": "joint_states stopped", "t": now - t0}) + "\n")
+        if not stopped:
+            msg = JointState()
+            msg.header.stamp = rospy.Time.now()
+            msg.name = names
+            msg.position = [q[n[len(pre):]] for n in names]
+            msg.velocity = [0.0] * len(names)
+            msg.effort = [0.0] * len(names)
+            js.publish(msg)
+        rate.sleep()
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except (rospy.ROSInterruptException, KeyboardInterrupt):
+        sys.exit(0)
