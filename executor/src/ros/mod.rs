@@ -33,6 +33,8 @@ mod camera;
 mod driver;
 pub mod mapping;
 pub mod msgs;
+#[cfg(test)]
+mod tests;
 
 pub use camera::PlaceholderCamera;
 pub use driver::{RosHand, RosHandError};
