@@ -11,5 +11,6 @@ pub mod driver;
 pub mod guard;
 pub mod hand;
 pub mod record;
+pub mod ros;
 pub mod sim;
 pub mod teleop;
