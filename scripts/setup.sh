@@ -69,7 +69,8 @@ generate() {
 
 # Debian 12's ROS 1 (ros_comm 1.15, the Noetic series): a real master and rospy for
 # the fake Shadow hand of tests/ros_hand.rs. Installed only when something is missing.
-ROS_PACKAGES=(ros-core python3-rospy python3-genpy python3-std-msgs python3-sensor-msgs python3-trajectory-msgs)
+# libssl-dev and pkg-config build openssl-sys, which roslibrust pulls in (through reqwest).
+ROS_PACKAGES=(ros-core python3-rospy python3-genpy python3-std-msgs python3-sensor-msgs python3-trajectory-msgs libssl-dev pkg-config)
 install_ros() {
   local missing=() p
   for p in "${ROS_PACKAGES[@]}"; do
