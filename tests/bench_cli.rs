@@ -434,22 +434,46 @@ async fn every_mode_replays_a_recorded_rollout() {
 
 /// Writes a small recording with the executor's recorder: `ticks` samples of
 /// `channels` tactile values, and a frame of each camera every 10 ticks.
-fn write_recording(path: &std::path::Path, channels: Option<usize>, cameras: &[(&str, u32, u32)], ticks: u64) {
-    let mut rec =
-        tacsushi_executor::record::Recorder::create(path, &serde_json::json!({"instruction": "press the rice"}), "m", "h").unwrap();
-    for tick in 0..ticks {
-        let t = std::time::Duration::from_millis(10 * tick);
-        rec.joints(t, &[0.1; 16], &[]).unwrap();
-        if let Some(n) = channels {
-            rec.tactile(t, &vec![5.0; n]).unwrap();
-        }
-        if tick % 10 == 0 {
-            for &(name, w, h) in cameras {
-                rec.camera(t, name, w, h, &vec![128u8; (w * h * 3) as usize]).unwrap();
-            }
-        }
+fn write_recording(path: &std::path::Path, channels: usize, cameras: &[(&str, u32, u32)], frames: u64) {
+    use tacsushi_executor::record::{Episode, FrameImage, FrameSample, Policy, Recorder};
+    let episode = Episode {
+        task: "press".to_owned(),
+        instruction: "press the rice".to_owned(),
+        policy: Policy::Teleop,
+        record_hz: 30.0,
+        cameras: cameras.iter().map(|&(n, w, h)| (n.to_owned(), w, h)).collect(),
+    };
+    let mut rec = Recorder::create(path, &episode, &serde_json::json!({"instruction": "press the rice"})).unwrap();
+    for k in 0..frames {
+        let t = std::time::Duration::from_millis(33 * k);
+        let ns = t.as_nanos() as i64;
+        let images = cameras
+            .iter()
+            .map(|&(name, w, h)| FrameImage {
+                camera: name.to_owned(),
+                time_ns: ns,
+                width: w,
+                height: h,
+                rgb: vec![128u8; (w * h * 3) as usize],
+            })
+            .collect();
+        rec.frame(&FrameSample {
+            index: k,
+            time: t,
+            servo_tick: 3 * k,
+            joints: [0.1; 16],
+            joints_ns: ns,
+            targets: [0.0; 13],
+            targets_ns: ns,
+            targets_tick: 3 * k,
+            tactile: vec![5.0; channels],
+            tactile_ns: ns,
+            chunk: None,
+            images,
+        })
+        .unwrap();
     }
-    rec.finish().unwrap();
+    rec.finish(Default::default()).unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -468,28 +492,30 @@ async fn a_recording_that_does_not_fit_is_one_clear_error() {
 
     // A small recording that fits replays (the baseline of the cases below).
     let (path, cmd) = error("ok.mcap");
-    write_recording(&path, Some(204), &[("workspace", w, h)], 30);
+    write_recording(&path, 204, &[("workspace", w, h)], 30);
     let replay = tacsushi_client::replay::Replay::load(&path, &spec).unwrap();
-    assert_eq!((replay.samples(), replay.requests(), replay.instruction()), (30, 3, "press the rice"));
+    // Every synchronized frame is a sample and, having the camera's image, a request.
+    assert_eq!((replay.samples(), replay.requests(), replay.instruction()), (30, 30, "press the rice"));
     let o = bench::execute(&conn, &cmd).await.unwrap();
     no_errors(&o);
 
-    // (file, tactile channels, cameras (name, width, height), what the error must say)
-    type Case<'a> = (&'a str, Option<usize>, Vec<(&'a str, u32, u32)>, &'a [&'a str]);
+    // (file, tactile channels, cameras (name, width, height), frames, what the error must say)
+    type Case<'a> = (&'a str, usize, Vec<(&'a str, u32, u32)>, u64, &'a [&'a str]);
     let cases: [Case; 4] = [
-        ("no-tactile.mcap", None, vec![("workspace", w, h)], &["no /hand/tactile messages", "/hand/joints (20)", "tacsushi-executor run"]),
+        ("no-frames.mcap", 204, vec![("workspace", w, h)], 0, &["no /hand/joints messages", "/hand/tactile (0)", "tacsushi-executor run"]),
         (
             "wrong-camera.mcap",
-            Some(204),
+            204,
             vec![("top", w, h)],
+            20,
             &["camera 'workspace'", "no /camera/workspace frames", "cameras recorded: top"],
         ),
-        ("wrong-size.mcap", Some(204), vec![("workspace", w / 2, h / 2)], &["frame 0 is", "expects camera 'workspace' at"]),
-        ("wrong-channels.mcap", Some(100), vec![("workspace", w, h)], &["has 100 channels", "expects 204"]),
+        ("wrong-size.mcap", 204, vec![("workspace", w / 2, h / 2)], 20, &["frame 0 is", "expects camera 'workspace' at"]),
+        ("wrong-channels.mcap", 100, vec![("workspace", w, h)], 20, &["has 100 channels", "expects 204"]),
     ];
-    for (name, channels, cameras, wants) in cases {
+    for (name, channels, cameras, frames, wants) in cases {
         let (path, cmd) = error(name);
-        write_recording(&path, channels, &cameras, 20);
+        write_recording(&path, channels, &cameras, frames);
         let err = format!("{:#}", bench::execute(&conn, &cmd).await.expect_err(name));
         assert!(err.contains(path.to_str().unwrap()), "{name}: the error names the file: {err}");
         for want in wants {

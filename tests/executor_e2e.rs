@@ -101,10 +101,66 @@ impl<C: Camera> Camera for StallingCamera<C> {
     fn name(&self) -> &str {
         self.inner.name()
     }
+    /// The recorder's own handle: the stall is the servo thread's camera.
+    fn try_clone(&self) -> Option<Box<dyn Camera>> {
+        self.inner.try_clone()
+    }
 }
 
 async fn join(handle: std::thread::JoinHandle<(RunSummary, [f64; 13])>) -> (RunSummary, [f64; 13]) {
     tokio::task::spawn_blocking(move || handle.join().expect("rollout thread panicked")).await.unwrap()
+}
+
+/// Issue #12's done-when: a 10 s episode at 30 Hz is 300 +- 1 frames on every
+/// synchronized topic, none dropped or late, each frame's sources sampled
+/// within a few servo periods of the frame time; and `label` sets its outcome.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_10s_episode_records_300_synchronized_frames() {
+    use prost::Message as _;
+    use tacsushi_executor::record::{self, pb};
+    let server = start_server(server_options("tiny", workers())).await;
+    wait_serving(&server).await;
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(&url(&server), Mode::Async, 10.0);
+    cfg.episode_dir = Some(dir.path().join("episodes"));
+    cfg.task = "rice_ball".into();
+    let (s, _) = join(spawn_rollout(cfg)).await;
+    server.stop().await.unwrap();
+    let path = dir.path().join("episodes/episode_000001.mcap");
+    assert_eq!(s.record_path.as_deref(), Some(path.to_str().unwrap()));
+    let stats = s.recording.clone().expect("recording stats");
+    assert!((299..=301).contains(&stats.frames), "{stats:?}");
+    assert_eq!((stats.frames_dropped, stats.frames_late, stats.events_dropped), (0, 0, 0), "{stats:?}");
+    let info = record::inspect(&path).unwrap();
+    assert!(info.complete);
+    for topic in ["/hand/joints", "/hand/tactile", "/hand/targets", "/hand/frame", "/tf", "/hand/scene", "/camera/workspace"] {
+        assert_eq!(info.messages[topic], stats.frames, "{topic}: {:?}", info.messages);
+    }
+    let ep = &info.metadata[record::EPISODE_METADATA];
+    assert_eq!((ep["task"].as_str(), ep["outcome"].as_str(), ep["policy"].as_str()), ("rice_ball", "unlabelled", s.model_hash.as_str()));
+    // Frames are consecutive, on the 30 Hz grid, and their sources are fresh:
+    // joints and tactile at most a few servo ticks old (generous under load).
+    let bytes = std::fs::read(&path).unwrap();
+    let mut skews = Vec::new();
+    let mut k = 0;
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.topic != "/hand/frame" {
+            continue;
+        }
+        let f = pb::tacsushi::SyncFrame::decode(m.data.as_ref()).unwrap();
+        assert_eq!(f.frame, k);
+        assert_eq!(f.time_ns, (k as f64 * 1e9 / 30.0).round() as i64, "frame {k}");
+        assert_eq!(f.camera_names, ["workspace"]);
+        skews.push(f.max_skew_ms);
+        k += 1;
+    }
+    skews.sort_by(f64::total_cmp);
+    let median = skews[skews.len() / 2];
+    eprintln!("skew ms: median {median:.2}, max {:.2}", skews[skews.len() - 1]);
+    assert!(median < 20.0, "median skew {median} ms");
+    record::label(&path, record::Outcome::Success, "").unwrap();
+    assert_eq!(record::inspect(&path).unwrap().metadata[record::EPISODE_METADATA]["outcome"], "success");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -133,13 +189,14 @@ async fn rollouts_in_both_modes_execute_chunks_and_record_them() {
         }
         let counts = tacsushi_executor::record::read_counts(&path).unwrap();
         assert_eq!(counts.get("/policy/chunk").copied(), Some(s.chunks_received), "{m}: {counts:?}");
-        assert_eq!(counts.get("/camera/workspace").copied(), Some(s.chunks_requested), "{m}: {counts:?}");
+        // One synchronized frame per 1/30 s of the 3 s episode, on every frame topic.
+        let frames = s.recording.as_ref().map_or(0, |r| r.frames);
+        assert!((89..=91).contains(&frames), "{m}: {frames} frames: {:?}", s.recording);
         let interventions =
             s.interventions.clamp + s.interventions.rate_limit + s.interventions.collision_cut + s.interventions.command_held;
         assert_eq!(counts.get("/executor/intervention").copied().unwrap_or(0), interventions, "{m}: {counts:?}");
-        for topic in ["/hand/joints", "/hand/tactile", "/executor/target"] {
-            let n = counts.get(topic).copied().unwrap_or(0);
-            assert!(n > 0 && n <= s.ticks, "{m}: {topic} has {n} messages for {} ticks", s.ticks);
+        for topic in ["/hand/joints", "/hand/tactile", "/hand/targets", "/hand/frame", "/tf", "/hand/scene", "/camera/workspace"] {
+            assert_eq!(counts.get(topic).copied(), Some(frames), "{m}: {topic}: {counts:?}");
         }
         assert_eq!(s.record_messages, counts, "{m}: the summary reports what the file holds");
         assert_eq!(s.stopped_because, None, "{m}");

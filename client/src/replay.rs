@@ -1,13 +1,16 @@
 //! Observations replayed from a rollout recorded by `tacsushi-executor run --record`.
 //!
-//! A recording is an MCAP file of JSON messages (see the executor's `record`
-//! module for the full list). The replay reads three kinds of topic:
+//! A recording is an MCAP file (see `executor/RECORDING.md`). The replay
+//! reads three kinds of topic, in either encoding the executor has written:
+//! protobuf (episodes: synchronized frames at the record rate, decoded by
+//! field name with the descriptor set stored in the file) or JSON (older
+//! recordings, at the servo rate).
 //!
-//! | topic            | JSON                                                      | used as |
-//! |------------------|-----------------------------------------------------------|---------|
-//! | `/hand/joints`   | `{timestamp, name?: [16 names], position: [16 rad]}`      | joint positions, reordered to the spec's `joint_names` when names are present |
-//! | `/hand/tactile`  | `{timestamp, raw: [channels counts]}`                     | one sensor sample per message (the sensor rate) |
-//! | `/camera/<name>` | `foxglove.CompressedImage` `{timestamp, frame_id, data (base64), format}` | the images of a chunk request, sent as recorded (JPEG or PNG) |
+//! | topic            | protobuf                                   | JSON                                                 | used as |
+//! |------------------|--------------------------------------------|------------------------------------------------------|---------|
+//! | `/hand/joints`   | `JointState`: one double field per joint, named | `{timestamp, name?: [16 names], position: [16 rad]}` | joint positions, reordered to the spec's `joint_names` by name |
+//! | `/hand/tactile`  | `Tactile`: `repeated float raw`            | `{timestamp, raw: [channels counts]}`                | one sensor sample per message (the recorded rate) |
+//! | `/camera/<name>` | `foxglove.CompressedImage` (`data` bytes, `format`) | the same, `data` base64                      | the images of a chunk request, sent as recorded (JPEG or PNG) |
 //!
 //! and the `"run"` metadata record's `config.instruction`, if any. Messages are
 //! ordered by their MCAP log time. Each `/hand/tactile` message becomes one
@@ -105,10 +108,59 @@ pub enum ReplayError {
     },
 }
 
-/// One message as read: log time and JSON payload.
+/// One message as read: log time and payload (JSON, or protobuf of `schema`).
 struct RawMessage {
     log_time: u64,
     data: Vec<u8>,
+    /// The protobuf message type, for a protobuf channel.
+    schema: Option<prost_reflect::MessageDescriptor>,
+}
+
+/// Fields of a protobuf message that are not joint positions.
+const NOT_JOINTS: [&str; 2] = ["timestamp", "frame"];
+
+impl RawMessage {
+    fn proto(&self) -> Option<Result<prost_reflect::DynamicMessage, String>> {
+        let desc = self.schema.clone()?;
+        Some(prost_reflect::DynamicMessage::decode(desc, self.data.as_slice()).map_err(|e| format!("not a valid protobuf message: {e}")))
+    }
+
+    fn joints(&self) -> Result<JointsMsg, String> {
+        let Some(msg) = self.proto() else {
+            return serde_json::from_slice(&self.data).map_err(|e| format!("not a tacsushi.JointState: {e}"));
+        };
+        let msg = msg?;
+        let mut out = JointsMsg { name: Vec::new(), position: Vec::new() };
+        for field in prost_reflect::ReflectMessage::descriptor(&msg).fields().filter(|f| !NOT_JOINTS.contains(&f.name())) {
+            if let prost_reflect::Value::F64(v) = *msg.get_field(&field) {
+                out.name.push(field.name().to_owned());
+                out.position.push(Some(v));
+            }
+        }
+        Ok(out)
+    }
+
+    fn tactile(&self) -> Result<TactileMsg, String> {
+        let Some(msg) = self.proto() else { return serde_json::from_slice(&self.data).map_err(|e| format!("not a tacsushi.Tactile: {e}")) };
+        let msg = msg?;
+        let raw = msg.get_field_by_name("raw").ok_or("has no field 'raw'")?;
+        let raw = raw.as_list().ok_or("field 'raw' is not a list")?;
+        Ok(TactileMsg { raw: raw.iter().map(|v| v.as_f32()).collect() })
+    }
+
+    /// Image bytes and format.
+    fn image(&self) -> Result<(Vec<u8>, String), String> {
+        let Some(msg) = self.proto() else {
+            let msg: CompressedImageMsg = serde_json::from_slice(&self.data).map_err(|e| format!("not a foxglove.CompressedImage: {e}"))?;
+            let data =
+                base64::engine::general_purpose::STANDARD.decode(msg.data.as_bytes()).map_err(|e| format!("data is not base64: {e}"))?;
+            return Ok((data, msg.format));
+        };
+        let msg = msg?;
+        let data = msg.get_field_by_name("data").and_then(|v| v.as_bytes().map(|b| b.to_vec())).ok_or("has no bytes field 'data'")?;
+        let format = msg.get_field_by_name("format").and_then(|v| v.as_str().map(str::to_owned)).ok_or("has no field 'format'")?;
+        Ok((data, format))
+    }
 }
 
 /// The raw contents of a recording: messages per topic (in log-time order)
@@ -269,8 +321,7 @@ impl Replay {
         let mut joints: Vec<(u64, Vec<f32>)> = Vec::with_capacity(joint_msgs.len());
         let mut order: Option<(Vec<String>, Vec<usize>)> = None;
         for (index, m) in joint_msgs.iter().enumerate() {
-            let msg: JointsMsg =
-                serde_json::from_slice(&m.data).map_err(|e| bad(JOINTS_TOPIC, index, format!("not a tacsushi.JointState: {e}")))?;
+            let msg = m.joints().map_err(|reason| bad(JOINTS_TOPIC, index, reason))?;
             let position = finite(&msg.position, "position").map_err(|reason| bad(JOINTS_TOPIC, index, reason))?;
             let position: Vec<f32> = position.into_iter().map(|v| v as f32).collect();
             let values: Vec<f32> = if msg.name.is_empty() {
@@ -306,8 +357,7 @@ impl Replay {
         let mut samples = Vec::with_capacity(tactile_msgs.len());
         let mut j = 0usize;
         for (index, m) in tactile_msgs.iter().enumerate() {
-            let msg: TactileMsg =
-                serde_json::from_slice(&m.data).map_err(|e| bad(TACTILE_TOPIC, index, format!("not a tacsushi.Tactile: {e}")))?;
+            let msg = m.tactile().map_err(|reason| bad(TACTILE_TOPIC, index, reason))?;
             let tactile = finite(&msg.raw, "raw").map_err(|reason| bad(TACTILE_TOPIC, index, reason))?;
             if tactile.len() != channels {
                 return Err(mismatch(format!(
@@ -342,21 +392,17 @@ impl Replay {
             })?;
             let mut out = Vec::with_capacity(msgs.len());
             for (index, m) in msgs.iter().enumerate() {
-                let msg: CompressedImageMsg =
-                    serde_json::from_slice(&m.data).map_err(|e| bad(&topic, index, format!("not a foxglove.CompressedImage: {e}")))?;
-                let (encoding, format) = match msg.format.to_ascii_lowercase().as_str() {
+                let (data, format_name) = m.image().map_err(|reason| bad(&topic, index, reason))?;
+                let (encoding, format) = match format_name.to_ascii_lowercase().as_str() {
                     "jpeg" | "jpg" => (ImageEncoding::Jpeg, image::ImageFormat::Jpeg),
                     "png" => (ImageEncoding::Png, image::ImageFormat::Png),
                     other => {
                         return Err(bad(&topic, index, format!("image format '{other}' cannot be sent (jpeg or png)")));
                     }
                 };
-                let data = base64::engine::general_purpose::STANDARD
-                    .decode(msg.data.as_bytes())
-                    .map_err(|e| bad(&topic, index, format!("data is not base64: {e}")))?;
                 let (width, height) = image::ImageReader::with_format(Cursor::new(&data), format)
                     .into_dimensions()
-                    .map_err(|e| bad(&topic, index, format!("not a {} image: {e}", msg.format)))?;
+                    .map_err(|e| bad(&topic, index, format!("not a {format_name} image: {e}")))?;
                 if (width, height) != (cam.width, cam.height) {
                     return Err(mismatch(format!(
                         "{topic} frame {index} is {width}x{height}, the model expects camera '{}' at \
@@ -455,7 +501,9 @@ fn read_mcap(path: &Path) -> Result<(RawRecording, bool), ReplayError> {
             .with_record_length_limit(usize::try_from(len).unwrap_or(usize::MAX).max(1024)),
     );
     let mut raw = RawRecording { topics: BTreeMap::new(), counts: BTreeMap::new(), run: BTreeMap::new() };
-    let mut channels: BTreeMap<u16, String> = BTreeMap::new();
+    let mut channels: BTreeMap<u16, (String, Option<prost_reflect::MessageDescriptor>)> = BTreeMap::new();
+    // Protobuf schemas: the message type named in the schema record, from its descriptor set.
+    let mut schemas: BTreeMap<u16, Result<prost_reflect::MessageDescriptor, String>> = BTreeMap::new();
     let mut messages = 0u64;
     let mut past_data_end = false;
     let complete = loop {
@@ -469,20 +517,47 @@ fn read_mcap(path: &Path) -> Result<(RawRecording, bool), ReplayError> {
             }
             Some(Ok(LinearReadEvent::Record { data, opcode })) => match mcap::parse_record(opcode, data) {
                 Err(e) => e.to_string(),
+                Ok(Record::Schema { header, data }) => {
+                    if header.encoding == "protobuf" {
+                        let desc = prost_reflect::DescriptorPool::decode(data.as_ref())
+                            .map_err(|e| e.to_string())
+                            .and_then(|pool| pool.get_message_by_name(&header.name).ok_or_else(|| format!("no message {}", header.name)));
+                        schemas.insert(header.id, desc);
+                    }
+                    continue;
+                }
                 Ok(Record::Channel(c)) => {
                     raw.counts.entry(c.topic.clone()).or_insert(0);
+                    let mut schema = None;
                     if wanted(&c.topic) {
                         raw.topics.entry(c.topic.clone()).or_default();
+                        if c.message_encoding == "protobuf" {
+                            match schemas.get(&c.schema_id) {
+                                Some(Ok(desc)) => schema = Some(desc.clone()),
+                                Some(Err(e)) => {
+                                    return Err(ReplayError::Mcap {
+                                        path: path.to_owned(),
+                                        reason: format!("the protobuf schema of {} cannot be read: {e}", c.topic),
+                                    });
+                                }
+                                None => {
+                                    return Err(ReplayError::Mcap {
+                                        path: path.to_owned(),
+                                        reason: format!("channel {} is protobuf without a protobuf schema", c.topic),
+                                    });
+                                }
+                            }
+                        }
                     }
-                    channels.insert(c.id, c.topic);
+                    channels.insert(c.id, (c.topic, schema));
                     continue;
                 }
                 Ok(Record::Message { header, data }) if !past_data_end => {
                     messages += 1;
-                    if let Some(topic) = channels.get(&header.channel_id) {
+                    if let Some((topic, schema)) = channels.get(&header.channel_id) {
                         *raw.counts.entry(topic.clone()).or_insert(0) += 1;
                         if let Some(list) = raw.topics.get_mut(topic) {
-                            list.push(RawMessage { log_time: header.log_time, data: data.into_owned() });
+                            list.push(RawMessage { log_time: header.log_time, data: data.into_owned(), schema: schema.clone() });
                         }
                     }
                     continue;

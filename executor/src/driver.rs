@@ -221,6 +221,13 @@ pub trait Camera: Send {
     fn capture(&mut self, width: u32, height: u32) -> Result<CameraFrame, DriverError>;
     /// A name for logs (e.g. `"sim-top"`).
     fn name(&self) -> &str;
+    /// A second handle on the same camera(s), for the recorder's frame
+    /// sampler (its own thread, so the servo loop never waits for a
+    /// capture). `None` (the default): the camera cannot be shared, and
+    /// recorded frames have no images.
+    fn try_clone(&self) -> Option<Box<dyn Camera>> {
+        None
+    }
 }
 
 impl<D: HandDriver + ?Sized> HandDriver for Box<D> {
@@ -241,6 +248,9 @@ impl<C: Camera + ?Sized> Camera for Box<C> {
     }
     fn name(&self) -> &str {
         (**self).name()
+    }
+    fn try_clone(&self) -> Option<Box<dyn Camera>> {
+        (**self).try_clone()
     }
 }
 

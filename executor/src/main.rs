@@ -20,8 +20,11 @@ struct Cli {
 /// One variant per subcommand.
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Summarise a rollout recording (message counts per topic, run metadata).
+    /// Summarise a recording (message counts per topic, episode and run metadata).
     Inspect(cli::inspect::InspectArgs),
+    /// Set the outcome of a recorded episode (success, failure, unlabelled).
+    #[command(after_help = cli::label::AFTER_HELP)]
+    Label(cli::label::LabelArgs),
     /// Run the hand under a policy server (receding horizon, guarded).
     #[command(after_help = cli::run::AFTER_HELP)]
     Run(cli::run::RunArgs),
@@ -40,6 +43,7 @@ fn main() -> ExitCode {
     let result = match cli.command {
         Command::CheckPose(args) => cli::check_pose::run_stdio(&args),
         Command::Inspect(args) => cli::inspect::run(&args),
+        Command::Label(args) => cli::label::run(&args),
         Command::Run(args) => {
             init_tracing();
             cli::run::run(&args)

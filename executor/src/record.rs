@@ -1,67 +1,67 @@
-//! Rollout recorder: every rollout is written to one MCAP file that opens in
-//! Foxglove.
+//! Episode recorder: every rollout is one **episode**, written to one MCAP
+//! file that opens in Foxglove and that dataset tools read. The format
+//! (topics, schemas, metadata keys) is specified in `executor/RECORDING.md`;
+//! this is a summary.
 //!
 //! # Topics
 //!
-//! | topic                     | schema (`jsonschema`)      | written by                     |
-//! |---------------------------|----------------------------|--------------------------------|
-//! | `/hand/joints`            | `tacsushi.JointState`      | [`Recorder::joints`]           |
-//! | `/hand/tactile`           | `tacsushi.Tactile`         | [`Recorder::tactile`]          |
-//! | `/camera/<name>`          | `foxglove.CompressedImage` | [`Recorder::camera`]           |
-//! | `/policy/chunk`           | `tacsushi.PolicyChunk`     | [`Recorder::chunk`]            |
-//! | `/executor/target`        | `tacsushi.ExecutorTarget`  | [`Recorder::target`]           |
-//! | `/executor/intervention`  | `tacsushi.Intervention`    | [`Recorder::intervention`]     |
-//! | `/executor/deadline_miss` | `tacsushi.DeadlineMiss`    | [`Recorder::deadline_miss`]    |
-//! | `/executor/event`         | `tacsushi.Event`           | [`Recorder::event`]            |
+//! Synchronized at the record rate (default [`DEFAULT_RECORD_HZ`], the
+//! paper's 30 Hz), written by [`Recorder::frame`]: every message of frame `k`
+//! has the same MCAP `log_time` (the frame's nominal time, `k / record_hz`
+//! after the episode start) and carries `frame = k`; its `timestamp` is the
+//! time its own source was sampled, so the skew of each source can be
+//! checked.
 //!
-//! Every message is JSON (`message_encoding = "json"`) and carries a
-//! `timestamp: {sec, nsec}` equal to its log time. Camera frames are JPEG
-//! (quality [`JPEG_QUALITY`]) in the JSON form of `foxglove.CompressedImage`
-//! (`data` is base64, marked `contentEncoding: base64` in the schema so that
-//! Foxglove decodes it), so the Image panel shows them directly.
+//! | topic              | schema (`protobuf`)                    |
+//! |--------------------|----------------------------------------|
+//! | `/camera/<name>`   | `foxglove.CompressedImage` (JPEG)      |
+//! | `/hand/joints`     | `tacsushi.recording.v1.JointState`     |
+//! | `/hand/targets`    | `tacsushi.recording.v1.ActuatorTargets`|
+//! | `/hand/tactile`    | `tacsushi.recording.v1.Tactile`        |
+//! | `/hand/frame`      | `tacsushi.recording.v1.SyncFrame`      |
+//! | `/tf`              | `foxglove.FrameTransforms`             |
+//! | `/hand/scene`      | `foxglove.SceneUpdate`                 |
 //!
-//! The file also holds one metadata record named [`RUN_METADATA`] (`"run"`)
-//! with the run configuration (`config`, JSON text), `model_id`,
-//! `model_hash`, `start_unix_ns` and the recorder version.
+//! Per event (JSON, `jsonschema`): `/policy/chunk`, `/executor/intervention`,
+//! `/executor/deadline_miss`, `/executor/event`, and every event also as a
+//! `foxglove.Log` on `/log`.
+//!
+//! Protobuf schema records hold the encoded `FileDescriptorSet` of
+//! `proto/foxglove/schemas.proto` and `proto/tacsushi/recording/v1/recording.proto`
+//! (with `google/protobuf/*`), so any protobuf reader decodes them.
+//!
+//! # Metadata
+//!
+//! [`EPISODE_METADATA`] (`"episode"`): task, instruction, policy (model hash
+//! or `teleop`), outcome (`unlabelled` until [`label`] sets it), record rate,
+//! cameras, names. [`RUN_METADATA`] (`"run"`): the run configuration.
+//! [`STATS_METADATA`] (`"recording_stats"`, at finish): frames written and
+//! dropped.
 //!
 //! # Clock
 //!
-//! Callers pass `t`, the time since the start of the run on a **monotonic**
-//! clock ([`Recorder::elapsed`] gives the recorder's own). The MCAP
-//! `log_time` and `publish_time` of a message are
-//! `start_unix_ns + t` in nanoseconds, where `start_unix_ns` is the wall-clock
-//! (Unix epoch) time read once in [`Recorder::create`] and stored in the
-//! `"run"` metadata. So timestamps never jump with NTP or a changed system
-//! clock, and Foxglove still shows the real date and time of the run;
-//! `log_time - start_unix_ns` is the exact run time.
+//! Callers pass `t`, the time since the episode start on a **monotonic**
+//! clock. The MCAP `log_time` of a message is `start_unix_ns + t`, where
+//! `start_unix_ns` is the wall-clock time read once in [`Recorder::create`]
+//! and stored in the metadata: timestamps never jump with NTP, and Foxglove
+//! still shows the real date and time.
 //!
-//! # Crash behaviour and recovery
+//! # Compression, crash behaviour and recovery
 //!
-//! Messages are collected in an in-memory MCAP chunk (uncompressed; the
-//! writer does not seek, so the file only ever receives whole chunks).
-//! [`Recorder::flush`] ends the chunk and hands it to the OS; the executor
-//! calls it after every policy chunk. A process killed afterwards (SIGKILL,
-//! panic with `abort`, ...) leaves a file without summary and footer whose
-//! messages up to the last flush are all readable: [`inspect`] reads such a
-//! file with the MCAP streaming reader, stops at the truncation and reports
-//! `complete: false` with what it read. To turn such a file into a complete,
-//! indexed one (for Foxglove's fast seeking), use the MCAP CLI:
-//! `mcap recover rollout.mcap -o rollout.recovered.mcap`. Messages written
-//! after the last flush are lost. `flush` does not `fsync`: what it wrote
-//! survives the process, not a power cut ([`Recorder::finish`] syncs).
+//! Chunks are zstd-compressed (single-threaded, on the recording thread).
+//! Each chunk is built in memory and written whole when it ends (the writer
+//! does not seek). [`Recorder::flush`] ends the chunk and hands it to the OS;
+//! a process killed afterwards leaves a file without summary and footer whose
+//! messages up to the last flush are readable: [`inspect`] reads such a file
+//! and reports `complete: false`; `mcap recover FILE -o FIXED` (MCAP CLI)
+//! rebuilds a complete one. `flush` does not `fsync`; [`Recorder::finish`] does.
 //!
-//! Dropping a [`Recorder`] without [`Recorder::finish`] (an unwinding panic,
-//! an early return) still finishes the file — the MCAP writer writes the
-//! summary on drop — but ignores errors; call `finish` to see them.
+//! # Threads
 //!
-//! # Cost
-//!
-//! One `serde_json` allocation per message; JPEG encoding is the only
-//! heavy work (a few ms per VGA frame in release builds). Writes go through
-//! a `BufWriter`; nothing blocks on the disk except `flush` (a `write` to
-//! the page cache) and `finish` (one `fsync`). [`Recorder`] is `Send`, so it
-//! can live on its own thread if camera encoding should stay off the control
-//! thread.
+//! [`Recorder`] is synchronous (JPEG encoding, protobuf encoding and
+//! compression happen in its calls); [`live::LiveRecorder`] runs it on its own
+//! thread behind a bounded queue, with a frame sampler on another, so the
+//! servo loop never waits for it.
 
 use std::borrow::Cow;
 use std::collections::{BTreeMap, HashMap};
@@ -70,34 +70,69 @@ use std::io::{self, BufWriter, Read};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use base64::Engine as _;
 use image::ExtendedColorType;
 use image::codecs::jpeg::JpegEncoder;
 use mcap::records::{MessageHeader, Metadata, Record};
 use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use mcap::write::NoSeek;
 use mcap::{WriteOptions, Writer};
+use nalgebra::{Isometry3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
+use crate::hand::geometry::{LINK_TABLE, Primitive};
+use crate::hand::kinematics::{Frame, Kinematics, palm_in_forearm};
+#[allow(unused_imports)] // doc links
+use crate::hand::{Actuator, Joint};
+
+pub mod episode;
+pub mod live;
+
+pub use episode::{EPISODE_FORMAT, Episode, Outcome, Policy, episode_path, label};
+
+/// Generated protobuf types of the recording (prost) and their descriptor set.
+pub mod pb {
+    /// Foxglove's well-known schemas (the subset used).
+    #[allow(missing_docs, clippy::all)]
+    pub mod foxglove {
+        include!(concat!(env!("OUT_DIR"), "/foxglove.rs"));
+    }
+    /// The executor's own messages, `tacsushi.recording.v1`.
+    #[allow(missing_docs, clippy::all)]
+    pub mod tacsushi {
+        include!(concat!(env!("OUT_DIR"), "/tacsushi.recording.v1.rs"));
+    }
+    /// Encoded `FileDescriptorSet` of both files and their imports: the data
+    /// of every protobuf schema record.
+    pub const DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "/recording_descriptor.bin"));
+}
+
 /// Topic names used in recordings.
 pub mod topics {
-    /// Measured joint positions, [`super::Recorder::joints`].
+    /// Measured joint positions, one message per frame.
     pub const JOINTS: &str = "/hand/joints";
-    /// Raw tactile readings, [`super::Recorder::tactile`].
+    /// Actuator targets last sent, one message per frame.
+    pub const TARGETS: &str = "/hand/targets";
+    /// Tared tactile channels, one message per frame.
     pub const TACTILE: &str = "/hand/tactile";
+    /// Sample times and chunk step of each frame.
+    pub const FRAME: &str = "/hand/frame";
+    /// Hand link frames (forward kinematics), one message per frame.
+    pub const TF: &str = "/tf";
+    /// Collision capsules (first frame) and fingertip colours (every frame).
+    pub const SCENE: &str = "/hand/scene";
     /// Prefix of camera topics: `/camera/<name>`.
     pub const CAMERA_PREFIX: &str = "/camera/";
     /// Policy chunks as received, [`super::Recorder::chunk`].
     pub const CHUNK: &str = "/policy/chunk";
-    /// Targets sent to the driver, [`super::Recorder::target`].
-    pub const TARGET: &str = "/executor/target";
     /// Safety-guard interventions, [`super::Recorder::intervention`].
     pub const INTERVENTION: &str = "/executor/intervention";
     /// Missed chunk deadlines, [`super::Recorder::deadline_miss`].
     pub const DEADLINE_MISS: &str = "/executor/deadline_miss";
     /// Other executor events, [`super::Recorder::event`].
     pub const EVENT: &str = "/executor/event";
+    /// Every event as a `foxglove.Log` (Foxglove's Log panel).
+    pub const LOG: &str = "/log";
 
     /// The topic of camera `name`.
     pub fn camera(name: &str) -> String {
@@ -105,10 +140,20 @@ pub mod topics {
     }
 }
 
-/// Name of the metadata record that describes the run.
+/// Name of the metadata record that describes the run configuration.
 pub const RUN_METADATA: &str = "run";
+/// Name of the metadata record that describes the episode (see [`Episode`]).
+pub const EPISODE_METADATA: &str = "episode";
+/// Name of the metadata record written at finish (frames written, dropped).
+pub const STATS_METADATA: &str = "recording_stats";
 /// JPEG quality used for camera frames.
 pub const JPEG_QUALITY: u8 = 80;
+/// The record rate used unless configured (the paper's logging rate).
+pub const DEFAULT_RECORD_HZ: f64 = 30.0;
+/// Tip magnitude (counts) drawn fully red in the 3D scene.
+pub const TACTILE_FULL_SCALE: f32 = 300.0;
+/// The frame the transforms on `/tf` hang from (the palm in the forearm).
+pub const ROOT_FRAME: &str = "forearm";
 
 /// Errors from recording or reading a recording.
 #[derive(Debug, thiserror::Error)]
@@ -258,16 +303,58 @@ pub struct Inspection {
     pub truncation: Option<String>,
 }
 
-/// Topics registered in [`Recorder::create`]; the index constants below point into it.
-const FIXED_TOPICS: [&str; 7] =
-    [topics::JOINTS, topics::TACTILE, topics::CHUNK, topics::TARGET, topics::INTERVENTION, topics::DEADLINE_MISS, topics::EVENT];
-const JOINTS: usize = 0;
-const TACTILE: usize = 1;
-const CHUNK: usize = 2;
-const TARGET: usize = 3;
-const INTERVENTION: usize = 4;
-const DEADLINE_MISS: usize = 5;
-const EVENT: usize = 6;
+/// One camera image of a frame, RGB8 (`width * height * 3` bytes, row-major).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameImage {
+    /// Camera name (`/camera/<camera>`).
+    pub camera: String,
+    /// When it was captured, ns since the episode start (may be negative).
+    pub time_ns: i64,
+    /// Width in pixels.
+    pub width: u32,
+    /// Height in pixels.
+    pub height: u32,
+    /// Pixels.
+    pub rgb: Vec<u8>,
+}
+
+/// The current chunk at a frame: which chunk, and which of its steps runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChunkStep {
+    /// `step_index` of the chunk (the servo tick it was requested at).
+    pub request_step: u64,
+    /// Step of the chunk being executed (0-based).
+    pub step: u32,
+}
+
+/// One synchronized frame. Sample times are ns since the episode start.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameSample {
+    /// Frame number `k` (0-based).
+    pub index: u64,
+    /// Nominal frame time since the episode start (`k / record_hz`).
+    pub time: Duration,
+    /// Servo tick of the joint and tactile sample.
+    pub servo_tick: u64,
+    /// The 16 joint positions (rad), [`Joint::ALL`] order.
+    pub joints: [f64; 16],
+    /// When the joints were sampled.
+    pub joints_ns: i64,
+    /// The 13 targets last sent (rad), [`Actuator::ALL`] order.
+    pub targets: [f64; 13],
+    /// When they were sent.
+    pub targets_ns: i64,
+    /// Servo tick they were sent on.
+    pub targets_tick: u64,
+    /// Tared tactile channels (204 for the Hand Lite; the length is not checked).
+    pub tactile: Vec<f32>,
+    /// When the tactile channels were sampled.
+    pub tactile_ns: i64,
+    /// The chunk being executed, `None` while holding.
+    pub chunk: Option<ChunkStep>,
+    /// Every camera's image.
+    pub images: Vec<FrameImage>,
+}
 
 struct ChannelState {
     id: u16,
@@ -276,17 +363,40 @@ struct ChannelState {
     count: u64,
 }
 
-/// Writes one rollout to an MCAP file. See the [module docs](self).
+/// Fixed channels, registered in [`Recorder::create`].
+#[derive(Clone, Copy)]
+enum Ch {
+    Joints = 0,
+    Targets,
+    Tactile,
+    Frame,
+    Tf,
+    Scene,
+    Chunk,
+    Intervention,
+    DeadlineMiss,
+    Event,
+    Log,
+}
+
+/// Writes one episode to an MCAP file. See the [module docs](self).
 pub struct Recorder {
     writer: Writer<NoSeek<BufWriter<File>>>,
     path: PathBuf,
     start_unix_ns: u64,
     started: Instant,
-    /// Fixed channels first (indices as in [`FIXED_TOPICS`]), then cameras.
+    /// Fixed channels first (indices as in [`Ch`]), then cameras.
     channels: Vec<ChannelState>,
     cameras: HashMap<String, usize>,
     image_schema: u16,
     jpeg: Vec<u8>,
+    buf: Vec<u8>,
+    kinematics: Kinematics,
+    frames: u64,
+}
+
+fn stamp(ns: u64) -> prost_types::Timestamp {
+    prost_types::Timestamp { seconds: (ns / 1_000_000_000) as i64, nanos: (ns % 1_000_000_000) as i32 }
 }
 
 #[derive(Serialize)]
@@ -299,30 +409,6 @@ impl Stamp {
     fn from_ns(ns: u64) -> Self {
         Self { sec: ns / 1_000_000_000, nsec: (ns % 1_000_000_000) as u32 }
     }
-}
-
-#[derive(Serialize)]
-struct NamedValues<'a, T: Serialize> {
-    timestamp: Stamp,
-    #[serde(skip_serializing_if = "Option::is_none")]
-    step_index: Option<u64>,
-    #[serde(skip_serializing_if = "<[&str]>::is_empty")]
-    name: &'a [&'a str],
-    position: &'a [T],
-}
-
-#[derive(Serialize)]
-struct TactileMsg<'a> {
-    timestamp: Stamp,
-    raw: &'a [f32],
-}
-
-#[derive(Serialize)]
-struct CompressedImageMsg<'a> {
-    timestamp: Stamp,
-    frame_id: &'a str,
-    data: String,
-    format: &'static str,
 }
 
 #[derive(Serialize)]
@@ -339,50 +425,133 @@ struct EventMsg<'a> {
     detail: &'a str,
 }
 
+/// The name of a kinematic frame on `/tf` (lower case, URDF style).
+pub fn frame_name(frame: Frame) -> &'static str {
+    use Frame as F;
+    match frame {
+        F::Palm => "palm",
+        F::FfKnuckle => "ffknuckle",
+        F::FfProximal => "ffproximal",
+        F::FfMiddle => "ffmiddle",
+        F::FfDistal => "ffdistal",
+        F::FfTip => "fftip",
+        F::MfKnuckle => "mfknuckle",
+        F::MfProximal => "mfproximal",
+        F::MfMiddle => "mfmiddle",
+        F::MfDistal => "mfdistal",
+        F::MfTip => "mftip",
+        F::RfKnuckle => "rfknuckle",
+        F::RfProximal => "rfproximal",
+        F::RfMiddle => "rfmiddle",
+        F::RfDistal => "rfdistal",
+        F::RfTip => "rftip",
+        F::ThBase => "thbase",
+        F::ThProximal => "thproximal",
+        F::ThHub => "thhub",
+        F::ThMiddle => "thmiddle",
+        F::ThDistal => "thdistal",
+        F::ThTip => "thtip",
+    }
+}
+
+/// Every kinematic frame, in [`crate::hand::kinematics::HandPose`] order.
+pub const ALL_FRAMES: [Frame; crate::hand::kinematics::FRAME_COUNT] = {
+    use Frame as F;
+    [
+        F::Palm,
+        F::FfKnuckle,
+        F::FfProximal,
+        F::FfMiddle,
+        F::FfDistal,
+        F::FfTip,
+        F::MfKnuckle,
+        F::MfProximal,
+        F::MfMiddle,
+        F::MfDistal,
+        F::MfTip,
+        F::RfKnuckle,
+        F::RfProximal,
+        F::RfMiddle,
+        F::RfDistal,
+        F::RfTip,
+        F::ThBase,
+        F::ThProximal,
+        F::ThHub,
+        F::ThMiddle,
+        F::ThDistal,
+        F::ThTip,
+    ]
+};
+
+/// The largest taxel magnitude (counts) of each tip, FF, MF, RF, TH; zeros
+/// when `tactile` is not the Hand Lite's 204 channels.
+pub fn tip_magnitudes(tactile: &[f32]) -> [f32; 4] {
+    use crate::driver::{TACTILE_CHANNELS, TAXELS_PER_TIP, taxel_magnitude};
+    let Ok(raw) = <&[f32; TACTILE_CHANNELS]>::try_from(tactile) else { return [0.0; 4] };
+    std::array::from_fn(|tip| (0..TAXELS_PER_TIP).map(|k| taxel_magnitude(raw, tip, k)).fold(0.0, f32::max))
+}
+
 impl Recorder {
-    /// Creates (truncates) `path` and writes the `"run"` metadata record:
-    /// `config` (the run configuration as JSON text), `model_id`,
-    /// `model_hash`, `start_unix_ns` (see the module docs on the clock) and
-    /// `recorder`. All channels except cameras are registered here; camera
-    /// channels on their first frame.
-    pub fn create(path: &Path, run_config: &Value, model_id: &str, model_hash: &str) -> Result<Self, RecordError> {
+    /// Creates (truncates) `path` and writes the [`EPISODE_METADATA`] and
+    /// [`RUN_METADATA`] records (`config` is the run configuration as JSON
+    /// text). Every channel except cameras is registered here; a camera's on
+    /// its first frame.
+    pub fn create(path: &Path, episode: &Episode, run_config: &Value) -> Result<Self, RecordError> {
         let started = Instant::now();
         let start_unix_ns =
             SystemTime::now().duration_since(UNIX_EPOCH).map(|d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX)).unwrap_or(0);
         let file = File::create(path).map_err(|source| RecordError::Open { path: path.to_owned(), source })?;
         let recorder_id = format!("tacsushi-executor/{} ({})", env!("CARGO_PKG_VERSION"), mcap::LIBRARY_IDENTIFIER);
-        // No compression (no C build; JPEG frames would not shrink anyway).
-        // Seeking disabled: each chunk is built in memory and written whole
-        // when it ends, so a killed process never leaves a placeholder chunk
-        // header in the file.
-        let options = WriteOptions::new().compression(None).library(recorder_id.clone()).disable_seeking(true);
+        // zstd, on this thread only (the machine's other cores belong to the
+        // servo loop and the network). Seeking disabled: each chunk is built
+        // in memory and written whole, so a killed process never leaves a
+        // placeholder chunk header in the file.
+        let options = WriteOptions::new()
+            .compression(Some(mcap::Compression::Zstd))
+            .compression_threads(0)
+            .library(recorder_id.clone())
+            .disable_seeking(true);
         let mut writer = options.create(NoSeek::new(BufWriter::with_capacity(256 * 1024, file)))?;
 
+        writer.write_metadata(&Metadata { name: EPISODE_METADATA.to_owned(), metadata: episode.metadata(start_unix_ns) })?;
         let mut run = BTreeMap::new();
         run.insert("config".to_owned(), serde_json::to_string(run_config)?);
-        run.insert("model_id".to_owned(), model_id.to_owned());
-        run.insert("model_hash".to_owned(), model_hash.to_owned());
+        run.insert("model_id".to_owned(), episode.policy.model_id().to_owned());
+        run.insert("model_hash".to_owned(), episode.policy.as_metadata());
         run.insert("start_unix_ns".to_owned(), start_unix_ns.to_string());
-        run.insert("clock".to_owned(), "log_time = start_unix_ns + monotonic time since run start".to_owned());
+        run.insert("clock".to_owned(), "log_time = start_unix_ns + monotonic time since the episode start".to_owned());
         run.insert("recorder".to_owned(), recorder_id);
         writer.write_metadata(&Metadata { name: RUN_METADATA.to_owned(), metadata: run })?;
 
-        let schemas = [
-            ("tacsushi.JointState", joint_like_schema("tacsushi.JointState", false)),
-            ("tacsushi.Tactile", tactile_schema()),
-            ("tacsushi.PolicyChunk", chunk_schema()),
-            ("tacsushi.ExecutorTarget", joint_like_schema("tacsushi.ExecutorTarget", true)),
-            ("tacsushi.Intervention", intervention_schema()),
-            ("tacsushi.DeadlineMiss", deadline_miss_schema()),
-            ("tacsushi.Event", event_schema()),
+        let proto_schema = |name: &str, writer: &mut Writer<_>| writer.add_schema(name, "protobuf", pb::DESCRIPTOR_SET);
+        let fixed: [(&str, Result<u16, mcap::McapError>, &str); 6] = [
+            (topics::JOINTS, proto_schema("tacsushi.recording.v1.JointState", &mut writer), "protobuf"),
+            (topics::TARGETS, proto_schema("tacsushi.recording.v1.ActuatorTargets", &mut writer), "protobuf"),
+            (topics::TACTILE, proto_schema("tacsushi.recording.v1.Tactile", &mut writer), "protobuf"),
+            (topics::FRAME, proto_schema("tacsushi.recording.v1.SyncFrame", &mut writer), "protobuf"),
+            (topics::TF, proto_schema("foxglove.FrameTransforms", &mut writer), "protobuf"),
+            (topics::SCENE, proto_schema("foxglove.SceneUpdate", &mut writer), "protobuf"),
         ];
-        let mut channels = Vec::with_capacity(FIXED_TOPICS.len() + 2);
-        for (topic, (name, schema)) in FIXED_TOPICS.iter().zip(schemas) {
+        let mut channels = Vec::with_capacity(16);
+        for (topic, schema, encoding) in fixed {
+            let id = writer.add_channel(schema?, topic, encoding, &BTreeMap::new())?;
+            channels.push(ChannelState { id, topic: topic.to_owned(), sequence: 0, count: 0 });
+        }
+        let json_topics = [
+            (topics::CHUNK, "tacsushi.PolicyChunk", chunk_schema()),
+            (topics::INTERVENTION, "tacsushi.Intervention", intervention_schema()),
+            (topics::DEADLINE_MISS, "tacsushi.DeadlineMiss", deadline_miss_schema()),
+            (topics::EVENT, "tacsushi.Event", event_schema()),
+        ];
+        for (topic, name, schema) in json_topics {
             let schema_id = writer.add_schema(name, "jsonschema", &serde_json::to_vec(&schema)?)?;
             let id = writer.add_channel(schema_id, topic, "json", &BTreeMap::new())?;
-            channels.push(ChannelState { id, topic: (*topic).to_owned(), sequence: 0, count: 0 });
+            channels.push(ChannelState { id, topic: topic.to_owned(), sequence: 0, count: 0 });
         }
-        let image_schema = writer.add_schema("foxglove.CompressedImage", "jsonschema", &serde_json::to_vec(&compressed_image_schema())?)?;
+        let log_schema = writer.add_schema("foxglove.Log", "protobuf", pb::DESCRIPTOR_SET)?;
+        let id = writer.add_channel(log_schema, topics::LOG, "protobuf", &BTreeMap::new())?;
+        channels.push(ChannelState { id, topic: topics::LOG.to_owned(), sequence: 0, count: 0 });
+        let image_schema = writer.add_schema("foxglove.CompressedImage", "protobuf", pb::DESCRIPTOR_SET)?;
 
         Ok(Self {
             writer,
@@ -393,6 +562,9 @@ impl Recorder {
             cameras: HashMap::new(),
             image_schema,
             jpeg: Vec::new(),
+            buf: Vec::with_capacity(4096),
+            kinematics: Kinematics::new(),
+            frames: 0,
         })
     }
 
@@ -408,7 +580,7 @@ impl Recorder {
     }
 
     /// Monotonic time since [`Recorder::create`]; a valid `t` for the
-    /// writing methods if the caller has no run clock of its own.
+    /// writing methods if the caller has no episode clock of its own.
     pub fn elapsed(&self) -> Duration {
         self.started.elapsed()
     }
@@ -418,107 +590,130 @@ impl Recorder {
         self.channels.iter().map(|c| (c.topic.clone(), c.count)).collect()
     }
 
-    /// Records the 16 measured joint positions (rad) on `/hand/joints` as
-    /// `{timestamp, name, position}`. `names` must hold 16 names, or none
-    /// (then `name` is left out).
-    pub fn joints(&mut self, t: Duration, joints: &[f64; 16], names: &[&str]) -> Result<(), RecordError> {
-        check_names("joints", names, joints.len())?;
-        let log_time = self.log_time(t);
-        let payload =
-            serde_json::to_vec(&NamedValues { timestamp: Stamp::from_ns(log_time), step_index: None, name: names, position: joints })?;
-        self.write(JOINTS, log_time, &payload)
+    /// Frames written so far by [`Recorder::frame`].
+    pub fn frames(&self) -> u64 {
+        self.frames
     }
 
-    /// Records one raw tactile frame (204 values for the Hand Lite) on
-    /// `/hand/tactile` as `{timestamp, raw}`. The length is not checked;
-    /// non-finite values are written as `null`.
-    pub fn tactile(&mut self, t: Duration, raw: &[f32]) -> Result<(), RecordError> {
-        let log_time = self.log_time(t);
-        let payload = serde_json::to_vec(&TactileMsg { timestamp: Stamp::from_ns(log_time), raw })?;
-        self.write(TACTILE, log_time, &payload)
-    }
+    /// Writes one synchronized frame: one message on every synchronized
+    /// topic (and `/camera/<name>` per image), all at the frame's log time.
+    /// Images are JPEG-encoded here.
+    pub fn frame(&mut self, f: &FrameSample) -> Result<(), RecordError> {
+        for img in &f.images {
+            check_image(&img.camera, img.width, img.height, &img.rgb)?;
+        }
+        let log_time = self.log_time(f.time);
+        let start = self.start_unix_ns;
+        let at = move |ns: i64| stamp(start.saturating_add_signed(ns));
+        let frame = f.index;
+        let nominal_ns = i64::try_from(f.time.as_nanos()).unwrap_or(i64::MAX);
 
-    /// Encodes an RGB8 frame (`width * height * 3` bytes, row-major) as JPEG
-    /// and records it on `/camera/<camera>` as a `foxglove.CompressedImage`
-    /// with `frame_id = camera`, `format = "jpeg"`.
-    pub fn camera(&mut self, t: Duration, camera: &str, width: u32, height: u32, rgb: &[u8]) -> Result<(), RecordError> {
-        if camera.is_empty() {
-            return Err(RecordError::Invalid("camera name is empty".to_owned()));
+        // Joints and targets: one named double per joint/actuator, field
+        // numbers in table order (see recording.proto).
+        let mut buf = std::mem::take(&mut self.buf);
+        buf.clear();
+        encode_header(&mut buf, &at(f.joints_ns), frame);
+        for (k, v) in f.joints.iter().enumerate() {
+            prost::encoding::double::encode(JOINT_FIELD0 + k as u32, v, &mut buf);
         }
-        let expected = u64::from(width) * u64::from(height) * 3;
-        if width == 0 || height == 0 || rgb.len() as u64 != expected {
-            return Err(RecordError::Invalid(format!("camera {camera}: {width}x{height} RGB8 needs {expected} bytes, got {}", rgb.len())));
+        self.write(Ch::Joints as usize, log_time, &buf)?;
+        buf.clear();
+        encode_header(&mut buf, &at(f.targets_ns), frame);
+        prost::encoding::uint64::encode(3, &f.targets_tick, &mut buf);
+        for (k, v) in f.targets.iter().enumerate() {
+            prost::encoding::double::encode(TARGET_FIELD0 + k as u32, v, &mut buf);
         }
-        let index = match self.cameras.get(camera) {
-            Some(&index) => index,
-            None => self.add_camera(camera)?,
+        self.write(Ch::Targets as usize, log_time, &buf)?;
+        self.buf = buf;
+
+        let tips = tip_magnitudes(&f.tactile);
+        let tactile = pb::tacsushi::Tactile {
+            timestamp: Some(at(f.tactile_ns)),
+            frame,
+            raw: f.tactile.clone(),
+            ff: tips[0],
+            mf: tips[1],
+            rf: tips[2],
+            th: tips[3],
         };
-        self.jpeg.clear();
-        JpegEncoder::new_with_quality(&mut self.jpeg, JPEG_QUALITY).encode(rgb, width, height, ExtendedColorType::Rgb8)?;
-        let log_time = self.log_time(t);
-        let payload = serde_json::to_vec(&CompressedImageMsg {
-            timestamp: Stamp::from_ns(log_time),
-            frame_id: camera,
-            data: base64::engine::general_purpose::STANDARD.encode(&self.jpeg),
-            format: "jpeg",
-        })?;
-        self.write(index, log_time, &payload)
+        self.write_proto(Ch::Tactile as usize, log_time, &tactile)?;
+
+        let skews = [f.joints_ns, f.tactile_ns, f.targets_ns].into_iter().chain(f.images.iter().map(|i| i.time_ns));
+        let max_skew_ms = skews.map(|ns| (ns - nominal_ns).unsigned_abs()).max().unwrap_or(0) as f64 / 1e6;
+        let sync = pb::tacsushi::SyncFrame {
+            timestamp: Some(stamp(log_time)),
+            frame,
+            time_ns: nominal_ns,
+            servo_tick: f.servo_tick,
+            joints_time_ns: f.joints_ns,
+            tactile_time_ns: f.tactile_ns,
+            targets_time_ns: f.targets_ns,
+            camera_names: f.images.iter().map(|i| i.camera.clone()).collect(),
+            camera_time_ns: f.images.iter().map(|i| i.time_ns).collect(),
+            chunk_step: f.chunk.map_or(-1, |c| i32::try_from(c.step).unwrap_or(i32::MAX)),
+            chunk_request_step: f.chunk.map_or(0, |c| c.request_step),
+            max_skew_ms,
+        };
+        self.write_proto(Ch::Frame as usize, log_time, &sync)?;
+
+        let tf = self.transforms(&f.joints, at(f.joints_ns));
+        self.write_proto(Ch::Tf as usize, log_time, &tf)?;
+        let scene = hand_scene(frame == 0 || self.frames == 0, &tips, at(f.joints_ns));
+        self.write_proto(Ch::Scene as usize, log_time, &scene)?;
+
+        for img in &f.images {
+            self.image(log_time, at(img.time_ns), img)?;
+        }
+        self.frames += 1;
+        Ok(())
     }
 
     /// Records a policy chunk on `/policy/chunk` (the [`ChunkRecord`] fields
     /// plus `timestamp`).
     pub fn chunk(&mut self, t: Duration, chunk: &ChunkRecord) -> Result<(), RecordError> {
-        self.write_stamped(CHUNK, t, chunk)
-    }
-
-    /// Records the 13 actuator targets sent for control step `step_index` on
-    /// `/executor/target` as `{timestamp, step_index, name, position}`.
-    /// `names` must hold 13 names, or none.
-    pub fn target(&mut self, t: Duration, step_index: u64, targets: &[f64; 13], names: &[&str]) -> Result<(), RecordError> {
-        check_names("targets", names, targets.len())?;
-        let log_time = self.log_time(t);
-        let payload = serde_json::to_vec(&NamedValues {
-            timestamp: Stamp::from_ns(log_time),
-            step_index: Some(step_index),
-            name: names,
-            position: targets,
-        })?;
-        self.write(TARGET, log_time, &payload)
+        self.write_stamped(Ch::Chunk as usize, t, chunk)
     }
 
     /// Records a safety-guard intervention on `/executor/intervention`.
     pub fn intervention(&mut self, t: Duration, rec: &InterventionRecord) -> Result<(), RecordError> {
-        self.write_stamped(INTERVENTION, t, rec)
+        self.write_stamped(Ch::Intervention as usize, t, rec)?;
+        let text = format!("{} at step {}: {}", rec.kind, rec.step_index, rec.detail);
+        self.log(t, pb::foxglove::log::Level::Warning, &text, "guard")
     }
 
     /// Records a missed chunk deadline on `/executor/deadline_miss`.
     pub fn deadline_miss(&mut self, t: Duration, rec: &DeadlineMissRecord) -> Result<(), RecordError> {
-        self.write_stamped(DEADLINE_MISS, t, rec)
+        self.write_stamped(Ch::DeadlineMiss as usize, t, rec)?;
+        let text = format!("deadline miss at step {} ({:.1} ms): {}", rec.step_index, rec.waited_ms, rec.detail);
+        self.log(t, pb::foxglove::log::Level::Warning, &text, "servo")
     }
 
     /// Records any other event (reconnect, hold, ...) on `/executor/event`
-    /// as `{timestamp, kind, detail}`.
+    /// as `{timestamp, kind, detail}`, and on `/log`.
     pub fn event(&mut self, t: Duration, kind: &str, detail: &str) -> Result<(), RecordError> {
         let log_time = self.log_time(t);
         let payload = serde_json::to_vec(&EventMsg { timestamp: Stamp::from_ns(log_time), kind, detail })?;
-        self.write(EVENT, log_time, &payload)
+        self.write(Ch::Event as usize, log_time, &payload)?;
+        self.log(t, pb::foxglove::log::Level::Info, &format!("{kind}: {detail}"), "executor")
     }
 
     /// Ends the current MCAP chunk and writes it (and everything before it)
     /// to the file, so that a process killed afterwards leaves a file
-    /// readable up to here (see the module docs). The executor calls it
-    /// after every policy chunk. Does not `fsync`.
+    /// readable up to here (see the module docs). Does not `fsync`.
     pub fn flush(&mut self) -> Result<(), RecordError> {
         self.writer.flush()?;
         Ok(())
     }
 
-    /// Ends the last chunk, writes the summary (statistics, indexes) and
-    /// footer, flushes and syncs the file. Consumes the recorder, so it runs
-    /// at most once; a recorder dropped without it is finished on drop with
-    /// errors ignored.
-    pub fn finish(self) -> Result<RecordingSummary, RecordError> {
-        let Self { mut writer, path, channels, .. } = self;
+    /// Writes the [`STATS_METADATA`] record (`stats`: string values, e.g.
+    /// frames written and dropped), ends the last chunk, writes the summary
+    /// and footer, flushes and syncs the file. Consumes the recorder; a
+    /// recorder dropped without it is finished on drop with errors ignored.
+    pub fn finish(self, stats: BTreeMap<String, String>) -> Result<RecordingSummary, RecordError> {
+        let Self { mut writer, path, channels, frames, .. } = self;
+        let mut stats = stats;
+        stats.insert("frames".to_owned(), frames.to_string());
+        writer.write_metadata(&Metadata { name: STATS_METADATA.to_owned(), metadata: stats })?;
         writer.finish()?;
         let file = writer.into_inner().into_inner().into_inner().map_err(io::IntoInnerError::into_error)?;
         file.sync_all()?;
@@ -531,9 +726,62 @@ impl Recorder {
         self.start_unix_ns.saturating_add(t_ns)
     }
 
+    fn log(&mut self, t: Duration, level: pb::foxglove::log::Level, message: &str, name: &str) -> Result<(), RecordError> {
+        let log_time = self.log_time(t);
+        let msg = pb::foxglove::Log {
+            timestamp: Some(stamp(log_time)),
+            level: level as i32,
+            message: message.to_owned(),
+            name: name.to_owned(),
+            file: String::new(),
+            line: 0,
+        };
+        self.write_proto(Ch::Log as usize, log_time, &msg)
+    }
+
+    fn image(&mut self, log_time: u64, at: prost_types::Timestamp, img: &FrameImage) -> Result<(), RecordError> {
+        let index = match self.cameras.get(&img.camera) {
+            Some(&index) => index,
+            None => self.add_camera(&img.camera)?,
+        };
+        self.jpeg.clear();
+        JpegEncoder::new_with_quality(&mut self.jpeg, JPEG_QUALITY).encode(&img.rgb, img.width, img.height, ExtendedColorType::Rgb8)?;
+        let msg = pb::foxglove::CompressedImage {
+            timestamp: Some(at),
+            frame_id: img.camera.clone(),
+            data: std::mem::take(&mut self.jpeg),
+            format: "jpeg".to_owned(),
+        };
+        let result = self.write_proto(index, log_time, &msg);
+        self.jpeg = msg.data;
+        result
+    }
+
+    /// `/tf`: the palm in [`ROOT_FRAME`], every other frame in the palm.
+    fn transforms(&self, joints: &[f64; 16], at: prost_types::Timestamp) -> pb::foxglove::FrameTransforms {
+        let pose = self.kinematics.forward(joints);
+        let tf = |parent: &str, child: &str, iso: &Isometry3<f64>| {
+            let t = iso.translation.vector;
+            let q = iso.rotation.quaternion();
+            pb::foxglove::FrameTransform {
+                timestamp: Some(at),
+                parent_frame_id: parent.to_owned(),
+                child_frame_id: child.to_owned(),
+                translation: Some(pb::foxglove::Vector3 { x: t.x, y: t.y, z: t.z }),
+                rotation: Some(pb::foxglove::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
+            }
+        };
+        let mut transforms = Vec::with_capacity(ALL_FRAMES.len());
+        transforms.push(tf(ROOT_FRAME, frame_name(Frame::Palm), &palm_in_forearm()));
+        for frame in ALL_FRAMES.iter().skip(1) {
+            transforms.push(tf(frame_name(Frame::Palm), frame_name(*frame), pose.frame(*frame)));
+        }
+        pb::foxglove::FrameTransforms { transforms }
+    }
+
     fn add_camera(&mut self, camera: &str) -> Result<usize, RecordError> {
         let topic = topics::camera(camera);
-        let id = self.writer.add_channel(self.image_schema, &topic, "json", &BTreeMap::new())?;
+        let id = self.writer.add_channel(self.image_schema, &topic, "protobuf", &BTreeMap::new())?;
         self.channels.push(ChannelState { id, topic, sequence: 0, count: 0 });
         let index = self.channels.len() - 1;
         self.cameras.insert(camera.to_owned(), index);
@@ -546,6 +794,16 @@ impl Recorder {
         self.write(channel, log_time, &payload)
     }
 
+    fn write_proto<M: prost::Message>(&mut self, channel: usize, log_time: u64, msg: &M) -> Result<(), RecordError> {
+        let mut buf = std::mem::take(&mut self.buf);
+        buf.clear();
+        // Encoding into a Vec cannot run out of space.
+        msg.encode(&mut buf).map_err(|e| RecordError::Invalid(e.to_string()))?;
+        let result = self.write(channel, log_time, &buf);
+        self.buf = buf;
+        result
+    }
+
     fn write(&mut self, channel: usize, log_time: u64, payload: &[u8]) -> Result<(), RecordError> {
         let state = &mut self.channels[channel];
         let header = MessageHeader { channel_id: state.id, sequence: state.sequence, log_time, publish_time: log_time };
@@ -556,12 +814,112 @@ impl Recorder {
     }
 }
 
-fn check_names(what: &str, names: &[&str], values: usize) -> Result<(), RecordError> {
-    if names.is_empty() || names.len() == values {
-        Ok(())
-    } else {
-        Err(RecordError::Invalid(format!("{what}: {} names for {values} values", names.len())))
+/// Field number of the first joint in `JointState` (then one per joint).
+const JOINT_FIELD0: u32 = 3;
+/// Field number of the first actuator in `ActuatorTargets`.
+const TARGET_FIELD0: u32 = 4;
+
+/// `timestamp = 1`, `frame = 2` of the recording's messages.
+fn encode_header(buf: &mut Vec<u8>, at: &prost_types::Timestamp, frame: u64) {
+    prost::encoding::message::encode(1, at, buf);
+    prost::encoding::uint64::encode(2, &frame, buf);
+}
+
+fn check_image(camera: &str, width: u32, height: u32, rgb: &[u8]) -> Result<(), RecordError> {
+    if camera.is_empty() {
+        return Err(RecordError::Invalid("camera name is empty".to_owned()));
     }
+    let expected = u64::from(width) * u64::from(height) * 3;
+    if width == 0 || height == 0 || rgb.len() as u64 != expected {
+        return Err(RecordError::Invalid(format!("camera {camera}: {width}x{height} RGB8 needs {expected} bytes, got {}", rgb.len())));
+    }
+    Ok(())
+}
+
+/// Colour of a fingertip with largest taxel magnitude `m` (counts): blue-grey
+/// at rest, red at [`TACTILE_FULL_SCALE`].
+pub fn tip_color(m: f32) -> [f64; 4] {
+    let x = f64::from((m / TACTILE_FULL_SCALE).clamp(0.0, 1.0));
+    [0.55 + 0.45 * x, 0.6 * (1.0 - x), 0.7 * (1.0 - x), 1.0]
+}
+
+const LINK_COLOR: [f64; 4] = [0.75, 0.75, 0.78, 1.0];
+
+fn color(c: [f64; 4]) -> Option<pb::foxglove::Color> {
+    Some(pb::foxglove::Color { r: c[0], g: c[1], b: c[2], a: c[3] })
+}
+
+fn pose(center: Vector3<f64>, rotation: UnitQuaternion<f64>) -> Option<pb::foxglove::Pose> {
+    let q = rotation.quaternion();
+    Some(pb::foxglove::Pose {
+        position: Some(pb::foxglove::Vector3 { x: center.x, y: center.y, z: center.z }),
+        orientation: Some(pb::foxglove::Quaternion { x: q.i, y: q.j, z: q.k, w: q.w }),
+    })
+}
+
+/// `/hand/scene`: with `all`, every link's collision primitives (capsules as
+/// a cylinder and two spheres, boxes, spheres), each entity locked to its
+/// link frame so `/tf` moves it; otherwise only the four tactile tips, whose
+/// colour follows the tip magnitude (same entity ids: they replace the first).
+fn hand_scene(all: bool, tips: &[f32; 4], at: prost_types::Timestamp) -> pb::foxglove::SceneUpdate {
+    use crate::hand::geometry::LinkName as L;
+    let tip_of = |link: L| match link {
+        L::FfDistal => Some(0),
+        L::MfDistal => Some(1),
+        L::RfDistal => Some(2),
+        L::ThDistal => Some(3),
+        _ => None,
+    };
+    let mut entities = Vec::new();
+    for info in &LINK_TABLE {
+        let tip = tip_of(info.link);
+        if !all && tip.is_none() {
+            continue;
+        }
+        let c = tip.map_or(LINK_COLOR, |k| tip_color(tips[k]));
+        let mut entity = pb::foxglove::SceneEntity {
+            timestamp: Some(at),
+            frame_id: frame_name(info.frame).to_owned(),
+            id: info.name.to_owned(),
+            frame_locked: true,
+            ..Default::default()
+        };
+        for p in info.primitives {
+            match *p {
+                Primitive::Sphere { center, radius } => entity.spheres.push(pb::foxglove::SpherePrimitive {
+                    pose: pose(Vector3::from(center), UnitQuaternion::identity()),
+                    size: Some(pb::foxglove::Vector3 { x: 2.0 * radius, y: 2.0 * radius, z: 2.0 * radius }),
+                    color: color(c),
+                }),
+                Primitive::Capsule { a, b, radius } => {
+                    let (a, b) = (Vector3::from(a), Vector3::from(b));
+                    let axis = b - a;
+                    let rotation = UnitQuaternion::rotation_between(&Vector3::z(), &axis).unwrap_or_else(UnitQuaternion::identity);
+                    entity.cylinders.push(pb::foxglove::CylinderPrimitive {
+                        pose: pose((a + b) / 2.0, rotation),
+                        size: Some(pb::foxglove::Vector3 { x: 2.0 * radius, y: 2.0 * radius, z: axis.norm() }),
+                        bottom_scale: 1.0,
+                        top_scale: 1.0,
+                        color: color(c),
+                    });
+                    for end in [a, b] {
+                        entity.spheres.push(pb::foxglove::SpherePrimitive {
+                            pose: pose(end, UnitQuaternion::identity()),
+                            size: Some(pb::foxglove::Vector3 { x: 2.0 * radius, y: 2.0 * radius, z: 2.0 * radius }),
+                            color: color(c),
+                        });
+                    }
+                }
+                Primitive::Box { center, size } => entity.cubes.push(pb::foxglove::CubePrimitive {
+                    pose: pose(Vector3::from(center), UnitQuaternion::identity()),
+                    size: Some(pb::foxglove::Vector3 { x: size[0], y: size[1], z: size[2] }),
+                    color: color(c),
+                }),
+            }
+        }
+        entities.push(entity);
+    }
+    pb::foxglove::SceneUpdate { deletions: Vec::new(), entities }
 }
 
 /// Reads a recording, finished or left by a killed process, with the MCAP
@@ -610,6 +968,15 @@ pub fn inspect(path: &Path) -> Result<Inspection, RecordError> {
                      (the recorder did not finish it: killed or crashed)"
                         .to_owned(),
                 );
+                break;
+            }
+            // A record longer than the whole file (the limit) was cut by the
+            // end of the file: a torn tail, not a corrupt length. (Compressed
+            // chunks are large compared with what follows them.)
+            Some(Err(mcap::McapError::RecordTooLarge { opcode, len: record_len })) => {
+                out.truncation = Some(format!(
+                    "unexpected end of file in the middle of a record (opcode {opcode:02x}, {record_len} bytes, past the end of the file)"
+                ));
                 break;
             }
             Some(Err(err)) => {
@@ -677,7 +1044,7 @@ pub fn read_counts(path: &Path) -> Result<BTreeMap<String, u64>, RecordError> {
     }
 }
 
-fn read_retrying(file: &mut File, buf: &mut [u8]) -> io::Result<usize> {
+pub(crate) fn read_retrying(file: &mut File, buf: &mut [u8]) -> io::Result<usize> {
     loop {
         match file.read(buf) {
             Err(err) if err.kind() == io::ErrorKind::Interrupted => continue,
@@ -715,23 +1082,6 @@ fn object_schema(title: &str, mut properties: Value, required: &[&str]) -> Value
 
 fn number_array() -> Value {
     json!({ "type": "array", "items": { "type": ["number", "null"] } })
-}
-
-fn joint_like_schema(title: &str, with_step: bool) -> Value {
-    let mut properties = json!({
-        "name": { "type": "array", "items": { "type": "string" } },
-        "position": number_array()
-    });
-    let mut required = vec!["position"];
-    if with_step {
-        properties["step_index"] = json!({ "type": "integer", "minimum": 0 });
-        required.push("step_index");
-    }
-    object_schema(title, properties, &required)
-}
-
-fn tactile_schema() -> Value {
-    object_schema("tacsushi.Tactile", json!({ "raw": number_array() }), &["raw"])
 }
 
 fn chunk_schema() -> Value {
@@ -796,18 +1146,6 @@ fn event_schema() -> Value {
             "detail": { "type": "string" }
         }),
         &["kind"],
-    )
-}
-
-fn compressed_image_schema() -> Value {
-    object_schema(
-        "foxglove.CompressedImage",
-        json!({
-            "frame_id": { "type": "string" },
-            "data": { "type": "string", "contentEncoding": "base64" },
-            "format": { "type": "string" }
-        }),
-        &["frame_id", "data", "format"],
     )
 }
 

@@ -8,7 +8,7 @@ use tacsushi_executor::record;
 
 #[derive(Debug, Args)]
 pub struct InspectArgs {
-    /// An MCAP file written by `run --record` (complete, or left by a killed run).
+    /// An MCAP file written by `run --record` or `--episode-dir` (complete, or left by a killed run).
     file: PathBuf,
 
     /// Print one JSON object instead of text.
@@ -47,12 +47,22 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<u8> {
         for (topic, n) in &info.messages {
             println!("  {n:>8}  {topic}");
         }
-        if let Some(run) = info.metadata.get(record::RUN_METADATA) {
+        if let Some(episode) = info.metadata.get(record::EPISODE_METADATA) {
+            for key in ["task", "instruction", "policy", "outcome", "record_hz"] {
+                if let Some(v) = episode.get(key) {
+                    println!("  {key}: {v}");
+                }
+            }
+        } else if let Some(run) = info.metadata.get(record::RUN_METADATA) {
             for key in ["model_id", "model_hash"] {
                 if let Some(v) = run.get(key) {
                     println!("  {key}: {v}");
                 }
             }
+        }
+        if let Some(stats) = info.metadata.get(record::STATS_METADATA) {
+            let line: Vec<String> = stats.iter().map(|(k, v)| format!("{k} {v}")).collect();
+            println!("  recording: {}", line.join(", "));
         }
     }
     Ok(if info.complete { 0 } else { 1 })

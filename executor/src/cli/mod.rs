@@ -2,6 +2,7 @@
 
 pub mod check_pose;
 pub mod inspect;
+pub mod label;
 pub mod run;
 
 /// Exit code for a failure that is not about the input lines (an I/O error

@@ -61,9 +61,13 @@ pub struct RunArgs {
     #[arg(long, default_value = "10s", value_parser = humantime::parse_duration)]
     duration: Duration,
 
-    /// Record the rollout to this MCAP file (opens in Foxglove).
-    #[arg(long, value_name = "FILE")]
+    /// Record the rollout as one episode to this MCAP file (opens in Foxglove).
+    #[arg(long, value_name = "FILE", conflicts_with = "episode_dir")]
     record: Option<PathBuf>,
+
+    /// Episode recording options (--episode-dir, --task, --record-hz).
+    #[command(flatten)]
+    episode: EpisodeArgs,
 
     /// Servo rate in Hz.
     #[arg(long, default_value_t = 100.0)]
@@ -106,6 +110,22 @@ pub struct RunArgs {
     fail_on_miss: bool,
 }
 
+/// Where and how the episode is recorded (see executor/RECORDING.md).
+#[derive(Debug, Args)]
+pub struct EpisodeArgs {
+    /// Record into the next episode_NNNNNN.mcap of this directory (created if missing).
+    #[arg(long, value_name = "DIR")]
+    episode_dir: Option<PathBuf>,
+
+    /// Task name stored in the episode, e.g. rice_ball.
+    #[arg(long, default_value = "unnamed")]
+    task: String,
+
+    /// Synchronized frames per second of the recording (every camera, joints, targets, tactile).
+    #[arg(long, default_value_t = tacsushi_executor::record::DEFAULT_RECORD_HZ)]
+    record_hz: f64,
+}
+
 pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
     let config = RunConfig {
         server: args.server.clone(),
@@ -121,6 +141,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
         low_pass_alpha: args.low_pass,
         collision_margin_m: args.margin,
         record: args.record.clone(),
+        episode_dir: args.episode.episode_dir.clone(),
+        record_hz: args.episode.record_hz,
+        task: args.episode.task.clone(),
         ..RunConfig::default()
     };
     let (driver, camera) = match args.hand {

@@ -86,8 +86,14 @@ pub struct RunConfig {
     pub collision_margin_m: f64,
     /// Readings averaged for the tactile tare at start.
     pub tare_samples: usize,
-    /// MCAP file to record to.
+    /// MCAP file to record the episode to.
     pub record: Option<PathBuf>,
+    /// Record into the next `episode_NNNNNN.mcap` of this directory (sets `record`).
+    pub episode_dir: Option<PathBuf>,
+    /// Synchronized frames per second of the recording.
+    pub record_hz: f64,
+    /// Task name of the episode (`--task`).
+    pub task: String,
     /// Reconnect backoff: first wait after a lost session (doubled on each
     /// failed try, reset only after a session delivered a chunk).
     pub backoff_min: Duration,
@@ -129,6 +135,9 @@ impl Default for RunConfig {
             collision_margin_m: crate::guard::DEFAULT_COLLISION_MARGIN_M,
             tare_samples: 20,
             record: None,
+            episode_dir: None,
+            record_hz: crate::record::DEFAULT_RECORD_HZ,
+            task: "unnamed".into(),
             backoff_min: Duration::from_millis(100),
             backoff_max: Duration::from_secs(2),
             max_chunk_age: None,

@@ -16,7 +16,7 @@ use super::summary::{InterventionSummary, Percentiles, RunSummary, StepCounts};
 use super::{Mode, Progress, RunConfig};
 use crate::driver::{Camera, DriverError, HandDriver, SensorReading, Tare, TareConfig, TareError};
 use crate::guard::{CommandDecision, CommandFilter, Guard, GuardConfig, Intervention, InterventionKind, Rejection};
-use crate::hand::{Actuator, ActuatorVector, Joint, actuator_limits, joints_to_actuators};
+use crate::hand::{ActuatorVector, actuator_limits, joints_to_actuators};
 use crate::record::{ChunkRecord, DeadlineMissRecord, InterventionRecord, ServerTimings};
 
 /// Why a rollout could not run or stopped.
@@ -105,6 +105,11 @@ struct Loop {
     internal_streak: u32,
     /// Consecutive ticks that ended in a transient driver failure.
     driver_streak: u32,
+    /// `step_index` of the chunk the current plan executes (recorded per frame).
+    plan_request: u64,
+    /// The loop ends before this tick (a recording moves it: the episode
+    /// lasts `duration` from its start).
+    end_tick: u64,
 }
 
 #[derive(Default)]
@@ -158,6 +163,7 @@ pub(super) fn run(
     stop: Arc<AtomicBool>,
     mut progress: Option<&mut dyn FnMut(&Progress)>,
 ) -> Result<RunSummary, RunError> {
+    let mut config = config;
     if !(config.servo_hz.is_finite() && config.servo_hz > 0.0 && config.servo_hz <= 2000.0) {
         return Err(RunError::Config(format!("servo rate {} Hz must be in (0, 2000]", config.servo_hz)));
     }
@@ -166,6 +172,10 @@ pub(super) fn run(
     // server URL or TLS options the client cannot use, a recording file that
     // cannot be written.
     tacsushi_client::check_target(&config.server, &config.connect).map_err(|e| RunError::Config(e.to_string()))?;
+    if let Some(dir) = &config.episode_dir {
+        // The next episode_NNNNNN.mcap, reserved now (created empty).
+        config.record = Some(crate::record::episode_path(dir).map_err(|e| RunError::Config(format!("--episode-dir: {e}")))?);
+    }
     if let Some(path) = &config.record {
         tacsushi_client::paths::check_writable("--record", path).map_err(|e| RunError::Config(e.to_string()))?;
     }
@@ -231,6 +241,8 @@ pub(super) fn run(
         last_sent,
         internal_streak: 0,
         driver_streak: 0,
+        plan_request: 0,
+        end_tick: 0,
     };
     // Once the loop has started, every ending produces a summary: an error
     // becomes `stopped_because` (the CLI maps it to exit 1) instead of
@@ -260,8 +272,9 @@ pub(super) fn run(
     drop(to_link);
     // The recording first: it must be complete even if the link thread is
     // slow to notice the stop.
-    let record_messages = match record.finish() {
-        Ok(counts) => counts,
+    let (record_messages, recording) = match record.finish() {
+        Ok(Some((summary, stats))) => (summary.messages, Some(stats)),
+        Ok(None) => Default::default(),
         Err(e) => {
             stopped_because.get_or_insert_with(|| format!("recording: {e}"));
             Default::default()
@@ -301,6 +314,7 @@ pub(super) fn run(
         samples_dropped: stats.samples_dropped,
         record_path: config.record.as_ref().map(|p| p.display().to_string()),
         record_messages,
+        recording,
         stopped_because,
     })
 }
@@ -308,8 +322,10 @@ pub(super) fn run(
 impl Loop {
     fn control(&mut self, stop: &AtomicBool, progress: &mut Option<&mut dyn FnMut(&Progress)>) -> Result<(), RunError> {
         let total_ticks = (self.config.duration.as_secs_f64() * self.config.servo_hz).round() as u64;
+        self.end_tick = total_ticks;
         let mut last_progress = Instant::now();
-        for tick in 0..total_ticks {
+        let mut tick = 0;
+        while tick < self.end_tick {
             if stop.load(Ordering::Relaxed) {
                 self.stopped_because = Some("interrupted".into());
                 break;
@@ -342,6 +358,7 @@ impl Loop {
                     last_latency_ms: self.stats.last_latency_ms,
                 });
             }
+            tick += 1;
         }
         Ok(())
     }
@@ -371,10 +388,6 @@ impl Loop {
         };
         self.tare.apply(&mut reading.tactile);
         let t = self.since_start();
-        if self.record.enabled() {
-            self.record.send(Record::Joints(t, reading.joints));
-            self.record.send(Record::Tactile(t, reading.tactile.to_vec()));
-        }
         if self.link.is_some() {
             let sample = SensorSample {
                 step_index: tick,
@@ -406,14 +419,38 @@ impl Loop {
         }
         self.maybe_switch(tick);
         self.maybe_request(tick)?;
-        match self.step_command(tick) {
+        let result = match self.step_command(tick) {
             Ok(()) => {
                 self.driver_streak = 0;
                 Ok(())
             }
             Err(RunError::Driver(e)) => self.driver_failed(e),
             Err(e) => Err(e),
-        }
+        };
+        self.publish_state(tick);
+        result
+    }
+
+    /// Leaves this tick's state for the recording's frame sampler (a copy;
+    /// never waits).
+    fn publish_state(&self, tick: u64) {
+        let Some(reading) = self.reading.as_ref().filter(|_| self.record.enabled()) else { return };
+        let chunk = self.plan.as_ref().and_then(|plan| match plan.target_at(tick) {
+            PlanTarget::Active { step, .. } => {
+                Some(crate::record::ChunkStep { request_step: self.plan_request, step: u32::try_from(step).unwrap_or(u32::MAX) })
+            }
+            PlanTarget::Exhausted(_) => None,
+        });
+        self.record.publish(&crate::record::live::Snapshot {
+            servo_tick: tick,
+            joints: reading.joints,
+            sampled_at: reading.timestamp,
+            tactile: reading.tactile,
+            targets: self.command,
+            targets_at: self.last_sent,
+            targets_tick: tick,
+            chunk,
+        });
     }
 
     /// Ends the outage in progress, if any: its held ticks count as control
@@ -470,6 +507,37 @@ impl Loop {
         self.record.send(Record::DeadlineMiss(t, record));
     }
 
+    /// Starts the episode recording at `tick` (the first session: the spec
+    /// names the cameras and the model). The episode lasts `duration` from
+    /// here, so the loop's end moves by the ticks already run.
+    fn start_recording(&mut self, path: &std::path::Path, spec: &ModelSpec, tick: u64) -> Result<(), RunError> {
+        use crate::record::{Episode, Policy, Recorder, live};
+        let cameras: Vec<(String, u32, u32)> = spec.cameras.iter().map(|c| (c.name.clone(), c.width, c.height)).collect();
+        let episode = Episode {
+            task: self.config.task.clone(),
+            instruction: self.config.instruction.clone(),
+            policy: Policy::Model { id: spec.model_id.clone(), hash: spec.model_hash.clone() },
+            record_hz: self.config.record_hz,
+            cameras: cameras.clone(),
+        };
+        let recorder = Recorder::create(path, &episode, &self.run_config_json(spec))?;
+        // The sampler captures from its own handle on the cameras, never
+        // from the servo thread; a camera that cannot be shared gives frames
+        // without images (said in the log).
+        let camera = self.camera.try_clone();
+        if camera.is_none() && !cameras.is_empty() {
+            tracing::warn!(camera = self.camera.name(), "recording: this camera cannot be shared with the recorder; frames have no images");
+        }
+        let max_frames = (self.config.duration.as_secs_f64() * self.config.record_hz).round() as u64;
+        let config =
+            live::LiveConfig { record_hz: self.config.record_hz, max_frames: Some(max_frames), queue: live::DEFAULT_QUEUE, cameras };
+        let live = live::LiveRecorder::start(recorder, Instant::now(), camera, config)?;
+        self.record = RecordingHandle::new(live, self.t0);
+        let total_ticks = (self.config.duration.as_secs_f64() * self.config.servo_hz).round() as u64;
+        self.end_tick = tick + total_ticks;
+        Ok(())
+    }
+
     fn on_link_event(&mut self, tick: u64, event: FromLink) -> Result<(), RunError> {
         let t = self.since_start();
         match event {
@@ -489,14 +557,7 @@ impl Loop {
                 if self.first_spec.is_none() {
                     self.first_spec = Some(spec.clone());
                     if let Some(path) = self.config.record.clone() {
-                        self.record = RecordingHandle::start(
-                            &path,
-                            self.run_config_json(&spec),
-                            &spec.model_id,
-                            &spec.model_hash,
-                            Joint::ALL.iter().map(|j| j.name().to_owned()).collect(),
-                            Actuator::ALL.iter().map(|a| a.name().to_owned()).collect(),
-                        )?;
+                        self.start_recording(&path, &spec, tick)?;
                     }
                 }
                 self.stats.sessions += 1;
@@ -691,6 +752,7 @@ impl Loop {
                     self.stats.chunks_executed += 1;
                     self.plan_cut = guarded.targets.len() < end - skip;
                     self.plan = Some(Plan::new(anchor, ticks_per_step, skip, guarded.targets, self.command, tick));
+                    self.plan_request = chunk.step_index;
                 }
                 self.stats.miss_streak = 0;
             }
@@ -723,19 +785,9 @@ impl Loop {
             return Ok(());
         }
         let spec = link.spec.clone();
-        let t = self.since_start();
         let mut images = Vec::with_capacity(spec.cameras.len());
         for cam in &spec.cameras {
             let frame = self.camera.capture(cam.width, cam.height)?;
-            if self.record.enabled() {
-                self.record.send(Record::Camera {
-                    t,
-                    camera: cam.name.clone(),
-                    width: frame.width,
-                    height: frame.height,
-                    rgb: frame.rgb.clone(),
-                });
-            }
             images.push(Image {
                 camera: cam.name.clone(),
                 encoding: ImageEncoding::Rgb8 as i32,
@@ -804,9 +856,6 @@ impl Loop {
         self.driver.command(&command)?;
         self.last_sent = Instant::now();
         self.command = command;
-        if self.record.enabled() {
-            self.record.send(Record::Target(t, tick, command));
-        }
         Ok(())
     }
 

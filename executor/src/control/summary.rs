@@ -158,6 +158,8 @@ pub struct RunSummary {
     pub record_path: Option<String>,
     /// Messages written per topic.
     pub record_messages: std::collections::BTreeMap<String, u64>,
+    /// Frames written, dropped and skipped by the recording, when there was one.
+    pub recording: Option<crate::record::live::LiveStats>,
     /// Why the run ended early, if it did.
     pub stopped_because: Option<String>,
 }

@@ -1,10 +1,8 @@
 use super::*;
 
-use std::sync::atomic::{AtomicU32, Ordering};
+use prost::Message as _;
 
-const JOINT_NAMES: [&str; 16] =
-    ["FFJ1", "FFJ2", "FFJ3", "FFJ4", "MFJ1", "MFJ2", "MFJ3", "MFJ4", "RFJ1", "RFJ2", "RFJ3", "RFJ4", "THJ1", "THJ2", "THJ4", "THJ5"];
-const ACTUATOR_NAMES: [&str; 13] = ["FFJ0", "FFJ3", "FFJ4", "MFJ0", "MFJ3", "MFJ4", "RFJ0", "RFJ3", "RFJ4", "THJ1", "THJ2", "THJ4", "THJ5"];
+use std::sync::atomic::{AtomicU32, Ordering};
 
 /// A fresh path in the temp dir, removed on drop.
 struct TempPath(PathBuf);
@@ -65,22 +63,56 @@ fn chunk_record(i: u64) -> ChunkRecord {
     }
 }
 
-/// Writes `n` messages on every topic (cameras `wrist` and `scene`),
-/// starting at run time `t0` ms.
+fn episode() -> Episode {
+    Episode {
+        task: "rice_ball".to_owned(),
+        instruction: "shape the rice ball".to_owned(),
+        policy: Policy::Model { id: "m".to_owned(), hash: "h".to_owned() },
+        record_hz: 30.0,
+        cameras: vec![("wrist".to_owned(), 32, 24), ("scene".to_owned(), 16, 8)],
+    }
+}
+
+/// Joints of frame `i`: distinct per joint, so a swapped field shows.
+fn joints_of(i: u64) -> [f64; 16] {
+    std::array::from_fn(|k| 0.01 * (k as f64 + 1.0) + 0.001 * i as f64)
+}
+
+fn sample(i: u64, t0: u64) -> FrameSample {
+    let t_ns = ((t0 + i * 10) * 1_000_000) as i64;
+    let mut tactile = vec![0.0f32; 204];
+    // Tip MF (1), taxel 5: (3, 4, 12) -> magnitude 13.
+    let k = crate::driver::tactile_index(1, 5, 0);
+    tactile[k..k + 3].copy_from_slice(&[3.0, 4.0, 12.0]);
+    FrameSample {
+        index: i,
+        time: ms(t0 + i * 10),
+        servo_tick: i * 3,
+        joints: joints_of(i),
+        joints_ns: t_ns - 2_000_000,
+        targets: std::array::from_fn(|k| 0.02 * k as f64),
+        targets_ns: t_ns - 1_000_000,
+        targets_tick: i * 3,
+        tactile,
+        tactile_ns: t_ns - 2_000_000,
+        chunk: Some(ChunkStep { request_step: 40, step: i as u32 }),
+        images: vec![
+            FrameImage { camera: "wrist".to_owned(), time_ns: t_ns + 500_000, width: 32, height: 24, rgb: frame(32, 24) },
+            FrameImage { camera: "scene".to_owned(), time_ns: t_ns, width: 16, height: 8, rgb: frame(16, 8) },
+        ],
+    }
+}
+
+/// Messages per step of [`write_all`].
+const PER_STEP: usize = 6 + 2 + 4 + 3;
+
+/// Writes `n` frames (cameras `wrist` and `scene`) and one of every event,
+/// starting at episode time `t0` ms.
 fn write_all(rec: &mut Recorder, n: u64, t0: u64) {
-    let rgb = frame(32, 24);
-    let small = frame(16, 8);
     for i in 0..n {
         let t = ms(t0 + i * 10);
-        let joints: [f64; 16] = std::array::from_fn(|k| 0.01 * (k as f64 + i as f64));
-        rec.joints(t, &joints, &JOINT_NAMES).unwrap();
-        let tactile: Vec<f32> = (0..204).map(|k| k as f32 * 0.5).collect();
-        rec.tactile(t, &tactile).unwrap();
-        rec.camera(t, "wrist", 32, 24, &rgb).unwrap();
-        rec.camera(t, "scene", 16, 8, &small).unwrap();
+        rec.frame(&sample(i, t0)).unwrap();
         rec.chunk(t, &chunk_record(i)).unwrap();
-        let targets: [f64; 13] = std::array::from_fn(|k| 0.02 * k as f64);
-        rec.target(t, i, &targets, &ACTUATOR_NAMES).unwrap();
         rec.intervention(
             t,
             &InterventionRecord {
@@ -99,124 +131,199 @@ fn write_all(rec: &mut Recorder, n: u64, t0: u64) {
 }
 
 fn expected(n: u64) -> BTreeMap<String, u64> {
-    [
+    let mut m: BTreeMap<String, u64> = [
         topics::JOINTS,
+        topics::TARGETS,
         topics::TACTILE,
+        topics::FRAME,
+        topics::TF,
+        topics::SCENE,
         "/camera/wrist",
         "/camera/scene",
         topics::CHUNK,
-        topics::TARGET,
         topics::INTERVENTION,
         topics::DEADLINE_MISS,
         topics::EVENT,
     ]
     .iter()
     .map(|t| ((*t).to_owned(), n))
-    .collect()
+    .collect();
+    m.insert(topics::LOG.to_owned(), 3 * n);
+    m
+}
+
+/// Messages of `topic` as (log_time, payload), read with the mcap crate.
+fn messages(path: &Path, topic: &str) -> Vec<(u64, Vec<u8>, String, String)> {
+    let bytes = std::fs::read(path).unwrap();
+    mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(Result::unwrap)
+        .filter(|m| m.channel.topic == topic)
+        .map(|m| {
+            let schema = m.channel.schema.as_ref().unwrap();
+            (m.log_time, m.data.into_owned(), m.channel.message_encoding.clone(), schema.name.clone())
+        })
+        .collect()
 }
 
 #[test]
 fn record_round_trip_counts_and_metadata() {
     let path = TempPath::new("roundtrip");
-    let mut rec = Recorder::create(&path.0, &config(), "tacsushi-v1", "sha256:abc123").unwrap();
-    write_all(&mut rec, 7, 0);
-    rec.flush().unwrap();
-    write_all(&mut rec, 5, 1_000);
-    assert_eq!(rec.counts(), expected(12));
-    let summary = rec.finish().unwrap();
-    assert_eq!(summary.path, path.0);
-    assert_eq!(summary.messages, expected(12));
-    assert_eq!(summary.bytes, std::fs::metadata(&path.0).unwrap().len());
-
-    assert_eq!(read_counts(&path.0).unwrap(), expected(12));
-
-    let inspection = inspect(&path.0).unwrap();
-    assert!(inspection.complete);
-    assert_eq!(inspection.truncation, None);
-    let run = &inspection.metadata[RUN_METADATA];
-    assert_eq!(run["model_id"], "tacsushi-v1");
-    assert_eq!(run["model_hash"], "sha256:abc123");
-    assert_eq!(serde_json::from_str::<Value>(&run["config"]).unwrap(), config());
-    let start: u64 = run["start_unix_ns"].parse().unwrap();
-    // Wall-clock anchored: after 2020, and log times are start + t.
-    assert!(start > 1_577_836_800_000_000_000);
-    assert_eq!(inspection.log_time_range, Some((start, start + ms(1_040).as_nanos() as u64)));
-
-    // The mcap crate's own indexed view agrees (summary + footer are valid).
+    let mut rec = Recorder::create(&path.0, &episode(), &config()).unwrap();
+    write_all(&mut rec, 5, 0);
+    let summary = rec.finish(BTreeMap::from([("frames_dropped".to_owned(), "0".to_owned())])).unwrap();
+    assert_eq!(summary.messages, expected(5));
+    let info = inspect(&path.0).unwrap();
+    assert!(info.complete);
+    assert_eq!(info.messages, expected(5));
+    let ep = &info.metadata[EPISODE_METADATA];
+    for (k, v) in [("format", EPISODE_FORMAT), ("task", "rice_ball"), ("policy", "h"), ("outcome", "unlabelled"), ("record_hz", "30")] {
+        assert_eq!(ep[k], v, "{k}");
+    }
+    assert!(ep["joint_names"].starts_with("FFJ4,FFJ3,FFJ2,FFJ1,"), "{}", ep["joint_names"]);
+    assert_eq!(info.metadata[STATS_METADATA]["frames"], "5");
+    assert_eq!(info.metadata[STATS_METADATA]["frames_dropped"], "0");
+    // Compressed: the file says so in its chunks; the JSON config is kept.
     let bytes = std::fs::read(&path.0).unwrap();
-    let mcap_summary = mcap::Summary::read(&bytes).unwrap().expect("summary present");
-    let stats = mcap_summary.stats.expect("statistics");
-    assert_eq!(stats.message_count, 12 * 9);
-    assert_eq!(stats.metadata_count, 1);
+    assert!(bytes.windows(4).any(|w| w == b"zstd"));
+    assert_eq!(serde_json::from_str::<Value>(&info.metadata[RUN_METADATA]["config"]).unwrap(), config());
 }
 
 #[test]
-fn record_payloads_are_json_matching_channels() {
-    let path = TempPath::new("payloads");
-    let mut rec = Recorder::create(&path.0, &config(), "m", "h").unwrap();
+fn frame_topics_are_foxglove_protobuf_with_named_joints() {
+    use pb::foxglove as fg;
+    use pb::tacsushi as ts;
+    let path = TempPath::new("proto");
+    let mut rec = Recorder::create(&path.0, &episode(), &config()).unwrap();
+    write_all(&mut rec, 3, 100);
     let start = rec.start_unix_ns();
-    write_all(&mut rec, 3, 500);
-    rec.finish().unwrap();
+    rec.finish(BTreeMap::new()).unwrap();
 
-    let bytes = std::fs::read(&path.0).unwrap();
-    let mut cameras = 0;
-    for message in mcap::MessageStream::new(&bytes).unwrap() {
-        let message = message.unwrap();
-        let channel = &message.channel;
-        assert_eq!(channel.message_encoding, "json");
-        let schema = channel.schema.as_ref().expect("every channel has a schema");
-        assert_eq!(schema.encoding, "jsonschema");
-        let schema: Value = serde_json::from_slice(&schema.data).unwrap();
-        let body: Value = serde_json::from_slice(&message.data).unwrap();
-        assert_eq!(message.log_time, message.publish_time);
-        let ts = &body["timestamp"];
-        assert_eq!(ts["sec"].as_u64().unwrap() * 1_000_000_000 + ts["nsec"].as_u64().unwrap(), message.log_time);
-        assert!(message.log_time >= start + ms(500).as_nanos() as u64);
-        for key in schema["required"].as_array().unwrap() {
-            assert!(body.get(key.as_str().unwrap()).is_some(), "{}: missing {key}", channel.topic);
-        }
-        match channel.topic.as_str() {
-            topics::JOINTS => {
-                assert_eq!(body["name"].as_array().unwrap().len(), 16);
-                assert_eq!(body["position"].as_array().unwrap().len(), 16);
-            }
-            topics::TACTILE => assert_eq!(body["raw"].as_array().unwrap().len(), 204),
-            topics::TARGET => {
-                assert_eq!(body["position"].as_array().unwrap().len(), 13);
-                assert_eq!(body["name"][1], "FFJ3");
-            }
-            topics::CHUNK => {
-                assert_eq!(body["targets"].as_array().unwrap().len(), 16 * 13);
-                assert_eq!(body["server"]["backbone_us"], 9_000);
-            }
-            topics::INTERVENTION => assert_eq!(body["applied"], 1.57),
-            topics::DEADLINE_MISS => assert_eq!(body["waited_ms"], 42.5),
-            topics::EVENT => assert_eq!(body["kind"], "hold"),
-            topic => {
-                let name = topic.strip_prefix(topics::CAMERA_PREFIX).expect("camera topic");
-                assert_eq!(schema["title"], "foxglove.CompressedImage");
-                assert_eq!(body["frame_id"], name);
-                assert_eq!(body["format"], "jpeg");
-                let jpeg = base64::engine::general_purpose::STANDARD.decode(body["data"].as_str().unwrap()).unwrap();
-                let img = image::load_from_memory_with_format(&jpeg, image::ImageFormat::Jpeg).unwrap();
-                let want = if name == "wrist" { (32, 24) } else { (16, 8) };
-                assert_eq!((img.width(), img.height()), want);
-                // Lossy, but the gradient survives: left edge dark red, right edge bright.
-                let rgb = img.to_rgb8();
-                assert!(rgb.get_pixel(0, 0)[0] < 60);
-                assert!(rgb.get_pixel(want.0 - 1, 0)[0] > 180);
-                cameras += 1;
-            }
+    // Every synchronized message of frame i is logged at the frame's time.
+    let frame_time = |i: u64| start + (100 + i * 10) * 1_000_000;
+    for topic in [topics::JOINTS, topics::TARGETS, topics::TACTILE, topics::FRAME, topics::TF, topics::SCENE, "/camera/wrist"] {
+        let msgs = messages(&path.0, topic);
+        assert_eq!(msgs.len(), 3, "{topic}");
+        for (i, (log_time, _, encoding, _)) in msgs.iter().enumerate() {
+            assert_eq!((*log_time, encoding.as_str()), (frame_time(i as u64), "protobuf"), "{topic}");
         }
     }
-    assert_eq!(cameras, 6);
+    // Joints by name: field FFJ1 holds joint FFJ1 (the executor's index 3).
+    let (_, data, _, schema) = &messages(&path.0, topics::JOINTS)[1];
+    assert_eq!(schema, "tacsushi.recording.v1.JointState");
+    let j = ts::JointState::decode(data.as_slice()).unwrap();
+    let want = joints_of(1);
+    assert_eq!(j.frame, 1);
+    assert_eq!((j.ffj4, j.ffj1, j.mfj4, j.rfj1, j.thj5, j.thj1), (want[0], want[3], want[4], want[11], want[12], want[15]));
+    assert_eq!(j.ffj1, want[Joint::FFJ1.index()]);
+    // Its timestamp is the joint sample's: 2 ms before the frame time.
+    let ts_ns = |t: &prost_types::Timestamp| t.seconds as u64 * 1_000_000_000 + t.nanos as u64;
+    assert_eq!(ts_ns(j.timestamp.as_ref().unwrap()), frame_time(1) - 2_000_000);
+
+    let (_, data, _, _) = &messages(&path.0, topics::TARGETS)[0];
+    let a = ts::ActuatorTargets::decode(data.as_slice()).unwrap();
+    assert_eq!((a.ffj0, a.ffj3, a.thj5), (0.0, 0.02, 0.02 * 12.0));
+    assert_eq!(a.thj5, 0.02 * Actuator::THJ5.index() as f64);
+
+    let (_, data, _, _) = &messages(&path.0, topics::TACTILE)[0];
+    let t = ts::Tactile::decode(data.as_slice()).unwrap();
+    assert_eq!(t.raw.len(), 204);
+    assert_eq!((t.ff, t.mf, t.rf, t.th), (0.0, 13.0, 0.0, 0.0));
+
+    let (_, data, _, _) = &messages(&path.0, topics::FRAME)[2];
+    let f = ts::SyncFrame::decode(data.as_slice()).unwrap();
+    assert_eq!((f.frame, f.time_ns, f.servo_tick, f.chunk_step, f.chunk_request_step), (2, 120_000_000, 6, 2, 40));
+    assert_eq!((f.joints_time_ns, f.targets_time_ns), (118_000_000, 119_000_000));
+    assert_eq!(f.camera_names, ["wrist", "scene"]);
+    assert_eq!(f.camera_time_ns, [120_500_000, 120_000_000]);
+    assert!((f.max_skew_ms - 2.0).abs() < 1e-9, "{}", f.max_skew_ms);
+
+    let (_, data, _, schema) = &messages(&path.0, "/camera/wrist")[0];
+    assert_eq!(schema, "foxglove.CompressedImage");
+    let img = fg::CompressedImage::decode(data.as_slice()).unwrap();
+    assert_eq!((img.format.as_str(), img.frame_id.as_str(), &img.data[..2]), ("jpeg", "wrist", &[0xFF, 0xD8][..]));
+
+    // /tf: the palm in the forearm, then the 21 other frames in the palm,
+    // at the forward kinematics of the frame's joints.
+    let (_, data, _, _) = &messages(&path.0, topics::TF)[1];
+    let tf = fg::FrameTransforms::decode(data.as_slice()).unwrap();
+    assert_eq!(tf.transforms.len(), 22);
+    assert_eq!((tf.transforms[0].parent_frame_id.as_str(), tf.transforms[0].child_frame_id.as_str()), ("forearm", "palm"));
+    let pose = Kinematics::new().forward(&joints_of(1));
+    let tip = tf.transforms.iter().find(|t| t.child_frame_id == "fftip").unwrap();
+    let p = tip.translation.as_ref().unwrap();
+    let want = pose.fingertip(crate::hand::kinematics::Finger::First);
+    assert_eq!((tip.parent_frame_id.as_str(), p.x, p.y, p.z), ("palm", want.x, want.y, want.z));
+
+    // /hand/scene: all 17 links first, then only the 4 tips, coloured.
+    let scenes = messages(&path.0, topics::SCENE);
+    let first = fg::SceneUpdate::decode(scenes[0].1.as_slice()).unwrap();
+    assert_eq!(first.entities.len(), LINK_TABLE.len());
+    let ff = first.entities.iter().find(|e| e.id == "ffdistal").unwrap();
+    assert_eq!((ff.frame_id.as_str(), ff.frame_locked, ff.cylinders.len(), ff.spheres.len()), ("ffdistal", true, 1, 2));
+    // The capsule 0..0.0233 m along z, radius 9.6 mm.
+    let c = &ff.cylinders[0];
+    let size = c.size.as_ref().unwrap();
+    assert!((size.x - 0.0192).abs() < 1e-12 && (size.z - 0.0233).abs() < 1e-12, "{size:?}");
+    assert!((c.pose.as_ref().unwrap().position.as_ref().unwrap().z - 0.01165).abs() < 1e-12);
+    let later = fg::SceneUpdate::decode(scenes[1].1.as_slice()).unwrap();
+    let ids: Vec<&str> = later.entities.iter().map(|e| e.id.as_str()).collect();
+    assert_eq!(ids, ["ffdistal", "mfdistal", "rfdistal", "thdistal"]);
+    let colour = |e: &fg::SceneEntity| e.cylinders[0].color.as_ref().unwrap().r;
+    assert!(colour(&later.entities[1]) > colour(&later.entities[0]), "the pressed tip (MF) is redder");
+    assert_eq!(colour(&later.entities[1]), tip_color(13.0)[0]);
+}
+
+#[test]
+fn label_rewrites_the_outcome_and_keeps_every_message() {
+    let path = TempPath::new("label");
+    let mut rec = Recorder::create(&path.0, &episode(), &config()).unwrap();
+    write_all(&mut rec, 4, 0);
+    rec.finish(BTreeMap::new()).unwrap();
+    let before = inspect(&path.0).unwrap();
+    label(&path.0, Outcome::Failure, "ball fell apart").unwrap();
+    let after = inspect(&path.0).unwrap();
+    assert!(after.complete);
+    assert_eq!(after.messages, before.messages);
+    assert_eq!(after.log_time_range, before.log_time_range);
+    let ep = &after.metadata[EPISODE_METADATA];
+    assert_eq!((ep["outcome"].as_str(), ep["outcome_note"].as_str(), ep["task"].as_str()), ("failure", "ball fell apart", "rice_ball"));
+    assert_eq!(after.metadata[RUN_METADATA], before.metadata[RUN_METADATA]);
+    assert_eq!(after.metadata[STATS_METADATA], before.metadata[STATS_METADATA]);
+    // Payloads unchanged, and no temporary left.
+    assert_eq!(messages(&path.0, topics::JOINTS).len(), 4);
+    label(&path.0, Outcome::Success, "").unwrap();
+    assert_eq!(inspect(&path.0).unwrap().metadata[EPISODE_METADATA]["outcome"], "success");
+    let tmp = path.0.with_file_name(format!("{}.labelling.tmp", path.0.file_name().unwrap().to_str().unwrap()));
+    assert!(!tmp.exists());
+
+    // A truncated episode is refused, untouched.
+    let bytes = std::fs::read(&path.0).unwrap();
+    std::fs::write(&path.0, &bytes[..bytes.len() - 100]).unwrap();
+    let err = label(&path.0, Outcome::Failure, "").unwrap_err().to_string();
+    assert!(err.contains("not a complete recording") && err.contains("mcap recover"), "{err}");
+    assert_eq!(std::fs::read(&path.0).unwrap(), bytes[..bytes.len() - 100]);
+    assert!(!tmp.exists());
+}
+
+#[test]
+fn episode_paths_are_numbered_after_the_highest() {
+    let dir = std::env::temp_dir().join(format!("tacsushi-episodes-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let first = episode_path(&dir).unwrap();
+    assert_eq!(first.file_name().unwrap(), "episode_000001.mcap");
+    std::fs::write(dir.join("episode_000007.mcap"), b"").unwrap();
+    std::fs::write(dir.join("notes.txt"), b"").unwrap();
+    assert_eq!(episode_path(&dir).unwrap().file_name().unwrap(), "episode_000008.mcap");
+    assert_eq!(episode_path(&dir).unwrap().file_name().unwrap(), "episode_000009.mcap");
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
 fn record_killed_after_flush_keeps_flushed_messages() {
     let path = TempPath::new("killed");
     let copy = TempPath::new("killed-copy");
-    let mut rec = Recorder::create(&path.0, &config(), "m", "h").unwrap();
+    let mut rec = Recorder::create(&path.0, &episode(), &config()).unwrap();
     write_all(&mut rec, 4, 0);
     rec.flush().unwrap();
     let first_flush_len = std::fs::metadata(&path.0).unwrap().len() as usize;
@@ -240,6 +347,7 @@ fn record_killed_after_flush_keeps_flushed_messages() {
         assert!(why.contains("ends after its last complete record") && !why.contains("middle"), "{why}");
         assert_eq!(inspection.messages, expected(6));
         assert_eq!(inspection.metadata[RUN_METADATA]["model_id"], "m");
+        assert_eq!(inspection.metadata[EPISODE_METADATA]["outcome"], "unlabelled");
         match read_counts(file) {
             Err(RecordError::Incomplete { messages, .. }) => assert_eq!(messages, expected(6)),
             other => panic!("expected Incomplete, got {other:?}"),
@@ -255,7 +363,7 @@ fn record_killed_after_flush_keeps_flushed_messages() {
             Err(_) => ended_in_error = true,
         }
     }
-    assert_eq!(read, 6 * 9);
+    assert_eq!(read, 6 * PER_STEP);
     assert!(ended_in_error);
 
     // A torn tail (kill during the flush write) loses at most the torn
@@ -270,7 +378,8 @@ fn record_killed_after_flush_keeps_flushed_messages() {
             assert!(why.contains("middle of a record"), "cut to {len}: {why}");
         }
         for (topic, &n) in &inspection.messages {
-            assert!((4..=6).contains(&n), "{topic}: {n} after cutting to {len}");
+            let per = if topic == topics::LOG { 3 } else { 1 };
+            assert!((4 * per..=6 * per).contains(&n), "{topic}: {n} after cutting to {len}");
         }
     }
 }
@@ -294,7 +403,7 @@ fn inspect_refuses_files_that_are_not_mcap() {
 fn record_drop_without_finish_still_finishes_file() {
     let path = TempPath::new("dropped");
     {
-        let mut rec = Recorder::create(&path.0, &config(), "m", "h").unwrap();
+        let mut rec = Recorder::create(&path.0, &episode(), &config()).unwrap();
         write_all(&mut rec, 2, 0);
     }
     assert_eq!(read_counts(&path.0).unwrap(), expected(2));
@@ -303,20 +412,13 @@ fn record_drop_without_finish_still_finishes_file() {
 #[test]
 fn record_rejects_mismatched_input() {
     let path = TempPath::new("invalid");
-    let mut rec = Recorder::create(&path.0, &config(), "m", "h").unwrap();
-    let joints = [0.0; 16];
-    assert!(matches!(rec.joints(ms(0), &joints, &JOINT_NAMES[..15]), Err(RecordError::Invalid(_))));
-    // No names is fine.
-    rec.joints(ms(0), &joints, &[]).unwrap();
-    assert!(matches!(rec.target(ms(0), 0, &[0.0; 13], &JOINT_NAMES), Err(RecordError::Invalid(_))));
-    assert!(matches!(rec.camera(ms(0), "wrist", 4, 4, &[0; 47]), Err(RecordError::Invalid(_))));
-    assert!(matches!(rec.camera(ms(0), "", 4, 4, &[0; 48]), Err(RecordError::Invalid(_))));
-    // A rejected camera frame registers no channel.
-    let mut want = BTreeMap::new();
-    for topic in FIXED_TOPICS {
-        want.insert(topic.to_owned(), 0);
-    }
-    want.insert(topics::JOINTS.to_owned(), 1);
-    assert_eq!(rec.finish().unwrap().messages, want);
-    assert_eq!(read_counts(&path.0).unwrap(), want);
+    let mut rec = Recorder::create(&path.0, &episode(), &config()).unwrap();
+    let mut f = sample(0, 0);
+    f.images[0].rgb.pop();
+    assert!(matches!(rec.frame(&f), Err(RecordError::Invalid(_))));
+    f.images[0] = FrameImage { camera: String::new(), time_ns: 0, width: 4, height: 4, rgb: vec![0; 48] };
+    assert!(matches!(rec.frame(&f), Err(RecordError::Invalid(_))));
+    // A rejected frame writes nothing and registers no camera channel.
+    let counts = rec.finish(BTreeMap::new()).unwrap().messages;
+    assert!(counts.values().all(|&n| n == 0) && !counts.contains_key("/camera/wrist"), "{counts:?}");
 }

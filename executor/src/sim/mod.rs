@@ -543,4 +543,13 @@ impl Camera for SimCamera {
     fn name(&self) -> &str {
         &self.name
     }
+
+    fn try_clone(&self) -> Option<Box<dyn Camera>> {
+        Some(Box::new(SimCamera {
+            world: self.world.clone(),
+            view: self.view.clone(),
+            name: self.name.clone(),
+            renderer: Renderer::default(),
+        }))
+    }
 }
