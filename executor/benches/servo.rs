@@ -1,6 +1,7 @@
 //! Servo timing: how late 100 Hz ticks wake up while the loop does a tick's
-//! work on the simulated hand (read, tare, command), and what a camera frame
-//! costs. Reports medians and p99; never fails on speed.
+//! work on the simulated hand (read, tare, command), without and with the
+//! episode recorder running beside it (and the recording's size per hour),
+//! and what a camera frame costs. Reports medians and p99; never fails on speed.
 //!
 //! `cargo bench -p tacsushi-executor --bench servo` (TACSUSHI_BENCH_SECONDS, default 5).
 
@@ -32,9 +33,33 @@ fn main() {
         println!("camera {w}x{h}: median {:.0} us, p99 {:.0} us", percentile(&t, 0.5), percentile(&t, 0.99));
     }
 
+    // The same loop without and with the episode recorder running beside
+    // it (the paper's rates: two 224x224 cameras, JPEG, at 30 Hz; joints,
+    // targets, tactile, /tf, scene), side by side on the same machine.
+    let mut rows = Vec::new();
+    for recording in [false, true] {
+        rows.push(servo_row(&mut hand, &tare, seconds, recording));
+    }
+    for row in rows {
+        println!("{row}");
+    }
+}
+
+fn servo_row(hand: &mut SimHand, tare: &Tare, seconds: f64, recording: bool) -> String {
+    use tacsushi_executor::record::{Episode, Policy, Recorder, live};
     let hz = 100.0;
     let period = Duration::from_secs_f64(1.0 / hz);
     let ticks = (seconds * hz) as u64;
+    let path = std::env::temp_dir().join(format!("tacsushi-bench-servo-{}.mcap", std::process::id()));
+    let cameras = vec![("front".to_owned(), 224, 224), ("top".to_owned(), 224, 224)];
+    let live = recording.then(|| {
+        let episode =
+            Episode { task: "bench".into(), instruction: String::new(), policy: Policy::Teleop, record_hz: 30.0, cameras: cameras.clone() };
+        let recorder = Recorder::create(&path, &episode, &serde_json::json!({})).expect("recording");
+        let camera: Box<dyn Camera> = Box::new(hand.camera(CameraView::top()));
+        let config = live::LiveConfig { record_hz: 30.0, max_frames: None, queue: live::DEFAULT_QUEUE, cameras: cameras.clone() };
+        live::LiveRecorder::start(recorder, Instant::now(), Some(camera), config).expect("live recorder")
+    });
     let mut lateness = Vec::with_capacity(ticks as usize);
     let mut work = Vec::with_capacity(ticks as usize);
     let t0 = Instant::now();
@@ -51,16 +76,43 @@ fn main() {
         let mut target = joints_to_actuators(&r.joints);
         target[0] = 0.5 * (1.0 - (tick as f64 * 0.01).cos());
         hand.command(&target).expect("command");
+        if let Some(live) = &live {
+            live.tap().publish(&live::Snapshot {
+                servo_tick: tick,
+                joints: r.joints,
+                sampled_at: r.timestamp,
+                tactile: r.tactile,
+                targets: target,
+                targets_at: Instant::now(),
+                targets_tick: tick,
+                chunk: None,
+            });
+        }
         work.push(woke.elapsed().as_secs_f64() * 1e6);
     }
+    let elapsed = t0.elapsed().as_secs_f64();
     lateness.sort_by(f64::total_cmp);
     work.sort_by(f64::total_cmp);
-    println!(
-        "servo {hz:.0} Hz, {ticks} ticks: lateness median {:.0} us, p99 {:.0} us, max {:.0} us; tick work median {:.1} us, p99 {:.1} us",
+    let mut row = format!(
+        "servo {hz:.0} Hz, {ticks} ticks, recording {}: lateness median {:.0} us, p99 {:.0} us, max {:.0} us; tick work median {:.1} us, p99 {:.1} us",
+        if recording { "on " } else { "off" },
         percentile(&lateness, 0.5),
         percentile(&lateness, 0.99),
         lateness[lateness.len() - 1],
         percentile(&work, 0.5),
         percentile(&work, 0.99)
     );
+    if let Some(live) = live {
+        let (summary, stats) = live.finish().expect("finish recording");
+        let mb = summary.bytes as f64 / 1e6;
+        row.push_str(&format!(
+            "\n  recording: {} frames ({} dropped, {} late) of 2x224x224 JPEG at 30 Hz in {elapsed:.1} s: {mb:.1} MB, {:.2} GB per hour",
+            stats.frames,
+            stats.frames_dropped,
+            stats.frames_late,
+            mb / elapsed * 3600.0 / 1e3
+        ));
+        let _ = std::fs::remove_file(&path);
+    }
+    row
 }

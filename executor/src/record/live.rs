@@ -270,7 +270,20 @@ fn signed_ns(at: Instant, epoch: Instant) -> i64 {
     }
 }
 
+/// Lowers the calling thread's priority (nice +10 on Linux, per thread), so
+/// that the recorder yields the CPU to the servo loop when cores are busy.
+/// Best effort: elsewhere, or if refused, the thread keeps its priority.
+fn lower_priority() {
+    #[cfg(target_os = "linux")]
+    // SAFETY: gettid and setpriority take no pointers; they affect only this thread.
+    unsafe {
+        let tid = libc::gettid();
+        let _ = libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, 10);
+    }
+}
+
 fn sample(mut s: Sampler) {
+    lower_priority();
     let mut k = 0u64;
     loop {
         if s.config.max_frames.is_some_and(|max| k >= max) {
@@ -343,6 +356,7 @@ fn sample(mut s: Sampler) {
 }
 
 fn write_all(mut recorder: Recorder, frames: Receiver<Msg>, events: Receiver<Msg>) -> Result<RecordingSummary, RecordError> {
+    lower_priority();
     let mut first_error = None;
     let mut stats: BTreeMap<String, String> = BTreeMap::new();
     let mut last_flush = Instant::now();

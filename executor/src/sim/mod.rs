@@ -545,11 +545,6 @@ impl Camera for SimCamera {
     }
 
     fn try_clone(&self) -> Option<Box<dyn Camera>> {
-        Some(Box::new(SimCamera {
-            world: self.world.clone(),
-            view: self.view.clone(),
-            name: self.name.clone(),
-            renderer: Renderer::default(),
-        }))
+        Some(Box::new(SimCamera { world: self.world.clone(), view: self.view, name: self.name.clone(), renderer: Renderer::default() }))
     }
 }
