@@ -112,7 +112,7 @@ async fn join(handle: std::thread::JoinHandle<(RunSummary, [f64; 13])>) -> (RunS
 }
 
 /// Issue #12's done-when: a 10 s episode at 30 Hz is 300 +- 1 frames on every
-/// synchronized topic, none dropped or late, each frame's sources sampled
+/// synchronized topic, none dropped or skipped (a late one is kept, its skew recorded), each frame's sources sampled
 /// within a few servo periods of the frame time; and `label` sets its outcome.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_10s_episode_records_300_synchronized_frames() {
@@ -130,7 +130,8 @@ async fn a_10s_episode_records_300_synchronized_frames() {
     assert_eq!(s.record_path.as_deref(), Some(path.to_str().unwrap()));
     let stats = s.recording.clone().expect("recording stats");
     assert!((299..=301).contains(&stats.frames), "{stats:?}");
-    assert_eq!((stats.frames_dropped, stats.frames_late, stats.events_dropped), (0, 0, 0), "{stats:?}");
+    assert_eq!((stats.frames_dropped, stats.frames_skipped, stats.events_dropped), (0, 0, 0), "{stats:?}");
+    eprintln!("recording: {stats:?}");
     let info = record::inspect(&path).unwrap();
     assert!(info.complete);
     for topic in ["/hand/joints", "/hand/tactile", "/hand/targets", "/hand/frame", "/tf", "/hand/scene", "/camera/workspace"] {

@@ -106,9 +106,10 @@ fn servo_row(hand: &mut SimHand, tare: &Tare, seconds: f64, recording: bool) -> 
         let (summary, stats) = live.finish().expect("finish recording");
         let mb = summary.bytes as f64 / 1e6;
         row.push_str(&format!(
-            "\n  recording: {} frames ({} dropped, {} late) of 2x224x224 JPEG at 30 Hz in {elapsed:.1} s: {mb:.1} MB, {:.2} GB per hour",
+            "\n  recording: {} frames ({} dropped, {} skipped, {} late) of 2x224x224 JPEG at 30 Hz in {elapsed:.1} s: {mb:.1} MB, {:.2} GB per hour",
             stats.frames,
             stats.frames_dropped,
+            stats.frames_skipped,
             stats.frames_late,
             mb / elapsed * 3600.0 / 1e3
         ));

@@ -533,6 +533,8 @@ impl Loop {
             live::LiveConfig { record_hz: self.config.record_hz, max_frames: Some(max_frames), queue: live::DEFAULT_QUEUE, cameras };
         let live = live::LiveRecorder::start(recorder, Instant::now(), camera, config)?;
         self.record = RecordingHandle::new(live, self.t0);
+        // Frame 0 is due now: the sampler has this tick's state already.
+        self.publish_state(tick);
         let total_ticks = (self.config.duration.as_secs_f64() * self.config.servo_hz).round() as u64;
         self.end_tick = tick + total_ticks;
         Ok(())

@@ -7,8 +7,13 @@
 //! Frame `k` is sampled at `epoch + k / record_hz` on the monotonic clock:
 //! the latest servo state (joints, tactile, targets, chunk step, with the
 //! times they were sampled) and one image per camera, captured on the
-//! sampler thread. A sampler that wakes more than one period late skips the
-//! frame (counted as `frames_late`) so frames stay on the grid.
+//! sampler thread. A frame sampled late (a busy machine) keeps its number
+//! and nominal time, its sample times show the delay, and it is counted in
+//! `frames_late` (more than one period late); one more than [`MAX_LATENESS`]
+//! late is skipped (`frames_skipped`) so the sampler catches up.
+//! The writer (JPEG, protobuf, zstd: the heavy part) runs at a lower
+//! priority than the servo loop; the sampler (a copy and a capture) does not,
+//! so that it keeps its clock on a busy machine.
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -75,6 +80,10 @@ impl StateTap {
     }
 }
 
+/// A frame that would be sampled more than this long after its time is
+/// skipped (the sampler catches up); a later one is still taken.
+pub const MAX_LATENESS: Duration = Duration::from_secs(1);
+
 /// A per-event record for the writer.
 #[derive(Debug)]
 pub enum Event {
@@ -117,8 +126,10 @@ pub struct LiveStats {
     pub frames: u64,
     /// Frames dropped because the writer's queue was full.
     pub frames_dropped: u64,
-    /// Frames skipped because the sampler woke more than a period late.
+    /// Frames written but sampled more than one period after their time.
     pub frames_late: u64,
+    /// Frames skipped: the sampler was more than [`MAX_LATENESS`] behind.
+    pub frames_skipped: u64,
     /// Frames not taken: no servo state yet, or a camera failed.
     pub frames_missing: u64,
     /// Events dropped because the queue was full.
@@ -131,6 +142,7 @@ pub struct LiveStats {
 struct Counters {
     frames_dropped: AtomicU64,
     frames_late: AtomicU64,
+    frames_skipped: AtomicU64,
     frames_missing: AtomicU64,
     events_dropped: AtomicU64,
 }
@@ -217,6 +229,7 @@ impl LiveRecorder {
             frames: 0,
             frames_dropped: c.frames_dropped.load(Ordering::Relaxed),
             frames_late: c.frames_late.load(Ordering::Relaxed),
+            frames_skipped: c.frames_skipped.load(Ordering::Relaxed),
             frames_missing: c.frames_missing.load(Ordering::Relaxed),
             events_dropped: c.events_dropped.load(Ordering::Relaxed),
             tap_busy: self.tap.busy.load(Ordering::Relaxed),
@@ -283,25 +296,40 @@ fn lower_priority() {
 }
 
 fn sample(mut s: Sampler) {
-    lower_priority();
     let mut k = 0u64;
+    let mut stop_at: Option<Instant> = None;
     loop {
         if s.config.max_frames.is_some_and(|max| k >= max) {
             return;
         }
         // k / hz, rounded to the ns (no drift from a rounded period).
         let due = s.epoch + Duration::from_nanos((k as f64 * 1e9 / s.config.record_hz).round() as u64);
-        let wait = due.saturating_duration_since(Instant::now());
-        // Sleeps until the frame is due; ends at once when finished (the
-        // stop sender is dropped, never used).
-        if !matches!(s.stop.recv_timeout(wait), Err(crossbeam_channel::RecvTimeoutError::Timeout)) {
-            return;
+        match stop_at {
+            // Finishing: the frames already due are still taken, then it ends.
+            Some(end) if due > end => return,
+            Some(_) => {}
+            None => {
+                // Sleeps until the frame is due; wakes at once when finished
+                // (the stop sender is dropped, never used).
+                let wait = due.saturating_duration_since(Instant::now());
+                if !matches!(s.stop.recv_timeout(wait), Err(crossbeam_channel::RecvTimeoutError::Timeout)) {
+                    let end = Instant::now();
+                    stop_at = Some(end);
+                    if due > end {
+                        return;
+                    }
+                }
+            }
         }
         let index = k;
         k += 1;
-        if Instant::now().saturating_duration_since(due) > s.period {
-            s.counters.frames_late.fetch_add(1, Ordering::Relaxed);
+        let late = Instant::now().saturating_duration_since(due);
+        if late > MAX_LATENESS {
+            s.counters.frames_skipped.fetch_add(1, Ordering::Relaxed);
             continue;
+        }
+        if late > s.period {
+            s.counters.frames_late.fetch_add(1, Ordering::Relaxed);
         }
         let Some(snap) = s.tap.read() else {
             s.counters.frames_missing.fetch_add(1, Ordering::Relaxed);
