@@ -2,6 +2,7 @@
 
 pub mod check_pose;
 pub mod inspect;
+pub mod label;
 pub mod ros_args;
 pub mod run;
 

@@ -543,4 +543,8 @@ impl Camera for SimCamera {
     fn name(&self) -> &str {
         &self.name
     }
+
+    fn try_clone(&self) -> Option<Box<dyn Camera>> {
+        Some(Box::new(SimCamera { world: self.world.clone(), view: self.view, name: self.name.clone(), renderer: Renderer::default() }))
+    }
 }
