@@ -252,6 +252,9 @@ fn inproc_mode_runs_the_pipeline_without_a_server() {
         dir.to_str().unwrap(),
         "--ort-lib",
         lib.to_str().unwrap(),
+        // One ONNX Runtime environment per process: the test servers' thread setting.
+        "--threads",
+        "1",
         "--duration",
         "300ms",
         "--warmup",
@@ -442,6 +445,9 @@ async fn every_mode_replays_a_recorded_rollout() {
         tacsushi_tests::package_dir("tiny").to_str().unwrap(),
         "--ort-lib",
         tacsushi_tests::ort_library().to_str().unwrap(),
+        // One ONNX Runtime environment per process: the test servers' thread setting.
+        "--threads",
+        "1",
         "--replay",
         file,
         "--duration",

@@ -671,7 +671,10 @@ mod tests {
         assert_eq!(obs.tactile_timestamps_ns, steps);
         // Near the start there are fewer samples; without a rate, the last steps.
         assert_eq!(g.observation(3, 8).tactile_timestamps_ns, vec![0, 30_000_000]);
-        assert_eq!(g.observation(2, 8).tactile_timestamps_ns, vec![20_000_000]);
+        // The oldest sample (0 ms) is 13.3 ms from the 30 Hz grid time before
+        // 20 ms, within half a period: it is taken. At 10 ms it is 23.3 ms off.
+        assert_eq!(g.observation(2, 8).tactile_timestamps_ns, vec![0, 20_000_000]);
+        assert_eq!(g.observation(1, 8).tactile_timestamps_ns, vec![10_000_000]);
         let mut old = spec;
         old.tactile.as_mut().unwrap().sample_rate_hz = 0.0;
         let o = PayloadGenerator::new(old, 3).observation(100, 8);

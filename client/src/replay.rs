@@ -45,6 +45,15 @@ use crate::proto::{ChunkRequest, Image, ImageEncoding, ModelSpec, Observation, S
 pub const JOINTS_TOPIC: &str = "/hand/joints";
 /// Raw tactile readings topic.
 pub const TACTILE_TOPIC: &str = "/hand/tactile";
+/// The largest MCAP record a reader of a `file_len`-byte file accepts. It
+/// guards against a torn or corrupt length field asking for an absurd
+/// allocation, but must allow a compressed chunk's *decompressed* records,
+/// which can be many times the whole file (a zstd chunk of similar camera
+/// frames): 16 times the file, and never less than 256 MiB.
+pub fn record_length_limit(file_len: u64) -> usize {
+    usize::try_from(file_len.saturating_mul(16)).unwrap_or(usize::MAX).max(256 << 20)
+}
+
 /// Prefix of camera topics, `/camera/<name>`.
 pub const CAMERA_PREFIX: &str = "/camera/";
 /// Name of the metadata record that describes the run.
@@ -515,9 +524,7 @@ fn read_mcap(path: &Path) -> Result<(RawRecording, bool), ReplayError> {
     }
     file.seek(SeekFrom::Start(0)).map_err(open_err)?;
     let mut reader = LinearReader::new_with_options(
-        LinearReaderOptions::default()
-            .with_validate_chunk_crcs(true)
-            .with_record_length_limit(usize::try_from(len).unwrap_or(usize::MAX).max(1024)),
+        LinearReaderOptions::default().with_validate_chunk_crcs(true).with_record_length_limit(record_length_limit(len)),
     );
     let mut raw = RawRecording { topics: BTreeMap::new(), counts: BTreeMap::new(), run: BTreeMap::new() };
     let mut channels: BTreeMap<u16, (String, Option<prost_reflect::MessageDescriptor>)> = BTreeMap::new();

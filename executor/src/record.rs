@@ -932,13 +932,14 @@ fn hand_scene(all: bool, tips: &[f32; 4], at: prost_types::Timestamp) -> pb::fox
 /// file into a complete one. Chunk and data-section CRCs are checked.
 pub fn inspect(path: &Path) -> Result<Inspection, RecordError> {
     let mut file = File::open(path).map_err(|source| RecordError::Open { path: path.to_owned(), source })?;
-    let len = usize::try_from(file.metadata()?.len()).unwrap_or(usize::MAX);
+    let len = file.metadata()?.len();
+    let limit = tacsushi_client::replay::record_length_limit(len);
     let mut reader = LinearReader::new_with_options(
         LinearReaderOptions::default()
             .with_validate_chunk_crcs(true)
             .with_validate_data_section_crc(true)
             .with_validate_summary_section_crc(true)
-            .with_record_length_limit(len.max(1024)),
+            .with_record_length_limit(limit),
     );
     let mut out = Inspection::default();
     let mut topics: HashMap<u16, String> = HashMap::new();

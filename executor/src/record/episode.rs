@@ -182,13 +182,12 @@ pub fn label(path: &Path, outcome: Outcome, note: &str) -> Result<(), RecordErro
 
 fn rewrite(path: &Path, tmp: &Path, outcome: Outcome, note: &str) -> Result<(), RecordError> {
     let mut input = File::open(path).map_err(|source| RecordError::Open { path: path.to_owned(), source })?;
-    let len = usize::try_from(input.metadata()?.len()).unwrap_or(usize::MAX);
+    let limit = tacsushi_client::replay::record_length_limit(input.metadata()?.len());
     let out = File::create(tmp).map_err(|source| RecordError::Open { path: tmp.to_owned(), source })?;
     let mut writer: Option<Writer<BufWriter<File>>> = None;
     let mut out = Some(out);
-    let mut reader = LinearReader::new_with_options(
-        LinearReaderOptions::default().with_validate_chunk_crcs(true).with_record_length_limit(len.max(1024)),
-    );
+    let mut reader =
+        LinearReader::new_with_options(LinearReaderOptions::default().with_validate_chunk_crcs(true).with_record_length_limit(limit));
     let mut schemas: HashMap<u16, u16> = HashMap::new();
     let mut channels: HashMap<u16, u16> = HashMap::new();
     let mut found = false;

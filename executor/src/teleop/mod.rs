@@ -11,3 +11,4 @@ pub mod filter;
 pub mod landmarks;
 pub mod retarget;
 pub mod source;
+pub mod synthetic;
