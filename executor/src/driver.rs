@@ -9,7 +9,8 @@
 //! A [`Camera`] returns RGB8 frames at the size the caller asks for.
 //!
 //! Implementations: [`crate::sim::SimHand`] and [`crate::sim::SimCamera`];
-//! [`crate::ros::RosHand`] for the real hand through Shadow's ROS 1 stack.
+//! [`crate::ros::RosHand`] for the real hand through Shadow's ROS 1 stack,
+//! with [`crate::ros::RosCameras`] (or the opt-in [`crate::ros::PlaceholderCamera`]).
 //!
 //! # Tactile tare
 //!
@@ -231,6 +232,15 @@ pub trait Camera: Send {
     /// One frame of `width x height` pixels (a camera may scale or crop its
     /// native image to fit; it refuses sizes it cannot produce).
     fn capture(&mut self, width: u32, height: u32) -> Result<CameraFrame, DriverError>;
+    /// One frame of the spec's camera `camera` (the loop and the recorder
+    /// call this with each camera the model declares). A single-view camera
+    /// ignores the name (the default); a set of cameras
+    /// ([`crate::ros::RosCameras`]) picks the one of that name, or refuses a
+    /// name it was not given.
+    fn capture_named(&mut self, camera: &str, width: u32, height: u32) -> Result<CameraFrame, DriverError> {
+        let _ = camera;
+        self.capture(width, height)
+    }
     /// A name for logs (e.g. `"sim-top"`).
     fn name(&self) -> &str;
     /// A second handle on the same camera(s), for the recorder's frame
@@ -257,6 +267,9 @@ impl<D: HandDriver + ?Sized> HandDriver for Box<D> {
 impl<C: Camera + ?Sized> Camera for Box<C> {
     fn capture(&mut self, width: u32, height: u32) -> Result<CameraFrame, DriverError> {
         (**self).capture(width, height)
+    }
+    fn capture_named(&mut self, camera: &str, width: u32, height: u32) -> Result<CameraFrame, DriverError> {
+        (**self).capture_named(camera, width, height)
     }
     fn name(&self) -> &str {
         (**self).name()

@@ -6,7 +6,14 @@ Publishes what Shadow's stack publishes (see shared/docs/shadow-ros-interface.md
                  extra joints, J1 and J2 but never J0;
   /rh/tactile    sr_robot_msgs/MSTAll, 100 Hz, its type built at run time from the
                  executor's vendored .msg text (Debian does not package sr_robot_msgs);
-  /calibrated    std_msgs/Bool, latched.
+  /calibrated    std_msgs/Bool, latched;
+  /camera/workspace/compressed  sensor_msgs/CompressedImage, PNG 160x120, 30 Hz;
+  /camera/top/image_raw         sensor_msgs/Image, bgr8 80x60 (rows padded), 30 Hz;
+                 both: left half red, right half blue.
+Tactile: a constant per-channel resting offset (what the executor tares away), and
+from --tactile-pattern-after commands on, plus a planted pattern
+1 + tip*100 + taxel*5 + axis (integers: exact in f32) that the test finds in the
+recording's tared channels; the LF slot (status -1) carries junk that must be ignored.
 Follows /rh_trajectory_controller/command (and the 13 position-controller topics)
 at the hand's velocity limits, and writes every command it receives to --log as one
 JSON object per line. Fault switches make it misbehave on purpose.
@@ -20,11 +27,13 @@ import math
 import os
 import sys
 import threading
+import struct
 import time
+import zlib
 
 import genpy.dynamic
 import rospy
-from sensor_msgs.msg import JointState
+from sensor_msgs.msg import CompressedImage, Image, JointState
 from std_msgs.msg import Bool, Float64
 from trajectory_msgs.msg import JointTrajectory
 
@@ -53,6 +62,30 @@ def mstall_class(msgs_dir):
     return classes["sr_robot_msgs/MSTAll"], classes["sr_robot_msgs/MST"], classes["geometry_msgs/Point"]
 
 
+def png_rgb(width, height, rgb):
+    """A PNG file of RGB8 rows (no PIL in Debian's minimal python)."""
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xffffffff)
+    raw = b"".join(b"\x00" + rgb[y * width * 3:(y + 1) * width * 3] for y in range(height))
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+
+
+def halves(width, height, left, right):
+    """Pixels of an image whose left half is `left` and right half `right` (3-byte tuples)."""
+    return b"".join(bytes(left if x < width // 2 else right) for y in range(height) for x in range(width))
+
+
+def tactile_rest(tip, taxel, axis):
+    """The resting offset of one channel (counts): what the tare removes."""
+    return -300 + ((tip * 17 + taxel) * 3 + axis) % 7 * 10
+
+
+def tactile_pattern(tip, taxel, axis):
+    """The planted pattern: distinct per (tip, taxel, axis)."""
+    return 1 + tip * 100 + taxel * 5 + axis
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--log", required=True, help="JSON-lines file of every command received")
@@ -66,6 +99,10 @@ def main():
                    help="publish no joint states after this many commands were received")
     p.add_argument("--calibrated", default="true", choices=["true", "false", "absent"])
     p.add_argument("--moving", action="store_true", help="the hand is not at rest at start (FFJ3 oscillates)")
+    p.add_argument("--tactile-pattern-after", type=int, default=0,
+                   help="add the planted tactile pattern once this many commands were received (0: never)")
+    p.add_argument("--stop-cameras-after", type=int, default=0,
+                   help="publish no camera frames after this many commands were received")
     args = p.parse_args()
 
     rospy.init_node("fake_shadow_hand", disable_signals=True)
@@ -132,12 +169,13 @@ def main():
                 t.timestamp = m.header.stamp
                 if slot == 3:
                     t.status = -1
+                    t.magnetic_data = [Point(x=1999.0, y=1999.0, z=1999.0)] * 17
                 else:
                     tip = [0, 1, 2, None, 3][slot]
-                    # A planted pattern: tip * 400 + taxel * 20 + axis, plus a small wobble.
-                    w = 0.5 * math.sin(now * 7.0)
-                    t.magnetic_data = [Point(x=tip * 400 + k * 20 + 0 + w, y=tip * 400 + k * 20 + 1 + w, z=tip * 400 + k * 20 + 2 + w)
-                                       for k in range(17)]
+                    planted = args.tactile_pattern_after and received[0] >= args.tactile_pattern_after
+                    v = [[tactile_rest(tip, k, a) + (tactile_pattern(tip, k, a) if planted else 0) for a in range(3)]
+                         for k in range(17)]
+                    t.magnetic_data = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in v]
                     t.temperature_data = [30.0] * 17
                     t.status = 0
                 if slot == fault_slot and received[0] >= args.tip_fault_after:
@@ -148,6 +186,28 @@ def main():
             rate.sleep()
 
     threading.Thread(target=tactile_loop, daemon=True).start()
+
+    red, blue = (255, 0, 0), (0, 0, 255)
+    compressed = rospy.Publisher("/camera/workspace/compressed", CompressedImage, queue_size=2)
+    png = png_rgb(160, 120, halves(160, 120, red, blue))
+    raw = rospy.Publisher("/camera/top/image_raw", Image, queue_size=2)
+    pad = b"\x07" * 4
+    bgr = b"".join(halves(80, 1, red[::-1], blue[::-1]) + pad for _ in range(60))
+
+    def camera_loop():
+        rate = rospy.Rate(30)
+        while not rospy.is_shutdown():
+            if not (args.stop_cameras_after and received[0] >= args.stop_cameras_after):
+                stamp = rospy.Time.now()
+                m = CompressedImage(format="rgb8; png compressed rgb8", data=png)
+                m.header.stamp = stamp
+                compressed.publish(m)
+                m = Image(height=60, width=80, encoding="bgr8", is_bigendian=0, step=80 * 3 + 4, data=bgr)
+                m.header.stamp = stamp
+                raw.publish(m)
+            rate.sleep()
+
+    threading.Thread(target=camera_loop, daemon=True).start()
 
     names = sorted(pre + n for n in LITE + EXTRA if pre + n != args.missing_joint)
     rate = rospy.Rate(125)

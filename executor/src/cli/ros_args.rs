@@ -7,7 +7,7 @@ use std::time::Duration;
 use anyhow::bail;
 use clap::Args;
 use tacsushi_executor::driver::{Camera, HandDriver};
-use tacsushi_executor::ros::{CommandMode, DEFAULT_MASTER_URI, PlaceholderCamera, RosHand, RosHandConfig};
+use tacsushi_executor::ros::{CommandMode, DEFAULT_MASTER_URI, PlaceholderCamera, RosCameraConfig, RosHand, RosHandConfig};
 
 /// Settings of the real hand through Shadow's ROS 1 stack.
 #[derive(Debug, Args)]
@@ -51,9 +51,21 @@ pub struct RosArgs {
     #[arg(long, default_value = "5s", value_parser = humantime::parse_duration, value_name = "DURATION")]
     ros_startup_timeout: Duration,
 
-    /// shadow-ros: send uniform grey frames for the cameras the model declares
-    /// (bring-up only: ROS cameras are not wired yet).
-    #[arg(long)]
+    /// shadow-ros: the ROS topic of a camera the model declares, NAME=TOPIC (or
+    /// NAME=ros:TOPIC), once per camera; sensor_msgs/CompressedImage (JPEG, PNG) or
+    /// sensor_msgs/Image (rgb8, bgr8), resized to the spec's size. A later --camera of
+    /// the same NAME replaces an earlier one (or the config file's).
+    #[arg(long = "camera", value_name = "NAME=TOPIC", value_parser = clap::value_parser!(RosCameraConfig))]
+    pub cameras: Vec<RosCameraConfig>,
+
+    /// shadow-ros: a camera frame older than this (since it arrived) is refused and
+    /// the run stops, rather than a stale scene being sent to the policy.
+    #[arg(long, default_value = "200ms", value_parser = humantime::parse_duration, value_name = "DURATION")]
+    camera_max_age: Duration,
+
+    /// shadow-ros: send uniform grey frames for the cameras the model declares instead
+    /// of ROS cameras (bring-up only: the policy sees no scene).
+    #[arg(long, conflicts_with = "cameras")]
     pub camera_placeholder: bool,
 }
 
@@ -85,6 +97,15 @@ impl RosArgs {
             c.stale_after = s;
         }
         c.loss_timeout = self.ros_loss_timeout;
+        // The last --camera of a name wins (a flag replaces the config file's).
+        for cam in &self.cameras {
+            c.cameras.retain(|k| k.name != cam.name);
+            c.cameras.push(cam.clone());
+        }
+        if self.camera_max_age.is_zero() {
+            bail!("--camera-max-age must be above zero");
+        }
+        c.camera_max_age = self.camera_max_age;
         c.startup_timeout = self.ros_startup_timeout;
         if c.stale_after.is_zero() || c.loss_timeout < c.stale_after {
             bail!(
@@ -121,18 +142,19 @@ pub fn hand(
     if !(servo_hz.is_finite() && servo_hz > 0.0) {
         bail!("--servo-hz {servo_hz} must be above zero");
     }
-    if !args.camera_placeholder {
-        return Ok(Err("ROS cameras are not wired yet: pass --camera-placeholder to send grey frames for the model's cameras \
-                       (bring-up only; the policy sees no scene)"
+    let config = args.config(servo_hz)?;
+    if config.cameras.is_empty() && !args.camera_placeholder {
+        return Ok(Err("no camera given: pass --camera NAME=TOPIC for each camera the model declares \
+                       (or --camera-placeholder to send grey frames, bring-up only; the policy sees no scene)"
             .into()));
     }
-    let config = args.config(servo_hz)?;
     run.max_driver_timeouts = config.max_stale_reads();
     let uri = config.master_uri.clone();
     match RosHand::connect(config) {
         Ok(hand) => {
             tracing::info!(master = %uri, "shadow-ros: startup checks passed");
-            Ok(Ok((Box::new(hand), Box::new(PlaceholderCamera))))
+            let camera: Box<dyn Camera> = if args.camera_placeholder { Box::new(PlaceholderCamera) } else { Box::new(hand.cameras()) };
+            Ok(Ok((Box::new(hand), camera)))
         }
         Err(e) => Ok(Err(e.to_string())),
     }

@@ -789,7 +789,7 @@ impl Loop {
         let spec = link.spec.clone();
         let mut images = Vec::with_capacity(spec.cameras.len());
         for cam in &spec.cameras {
-            let frame = self.camera.capture(cam.width, cam.height)?;
+            let frame = self.camera.capture_named(&cam.name, cam.width, cam.height)?;
             images.push(Image {
                 camera: cam.name.clone(),
                 encoding: ImageEncoding::Rgb8 as i32,

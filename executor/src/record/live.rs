@@ -339,7 +339,7 @@ fn sample(mut s: Sampler) {
         let mut failed = false;
         if let Some(camera) = s.camera.as_mut() {
             for (name, w, h) in &s.config.cameras {
-                match camera.capture(*w, *h) {
+                match camera.capture_named(name, *w, *h) {
                     Ok(f) => images.push(FrameImage {
                         camera: name.clone(),
                         time_ns: signed_ns(f.timestamp, s.epoch),

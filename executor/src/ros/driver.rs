@@ -9,6 +9,7 @@ use std::time::{Duration, Instant};
 use roslibrust::{GraphProvider, Publish, Ros, RosMessageType, Subscribe};
 use tokio::sync::mpsc;
 
+use super::camera::{CameraFeeds, Encoded, RosCameras, decode};
 use super::mapping::{
     JointStateError, JointStateMap, TactileError, TactileSample, position_commands, position_topics, tactile_from_mstall,
     trajectory_command,
@@ -92,6 +93,17 @@ pub enum RosHandError {
         /// The topic.
         topic: String,
     },
+    /// A camera topic is not published, has a type no camera can be read
+    /// from, or sent nothing usable in time.
+    #[error("camera {camera}: {topic} {problem} (check --camera {camera}=TOPIC against `rostopic list`)")]
+    Camera {
+        /// The spec's camera name.
+        camera: String,
+        /// The topic.
+        topic: String,
+        /// What is wrong.
+        problem: String,
+    },
     /// A joint moved during the at-rest check.
     #[error("the hand is not at rest: {joint} moved {moved:.4} rad in {window:?} (limit {limit} rad); start with the hand still")]
     Moving {
@@ -157,6 +169,8 @@ pub struct RosHand {
     shared: Arc<Shared>,
     commands: mpsc::Sender<Outgoing>,
     limits: [crate::hand::Limits; ACTUATOR_COUNT],
+    /// The latest frame of each configured camera.
+    cameras: Arc<CameraFeeds>,
     /// The node's tasks; dropped (shutting the node down) with the driver.
     runtime: Option<tokio::runtime::Runtime>,
 }
@@ -213,10 +227,17 @@ impl RosHand {
             fresh: Condvar::new(),
         });
         let (tx, rx) = mpsc::channel(64);
+        let cameras = Arc::new(CameraFeeds::new(&config.cameras));
         // On failure the runtime is dropped here, outside of it: its tasks end
         // and the node leaves the graph.
-        runtime.block_on(startup(ros, &config, shared.clone(), rx))?;
-        Ok(Self { config, shared, commands: tx, limits: actuator_limits(), runtime: Some(runtime) })
+        runtime.block_on(startup(ros, &config, shared.clone(), cameras.clone(), rx))?;
+        Ok(Self { config, shared, commands: tx, limits: actuator_limits(), cameras, runtime: Some(runtime) })
+    }
+
+    /// The configured cameras' frames (`config.cameras`), fed by this node
+    /// for as long as the driver lives; once it is dropped every capture is stale.
+    pub fn cameras(&self) -> RosCameras {
+        RosCameras::new(self.cameras.clone(), self.config.camera_max_age)
     }
 
     /// The configuration this driver runs with.
@@ -352,8 +373,28 @@ fn ros_err(what: &'static str, topic: &str, e: roslibrust::Error) -> RosHandErro
 }
 
 /// Spawns a task that feeds every message of `sub` to `on_msg` and marks the
-/// stream ended after [`MAX_SUBSCRIBER_ERRORS`] errors in a row.
-fn spawn_subscriber<T, S>(mut sub: S, topic: String, shared: Arc<Shared>, mut on_msg: impl FnMut(T, &mut State) + Send + 'static)
+/// stream ended (the run stops) after [`MAX_SUBSCRIBER_ERRORS`] errors in a row.
+fn spawn_subscriber<T, S>(sub: S, topic: String, shared: Arc<Shared>, mut on_msg: impl FnMut(T, &mut State) + Send + 'static)
+where
+    T: RosMessageType,
+    S: Subscribe<T> + Send + 'static,
+{
+    let ended = shared.clone();
+    spawn_feed(
+        sub,
+        topic,
+        move |msg| shared.update(|st| on_msg(msg, st)),
+        move |why| {
+            ended.update(|st| {
+                st.fatal.get_or_insert(why);
+            })
+        },
+    );
+}
+
+/// The loop behind every subscription: `on_msg` per message; after
+/// [`MAX_SUBSCRIBER_ERRORS`] errors in a row, `on_end` with why, and the task ends.
+fn spawn_feed<T, S>(mut sub: S, topic: String, mut on_msg: impl FnMut(T) + Send + 'static, on_end: impl FnOnce(String) + Send + 'static)
 where
     T: RosMessageType,
     S: Subscribe<T> + Send + 'static,
@@ -364,14 +405,12 @@ where
             match sub.next().await {
                 Ok(msg) => {
                     errors = 0;
-                    shared.update(|st| on_msg(msg, st));
+                    on_msg(msg);
                 }
                 Err(e) => {
                     errors += 1;
                     if errors >= MAX_SUBSCRIBER_ERRORS {
-                        shared.update(|st| {
-                            st.fatal.get_or_insert_with(|| format!("the subscription to {topic} ended: {e}"));
-                        });
+                        on_end(format!("the subscription to {topic} ended: {e}"));
                         return;
                     }
                     tracing::warn!(%topic, error = %e, "ROS subscriber error");
@@ -387,6 +426,7 @@ async fn startup<R: Ros + GraphProvider>(
     ros: R,
     c: &RosHandConfig,
     shared: Arc<Shared>,
+    cameras: Arc<CameraFeeds>,
     mut rx: mpsc::Receiver<Outgoing>,
 ) -> Result<(), RosHandError> {
     // 1. The master answers, and lists no topic of ours with another type.
@@ -445,6 +485,29 @@ async fn startup<R: Ros + GraphProvider>(
         spawn_subscriber(sub, c.calibrated_topic.clone(), shared.clone(), |msg: std_msgs::Bool, st: &mut State| {
             st.calibrated = Some(msg.data)
         });
+    }
+
+    // 2b. One subscription per camera, of the type the master lists for its topic.
+    let image_type = sensor_msgs::Image::DESCRIPTION.ros_type_name;
+    let compressed_type = sensor_msgs::CompressedImage::DESCRIPTION.ros_type_name;
+    for (i, cam) in c.cameras.iter().enumerate() {
+        let refuse = |problem: String| RosHandError::Camera { camera: cam.name.clone(), topic: cam.topic.clone(), problem };
+        let topic = cam.topic.clone();
+        let (feeds, ended) = (cameras.clone(), cameras.clone());
+        let on_end = move |why| ended.end(i, why);
+        match listed(&cam.topic) {
+            Some(t) if t == compressed_type => {
+                let sub =
+                    ros.subscribe::<sensor_msgs::CompressedImage>(topic.as_str()).await.map_err(|e| ros_err("subscribe to", &topic, e))?;
+                spawn_feed(sub, topic, move |m: sensor_msgs::CompressedImage| feeds.put(i, Encoded::from(m)), on_end);
+            }
+            Some(t) if t == image_type => {
+                let sub = ros.subscribe::<sensor_msgs::Image>(topic.as_str()).await.map_err(|e| ros_err("subscribe to", &topic, e))?;
+                spawn_feed(sub, topic, move |m: sensor_msgs::Image| feeds.put(i, Encoded::from(m)), on_end);
+            }
+            Some(t) => return Err(refuse(format!("is published as {t}, expected {compressed_type} or {image_type}"))),
+            None => return Err(refuse("is not published (no publisher registered on the master)".into())),
+        }
     }
 
     // 3. The command path (advertised only; nothing is published until the loop commands).
@@ -556,6 +619,15 @@ async fn startup<R: Ros + GraphProvider>(
                 });
             }
         }
+    }
+
+    // 7b. Every camera delivers a frame that decodes.
+    for (i, cam) in c.cameras.iter().enumerate() {
+        let refuse = |problem: String| RosHandError::Camera { camera: cam.name.clone(), topic: cam.topic.clone(), problem };
+        let Some(first) = wait_for(&shared, waited, |_| cameras.lock()[i].latest.clone()).await else {
+            return Err(refuse(format!("sent no frame within {waited:?}")));
+        };
+        decode(&first.1).map_err(|e| refuse(format!("sent a frame that cannot be used: {e}")))?;
     }
 
     // 8. At rest: no joint moves more than the tolerance over the window.

@@ -28,6 +28,12 @@
 //!   loop commands nothing that tick (the hand holds) and records it. Lasting
 //!   longer than [`RosHandConfig::loss_timeout`] it becomes a non-transient
 //!   error and the run stops with `stopped_because` naming the stream.
+//! - **Cameras** ([`RosHandConfig::cameras`], `--camera NAME=TOPIC`): one
+//!   subscription per camera on the same node, `sensor_msgs/CompressedImage`
+//!   (JPEG/PNG) or `sensor_msgs/Image` (rgb8/bgr8) as the master lists it; a
+//!   camera topic that is not published, or sends nothing decodable, refuses
+//!   the start naming it. [`RosHand::cameras`] hands out the frames
+//!   ([`RosCameras`]); one older than [`RosHandConfig::camera_max_age`] is refused.
 
 mod camera;
 mod driver;
@@ -36,7 +42,7 @@ pub mod msgs;
 #[cfg(test)]
 mod tests;
 
-pub use camera::PlaceholderCamera;
+pub use camera::{PlaceholderCamera, RosCameraConfig, RosCameras};
 pub use driver::{RosHand, RosHandError};
 
 use std::time::Duration;
@@ -86,6 +92,10 @@ pub struct RosHandConfig {
     pub rest_tolerance_rad: f64,
     /// How often the master is asked whether it is still there.
     pub master_poll: Duration,
+    /// The cameras to subscribe (spec name and topic); empty: none.
+    pub cameras: Vec<RosCameraConfig>,
+    /// A camera frame older than this (since it arrived) is refused, never sent to the policy.
+    pub camera_max_age: Duration,
 }
 
 impl RosHandConfig {
@@ -109,6 +119,8 @@ impl RosHandConfig {
             rest_window: Duration::from_millis(300),
             rest_tolerance_rad: 0.01,
             master_poll: Duration::from_millis(200),
+            cameras: Vec::new(),
+            camera_max_age: Duration::from_millis(200),
         }
     }
 
