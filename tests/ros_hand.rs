@@ -2,8 +2,10 @@
 //! Debian's `roscore -p <free port>`, a fake Shadow hand in rospy
 //! (`tests/ros/fake_hand.py`, which records every command it receives), the
 //! tiny policy server in process and the executor binary. Checks what reaches
-//! the hand (names, J0 split, limits, rate, collisions) and that the startup
-//! checks and the running faults stop or refuse with the named item.
+//! the hand (names, J0 split, limits, rate, collisions), what the executor
+//! recorded against what the hand received (the J0 targets, the camera
+//! images, the tactile channel order), and that the startup checks and the
+//! running faults stop or refuse with the named item.
 //!
 //! ROS is a prerequisite like ONNX Runtime: `make test` installs it
 //! (`scripts/setup.sh`); without it these tests fail, naming the command.
@@ -135,10 +137,24 @@ struct Outcome {
     stderr: String,
 }
 
-/// Runs `tacsushi-executor run --hand shadow-ros` against `uri` and `server`; bounded at 60 s.
+/// The fake hand's PNG camera, wired to the tiny model's one camera unless a case says otherwise.
+const WORKSPACE_CAMERA: &str = "workspace=/camera/workspace/compressed";
+
+/// Runs `tacsushi-executor run --hand shadow-ros` against `uri` and `server`
+/// (with [`WORKSPACE_CAMERA`] unless `extra` names cameras); bounded at 60 s.
 fn run_executor(uri: &str, dir: &Path, server: &str, extra: &[&str]) -> Outcome {
+    let mut args = vec!["run", "--hand", "shadow-ros", "--ros-master-uri", uri, "--server", server, "--json"];
+    if !extra.iter().any(|a| a.starts_with("--camera") || *a == "--config") {
+        args.extend(["--camera", WORKSPACE_CAMERA]);
+    }
+    args.extend(extra);
+    run_bin(uri, dir, &args)
+}
+
+/// Runs the executor binary with exactly `args`; bounded at 60 s.
+fn run_bin(uri: &str, dir: &Path, args: &[&str]) -> Outcome {
     let mut cmd = Command::new(executor_bin());
-    cmd.args(["run", "--hand", "shadow-ros", "--ros-master-uri", uri, "--server", server, "--camera-placeholder", "--json"]).args(extra);
+    cmd.args(args);
     cmd.stdout(Stdio::piped()).stderr(Stdio::piped()).env("TACSUSHI_LOG", "error");
     ros_env(&mut cmd, uri, dir);
     let child = cmd.spawn().expect("cannot start tacsushi-executor");
@@ -213,6 +229,99 @@ impl Drop for Case {
     }
 }
 
+/// The recording's messages of the topics the tests read, decoded.
+#[derive(Default)]
+struct Recorded {
+    /// `/hand/targets`: 13 actuator targets in hand order (FFJ0 FFJ3 FFJ4 MFJ0 ... THJ5).
+    targets: Vec<[f64; 13]>,
+    /// `/hand/tactile`: the 204 tared channels.
+    tactile: Vec<Vec<f32>>,
+    /// `/camera/<name>`: (name, decoded RGB image).
+    images: Vec<(String, image::RgbImage)>,
+    /// `/hand/frame`: camera names per frame.
+    camera_names: Vec<Vec<String>>,
+}
+
+fn read_recording(path: &Path) -> Recorded {
+    use prost::Message as _;
+    use tacsushi_executor::record::pb;
+    let bytes = std::fs::read(path).unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
+    let mut r = Recorded::default();
+    for m in mcap::MessageStream::new(&bytes).expect("mcap") {
+        let m = m.expect("mcap message");
+        let data = m.data.as_ref();
+        match m.channel.topic.as_str() {
+            "/hand/targets" => {
+                let t = pb::tacsushi::ActuatorTargets::decode(data).expect("targets");
+                r.targets.push([t.ffj0, t.ffj3, t.ffj4, t.mfj0, t.mfj3, t.mfj4, t.rfj0, t.rfj3, t.rfj4, t.thj1, t.thj2, t.thj4, t.thj5]);
+            }
+            "/hand/tactile" => r.tactile.push(pb::tacsushi::Tactile::decode(data).expect("tactile").raw),
+            "/hand/frame" => r.camera_names.push(pb::tacsushi::SyncFrame::decode(data).expect("frame").camera_names),
+            topic if topic.starts_with("/camera/") => {
+                let img = pb::foxglove::CompressedImage::decode(data).expect("image");
+                assert_eq!(img.format, "jpeg", "{topic}");
+                let rgb = image::load_from_memory_with_format(&img.data, image::ImageFormat::Jpeg).expect("jpeg").to_rgb8();
+                r.images.push((img.frame_id, rgb));
+            }
+            _ => {}
+        }
+    }
+    r
+}
+
+/// The fake hand's camera picture, as recorded: left half red, right half blue
+/// (a quarter in from each side, so JPEG and resampling edges do not matter).
+fn assert_red_blue(images: &[(String, image::RgbImage)], name: &str, (w, h): (u32, u32)) {
+    assert!(!images.is_empty(), "no {name} images recorded");
+    for (i, (n, img)) in images.iter().enumerate() {
+        assert_eq!((n.as_str(), img.dimensions()), (name, (w, h)), "image {i}");
+        let (l, r) = (img.get_pixel(w / 4, h / 2).0, img.get_pixel(3 * w / 4, h / 2).0);
+        assert!(l[0] > 200 && l[1] < 60 && l[2] < 60, "image {i}: left {l:?} is not red");
+        assert!(r[2] > 200 && r[0] < 60 && r[1] < 60, "image {i}: right {r:?} is not blue");
+    }
+}
+
+/// The 13 actuator values a logged trajectory command stands for, from its
+/// joint names (J0 = J1 + J2 of the distal pair): independent of the
+/// executor's own joint/actuator mapping.
+fn actuators_of(cmd: &serde_json::Value) -> [f64; 13] {
+    let names = cmd["joint_names"].as_array().expect("names");
+    let q = cmd["points"][0]["positions"].as_array().expect("positions");
+    let v = |n: &str| -> f64 {
+        let i = names.iter().position(|x| x == n).unwrap_or_else(|| panic!("no {n} in {cmd}"));
+        q[i].as_f64().expect("f64")
+    };
+    [
+        v("rh_FFJ1") + v("rh_FFJ2"),
+        v("rh_FFJ3"),
+        v("rh_FFJ4"),
+        v("rh_MFJ1") + v("rh_MFJ2"),
+        v("rh_MFJ3"),
+        v("rh_MFJ4"),
+        v("rh_RFJ1") + v("rh_RFJ2"),
+        v("rh_RFJ3"),
+        v("rh_RFJ4"),
+        v("rh_THJ1"),
+        v("rh_THJ2"),
+        v("rh_THJ4"),
+        v("rh_THJ5"),
+    ]
+}
+
+/// The fake hand's planted tactile pattern (tests/ros/fake_hand.py): channel
+/// `(tip*17 + taxel)*3 + axis` reads `1 + tip*100 + taxel*5 + axis` above rest.
+fn planted_pattern() -> Vec<f32> {
+    let mut p = Vec::with_capacity(204);
+    for tip in 0..4 {
+        for taxel in 0..17 {
+            for axis in 0..3 {
+                p.push((1 + tip * 100 + taxel * 5 + axis) as f32);
+            }
+        }
+    }
+    p
+}
+
 fn summary(out: &Outcome) -> serde_json::Value {
     serde_json::from_str(&out.stdout).unwrap_or_else(|e| panic!("no JSON summary ({e}); stdout {:?}, stderr {:?}", out.stdout, out.stderr))
 }
@@ -225,12 +334,52 @@ const LITE_ROS_ORDER: [&str; 16] = [
 #[test]
 fn drives_the_fake_hand_with_guarded_trajectories() {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
-    let case = Case::new(&[]);
-    let out = case.run(&["--duration", "3s"]);
+    // The tactile pattern is planted after 60 commands: well after the tare,
+    // which ends before the first command.
+    let case = Case::new(&["--tactile-pattern-after", "60"]);
+    let record = case.dir.path().join("run.mcap");
+    let out = case.run(&["--duration", "3s", "--record", record.to_str().expect("utf-8 path")]);
     assert_eq!(out.code, Some(0), "stderr: {}", out.stderr);
     let s = summary(&out);
     assert!(s["stopped_because"].is_null(), "{s}");
     assert!(s["chunks_executed"].as_u64().unwrap_or(0) >= 1, "no chunk executed: {s}");
+    // The server answered requests that carried the ROS camera's frames
+    // (it refuses a request whose image does not match the spec).
+    assert_eq!(s["server_rejections"].as_u64(), Some(0), "{s}");
+    let rec = read_recording(&record);
+    // Camera: the PNG 160x120 topic, resized to the spec's 128x96.
+    assert_red_blue(&rec.images, "workspace", (128, 96));
+    assert!(rec.camera_names.iter().all(|n| n == &["workspace"]), "{:?}", rec.camera_names.first());
+    assert_eq!(rec.images.len(), rec.camera_names.len(), "a frame without its image");
+    // J0: every target the executor recorded as sent is a command the hand
+    // received, with J1 + J2 equal to the executor's J0 (and every other joint equal).
+    let received: Vec<[f64; 13]> = case.commands().iter().map(actuators_of).collect();
+    assert!(rec.targets.len() >= 60, "{} recorded targets", rec.targets.len());
+    for (i, t) in rec.targets.iter().enumerate() {
+        let hit = received.iter().any(|c| c.iter().zip(t).all(|(a, b)| (a - b).abs() < 1e-9));
+        assert!(hit, "recorded target {i} {t:?} was never received by the hand as J1 + J2 (and the other joints)");
+    }
+    let distinct = rec.targets.iter().filter(|t| t != &&rec.targets[0]).count();
+    assert!(distinct > 10, "the targets barely changed: the check above would prove little");
+    // Tactile: each recorded (tared) frame is at rest (all zero: the tare took
+    // the constant offsets) or exactly the planted pattern: a swapped tip,
+    // taxel or axis, or the LF slot's junk, fails.
+    let pattern = planted_pattern();
+    let (mut rest, mut planted) = (0, 0);
+    for (i, raw) in rec.tactile.iter().enumerate() {
+        assert_eq!(raw.len(), 204, "tactile frame {i}");
+        if raw.iter().all(|v| v.abs() < 1e-3) {
+            assert_eq!(planted, 0, "tactile frame {i} is at rest after the pattern was seen");
+            rest += 1;
+        } else {
+            for (k, (got, want)) in raw.iter().zip(&pattern).enumerate() {
+                let (tip, taxel, axis) = (k / 51, k % 51 / 3, k % 3);
+                assert!((got - want).abs() < 1e-3, "tactile frame {i}: tip {tip} taxel {taxel} axis {axis}: {got}, want {want}");
+            }
+            planted += 1;
+        }
+    }
+    assert!(rest >= 1 && planted >= 10, "{rest} frames at rest, {planted} with the pattern");
     let cmds = case.commands();
     let ticks = s["ticks"].as_u64().unwrap_or(0) as usize;
     // One per tick (a few may be held by the guard), plus the initial and final hold.
@@ -291,8 +440,20 @@ fn drives_the_fake_hand_with_guarded_trajectories() {
 fn position_mode_publishes_the_thirteen_controllers() {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let case = Case::new(&[]);
-    let out = case.run(&["--duration", "1s", "--command-mode", "position"]);
+    // Settings from a config file (relative record path: next to the file),
+    // the command line overriding its duration.
+    let config = case.dir.path().join("executor.toml");
+    std::fs::write(
+        &config,
+        "hand = \"shadow-ros\"\n[run]\nduration = \"30s\"\n[record]\npath = \"run.mcap\"\n[ros]\ncommand_mode = \"position\"\n\
+         [cameras]\n# The raw bgr8 80x60 topic (rows padded), scaled up to 128x96.\nworkspace = \"ros:/camera/top/image_raw\"\n",
+    )
+    .expect("write config");
+    let record = case.dir.path().join("run.mcap");
+    let out = case.run(&["--config", config.to_str().expect("utf-8 path"), "--duration", "1s"]);
     assert_eq!(out.code, Some(0), "stderr: {}", out.stderr);
+    assert!(summary(&out)["duration_s"].as_f64().unwrap_or(99.0) < 5.0, "--duration 1s did not override the file's 30s");
+    assert_red_blue(&read_recording(&record).images, "workspace", (128, 96));
     let cmds = case.commands();
     let mut seen = std::collections::BTreeSet::new();
     for c in &cmds {
@@ -305,9 +466,16 @@ fn position_mode_publishes_the_thirteen_controllers() {
 
 /// A startup refusal: exit 1, one line naming `item`, and nothing commanded.
 fn assert_refused(hand_args: &[&str], item: &[&str]) {
+    assert_refused_with(hand_args, &[], item);
+}
+
+/// [`assert_refused`] with extra executor flags.
+fn assert_refused_with(hand_args: &[&str], extra: &[&str], item: &[&str]) {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let case = Case::new(hand_args);
-    let out = case.run(&["--duration", "2s", "--ros-startup-timeout", "3s"]);
+    let mut args = vec!["--duration", "2s", "--ros-startup-timeout", "3s"];
+    args.extend(extra);
+    let out = case.run(&args);
     assert_eq!(out.code, Some(1), "stdout {} stderr {}", out.stdout, out.stderr);
     let line = out.stderr.lines().find(|l| l.contains("cannot start")).unwrap_or_else(|| panic!("no refusal line in {:?}", out.stderr));
     for want in item {
@@ -339,6 +507,62 @@ fn refuses_an_uncalibrated_hand() {
 #[test]
 fn refuses_a_moving_hand() {
     assert_refused(&["--moving"], &["not at rest", "rh_FFJ3"]);
+}
+
+#[test]
+fn refuses_a_missing_camera_topic() {
+    assert_refused_with(
+        &[],
+        &["--camera", "workspace=/camera/missing/compressed"],
+        &["camera workspace", "/camera/missing/compressed", "not published"],
+    );
+}
+
+#[test]
+fn refuses_to_run_without_cameras_or_the_placeholder() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let dir = tempfile::tempdir().expect("tempdir");
+    let uri = format!("http://127.0.0.1:{}", free_port());
+    let out = run_bin(&uri, dir.path(), &["run", "--hand", "shadow-ros", "--ros-master-uri", &uri, "--duration", "1s"]);
+    assert_eq!(out.code, Some(1), "{}", out.stderr);
+    assert!(out.stderr.contains("no camera given") && out.stderr.contains("--camera NAME=TOPIC"), "{}", out.stderr);
+}
+
+#[test]
+fn stale_camera_frames_stop_the_run_naming_the_camera() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    let case = Case::new(&["--stop-cameras-after", "150"]);
+    let out = case.run(&["--duration", "30s"]);
+    assert_eq!(out.code, Some(1), "{}", out.stderr);
+    let s = summary(&out);
+    let why = s["stopped_because"].as_str().unwrap_or_default();
+    assert!(why.contains("camera workspace (/camera/workspace/compressed)") && why.contains("old (limit 200ms)"), "{why}");
+    assert!(s["duration_s"].as_f64().unwrap_or(99.0) < 20.0, "the run did not stop on the stale camera: {s}");
+}
+
+#[test]
+fn config_check_accepts_the_example_and_names_a_bad_key() {
+    let example = workspace().join("deploy/executor.example.toml");
+    let out = Command::new(executor_bin()).arg("config-check").arg(&example).output().expect("config-check");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(out.status.code(), Some(0), "{stdout} {}", String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("ok: hand shadow-ros") && stdout.contains("workspace=/camera/workspace/image_raw/compressed"), "{stdout}");
+    let dir = tempfile::tempdir().expect("tempdir");
+    for (text, key) in [
+        ("[guard]\nmax_rate = -1.0\n", "--max-rate"),
+        ("[ros]\ntactile_topic = \"rh/tactile\"\n", "ros.tactile_topic"),
+        ("[ros]\ncommand_mode = \"velocity\"\n", "ros.command_mode"),
+        ("[cameras]\nworkspace = \"no-slash\"\n", "cameras"),
+        ("[run]\nservo_hz = 100\nservo-hz = 5\n", "run.servo-hz"),
+    ] {
+        let path = dir.path().join("bad.toml");
+        let cameras = if text.contains("[cameras]") { "" } else { "[cameras]\nws = \"/ws\"\n" };
+        std::fs::write(&path, format!("hand = \"shadow-ros\"\n{cameras}{text}")).expect("write");
+        let out = Command::new(executor_bin()).arg("config-check").arg(&path).output().expect("config-check");
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{text:?}: {stderr}");
+        assert!(stderr.contains(key) && stderr.lines().count() == 1, "{text:?}: {stderr}");
+    }
 }
 
 #[test]

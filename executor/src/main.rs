@@ -26,8 +26,12 @@ enum Command {
     #[command(after_help = cli::label::AFTER_HELP)]
     Label(cli::label::LabelArgs),
     /// Run the hand under a policy server (receding horizon, guarded).
-    #[command(after_help = cli::run::AFTER_HELP)]
-    Run(cli::run::RunArgs),
+    // A later flag replaces an earlier one: how the command line overrides --config.
+    #[command(after_help = cli::run::AFTER_HELP, args_override_self = true)]
+    Run(Box<cli::run::RunArgs>),
+    /// Validate a `run --config` file without a hand or a server.
+    #[command(after_help = cli::config::AFTER_HELP)]
+    ConfigCheck(cli::config::ConfigCheckArgs),
     /// Check hand poses (JSON lines on stdin) for self-collision.
     #[command(long_about = cli::check_pose::LONG_ABOUT, after_help = cli::check_pose::AFTER_HELP)]
     CheckPose(cli::check_pose::CheckPoseArgs),
@@ -41,8 +45,17 @@ fn init_tracing() {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    // `run --config FILE` becomes the file's flags followed by the command line's.
+    let argv = match cli::config::expand(std::env::args_os().collect()) {
+        Ok(argv) => argv,
+        Err(e) => {
+            eprintln!("tacsushi-executor: --config {e}");
+            return ExitCode::from(2);
+        }
+    };
+    let cli = Cli::parse_from(argv);
     let result = match cli.command {
+        Command::ConfigCheck(args) => cli::config::check(&args),
         Command::CheckPose(args) => cli::check_pose::run_stdio(&args),
         Command::Inspect(args) => cli::inspect::run(&args),
         Command::Label(args) => cli::label::run(&args),

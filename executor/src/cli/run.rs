@@ -39,6 +39,11 @@ pub enum HandKind {
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
+    /// Read settings from this TOML file (see deploy/executor.example.toml); flags
+    /// on the command line override it, and it overrides environment variables.
+    #[arg(long, value_name = "FILE")]
+    config: Option<PathBuf>,
+
     /// Policy server URL (http://host:port, or https://host:port with --tls-ca).
     #[arg(long, env = "TACSUSHI_SERVER", default_value = "http://127.0.0.1:50051")]
     server: String,
@@ -131,6 +136,48 @@ pub struct EpisodeArgs {
     /// Synchronized frames per second of the recording (every camera, joints, targets, tactile).
     #[arg(long, default_value_t = tacsushi_executor::record::DEFAULT_RECORD_HZ)]
     record_hz: f64,
+}
+
+impl RunArgs {
+    /// What `run` checks before it touches the hand or the server (server URL,
+    /// TLS and token files, guard settings, ROS settings and cameras), for
+    /// `config-check`; a one-line summary when all is usable.
+    pub fn check(&self) -> anyhow::Result<String> {
+        let connect = self.connect.to_options()?;
+        tacsushi_client::check_target(&self.server, &connect)?;
+        if !(self.servo_hz.is_finite() && self.servo_hz > 0.0 && self.servo_hz <= 2000.0) {
+            anyhow::bail!("--servo-hz {} must be in (0, 2000]", self.servo_hz);
+        }
+        let guard = tacsushi_executor::guard::GuardConfig {
+            max_rate_rad_s: self.max_rate,
+            low_pass_alpha: self.low_pass,
+            collision_margin_m: self.margin,
+            ..Default::default()
+        };
+        guard.validate().context("--max-rate, --margin or --low-pass")?;
+        let hand = match self.hand {
+            HandKind::Sim => "sim".to_owned(),
+            HandKind::ShadowRos => {
+                let c = self.ros.config(self.servo_hz)?;
+                if c.cameras.is_empty() && !self.ros.camera_placeholder {
+                    anyhow::bail!("--hand shadow-ros needs --camera NAME=TOPIC per camera the model declares (or --camera-placeholder)");
+                }
+                let cams: Vec<String> = c.cameras.iter().map(|k| format!("{}={}", k.name, k.topic)).collect();
+                let cams = if self.ros.camera_placeholder { "placeholder-grey".to_owned() } else { cams.join(" ") };
+                let mode = format!("{:?}", c.command_mode).to_lowercase();
+                format!("shadow-ros, master {}, {mode} mode, prefix {}, cameras {cams}", c.master_uri, c.prefix)
+            }
+        };
+        let record = match (&self.record, &self.episode.episode_dir) {
+            (Some(p), _) => format!("record {}", p.display()),
+            (_, Some(d)) => format!("episodes in {}", d.display()),
+            _ => "not recorded".to_owned(),
+        };
+        Ok(format!(
+            "hand {hand}; server {}; max-rate {} rad/s, margin {} m; {record}; instruction {:?}",
+            self.server, self.max_rate, self.margin, self.instruction
+        ))
+    }
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
