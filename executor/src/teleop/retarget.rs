@@ -266,7 +266,7 @@ impl Calibration {
         Self { mappings }
     }
 
-    /// The calibration as TOML (what `teleop calibrate` writes).
+    /// The calibration as TOML (the file format [`Calibration::parse`] reads).
     pub fn to_toml(&self) -> String {
         let actuators = Actuator::ALL.iter().map(|a| (a.name().to_owned(), self.mappings[a.index()])).collect();
         toml::to_string(&CalibrationFile { version: 1, actuators }).unwrap_or_default()
@@ -395,7 +395,7 @@ mod tests {
         assert_eq!(Calibration::parse(&cal.to_toml(), "round trip").expect("valid"), cal);
     }
 
-    /// `calibrate`'s fit: the operator's own open hand and fist land exactly
+    /// The calibration fit: the operator's own open hand and fist land exactly
     /// on the targets.
     #[test]
     fn fitted_calibration_maps_the_operators_open_hand_and_fist() {
