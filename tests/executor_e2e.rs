@@ -338,7 +338,9 @@ impl Policy for SlowPolicy {
             let mut chunks = 0;
             while let Ok(Some(m)) = inbound.message().await {
                 let reply = match m.message {
-                    Some(In::Open(_)) => Out::Ready(SessionReady { session_id: "slow".into(), spec: Some(session_spec.clone()) }),
+                    Some(In::Open(_)) => {
+                        Out::Ready(SessionReady { session_id: "slow".into(), spec: Some(session_spec.clone()), ..Default::default() })
+                    }
                     Some(In::ChunkRequest(_)) if this.later_spec.is_some() && chunks >= 3 => {
                         let _ = tx.send(Err(Status::unavailable("restarting"))).await;
                         break;

@@ -229,7 +229,11 @@ impl RawSession {
 }
 
 fn session_open(spec: &ModelSpec) -> SessionOpen {
-    SessionOpen { instruction: "shape the rice ball".into(), actuator_names: spec.actuators.iter().map(|a| a.name.clone()).collect() }
+    SessionOpen {
+        instruction: "shape the rice ball".into(),
+        actuator_names: spec.actuators.iter().map(|a| a.name.clone()).collect(),
+        ..Default::default()
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -408,7 +408,7 @@ impl PolicyConnection {
     /// `actuator_names` is the caller's actuator order; the server refuses a
     /// session whose order differs from the model's. See [`SessionHandle`].
     pub async fn open_session(&self, instruction: impl Into<String>, actuator_names: Vec<String>) -> Result<SessionHandle> {
-        let open = SessionOpen { instruction: instruction.into(), actuator_names };
+        let open = SessionOpen { instruction: instruction.into(), actuator_names, ..Default::default() };
         session::open(self.client.clone(), open, self.session_buffer, self.session_open_timeout).await
     }
 }

@@ -178,7 +178,7 @@ impl PayloadGenerator {
 
     /// A `SessionOpen` with this generator's instruction and the spec's actuator order.
     pub fn session_open(&self) -> SessionOpen {
-        SessionOpen { instruction: self.instruction.clone(), actuator_names: self.actuator_names() }
+        SessionOpen { instruction: self.instruction.clone(), actuator_names: self.actuator_names(), ..Default::default() }
     }
 
     /// Joint positions (radians, spec `joint_names` order) at `step_index`.

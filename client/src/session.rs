@@ -132,6 +132,9 @@ pub(crate) async fn open(mut client: RawClient, open: SessionOpen, buffer: usize
         Some(Inbound::Chunk(c)) => {
             return Err(ClientError::protocol(format!("first session reply is a chunk (step {}), expected SessionReady", c.step_index)));
         }
+        Some(Inbound::Heartbeat(_) | Inbound::Reconnect(_)) => {
+            return Err(ClientError::protocol("first session reply is a heartbeat or reconnect, expected SessionReady"));
+        }
         None => {
             return Err(ClientError::protocol("session ended or sent an empty reply before SessionReady"));
         }
@@ -285,24 +288,33 @@ impl SessionHandle {
     /// Reads one message from the stream and does the bookkeeping. Returns the
     /// ticket of the chunk request it answers, if any.
     async fn receive(&mut self) -> Result<Option<(Option<u64>, SessionEvent)>> {
-        if self.ended {
-            return Ok(None);
-        }
-        let message = match self.inbound.message().await {
-            Ok(Some(m)) => m,
-            Ok(None) => {
-                self.ended = true;
+        let message = loop {
+            if self.ended {
                 return Ok(None);
             }
-            Err(status) => {
-                self.ended = true;
-                return Err(status.into());
+            match self.inbound.message().await {
+                // Heartbeats only prove the server alive, and a reply kind
+                // added to the contract after this client was built decodes
+                // as an empty oneof: neither answers anything, so both are
+                // skipped (the contract's rule for forward compatibility).
+                Ok(Some(SessionResponse { message: None | Some(Inbound::Heartbeat(_)) })) => continue,
+                // The server moved the session (it drains): the stream ends
+                // here, as cleanly as the server ending it.
+                Ok(Some(SessionResponse { message: Some(Inbound::Reconnect(_)) })) | Ok(None) => {
+                    self.ended = true;
+                    return Ok(None);
+                }
+                Ok(Some(m)) => break m,
+                Err(status) => {
+                    self.ended = true;
+                    return Err(status.into());
+                }
             }
         };
         // Everything below is synchronous: a dropped future never leaves the
         // bookkeeping half done.
         match message.message {
-            None => Err(ClientError::protocol("empty SessionResponse")),
+            None | Some(Inbound::Heartbeat(_)) | Some(Inbound::Reconnect(_)) => Ok(None),
             Some(Inbound::Ready(_)) => Err(ClientError::protocol("SessionReady received twice")),
             Some(Inbound::Chunk(chunk)) => {
                 let Some(front) = self.pending.front().copied() else {

@@ -115,7 +115,9 @@ impl Policy for Mock {
                     Some(Req::Open(_)) if fault == Fault::NoReady => {
                         Resp::Chunk(chunk_for(&spec, 0, (spec.horizon * spec.action_dim) as usize))
                     }
-                    Some(Req::Open(_)) => Resp::Ready(SessionReady { session_id: "s-1".into(), spec: Some(spec.clone()) }),
+                    Some(Req::Open(_)) => {
+                        Resp::Ready(SessionReady { session_id: "s-1".into(), spec: Some(spec.clone()), ..Default::default() })
+                    }
                     Some(Req::Sample(_)) if fault == Fault::BreakOnSample => {
                         let _ = tx.send(Err(Status::out_of_range("session ended: a message could not be read"))).await;
                         break;

@@ -43,6 +43,9 @@ pub const SERVICE_NAME: &str = "tacsushi.policy.v1.Policy";
 /// Default time in-flight calls get to finish after a shutdown signal.
 pub const DEFAULT_DRAIN: Duration = Duration::from_secs(5);
 
+/// Default interval of session heartbeats (`--heartbeat`).
+pub const DEFAULT_HEARTBEAT: Duration = Duration::from_secs(1);
+
 /// Everything the server needs to start.
 #[derive(Debug)]
 pub struct ServerOptions {
@@ -65,6 +68,18 @@ pub struct ServerOptions {
     pub drain: Duration,
     /// Cap on open connections and the handshake deadline ([`connections`]).
     pub connections: ConnectionLimits,
+    /// Interval of `Heartbeat` replies on sessions whose client asked for
+    /// them (`SessionOpen.server_notices`); zero sends none.
+    pub heartbeat: Duration,
+    /// After a shutdown signal: how long the server stays unready (health
+    /// NOT_SERVING, `/ready` 503) while still serving everything, before it
+    /// moves its sessions and refuses new calls. Longer than a balancer takes
+    /// to see the failed check, so that moved sessions land elsewhere. Zero
+    /// by default for embedders and tests; the CLI's default is 2 s.
+    pub unready_delay: Duration,
+    /// Move every session once it has been open this long (`Reconnect`), so
+    /// that a balancer can give new replicas load; `None`: never.
+    pub max_session_age: Option<Duration>,
 }
 
 impl ServerOptions {
@@ -81,6 +96,9 @@ impl ServerOptions {
             metrics_listen: None,
             drain: DEFAULT_DRAIN,
             connections: ConnectionLimits::default(),
+            heartbeat: DEFAULT_HEARTBEAT,
+            unready_delay: Duration::ZERO,
+            max_session_age: None,
         }
     }
 }
@@ -217,12 +235,17 @@ async fn serve_prepared(
 
     let core_slot: Arc<OnceLock<Arc<core::Core>>> = Arc::new(OnceLock::new());
     let (shutdown_tx, shutdown_rx) = watch::channel(false);
-    let policy = PolicyService::new(core_slot.clone(), shutdown_rx.clone(), metrics.clone());
+    // Set at the shutdown signal, before `shutdown_tx`: unready, still serving.
+    let (draining_tx, draining_rx) = watch::channel(false);
+    // The metrics endpoint (and `/ready`) serves until the server has stopped,
+    // so that a balancer sees the drain rather than a refused connection.
+    let (metrics_stop_tx, mut metrics_stop_rx) = watch::channel(false);
+    let policy = PolicyService::new(core_slot.clone(), shutdown_rx.clone(), metrics.clone())
+        .with_sessions(options.heartbeat, options.max_session_age);
     if let Some(listener) = metrics_listener {
         let at = listener.local_addr().map(metrics::describe).unwrap_or_default();
-        let mut stop = shutdown_rx.clone();
-        let serving = metrics::serve(listener, metrics.clone(), core_slot.clone(), async move {
-            let _ = stop.wait_for(|&s| s).await;
+        let serving = metrics::serve(listener, metrics.clone(), core_slot.clone(), draining_rx, async move {
+            let _ = metrics_stop_rx.wait_for(|&s| s).await;
         });
         tokio::spawn(async move {
             if let Err(e) = serving.await {
@@ -288,19 +311,39 @@ async fn serve_prepared(
     {
         let failure = failure.clone();
         let health = health.clone();
+        let unready_delay = options.unready_delay;
+        let metrics = metrics.clone();
         tokio::spawn(async move {
-            tokio::select! {
-                _ = shutdown => tracing::info!("shutdown requested"),
+            let requested = tokio::select! {
+                _ = shutdown => true,
                 Ok(e) = failed_rx => {
                     tracing::error!(error = %e, "start-up failed");
                     if let Ok(mut f) = failure.lock() { *f = Some(e); }
+                    false
                 }
+            };
+            // Draining, in order: unready (health NOT_SERVING, /ready 503)
+            // while still serving for --unready-delay, so that a balancer
+            // stops sending new sessions here; then new calls are refused and
+            // every session moves once the chunks it owes are answered.
+            // Without the delay, calls are refused first, so that a client
+            // that sees NOT_SERVING is never admitted afterwards.
+            let unready_delay = if requested { unready_delay } else { Duration::ZERO };
+            if unready_delay.is_zero() {
+                let _ = shutdown_tx.send(true);
             }
-            // Refuse new calls first, so a client that sees NOT_SERVING is never
-            // admitted afterwards; sessions are told to end.
-            let _ = shutdown_tx.send(true);
+            let _ = draining_tx.send(true);
+            metrics.set_draining();
             health.set_service_status("", ServingStatus::NotServing).await;
             health.set_service_status(SERVICE_NAME, ServingStatus::NotServing).await;
+            if requested {
+                tracing::info!(unready_for = ?unready_delay, "shutdown requested; unready, sessions move after --unready-delay");
+            }
+            if !unready_delay.is_zero() {
+                tokio::time::sleep(unready_delay).await;
+                let _ = shutdown_tx.send(true);
+            }
+            tracing::info!("draining: new calls refused, sessions moving");
             let _ = signal_tx.send(());
         });
     }
@@ -339,6 +382,7 @@ async fn serve_prepared(
         }
     };
     drop(server);
+    let _ = metrics_stop_tx.send(true);
     drop(core_slot);
     if warm.is_finished() {
         if let Ok(Some(pool)) = warm.await {

@@ -101,10 +101,30 @@ struct Args {
     #[arg(long, env = "TACSUSHI_METRICS_LISTEN", default_value = "127.0.0.1:9464", value_parser = parse_metrics_listen)]
     metrics_listen: MetricsListen,
 
-    /// After SIGTERM or Ctrl-C: how long in-flight calls get to finish (health
-    /// turns NOT_SERVING at once, new calls are refused, sessions are told to end).
+    /// After SIGTERM or Ctrl-C, and after --unready-delay: how long in-flight
+    /// calls get to finish (new calls are refused, sessions are moved).
     #[arg(long, env = "TACSUSHI_DRAIN", default_value = "5s", value_parser = humantime::parse_duration)]
     drain: Duration,
+
+    /// After SIGTERM or Ctrl-C: how long the server stays unready (health
+    /// NOT_SERVING, /ready 503) but still serving before it moves its sessions.
+    /// Give it more than the balancer takes to mark it down (the shipped
+    /// HAProxy config: about 1.5 s), so that moved sessions land on another
+    /// replica. `0s` moves them at once.
+    #[arg(long, env = "TACSUSHI_UNREADY_DELAY", default_value = "2s", value_parser = humantime::parse_duration)]
+    unready_delay: Duration,
+
+    /// Interval of the heartbeat sent on sessions whose client asks for it (the
+    /// executor does), declared in SessionReady; the client treats a few missed
+    /// beats as a dead server, even behind a proxy. `0s` sends none.
+    #[arg(long, env = "TACSUSHI_HEARTBEAT", default_value = "1s", value_parser = humantime::parse_duration)]
+    heartbeat: Duration,
+
+    /// Move each session once it has been open this long (the client
+    /// reconnects through its balancer, so new replicas get load), for
+    /// example 30m; `off` never.
+    #[arg(long, env = "TACSUSHI_MAX_SESSION_AGE", default_value = "off", value_parser = parse_max_session_age)]
+    max_session_age: MaxSessionAge,
 
     /// Connections open at once on --listen; one more is closed at once (and
     /// counted in tacsushi_connections_refused_total). Default: 256, or half
@@ -142,6 +162,17 @@ fn positive_duration(value: &str) -> Result<Duration, String> {
         Ok(d) => Ok(d),
         Err(e) => Err(format!("{e}; give a duration such as 10s or 500ms")),
     }
+}
+
+/// `--max-session-age`: a positive duration, or `off`.
+#[derive(Debug, Clone, Copy)]
+struct MaxSessionAge(Option<Duration>);
+
+fn parse_max_session_age(value: &str) -> Result<MaxSessionAge, String> {
+    if value.eq_ignore_ascii_case("off") {
+        return Ok(MaxSessionAge(None));
+    }
+    positive_duration(value).map(|d| MaxSessionAge(Some(d))).map_err(|e| format!("{e}, or `off`"))
 }
 
 /// `--metrics-listen`: an address, or `off`.
@@ -189,7 +220,14 @@ fn run(args: Args) -> anyhow::Result<()> {
             RuntimeConfig { library: args.ort_lib, device: args.device, intra_threads: args.intra_threads },
             WorkerConfig { workers: args.workers, max_batch: args.max_batch, queue_capacity: args.queue, max_wait: args.max_wait },
         );
-        let options = ServerOptions { metrics_listen: args.metrics_listen.0, drain: args.drain, ..options };
+        let options = ServerOptions {
+            metrics_listen: args.metrics_listen.0,
+            drain: args.drain,
+            unready_delay: args.unready_delay,
+            heartbeat: args.heartbeat,
+            max_session_age: args.max_session_age.0,
+            ..options
+        };
         let connections = ConnectionLimits { max_connections: args.max_connections, handshake_timeout: args.handshake_timeout };
         let options = ServerOptions { security, connections, ..options };
         let listener = tokio::net::TcpListener::bind(args.listen)

@@ -8,6 +8,8 @@
 //! | `tacsushi_withheld_chunks_total` | counter | chunks computed with a non-finite target and answered INTERNAL instead |
 //! | `tacsushi_queue_depth` | gauge | jobs waiting for a worker, read at scrape time |
 //! | `tacsushi_open_sessions` | gauge | Session streams open |
+//! | `tacsushi_sessions_moved_total` | counter | `reason` (`draining`, `session_age`): sessions the server ended so that the client reconnects (`Reconnect`, or UNAVAILABLE to old clients) |
+//! | `tacsushi_draining` | gauge | 1 from SIGTERM until exit (`/ready` answers 503 meanwhile) |
 //! | `tacsushi_open_connections` | gauge | gRPC connections open (TLS handshakes in progress included) |
 //! | `tacsushi_connections_refused_total` | counter | connections closed at once because `--max-connections` were open |
 //! | `tacsushi_handshake_timeouts_total` | counter | connections closed for sending no HTTP/2 preface within `--handshake-timeout` (plain text) |
@@ -32,6 +34,7 @@ use prometheus_client::registry::Registry;
 use tacsushi_model::{BatchReport, DropReason, WorkerObserver};
 use tacsushi_proto::v1::{Chunk, ModelSpec};
 use tokio::net::TcpListener;
+use tokio::sync::watch;
 use tonic::Code;
 
 use tacsushi_proto::code_name;
@@ -47,6 +50,11 @@ struct RequestLabels {
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct StageLabels {
     stage: &'static str,
+}
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct MoveLabels {
+    reason: &'static str,
 }
 
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
@@ -72,6 +80,8 @@ pub struct Metrics {
     withheld: Counter,
     queue_depth: Gauge,
     open_sessions: Gauge<i64, AtomicI64>,
+    moved: Family<MoveLabels, Counter>,
+    draining: Gauge<i64, AtomicI64>,
     open_connections: Gauge<i64, AtomicI64>,
     connections_refused: Counter,
     handshake_timeouts: Counter,
@@ -134,6 +144,10 @@ impl Metrics {
         registry.register("queue_depth", "Jobs waiting for an inference worker", queue_depth.clone());
         let open_sessions = Gauge::<i64, AtomicI64>::default();
         registry.register("open_sessions", "Session streams currently open", open_sessions.clone());
+        let moved = Family::<MoveLabels, Counter>::default();
+        registry.register("sessions_moved", "Sessions the server ended so that the client reconnects, by reason", moved.clone());
+        let draining = Gauge::<i64, AtomicI64>::default();
+        registry.register("draining", "1 while the server drains (after SIGTERM): /ready answers 503", draining.clone());
         let open_connections = Gauge::<i64, AtomicI64>::default();
         registry.register("open_connections", "gRPC connections currently open", open_connections.clone());
         let connections_refused = Counter::default();
@@ -167,6 +181,8 @@ impl Metrics {
             withheld,
             queue_depth,
             open_sessions,
+            moved,
+            draining,
             open_connections,
             connections_refused,
             handshake_timeouts,
@@ -214,6 +230,16 @@ impl Metrics {
     pub fn session_opened(self: &Arc<Self>) -> OpenSession {
         self.open_sessions.inc();
         OpenSession(self.clone())
+    }
+
+    /// Counts a session the server moved (`reason`: `draining`, `session_age`).
+    pub fn session_moved(&self, reason: &'static str) {
+        self.moved.get_or_create(&MoveLabels { reason }).inc();
+    }
+
+    /// Marks the server as draining (the gauge reads 1).
+    pub fn set_draining(&self) {
+        self.draining.set(1);
     }
 
     /// A guard that counts an open gRPC connection until dropped.
@@ -286,24 +312,44 @@ impl Drop for OpenConnection {
     }
 }
 
-/// Serves `GET /metrics` on `listener` until `shutdown` resolves.
+/// Serves `GET /metrics`, `GET /live` and `GET /ready` on `listener` until
+/// `shutdown` resolves.
+///
+/// `/live` answers 200 while the process serves HTTP at all. `/ready` answers
+/// 200 only when the model is warm and the server is not draining, else 503:
+/// a balancer's health check (HAProxy `option httpchk GET /ready`) sends new
+/// sessions elsewhere while the open ones finish. Plain HTTP/1.1, no token,
+/// like the metrics.
 pub async fn serve(
     listener: TcpListener,
     metrics: Arc<Metrics>,
     core: Arc<OnceLock<Arc<Core>>>,
+    draining: watch::Receiver<bool>,
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
-    let app = axum::Router::new().route(
-        "/metrics",
-        axum::routing::get(move || {
-            let metrics = metrics.clone();
-            let core = core.clone();
-            async move {
-                let body = metrics.render(core.get().map(|c| c.as_ref()));
-                ([(axum::http::header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], body)
+    let ready_core = core.clone();
+    let readiness = move || {
+        let ready = ready_core.get().is_some() && !*draining.borrow();
+        async move {
+            if ready {
+                (axum::http::StatusCode::OK, "ready\n")
+            } else {
+                (axum::http::StatusCode::SERVICE_UNAVAILABLE, "not ready (warming up or draining)\n")
             }
-        }),
-    );
+        }
+    };
+    let app =
+        axum::Router::new().route("/live", axum::routing::get(|| async { "live\n" })).route("/ready", axum::routing::get(readiness)).route(
+            "/metrics",
+            axum::routing::get(move || {
+                let metrics = metrics.clone();
+                let core = core.clone();
+                async move {
+                    let body = metrics.render(core.get().map(|c| c.as_ref()));
+                    ([(axum::http::header::CONTENT_TYPE, "application/openmetrics-text; version=1.0.0; charset=utf-8")], body)
+                }
+            }),
+        );
     axum::serve(listener, app).with_graceful_shutdown(shutdown).await
 }
 

@@ -26,12 +26,18 @@ pub struct PolicyService {
     core: Arc<OnceLock<Arc<Core>>>,
     shutdown: watch::Receiver<bool>,
     metrics: Arc<Metrics>,
+    sessions: session::SessionSettings,
 }
 
 impl PolicyService {
     /// A service that becomes ready when `core` is set.
     pub fn new(core: Arc<OnceLock<Arc<Core>>>, shutdown: watch::Receiver<bool>, metrics: Arc<Metrics>) -> Self {
-        Self { core, shutdown, metrics }
+        Self { core, shutdown, metrics, sessions: session::SessionSettings::default() }
+    }
+
+    /// The same service with these heartbeat and session-age settings.
+    pub fn with_sessions(self, heartbeat: std::time::Duration, max_age: Option<std::time::Duration>) -> Self {
+        Self { sessions: session::SessionSettings { heartbeat, max_age }, ..self }
     }
 
     fn core(&self) -> Result<&Arc<Core>, Status> {
@@ -82,7 +88,7 @@ impl Policy for PolicyService {
         let core = self.core()?.clone();
         let peer = request.remote_addr();
         let (tx, rx) = mpsc::channel(SESSION_OUTBOUND);
-        let task = session::run(core, request.into_inner(), tx, self.shutdown.clone(), self.metrics.clone());
+        let task = session::run(core, request.into_inner(), tx, self.shutdown.clone(), self.metrics.clone(), self.sessions);
         tokio::spawn(task.instrument(tracing::info_span!("session", peer = ?peer)));
         Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
     }

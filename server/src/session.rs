@@ -11,7 +11,10 @@ use std::time::{Duration, Instant};
 use tacsushi_model::{InputError, Instruction, Pending};
 use tacsushi_proto::v1::session_request::Message as In;
 use tacsushi_proto::v1::session_response::Message as Out;
-use tacsushi_proto::v1::{ChunkRequest, MessageError, SensorSample, SessionOpen, SessionReady, SessionRequest, SessionResponse};
+use tacsushi_proto::v1::{
+    ChunkRequest, Heartbeat, MessageError, Reconnect, ReconnectReason, SensorSample, SessionOpen, SessionReady, SessionRequest,
+    SessionResponse,
+};
 use tokio::sync::{mpsc, watch};
 use tonic::{Code, Status, Streaming};
 
@@ -26,6 +29,22 @@ use crate::validate;
 const ORDERED_REPLIES: usize = 16;
 
 static SESSION_IDS: AtomicU64 = AtomicU64::new(1);
+
+/// Per-server session settings (`--heartbeat`, `--max-session-age`).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct SessionSettings {
+    /// Interval between heartbeats to clients that set `server_notices`; zero: none.
+    pub heartbeat: Duration,
+    /// A session open this long is moved (`Reconnect`); `None`: never.
+    pub max_age: Option<Duration>,
+}
+
+/// Why the server ends a session that could go on.
+#[derive(Debug, Clone, Copy)]
+enum Move {
+    Draining,
+    SessionAge,
+}
 
 /// A reply in message order: ready now, or waiting on inference.
 enum Reply {
@@ -46,15 +65,18 @@ struct State {
 /// Serves one session until the client closes it, the server shuts down, or
 /// the open message is refused. Responses go to `out`.
 ///
-/// On shutdown the session stops reading, answers the chunk requests it has
-/// already accepted, then ends the stream with UNAVAILABLE so the client knows
-/// to reconnect elsewhere.
+/// On shutdown (and at `max_age`) the session moves: it stops reading,
+/// answers the chunk requests it has already accepted, then sends `Reconnect`
+/// and ends with OK to a client that set `server_notices`, or ends with
+/// UNAVAILABLE (the old behaviour) so that any client knows to reconnect
+/// elsewhere.
 pub async fn run(
     core: Arc<Core>,
     mut inbound: Streaming<SessionRequest>,
     out: mpsc::Sender<Result<SessionResponse, Status>>,
     mut shutdown: watch::Receiver<bool>,
     metrics: Arc<Metrics>,
+    settings: SessionSettings,
 ) {
     let id = format!("s{}", SESSION_IDS.fetch_add(1, Ordering::Relaxed));
     let first = tokio::select! {
@@ -64,9 +86,9 @@ pub async fn run(
             return;
         }
     };
-    let mut state = match first {
+    let (mut state, notices) = match first {
         Ok(Some(SessionRequest { message: Some(In::Open(open)) })) => match open_session(&core, open) {
-            Ok(state) => state,
+            Ok(opened) => opened,
             Err(status) => {
                 let _ = out.send(Err(status)).await;
                 return;
@@ -85,25 +107,40 @@ pub async fn run(
             return;
         }
     };
-    let ready = SessionResponse { message: Some(Out::Ready(SessionReady { session_id: id.clone(), spec: Some(core.spec.clone()) })) };
-    if out.send(Ok(ready)).await.is_err() {
+    let heartbeat = if notices { settings.heartbeat } else { Duration::ZERO };
+    let ready = SessionReady { session_id: id.clone(), spec: Some(core.spec.clone()), heartbeat_interval_us: heartbeat.as_micros() as u64 };
+    if out.send(Ok(SessionResponse { message: Some(Out::Ready(ready)) })).await.is_err() {
         return;
     }
     let _open = metrics.session_opened();
-    tracing::info!(session = %id, instruction = %state.instruction, "session opened");
+    tracing::info!(session = %id, instruction = %state.instruction, notices, "session opened");
+    // Its own task, so that a reply waiting on inference never delays it; it
+    // is aborted before the stream ends (it holds a sender of the stream).
+    let beats = (!heartbeat.is_zero()).then(|| tokio::spawn(heartbeats(out.clone(), heartbeat)));
+    let age_limit = async {
+        match settings.max_age {
+            Some(age) => tokio::time::sleep(age).await,
+            None => std::future::pending().await,
+        }
+    };
+    tokio::pin!(age_limit);
+    let mut moving: Option<Move> = (*shutdown.borrow()).then_some(Move::Draining);
 
     let (ordered_tx, ordered_rx) = mpsc::channel::<Reply>(ORDERED_REPLIES);
-    let writer = tokio::spawn(write_in_order(core.clone(), ordered_rx, out.clone(), metrics));
-    let mut shutting_down = *shutdown.borrow();
+    let writer = tokio::spawn(write_in_order(core.clone(), ordered_rx, out.clone(), metrics.clone()));
     // A message the transport could not read (over the size limit, not valid
     // protobuf) breaks the stream itself: it ends with that status, after the
     // replies already owed, so the client learns why instead of seeing OK.
     let mut broken: Option<Status> = None;
-    while !shutting_down {
+    while moving.is_none() {
         let message = tokio::select! {
             m = inbound.message() => m,
             _ = shutdown.changed() => {
-                shutting_down = true;
+                moving = Some(Move::Draining);
+                break;
+            }
+            () = &mut age_limit => {
+                moving = Some(Move::SessionAge);
                 break;
             }
         };
@@ -131,23 +168,63 @@ pub async fn run(
             tokio::select! {
                 sent = ordered_tx.send(reply) => if sent.is_err() { break },
                 _ = shutdown.changed() => {
-                    shutting_down = true;
+                    moving = Some(Move::Draining);
                     break;
                 }
             }
         }
     }
     drop(ordered_tx);
+    // Every chunk request read so far is answered before the session moves.
     let _ = writer.await;
+    if let Some(beats) = beats {
+        beats.abort();
+    }
     if let Some(status) = broken {
         let _ = out.send(Err(status::stream_broken(&status))).await;
-    } else if shutting_down {
-        let _ = out.send(Err(status::shutting_down())).await;
+    } else if let Some(why) = moving {
+        metrics.session_moved(match why {
+            Move::Draining => "draining",
+            Move::SessionAge => "session_age",
+        });
+        if notices {
+            let (reason, message) = match why {
+                Move::Draining => (ReconnectReason::Draining, "the server is draining; open a new session"),
+                Move::SessionAge => (ReconnectReason::SessionAge, "the session reached the server's --max-session-age; open a new session"),
+            };
+            let reconnect = Reconnect { reason: reason as i32, message: message.into() };
+            let _ = out.send(Ok(SessionResponse { message: Some(Out::Reconnect(reconnect)) })).await;
+            tracing::info!(session = %id, reason = ?why, "session moved (Reconnect sent)");
+        } else {
+            let status = match why {
+                Move::Draining => status::shutting_down(),
+                Move::SessionAge => Status::unavailable("session reached the server's --max-session-age; reconnect"),
+            };
+            let _ = out.send(Err(status)).await;
+        }
     }
     tracing::info!(session = %id, "session closed");
 }
 
-fn open_session(core: &Core, open: SessionOpen) -> Result<State, Status> {
+/// Sends a heartbeat every `interval` until aborted. A full outbound queue
+/// (the client is not reading) skips the beat rather than queue it.
+async fn heartbeats(out: mpsc::Sender<Result<SessionResponse, Status>>, interval: Duration) {
+    let mut tick = tokio::time::interval(interval);
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    tick.tick().await;
+    let mut sequence = 0;
+    loop {
+        tick.tick().await;
+        sequence += 1;
+        let beat = SessionResponse { message: Some(Out::Heartbeat(Heartbeat { sequence })) };
+        if let Err(mpsc::error::TrySendError::Closed(_)) = out.try_send(Ok(beat)) {
+            return;
+        }
+    }
+}
+
+/// The session's state, and whether the client asked for `server_notices`.
+fn open_session(core: &Core, open: SessionOpen) -> Result<(State, bool), Status> {
     let spec_names: Vec<&str> = core.spec.actuators.iter().map(|a| a.name.as_str()).collect();
     if open.actuator_names != spec_names {
         // The client's names are echoed cut (`status::echo_list`): they are
@@ -164,7 +241,9 @@ fn open_session(core: &Core, open: SessionOpen) -> Result<State, Status> {
     // The tokenizer checks emptiness and the byte limit before tokenizing.
     let window = core.package.tactile().window();
     let tokens = core.package.tokenizer().encode(&open.instruction, "open.instruction").map_err(|e| status::invalid(&e))?;
-    Ok(State { instruction: open.instruction, tokens, history: VecDeque::with_capacity(window), joints: Vec::new(), last_step: None })
+    let state =
+        State { instruction: open.instruction, tokens, history: VecDeque::with_capacity(window), joints: Vec::new(), last_step: None };
+    Ok((state, open.server_notices))
 }
 
 fn handle(core: &Core, state: &mut State, message: In) -> Option<Reply> {
@@ -291,7 +370,7 @@ fn count(metrics: &Metrics, message: &Out) {
             let method = if e.field.starts_with("chunk_request") { "Session.chunk" } else { "Session.message" };
             metrics.request(method, Code::from_i32(e.code));
         }
-        Out::Ready(_) => {}
+        Out::Ready(_) | Out::Heartbeat(_) | Out::Reconnect(_) => {}
     }
 }
 

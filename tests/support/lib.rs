@@ -118,14 +118,21 @@ pub fn python() -> PathBuf {
 
 /// `GET /metrics` over a plain HTTP/1.1 connection.
 pub async fn scrape(server: &RunningServer) -> String {
+    let (code, response) = http_get(server.metrics_addr.expect("metrics are served"), "/metrics").await;
+    assert_eq!(code, 200, "metrics answered: {}", response.lines().next().unwrap_or(""));
+    response
+}
+
+/// `GET path` over a plain HTTP/1.1 connection to `addr`: the status code and
+/// the whole response (head and body).
+pub async fn http_get(addr: std::net::SocketAddr, path: &str) -> (u16, String) {
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let addr = server.metrics_addr.expect("metrics are served");
-    let mut stream = tokio::net::TcpStream::connect(addr).await.expect("connect to metrics");
-    stream.write_all(b"GET /metrics HTTP/1.1\r\nHost: test\r\nConnection: close\r\n\r\n").await.expect("send");
+    let mut stream = tokio::net::TcpStream::connect(addr).await.unwrap_or_else(|e| panic!("connect to {addr}: {e}"));
+    stream.write_all(format!("GET {path} HTTP/1.1\r\nHost: test\r\nConnection: close\r\n\r\n").as_bytes()).await.expect("send");
     let mut response = String::new();
     stream.read_to_string(&mut response).await.expect("read");
-    assert!(response.starts_with("HTTP/1.1 200"), "metrics answered: {}", response.lines().next().unwrap_or(""));
-    response
+    let code = response.split(' ').nth(1).and_then(|c| c.parse().ok()).unwrap_or(0);
+    (code, response)
 }
 
 /// The value of the sample line `name` (with its labels, as exposed).

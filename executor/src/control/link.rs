@@ -10,6 +10,16 @@
 //! (UNAUTHENTICATED, PERMISSION_DENIED), at connect, GetSpec or session
 //! open. Everything else (refused connections, timeouts, UNAVAILABLE) is
 //! held through and retried with a jittered, doubling backoff.
+//!
+//! Two server notices (the link asks for them with `server_notices`):
+//! - heartbeats, at the interval `SessionReady` declares: a session on which
+//!   nothing arrives for [`HEARTBEAT_MISSES`] intervals is lost, like a dead
+//!   connection (behind a proxy a dead server is noticed no other way);
+//! - `Reconnect` (the server drains, or the session reached its maximum age):
+//!   every chunk request the server read has been answered; the link opens a
+//!   new session at once (through the balancer), resends the last sample and
+//!   the chunk request still unanswered, and tells the servo
+//!   [`FromLink::Moved`]: the plan runs on, nothing is held.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -68,6 +78,14 @@ pub enum FromLink {
         /// What the server expected.
         message: String,
     },
+    /// The server moved the session and a new one is open against the same
+    /// spec (checked): the plan, and any chunk request outstanding, go on.
+    Moved {
+        /// Server-assigned id of the new session.
+        session_id: String,
+        /// Why the server moved the old one.
+        reason: String,
+    },
     /// The session is gone; the servo thread holds until `Connected` again.
     Disconnected {
         /// Why the session was lost (connection or stream error).
@@ -119,6 +137,10 @@ pub const NON_TRANSIENT_CODES: [tonic::Code; 6] = [
     tonic::Code::Unauthenticated,
     tonic::Code::PermissionDenied,
 ];
+
+/// A session on which nothing (heartbeat, chunk, error) arrives for this many
+/// of the intervals its `SessionReady` declared is lost.
+pub const HEARTBEAT_MISSES: u32 = 3;
 
 /// How often a blocked await looks at the stop flag.
 const STOP_POLL: Duration = Duration::from_millis(20);
@@ -185,9 +207,20 @@ pub async fn run(config: LinkConfig, mut from_servo: mpsc::Receiver<ToLink>, to_
     let mut first_spec: Option<Arc<ModelSpec>> = None;
     let mut streak = CodeStreak::default();
     let mut jitter = Jitter::new();
+    // Set by a `Reconnect`: what the next session must be sent first.
+    let mut moved: Option<(String, Resend)> = None;
     while !stop.load(Ordering::Relaxed) {
-        match session(&config, &mut from_servo, &to_servo, &stop, &mut first_spec).await {
+        match session(&config, &mut from_servo, &to_servo, &stop, &mut first_spec, moved.take()).await {
             Outcome::Stopped => return,
+            Outcome::Moved { reason, resend } => {
+                // No backoff and no hold: the server asked, and the plan runs on.
+                tracing::info!(%reason, "server moved the session; reconnecting");
+                // The servo still counts the session as open: a failed reopen
+                // must reach it as a loss.
+                announced_down = false;
+                moved = Some((reason, resend));
+                continue;
+            }
             Outcome::Fatal(reason) => {
                 let _ = to_servo.send(FromLink::Fatal { reason });
                 return;
@@ -296,6 +329,11 @@ impl CodeStreak {
 enum Outcome {
     Stopped,
     Fatal(String),
+    /// The server sent `Reconnect`.
+    Moved {
+        reason: String,
+        resend: Resend,
+    },
     Lost {
         reason: String,
         /// `Connected` was sent for this session.
@@ -373,15 +411,57 @@ fn permanent_reason(e: &ClientError) -> String {
     }
 }
 
+/// What a moved session had sent that the server may not have read: the
+/// last sample, and the chunk request not yet answered with the sample it
+/// answers. A new session gets them first, in step order.
+#[derive(Debug, Default)]
+struct Resend {
+    last_sample: Option<SensorSample>,
+    unanswered: Option<(Option<SensorSample>, ChunkRequest)>,
+}
+
+impl Resend {
+    /// The messages for a new session, oldest step first, each sample once.
+    fn messages(self) -> Vec<Outbound> {
+        let mut out = Vec::new();
+        let mut sent_step = None;
+        if let Some((sample, request)) = self.unanswered {
+            if let Some(sample) = sample {
+                sent_step = Some(sample.step_index);
+                out.push(Outbound::Sample(sample));
+            }
+            out.push(Outbound::ChunkRequest(request));
+        }
+        if let Some(sample) = self.last_sample
+            && sent_step.is_none_or(|s| sample.step_index > s)
+        {
+            out.push(Outbound::Sample(sample));
+        }
+        out
+    }
+}
+
 async fn session(
     config: &LinkConfig,
     from_servo: &mut mpsc::Receiver<ToLink>,
     to_servo: &Sender<FromLink>,
     stop: &AtomicBool,
     first_spec: &mut Option<Arc<ModelSpec>>,
+    moved: Option<(String, Resend)>,
 ) -> Outcome {
-    match open(config, to_servo, stop, first_spec).await {
-        Ok((tx, inbound)) => serve(config, from_servo, to_servo, stop, tx, inbound).await,
+    let (reason, resend) = match moved {
+        Some((reason, resend)) => (Some(reason), resend.messages()),
+        None => (None, Vec::new()),
+    };
+    match open(config, to_servo, stop, first_spec, reason).await {
+        Ok((tx, inbound, heartbeat)) => {
+            for message in resend {
+                if tx.send(SessionRequest { message: Some(message) }).await.is_err() {
+                    return lost("session queue closed".into(), None);
+                }
+            }
+            serve(config, from_servo, to_servo, stop, tx, inbound, heartbeat).await
+        }
         Err(outcome) => outcome,
     }
 }
@@ -390,13 +470,15 @@ type InboundStream = tonic::Streaming<tacsushi_client::proto::SessionResponse>;
 
 /// Connects, checks the spec (against this hand and against the run's first
 /// session), opens the session and waits for `SessionReady`; on success the
-/// servo has been sent `Connected`.
+/// servo has been sent `Connected`, or `Moved` when `moved` (the old session's
+/// move reason) is given. Returns the heartbeat interval declared (zero: none).
 async fn open(
     config: &LinkConfig,
     to_servo: &Sender<FromLink>,
     stop: &AtomicBool,
     first_spec: &mut Option<Arc<ModelSpec>>,
-) -> Result<(mpsc::Sender<SessionRequest>, InboundStream), Outcome> {
+    moved: Option<String>,
+) -> Result<(mpsc::Sender<SessionRequest>, InboundStream, Duration), Outcome> {
     let t = config.io_timeout;
     let conn =
         bounded(stop, t, "connect", PolicyConnection::connect(&config.url, config.options.clone())).await?.map_err(connect_failed)?;
@@ -408,8 +490,11 @@ async fn open(
         return Err(Outcome::Fatal(format!("the server's spec changed on reconnect: {diff}")));
     }
     let (tx, rx) = mpsc::channel::<SessionRequest>(256);
-    let open =
-        SessionOpen { instruction: config.instruction.clone(), actuator_names: spec.actuators.iter().map(|a| a.name.clone()).collect() };
+    let open = SessionOpen {
+        instruction: config.instruction.clone(),
+        actuator_names: spec.actuators.iter().map(|a| a.name.clone()).collect(),
+        server_notices: true,
+    };
     if tx.send(SessionRequest { message: Some(Outbound::Open(open)) }).await.is_err() {
         return Err(lost("session queue closed".into(), None));
     }
@@ -433,14 +518,21 @@ async fn open(
         return Err(Outcome::Fatal(format!("SessionReady.spec differs from GetSpec: {diff}")));
     }
     first_spec.get_or_insert_with(|| spec.clone());
-    tracing::info!(session_id = %ready.session_id, model = %spec.model_id, "session open");
-    if to_servo.send(FromLink::Connected { spec, session_id: ready.session_id, map }).is_err() {
+    let heartbeat = Duration::from_micros(ready.heartbeat_interval_us);
+    tracing::info!(session_id = %ready.session_id, model = %spec.model_id, ?heartbeat, "session open");
+    let event = match moved {
+        // The spec is the first session's (checked above): the servo keeps its guard.
+        Some(reason) => FromLink::Moved { session_id: ready.session_id, reason },
+        None => FromLink::Connected { spec, session_id: ready.session_id, map },
+    };
+    if to_servo.send(event).is_err() {
         return Err(Outcome::Stopped);
     }
-    Ok((tx, inbound))
+    Ok((tx, inbound, heartbeat))
 }
 
-/// Forwards servo messages and server replies until the session ends.
+/// Forwards servo messages and server replies until the session ends. With a
+/// declared `heartbeat`, [`HEARTBEAT_MISSES`] intervals of silence end it.
 async fn serve(
     config: &LinkConfig,
     from_servo: &mut mpsc::Receiver<ToLink>,
@@ -448,8 +540,12 @@ async fn serve(
     stop: &AtomicBool,
     tx: mpsc::Sender<SessionRequest>,
     mut inbound: InboundStream,
+    heartbeat: Duration,
 ) -> Outcome {
     let mut healthy = false;
+    let silence_limit = (!heartbeat.is_zero()).then(|| heartbeat * HEARTBEAT_MISSES);
+    let mut last_heard = Instant::now();
+    let mut resend = Resend::default();
     let ended = |reason: String, healthy: bool, code: Option<tonic::Code>| Outcome::Lost {
         reason,
         opened: true,
@@ -461,8 +557,16 @@ async fn serve(
         tokio::select! {
             msg = from_servo.recv() => {
                 let message = match msg {
-                    Some(ToLink::Sample(s)) => Outbound::Sample(s),
-                    Some(ToLink::Request(r)) => Outbound::ChunkRequest(r),
+                    Some(ToLink::Sample(s)) => {
+                        resend.last_sample = Some(s.clone());
+                        Outbound::Sample(s)
+                    }
+                    Some(ToLink::Request(r)) => {
+                        // It answers the last sample (the servo sends them together).
+                        let sample = resend.last_sample.clone().filter(|s| s.step_index == r.step_index);
+                        resend.unanswered = Some((sample, r.clone()));
+                        Outbound::ChunkRequest(r)
+                    }
                     None => return Outcome::Stopped,
                 };
                 // A server that stops reading fills the queue; do not wait on it forever.
@@ -474,16 +578,25 @@ async fn serve(
                 }
             }
             reply = inbound.message() => {
+                last_heard = Instant::now();
                 let event = match reply {
                     Ok(Some(r)) => match r.message {
                         Some(Inbound::Chunk(chunk)) => {
                             healthy = true;
+                            resend.unanswered.take_if(|(_, r)| r.step_index == chunk.step_index);
                             FromLink::Chunk { chunk, received: Instant::now() }
                         }
                         Some(Inbound::Error(e)) => {
+                            if e.field.starts_with("chunk_request") {
+                                resend.unanswered.take_if(|(_, r)| r.step_index == e.step_index);
+                            }
                             FromLink::Rejected { step_index: e.step_index, code: e.code, field: e.field, message: e.message }
                         }
-                        Some(Inbound::Ready(_)) | None => continue,
+                        Some(Inbound::Reconnect(r)) => {
+                            let reason = if r.message.is_empty() { format!("reason {}", r.reason) } else { r.message };
+                            return Outcome::Moved { reason, resend };
+                        }
+                        Some(Inbound::Ready(_) | Inbound::Heartbeat(_)) | None => continue,
                     },
                     Ok(None) => return ended("server ended the session".into(), healthy, None),
                     Err(status) => return ended(format!("session: {status}"), healthy, Some(status.code())),
@@ -495,6 +608,15 @@ async fn serve(
             _ = tick.tick() => {
                 if stop.load(Ordering::Relaxed) {
                     return Outcome::Stopped;
+                }
+                if let Some(limit) = silence_limit
+                    && last_heard.elapsed() > limit
+                {
+                    let reason = format!(
+                        "no heartbeat or reply for {:?} (the server declared {heartbeat:?}; {HEARTBEAT_MISSES} missed): server presumed dead",
+                        last_heard.elapsed()
+                    );
+                    return ended(reason, healthy, None);
                 }
             }
         }

@@ -127,6 +127,7 @@ struct Stats {
     interventions: InterventionSummary,
     disconnects: u64,
     sessions: u64,
+    moves: u64,
     samples_dropped: u64,
     last_latency_ms: f64,
     rejections_by_code: std::collections::BTreeMap<String, u64>,
@@ -298,6 +299,7 @@ pub(super) fn run(
         interventions: stats.interventions,
         disconnects: stats.disconnects,
         sessions: stats.sessions,
+        moves: stats.moves,
         samples_dropped: stats.samples_dropped,
         record_path: config.record.as_ref().map(|p| p.display().to_string()),
         record_messages,
@@ -505,6 +507,13 @@ impl Loop {
                 self.record.send(Record::Event(t, "connected".into(), format!("session {session_id}, model {}", spec.model_hash)));
                 self.link = Some(Link { spec, guard, ticks_per_step, exec_steps });
                 self.outstanding = None;
+            }
+            FromLink::Moved { session_id, reason } => {
+                // Same server spec, same guard: the plan, a pending chunk and
+                // the outstanding request (the link resent it) carry over.
+                self.stats.sessions += 1;
+                self.stats.moves += 1;
+                self.record.send(Record::Event(t, "moved".into(), format!("session {session_id}: {reason}")));
             }
             FromLink::Disconnected { reason } => {
                 self.stats.disconnects += 1;

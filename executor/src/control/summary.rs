@@ -150,8 +150,11 @@ pub struct RunSummary {
     pub interventions: InterventionSummary,
     /// Times the server went away.
     pub disconnects: u64,
-    /// Sessions opened (1 + reconnects).
+    /// Sessions opened (1 + reconnects + moves).
     pub sessions: u64,
+    /// Sessions the server moved (`Reconnect`: it drained, or the session
+    /// reached its maximum age), continued on a new session without holding.
+    pub moves: u64,
     /// Sensor samples dropped because the network queue was full.
     pub samples_dropped: u64,
     /// Recording file, when `--record` was given.
@@ -192,7 +195,7 @@ impl RunSummary {
         let i = &self.interventions;
         let mut s = format!(
             "mode {} on {} ({})\n\
-             ran {:.1} s, {} ticks; sessions {}, disconnects {}\n\
+             ran {:.1} s, {} ticks; sessions {}, disconnects {}, moves {}\n\
              chunks: {} requested, {} received, {} executed, {} dropped late, {} stale, {} refused by server, {} timed out\n\
              latency ms: p50 {:.2}  p99 {:.2}  max {:.2}   delay steps p50 {:.0} max {:.0}\n\
              deadline misses {} (longest streak {}), outage steps {}, stall {:.1}% of ticks\n\
@@ -207,6 +210,7 @@ impl RunSummary {
             self.ticks,
             self.sessions,
             self.disconnects,
+            self.moves,
             self.chunks_requested,
             self.chunks_received,
             self.chunks_executed,
