@@ -4,6 +4,7 @@
 #   .venv/                      Python with the pinned generator and interop-test packages
 #   models/generated/{tiny,small,...}   reference model packages (seeded random weights;
 #                               tiny-* are test variants: concat, nan, static-batch, slow)
+#   haproxy                     Debian's package, for tests/balancer.rs (apt-get, only when missing)
 # Called by `make demo`, `make test` and `make bench`; safe to run again.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -65,7 +66,27 @@ generate() {
   echo "$want" > "$stamp"
 }
 
+# Debian puts it in /usr/sbin, which is not on a normal user's PATH.
+have_haproxy() { command -v haproxy >/dev/null 2>&1 || [[ -x /usr/sbin/haproxy ]]; }
+
+install_haproxy() {
+  if have_haproxy; then return; fi
+  say "HAProxy (Debian package haproxy) for the balancer test: apt-get install haproxy"
+  local sudo=()
+  if [[ $(id -u) -ne 0 ]]; then
+    command -v sudo >/dev/null 2>&1 || {
+      echo "setup: haproxy is missing and this is not root (no sudo either): run \`apt-get install haproxy\` as root, then make test" >&2; exit 1; }
+    sudo=(sudo)
+  fi
+  # The package lists may be stale or absent (fresh containers): update once on failure.
+  "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends haproxy >&2 \
+    || { "${sudo[@]}" apt-get update -q >&2 && "${sudo[@]}" env DEBIAN_FRONTEND=noninteractive apt-get install -y -q --no-install-recommends haproxy >&2; } \
+    || { echo "setup: apt-get install haproxy failed; tests/balancer.rs (make test) needs it" >&2; exit 1; }
+  have_haproxy || { echo "setup: haproxy not found after apt-get install" >&2; exit 1; }
+}
+
 install_ort
+install_haproxy
 install_python
 generate tiny --size tiny
 generate tiny-concat --size tiny --fusion concat
