@@ -1,6 +1,9 @@
 #!/usr/bin/env bash
 # One-time, idempotent set-up of everything the project needs beyond cargo:
-#   .ort/lib/libonnxruntime.so  ONNX Runtime from the pinned PyPI wheel (sha256-checked)
+#   .ort/lib/libonnxruntime.so  ONNX Runtime from the pinned PyPI wheel (sha256-checked);
+#                               ORT_FLAVOR=gpu takes the pinned onnxruntime-gpu wheel (CUDA and
+#                               TensorRT providers) instead
+#   --ort-only                  only that step (the server's container build runs it)
 #   .venv/                      Python with the pinned generator and interop-test packages
 #   models/generated/{tiny,small,...}   reference model packages (seeded random weights;
 #                               tiny-* are test variants: concat, nan, static-batch, slow)
@@ -10,38 +13,59 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 
 ORT_VERSION=1.31.1
-ORT_WHEEL="onnxruntime-${ORT_VERSION}-cp311-cp311-manylinux_2_28_x86_64.whl"
-ORT_SHA256=5752bd508126ae7c49894d3b9d2e83f0c3d487319246d04c444b393308d7ad7f
+ORT_FLAVOR=${ORT_FLAVOR:-cpu}
+case $ORT_FLAVOR in
+  cpu)
+    ORT_PROJECT=onnxruntime
+    ORT_WHEEL="onnxruntime-${ORT_VERSION}-cp311-cp311-manylinux_2_28_x86_64.whl"
+    ORT_SHA256=5752bd508126ae7c49894d3b9d2e83f0c3d487319246d04c444b393308d7ad7f
+    ORT_LIBS="libonnxruntime.so.${ORT_VERSION} libonnxruntime_providers_shared.so" ;;
+  gpu)
+    ORT_PROJECT=onnxruntime-gpu
+    ORT_WHEEL="onnxruntime_gpu-${ORT_VERSION}-cp311-cp311-manylinux_2_28_x86_64.whl"
+    ORT_SHA256=e26c475fe361b2015f45b4b824bd13f0bb20204e59b62814e6f0acd5f3d491a6
+    ORT_LIBS="libonnxruntime.so.${ORT_VERSION} libonnxruntime_providers_shared.so libonnxruntime_providers_cuda.so libonnxruntime_providers_tensorrt.so" ;;
+  *) echo "setup: ORT_FLAVOR=${ORT_FLAVOR}: give cpu or gpu" >&2; exit 2 ;;
+esac
 PYTHON=${PYTHON:-python3}
 
 say() { printf '[setup] %s\n' "$*" >&2; }
 
 install_ort() {
-  local lib=.ort/lib/libonnxruntime.so.${ORT_VERSION}
-  if [[ -f $lib && -L .ort/lib/libonnxruntime.so ]]; then return; fi
-  say "ONNX Runtime ${ORT_VERSION}: fetching ${ORT_WHEEL} from PyPI"
+  local lib=.ort/lib/libonnxruntime.so.${ORT_VERSION} flavor
+  # Checkouts set up before the GPU flavor existed have no stamp: CPU.
+  flavor=$(cat .ort/lib/.flavor 2>/dev/null || echo cpu)
+  if [[ -f $lib && -L .ort/lib/libonnxruntime.so && $flavor == "$ORT_FLAVOR" ]]; then return; fi
+  say "ONNX Runtime ${ORT_VERSION} (${ORT_FLAVOR}): fetching ${ORT_WHEEL} from PyPI"
   mkdir -p .cache/wheels .ort/lib
   local whl=.cache/wheels/${ORT_WHEEL}
   if [[ ! -f $whl ]] || ! echo "${ORT_SHA256}  ${whl}" | sha256sum -c --quiet - 2>/dev/null; then
     rm -f "$whl"
     "$PYTHON" -m pip download --quiet --no-deps --only-binary=:all: \
       --python-version 3.11 --platform manylinux_2_28_x86_64 \
-      -d .cache/wheels "onnxruntime==${ORT_VERSION}"
+      -d .cache/wheels "${ORT_PROJECT}==${ORT_VERSION}"
   fi
   echo "${ORT_SHA256}  ${whl}" | sha256sum -c --quiet - || {
     echo "setup: ${whl} does not match the pinned sha256 ${ORT_SHA256}; refusing to use it" >&2; exit 1; }
-  "$PYTHON" - "$whl" "$ORT_VERSION" <<'PY'
+  # Another flavor's provider libraries must not linger beside this one.
+  rm -f .ort/lib/libonnxruntime_providers_*.so .ort/lib/.flavor
+  "$PYTHON" - "$whl" $ORT_LIBS <<'PY'
 import sys, zipfile, os
-whl, ver = sys.argv[1], sys.argv[2]
+whl, names = sys.argv[1], sys.argv[2:]
 with zipfile.ZipFile(whl) as z:
-    for name in (f"onnxruntime/capi/libonnxruntime.so.{ver}", "onnxruntime/capi/libonnxruntime_providers_shared.so"):
-        dst = os.path.join(".ort/lib", os.path.basename(name))
+    for base in names:
+        name = f"onnxruntime/capi/{base}"
+        if name not in z.namelist():
+            sys.exit(f"setup: {whl} has no {name}")
+        dst = os.path.join(".ort/lib", base)
         with z.open(name) as src, open(dst + ".tmp", "wb") as out:
-            out.write(src.read())
+            while chunk := src.read(1 << 20):
+                out.write(chunk)
         os.replace(dst + ".tmp", dst)
 PY
   ln -sfn "libonnxruntime.so.${ORT_VERSION}" .ort/lib/libonnxruntime.so
-  say "ONNX Runtime installed in .ort/lib"
+  echo "$ORT_FLAVOR" > .ort/lib/.flavor
+  say "ONNX Runtime (${ORT_FLAVOR}) installed in .ort/lib"
 }
 
 install_python() {
@@ -86,6 +110,7 @@ install_haproxy() {
 }
 
 install_ort
+if [[ ${1:-} == --ort-only ]]; then say "ready (ONNX Runtime only)"; exit 0; fi
 install_haproxy
 install_python
 generate tiny --size tiny
