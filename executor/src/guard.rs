@@ -260,7 +260,7 @@ impl Guard {
             }
             // Fast boolean check per step; the full report only for the cut.
             if self.model.collides_actuators(&target, self.config.collision_margin_m)? {
-                let report = self.model.check_actuators(&target, self.config.collision_margin_m)?;
+                let report = self.model.explain_collision(&target, self.config.collision_margin_m)?;
                 let worst = &report.worst;
                 let middle_joints = report.worst_middle_joints();
                 let cut = CollisionCut { step, middle_joints, pair: worst.closest_pair, distance: worst.min_distance };

@@ -440,7 +440,9 @@ impl IntervalReport {
 }
 
 /// Finds the worst split of `actuators`' interval and reports on it.
-pub(super) fn interval_report(model: &CollisionModel, actuators: &ActuatorVector, margin: f32) -> IntervalReport {
+/// `verdict` is [`interval_collides`]'s answer when the caller already has
+/// it (the guard's cut path), so that the decision is not searched twice.
+pub(super) fn interval_report(model: &CollisionModel, actuators: &ActuatorVector, margin: f32, verdict: Option<bool>) -> IntervalReport {
     let root = place_whole(model, actuators);
     let mut search = Search::new(model, &root, margin, REPORT_BUDGET);
     let mut worst = Worst { distance: f32::INFINITY, placed: root, lower_bound: f32::INFINITY };
@@ -448,7 +450,7 @@ pub(super) fn interval_report(model: &CollisionModel, actuators: &ActuatorVector
     minimise(&mut search, &root, &all, &mut worst);
     let report = super::sweep::sweep(&model.table, &worst.placed.world, margin);
     IntervalReport {
-        collides: interval_collides(model, actuators, margin),
+        collides: verdict.unwrap_or_else(|| interval_collides(model, actuators, margin)),
         lower_bound: metres(worst.lower_bound.min(worst.distance - REPORT_TOLERANCE_MM)),
         worst_joints: worst.placed.q,
         worst: report,

@@ -49,6 +49,8 @@ fn interior_split_collision_is_caught() {
     let (equal, middle_first) = (REVIEW_POSE[0] / 2.0, std::f64::consts::FRAC_PI_2);
     assert!(ff_j2 > equal + 0.05 && ff_j2 < middle_first - 0.05, "{ff_j2}");
     assert!(report.lower_bound <= report.worst.min_distance);
+    // The guard's cut path skips the second decision, not the search.
+    assert_eq!(model.explain_collision(&REVIEW_POSE, MARGIN).expect("valid"), report);
 }
 
 /// The bound the interval search relies on, checked by forward kinematics:

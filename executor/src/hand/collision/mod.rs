@@ -137,7 +137,17 @@ impl CollisionModel {
     pub fn check_actuators(&self, actuators: &ActuatorVector, margin: f64) -> Result<IntervalReport, CollisionError> {
         validate_margin(margin)?;
         validate_actuators(actuators)?;
-        Ok(interval::interval_report(self, actuators, to_mm(margin)))
+        Ok(interval::interval_report(self, actuators, to_mm(margin), None))
+    }
+
+    /// The report of [`Self::check_actuators`] for a configuration that
+    /// [`Self::collides_actuators`] has just found colliding at the same
+    /// `margin`: only the search for the worst split, without deciding the
+    /// verdict a second time (the guard's cut path). `collides` is `true`.
+    pub fn explain_collision(&self, actuators: &ActuatorVector, margin: f64) -> Result<IntervalReport, CollisionError> {
+        validate_margin(margin)?;
+        validate_actuators(actuators)?;
+        Ok(interval::interval_report(self, actuators, to_mm(margin), Some(true)))
     }
 
     /// True when some split of the J1/J2 interval may be closer than
