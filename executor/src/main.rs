@@ -29,6 +29,10 @@ enum Command {
     // A later flag replaces an earlier one: how the command line overrides --config.
     #[command(after_help = cli::run::AFTER_HELP, args_override_self = true)]
     Run(Box<cli::run::RunArgs>),
+    /// Drive the hand from an operator's hand landmarks (teleoperated demonstrations),
+    /// or `teleop calibrate` to fit a calibration to your hand.
+    #[command(after_help = cli::teleop::AFTER_HELP)]
+    Teleop(cli::teleop::TeleopCommand),
     /// Validate a `run --config` file without a hand or a server.
     #[command(after_help = cli::config::AFTER_HELP)]
     ConfigCheck(cli::config::ConfigCheckArgs),
@@ -62,6 +66,10 @@ fn main() -> ExitCode {
         Command::Run(args) => {
             init_tracing();
             cli::run::run(&args)
+        }
+        Command::Teleop(args) => {
+            init_tracing();
+            cli::teleop::run(&args)
         }
     };
     match result {

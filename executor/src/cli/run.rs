@@ -127,15 +127,15 @@ pub struct RunArgs {
 pub struct EpisodeArgs {
     /// Record into the next episode_NNNNNN.mcap of this directory (created if missing).
     #[arg(long, value_name = "DIR")]
-    episode_dir: Option<PathBuf>,
+    pub episode_dir: Option<PathBuf>,
 
     /// Task name stored in the episode, e.g. rice_ball.
     #[arg(long, default_value = "unnamed")]
-    task: String,
+    pub task: String,
 
     /// Synchronized frames per second of the recording (every camera, joints, targets, tactile).
     #[arg(long, default_value_t = tacsushi_executor::record::DEFAULT_RECORD_HZ)]
-    record_hz: f64,
+    pub record_hz: f64,
 }
 
 impl RunArgs {
@@ -180,6 +180,54 @@ impl RunArgs {
     }
 }
 
+/// The hand driver and camera of `--hand` (`run` and `teleop`); `None` when
+/// the ROS hand refused to start (said on stderr: exit 1, nothing commanded).
+pub fn open_hand(
+    kind: HandKind,
+    sim_seed: u64,
+    ros: &super::ros_args::RosArgs,
+    servo_hz: f64,
+    config: &mut RunConfig,
+) -> anyhow::Result<Option<super::ros_args::HandAndCamera>> {
+    Ok(match kind {
+        HandKind::Sim => {
+            let hand = SimHand::new(SimConfig { seed: sim_seed, ..SimConfig::default() }).context("cannot set up the simulated hand")?;
+            let camera = hand.camera(CameraView::top());
+            Some((
+                Box::new(hand) as Box<dyn tacsushi_executor::driver::HandDriver>,
+                Box::new(camera) as Box<dyn tacsushi_executor::driver::Camera>,
+            ))
+        }
+        HandKind::ShadowRos => match super::ros_args::hand(ros, servo_hz, config)? {
+            Ok(pair) => Some(pair),
+            Err(refusal) => {
+                eprintln!("tacsushi-executor: --hand shadow-ros cannot start: {refusal}");
+                None
+            }
+        },
+    })
+}
+
+/// Writes a progress line to stderr: over the previous one on a terminal
+/// (`live`), else one line every 2 s.
+pub fn progress_line(live: bool, elapsed_s: f64, line: &str) {
+    let mut err = std::io::stderr();
+    if live {
+        let _ = write!(err, "\r{line}");
+    } else if ((elapsed_s * 4.0).round() as u64).is_multiple_of(8) {
+        let _ = writeln!(err, "{line}");
+    }
+    let _ = err.flush();
+}
+
+/// Stops the run on Ctrl-C and SIGTERM (the flag the servo loop watches).
+pub fn stop_on_signals() -> anyhow::Result<Arc<AtomicBool>> {
+    let stop = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone()).context("cannot watch Ctrl-C")?;
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone()).context("cannot watch SIGTERM")?;
+    Ok(stop)
+}
+
 pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
     let mut config = RunConfig {
         server: args.server.clone(),
@@ -200,27 +248,10 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
         task: args.episode.task.clone(),
         ..RunConfig::default()
     };
-    let (driver, camera) = match args.hand {
-        HandKind::Sim => {
-            let hand =
-                SimHand::new(SimConfig { seed: args.sim_seed, ..SimConfig::default() }).context("cannot set up the simulated hand")?;
-            let camera = hand.camera(CameraView::top());
-            (
-                Box::new(hand) as Box<dyn tacsushi_executor::driver::HandDriver>,
-                Box::new(camera) as Box<dyn tacsushi_executor::driver::Camera>,
-            )
-        }
-        HandKind::ShadowRos => match super::ros_args::hand(&args.ros, args.servo_hz, &mut config)? {
-            Ok(pair) => pair,
-            Err(refusal) => {
-                eprintln!("tacsushi-executor: --hand shadow-ros cannot start: {refusal}");
-                return Ok(1);
-            }
-        },
+    let Some((driver, camera)) = open_hand(args.hand, args.sim_seed, &args.ros, args.servo_hz, &mut config)? else {
+        return Ok(1);
     };
-    let stop = Arc::new(AtomicBool::new(false));
-    signal_hook::flag::register(signal_hook::consts::SIGINT, stop.clone()).context("cannot watch Ctrl-C")?;
-    signal_hook::flag::register(signal_hook::consts::SIGTERM, stop.clone()).context("cannot watch SIGTERM")?;
+    let stop = stop_on_signals()?;
 
     let live = std::io::stderr().is_terminal();
     let mut print_progress = |p: &Progress| {
@@ -233,13 +264,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
             p.interventions,
             p.last_latency_ms
         );
-        let mut err = std::io::stderr();
-        if live {
-            let _ = write!(err, "\r{line}");
-        } else if (p.elapsed_s * 4.0).round() as u64 % 8 == 0 {
-            let _ = writeln!(err, "{line}");
-        }
-        let _ = err.flush();
+        progress_line(live, p.elapsed_s, &line);
     };
     let summary = control::run(config, driver, camera, stop, Some(&mut print_progress));
     if live {

@@ -16,12 +16,19 @@
 //!   servo ticks, never by comparing clocks), runs its next `K_exec` steps
 //!   and blends into them; a chunk that arrives after `K_exec` of its steps
 //!   have passed is dropped and counted.
+//!
+//! The loop has two target sources ([`Targets`]): the policy server's
+//! chunks (above, [`run`]) or an operator's hand landmarks through the
+//! paper's teleoperation filter ([`teleop`], [`run_teleop`]). Everything else
+//! (the per-command guard, the driver, the cameras, the episode recording)
+//! is the same loop.
 
 pub mod link;
 pub mod plan;
 mod recording;
 mod servo;
 pub mod summary;
+pub mod teleop;
 
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -31,6 +38,7 @@ use std::time::Duration;
 pub use plan::{Plan, PlanTarget};
 pub use servo::RunError;
 pub use summary::{Percentiles, RunSummary, StepCounts};
+pub use teleop::{TeleopConfig, TeleopSummary};
 
 use crate::driver::{Camera, HandDriver};
 use tacsushi_client::ConnectOptions;
@@ -154,9 +162,10 @@ impl Default for RunConfig {
 pub struct Progress {
     /// Wall time since the control loop started, seconds.
     pub elapsed_s: f64,
-    /// Whether a session is open (chunks can be requested).
+    /// Whether a session is open (chunks can be requested); teleop: whether
+    /// the operator is tracked.
     pub connected: bool,
-    /// Chunks whose guarded steps were executed so far.
+    /// Chunks whose guarded steps were executed so far; teleop: filter updates.
     pub chunks_executed: u64,
     /// Times so far the hand ran out of valid targets and held (see
     /// [`RunSummary::deadline_misses`]).
@@ -169,6 +178,15 @@ pub struct Progress {
     pub last_latency_ms: f64,
 }
 
+/// Where the servo loop's targets come from.
+#[derive(Debug, Clone)]
+pub enum Targets {
+    /// Chunks of the policy server at `RunConfig::server`.
+    Policy,
+    /// An operator's hand landmarks through the paper's filter.
+    Teleop(Box<TeleopConfig>),
+}
+
 /// Runs one rollout on `driver` until `config.duration` passes or `stop` is set.
 /// The hand holds its last safe target when this returns.
 pub fn run(
@@ -178,5 +196,22 @@ pub fn run(
     stop: Arc<AtomicBool>,
     progress: Option<&mut dyn FnMut(&Progress)>,
 ) -> Result<RunSummary, RunError> {
-    servo::run(config, driver, camera, stop, progress)
+    servo::run(config, Targets::Policy, driver, camera, stop, progress)
+}
+
+/// Runs the hand under an operator (`tacsushi-executor teleop`): the same
+/// loop as [`run`], targets from `teleop`'s landmark source. Ends when
+/// `config.duration` passes, `stop` is set, or a file or stdin source has
+/// ended and the hand has come to rest. `config.server`, `mode` and the
+/// chunk settings are not used; the per-command guard runs at the hand's
+/// velocity limits (see [`teleop`]), not `config.max_rate_rad_s`.
+pub fn run_teleop(
+    config: RunConfig,
+    teleop: TeleopConfig,
+    driver: Box<dyn HandDriver>,
+    camera: Box<dyn Camera>,
+    stop: Arc<AtomicBool>,
+    progress: Option<&mut dyn FnMut(&Progress)>,
+) -> Result<RunSummary, RunError> {
+    servo::run(config, Targets::Teleop(Box::new(teleop)), driver, camera, stop, progress)
 }

@@ -13,7 +13,8 @@ use super::link::{self, FromLink, LinkConfig, ToLink};
 use super::plan::{Plan, PlanTarget};
 use super::recording::{Record, RecordingHandle};
 use super::summary::{InterventionSummary, Percentiles, RunSummary, StepCounts};
-use super::{Mode, Progress, RunConfig};
+use super::teleop::TeleopTargets;
+use super::{Mode, Progress, RunConfig, Targets};
 use crate::driver::{Camera, DriverError, HandDriver, SensorReading, Tare, TareConfig, TareError};
 use crate::guard::{CommandDecision, CommandFilter, Guard, GuardConfig, Intervention, InterventionKind, Rejection};
 use crate::hand::{ActuatorVector, actuator_limits, joints_to_actuators};
@@ -71,8 +72,20 @@ struct Link {
     exec_steps: usize,
 }
 
+/// The loop's target source, running: the policy server's chunks (the
+/// link, plan and request state of [`Loop`]) or the operator.
+enum TargetSource {
+    /// Chunks from the policy server.
+    Policy,
+    /// The operator's landmarks through the paper's filter.
+    Teleop(Box<TeleopTargets>),
+}
+
 struct Loop {
     config: RunConfig,
+    targets: TargetSource,
+    /// Teleop: its configuration (for the recording).
+    teleop_config: Option<Box<super::TeleopConfig>>,
     driver: Box<dyn HandDriver>,
     camera: Box<dyn Camera>,
     to_link: mpsc::Sender<ToLink>,
@@ -161,6 +174,7 @@ fn code_label(code: i32) -> String {
 
 pub(super) fn run(
     config: RunConfig,
+    targets: Targets,
     mut driver: Box<dyn HandDriver>,
     camera: Box<dyn Camera>,
     stop: Arc<AtomicBool>,
@@ -171,10 +185,16 @@ pub(super) fn run(
         return Err(RunError::Config(format!("servo rate {} Hz must be in (0, 2000]", config.servo_hz)));
     }
     let period = Duration::from_secs_f64(1.0 / config.servo_hz);
+    let teleop = match targets {
+        Targets::Policy => None,
+        Targets::Teleop(t) => Some(t),
+    };
     // What will not work anyway is refused before the hand is touched: a
     // server URL or TLS options the client cannot use, a recording file that
     // cannot be written.
-    tacsushi_client::check_target(&config.server, &config.connect).map_err(|e| RunError::Config(e.to_string()))?;
+    if teleop.is_none() {
+        tacsushi_client::check_target(&config.server, &config.connect).map_err(|e| RunError::Config(e.to_string()))?;
+    }
     if let Some(dir) = &config.episode_dir {
         // The next episode_NNNNNN.mcap, reserved now (created empty).
         config.record = Some(crate::record::episode_path(dir).map_err(|e| RunError::Config(format!("--episode-dir: {e}")))?);
@@ -182,16 +202,27 @@ pub(super) fn run(
     if let Some(path) = &config.record {
         tacsushi_client::paths::check_writable("--record", path).map_err(|e| RunError::Config(e.to_string()))?;
     }
-    let filter = CommandFilter::new(config.max_rate_rad_s, config.collision_margin_m, actuator_limits())?;
+    // Teleop: the guard at the hand's own velocity limits (the paper's filter
+    // peaks above the policy default; see control::teleop).
+    let max_rate = if teleop.is_some() { super::teleop::hand_velocity_cap() } else { config.max_rate_rad_s };
+    let filter = CommandFilter::new(max_rate, config.collision_margin_m, actuator_limits())?;
     // Tare with the hand open and free, before anything moves.
     let tare_config = TareConfig { samples: config.tare_samples.max(1), interval: period, ..TareConfig::default() };
     let tare = Tare::capture(driver.as_mut(), &tare_config)?;
-    let first = driver.read()?;
+    let mut first = driver.read()?;
+    // Tared like every later reading: a recording that starts on the first
+    // tick (teleop) publishes this one as frame 0.
+    tare.apply(&mut first.tactile);
     // Hold where the hand is, but never a target outside the limits (a noisy
     // reading can lie just outside them).
     let command = filter.clamp(&joints_to_actuators(&first.joints));
     driver.command(&command)?;
     let last_sent = Instant::now();
+    // The landmark source starts after the tare, so no frame waits for it.
+    let targets = match &teleop {
+        None => TargetSource::Policy,
+        Some(t) => TargetSource::Teleop(Box::new(TeleopTargets::start(t, command)?)),
+    };
 
     let (to_link, link_rx) = mpsc::channel::<ToLink>(1024);
     let (link_tx, from_link) = crossbeam_channel::unbounded::<FromLink>();
@@ -205,7 +236,10 @@ pub(super) fn run(
         max_stream_errors: config.max_stream_errors,
     };
     let link_stop = Arc::new(AtomicBool::new(false));
-    let net = {
+    // Teleop has no server: no network thread.
+    let net = if teleop.is_some() {
+        None
+    } else {
         let link_stop = link_stop.clone();
         std::thread::Builder::new()
             .name("tacsushi-link".into())
@@ -215,11 +249,14 @@ pub(super) fn run(
                     let _ = link_tx.send(FromLink::Fatal { reason: format!("cannot start the network runtime: {e}") });
                 }
             })
-            .map_err(RunError::Thread)?
+            .map_err(RunError::Thread)
+            .map(Some)?
     };
 
     let mut lp = Loop {
         config,
+        targets,
+        teleop_config: teleop,
         driver,
         camera,
         to_link,
@@ -271,6 +308,10 @@ pub(super) fn run(
     let _ = lp.driver.command(&hold);
     link_stop.store(true, Ordering::Relaxed);
     let elapsed = lp.t0.elapsed();
+    let teleop_summary = match &lp.targets {
+        TargetSource::Teleop(t) => Some(t.summary()),
+        TargetSource::Policy => None,
+    };
     let Loop { record, stats, first_spec, config, mut stopped_because, to_link, .. } = lp;
     drop(to_link);
     // The recording first: it must be complete even if the link thread is
@@ -283,10 +324,12 @@ pub(super) fn run(
             Default::default()
         }
     };
-    let _ = net.join();
+    if let Some(net) = net {
+        let _ = net.join();
+    }
     let spec = first_spec.as_deref();
     Ok(RunSummary {
-        mode: config.mode.as_str().into(),
+        mode: if teleop_summary.is_some() { "teleop".into() } else { config.mode.as_str().into() },
         model_id: spec.map(|s| s.model_id.clone()).unwrap_or_default(),
         model_hash: spec.map(|s| s.model_hash.clone()).unwrap_or_default(),
         duration_s: elapsed.as_secs_f64(),
@@ -320,6 +363,7 @@ pub(super) fn run(
         record_messages,
         recording,
         stopped_because,
+        teleop: teleop_summary,
     })
 }
 
@@ -329,9 +373,18 @@ impl Loop {
         self.end_tick = total_ticks;
         let mut last_progress = Instant::now();
         let mut tick = 0;
+        // Teleop records from the first tick (no spec to wait for).
+        if let (TargetSource::Teleop(_), Some(path)) = (&self.targets, self.config.record.clone()) {
+            self.start_teleop_recording(&path, 0)?;
+        }
         while tick < self.end_tick {
             if stop.load(Ordering::Relaxed) {
                 self.stopped_because = Some("interrupted".into());
+                break;
+            }
+            if let TargetSource::Teleop(t) = &self.targets
+                && t.finished(Instant::now())
+            {
                 break;
             }
             let due = self.t0 + self.period.mul_f64(tick as f64);
@@ -353,10 +406,14 @@ impl Loop {
                 && last_progress.elapsed() >= Duration::from_millis(250)
             {
                 last_progress = Instant::now();
+                let (connected, chunks_executed) = match &self.targets {
+                    TargetSource::Policy => (self.link.is_some(), self.stats.chunks_executed),
+                    TargetSource::Teleop(t) => (t.tracking(), t.updates()),
+                };
                 p(&Progress {
                     elapsed_s: self.t0.elapsed().as_secs_f64(),
-                    connected: self.link.is_some(),
-                    chunks_executed: self.stats.chunks_executed,
+                    connected,
+                    chunks_executed,
                     deadline_misses: self.stats.deadline_misses,
                     interventions: self.stats.interventions.total(),
                     last_latency_ms: self.stats.last_latency_ms,
@@ -391,6 +448,28 @@ impl Loop {
             Err(e) => return self.driver_failed(e),
         };
         self.tare.apply(&mut reading.tactile);
+        match &mut self.targets {
+            TargetSource::Policy => self.policy_inputs(tick, reading)?,
+            TargetSource::Teleop(t) => {
+                t.poll(self.t0);
+                self.reading = Some(reading);
+            }
+        }
+        let result = match self.step_command(tick) {
+            Ok(()) => {
+                self.driver_streak = 0;
+                Ok(())
+            }
+            Err(RunError::Driver(e)) => self.driver_failed(e),
+            Err(e) => Err(e),
+        };
+        self.publish_state(tick);
+        result
+    }
+
+    /// The policy source's part of a tick: stream the sample, take the
+    /// link's events (chunks, sessions), switch plans, request the next chunk.
+    fn policy_inputs(&mut self, tick: u64, reading: SensorReading) -> Result<(), RunError> {
         let t = self.since_start();
         if self.link.is_some() {
             let sample = SensorSample {
@@ -422,17 +501,7 @@ impl Loop {
             self.stats.outage_ticks += 1;
         }
         self.maybe_switch(tick);
-        self.maybe_request(tick)?;
-        let result = match self.step_command(tick) {
-            Ok(()) => {
-                self.driver_streak = 0;
-                Ok(())
-            }
-            Err(RunError::Driver(e)) => self.driver_failed(e),
-            Err(e) => Err(e),
-        };
-        self.publish_state(tick);
-        result
+        self.maybe_request(tick)
     }
 
     /// Leaves this tick's state for the recording's frame sampler (a copy;
@@ -515,16 +584,48 @@ impl Loop {
     /// names the cameras and the model). The episode lasts `duration` from
     /// here, so the loop's end moves by the ticks already run.
     fn start_recording(&mut self, path: &std::path::Path, spec: &ModelSpec, tick: u64) -> Result<(), RunError> {
-        use crate::record::{Episode, Policy, Recorder, live};
         let cameras: Vec<(String, u32, u32)> = spec.cameras.iter().map(|c| (c.name.clone(), c.width, c.height)).collect();
+        let policy = crate::record::Policy::Model { id: spec.model_id.clone(), hash: spec.model_hash.clone() };
+        let run_config = self.run_config_json(spec);
+        self.start_episode(path, policy, cameras, &run_config, tick)
+    }
+
+    /// Teleop: the episode starts with the loop (policy `teleop`, the
+    /// configured cameras).
+    fn start_teleop_recording(&mut self, path: &std::path::Path, tick: u64) -> Result<(), RunError> {
+        let Some(teleop) = self.teleop_config.clone() else { return Ok(()) };
+        let c = &self.config;
+        let run_config = serde_json::json!({
+            "mode": "teleop",
+            "instruction": c.instruction,
+            "duration_s": c.duration.as_secs_f64(),
+            "servo_hz": c.servo_hz,
+            "max_rate_rad_s": super::teleop::hand_velocity_cap(),
+            "collision_margin_m": c.collision_margin_m,
+            "hand": self.driver.name(),
+            "camera": self.camera.name(),
+            "teleop": teleop.to_json(),
+        });
+        self.start_episode(path, crate::record::Policy::Teleop, teleop.cameras.clone(), &run_config, tick)
+    }
+
+    fn start_episode(
+        &mut self,
+        path: &std::path::Path,
+        policy: crate::record::Policy,
+        cameras: Vec<(String, u32, u32)>,
+        run_config: &serde_json::Value,
+        tick: u64,
+    ) -> Result<(), RunError> {
+        use crate::record::{Episode, Recorder, live};
         let episode = Episode {
             task: self.config.task.clone(),
             instruction: self.config.instruction.clone(),
-            policy: Policy::Model { id: spec.model_id.clone(), hash: spec.model_hash.clone() },
+            policy,
             record_hz: self.config.record_hz,
             cameras: cameras.clone(),
         };
-        let recorder = Recorder::create(path, &episode, &self.run_config_json(spec))?;
+        let recorder = Recorder::create(path, &episode, run_config)?;
         // The sampler captures from its own handle on the cameras, never
         // from the servo thread; a camera that cannot be shared gives frames
         // without images (said in the log).
@@ -672,15 +773,33 @@ impl Loop {
         Ok(())
     }
 
-    fn step_command(&mut self, tick: u64) -> Result<(), RunError> {
+    /// This tick's target and whether the hand holds (no valid target):
+    /// the plan's, or the operator's (sampled on the teleop clock, which
+    /// advances by the guard's `min(dt, period)`: see control::teleop).
+    fn tick_target(&mut self, tick: u64, dt: Duration) -> (ActuatorVector, bool) {
+        if let TargetSource::Teleop(t) = &mut self.targets {
+            let step = t.tick(Instant::now(), self.t0.elapsed().as_secs_f64(), dt.min(self.period).as_secs_f64());
+            let at = self.since_start();
+            for (kind, detail) in step.events {
+                self.record.send(Record::Event(at, kind.into(), detail));
+            }
+            return (step.target, step.holding);
+        }
         let target = match &self.plan {
             Some(plan) => plan.target_at(tick),
             None => PlanTarget::Exhausted(self.command),
         };
-        let (target, holding) = match target {
+        match target {
             PlanTarget::Active { target, .. } => (target, false),
             PlanTarget::Exhausted(hold) => (hold, true),
-        };
+        }
+    }
+
+    fn step_command(&mut self, tick: u64) -> Result<(), RunError> {
+        // The wall time since the last command: the guard's rate limit, and
+        // the teleop clock's advance.
+        let dt = Instant::now().saturating_duration_since(self.last_sent);
+        let (target, holding) = self.tick_target(tick, dt);
         let waiting = holding && self.link.is_some();
         if holding {
             self.stats.stall_ticks += 1;
@@ -700,9 +819,13 @@ impl Loop {
         // Every command is filtered here, whatever produced it: limits, the
         // rate limit over the wall time since the last command, and the
         // collision check. An unsafe one is not sent; the hand holds.
-        let dt = Instant::now().saturating_duration_since(self.last_sent);
         let command = match self.filter.next(&self.command, &target, dt, self.period) {
-            CommandDecision::Send(command) => command,
+            CommandDecision::Send(command) => {
+                if let TargetSource::Teleop(t) = &mut self.targets {
+                    t.note_sent(&target, &command);
+                }
+                command
+            }
             CommandDecision::Hold { hold, reason } => {
                 self.stats.interventions.command_held += 1;
                 let record = InterventionRecord {

@@ -81,7 +81,7 @@ impl InterventionSummary {
 /// The end-of-run summary (`--json` prints this object; fields are stable).
 #[derive(Debug, Clone, Default, Serialize, PartialEq)]
 pub struct RunSummary {
-    /// `sync` or `async`.
+    /// `sync` or `async`; `teleop` for `tacsushi-executor teleop`.
     pub mode: String,
     /// Model identifier from the first session's spec; empty if none opened.
     pub model_id: String,
@@ -165,6 +165,8 @@ pub struct RunSummary {
     pub recording: Option<crate::record::live::LiveStats>,
     /// Why the run ended early, if it did.
     pub stopped_because: Option<String>,
+    /// Teleop: what the operator source did (the policy fields above stay 0).
+    pub teleop: Option<super::TeleopSummary>,
 }
 
 impl RunSummary {
@@ -181,6 +183,19 @@ impl RunSummary {
         if let Some(why) = self.stopped_because.as_deref().filter(|w| *w != "interrupted") {
             return Some(why.to_owned());
         }
+        if let Some(t) = &self.teleop {
+            if t.updates > 0 {
+                return None;
+            }
+            return Some(format!(
+                "no landmark frame from {} was applied in {:.1} s ({} lines received, {} admitted, {} dropped)",
+                t.landmarks,
+                self.duration_s,
+                t.lines_received,
+                t.frames_admitted,
+                t.dropped()
+            ));
+        }
         if self.chunks_received == 0 {
             let cause = match &self.link_error {
                 Some(e) => format!("last connection error: {e}"),
@@ -192,8 +207,11 @@ impl RunSummary {
         None
     }
 
-    /// The human summary printed at the end of `run`.
+    /// The human summary printed at the end of `run` (and `teleop`).
     pub fn human(&self) -> String {
+        if let Some(t) = &self.teleop {
+            return self.human_teleop(t);
+        }
         let i = &self.interventions;
         let mut s = format!(
             "mode {} on {} ({})\n\
@@ -252,6 +270,49 @@ impl RunSummary {
                 self.chunks_too_old, self.servo_overruns, self.driver_retries
             ));
         }
+        if let Some(path) = &self.record_path {
+            let total: u64 = self.record_messages.values().sum();
+            s.push_str(&format!("\nrecording: {path} ({total} messages)"));
+        }
+        if let Some(why) = &self.stopped_because {
+            s.push_str(&format!("\nstopped early: {why}"));
+        } else if let Some(why) = self.failure() {
+            s.push_str(&format!("\nfailed: {why}"));
+        }
+        s
+    }
+
+    fn human_teleop(&self, t: &super::TeleopSummary) -> String {
+        let d = &t.drops;
+        let mut s = format!(
+            "teleop from {} on {:.1} s, {} ticks\n\
+             landmark lines {}: {} admitted; dropped: {} malformed, {} low confidence, {} wrong hand, {} out of order, {} stale, \
+             {} queue overflow, {} degenerate\n\
+             filter updates {} (collision refused {}); operator lost {} times, held {:.1}% of ticks\n\
+             guard: clipped {} teleop commands, command held {}\n\
+             servo lateness us: p50 {:.0}  p99 {:.0}  max {:.0}",
+            t.landmarks,
+            self.duration_s,
+            self.ticks,
+            t.lines_received,
+            t.frames_admitted,
+            d.malformed,
+            d.low_confidence,
+            d.wrong_hand,
+            d.out_of_order,
+            d.stale,
+            t.queue_overflow,
+            t.retarget_failures,
+            t.updates,
+            t.collision_refusals,
+            t.operator_losses,
+            if self.ticks == 0 { 0.0 } else { 100.0 * t.operator_hold_ticks as f64 / self.ticks as f64 },
+            t.guard_clipped_ticks,
+            self.interventions.command_held,
+            self.servo_lateness_us.p50,
+            self.servo_lateness_us.p99,
+            self.servo_lateness_us.max,
+        );
         if let Some(path) = &self.record_path {
             let total: u64 = self.record_messages.values().sum();
             s.push_str(&format!("\nrecording: {path} ({total} messages)"));

@@ -173,6 +173,18 @@ impl TeleopFilter {
         UpdateOutcome::Moving(out)
     }
 
+    /// True when the segment in progress has reached its end at `now` (s),
+    /// or there is none: the interpolation is at rest (zero velocity), so the
+    /// next update may start without a velocity jump.
+    pub fn at_rest(&self, now: f64) -> bool {
+        self.segment.is_none_or(|seg| now >= seg.start + self.config.update_period_s)
+    }
+
+    /// The last accepted output (where the segment in progress ends).
+    pub fn output(&self) -> ActuatorVector {
+        self.output
+    }
+
     /// The interpolated command at time `now` (s).
     pub fn sample(&self, now: f64) -> ActuatorVector {
         let Some(seg) = self.segment else { return self.output };

@@ -5,8 +5,11 @@
 //! actuators with per-actuator gains and offsets ([`retarget`]), then each
 //! target passes the paper's filter at up to 10 Hz and is interpolated to the
 //! servo rate ([`filter`]). Everything after that (guard, driver, recording)
-//! is the executor's.
+//! is the executor's: the servo loop takes the operator as its target
+//! source in [`crate::control::teleop`] (`tacsushi-executor teleop`);
+//! [`calibrate`] fits a calibration to one operator (`teleop calibrate`).
 
+pub mod calibrate;
 pub mod filter;
 pub mod landmarks;
 pub mod retarget;

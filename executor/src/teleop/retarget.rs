@@ -160,6 +160,16 @@ impl OperatorPose {
     }
 }
 
+/// The operator's relaxed open hand that the shipped calibration maps to the
+/// hand's open pose (all actuators 0): fingers straight, thumb relaxed beside
+/// the palm (azimuth 0.6, elevation 0.1 rad).
+pub const REFERENCE_OPEN: OperatorPose = OperatorPose { fingers: [[0.0; 4]; 3], thumb: [0.6, 0.1, 0.0, 0.0] };
+
+/// A firm fist: what the shipped calibration maps to a closed hand (J0 2.6,
+/// J3 1.4, thumb across the fingers). `teleop calibrate` maps the operator's
+/// own fist to the same targets.
+pub const REFERENCE_FIST: OperatorPose = OperatorPose { fingers: [[0.0, 1.4, 1.5, 1.1]; 3], thumb: [0.3, 0.9, 0.5, 0.6] };
+
 /// One actuator's mapping.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -239,10 +249,14 @@ impl Calibration {
         Self::parse(&text, &path.display().to_string())
     }
 
-    /// The shipped default.
-    pub fn default_for_lite() -> Self {
-        // The shipped file is checked by a test; a broken one is a build bug.
-        Self::parse(DEFAULT_CALIBRATION, "default calibration").unwrap_or(Self { mappings: [Mapping { gain: 0.0, offset: 0.0 }; 13] })
+    /// The shipped default ([`DEFAULT_CALIBRATION`], compiled in).
+    ///
+    /// An error here means the shipped file is broken (a bug of this build,
+    /// caught by `the_shipped_calibration_parses`); it is returned, never
+    /// replaced by some fallback: an all-zero mapping would silently pin
+    /// every actuator at 0 whatever the operator does.
+    pub fn default_for_lite() -> Result<Self, CalibrationError> {
+        Self::parse(DEFAULT_CALIBRATION, "the shipped default calibration (executor/src/teleop/default_calibration.toml)")
     }
 
     /// Actuator targets (hand order, not yet clipped) for an operator pose.
@@ -320,8 +334,8 @@ pub fn synthetic_hand(pose: &OperatorPose) -> [Vector3<f64>; LANDMARK_COUNT] {
 mod tests {
     use super::*;
 
-    const FLAT: OperatorPose = OperatorPose { fingers: [[0.0; 4]; 3], thumb: [0.6, 0.1, 0.0, 0.0] };
-    const FIST: OperatorPose = OperatorPose { fingers: [[0.0, 1.4, 1.5, 1.1]; 3], thumb: [0.3, 0.9, 0.5, 0.6] };
+    const FLAT: OperatorPose = REFERENCE_OPEN;
+    const FIST: OperatorPose = REFERENCE_FIST;
 
     fn close(a: &[f64], b: &[f64], tol: f64) -> bool {
         a.iter().zip(b).all(|(x, y)| (x - y).abs() < tol)
@@ -370,7 +384,7 @@ mod tests {
     /// at an opposed thumb with the index half closed.
     #[test]
     fn default_calibration_lands_flat_fist_and_pinch_where_a_person_expects() {
-        let cal = Calibration::default_for_lite();
+        let cal = Calibration::default_for_lite().expect("the shipped calibration parses");
         assert_eq!(cal, Calibration::parse(DEFAULT_CALIBRATION, "shipped").expect("valid"));
         let flat = cal.apply(&operator_pose(&synthetic_hand(&FLAT), Handedness::Right).expect("valid"));
         assert!(flat.iter().all(|v| v.abs() < 0.02), "flat: {flat:?}");
@@ -385,13 +399,25 @@ mod tests {
         assert!(a[Actuator::THJ4.index()] > 0.6 && a[Actuator::THJ5.index()] > 0.1, "{a:?}");
     }
 
+    /// The compiled-in default is a real mapping (not the all-zero fallback
+    /// the first version returned on a parse error), and a broken default
+    /// would be an error naming the file, never a silent fallback.
+    #[test]
+    fn the_shipped_calibration_parses() {
+        let cal = Calibration::default_for_lite().expect("the shipped calibration parses");
+        assert!(cal.mappings.iter().all(|m| m.gain != 0.0), "{cal:?}");
+        let broken = DEFAULT_CALIBRATION.replace("gain = 1.0", "gain = one");
+        let e = Calibration::parse(&broken, "the shipped default calibration").unwrap_err().to_string();
+        assert!(e.contains("the shipped default calibration"), "{e}");
+    }
+
     #[test]
     fn calibration_files_are_checked() {
         assert!(Calibration::parse("version = 2\n[actuators]\n", "x.toml").unwrap_err().to_string().contains("version 2"));
         let missing = DEFAULT_CALIBRATION.replace("[actuators.THJ5]", "[actuators.THJ6]");
         let e = Calibration::parse(&missing, "x.toml").unwrap_err().to_string();
         assert!(e.contains("x.toml") && e.contains("THJ5"), "{e}");
-        let cal = Calibration::default_for_lite();
+        let cal = Calibration::default_for_lite().expect("the shipped calibration parses");
         assert_eq!(Calibration::parse(&cal.to_toml(), "round trip").expect("valid"), cal);
     }
 
@@ -401,7 +427,7 @@ mod tests {
     fn fitted_calibration_maps_the_operators_open_hand_and_fist() {
         let open = OperatorPose { fingers: [[0.05, 0.1, 0.1, 0.05]; 3], thumb: [0.7, 0.15, 0.05, 0.0] };
         let fist = OperatorPose { fingers: [[0.05, 1.2, 1.3, 0.9]; 3], thumb: [0.35, 0.85, 0.4, 0.5] };
-        let cal = Calibration::default_for_lite();
+        let cal = Calibration::default_for_lite().expect("the shipped calibration parses");
         let open_target = [0.0; ACTUATOR_COUNT];
         let fist_target = cal.apply(&FIST);
         let fitted = cal.fitted(&open, &fist, &open_target, &fist_target);

@@ -16,7 +16,7 @@ use super::retarget::{OperatorPose, synthetic_hand};
 /// Frames per second of the recording (the paper's logging rate).
 pub const RATE_HZ: f64 = 30.0;
 
-const OPEN: OperatorPose = OperatorPose { fingers: [[0.0; 4]; 3], thumb: [0.6, 0.1, 0.0, 0.0] };
+const OPEN: OperatorPose = super::retarget::REFERENCE_OPEN;
 const GRASP: OperatorPose = OperatorPose { fingers: [[0.0, 0.8, 0.7, 0.5], [0.0, 0.8, 0.7, 0.5], [0.0; 4]], thumb: [0.2, 1.2, 0.0, 0.0] };
 
 /// `(time, blend 0 = open .. 1 = grasp)` keyframes (s).
@@ -96,7 +96,7 @@ mod tests {
 
     #[test]
     fn the_grasp_retargets_to_the_sims_touching_pose() {
-        let cal = Calibration::default_for_lite();
+        let cal = Calibration::default_for_lite().expect("the shipped calibration parses");
         let held = cal.apply(&operator_pose(&synthetic_hand(&pose_at(4.0)), Handedness::Right).expect("valid"));
         let want = [(Actuator::FFJ0, 1.2), (Actuator::FFJ3, 0.8), (Actuator::MFJ0, 1.2), (Actuator::THJ5, 0.4), (Actuator::THJ4, 1.1)];
         for (a, v) in want {

@@ -1,0 +1,364 @@
+//! The operator as the servo loop's target source (`tacsushi-executor
+//! teleop`): landmark lines from a [`LandmarkSource`] pass the
+//! [`FrameGate`], are retargeted ([`operator_pose`], [`Calibration`]) and run
+//! through the paper's filter ([`TeleopFilter`]); the servo loop samples the
+//! filter's min-jerk interpolation on every tick and sends the result through
+//! the same per-command guard, driver and recording as a policy rollout.
+//!
+//! # The teleop clock (why the guard never clips a teleop command)
+//!
+//! Teleop runs the per-command guard at the hand's own velocity limits (2
+//! rad/s for J0, J3, J4 and THJ2; 4 for THJ1, THJ4, THJ5), not the policy
+//! default of 1 rad/s, which the min-jerk interpolation of a 0.10 rad step in
+//! 0.1 s (peak 1.875 rad/s) would exceed; [`TeleopFilter::new`] refuses
+//! constants whose peak exceeds any of those limits. The guard moves a
+//! command at most `speed * min(dt, period)`, where `dt` is the wall time
+//! since the previous command was sent. So the interpolation is sampled on a
+//! **teleop clock** that advances by exactly that `min(dt, period)` on each
+//! tick: each tick's change is at most `1.875 rad/s * min(dt, period)`, below
+//! the guard's `2 rad/s * min(dt, period)` whatever the servo jitter, and a
+//! stalled tick cannot make the interpolation jump ahead. While the
+//! interpolation is at rest (between segments, zero velocity) the teleop
+//! clock catches up with the wall clock, so it never lags by more than the
+//! jitter of one update period. Updates start only at rest, so they are at
+//! least one update period (0.1 s) apart on the teleop clock, which never runs
+//! ahead of the wall clock: at most 10 Hz.
+//!
+//! # Losing the operator
+//!
+//! No admitted frame for `operator_timeout` holds the hand: no new update is
+//! taken; the segment in progress (at most one 0.10 rad step, at most 0.1 s)
+//! runs to its end, so even the stop is smooth. The hand stays there until a
+//! fresh frame arrives. Each loss is counted and recorded (`operator_lost`,
+//! `operator_back` events).
+
+use std::time::{Duration, Instant};
+
+use serde::Serialize;
+
+use super::RunError;
+use crate::hand::{ACTUATOR_COUNT, Actuator, ActuatorVector};
+use crate::teleop::filter::{TeleopFilter, TeleopFilterConfig, UpdateOutcome};
+use crate::teleop::landmarks::{DropCounts, FrameGate, GateConfig, LandmarkFrame};
+use crate::teleop::retarget::{Calibration, operator_pose};
+use crate::teleop::source::{LandmarkSource, SourceSpec};
+
+/// The fastest actuator velocity limit of the hand (rad/s): the per-command
+/// guard's rate cap in teleop, so each actuator is limited by its own URDF
+/// velocity (the guard takes `min(cap, velocity limit)`).
+pub fn hand_velocity_cap() -> f64 {
+    Actuator::ALL.iter().map(|a| a.velocity_limit()).fold(0.0, f64::max)
+}
+
+/// Everything teleop needs besides the [`super::RunConfig`].
+#[derive(Debug, Clone)]
+pub struct TeleopConfig {
+    /// Where landmark lines come from.
+    pub landmarks: SourceSpec,
+    /// Actuator gains and offsets.
+    pub calibration: Calibration,
+    /// Which frames may be applied.
+    pub gate: GateConfig,
+    /// The paper's filter constants.
+    pub filter: TeleopFilterConfig,
+    /// No admitted frame for this long holds the hand.
+    pub operator_timeout: Duration,
+    /// Cameras of the episode recording: `(name, width, height)`.
+    pub cameras: Vec<(String, u32, u32)>,
+}
+
+impl TeleopConfig {
+    /// A config with the paper's constants and the shipped calibration.
+    pub fn new(landmarks: SourceSpec, calibration: Calibration) -> Self {
+        Self {
+            landmarks,
+            calibration,
+            gate: GateConfig::default(),
+            filter: TeleopFilterConfig::default(),
+            operator_timeout: Duration::from_millis(300),
+            cameras: vec![("workspace".into(), 128, 96)],
+        }
+    }
+
+    /// The source as given on the command line (for the summary and the recording).
+    pub fn landmarks_label(&self) -> String {
+        match &self.landmarks {
+            SourceSpec::Udp(addr) => format!("udp://{addr}"),
+            SourceSpec::Stdin => "-".into(),
+            SourceSpec::File(path) => path.display().to_string(),
+        }
+    }
+
+    /// The run configuration's `teleop` block (recorded in the episode).
+    pub fn to_json(&self) -> serde_json::Value {
+        let f = &self.filter;
+        serde_json::json!({
+            "landmarks": self.landmarks_label(),
+            "alpha": f.alpha,
+            "max_step_rad": f.max_step_rad,
+            "update_period_s": f.update_period_s,
+            "interpolation": "min-jerk (10 t^3 - 15 t^4 + 6 t^5)",
+            "filter_collision_margin_m": f.collision_margin_m,
+            "min_score": self.gate.min_score,
+            "operator_hand": format!("{:?}", self.gate.hand).to_lowercase(),
+            "max_frame_age_s": self.gate.max_age_s,
+            "operator_timeout_s": self.operator_timeout.as_secs_f64(),
+            "guard_rate": "the hand's velocity limits",
+            "calibration": self.calibration.to_toml(),
+        })
+    }
+}
+
+/// What the operator source did over a run (in [`super::RunSummary::teleop`]).
+#[derive(Debug, Clone, Default, Serialize, PartialEq)]
+pub struct TeleopSummary {
+    /// The landmark source.
+    pub landmarks: String,
+    /// Lines received from the source.
+    pub lines_received: u64,
+    /// Frames the gate admitted.
+    pub frames_admitted: u64,
+    /// Frames dropped by the gate, by reason (never applied).
+    pub drops: DropCounts,
+    /// Lines dropped because the loop's queue was full.
+    pub queue_overflow: u64,
+    /// Admitted frames whose landmarks gave no pose (degenerate).
+    pub retarget_failures: u64,
+    /// Filter updates that started a new segment (at most 10 Hz).
+    pub updates: u64,
+    /// Filter updates refused because the filtered target self-collides.
+    pub collision_refusals: u64,
+    /// Times the operator was lost (no admitted frame for the timeout).
+    pub operator_losses: u64,
+    /// Servo ticks held without an operator (including before the first frame).
+    pub operator_hold_ticks: u64,
+    /// Servo ticks whose command the per-command guard had to shorten or
+    /// clamp (0 by construction; see the module docs).
+    pub guard_clipped_ticks: u64,
+}
+
+impl TeleopSummary {
+    /// All frames not applied: gate drops, queue overflow, retarget failures.
+    pub fn dropped(&self) -> u64 {
+        self.drops.total() + self.queue_overflow + self.retarget_failures
+    }
+}
+
+/// One tick's answer of the operator source.
+pub(super) struct TeleopTick {
+    /// The command for this tick (before the per-command guard).
+    pub target: ActuatorVector,
+    /// True while the operator is absent (the hand holds).
+    pub holding: bool,
+    /// Events for the recording: `(kind, detail)`.
+    pub events: Vec<(&'static str, String)>,
+}
+
+/// The running operator source of one teleop run.
+pub(super) struct TeleopTargets {
+    source: LandmarkSource,
+    gate: FrameGate,
+    calibration: Calibration,
+    filter: TeleopFilter,
+    timeout: Duration,
+    /// The teleop clock (s since the loop started), see the module docs.
+    clock: f64,
+    /// The newest admitted frame not yet applied.
+    latest: Option<LandmarkFrame>,
+    /// Arrival of the newest admitted frame.
+    last_fresh: Option<Instant>,
+    lost: bool,
+    stats: TeleopSummary,
+}
+
+impl TeleopTargets {
+    /// Starts the landmark source; the filter starts at `start` (the hand's
+    /// first command).
+    pub fn start(config: &TeleopConfig, start: ActuatorVector) -> Result<Self, RunError> {
+        let filter = TeleopFilter::new(config.filter, start).map_err(|e| RunError::Config(e.to_string()))?;
+        if config.operator_timeout.is_zero() {
+            return Err(RunError::Config("--operator-timeout must be above zero".into()));
+        }
+        let source = LandmarkSource::start(&config.landmarks).map_err(|e| RunError::Config(e.to_string()))?;
+        Ok(Self {
+            source,
+            gate: FrameGate::new(config.gate),
+            calibration: config.calibration.clone(),
+            filter,
+            timeout: config.operator_timeout,
+            clock: 0.0,
+            latest: None,
+            last_fresh: None,
+            lost: false,
+            stats: TeleopSummary { landmarks: config.landmarks_label(), ..TeleopSummary::default() },
+        })
+    }
+
+    /// Takes every line that arrived, through the gate (`t0`: the run clock's origin).
+    pub fn poll(&mut self, t0: Instant) {
+        while let Ok(received) = self.source.lines.try_recv() {
+            self.stats.lines_received += 1;
+            let arrival = if received.at >= t0 {
+                received.at.duration_since(t0).as_secs_f64()
+            } else {
+                -t0.duration_since(received.at).as_secs_f64()
+            };
+            if let Some(frame) = self.gate.admit_line(&received.line, arrival) {
+                self.stats.frames_admitted += 1;
+                self.latest = Some(frame);
+                self.last_fresh = Some(received.at);
+            }
+        }
+    }
+
+    fn operator_present(&self, now: Instant) -> bool {
+        self.last_fresh.is_some_and(|t| now.saturating_duration_since(t) <= self.timeout)
+    }
+
+    /// The command for this tick. `wall_s`: seconds since the loop started;
+    /// `dt_s`: the per-command guard's `min(dt, period)` for this tick.
+    pub fn tick(&mut self, now: Instant, wall_s: f64, dt_s: f64) -> TeleopTick {
+        let mut events = Vec::new();
+        self.clock += dt_s;
+        let at_rest = self.filter.at_rest(self.clock);
+        if at_rest {
+            self.clock = self.clock.max(wall_s);
+        }
+        let present = self.operator_present(now);
+        if present && self.lost {
+            self.lost = false;
+            events.push(("operator_back", "fresh landmark frames again; following the operator".to_owned()));
+        } else if !present && !self.lost && self.last_fresh.is_some() {
+            self.lost = true;
+            self.stats.operator_losses += 1;
+            events.push(("operator_lost", format!("no landmark frame for {:?}; holding the hand", self.timeout)));
+        }
+        if !present {
+            self.stats.operator_hold_ticks += 1;
+        }
+        if present
+            && at_rest
+            && let Some(frame) = self.latest.take()
+        {
+            match operator_pose(&frame.points, frame.hand) {
+                Ok(pose) => match self.filter.update(&self.calibration.apply(&pose), self.clock) {
+                    UpdateOutcome::Moving(out) => {
+                        self.stats.updates += 1;
+                        let detail = serde_json::json!({ "clock_s": self.clock, "frame_t": frame.t, "target": out.to_vec() });
+                        events.push(("teleop_update", detail.to_string()));
+                    }
+                    UpdateOutcome::RefusedCollision => {
+                        self.stats.collision_refusals += 1;
+                        events.push(("teleop_collision", format!("frame t {}: the filtered target self-collides; holding", frame.t)));
+                    }
+                },
+                // Degenerate landmarks (coinciding points): not applied, counted.
+                Err(_) => self.stats.retarget_failures += 1,
+            }
+        }
+        TeleopTick { target: self.filter.sample(self.clock), holding: !present, events }
+    }
+
+    /// Counts a tick whose sent `command` differs from the `target` asked
+    /// (the guard shortened or clamped it).
+    pub fn note_sent(&mut self, target: &ActuatorVector, command: &ActuatorVector) {
+        if (0..ACTUATOR_COUNT).any(|a| (target[a] - command[a]).abs() > 1e-9) {
+            self.stats.guard_clipped_ticks += 1;
+        }
+    }
+
+    /// The source has ended (a file or stdin), its last frame is older than
+    /// the operator timeout, and the interpolation is at rest: nothing more
+    /// will move the hand.
+    pub fn finished(&self, now: Instant) -> bool {
+        self.source.is_finished() && !self.operator_present(now) && self.filter.at_rest(self.clock)
+    }
+
+    /// Frames applied so far (for progress lines).
+    pub fn updates(&self) -> u64 {
+        self.stats.updates
+    }
+
+    /// True while the operator is tracked (for progress lines).
+    pub fn tracking(&self) -> bool {
+        !self.lost && self.last_fresh.is_some()
+    }
+
+    /// The run's counts.
+    pub fn summary(&self) -> TeleopSummary {
+        TeleopSummary {
+            drops: self.gate.drops(),
+            queue_overflow: self.source.overflow.load(std::sync::atomic::Ordering::Relaxed),
+            ..self.stats.clone()
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::teleop::landmarks::Handedness;
+    use crate::teleop::retarget::{OperatorPose, synthetic_hand};
+
+    /// Index and middle closing: far from the open start, so the filter
+    /// keeps moving for as long as it gets frames.
+    const CLOSED: OperatorPose =
+        OperatorPose { fingers: [[0.0, 0.8, 0.7, 0.5], [0.0, 0.8, 0.7, 0.5], [0.0; 4]], thumb: [0.6, 0.1, 0.0, 0.0] };
+
+    /// Frames for 0.3 s, a 0.6 s gap, frames again: the gap holds the hand
+    /// (after the segment in progress ends), counts one loss, and the
+    /// operator's return moves it again; updates are at least 0.1 s apart.
+    #[test]
+    fn losing_the_operator_holds_the_hand_until_frames_return() {
+        let dir = std::env::temp_dir().join(format!("tacsushi-teleop-loss-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = dir.join("gap.jsonl");
+        let mut text = String::new();
+        for k in (0..10).chain(30..40) {
+            let frame = LandmarkFrame { t: f64::from(k) / 30.0, hand: Handedness::Right, score: 0.9, points: synthetic_hand(&CLOSED) };
+            text.push_str(&frame.to_json());
+            text.push('\n');
+        }
+        std::fs::write(&path, text).expect("write");
+        let config = TeleopConfig::new(SourceSpec::File(path), Calibration::default_for_lite().expect("shipped"));
+        let mut targets = TeleopTargets::start(&config, [0.0; ACTUATOR_COUNT]).expect("start");
+        let t0 = Instant::now();
+        let mut log = Vec::new();
+        let mut kinds = Vec::new();
+        for tick in 0..150u32 {
+            let due = t0 + Duration::from_millis(10 * u64::from(tick));
+            std::thread::sleep(due.saturating_duration_since(Instant::now()));
+            targets.poll(t0);
+            let now = Instant::now();
+            let step = targets.tick(now, now.duration_since(t0).as_secs_f64(), 0.01);
+            let at = now.duration_since(t0).as_secs_f64();
+            kinds.extend(step.events.iter().map(|(k, _)| (*k, at)));
+            log.push((at, step.target[Actuator::FFJ0.index()], step.holding));
+        }
+        std::fs::remove_dir_all(dir).ok();
+        let s = targets.summary();
+        assert_eq!(s.operator_losses, 1, "{s:?}");
+        let when = |kind: &str| kinds.iter().find(|(k, _)| *k == kind).map(|(_, t)| *t).unwrap_or_else(|| panic!("no {kind}: {kinds:?}"));
+        let (lost_at, back_at) = (when("operator_lost"), when("operator_back"));
+        // Lost 0.3 s after the last frame (t = 0.3), back with the frames at 1.0 s.
+        assert!(lost_at > 0.5 && lost_at < 0.8 && back_at > 0.9 && back_at < 1.2, "{lost_at} {back_at}");
+        assert!(log.iter().filter(|(t, _, _)| *t >= lost_at && *t < back_at).all(|(_, _, h)| *h));
+        // Held: from the end of the segment in progress (0.1 s) until the
+        // frames return, FFJ0 does not move.
+        let still: Vec<f64> = log.iter().filter(|(t, _, _)| *t > lost_at + 0.11 && *t < back_at).map(|(_, v, _)| *v).collect();
+        assert!(!still.is_empty() && still.iter().all(|v| *v == still[0]), "{still:?}");
+        let after = log.last().map(|(_, v, _)| *v).expect("ticks");
+        assert!(after > still[0] + 0.05, "moved again after the operator returned: {} -> {after}", still[0]);
+        assert!(s.updates >= 5 && s.updates <= 15, "{s:?}");
+        assert_eq!(s.frames_admitted, 20);
+    }
+
+    #[test]
+    fn the_guard_cap_is_the_hands_fastest_velocity_limit() {
+        assert_eq!(hand_velocity_cap(), 4.0);
+        let mut summary = TeleopSummary::default();
+        summary.drops.stale = 2;
+        summary.queue_overflow = 1;
+        assert_eq!(summary.dropped(), 3);
+    }
+}

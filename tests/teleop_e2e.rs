@@ -1,0 +1,335 @@
+//! Teleoperation end to end (issue #13): the shipped synthetic demonstration
+//! (`executor/teleop/rice_ball_grasp.jsonl`) drives the simulated hand
+//! through the same servo loop, guard and recording as a policy rollout.
+//! Every executed command is checked here against the paper's filter with
+//! its constants written out (alpha 0.30, 0.10 rad per update, at most
+//! 10 Hz, min-jerk interpolation, within limits, collision-free), the rice
+//! ball must be touched on at least three tips, and the recording must be a
+//! valid `teleop` episode. A second test runs the documented command line.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use prost::Message as _;
+use tacsushi_executor::control::{self, RunConfig, RunSummary, TeleopConfig};
+use tacsushi_executor::driver::{Camera, DriverError, HandDriver, SensorReading};
+use tacsushi_executor::hand::{Actuator, CollisionModel};
+use tacsushi_executor::record::{self, pb};
+use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
+use tacsushi_executor::teleop::landmarks::LandmarkFrame;
+use tacsushi_executor::teleop::retarget::{Calibration, operator_pose};
+use tacsushi_executor::teleop::source::SourceSpec;
+
+/// The paper's constants, written out (not read from the filter's config).
+const ALPHA: f64 = 0.30;
+const MAX_STEP: f64 = 0.10;
+const UPDATE_PERIOD: f64 = 0.1;
+const SERVO_PERIOD: f64 = 0.01;
+
+fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace").to_path_buf()
+}
+
+fn shipped() -> PathBuf {
+    workspace().join("executor/teleop/rice_ball_grasp.jsonl")
+}
+
+type CommandLog = Arc<Mutex<Vec<(Instant, [f64; 13])>>>;
+
+/// A hand that logs each command with the time it arrived.
+struct LoggingHand<H> {
+    inner: H,
+    log: CommandLog,
+}
+
+impl<H: HandDriver> HandDriver for LoggingHand<H> {
+    fn read(&mut self) -> Result<SensorReading, DriverError> {
+        self.inner.read()
+    }
+    fn command(&mut self, targets: &[f64; 13]) -> Result<(), DriverError> {
+        self.log.lock().expect("log").push((Instant::now(), *targets));
+        self.inner.command(targets)
+    }
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+}
+
+/// Min-jerk `10 t^3 - 15 t^4 + 6 t^5`, written out.
+fn min_jerk(t: f64) -> f64 {
+    t * t * t * (10.0 - 15.0 * t + 6.0 * t * t)
+}
+
+/// Its inverse on [0, 1] (monotone: bisection).
+fn min_jerk_inverse(s: f64) -> f64 {
+    let (mut lo, mut hi) = (0.0f64, 1.0f64);
+    for _ in 0..60 {
+        let mid = 0.5 * (lo + hi);
+        if min_jerk(mid) < s { lo = mid } else { hi = mid }
+    }
+    0.5 * (lo + hi)
+}
+
+/// `(event time s, kind, detail)` of an `/executor/event`.
+type EventRow = (f64, String, String);
+
+/// `(frame time s, [ff, mf, rf, th])`: the largest taxel per tip of a frame.
+type TactileRow = (f64, [f32; 4]);
+
+/// Every `/executor/event` and every frame's per-tip tactile maxima.
+fn read_episode(path: &Path) -> (Vec<EventRow>, Vec<TactileRow>) {
+    let bytes = std::fs::read(path).expect("episode");
+    let mut events = Vec::new();
+    let mut tactile = Vec::new();
+    let mut start = None;
+    for m in mcap::MessageStream::new(&bytes).expect("mcap") {
+        let m = m.expect("message");
+        let t0 = *start.get_or_insert(m.log_time);
+        let t = m.log_time.saturating_sub(t0) as f64 * 1e-9;
+        match m.channel.topic.as_str() {
+            "/executor/event" => {
+                let v: serde_json::Value = serde_json::from_slice(&m.data).expect("event json");
+                events.push((t, v["kind"].as_str().unwrap_or_default().to_owned(), v["detail"].as_str().unwrap_or_default().to_owned()));
+            }
+            "/hand/tactile" => {
+                let f = pb::tacsushi::Tactile::decode(m.data.as_ref()).expect("tactile");
+                tactile.push((f.frame as f64 / 30.0, [f.ff, f.mf, f.rf, f.th]));
+            }
+            _ => {}
+        }
+    }
+    (events, tactile)
+}
+
+/// Checks the rice ball was touched: each tip's largest taxel over the
+/// demonstration against the same tip while the hand is open and free (the
+/// first 0.8 s, frame 0 included): the noise floor. Returns the number of tips
+/// touched, the floors and the maxima.
+fn tips_touched(tactile: &[TactileRow]) -> (usize, [f32; 4], [f32; 4]) {
+    let mut floor = [0.0f32; 4];
+    let mut held = [0.0f32; 4];
+    for (t, tips) in tactile {
+        for k in 0..4 {
+            if *t < 0.8 {
+                floor[k] = floor[k].max(tips[k]);
+            }
+            held[k] = held[k].max(tips[k]);
+        }
+    }
+    // Above the noise: three times the open hand's largest reading, and above
+    // the sim's noise bound (3 counts per axis, sqrt(3) * 3 per taxel) with margin.
+    let touched = (0..4).filter(|&k| held[k] > (3.0 * floor[k]).max(3.0 * 3.0 * 3f32.sqrt())).count();
+    (touched, floor, held)
+}
+
+#[test]
+fn the_shipped_demonstration_follows_the_papers_filter_touches_the_ball_and_records_a_teleop_episode() {
+    let dir = tempfile::tempdir().expect("temp dir");
+    let path = dir.path().join("ep.mcap");
+    let log: CommandLog = Arc::default();
+    let hand = SimHand::new(SimConfig::default()).expect("sim hand");
+    let camera: Box<dyn Camera> = Box::new(hand.camera(CameraView::top()));
+    let driver: Box<dyn HandDriver> = Box::new(LoggingHand { inner: hand, log: log.clone() });
+    let calibration = Calibration::default_for_lite().expect("the shipped calibration");
+    let teleop = TeleopConfig::new(SourceSpec::File(shipped()), calibration.clone());
+    let config =
+        RunConfig { record: Some(path.clone()), task: "rice_ball".into(), duration: Duration::from_secs(30), ..RunConfig::default() };
+    let s: RunSummary = control::run_teleop(config, teleop, driver, camera, Arc::new(AtomicBool::new(false)), None).expect("teleop runs");
+    eprintln!("{}", s.human());
+    let t = s.teleop.clone().expect("a teleop summary");
+
+    // The run: every bad line of the shipped file counted, not applied; it
+    // ended with the file (7 s), not at the 30 s duration.
+    assert_eq!(s.mode, "teleop");
+    assert_eq!(s.stopped_because, None);
+    assert_eq!(s.failure(), None);
+    assert_eq!((t.drops.malformed, t.drops.low_confidence, t.drops.out_of_order, t.drops.wrong_hand), (1, 1, 1, 0), "{t:?}");
+    assert_eq!(t.lines_received, 214);
+    assert!(s.duration_s < 12.0, "{}", s.duration_s);
+    assert_eq!((t.collision_refusals, t.retarget_failures), (0, 0), "{t:?}");
+    // The guard never had to clip a teleop command (the rate conflict, resolved).
+    assert_eq!(t.guard_clipped_ticks, 0, "{t:?}");
+    assert_eq!(s.interventions.total(), 0, "{:?}", s.interventions);
+
+    // The filter's updates, from the recording.
+    let (events, tactile) = read_episode(&path);
+    let frames: BTreeMap<u64, LandmarkFrame> = std::fs::read_to_string(shipped())
+        .expect("shipped file")
+        .lines()
+        .filter_map(|l| LandmarkFrame::parse(l).ok())
+        .map(|f| ((f.t * 1e6).round() as u64, f))
+        .collect();
+    let updates: Vec<(f64, f64, [f64; 13], [f64; 13])> = events
+        .iter()
+        .filter(|(_, kind, _)| kind == "teleop_update")
+        .map(|(at, _, detail)| {
+            let v: serde_json::Value = serde_json::from_str(detail).expect("update detail");
+            let target: Vec<f64> = v["target"].as_array().expect("target").iter().map(|x| x.as_f64().expect("number")).collect();
+            let frame_t = v["frame_t"].as_f64().expect("frame_t");
+            let frame = &frames[&((frame_t * 1e6).round() as u64)];
+            let raw = calibration.apply(&operator_pose(&frame.points, frame.hand).expect("pose"));
+            (*at, v["clock_s"].as_f64().expect("clock"), target.try_into().expect("13 targets"), raw)
+        })
+        .collect();
+    assert_eq!(updates.len() as u64, t.updates);
+    assert!(updates.len() >= 50, "{} updates in 7 s", updates.len());
+
+    let commands = log.lock().expect("log").clone();
+    let start = commands[0].1;
+    let limits: Vec<_> = Actuator::ALL.iter().map(|a| a.limits()).collect();
+    let model = CollisionModel::new();
+    // Each update, recomputed by hand: clip, low-pass 0.30, step limit 0.10;
+    // at most 10 Hz; within limits; collision-free over the J1/J2 interval.
+    let (mut smoothed, mut out) = (start, start);
+    let mut prev_clock = f64::NEG_INFINITY;
+    let mut prev_at = f64::NEG_INFINITY;
+    for (k, (at, clock, target, raw)) in updates.iter().enumerate() {
+        assert!(clock - prev_clock >= UPDATE_PERIOD - 1e-9, "update {k}: {clock} after {prev_clock}: faster than 10 Hz");
+        assert!(at - prev_at >= UPDATE_PERIOD - 0.005, "update {k} recorded at {at} after {prev_at}");
+        for a in 0..13 {
+            let clipped = raw[a].clamp(limits[a].lower, limits[a].upper);
+            smoothed[a] += ALPHA * (clipped - smoothed[a]);
+            out[a] += (smoothed[a] - out[a]).clamp(-MAX_STEP, MAX_STEP);
+            assert!(
+                (target[a] - out[a]).abs() < 1e-9,
+                "update {k}, {}: {} vs hand-computed {}",
+                Actuator::ALL[a].name(),
+                target[a],
+                out[a]
+            );
+            assert!(limits[a].contains(target[a]), "update {k}: {} outside its limits", Actuator::ALL[a].name());
+        }
+        assert_eq!(model.collides_actuators(target, 0.001).ok(), Some(false), "update {k} collides");
+        prev_clock = *clock;
+        prev_at = *at;
+    }
+
+    // Every executed command: on the min-jerk segment of its update, never
+    // ahead of real time along it (so velocity is continuous and zero at each
+    // update, peak 1.875 step / period), within the hand's velocity limits
+    // for the wall time since the previous command, within limits, clear of
+    // self-collision. A linear interpolation fails the segment check (its
+    // first tick is already 0.1 of the way: min-jerk time 0.2 > 0.1).
+    let segments: Vec<([f64; 13], [f64; 13])> =
+        std::iter::once(start).chain(updates.iter().map(|u| u.2)).collect::<Vec<_>>().windows(2).map(|w| (w[0], w[1])).collect();
+    let mut seg = 0usize;
+    let mut prev_tau = 0.0f64;
+    let mut checked = 0;
+    for (i, w) in commands.windows(2).enumerate() {
+        let ((t_prev, q_prev), (t_now, q)) = (w[0], w[1]);
+        let dt = (t_now - t_prev).as_secs_f64().min(SERVO_PERIOD);
+        for a in 0..13 {
+            let v = Actuator::ALL[a].velocity_limit();
+            assert!(
+                (q[a] - q_prev[a]).abs() <= v * dt + 1e-9,
+                "command {i}: {} moved {} in {dt} s",
+                Actuator::ALL[a].name(),
+                q[a] - q_prev[a]
+            );
+            assert!(limits[a].contains(q[a]));
+        }
+        assert_eq!(model.collides_actuators(&q, 0.001).ok(), Some(false), "command {i} collides");
+        // Which segment: the current one, or the next once it has begun.
+        let progress = |(from, to): &([f64; 13], [f64; 13]), q: &[f64; 13]| -> Option<f64> {
+            let (mut num, mut den) = (0.0, 0.0);
+            for a in 0..13 {
+                num += (q[a] - from[a]) * (to[a] - from[a]);
+                den += (to[a] - from[a]) * (to[a] - from[a]);
+            }
+            let p = if den < 1e-18 { 1.0 } else { num / den };
+            let on_line = (0..13).all(|a| (from[a] + p * (to[a] - from[a]) - q[a]).abs() < 1e-9);
+            (on_line && (-1e-9..=1.0 + 1e-9).contains(&p)).then_some(p.clamp(0.0, 1.0))
+        };
+        if seg >= segments.len() {
+            break;
+        }
+        let p = match progress(&segments[seg], &q) {
+            Some(p) if min_jerk_inverse(p) >= prev_tau - 1e-6 => p,
+            _ => {
+                seg += 1;
+                prev_tau = 0.0;
+                assert!(seg < segments.len(), "command {i} is on no segment after the last update: {q:?}");
+                progress(&segments[seg], &q).unwrap_or_else(|| panic!("command {i} is not on the min-jerk segment of update {seg}"))
+            }
+        };
+        let tau = min_jerk_inverse(p);
+        assert!(
+            tau - prev_tau <= SERVO_PERIOD / UPDATE_PERIOD + 1e-4,
+            "command {i}: the interpolation jumped from time {prev_tau} to {tau} of segment {seg} in one tick"
+        );
+        prev_tau = tau;
+        checked += 1;
+    }
+    assert!(seg + 1 >= segments.len(), "only {seg} of {} segments executed", segments.len());
+    assert!(checked > 600, "{checked} commands checked");
+
+    // The rice ball was touched: tactile above the noise on at least three tips.
+    if std::env::var_os("TELEOP_DUMP").is_some() {
+        for (t, tips) in tactile.iter().step_by(5) {
+            eprintln!("{t:.2} {tips:?}");
+        }
+    }
+    let (touched, floor, held) = tips_touched(&tactile);
+    eprintln!("tactile: open-hand floor {floor:?}, held {held:?}");
+    assert!(touched >= 3, "touched {touched} tips: open {floor:?}, held {held:?}");
+
+    // A valid teleop episode: task, policy, outcome; 30 Hz frames on every topic.
+    let info = record::inspect(&path).expect("inspect");
+    assert!(info.complete);
+    let ep = &info.metadata[record::EPISODE_METADATA];
+    assert_eq!(ep["format"], record::EPISODE_FORMAT);
+    assert_eq!((ep["task"].as_str(), ep["policy"].as_str(), ep["model_id"].as_str()), ("rice_ball", "teleop", "teleop"));
+    assert_eq!(ep["outcome"], "unlabelled");
+    let frames = s.recording.as_ref().expect("recording stats").frames;
+    assert!(frames >= 200, "{frames} frames");
+    for topic in ["/hand/joints", "/hand/tactile", "/hand/targets", "/hand/frame", "/camera/workspace"] {
+        assert_eq!(info.messages[topic], frames, "{topic}");
+    }
+    assert_eq!(info.messages.get("/policy/chunk").copied().unwrap_or(0), 0);
+    record::label(&path, record::Outcome::Success, "").expect("label");
+    assert_eq!(record::inspect(&path).expect("inspect").metadata[record::EPISODE_METADATA]["outcome"], "success");
+}
+
+/// The executor binary, built (or found up to date) by cargo.
+fn executor_bin() -> PathBuf {
+    let status = Command::new(env!("CARGO"))
+        .current_dir(workspace())
+        .args(["build", "--quiet", "-p", "tacsushi-executor", "--bin", "tacsushi-executor"])
+        .status()
+        .expect("cannot run cargo build");
+    assert!(status.success(), "cargo build -p tacsushi-executor failed");
+    let target = std::env::var_os("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|| workspace().join("target"));
+    target.join("debug/tacsushi-executor")
+}
+
+/// Issue #13's done-when command, from the repository root, with `--json`
+/// and `--outcome`; and a file that is not there is refused naming the flag.
+#[test]
+fn the_documented_teleop_command_records_a_labelled_episode() {
+    let bin = executor_bin();
+    let dir = tempfile::tempdir().expect("temp dir");
+    let ep = dir.path().join("ep.mcap");
+    let out = Command::new(&bin)
+        .current_dir(workspace())
+        .args(["teleop", "--hand", "sim", "--landmarks", "executor/teleop/rice_ball_grasp.jsonl", "--task", "rice_ball", "--record"])
+        .arg(&ep)
+        .args(["--outcome", "success", "--json"])
+        .output()
+        .expect("run teleop");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "exit {:?}\n{stdout}\n{}", out.status, String::from_utf8_lossy(&out.stderr));
+    let summary: serde_json::Value = serde_json::from_str(&stdout).expect("--json summary");
+    assert_eq!(summary["mode"], "teleop");
+    assert_eq!(summary["teleop"]["guard_clipped_ticks"], 0);
+    assert!(summary["teleop"]["updates"].as_u64().unwrap_or(0) >= 50, "{summary}");
+    let meta = &record::inspect(&ep).expect("inspect").metadata[record::EPISODE_METADATA];
+    assert_eq!((meta["task"].as_str(), meta["policy"].as_str(), meta["outcome"].as_str()), ("rice_ball", "teleop", "success"));
+
+    let missing = Command::new(&bin).args(["teleop", "--landmarks", "no/such.jsonl"]).output().expect("run teleop");
+    let stderr = String::from_utf8_lossy(&missing.stderr);
+    assert!(!missing.status.success() && stderr.contains("--landmarks no/such.jsonl"), "{stderr}");
+}
