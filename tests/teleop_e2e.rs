@@ -333,3 +333,24 @@ fn the_documented_teleop_command_records_a_labelled_episode() {
     let stderr = String::from_utf8_lossy(&missing.stderr);
     assert!(!missing.status.success() && stderr.contains("--landmarks no/such.jsonl"), "{stderr}");
 }
+
+/// The tracker script's wire format is the one the executor parses, and it
+/// corrects MediaPipe's mirrored-image handedness (its "Left" on an
+/// unmirrored camera is the operator's right hand). Runs without MediaPipe
+/// (`--self-check` builds a frame of a fixed hand).
+#[test]
+fn the_tracker_scripts_frames_parse_in_the_executor() {
+    let venv = workspace().join(".venv/bin/python");
+    let python = if venv.exists() { venv } else { PathBuf::from("python3") };
+    let out = Command::new(&python)
+        .arg(workspace().join("scripts/teleop_tracker.py"))
+        .arg("--self-check")
+        .output()
+        .unwrap_or_else(|e| panic!("{}: {e}", python.display()));
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let line = String::from_utf8_lossy(&out.stdout);
+    let frame = LandmarkFrame::parse(line.trim()).unwrap_or_else(|e| panic!("{e}: {line}"));
+    assert_eq!(frame.hand, tacsushi_executor::teleop::landmarks::Handedness::Right);
+    assert_eq!((frame.t, frame.score), (1.5, 0.93));
+    assert!((frame.points[20].x - 0.02).abs() < 1e-12 && (frame.points[20].z + 0.01).abs() < 1e-12, "{:?}", frame.points[20]);
+}
