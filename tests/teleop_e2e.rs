@@ -354,3 +354,45 @@ fn the_tracker_scripts_frames_parse_in_the_executor() {
     assert_eq!((frame.t, frame.score), (1.5, 0.93));
     assert!((frame.points[20].x - 0.02).abs() < 1e-12 && (frame.points[20].z + 0.01).abs() < 1e-12, "{:?}", frame.points[20]);
 }
+
+/// The live transport: frames as UDP datagrams on loopback (what the tracker
+/// sends), with a line that is not JSON and a frame of the other hand in
+/// between, then the tracker goes silent: the hand follows, the bad lines are
+/// counted and not applied, and the silence holds the hand (one loss).
+#[test]
+fn udp_frames_drive_the_hand_and_a_silent_tracker_holds_it() {
+    let probe = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+    let addr = probe.local_addr().expect("addr");
+    drop(probe);
+    let lines: Vec<String> = std::fs::read_to_string(shipped()).expect("shipped").lines().take(100).map(str::to_owned).collect();
+    let sender = std::thread::spawn(move || {
+        let tx = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+        // Let the executor tare and bind first.
+        std::thread::sleep(Duration::from_millis(600));
+        for (k, line) in lines.iter().enumerate() {
+            tx.send_to(line.as_bytes(), addr).expect("send");
+            if k == 20 {
+                let other = line.replace("\"hand\":\"right\"", "\"hand\":\"left\"").replace("\"t\":1000.", "\"t\":1000.0001");
+                tx.send_to(other.as_bytes(), addr).expect("send");
+            }
+            std::thread::sleep(Duration::from_millis(33));
+        }
+    });
+    let hand = SimHand::new(SimConfig::default()).expect("sim hand");
+    let camera: Box<dyn Camera> = Box::new(hand.camera(CameraView::top()));
+    let world = hand.world();
+    let teleop = TeleopConfig::new(SourceSpec::Udp(addr), Calibration::default_for_lite().expect("shipped"));
+    let config = RunConfig { duration: Duration::from_secs(6), ..RunConfig::default() };
+    let s = control::run_teleop(config, teleop, Box::new(hand), camera, Arc::new(AtomicBool::new(false)), None).expect("teleop runs");
+    sender.join().expect("sender");
+    eprintln!("{}", s.human());
+    let t = s.teleop.clone().expect("teleop summary");
+    assert_eq!((t.drops.malformed, t.drops.wrong_hand), (1, 1), "{t:?}");
+    assert!(t.updates >= 20, "{t:?}");
+    assert_eq!(t.operator_losses, 1, "{t:?}");
+    assert_eq!(t.guard_clipped_ticks, 0, "{t:?}");
+    // Held after the silence: 6 s run, frames for about 3.9 s from 0.6 s.
+    assert!(t.operator_hold_ticks > 100, "{t:?}");
+    let last = world.lock().expect("sim").targets();
+    assert!(last[Actuator::FFJ0.index()] > 0.1, "the hand followed the closing frames: {last:?}");
+}

@@ -354,4 +354,17 @@ mod tests {
         let outage = RunSummary { deadline_misses: 1, outage_steps: 40, ..ok };
         assert_eq!(outage.missed(), 41);
     }
+
+    /// A teleop run has no chunks: it fails only when no landmark frame was
+    /// applied, and says what the source delivered.
+    #[test]
+    fn teleop_runs_fail_on_no_applied_frame_not_on_no_chunk() {
+        let t = super::super::TeleopSummary { landmarks: "udp://127.0.0.1:5005".into(), lines_received: 4, ..Default::default() };
+        let idle = RunSummary { mode: "teleop".into(), teleop: Some(t.clone()), ..RunSummary::default() };
+        let why = idle.failure().unwrap_or_default();
+        assert!(why.contains("no landmark frame from udp://127.0.0.1:5005") && why.contains("4 lines received"), "{why}");
+        let ran = RunSummary { teleop: Some(super::super::TeleopSummary { updates: 3, ..t }), ..idle };
+        assert_eq!(ran.failure(), None);
+        assert!(ran.human().starts_with("teleop from udp://127.0.0.1:5005"), "{}", ran.human());
+    }
 }

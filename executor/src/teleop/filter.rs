@@ -22,6 +22,9 @@
 //! peak, 1.875 rad/s, is below every one of them, so the guard never has to
 //! clip a teleop command ([`TeleopFilterConfig::peak_velocity`] is checked
 //! against them when the filter is built), and still refuses anything faster.
+//! The servo loop samples the interpolation on a clock that advances by the
+//! guard's own time step per tick, so servo jitter cannot push a tick's
+//! change above the guard's either ([`crate::control::teleop`]).
 
 use thiserror::Error;
 
