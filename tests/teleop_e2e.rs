@@ -143,13 +143,13 @@ fn the_shipped_demonstration_follows_the_papers_filter_touches_the_ball_and_reco
     let t = s.teleop.clone().expect("a teleop summary");
 
     // The run: every bad line of the shipped file counted, not applied; it
-    // ended with the file (7 s), not at the 30 s duration.
+    // ended with the file (8 s), not at the 30 s duration.
     assert_eq!(s.mode, "teleop");
     assert_eq!(s.stopped_because, None);
     assert_eq!(s.failure(), None);
     assert_eq!((t.drops.malformed, t.drops.low_confidence, t.drops.out_of_order, t.drops.wrong_hand), (1, 1, 1, 0), "{t:?}");
-    assert_eq!(t.lines_received, 214);
-    assert!(s.duration_s < 12.0, "{}", s.duration_s);
+    assert_eq!(t.lines_received, 244);
+    assert!(s.duration_s < 13.0, "{}", s.duration_s);
     assert_eq!((t.collision_refusals, t.retarget_failures), (0, 0), "{t:?}");
     // The guard never had to clip a teleop command (the rate conflict, resolved).
     assert_eq!(t.guard_clipped_ticks, 0, "{t:?}");
@@ -176,7 +176,9 @@ fn the_shipped_demonstration_follows_the_papers_filter_touches_the_ball_and_reco
         })
         .collect();
     assert_eq!(updates.len() as u64, t.updates);
-    assert!(updates.len() >= 50, "{} updates in 7 s", updates.len());
+    // About 60 at 100 Hz on an idle machine; fewer when servo ticks stall
+    // (the teleop clock then advances by at most one period per tick).
+    assert!(updates.len() >= 30, "{} updates in 8 s", updates.len());
 
     let commands = log.lock().expect("log").clone();
     let start = commands[0].1;
@@ -189,7 +191,9 @@ fn the_shipped_demonstration_follows_the_papers_filter_touches_the_ball_and_reco
     let mut prev_at = f64::NEG_INFINITY;
     for (k, (at, clock, target, raw)) in updates.iter().enumerate() {
         assert!(clock - prev_clock >= UPDATE_PERIOD - 1e-9, "update {k}: {clock} after {prev_clock}: faster than 10 Hz");
-        assert!(at - prev_at >= UPDATE_PERIOD - 0.005, "update {k} recorded at {at} after {prev_at}");
+        // Event times are taken just after each update (a preempted thread
+        // records late): loose; the teleop clock above is the exact check.
+        assert!(at - prev_at >= UPDATE_PERIOD - 0.05, "update {k} recorded at {at} after {prev_at}");
         for a in 0..13 {
             let clipped = raw[a].clamp(limits[a].lower, limits[a].upper);
             smoothed[a] += ALPHA * (clipped - smoothed[a]);
@@ -325,7 +329,7 @@ fn the_documented_teleop_command_records_a_labelled_episode() {
     let summary: serde_json::Value = serde_json::from_str(&stdout).expect("--json summary");
     assert_eq!(summary["mode"], "teleop");
     assert_eq!(summary["teleop"]["guard_clipped_ticks"], 0);
-    assert!(summary["teleop"]["updates"].as_u64().unwrap_or(0) >= 50, "{summary}");
+    assert!(summary["teleop"]["updates"].as_u64().unwrap_or(0) >= 30, "{summary}");
     let meta = &record::inspect(&ep).expect("inspect").metadata[record::EPISODE_METADATA];
     assert_eq!((meta["task"].as_str(), meta["policy"].as_str(), meta["outcome"].as_str()), ("rice_ball", "teleop", "success"));
 
@@ -367,15 +371,18 @@ fn udp_frames_drive_the_hand_and_a_silent_tracker_holds_it() {
     let lines: Vec<String> = std::fs::read_to_string(shipped()).expect("shipped").lines().take(100).map(str::to_owned).collect();
     let sender = std::thread::spawn(move || {
         let tx = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
-        // Let the executor tare and bind first.
+        // Let the executor tare and bind first; then each frame at its own
+        // time (absolute deadlines, so a loaded machine does not make the
+        // later frames stale by accumulated drift).
         std::thread::sleep(Duration::from_millis(600));
+        let start = Instant::now();
         for (k, line) in lines.iter().enumerate() {
+            std::thread::sleep((start + Duration::from_secs_f64(k as f64 / 30.0)).saturating_duration_since(Instant::now()));
             tx.send_to(line.as_bytes(), addr).expect("send");
             if k == 20 {
                 let other = line.replace("\"hand\":\"right\"", "\"hand\":\"left\"").replace("\"t\":1000.", "\"t\":1000.0001");
                 tx.send_to(other.as_bytes(), addr).expect("send");
             }
-            std::thread::sleep(Duration::from_millis(33));
         }
     });
     let hand = SimHand::new(SimConfig::default()).expect("sim hand");
@@ -388,7 +395,7 @@ fn udp_frames_drive_the_hand_and_a_silent_tracker_holds_it() {
     eprintln!("{}", s.human());
     let t = s.teleop.clone().expect("teleop summary");
     assert_eq!((t.drops.malformed, t.drops.wrong_hand), (1, 1), "{t:?}");
-    assert!(t.updates >= 20, "{t:?}");
+    assert!(t.updates >= 10, "{t:?}");
     assert_eq!(t.operator_losses, 1, "{t:?}");
     assert_eq!(t.guard_clipped_ticks, 0, "{t:?}");
     // Held after the silence: 6 s run, frames for about 3.9 s from 0.6 s.

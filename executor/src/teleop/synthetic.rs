@@ -7,8 +7,11 @@
 //!
 //! The grasp, through the default calibration: FF and MF at J3 0.8, J0 1.2,
 //! the thumb at THJ5 0.4, THJ4 1.1 (where the sim's ball meets those three
-//! tips); the ring finger stays open. Three deliberately bad lines (not
-//! JSON, a low-confidence frame, an out-of-order frame) exercise the gate.
+//! tips); the ring finger stays open. The grasp is held for 2.5 s: the
+//! filter's lag (low-pass and 0.10 rad steps: about a second to close) and a
+//! loaded machine's slower teleop clock still leave the ball held for over a
+//! second. Three deliberately bad lines (not JSON, a low-confidence frame, an
+//! out-of-order frame) exercise the gate.
 
 use super::landmarks::{Handedness, LandmarkFrame};
 use super::retarget::{OperatorPose, synthetic_hand};
@@ -20,7 +23,7 @@ const OPEN: OperatorPose = super::retarget::REFERENCE_OPEN;
 const GRASP: OperatorPose = OperatorPose { fingers: [[0.0, 0.8, 0.7, 0.5], [0.0, 0.8, 0.7, 0.5], [0.0; 4]], thumb: [0.2, 1.2, 0.0, 0.0] };
 
 /// `(time, blend 0 = open .. 1 = grasp)` keyframes (s).
-const KEYS: [(f64, f64); 5] = [(0.0, 0.0), (1.0, 0.0), (3.5, 1.0), (5.0, 1.0), (7.0, 0.0)];
+const KEYS: [(f64, f64); 5] = [(0.0, 0.0), (1.0, 0.0), (3.5, 1.0), (6.0, 1.0), (8.0, 0.0)];
 
 fn blend_at(t: f64) -> f64 {
     for w in KEYS.windows(2) {
