@@ -26,11 +26,11 @@
 //!
 //! The price: the guard's `dt` is measured from when the previous command
 //! was *sent*, a little less than a servo period, so a segment ends on its
-//! 11th tick at 100 Hz (about 9 updates per second; 61 in the shipped 7 s
-//! replay on an idle machine), and a stalled tick advances the teleop clock
-//! by one period only (the guard would not let the hand move further anyway),
-//! so on a loaded machine the hand follows the operator more slowly (47
-//! updates in 8 s in the tests under a parallel build). It never moves faster.
+//! 11th tick at 100 Hz (at most about 9 updates per second), and a stalled
+//! tick advances the teleop clock by one period only (the guard would not let
+//! the hand move further anyway), so on a loaded machine the hand follows the
+//! operator more slowly (47 to 60 updates in the shipped 8 s replay here,
+//! servo ticks up to 290 ms late). It never moves faster.
 //!
 //! # Losing the operator
 //!
