@@ -22,6 +22,9 @@
 //! peak, 1.875 rad/s, is below every one of them, so the guard never has to
 //! clip a teleop command ([`TeleopFilterConfig::peak_velocity`] is checked
 //! against them when the filter is built), and still refuses anything faster.
+//! The servo loop samples the interpolation on a clock that advances by the
+//! guard's own time step per tick, so servo jitter cannot push a tick's
+//! change above the guard's either ([`crate::control::teleop`]).
 
 use thiserror::Error;
 
@@ -171,6 +174,18 @@ impl TeleopFilter {
         self.output = out;
         self.segment = Some(Segment { from, to: out, start: now });
         UpdateOutcome::Moving(out)
+    }
+
+    /// True when the segment in progress has reached its end at `now` (s),
+    /// or there is none: the interpolation is at rest (zero velocity), so the
+    /// next update may start without a velocity jump.
+    pub fn at_rest(&self, now: f64) -> bool {
+        self.segment.is_none_or(|seg| now >= seg.start + self.config.update_period_s)
+    }
+
+    /// The last accepted output (where the segment in progress ends).
+    pub fn output(&self) -> ActuatorVector {
+        self.output
     }
 
     /// The interpolated command at time `now` (s).
