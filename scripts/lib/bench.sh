@@ -23,6 +23,7 @@ need_bins() {
       case $b in
         tacsushi-server) args=("${BUILD_SERVER[@]}") ;;
         tacsushi-bench) args=("${BUILD_BENCH[@]}") ;;
+        tacsushi-executor) args=(-p tacsushi-executor --bin tacsushi-executor) ;;
         *) echo "$(basename "$0"): need_bins: no build rule for $b" >&2; exit 2 ;;
       esac
       echo "== cargo build --release --locked ${args[*]}" >&2

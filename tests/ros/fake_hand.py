@@ -16,7 +16,10 @@ from --tactile-pattern-after commands on, plus a planted pattern
 recording's tared channels; the LF slot (status -1) carries junk that must be ignored.
 Follows /rh_trajectory_controller/command (and the 13 position-controller topics)
 at the hand's velocity limits, and writes every command it receives to --log as one
-JSON object per line. Fault switches make it misbehave on purpose.
+JSON object per line; a trajectory's entry has its header.seq and, when that is the
+seq of a joint state published here (the executor sends the seq of the state it
+computed the command from), e2e_ms: from that state's publish to this receipt.
+Fault switches make it misbehave on purpose.
 
 Runs with Debian's system Python (/usr/bin/python3: rospy, genpy, *_msgs).
 """
@@ -103,6 +106,8 @@ def main():
                    help="add the planted tactile pattern once this many commands were received (0: never)")
     p.add_argument("--stop-cameras-after", type=int, default=0,
                    help="publish no camera frames after this many commands were received")
+    p.add_argument("--cameras-resume-after", type=float, default=0.0,
+                   help="with --stop-cameras-after: publish again after this many seconds (0: never)")
     args = p.parse_args()
 
     rospy.init_node("fake_shadow_hand", disable_signals=True)
@@ -115,6 +120,8 @@ def main():
     log = open(args.log, "a", buffering=1)
     t0 = time.monotonic()
     received = [0]
+    # header.seq of each joint state published -> when (monotonic), the latest few thousand.
+    published = {}
 
     def record(obj):
         received[0] += 1
@@ -122,9 +129,12 @@ def main():
         log.write(json.dumps(obj) + "\n")
 
     def on_trajectory(msg):
+        now = time.monotonic()
         pts = [{"positions": list(pt.positions), "time_from_start": pt.time_from_start.to_sec()} for pt in msg.points]
+        sent = published.get(msg.header.seq)
         record({"kind": "trajectory", "stamp": [msg.header.stamp.secs, msg.header.stamp.nsecs],
-                "joint_names": list(msg.joint_names), "points": pts})
+                "joint_names": list(msg.joint_names), "points": pts, "seq": msg.header.seq,
+                "e2e_ms": None if sent is None else (now - sent) * 1e3})
         if msg.points:
             with lock:
                 for name, v in zip(msg.joint_names, msg.points[-1].positions):
@@ -196,8 +206,18 @@ def main():
 
     def camera_loop():
         rate = rospy.Rate(30)
+        stopped_at = None
         while not rospy.is_shutdown():
-            if not (args.stop_cameras_after and received[0] >= args.stop_cameras_after):
+            stopped = args.stop_cameras_after and received[0] >= args.stop_cameras_after
+            if stopped and stopped_at is None:
+                stopped_at = time.monotonic()
+                log.write(json.dumps({"kind": "event", "what": "cameras stopped", "t": stopped_at - t0}) + "\n")
+            if stopped and args.cameras_resume_after and time.monotonic() - stopped_at >= args.cameras_resume_after:
+                if stopped_at > 0:
+                    log.write(json.dumps({"kind": "event", "what": "cameras resumed", "t": time.monotonic() - t0}) + "\n")
+                    stopped_at = -1.0  # resumed for good
+                stopped = False
+            if not stopped:
                 stamp = rospy.Time.now()
                 m = CompressedImage(format="rgb8; png compressed rgb8", data=png)
                 m.header.stamp = stamp
@@ -233,7 +253,10 @@ def main():
             msg.position = [q[n[len(pre):]] for n in names]
             msg.velocity = [0.0] * len(names)
             msg.effort = [0.0] * len(names)
-            js.publish(msg)
+            sent = time.monotonic()
+            js.publish(msg)  # rospy sets msg.header.seq
+            published[msg.header.seq] = sent
+            published.pop(msg.header.seq - 4000, None)
         rate.sleep()
 
 

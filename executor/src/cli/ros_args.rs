@@ -7,7 +7,7 @@ use std::time::Duration;
 use anyhow::bail;
 use clap::Args;
 use tacsushi_executor::driver::{Camera, HandDriver};
-use tacsushi_executor::ros::{CommandMode, DEFAULT_MASTER_URI, PlaceholderCamera, RosCameraConfig, RosHand, RosHandConfig};
+use tacsushi_executor::ros::{CommandMode, DEFAULT_MASTER_URI, FigureSink, PlaceholderCamera, RosCameraConfig, RosHand, RosHandConfig};
 
 /// Settings of the real hand through Shadow's ROS 1 stack.
 #[derive(Debug, Args)]
@@ -127,8 +127,9 @@ impl RosArgs {
     }
 }
 
-/// A started hand driver and the camera that goes with it.
-pub type HandAndCamera = (Box<dyn HandDriver>, Box<dyn Camera>);
+/// A started hand driver, the camera that goes with it, and the driver's
+/// timing figures (for the summary's `ros` section).
+pub type HandAndCamera = (Box<dyn HandDriver>, Box<dyn Camera>, FigureSink);
 
 /// The ROS hand and its camera, after the startup checks; `Ok(Err(line))` is
 /// a refusal to start (exit 1, nothing commanded), `Err` a usage error.
@@ -154,7 +155,8 @@ pub fn hand(
         Ok(hand) => {
             tracing::info!(master = %uri, "shadow-ros: startup checks passed");
             let camera: Box<dyn Camera> = if args.camera_placeholder { Box::new(PlaceholderCamera) } else { Box::new(hand.cameras()) };
-            Ok(Ok((Box::new(hand), camera)))
+            let figures = hand.figures();
+            Ok(Ok((Box::new(hand), camera, figures)))
         }
         Err(e) => Ok(Err(e.to_string())),
     }

@@ -200,7 +200,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
         task: args.episode.task.clone(),
         ..RunConfig::default()
     };
-    let (driver, camera) = match args.hand {
+    let (driver, camera, ros_figures) = match args.hand {
         HandKind::Sim => {
             let hand =
                 SimHand::new(SimConfig { seed: args.sim_seed, ..SimConfig::default() }).context("cannot set up the simulated hand")?;
@@ -208,10 +208,11 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
             (
                 Box::new(hand) as Box<dyn tacsushi_executor::driver::HandDriver>,
                 Box::new(camera) as Box<dyn tacsushi_executor::driver::Camera>,
+                None,
             )
         }
         HandKind::ShadowRos => match super::ros_args::hand(&args.ros, args.servo_hz, &mut config)? {
-            Ok(pair) => pair,
+            Ok((driver, camera, figures)) => (driver, camera, Some(figures)),
             Err(refusal) => {
                 eprintln!("tacsushi-executor: --hand shadow-ros cannot start: {refusal}");
                 return Ok(1);
@@ -248,13 +249,14 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
     // A run that could not start (bad rate, tare or first read failed) has no
     // summary; it is still "stopped early", the documented exit 1, not the
     // generic failure code.
-    let summary = match summary {
+    let mut summary = match summary {
         Ok(summary) => summary,
         Err(e) => {
             eprintln!("tacsushi-executor: rollout against {} could not start: {e}", args.server);
             return Ok(1);
         }
     };
+    summary.ros = ros_figures.map(|f| f.figures());
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

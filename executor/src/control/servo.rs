@@ -320,6 +320,7 @@ pub(super) fn run(
         record_messages,
         recording,
         stopped_because,
+        ros: None,
     })
 }
 

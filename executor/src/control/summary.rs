@@ -165,6 +165,9 @@ pub struct RunSummary {
     pub recording: Option<crate::record::live::LiveStats>,
     /// Why the run ended early, if it did.
     pub stopped_because: Option<String>,
+    /// `--hand shadow-ros`: joint-state inter-arrival and jitter, and the
+    /// state-to-command latency, measured in the driver; `null` for the sim.
+    pub ros: Option<crate::ros::RosFigures>,
 }
 
 impl RunSummary {
@@ -250,6 +253,25 @@ impl RunSummary {
             s.push_str(&format!(
                 "\nchunks too old {}, servo overruns {}, driver retries {}",
                 self.chunks_too_old, self.servo_overruns, self.driver_retries
+            ));
+        }
+        if let Some(r) = &self.ros {
+            s.push_str(&format!(
+                "\nros: {} joint states, inter-arrival ms p50 {:.2} p99 {:.2} max {:.2} (nominal {:.1}), jitter ms p50 {:.2} p99 {:.2}, \
+                 {} bunched; state to command ms p50 {:.2} p99 {:.2} max {:.2} (read to command p50 {:.2} p99 {:.2})",
+                r.joint_states,
+                r.interarrival_ms.p50,
+                r.interarrival_ms.p99,
+                r.interarrival_ms.max,
+                r.nominal_period_ms,
+                r.jitter_ms.p50,
+                r.jitter_ms.p99,
+                r.bunched,
+                r.state_to_command_ms.p50,
+                r.state_to_command_ms.p99,
+                r.state_to_command_ms.max,
+                r.read_to_command_ms.p50,
+                r.read_to_command_ms.p99,
             ));
         }
         if let Some(path) = &self.record_path {

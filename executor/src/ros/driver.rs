@@ -10,6 +10,7 @@ use roslibrust::{GraphProvider, Publish, Ros, RosMessageType, Subscribe};
 use tokio::sync::mpsc;
 
 use super::camera::{CameraFeeds, Encoded, RosCameras, decode};
+use super::figures::FigureSink;
 use super::mapping::{
     JointStateError, JointStateMap, TactileError, TactileSample, position_commands, position_topics, tactile_from_mstall,
     trajectory_command,
@@ -119,15 +120,32 @@ pub enum RosHandError {
 }
 
 /// One command for the publisher task.
-enum Outgoing {
+struct Outgoing {
+    msg: OutMsg,
+    /// When the state it was computed from arrived and was read, if this is
+    /// that state's first command (for [`super::RosFigures::state_to_command_ms`]).
+    measure: Option<(Instant, Instant)>,
+}
+
+enum OutMsg {
     Trajectory(trajectory_msgs::JointTrajectory),
     Position(Box<[std_msgs::Float64; ACTUATOR_COUNT]>),
+}
+
+/// The state the loop read last: when it arrived, when it was read, its `header.seq`.
+#[derive(Debug, Clone, Copy)]
+struct ReadMark {
+    arrived: Instant,
+    read: Instant,
+    seq: u32,
 }
 
 /// What the subscriber tasks know, under one lock.
 struct State {
     /// The latest usable joint state: when it arrived and the 16 positions.
     joints: Option<(Instant, JointVector)>,
+    /// `header.seq` of that message.
+    joint_seq: u32,
     /// Joint-state messages seen (usable or not).
     joint_messages: u64,
     /// Why the latest joint-state message was refused (cleared by a usable one).
@@ -171,6 +189,12 @@ pub struct RosHand {
     limits: [crate::hand::Limits; ACTUATOR_COUNT],
     /// The latest frame of each configured camera.
     cameras: Arc<CameraFeeds>,
+    /// Timing of the ROS path ([`RosHand::figures`]).
+    figures: FigureSink,
+    /// The state the last successful `read` returned.
+    last_read: Option<ReadMark>,
+    /// Arrival of the last state whose command was measured (each state once).
+    measured: Option<Instant>,
     /// The node's tasks; dropped (shutting the node down) with the driver.
     runtime: Option<tokio::runtime::Runtime>,
 }
@@ -216,6 +240,7 @@ impl RosHand {
         let shared = Arc::new(Shared {
             state: Mutex::new(State {
                 joints: None,
+                joint_seq: 0,
                 joint_messages: 0,
                 joint_problem: None,
                 tactile: None,
@@ -228,10 +253,28 @@ impl RosHand {
         });
         let (tx, rx) = mpsc::channel(64);
         let cameras = Arc::new(CameraFeeds::new(&config.cameras));
+        let figures = FigureSink::new(config.joint_states_period);
         // On failure the runtime is dropped here, outside of it: its tasks end
         // and the node leaves the graph.
-        runtime.block_on(startup(ros, &config, shared.clone(), cameras.clone(), rx))?;
-        Ok(Self { config, shared, commands: tx, limits: actuator_limits(), cameras, runtime: Some(runtime) })
+        runtime.block_on(startup(ros, &config, shared.clone(), cameras.clone(), figures.clone(), rx))?;
+        Ok(Self {
+            config,
+            shared,
+            commands: tx,
+            limits: actuator_limits(),
+            cameras,
+            figures,
+            last_read: None,
+            measured: None,
+            runtime: Some(runtime),
+        })
+    }
+
+    /// A handle on this driver's timing figures (joint-state inter-arrival
+    /// and jitter, state-to-command latency); it stays readable after the
+    /// driver is dropped, so the run's summary can include them.
+    pub fn figures(&self) -> FigureSink {
+        self.figures.clone()
     }
 
     /// The configured cameras' frames (`config.cameras`), fed by this node
@@ -308,7 +351,10 @@ impl HandDriver for RosHand {
             }
             let now = Instant::now();
             match self.fresh_reading(&st, now) {
-                Ok(reading) => return Ok(reading),
+                Ok(reading) => {
+                    self.last_read = Some(ReadMark { arrived: reading.timestamp, read: now, seq: st.joint_seq });
+                    return Ok(reading);
+                }
                 Err((detail, true)) => {
                     return Err(DriverError::Disconnected {
                         driver: NAME.into(),
@@ -335,18 +381,26 @@ impl HandDriver for RosHand {
         for (v, l) in t.iter_mut().zip(self.limits.iter()) {
             *v = l.clamp(*v);
         }
-        let out = match self.config.command_mode {
-            CommandMode::Trajectory => Outgoing::Trajectory(trajectory_command(&self.config.prefix, &t, self.config.lookahead)),
-            CommandMode::Position => Outgoing::Position(Box::new(position_commands(&t))),
+        // The state this command was computed from: its seq goes out with the
+        // trajectory, and its first command is measured.
+        let seq = self.last_read.map_or(0, |m| m.seq);
+        let measure = self.last_read.filter(|m| self.measured != Some(m.arrived)).map(|m| (m.arrived, m.read));
+        let msg = match self.config.command_mode {
+            CommandMode::Trajectory => OutMsg::Trajectory(trajectory_command(&self.config.prefix, &t, self.config.lookahead, seq)),
+            CommandMode::Position => OutMsg::Position(Box::new(position_commands(&t))),
         };
-        self.commands.try_send(out).map_err(|e| match e {
+        self.commands.try_send(Outgoing { msg, measure }).map_err(|e| match e {
             mpsc::error::TrySendError::Full(_) => {
                 DriverError::Timeout { driver: NAME.into(), what: "room in the ROS publish queue", waited: Duration::ZERO }
             }
             mpsc::error::TrySendError::Closed(_) => {
                 DriverError::Disconnected { driver: NAME.into(), detail: "the ROS publisher task ended".into() }
             }
-        })
+        })?;
+        if let Some((arrived, _)) = measure {
+            self.measured = Some(arrived);
+        }
+        Ok(())
     }
 
     fn name(&self) -> &str {
@@ -427,6 +481,7 @@ async fn startup<R: Ros + GraphProvider>(
     c: &RosHandConfig,
     shared: Arc<Shared>,
     cameras: Arc<CameraFeeds>,
+    figures: FigureSink,
     mut rx: mpsc::Receiver<Outgoing>,
 ) -> Result<(), RosHandError> {
     // 1. The master answers, and lists no topic of ours with another type.
@@ -456,11 +511,15 @@ async fn startup<R: Ros + GraphProvider>(
         .await
         .map_err(|e| ros_err("subscribe to", &c.joint_states_topic, e))?;
     let mut map = JointStateMap::new(&c.prefix);
+    let joint_figures = figures.clone();
     spawn_subscriber(sub, c.joint_states_topic.clone(), shared.clone(), move |msg: sensor_msgs::JointState, st: &mut State| {
+        let now = Instant::now();
+        joint_figures.joint_state(now);
         st.joint_messages += 1;
         match map.positions(&msg) {
             Ok(q) => {
-                st.joints = Some((Instant::now(), q));
+                st.joints = Some((now, q));
+                st.joint_seq = msg.header.seq;
                 st.joint_problem = None;
             }
             Err(e) => st.joint_problem = Some(e),
@@ -520,13 +579,16 @@ async fn startup<R: Ros + GraphProvider>(
             let (shared, topic) = (shared.clone(), c.trajectory_topic.clone());
             tokio::spawn(async move {
                 while let Some(out) = rx.recv().await {
-                    if let Outgoing::Trajectory(msg) = out
-                        && let Err(e) = publisher.publish(&msg).await
-                    {
-                        shared.update(|st| {
-                            st.fatal.get_or_insert_with(|| format!("cannot publish on {topic}: {e}"));
-                        });
-                        return;
+                    if let OutMsg::Trajectory(msg) = out.msg {
+                        if let Err(e) = publisher.publish(&msg).await {
+                            shared.update(|st| {
+                                st.fatal.get_or_insert_with(|| format!("cannot publish on {topic}: {e}"));
+                            });
+                            return;
+                        }
+                        if let Some((arrived, read)) = out.measure {
+                            figures.command(arrived, read, Instant::now());
+                        }
                     }
                 }
             });
@@ -540,7 +602,7 @@ async fn startup<R: Ros + GraphProvider>(
             let shared = shared.clone();
             tokio::spawn(async move {
                 while let Some(out) = rx.recv().await {
-                    if let Outgoing::Position(cmds) = out {
+                    if let OutMsg::Position(cmds) = out.msg {
                         for ((topic, p), msg) in publishers.iter().zip(cmds.iter()) {
                             if let Err(e) = p.publish(msg).await {
                                 shared.update(|st| {
@@ -548,6 +610,9 @@ async fn startup<R: Ros + GraphProvider>(
                                 });
                                 return;
                             }
+                        }
+                        if let Some((arrived, read)) = out.measure {
+                            figures.command(arrived, read, Instant::now());
                         }
                     }
                 }

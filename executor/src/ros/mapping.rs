@@ -188,10 +188,19 @@ pub fn ros_duration(d: std::time::Duration) -> RosDuration {
 /// name (J1 and J2, never J0), J0 split by [`TRAJECTORY_SPLIT`], one point
 /// `ahead` from now, `header.stamp = 0` ("now" on the hand's clock, so no
 /// clock synchronisation is needed). `targets` are already guarded.
-pub fn trajectory_command(prefix: &str, targets: &ActuatorVector, ahead: std::time::Duration) -> trajectory_msgs::JointTrajectory {
+/// `header.seq` is `state_seq`, the `header.seq` of the `/joint_states`
+/// message the command was computed from (controllers ignore `seq`; a log or
+/// bag of both topics can tie each command to its state, and the fake hand
+/// measures end to end with it).
+pub fn trajectory_command(
+    prefix: &str,
+    targets: &ActuatorVector,
+    ahead: std::time::Duration,
+    state_seq: u32,
+) -> trajectory_msgs::JointTrajectory {
     let joints = actuators_to_joints(targets, TRAJECTORY_SPLIT);
     trajectory_msgs::JointTrajectory {
-        header: std_msgs::Header { seq: 0, stamp: Time { secs: 0, nsecs: 0 }, frame_id: String::new() },
+        header: std_msgs::Header { seq: state_seq, stamp: Time { secs: 0, nsecs: 0 }, frame_id: String::new() },
         joint_names: Joint::ALL.iter().map(|&j| joint_topic_name(prefix, j)).collect(),
         points: vec![trajectory_msgs::JointTrajectoryPoint {
             positions: joints.to_vec(),
@@ -332,8 +341,8 @@ mod tests {
         t[Actuator::RFJ0.index()] = 0.0;
         t[Actuator::THJ5.index()] = -0.4;
         t[Actuator::FFJ4.index()] = 0.1;
-        let msg = trajectory_command("rh_", &t, std::time::Duration::from_millis(20));
-        assert_eq!(msg.header.stamp, Time { secs: 0, nsecs: 0 });
+        let msg = trajectory_command("rh_", &t, std::time::Duration::from_millis(20), 7);
+        assert_eq!((msg.header.stamp, msg.header.seq), (Time { secs: 0, nsecs: 0 }, 7));
         assert_eq!(msg.joint_names.len(), 16);
         assert!(msg.joint_names.iter().all(|n| n.starts_with("rh_") && !n.ends_with("J0")));
         assert_eq!(msg.points.len(), 1);

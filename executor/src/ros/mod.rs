@@ -37,6 +37,7 @@
 
 mod camera;
 mod driver;
+mod figures;
 pub mod mapping;
 pub mod msgs;
 #[cfg(test)]
@@ -44,6 +45,7 @@ mod tests;
 
 pub use camera::{PlaceholderCamera, RosCameraConfig, RosCameras};
 pub use driver::{RosHand, RosHandError};
+pub use figures::{FigureSink, RosFigures};
 
 use std::time::Duration;
 
@@ -68,6 +70,9 @@ pub struct RosHandConfig {
     pub prefix: String,
     /// Joint-state topic.
     pub joint_states_topic: String,
+    /// The period the hand publishes joint states at (Shadow: 125 Hz); the
+    /// jitter figures are deviations from it.
+    pub joint_states_period: Duration,
     /// Tactile topic (`sr_robot_msgs/MSTAll`).
     pub tactile_topic: String,
     /// Calibration flag topic (`std_msgs/Bool`), checked when published.
@@ -107,6 +112,7 @@ impl RosHandConfig {
             node_name: "/tacsushi_executor".into(),
             prefix: "rh_".into(),
             joint_states_topic: "/joint_states".into(),
+            joint_states_period: Duration::from_millis(8),
             tactile_topic: "/rh/tactile".into(),
             calibrated_topic: "/calibrated".into(),
             trajectory_topic: "/rh_trajectory_controller/command".into(),
