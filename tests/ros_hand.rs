@@ -5,7 +5,7 @@
 //! the hand (names, J0 split, limits, rate, collisions), what the executor
 //! recorded against what the hand received (the J0 targets, the camera
 //! images, the tactile channel order), and that the startup checks and the
-//! running faults stop or refuse with the named item.
+//! running faults hold, stop or refuse with the named item.
 //!
 //! ROS is a prerequisite like ONNX Runtime: `make test` installs it
 //! (`scripts/setup.sh`); without it these tests fail, naming the command.
@@ -528,16 +528,54 @@ fn refuses_to_run_without_cameras_or_the_placeholder() {
     assert!(out.stderr.contains("no camera given") && out.stderr.contains("--camera NAME=TOPIC"), "{}", out.stderr);
 }
 
+/// Receipt times (the fake hand's clock, s) of the logged event `what` and of every command.
+fn event_and_commands(cmds: &[serde_json::Value], what: &str) -> (Option<f64>, Vec<f64>) {
+    let event = cmds.iter().find(|c| c["kind"] == "event" && c["what"] == what).and_then(|c| c["t"].as_f64());
+    let times = cmds.iter().filter(|c| c["kind"] != "event").filter_map(|c| c["t"].as_f64()).collect();
+    (event, times)
+}
+
 #[test]
-fn stale_camera_frames_stop_the_run_naming_the_camera() {
+fn a_brief_camera_stall_holds_the_hand_and_the_run_goes_on() {
+    let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
+    // The camera stops for 1 s after 150 commands: past its 200 ms maximum
+    // age, within the 2 s loss timeout.
+    let case = Case::new(&["--stop-cameras-after", "150", "--cameras-resume-after", "1.0"]);
+    let out = case.run(&["--duration", "5s", "--ros-loss-timeout", "2s"]);
+    assert_eq!(out.code, Some(0), "{}", out.stderr);
+    let s = summary(&out);
+    assert!(s["stopped_because"].is_null(), "{s}");
+    assert!(s["driver_retries"].as_u64().unwrap_or(0) >= 20, "the stale camera was not held: {s}");
+    let cmds = case.commands();
+    let (stopped, times) = event_and_commands(&cmds, "cameras stopped");
+    let (resumed, _) = event_and_commands(&cmds, "cameras resumed");
+    let (stopped, resumed) = (stopped.expect("cameras stopped"), resumed.expect("cameras resumed"));
+    // The hand holds: nothing commanded once the last frame is older than
+    // 200 ms (100 ms of slack for the hand's and the executor's scheduling)...
+    let held: Vec<f64> = times.iter().copied().filter(|&t| t > stopped + 0.3 && t < resumed).collect();
+    assert!(held.is_empty(), "{} commands while the camera was stale: {held:?}", held.len());
+    // ...and commands again once frames come back.
+    let after = times.iter().filter(|&&t| t > resumed).count();
+    assert!(after >= 50, "only {after} commands after the camera came back");
+}
+
+#[test]
+fn a_lasting_camera_loss_stops_the_run_naming_the_camera() {
     let _serial = SERIAL.lock().unwrap_or_else(|p| p.into_inner());
     let case = Case::new(&["--stop-cameras-after", "150"]);
     let out = case.run(&["--duration", "30s"]);
     assert_eq!(out.code, Some(1), "{}", out.stderr);
     let s = summary(&out);
     let why = s["stopped_because"].as_str().unwrap_or_default();
-    assert!(why.contains("camera workspace (/camera/workspace/compressed)") && why.contains("old (limit 200ms)"), "{why}");
-    assert!(s["duration_s"].as_f64().unwrap_or(99.0) < 20.0, "the run did not stop on the stale camera: {s}");
+    assert!(why.contains("camera workspace (/camera/workspace/compressed)") && why.contains("lost for longer than 500ms"), "{why}");
+    assert!(s["driver_retries"].as_u64().unwrap_or(0) >= 1, "the loss was not held before stopping: {s}");
+    assert!(s["duration_s"].as_f64().unwrap_or(99.0) < 20.0, "the run did not stop on the lost camera: {s}");
+    let cmds = case.commands();
+    let (stopped, times) = event_and_commands(&cmds, "cameras stopped");
+    let stopped = stopped.expect("cameras stopped");
+    // Held from the frame's maximum age on; only the final hold after that.
+    let late = times.iter().filter(|&&t| t > stopped + 0.3).count();
+    assert!(late <= 1, "{late} commands after the camera went stale");
 }
 
 #[test]

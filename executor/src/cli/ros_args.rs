@@ -58,8 +58,9 @@ pub struct RosArgs {
     #[arg(long = "camera", value_name = "NAME=TOPIC", value_parser = clap::value_parser!(RosCameraConfig))]
     pub cameras: Vec<RosCameraConfig>,
 
-    /// shadow-ros: a camera frame older than this (since it arrived) is refused and
-    /// the run stops, rather than a stale scene being sent to the policy.
+    /// shadow-ros: a camera frame older than this (since it arrived) is never sent to
+    /// the policy: the hand holds meanwhile, and a camera stale for longer than
+    /// --ros-loss-timeout (or this, if longer) stops the run.
     #[arg(long, default_value = "200ms", value_parser = humantime::parse_duration, value_name = "DURATION")]
     camera_max_age: Duration,
 

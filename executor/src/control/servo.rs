@@ -654,7 +654,18 @@ impl Loop {
         let spec = link.spec.clone();
         let mut images = Vec::with_capacity(spec.cameras.len());
         for cam in &spec.cameras {
-            let frame = self.camera.capture_named(&cam.name, cam.width, cam.height)?;
+            let frame = match self.camera.capture_named(&cam.name, cam.width, cam.height) {
+                Ok(frame) => frame,
+                // A frame that went stale since this tick's read is never sent:
+                // no request this tick (a ROS hand's next read holds the hand,
+                // and stops the run if the camera stays stale).
+                Err(e) if e.is_transient() => {
+                    self.stats.driver_retries += 1;
+                    self.record.send(Record::Event(self.since_start(), "driver_retry".into(), e.to_string()));
+                    return Ok(());
+                }
+                Err(e) => return Err(e.into()),
+            };
             images.push(Image {
                 camera: cam.name.clone(),
                 encoding: ImageEncoding::Rgb8 as i32,

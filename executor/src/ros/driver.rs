@@ -318,7 +318,35 @@ impl RosHand {
                 age > c.loss_timeout,
             ));
         }
+        self.fresh_cameras(now)?;
         Ok(SensorReading { timestamp: jt, joints, tactile: tactile.channels, tip_status: tactile.status })
+    }
+}
+
+impl RosHand {
+    /// Every configured camera has a frame younger than `camera_max_age`:
+    /// else the hand holds (no chunk is asked for with a stale scene), and a
+    /// camera without a fresh frame for longer than the loss timeout (or the
+    /// maximum age, if that is longer) stops the run, as the other streams do.
+    fn fresh_cameras(&self, now: Instant) -> Result<(), (String, bool)> {
+        let c = &self.config;
+        for slot in self.cameras.lock().iter() {
+            let label = format!("camera {} ({})", slot.config.name, slot.config.topic);
+            if let Some(why) = &slot.ended {
+                return Err((format!("{label}: {why}"), true));
+            }
+            let Some((arrived, _)) = &slot.latest else {
+                return Err((format!("{label}: no frame yet"), false));
+            };
+            let age = now.saturating_duration_since(*arrived);
+            if age > c.camera_max_age {
+                return Err((
+                    format!("{label}: the latest frame is {age:.0?} old (limit {:?}); holding", c.camera_max_age),
+                    age > c.loss_timeout.max(c.camera_max_age),
+                ));
+            }
+        }
+        Ok(())
     }
 }
 

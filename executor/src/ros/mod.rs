@@ -34,6 +34,10 @@
 //!   camera topic that is not published, or sends nothing decodable, refuses
 //!   the start naming it. [`RosHand::cameras`] hands out the frames
 //!   ([`RosCameras`]); one older than [`RosHandConfig::camera_max_age`] is refused.
+//!   A camera whose latest frame is older than that is a stale stream like the
+//!   others: `read` fails with `Stale` (the hand holds, no chunk is asked for),
+//!   and past `loss_timeout` (or the maximum age, if longer) the run stops
+//!   naming the camera.
 
 mod camera;
 mod driver;
@@ -99,7 +103,8 @@ pub struct RosHandConfig {
     pub master_poll: Duration,
     /// The cameras to subscribe (spec name and topic); empty: none.
     pub cameras: Vec<RosCameraConfig>,
-    /// A camera frame older than this (since it arrived) is refused, never sent to the policy.
+    /// A camera frame older than this (since it arrived) is refused, never
+    /// sent to the policy; meanwhile the hand holds.
     pub camera_max_age: Duration,
 }
 
@@ -131,10 +136,12 @@ impl RosHandConfig {
     }
 
     /// How many consecutive transient read failures the servo loop should
-    /// tolerate so that the driver's own `loss_timeout` decides when to stop
-    /// (one stale read per tick, plus slack for late ticks).
+    /// tolerate so that the driver's own `loss_timeout` (for a camera: or its
+    /// maximum age, if longer) decides when to stop (one stale read per tick,
+    /// plus slack for late ticks).
     pub fn max_stale_reads(&self) -> u32 {
-        let ticks = self.loss_timeout.as_secs_f64() / self.servo_period.as_secs_f64().max(1e-6);
+        let lost = self.loss_timeout.max(if self.cameras.is_empty() { Duration::ZERO } else { self.camera_max_age });
+        let ticks = lost.as_secs_f64() / self.servo_period.as_secs_f64().max(1e-6);
         (ticks.ceil() as u32).saturating_mul(2).saturating_add(3)
     }
 }

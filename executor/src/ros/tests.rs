@@ -205,3 +205,64 @@ fn a_tip_fault_while_running_stops_naming_the_tip() {
     };
     assert!(matches!(e, DriverError::Hardware { .. }) && e.to_string().contains("fingertip TH is disabled"), "{e}");
 }
+
+#[test]
+fn a_stale_camera_holds_recovers_and_a_lasting_loss_stops_naming_it() {
+    let ros = MockRos::new();
+    let rt = runtime();
+    let _sw = fake_hand(&ros, &rt, None, None);
+    // A PNG camera every 10 ms, while `on`.
+    let on = Arc::new(AtomicBool::new(true));
+    let cam = rt.block_on(ros.advertise::<sensor_msgs::CompressedImage>("/cam")).unwrap();
+    let mut png = std::io::Cursor::new(Vec::new());
+    image::RgbImage::from_pixel(4, 2, image::Rgb([9, 8, 7])).write_to(&mut png, image::ImageFormat::Png).unwrap();
+    let (data, publishing) = (png.into_inner(), on.clone());
+    rt.spawn(async move {
+        loop {
+            if publishing.load(Ordering::Relaxed) {
+                let _ = cam.publish(&sensor_msgs::CompressedImage { format: "png".into(), data: data.clone(), ..Default::default() }).await;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    });
+    let mut c = config();
+    c.cameras = vec!["ws=/cam".parse().unwrap()];
+    c.camera_max_age = Duration::from_millis(60);
+    let mut hand = RosHand::start(ros.clone(), c, rt).unwrap();
+    assert!(hand.read().is_ok());
+    // Reads until `stop` says so; (stale reads, the error that ended it).
+    fn read_until(
+        hand: &mut RosHand,
+        stop: &dyn Fn(&Result<crate::driver::SensorReading, DriverError>) -> bool,
+    ) -> (u32, Option<DriverError>) {
+        let (t0, mut stale) = (Instant::now(), 0);
+        loop {
+            let r = hand.read();
+            if let Err(e @ DriverError::Stale { .. }) = &r {
+                assert!(e.to_string().contains("camera ws (/cam)") && e.to_string().contains("holding"), "{e}");
+                stale += 1;
+            }
+            if stop(&r) {
+                return (stale, r.err());
+            }
+            assert!(t0.elapsed() < Duration::from_secs(3), "{r:?}");
+        }
+    }
+    // A stall longer than the camera's maximum age: the hand holds (Stale), never stops.
+    on.store(false, Ordering::Relaxed);
+    let (stale, _) = read_until(&mut hand, &|r| matches!(r, Err(DriverError::Stale { .. })));
+    assert_eq!(stale, 1);
+    std::thread::sleep(Duration::from_millis(40));
+    assert!(matches!(hand.read(), Err(DriverError::Stale { .. })), "still stale, not lost");
+    // Frames again: readings again.
+    on.store(true, Ordering::Relaxed);
+    let (_, err) = read_until(&mut hand, &|r| r.is_ok());
+    assert!(err.is_none());
+    // A loss past the loss timeout (200 ms): the run stops naming the camera.
+    on.store(false, Ordering::Relaxed);
+    let t0 = Instant::now();
+    let (stale, lost) = read_until(&mut hand, &|r| matches!(r, Err(e) if !e.is_transient()));
+    let lost = lost.unwrap().to_string();
+    assert!(stale >= 5 && lost.contains("camera ws (/cam)") && lost.contains("lost for longer than 200ms"), "{stale} {lost}");
+    assert!(t0.elapsed() + Duration::from_millis(15) >= Duration::from_millis(200), "stopped early: {:?}", t0.elapsed());
+}
