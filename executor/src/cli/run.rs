@@ -237,7 +237,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
         let mut err = std::io::stderr();
         if live {
             let _ = write!(err, "\r{line}");
-        } else if (p.elapsed_s * 4.0).round() as u64 % 8 == 0 {
+        } else if ((p.elapsed_s * 4.0).round() as u64).is_multiple_of(8) {
             let _ = writeln!(err, "{line}");
         }
         let _ = err.flush();
