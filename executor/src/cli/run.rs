@@ -180,6 +180,14 @@ impl RunArgs {
     }
 }
 
+/// A started hand, its camera, and (for the ROS hand) the driver's timing
+/// figures for the summary's `ros` section.
+pub type OpenedHand = (
+    Box<dyn tacsushi_executor::driver::HandDriver>,
+    Box<dyn tacsushi_executor::driver::Camera>,
+    Option<tacsushi_executor::ros::FigureSink>,
+);
+
 /// The hand driver and camera of `--hand` (`run` and `teleop`); `None` when
 /// the ROS hand refused to start (said on stderr: exit 1, nothing commanded).
 pub fn open_hand(
@@ -188,7 +196,7 @@ pub fn open_hand(
     ros: &super::ros_args::RosArgs,
     servo_hz: f64,
     config: &mut RunConfig,
-) -> anyhow::Result<Option<super::ros_args::HandAndCamera>> {
+) -> anyhow::Result<Option<OpenedHand>> {
     Ok(match kind {
         HandKind::Sim => {
             let hand = SimHand::new(SimConfig { seed: sim_seed, ..SimConfig::default() }).context("cannot set up the simulated hand")?;
@@ -196,10 +204,11 @@ pub fn open_hand(
             Some((
                 Box::new(hand) as Box<dyn tacsushi_executor::driver::HandDriver>,
                 Box::new(camera) as Box<dyn tacsushi_executor::driver::Camera>,
+                None,
             ))
         }
         HandKind::ShadowRos => match super::ros_args::hand(ros, servo_hz, config)? {
-            Ok(pair) => Some(pair),
+            Ok((driver, camera, figures)) => Some((driver, camera, Some(figures))),
             Err(refusal) => {
                 eprintln!("tacsushi-executor: --hand shadow-ros cannot start: {refusal}");
                 None
@@ -248,7 +257,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
         task: args.episode.task.clone(),
         ..RunConfig::default()
     };
-    let Some((driver, camera)) = open_hand(args.hand, args.sim_seed, &args.ros, args.servo_hz, &mut config)? else {
+    let Some((driver, camera, ros_figures)) = open_hand(args.hand, args.sim_seed, &args.ros, args.servo_hz, &mut config)? else {
         return Ok(1);
     };
     let stop = stop_on_signals()?;
@@ -273,13 +282,14 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
     // A run that could not start (bad rate, tare or first read failed) has no
     // summary; it is still "stopped early", the documented exit 1, not the
     // generic failure code.
-    let summary = match summary {
+    let mut summary = match summary {
         Ok(summary) => summary,
         Err(e) => {
             eprintln!("tacsushi-executor: rollout against {} could not start: {e}", args.server);
             return Ok(1);
         }
     };
+    summary.ros = ros_figures.map(|f| f.figures());
     if args.json {
         println!("{}", serde_json::to_string_pretty(&summary)?);
     } else {

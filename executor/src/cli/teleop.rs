@@ -245,7 +245,7 @@ fn run_teleop(args: &TeleopArgs) -> anyhow::Result<u8> {
         ..RunConfig::default()
     };
     let label = teleop.landmarks_label();
-    let Some((driver, camera)) = open_hand(args.hand, args.sim_seed, &args.ros, args.servo_hz, &mut config)? else {
+    let Some((driver, camera, ros_figures)) = open_hand(args.hand, args.sim_seed, &args.ros, args.servo_hz, &mut config)? else {
         return Ok(1);
     };
     let stop = stop_on_signals()?;
@@ -264,13 +264,14 @@ fn run_teleop(args: &TeleopArgs) -> anyhow::Result<u8> {
     if live {
         eprintln!();
     }
-    let summary = match summary {
+    let mut summary = match summary {
         Ok(summary) => summary,
         Err(e) => {
             eprintln!("tacsushi-executor: teleop from {label} could not start: {e}");
             return Ok(1);
         }
     };
+    summary.ros = ros_figures.map(|f| f.figures());
     if let (Some(outcome), Some(path)) = (args.outcome, &summary.record_path) {
         tacsushi_executor::record::label(std::path::Path::new(path), outcome, "")
             .with_context(|| format!("--outcome: cannot label {path} (label it later with `tacsushi-executor label`)"))?;
