@@ -776,7 +776,7 @@ mod schemas;
 #[cfg(test)]
 mod tests;
 
-pub use read::{inspect, read_counts};
+pub use read::{RecordedEpisode, RecordedFrame, RecordedImage, inspect, read_counts, read_episode};
 use scene::hand_scene;
 pub use scene::{ALL_FRAMES, frame_name, tip_color, tip_magnitudes};
 use schemas::*;

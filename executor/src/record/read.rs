@@ -1,4 +1,5 @@
-//! Reading recordings back: `inspect` (counts and metadata, truncation-tolerant) and `read_counts`.
+//! Reading recordings back: `inspect` (counts and metadata, truncation-tolerant), `read_counts`,
+//! and `read_episode` (the synchronized frames, decoded, for dataset tools).
 
 use super::*;
 
@@ -11,6 +12,13 @@ use super::*;
 /// recovery path for a killed run; `mcap recover` (MCAP CLI) rewrites such a
 /// file into a complete one. Chunk and data-section CRCs are checked.
 pub fn inspect(path: &Path) -> Result<Inspection, RecordError> {
+    scan(path, &mut |_, _, _| Ok(()))
+}
+
+/// What [`inspect`] does, handing every message of the data section to
+/// `visit` (topic, header, payload) as it is read; an error from `visit`
+/// stops the scan and is returned.
+fn scan(path: &Path, visit: &mut dyn FnMut(&str, &MessageHeader, &[u8]) -> Result<(), RecordError>) -> Result<Inspection, RecordError> {
     let mut file = File::open(path).map_err(|source| RecordError::Open { path: path.to_owned(), source })?;
     let len = file.metadata()?.len();
     let limit = tacsushi_client::replay::record_length_limit(len);
@@ -87,11 +95,12 @@ pub fn inspect(path: &Path) -> Result<Inspection, RecordError> {
                 out.messages.entry(channel.topic.clone()).or_insert(0);
                 topics.insert(channel.id, channel.topic);
             }
-            Record::Message { header, .. } if !past_data_end => {
+            Record::Message { header, data } if !past_data_end => {
                 let Some(topic) = topics.get(&header.channel_id) else {
                     out.truncation = Some(format!("message on unknown channel {}", header.channel_id));
                     break;
                 };
+                visit(topic, &header, &data)?;
                 *out.messages.entry(topic.clone()).or_insert(0) += 1;
                 out.log_time_range = Some(match out.log_time_range {
                     None => (header.log_time, header.log_time),
@@ -123,4 +132,161 @@ pub fn read_counts(path: &Path) -> Result<BTreeMap<String, u64>, RecordError> {
             reason: inspection.truncation.unwrap_or_else(|| "ends early".to_owned()),
         })
     }
+}
+
+/// One camera image of a [`RecordedFrame`], encoded as recorded.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedImage {
+    /// Camera name (`/camera/<camera>`).
+    pub camera: String,
+    /// `foxglove.CompressedImage.format`: `jpeg` from this recorder.
+    pub format: String,
+    /// The encoded image, byte for byte as in the file.
+    pub data: Vec<u8>,
+}
+
+/// One synchronized frame read back from an episode: the frame topics of
+/// one `frame` number, joined.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedFrame {
+    /// Frame number `k` (0-based; numbers of dropped frames are missing).
+    pub index: u64,
+    /// Nominal frame time, ns since the episode start (`k / record_hz`).
+    pub time_ns: i64,
+    /// The 16 joint positions (rad), [`Joint::ALL`] order.
+    pub joints: [f64; 16],
+    /// The 13 targets last sent (rad), [`Actuator::ALL`] order.
+    pub targets: [f64; 13],
+    /// Tared tactile channels as recorded (204 for the Hand Lite).
+    pub tactile: Vec<f32>,
+    /// Step of the executing chunk, -1 while holding.
+    pub chunk_step: i32,
+    /// `step_index` of that chunk.
+    pub chunk_request_step: u64,
+    /// Largest skew of a source from the nominal time, ms.
+    pub max_skew_ms: f64,
+    /// One image per camera of the episode metadata, in that order.
+    pub images: Vec<RecordedImage>,
+}
+
+/// An episode read by [`read_episode`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedEpisode {
+    /// Metadata records by name ([`EPISODE_METADATA`], [`RUN_METADATA`], [`STATS_METADATA`]).
+    pub metadata: BTreeMap<String, BTreeMap<String, String>>,
+    /// Camera names of the episode metadata, in its order.
+    pub cameras: Vec<String>,
+    /// The frames in frame-number order.
+    pub frames: Vec<RecordedFrame>,
+}
+
+impl RecordedEpisode {
+    /// A key of the [`EPISODE_METADATA`] record.
+    pub fn episode(&self, key: &str) -> Option<&str> {
+        self.metadata.get(EPISODE_METADATA)?.get(key).map(String::as_str)
+    }
+}
+
+#[derive(Default)]
+struct PartFrame {
+    joints: Option<[f64; 16]>,
+    targets: Option<[f64; 13]>,
+    tactile: Option<Vec<f32>>,
+    sync: Option<pb::tacsushi::SyncFrame>,
+    images: BTreeMap<String, RecordedImage>,
+}
+
+/// Reads the synchronized frames of a complete episode (`tacsushi-episode/1`,
+/// `executor/RECORDING.md`): the frame topics joined on their `frame`
+/// number, every camera of the episode metadata, images as encoded. A file
+/// left by a killed run is refused ([`RecordError::Incomplete`]: `mcap
+/// recover` it first), as is a frame that lacks one of its topics.
+/// Memory: every frame of the episode (the encoded images included).
+pub fn read_episode(path: &Path) -> Result<RecordedEpisode, RecordError> {
+    use prost::Message as _;
+    let invalid = |what: String| RecordError::Invalid(format!("{}: {what}", path.display()));
+    let mut parts: BTreeMap<u64, PartFrame> = BTreeMap::new();
+    let mut frame_at: HashMap<u64, u64> = HashMap::new();
+    let mut visit = |topic: &str, header: &MessageHeader, data: &[u8]| -> Result<(), RecordError> {
+        let bad = |e: prost::DecodeError| invalid(format!("{topic}: not a valid protobuf message: {e}"));
+        match topic {
+            topics::JOINTS => {
+                let j = pb::tacsushi::JointState::decode(data).map_err(bad)?;
+                // Field order of recording.proto = Joint::ALL (tested by the round trip).
+                let v = [
+                    j.ffj4, j.ffj3, j.ffj2, j.ffj1, j.mfj4, j.mfj3, j.mfj2, j.mfj1, j.rfj4, j.rfj3, j.rfj2, j.rfj1, j.thj5, j.thj4, j.thj2,
+                    j.thj1,
+                ];
+                parts.entry(j.frame).or_default().joints = Some(v);
+            }
+            topics::TARGETS => {
+                let a = pb::tacsushi::ActuatorTargets::decode(data).map_err(bad)?;
+                let v = [a.ffj0, a.ffj3, a.ffj4, a.mfj0, a.mfj3, a.mfj4, a.rfj0, a.rfj3, a.rfj4, a.thj1, a.thj2, a.thj4, a.thj5];
+                parts.entry(a.frame).or_default().targets = Some(v);
+            }
+            topics::TACTILE => {
+                let t = pb::tacsushi::Tactile::decode(data).map_err(bad)?;
+                parts.entry(t.frame).or_default().tactile = Some(t.raw);
+            }
+            topics::FRAME => {
+                let f = pb::tacsushi::SyncFrame::decode(data).map_err(bad)?;
+                frame_at.insert(header.log_time, f.frame);
+                let frame = f.frame;
+                parts.entry(frame).or_default().sync = Some(f);
+            }
+            _ => {
+                if let Some(camera) = topic.strip_prefix(topics::CAMERA_PREFIX) {
+                    let img = pb::foxglove::CompressedImage::decode(data).map_err(bad)?;
+                    // An image message has no frame number: it belongs to the
+                    // frame logged at the same time (RECORDING.md, "Clock").
+                    let Some(&frame) = frame_at.get(&header.log_time) else {
+                        return Err(invalid(format!("{topic}: image at log time {} belongs to no /hand/frame message", header.log_time)));
+                    };
+                    let image = RecordedImage { camera: camera.to_owned(), format: img.format, data: img.data };
+                    parts.entry(frame).or_default().images.insert(camera.to_owned(), image);
+                }
+            }
+        }
+        Ok(())
+    };
+    let inspection = scan(path, &mut visit)?;
+    if !inspection.complete {
+        return Err(RecordError::Incomplete {
+            path: path.to_owned(),
+            messages: inspection.messages,
+            reason: inspection.truncation.unwrap_or_else(|| "ends early".to_owned()),
+        });
+    }
+    let episode = inspection.metadata.get(EPISODE_METADATA).ok_or_else(|| {
+        invalid(format!("no '{EPISODE_METADATA}' metadata record (not an episode written by tacsushi-executor --episode-dir/--record)"))
+    })?;
+    let cameras: Vec<String> = match episode.get("cameras") {
+        None => Vec::new(),
+        Some(text) => {
+            let list: Vec<Value> =
+                serde_json::from_str(text).map_err(|e| invalid(format!("episode metadata 'cameras' is not JSON: {e}")))?;
+            list.iter().filter_map(|c| c.get("name").and_then(Value::as_str).map(str::to_owned)).collect()
+        }
+    };
+    let mut frames = Vec::with_capacity(parts.len());
+    for (index, mut part) in parts {
+        let missing = |topic: &str| invalid(format!("frame {index} has no {topic} message"));
+        let sync = part.sync.ok_or_else(|| missing(topics::FRAME))?;
+        let mut images = Vec::with_capacity(cameras.len());
+        for camera in &cameras {
+            images.push(part.images.remove(camera).ok_or_else(|| missing(&topics::camera(camera)))?);
+        }
+        frames.push(RecordedFrame {
+            index,
+            time_ns: sync.time_ns,
+            joints: part.joints.ok_or_else(|| missing(topics::JOINTS))?,
+            targets: part.targets.ok_or_else(|| missing(topics::TARGETS))?,
+            tactile: part.tactile.ok_or_else(|| missing(topics::TACTILE))?,
+            chunk_step: sync.chunk_step,
+            chunk_request_step: sync.chunk_request_step,
+            max_skew_ms: sync.max_skew_ms,
+            images,
+        });
+    }
+    Ok(RecordedEpisode { metadata: inspection.metadata, cameras, frames })
 }

@@ -422,3 +422,43 @@ fn record_rejects_mismatched_input() {
     let counts = rec.finish(BTreeMap::new()).unwrap().messages;
     assert!(counts.values().all(|&n| n == 0) && !counts.contains_key("/camera/wrist"), "{counts:?}");
 }
+
+#[test]
+fn read_episode_joins_the_frame_topics_back_into_frames() {
+    let path = TempPath::new("read-episode");
+    let mut rec = Recorder::create(&path.0, &episode(), &config()).unwrap();
+    write_all(&mut rec, 4, 100);
+    rec.finish(BTreeMap::new()).unwrap();
+    let ep = read_episode(&path.0).unwrap();
+    assert_eq!(ep.cameras, ["wrist", "scene"]);
+    assert_eq!(ep.episode("task"), Some("rice_ball"));
+    assert_eq!(ep.frames.len(), 4);
+    for (i, f) in ep.frames.iter().enumerate() {
+        let want = sample(i as u64, 100);
+        assert_eq!((f.index, f.time_ns), (i as u64, (100 + 10 * i as i64) * 1_000_000));
+        // Every joint and actuator in its own slot (distinct values per joint).
+        assert_eq!(f.joints, want.joints);
+        assert_eq!(f.targets, want.targets);
+        assert_eq!(f.tactile, want.tactile);
+        assert_eq!((f.chunk_step, f.chunk_request_step), (i as i32, 40));
+        assert_eq!(
+            f.images.iter().map(|m| (m.camera.as_str(), m.format.as_str())).collect::<Vec<_>>(),
+            [("wrist", "jpeg"), ("scene", "jpeg")]
+        );
+        let decoded = image::load_from_memory(&f.images[0].data).unwrap();
+        assert_eq!((decoded.width(), decoded.height()), (32, 24));
+    }
+}
+
+#[test]
+fn read_episode_refuses_a_killed_runs_file() {
+    let path = TempPath::new("read-episode-killed");
+    let mut rec = Recorder::create(&path.0, &episode(), &config()).unwrap();
+    write_all(&mut rec, 3, 100);
+    rec.flush().unwrap();
+    std::mem::forget(rec);
+    match read_episode(&path.0) {
+        Err(RecordError::Incomplete { messages, .. }) => assert_eq!(messages[topics::JOINTS], 3),
+        other => panic!("{other:?}"),
+    }
+}
