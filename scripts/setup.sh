@@ -4,7 +4,7 @@
 #                               ORT_FLAVOR=gpu takes the pinned onnxruntime-gpu wheel (CUDA and
 #                               TensorRT providers) instead
 #   --ort-only                  only that step (the server's container build runs it)
-#   .venv/                      Python with the pinned generator and interop-test packages
+#   .venv/                      Python with the pinned generator, interop-test and dataset-check packages
 #   models/generated/{tiny,small,...}   reference model packages (seeded random weights;
 #                               tiny-* are test variants: concat, nan, static-batch, slow)
 #   ROS 1 (Debian packages)     roscore and rospy for the --hand shadow-ros test
@@ -71,9 +71,10 @@ PY
 }
 
 install_python() {
-  # Every package pinned, transitive ones included: the generator's (onnx, numpy)
-  # and the interop test's generic gRPC client (grpcio, grpcio-reflection).
-  local reqs=(models/generator/requirements.txt tests/interop/requirements.txt) stamp=.venv/.requirements
+  # Every package pinned, transitive ones included: the generator's (onnx, numpy),
+  # the interop test's generic gRPC client (grpcio, grpcio-reflection) and the dataset
+  # check's parquet reader (pyarrow; it reads what tacsushi-dataset writes, as training does).
+  local reqs=(models/generator/requirements.txt tests/interop/requirements.txt dataset/tests/requirements.txt) stamp=.venv/.requirements
   if [[ -f $stamp ]] && cmp -s <(cat "${reqs[@]}") "$stamp"; then return; fi
   say "Python venv .venv with $(cat "${reqs[@]}" | tr '\n' ' ')"
   "$PYTHON" -m venv .venv

@@ -15,10 +15,13 @@ pub fn inspect(path: &Path) -> Result<Inspection, RecordError> {
     scan(path, &mut |_, _, _| Ok(()))
 }
 
+/// Receives each message of a scan: topic, header, payload.
+type Visit<'a> = &'a mut dyn FnMut(&str, &MessageHeader, &[u8]) -> Result<(), RecordError>;
+
 /// What [`inspect`] does, handing every message of the data section to
 /// `visit` (topic, header, payload) as it is read; an error from `visit`
 /// stops the scan and is returned.
-fn scan(path: &Path, visit: &mut dyn FnMut(&str, &MessageHeader, &[u8]) -> Result<(), RecordError>) -> Result<Inspection, RecordError> {
+fn scan(path: &Path, visit: Visit) -> Result<Inspection, RecordError> {
     let mut file = File::open(path).map_err(|source| RecordError::Open { path: path.to_owned(), source })?;
     let len = file.metadata()?.len();
     let limit = tacsushi_client::replay::record_length_limit(len);

@@ -1,0 +1,239 @@
+//! The `tacsushi-dataset` binary on episodes written by the executor's own recorder: the
+//! written dataset read back with pyarrow and its targets recomputed with numpy
+//! (`check_dataset.py`), and every refusal with its message and exit code.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::Duration;
+
+use tacsushi_executor::record::{Episode, FrameImage, FrameSample, Outcome, Policy, Recorder, episode_path, label};
+
+const BIN: &str = env!("CARGO_BIN_EXE_tacsushi-dataset");
+
+fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("dataset/ is in the workspace").to_owned()
+}
+
+/// The project's Python with numpy and pyarrow (scripts/setup.sh installs them).
+fn python() -> PathBuf {
+    let path = workspace().join(".venv/bin/python");
+    assert!(path.is_file(), "Python venv not found at {}: run `make test` (or `scripts/setup.sh`) to create it", path.display());
+    let probe = Command::new(&path).args(["-c", "import numpy, pyarrow"]).output().expect("run the venv's python");
+    assert!(
+        probe.status.success(),
+        "the venv at {} lacks numpy/pyarrow ({}): run `scripts/setup.sh` (make test runs it) to install dataset/tests/requirements.txt",
+        path.display(),
+        String::from_utf8_lossy(&probe.stderr).trim()
+    );
+    path
+}
+
+/// Deterministic, varied tactile channels: a few taxels of each tip pressed with a
+/// strength that changes per frame (a simple LCG), the rest at rest (0).
+fn tactile(seed: u64, i: u64) -> Vec<f32> {
+    let mut x = seed.wrapping_mul(6364136223846793005).wrapping_add(i.wrapping_mul(1442695040888963407)) | 1;
+    let mut next = || {
+        x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((x >> 33) % 1000) as f32 / 1000.0
+    };
+    let mut r = vec![0.0f32; 204];
+    for tip in 0..4 {
+        for taxel in [2usize, 7, 11] {
+            let base = (tip * 17 + taxel) * 3;
+            let press = 400.0 * next() * next();
+            r[base] = press * (next() - 0.5);
+            r[base + 1] = press * (next() - 0.5);
+            r[base + 2] = press;
+        }
+    }
+    r
+}
+
+fn rgb(width: u32, height: u32, i: u64) -> Vec<u8> {
+    (0..width * height).flat_map(|p| [(p * 7 + i as u32) as u8, (p / width * 20) as u8, (i * 9) as u8]).collect()
+}
+
+/// Records one episode of `n` frames at `hz` (frames in `skip` left out, as dropped ones
+/// are) into `dir`, labelled `outcome`; returns its path.
+fn record(dir: &Path, hz: f64, n: u64, skip: &[u64], outcome: Outcome, seed: u64) -> PathBuf {
+    let path = episode_path(dir).unwrap();
+    let episode = Episode {
+        task: "rice_ball".to_owned(),
+        instruction: "shape the rice ball".to_owned(),
+        policy: Policy::Model { id: "tiny".to_owned(), hash: "abc123".to_owned() },
+        record_hz: hz,
+        cameras: vec![("top".to_owned(), 16, 12), ("workspace".to_owned(), 8, 8)],
+    };
+    let mut rec = Recorder::create(&path, &episode, &serde_json::json!({})).unwrap();
+    for i in (0..n).filter(|i| !skip.contains(i)) {
+        let t_ns = (i as f64 * 1e9 / hz).round() as i64;
+        rec.frame(&FrameSample {
+            index: i,
+            time: Duration::from_nanos(t_ns as u64),
+            servo_tick: i * 3,
+            joints: std::array::from_fn(|k| 0.01 * k as f64 + 0.001 * i as f64),
+            joints_ns: t_ns,
+            targets: std::array::from_fn(|k| 0.02 * k as f64 - 0.001 * i as f64),
+            targets_ns: t_ns,
+            targets_tick: i * 3,
+            tactile: tactile(seed, i),
+            tactile_ns: t_ns,
+            chunk: None,
+            images: vec![
+                FrameImage { camera: "top".to_owned(), time_ns: t_ns, width: 16, height: 12, rgb: rgb(16, 12, i) },
+                FrameImage { camera: "workspace".to_owned(), time_ns: t_ns, width: 8, height: 8, rgb: rgb(8, 8, i) },
+            ],
+        })
+        .unwrap();
+    }
+    let mut stats = BTreeMap::new();
+    stats.insert("frames_dropped".to_owned(), skip.len().to_string());
+    rec.finish(stats).unwrap();
+    if outcome != Outcome::Unlabelled {
+        label(&path, outcome, "test").unwrap();
+    }
+    path
+}
+
+fn run(args: &[&str]) -> Output {
+    Command::new(BIN).args(args).output().expect("run tacsushi-dataset")
+}
+
+fn text(o: &Output) -> (String, String) {
+    (String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned())
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().unwrap()
+}
+
+fn check_with_numpy(dataset: &Path, extra: &[&str]) -> String {
+    let script = workspace().join("dataset/tests/check_dataset.py");
+    let out = Command::new(python()).arg(script).arg(dataset).args(extra).output().expect("run check_dataset.py");
+    let (stdout, stderr) = text(&out);
+    assert!(out.status.success(), "check_dataset.py failed:\n{stdout}\n{stderr}");
+    stdout
+}
+
+#[test]
+fn two_episodes_one_failed_become_a_v3_dataset_whose_targets_numpy_recomputes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let episodes = tmp.path().join("episodes");
+    record(&episodes, 30.0, 50, &[], Outcome::Success, 1);
+    record(&episodes, 30.0, 40, &[], Outcome::Failure, 2);
+    let out = tmp.path().join("dataset");
+    let o = run(&[s(&episodes), "-o", s(&out), "--json"]);
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    // Progress on stderr, one line per episode.
+    assert!(
+        stderr.contains("[1/2] episode_000001.mcap: 50 frames, success")
+            && stderr.contains("[2/2] episode_000002.mcap: 40 frames, failure"),
+        "{stderr}"
+    );
+    let summary: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(summary["schema"], "tacsushi-dataset/1");
+    assert_eq!(
+        (summary["total_episodes"].as_u64(), summary["total_frames"].as_u64(), summary["total_tasks"].as_u64()),
+        (Some(2), Some(90), Some(1))
+    );
+    assert_eq!(summary["data_files"], serde_json::json!(["data/chunk-000/file-000.parquet"]));
+    for f in ["meta/info.json", "meta/tasks.parquet", "meta/episodes/chunk-000/file-000.parquet", "data/chunk-000/file-000.parquet"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    assert!(!tmp.path().join("dataset.partial").exists());
+    let info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("meta/info.json")).unwrap()).unwrap();
+    assert_eq!(info["features"]["observation.images.top"]["shape"], serde_json::json!([12, 16, 3]));
+    assert_eq!(info["features"]["observation.tactile"]["shape"], serde_json::json!([204]));
+    assert_eq!(info["features"]["b_tac"]["names"][137], "rho");
+
+    let ok = check_with_numpy(&out, &["--outcomes", "success,failure", "--frames", "50,40", "--cameras", "top,workspace"]);
+    assert!(ok.contains("check_dataset: ok: 2 episodes (success,failure), 90 frames"), "{ok}");
+    eprintln!("{ok}");
+}
+
+#[test]
+fn unlabelled_episodes_are_refused_unless_allowed() {
+    let tmp = tempfile::tempdir().unwrap();
+    let episodes = tmp.path().join("episodes");
+    record(&episodes, 30.0, 40, &[], Outcome::Success, 3);
+    let unlabelled = record(&episodes, 30.0, 40, &[], Outcome::Unlabelled, 4);
+    let out = tmp.path().join("dataset");
+    let o = run(&[s(&episodes), "-o", s(&out)]);
+    let (_, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    let want =
+        format!("{}: the episode is unlabelled; label it with `tacsushi-executor label {}", unlabelled.display(), unlabelled.display());
+    assert!(stderr.contains(&want) && stderr.contains("--allow-unlabelled"), "{stderr}");
+    assert!(stderr.contains("nothing written") && !out.exists());
+
+    let o = run(&[s(&episodes), "-o", s(&out), "--allow-unlabelled", "--quiet"]);
+    assert!(o.status.success(), "{}", text(&o).1);
+    check_with_numpy(&out, &["--outcomes", "success,unlabelled"]);
+
+    // An existing output is kept unless --force.
+    let o = run(&[s(&episodes), "-o", s(&out), "--allow-unlabelled"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(text(&o).1.contains("already exists; pass --force"), "{}", text(&o).1);
+    assert!(run(&[s(&episodes), "-o", s(&out), "--allow-unlabelled", "--force", "-q"]).status.success());
+}
+
+#[test]
+fn other_rates_and_dropped_frames_are_refused_or_resampled_explicitly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let slow = tmp.path().join("slow");
+    let path = record(&slow, 15.0, 20, &[], Outcome::Success, 5);
+    let out = tmp.path().join("dataset");
+    let o = run(&[s(&slow), "-o", s(&out)]);
+    let (_, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(
+        stderr.contains(&format!("{}: recorded at 15 Hz; the targets assume 30 Hz", path.display())) && stderr.contains("--resample"),
+        "{stderr}"
+    );
+
+    // Resampled: 20 frames over 19/15 s = 1.267 s -> 38 periods of 1/30 s -> 39 frames, each
+    // recorded frame held twice (the last once).
+    let o = run(&[s(&slow), "-o", s(&out), "--resample", "--json", "-q"]);
+    assert!(o.status.success(), "{}", text(&o).1);
+    let summary: serde_json::Value = serde_json::from_str(&text(&o).0).unwrap();
+    assert_eq!((summary["total_frames"].as_u64(), summary["episodes"][0]["resampled"].as_bool()), (Some(39), Some(true)));
+    check_with_numpy(&out, &["--frames", "39"]);
+
+    // Dropped frames at 30 Hz: refused naming them; resampled, the gap holds the frame before.
+    let gappy = tmp.path().join("gappy");
+    record(&gappy, 30.0, 45, &[10, 11], Outcome::Failure, 6);
+    let out2 = tmp.path().join("dataset2");
+    let o = run(&[s(&gappy), "-o", s(&out2)]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(text(&o).1.contains("2 frame(s) missing") && text(&o).1.contains("--resample"), "{}", text(&o).1);
+    let o = run(&[s(&gappy), "-o", s(&out2), "--resample", "--json", "-q"]);
+    assert!(o.status.success(), "{}", text(&o).1);
+    let summary: serde_json::Value = serde_json::from_str(&text(&o).0).unwrap();
+    assert_eq!((summary["total_frames"].as_u64(), summary["episodes"][0]["frames_recorded"].as_u64()), (Some(45), Some(43)));
+    check_with_numpy(&out2, &["--outcomes", "failure", "--frames", "45"]);
+}
+
+#[test]
+fn help_teaches_and_usage_errors_exit_2() {
+    let o = run(&["--help"]);
+    let (stdout, _) = text(&o);
+    assert!(o.status.success());
+    for want in [
+        "LeRobotDataset v3",
+        "observation.tactile",
+        "H_c = 33",
+        "--allow-unlabelled",
+        "--resample",
+        "tacsushi-executor label",
+        "EXIT CODES",
+    ] {
+        assert!(stdout.contains(want), "--help lacks {want:?}:\n{stdout}");
+    }
+    assert_eq!(run(&["somewhere"]).status.code(), Some(2), "missing -o is a usage error");
+    let tmp = tempfile::tempdir().unwrap();
+    let o = run(&[s(tmp.path()), "-o", s(&tmp.path().join("d"))]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(text(&o).1.contains("no *.mcap episode in this directory"), "{}", text(&o).1);
+}
