@@ -8,7 +8,7 @@ export CARGO_TERM_COLOR ?= never
 
 ## Run the server on the reference model and drive it end to end.
 demo: setup
-	$(CARGO) build --release --locked -p tacsushi-server -p tacsushi-client -p tacsushi-executor
+	$(CARGO) build --release --locked -p tacsushi-server -p tacsushi-client -p tacsushi-executor -p tacsushi-dataset
 	scripts/demo.sh
 
 ## All set-up, then every test of the workspace.
