@@ -110,6 +110,15 @@ pub struct Placed {
     pub to: i64,
 }
 
+fn open_data_file(path: &Path, schema: SchemaRef) -> Result<(ArrowWriter<File>, PathBuf), DatasetError> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).map_err(|source| DatasetError::Write { path: dir.to_owned(), source })?;
+    }
+    let f = File::create(path).map_err(|source| DatasetError::Write { path: path.to_owned(), source })?;
+    let props = WriterProperties::builder().set_compression(Compression::SNAPPY).set_max_row_group_row_count(Some(ROW_GROUP_ROWS)).build();
+    Ok((ArrowWriter::try_new(f, schema, Some(props))?, path.to_owned()))
+}
+
 /// Writes the data files under `root`.
 pub struct DataWriter {
     root: PathBuf,
@@ -135,18 +144,6 @@ impl DataWriter {
     /// Appends one episode (whole: an episode never spans two files).
     pub fn episode(&mut self, episode_index: i64, task_index: i64, c: Columns) -> Result<Placed, DatasetError> {
         let n = c.timestamp.len();
-        if self.current.is_none() {
-            let (chunk, file) = self.position();
-            let rel = format!("data/chunk-{chunk:03}/file-{file:03}.parquet");
-            let path = self.root.join(&rel);
-            let dir = path.parent().unwrap_or(&self.root);
-            std::fs::create_dir_all(dir).map_err(|source| DatasetError::Write { path: dir.to_owned(), source })?;
-            let f = File::create(&path).map_err(|source| DatasetError::Write { path: path.clone(), source })?;
-            let props =
-                WriterProperties::builder().set_compression(Compression::SNAPPY).set_max_row_group_row_count(Some(ROW_GROUP_ROWS)).build();
-            self.current = Some((ArrowWriter::try_new(f, self.schema.clone(), Some(props))?, path));
-            self.files.push(rel);
-        }
         let (chunk, file) = self.position();
         let from = self.next_index;
         let mut columns: Vec<ArrayRef> = vec![fixed(c.state, 16)?, fixed(c.action, 13)?, fixed(c.tactile, 204)?];
@@ -174,12 +171,21 @@ impl DataWriter {
             Arc::new(Int64Array::from(c.window_inside)),
         ]);
         let batch = RecordBatch::try_new(self.schema.clone(), columns)?;
-        let Some((writer, _)) = self.current.as_mut() else { unreachable!("opened above") };
+        let writer = match self.current.as_mut() {
+            Some((writer, _)) => writer,
+            None => {
+                let rel = format!("data/chunk-{chunk:03}/file-{file:03}.parquet");
+                let opened = open_data_file(&self.root.join(&rel), self.schema.clone())?;
+                self.files.push(rel);
+                &mut self.current.insert(opened).0
+            }
+        };
         writer.write(&batch)?;
-        self.next_index += n as i64;
         // Whole episodes per file: the limit is checked between episodes, so a file
         // ends at the first episode boundary past it.
-        if writer.bytes_written() as u64 + writer.in_progress_size() as u64 >= self.limit_bytes {
+        let full = writer.bytes_written() as u64 + writer.in_progress_size() as u64 >= self.limit_bytes;
+        self.next_index += n as i64;
+        if full {
             self.close_file()?;
         }
         Ok(Placed { chunk, file, from, to: self.next_index })
@@ -304,4 +310,51 @@ pub fn write_tasks(root: &Path, tasks: &[String]) -> Result<(), DatasetError> {
         ],
     )?;
     write_table(&root.join("meta/tasks.parquet"), batch)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+
+    fn columns(n: usize) -> Columns {
+        Columns {
+            state: vec![0.5; 16 * n],
+            action: vec![0.25; 13 * n],
+            tactile: vec![1.0; 204 * n],
+            images: Vec::new(),
+            timestamp: (0..n).map(|j| j as f32 / 30.0).collect(),
+            y_risk: vec![0.5; n],
+            y_value: vec![0.5; n],
+            rho: vec![1.0; n],
+            b_tac: vec![0.0; 138 * n],
+            m: vec![1.0; n],
+            window_inside: vec![33; n],
+        }
+    }
+
+    /// Past the size limit the next episode starts a new file; indices run on across files,
+    /// and an episode is never split.
+    #[test]
+    fn episodes_roll_over_to_a_new_file_past_the_limit() {
+        let tmp = tempfile::tempdir().unwrap();
+        let mut w = DataWriter::new(tmp.path(), frame_schema(&[]), 1);
+        let a = w.episode(0, 0, columns(5)).unwrap();
+        let b = w.episode(1, 0, columns(7)).unwrap();
+        assert_eq!((a.chunk, a.file, a.from, a.to), (0, 0, 0, 5));
+        assert_eq!((b.chunk, b.file, b.from, b.to), (0, 1, 5, 12));
+        assert_eq!(w.finish().unwrap(), ["data/chunk-000/file-000.parquet", "data/chunk-000/file-001.parquet"]);
+        let rows = |f: &str| {
+            let file = File::open(tmp.path().join(f)).unwrap();
+            ParquetRecordBatchReaderBuilder::try_new(file).unwrap().build().unwrap().map(|b| b.unwrap().num_rows()).sum::<usize>()
+        };
+        assert_eq!((rows("data/chunk-000/file-000.parquet"), rows("data/chunk-000/file-001.parquet")), (5, 7));
+
+        // Under the limit, both share one file.
+        let tmp = tempfile::tempdir().unwrap();
+        let mut w = DataWriter::new(tmp.path(), frame_schema(&[]), 100 << 20);
+        let (a, b) = (w.episode(0, 0, columns(5)).unwrap(), w.episode(1, 0, columns(7)).unwrap());
+        assert_eq!((a.file, b.file, b.from), (0, 0, 5));
+        assert_eq!(w.finish().unwrap().len(), 1);
+    }
 }
