@@ -292,7 +292,7 @@ pub fn write_episodes(root: &Path, rows: &[EpisodeRow]) -> Result<(), DatasetErr
 pub fn write_tasks(root: &Path, tasks: &[String]) -> Result<(), DatasetError> {
     let pandas = serde_json::json!({
         "index_columns": ["task"],
-        "column_indexes": [],
+        "column_indexes": [{"name": null, "field_name": null, "pandas_type": "unicode", "numpy_type": "object", "metadata": {"encoding": "UTF-8"}}],
         "columns": [
             {"name": "task_index", "field_name": "task_index", "pandas_type": "int64", "numpy_type": "int64", "metadata": null},
             {"name": "task", "field_name": "task", "pandas_type": "unicode", "numpy_type": "object", "metadata": null}

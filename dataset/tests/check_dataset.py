@@ -4,7 +4,7 @@ the stored tactile column, independently of the Rust code, comparing them with t
 columns.
 
     .venv/bin/python dataset/tests/check_dataset.py DATASET [--outcomes success,failure] [--frames 50,40]
-        [--cameras top,workspace]
+        [--cameras top,workspace] [--require-varying]
 
 Exit 0 and one "ok" line, or an assertion naming what differs. Run by
 `cargo test -p tacsushi-dataset` (tests/cli.rs) through `make test`.
@@ -70,6 +70,8 @@ def main():
     ap.add_argument("--outcomes", default="")
     ap.add_argument("--frames", default="")
     ap.add_argument("--cameras", default="")
+    ap.add_argument("--require-varying", action="store_true",
+                    help="fail if an episode's y_risk is constant or rho never below 1 (synthetic test data)")
     args = ap.parse_args()
     root = args.root
 
@@ -143,7 +145,8 @@ def main():
         assert (col["m"][lo:hi] == m).all(), f"episode {e['episode_index']} ({outcome}): m != {m}"
         assert np.array_equal(col["window_inside"][lo:hi], inside)
         # The check can fail: targets that do not vary would pass a constant implementation.
-        if T > H_C + 1:
+        if args.require_varying:
+            assert T > H_C + 1, f"episode {e['episode_index']}: {T} frames, too short to test rho"
             assert y_risk.max() > y_risk.min() and rho.min() < 1.0, "episode too flat to test the targets"
     print(f"check_dataset: ok: {len(episodes)} episodes ({','.join(e['tacsushi/outcome'] for e in episodes)}), "
           f"{table.num_rows} frames, {len(table.column_names)} columns, targets match numpy (max |diff| {worst:.2e})")

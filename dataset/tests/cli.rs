@@ -110,7 +110,8 @@ fn s(p: &Path) -> &str {
 
 fn check_with_numpy(dataset: &Path, extra: &[&str]) -> String {
     let script = workspace().join("dataset/tests/check_dataset.py");
-    let out = Command::new(python()).arg(script).arg(dataset).args(extra).output().expect("run check_dataset.py");
+    // The synthetic episodes vary: a check that cannot fail on constant targets.
+    let out = Command::new(python()).arg(script).arg(dataset).arg("--require-varying").args(extra).output().expect("run check_dataset.py");
     let (stdout, stderr) = text(&out);
     assert!(out.status.success(), "check_dataset.py failed:\n{stdout}\n{stderr}");
     stdout
