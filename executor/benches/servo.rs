@@ -3,7 +3,12 @@
 //! episode recorder running beside it (and the recording's size per hour),
 //! and what a camera frame costs. Reports medians and p99; never fails on speed.
 //!
-//! `cargo bench -p tacsushi-executor --bench servo` (TACSUSHI_BENCH_SECONDS, default 5).
+//! Recording off and on run interleaved, in rounds (off-on, then on-off, ...), so a
+//! change in the machine's load hits both alike; the verdict is the median over the
+//! rounds of each condition's p99 lateness.
+//!
+//! `cargo bench -p tacsushi-executor --bench servo` (TACSUSHI_BENCH_SECONDS per run,
+//! default 5; TACSUSHI_BENCH_ROUNDS, default 5).
 
 use std::time::{Duration, Instant};
 
@@ -35,17 +40,49 @@ fn main() {
 
     // The same loop without and with the episode recorder running beside
     // it (the paper's rates: two 224x224 cameras, JPEG, at 30 Hz; joints,
-    // targets, tactile, /tf, scene), side by side on the same machine.
-    let mut rows = Vec::new();
-    for recording in [false, true] {
-        rows.push(servo_row(&mut hand, &tare, seconds, recording));
+    // targets, tactile, /tf, scene), interleaved on the same machine.
+    let rounds: usize = std::env::var("TACSUSHI_BENCH_ROUNDS").ok().and_then(|s| s.parse().ok()).unwrap_or(5).max(1);
+    let mut p99 = [Vec::new(), Vec::new()];
+    let mut p50 = [Vec::new(), Vec::new()];
+    for round in 0..rounds {
+        let order = if round % 2 == 0 { [false, true] } else { [true, false] };
+        for recording in order {
+            let run = servo_row(&mut hand, &tare, seconds, recording);
+            println!("round {}/{rounds}: {}", round + 1, run.text);
+            p99[recording as usize].push(run.p99);
+            p50[recording as usize].push(run.p50);
+        }
     }
-    for row in rows {
-        println!("{row}");
-    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        let n = v.len();
+        if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+    };
+    let (off99, on99) = (median(&mut p99[0]), median(&mut p99[1]));
+    let (off50, on50) = (median(&mut p50[0]), median(&mut p50[1]));
+    println!(
+        "servo lateness, median over {rounds} interleaved rounds: p99 recording off {off99:.0} us, on {on99:.0} us (on/off {:.2}); \
+         median off {off50:.0} us, on {on50:.0} us",
+        on99 / off99.max(1.0)
+    );
+    println!(
+        "  p99 per round, off: [{}]  on: [{}]",
+        p99[0].iter().map(|v| format!("{v:.0}")).collect::<Vec<_>>().join(", "),
+        p99[1].iter().map(|v| format!("{v:.0}")).collect::<Vec<_>>().join(", ")
+    );
 }
 
-fn servo_row(hand: &mut SimHand, tare: &Tare, seconds: f64, recording: bool) -> String {
+/// One run of the servo loop.
+struct ServoRun {
+    /// The report line(s).
+    text: String,
+    /// Median lateness, us.
+    p50: f64,
+    /// p99 lateness, us.
+    p99: f64,
+}
+
+fn servo_row(hand: &mut SimHand, tare: &Tare, seconds: f64, recording: bool) -> ServoRun {
     use tacsushi_executor::record::{Episode, Policy, Recorder, live};
     let hz = 100.0;
     let period = Duration::from_secs_f64(1.0 / hz);
@@ -115,5 +152,5 @@ fn servo_row(hand: &mut SimHand, tare: &Tare, seconds: f64, recording: bool) -> 
         ));
         let _ = std::fs::remove_file(&path);
     }
-    row
+    ServoRun { text: row, p50: percentile(&lateness, 0.5), p99: percentile(&lateness, 0.99) }
 }
