@@ -66,6 +66,11 @@ async fn predict_matches_the_in_process_pipeline() {
             assert_eq!(chunk.model_hash, spec.model_hash);
             let t = chunk.timings.unwrap();
             assert!(t.total_us >= t.backbone_us + t.head_us && t.batch_size >= 1, "{t:?}");
+            // The time outside every stage is its own field: the total less the
+            // stages (each rounded to µs on its own, hence the slack), and never
+            // zero, since reading and decoding the request takes time.
+            let parts = t.queue_us + t.preprocess_us + t.backbone_us + t.tactile_encoder_us + t.fusion_us + t.head_us;
+            assert!(t.outside_us > 0 && t.outside_us.abs_diff(t.total_us.saturating_sub(parts)) <= 7, "{t:?}");
             let want = in_process(&mut pipeline, &pkg, &obs);
             assert_close(&chunk.targets, &want, &format!("{format:?} step {step}"));
         }

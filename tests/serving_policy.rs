@@ -271,6 +271,10 @@ async fn the_metrics_endpoint_counts_a_known_number_of_requests() {
         ("tacsushi_batch_size_count", 5.0),
         (r#"tacsushi_stage_seconds_count{stage="total"}"#, 5.0),
         (r#"tacsushi_stage_seconds_count{stage="backbone"}"#, 5.0),
+        (r#"tacsushi_stage_seconds_count{stage="outside"}"#, 5.0),
+        (r#"tacsushi_stage_seconds_count{stage="decode"}"#, 5.0),
+        (r#"tacsushi_stage_seconds_count{stage="reply"}"#, 5.0),
+        (r#"tacsushi_stage_seconds_count{stage="batch_other"}"#, 5.0),
         ("tacsushi_queue_depth", 0.0),
         ("tacsushi_open_sessions", 0.0),
     ];

@@ -64,6 +64,9 @@ pub struct JobOutput {
     pub times: StageTimes,
     /// Size of the batch it ran in.
     pub batch_size: usize,
+    /// When its batch finished computing, just before the replies were sent:
+    /// the caller's clock from here on is the reply hand-off (a wake-up).
+    pub finished: Instant,
 }
 
 /// Why a job was not computed.
@@ -413,7 +416,8 @@ impl Worker {
         let started = Instant::now();
         let batch: Vec<&Prepared> = jobs.iter().map(|j| &j.prepared).collect();
         let result = pipeline.run(&batch);
-        let took = started.elapsed();
+        let finished = Instant::now();
+        let took = finished - started;
         match result {
             Ok(out) => {
                 self.cost.observe(n, took);
@@ -421,7 +425,7 @@ impl Worker {
                 for (i, job) in jobs.into_iter().enumerate() {
                     let actions = out.actions[i * chunk_len..(i + 1) * chunk_len].to_vec();
                     let queue = started.saturating_duration_since(job.submitted);
-                    let _ = job.reply.send(Ok(JobOutput { actions, queue, times: out.times, batch_size: n }));
+                    let _ = job.reply.send(Ok(JobOutput { actions, queue, times: out.times, batch_size: n, finished }));
                 }
             }
             Err(e) => {

@@ -10,6 +10,31 @@ use tonic::Status;
 
 use crate::status;
 
+/// Where one request's time went before and around its stages, for
+/// `StageDurations` and the metrics that split `outside_us`.
+#[derive(Debug, Clone, Copy)]
+pub struct RequestClock {
+    /// When the call's headers (Predict) or the message (Session) arrived.
+    pub received: Instant,
+    /// When the handler had the decoded request (Predict: after the body was
+    /// read and decoded; Session: the same as `received`).
+    pub decoded: Instant,
+    /// Checks and preprocessing.
+    pub preprocess: Duration,
+}
+
+/// The known parts of a request's `outside_us`. The rest is submitting, the
+/// batch's own work beyond its graphs (gathering, un-normalising: the
+/// `batch_other` stage of the metrics) and building the reply; the worker's
+/// wake-up for the job is inside `queue_us`.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct OutsideSplit {
+    /// Headers to decoded request: reading and decoding the body (Predict).
+    pub decode: Duration,
+    /// Batch finished to reply built: the worker's reply waking this call's task.
+    pub reply: Duration,
+}
+
 /// Shared, read-only serving state.
 pub struct Core {
     pub package: Arc<ModelPackage>,
@@ -42,14 +67,17 @@ impl Core {
     /// The reply for `step_index`, or INTERNAL when a target is not finite:
     /// a NaN or infinite action is a model fault (an fp16 overflow, a bad
     /// export), never an answer to hand to a robot.
-    pub fn chunk(&self, step_index: u64, out: JobOutput, preprocess: Duration, received: Instant) -> Result<Chunk, Status> {
+    pub fn chunk(&self, step_index: u64, out: JobOutput, clock: &RequestClock) -> Result<(Chunk, OutsideSplit), Status> {
         if let Some(i) = out.actions.iter().position(|v| !v.is_finite()) {
             let dim = (self.spec.action_dim as usize).max(1);
             let actuator = self.spec.actuators.get(i % dim).map_or("?", |a| a.name.as_str());
             return Err(status::non_finite(i / dim, actuator, out.actions[i]));
         }
         let us = |d: Duration| d.as_micros() as u64;
-        Ok(Chunk {
+        let total = clock.received.elapsed();
+        let split = OutsideSplit { decode: clock.decoded.saturating_duration_since(clock.received), reply: out.finished.elapsed() };
+        let stages = out.queue + clock.preprocess + out.times.backbone + out.times.tactile + out.times.fusion + out.times.head;
+        let chunk = Chunk {
             step_index,
             horizon: self.spec.horizon,
             action_dim: self.spec.action_dim,
@@ -57,14 +85,16 @@ impl Core {
             model_hash: self.spec.model_hash.clone(),
             timings: Some(StageDurations {
                 queue_us: us(out.queue),
-                preprocess_us: us(preprocess),
+                preprocess_us: us(clock.preprocess),
                 backbone_us: us(out.times.backbone),
                 tactile_encoder_us: us(out.times.tactile),
                 fusion_us: us(out.times.fusion),
                 head_us: us(out.times.head),
-                total_us: us(received.elapsed()),
+                total_us: us(total),
                 batch_size: out.batch_size as u32,
+                outside_us: us(total.saturating_sub(stages)),
             }),
-        })
+        };
+        Ok((chunk, split))
     }
 }

@@ -14,7 +14,7 @@
 //! | `tacsushi_connections_refused_total` | counter | connections closed at once because `--max-connections` were open |
 //! | `tacsushi_handshake_timeouts_total` | counter | connections closed for sending no HTTP/2 preface within `--handshake-timeout` (plain text) |
 //! | `tacsushi_batch_size` | histogram | jobs per batch run |
-//! | `tacsushi_stage_seconds` | histogram | `stage`: per request `queue`, `preprocess`, `total`; per batch `backbone`, `tactile_encoder`, `fusion`, `head`, `batch` |
+//! | `tacsushi_stage_seconds` | histogram | `stage`: per request `queue`, `preprocess`, `total`, `outside` (`StageDurations.outside_us`) and two of its parts, `decode` (headers to decoded request) and `reply` (batch finished to reply built); per batch `backbone`, `tactile_encoder`, `fusion`, `head`, `batch`, `batch_other` (the batch beyond its four graphs) |
 //! | `tacsushi_model_info` | gauge (1) | `model_id`, `model_hash`, `provider`, `contract` |
 //!
 //! Each server owns its registry (no global state), so several servers in one
@@ -39,7 +39,7 @@ use tonic::Code;
 
 use tacsushi_proto::code_name;
 
-use crate::core::Core;
+use crate::core::{Core, OutsideSplit};
 
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct RequestLabels {
@@ -103,11 +103,27 @@ enum Stage {
     Fusion,
     Head,
     Batch,
+    Outside,
+    Decode,
+    Reply,
+    BatchOther,
 }
 
 impl Stage {
-    const ALL: [Stage; 8] =
-        [Stage::Queue, Stage::Preprocess, Stage::Total, Stage::Backbone, Stage::TactileEncoder, Stage::Fusion, Stage::Head, Stage::Batch];
+    const ALL: [Stage; 12] = [
+        Stage::Queue,
+        Stage::Preprocess,
+        Stage::Total,
+        Stage::Backbone,
+        Stage::TactileEncoder,
+        Stage::Fusion,
+        Stage::Head,
+        Stage::Batch,
+        Stage::Outside,
+        Stage::Decode,
+        Stage::Reply,
+        Stage::BatchOther,
+    ];
 
     fn label(self) -> &'static str {
         match self {
@@ -119,6 +135,10 @@ impl Stage {
             Stage::Fusion => "fusion",
             Stage::Head => "head",
             Stage::Batch => "batch",
+            Stage::Outside => "outside",
+            Stage::Decode => "decode",
+            Stage::Reply => "reply",
+            Stage::BatchOther => "batch_other",
         }
     }
 }
@@ -208,13 +228,17 @@ impl Metrics {
         self.requests.get_or_create(&RequestLabels { method, code: code_name(code) }).inc();
     }
 
-    /// Records the per-request stages of a chunk that was sent.
-    pub fn chunk(&self, chunk: &Chunk) {
+    /// Records the per-request stages of a chunk that was sent, and the known
+    /// parts of its time outside them.
+    pub fn chunk(&self, chunk: &Chunk, split: &OutsideSplit) {
         if let Some(t) = &chunk.timings {
             let us = |v: u64| v as f64 * 1e-6;
             self.stage(Stage::Queue, us(t.queue_us));
             self.stage(Stage::Preprocess, us(t.preprocess_us));
             self.stage(Stage::Total, us(t.total_us));
+            self.stage(Stage::Outside, us(t.outside_us));
+            self.stage(Stage::Decode, split.decode.as_secs_f64());
+            self.stage(Stage::Reply, split.reply.as_secs_f64());
         }
     }
 
@@ -283,6 +307,8 @@ impl WorkerObserver for Metrics {
         self.stage(Stage::Fusion, s(report.times.fusion));
         self.stage(Stage::Head, s(report.times.head));
         self.stage(Stage::Batch, s(report.took));
+        let graphs = report.times.backbone + report.times.tactile + report.times.fusion + report.times.head;
+        self.stage(Stage::BatchOther, s(report.took.saturating_sub(graphs)));
     }
 
     fn dropped(&self, reason: DropReason) {

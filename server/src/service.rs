@@ -11,7 +11,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Request, Response, Status, Streaming};
 use tracing::Instrument;
 
-use crate::core::Core;
+use crate::core::{Core, RequestClock};
 use crate::metrics::Metrics;
 use crate::status;
 use crate::{deadline, prepare, session};
@@ -52,13 +52,13 @@ impl PolicyService {
         let deadline = deadline::from_metadata(request.metadata(), received);
         let ticket = core.inference.announce();
         let obs = request.into_inner().observation.ok_or_else(|| Status::invalid_argument("observation: required"))?;
-        let t = Instant::now();
+        let decoded = Instant::now();
         let prepared = prepare::observation(&core.package, "observation", &obs).map_err(|e| status::invalid(&e))?;
-        let preprocess = t.elapsed();
+        let clock = RequestClock { received, decoded, preprocess: decoded.elapsed() };
         let pending = ticket.submit(prepared, deadline).map_err(|e| status::run_error(&e))?;
         let out = Core::wait(pending, deadline).await?;
-        let chunk = core.chunk(obs.step_index, out, preprocess, received).inspect_err(|_| self.metrics.withheld())?;
-        self.metrics.chunk(&chunk);
+        let (chunk, split) = core.chunk(obs.step_index, out, &clock).inspect_err(|_| self.metrics.withheld())?;
+        self.metrics.chunk(&chunk, &split);
         Ok(chunk)
     }
 }

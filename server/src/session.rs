@@ -17,7 +17,7 @@ use tacsushi_proto::v1::{
 use tokio::sync::{mpsc, watch};
 use tonic::{Code, Status, Streaming};
 
-use crate::core::Core;
+use crate::core::{Core, OutsideSplit, RequestClock};
 use crate::metrics::Metrics;
 use crate::prepare;
 use crate::status;
@@ -49,7 +49,7 @@ enum Move {
 /// A reply in message order: ready now, or waiting on inference.
 enum Reply {
     Now(Out),
-    Later { step_index: u64, pending: Pending, preprocess: Duration, received: Instant, deadline: Option<Instant> },
+    Later { step_index: u64, pending: Pending, clock: RequestClock, deadline: Option<Instant> },
 }
 
 /// Per-session state kept between messages.
@@ -317,9 +317,9 @@ fn chunk_request(core: &Core, state: &State, request: ChunkRequest) -> Reply {
         Ok(p) => p,
         Err(e) => return Reply::Now(error(step, Code::InvalidArgument, &e.field, &e.message)),
     };
-    let preprocess = t.elapsed();
+    let clock = RequestClock { received, decoded: received, preprocess: t.elapsed() };
     match ticket.submit(prepared, deadline) {
-        Ok(pending) => Reply::Later { step_index: step, pending, preprocess, received, deadline },
+        Ok(pending) => Reply::Later { step_index: step, pending, clock, deadline },
         Err(e) => {
             let s = status::run_error(&e);
             Reply::Now(error(step, s.code(), "chunk_request", s.message()))
@@ -334,11 +334,15 @@ async fn write_in_order(
     metrics: Arc<Metrics>,
 ) {
     while let Some(reply) = replies.recv().await {
+        let mut split = None;
         let message = match reply {
             Reply::Now(m) => m,
-            Reply::Later { step_index, pending, preprocess, received, deadline } => match Core::wait(pending, deadline).await {
-                Ok(output) => match core.chunk(step_index, output, preprocess, received) {
-                    Ok(chunk) => Out::Chunk(chunk),
+            Reply::Later { step_index, pending, clock, deadline } => match Core::wait(pending, deadline).await {
+                Ok(output) => match core.chunk(step_index, output, &clock) {
+                    Ok((chunk, s)) => {
+                        split = Some(s);
+                        Out::Chunk(chunk)
+                    }
                     Err(s) => {
                         metrics.withheld();
                         error(step_index, s.code(), "chunk_request", s.message())
@@ -347,7 +351,7 @@ async fn write_in_order(
                 Err(s) => error(step_index, s.code(), "chunk_request", s.message()),
             },
         };
-        count(&metrics, &message);
+        count(&metrics, &message, &split.unwrap_or_default());
         if out.send(Ok(SessionResponse { message: Some(message) })).await.is_err() {
             return;
         }
@@ -356,11 +360,11 @@ async fn write_in_order(
 
 /// Chunks and refused chunk requests count as `Session.chunk`; other refused
 /// messages as `Session.message`.
-fn count(metrics: &Metrics, message: &Out) {
+fn count(metrics: &Metrics, message: &Out, split: &OutsideSplit) {
     match message {
         Out::Chunk(chunk) => {
             metrics.request("Session.chunk", Code::Ok);
-            metrics.chunk(chunk);
+            metrics.chunk(chunk, split);
         }
         Out::Error(e) => {
             let method = if e.field.starts_with("chunk_request") { "Session.chunk" } else { "Session.message" };

@@ -196,12 +196,15 @@ struct ServerTimings {
     fusion: Samples,
     head: Samples,
     total: Samples,
-    /// total − (queue + preprocess + the four graphs): reply hand-off and chunk building.
+    /// `outside_us`: total − (queue + preprocess + the four graphs), as the server reports it.
+    outside: Samples,
+    /// total − (queue + preprocess + the four graphs), computed here from the
+    /// other fields (a check on `outside`).
     unaccounted: Samples,
 }
 
 impl ServerTimings {
-    fn rows(&self) -> [(&'static str, &Samples); 8] {
+    fn rows(&self) -> [(&'static str, &Samples); 9] {
         [
             ("queue", &self.queue),
             ("preprocess", &self.preprocess),
@@ -210,6 +213,7 @@ impl ServerTimings {
             ("fusion", &self.fusion),
             ("head", &self.head),
             ("total (receipt to reply)", &self.total),
+            ("outside any stage (outside_us)", &self.outside),
             ("total - parts", &self.unaccounted),
         ]
     }
@@ -250,6 +254,9 @@ struct Results {
     echo_handoff: Samples,
     /// CPU accounting phase: per kind, per call.
     cpu: Vec<CpuRow>,
+    /// Means over every Predict of the run, from the server's
+    /// `tacsushi_stage_seconds` (µs): (stage, mean).
+    split: Vec<(&'static str, f64)>,
 }
 
 /// Per-call averages of one kind over the CPU accounting phase.
@@ -379,6 +386,13 @@ fn main() {
         }
     }
 
+    for m in &mut models {
+        if let Some(server) = &m.server {
+            let text = rt.block_on(support::scrape(server));
+            m.res.split = SPLIT_STAGES.iter().map(|&stage| (stage, stage_mean_us(&text, stage))).collect();
+        }
+    }
+
     print_report(&models, threads, measure_s);
     if let Some(path) = json_path {
         let doc = report_json(&models, threads, measure_s);
@@ -397,6 +411,20 @@ fn main() {
     }
     for server in servers {
         rt.block_on(server.stop()).unwrap_or_else(|e| panic!("server stop: {e}"));
+    }
+}
+
+/// Server stages (`tacsushi_stage_seconds`) that split the time outside the
+/// four graphs, in the order of a request.
+const SPLIT_STAGES: [&str; 8] = ["decode", "preprocess", "queue", "batch_other", "reply", "outside", "batch", "total"];
+
+/// Mean of one `tacsushi_stage_seconds` histogram in µs (sum / count).
+fn stage_mean_us(text: &str, stage: &str) -> f64 {
+    let sum = support::sample(text, &format!("tacsushi_stage_seconds_sum{{stage=\"{stage}\"}}"));
+    let count = support::sample(text, &format!("tacsushi_stage_seconds_count{{stage=\"{stage}\"}}"));
+    match (sum, count) {
+        (Some(s), Some(c)) if c > 0.0 => s / c * 1e6,
+        _ => f64::NAN,
     }
 }
 
@@ -471,7 +499,11 @@ fn setup(name: &str, iters: usize, runtime: &Runtime, config: &tacsushi_model::R
     let handle = pool.handle();
 
     // Same as `support::serve_and_connect`, with the bench's runtime configuration.
-    let options = ServerOptions::new(support::package_dir(name), config.clone(), WORKERS);
+    // Metrics on a free port: the split of `outside_us` is read from them at the end.
+    let options = ServerOptions {
+        metrics_listen: Some(std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
+        ..ServerOptions::new(support::package_dir(name), config.clone(), WORKERS)
+    };
     let (server, conn) = rt.block_on(async {
         let server = support::start_server(options).await;
         support::wait_serving(&server).await;
@@ -610,6 +642,7 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
                 s.fusion.push_us(t.fusion_us as f64);
                 s.head.push_us(t.head_us as f64);
                 s.total.push_us(t.total_us as f64);
+                s.outside.push_us(t.outside_us as f64);
                 let parts = t.queue_us + t.preprocess_us + t.backbone_us + t.tactile_encoder_us + t.fusion_us + t.head_us;
                 s.unaccounted.push_us(t.total_us as f64 - parts as f64);
                 r.outside_server.push_us(rtt.as_secs_f64() * 1e6 - t.total_us as f64);
@@ -1030,6 +1063,20 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
         });
     }
     row2("  round trip - server total (µs)", models, |m| (us(m.res.outside_server.median()), us(m.res.outside_server.p90())));
+    println!("  where the server's time goes, means over every Predict of the run (tacsushi_stage_seconds, µs):");
+    for (i, stage) in SPLIT_STAGES.iter().enumerate() {
+        let label = match *stage {
+            "decode" => "decode (headers to decoded request)",
+            "preprocess" => "preprocess (checks included)",
+            "queue" => "queue (submit to batch start: worker wake-up)",
+            "batch_other" => "batch beyond its graphs (gather, un-normalise)",
+            "reply" => "reply (batch end to reply built: task wake-up)",
+            "outside" => "outside any stage (outside_us)",
+            "batch" => "batch wall",
+            _ => "total",
+        };
+        row1(&format!("    {label}"), models, |m| us(m.res.split.get(i).map_or(f64::NAN, |s| s.1)));
+    }
 
     println!();
     println!("3. Serving overhead (round trip vs in-process preprocess + pipeline at batch 1)");
@@ -1192,6 +1239,7 @@ fn report_json(models: &[Model], threads: usize, measure_s: f64) -> Value {
                     "predict_current_thread_client": r.rpc_current_thread.json(),
                     "std_thread_ping_pong": r.wake_thread.json(),
                     "block_on_spawn_noop": r.wake_tokio.json(),
+                    "server_stage_means_us": r.split.iter().map(|(k, v)| (k.to_string(), json!(v))).collect::<serde_json::Map<_, _>>(),
                     "cpu_per_call": r.cpu.iter().map(|c| json!({
                         "kind": kind_label(c.kind),
                         "calls": c.calls,

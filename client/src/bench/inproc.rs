@@ -52,6 +52,9 @@ fn infer(package: &ModelPackage, pipeline: &mut Pipeline, obs: &Observation) -> 
         head_us: us(out.times.head),
         total_us: us(t0.elapsed()),
         batch_size: 1,
+        // In process there is no serving: what is outside the graphs here
+        // is the pipeline's own work (binding, un-normalising).
+        outside_us: 0,
     })
 }
 

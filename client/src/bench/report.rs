@@ -403,19 +403,36 @@ pub fn render_human(r: &Report) -> String {
     );
     let _ = writeln!(
         out,
-        "{:>8} {:>7} {:>7} {:>5} {:>5} {:>5} {:>9} | {:>8} {:>8} {:>8} {:>8} {:>8} | {:>8} {:>8} | {:>7} {:>7} {:>5}",
-        "level", "reqs", "ok", "miss", "shed", "err", "ok/s", "p50", "p90", "p99", "p99.9", "max", "p50", "p99", "queue", "total", "batch"
+        "{:>8} {:>7} {:>7} {:>5} {:>5} {:>5} {:>9} | {:>8} {:>8} {:>8} {:>8} {:>8} | {:>8} {:>8} | {:>7} {:>7} {:>7} {:>5}",
+        "level",
+        "reqs",
+        "ok",
+        "miss",
+        "shed",
+        "err",
+        "ok/s",
+        "p50",
+        "p90",
+        "p99",
+        "p99.9",
+        "max",
+        "p50",
+        "p99",
+        "queue",
+        "total",
+        "outside",
+        "batch"
     );
     for l in &r.levels {
         let c = l.latency_ms.corrected;
         let u = l.latency_ms.uncorrected;
-        let (q, t, b) = l.server_us.map_or_else(
-            || ("-".to_owned(), "-".to_owned(), "-".to_owned()),
-            |s| (s.queue.to_string(), s.total.to_string(), s.batch_size.to_string()),
+        let (q, t, o, b) = l.server_us.map_or_else(
+            || ("-".to_owned(), "-".to_owned(), "-".to_owned(), "-".to_owned()),
+            |s| (s.queue.to_string(), s.total.to_string(), s.outside.to_string(), s.batch_size.to_string()),
         );
         let _ = writeln!(
             out,
-            "{:>8} {:>7} {:>7} {:>5} {:>5} {:>5} {:>9.1} | {:>8} {:>8} {:>8} {:>8} {:>8} | {:>8} {:>8} | {:>7} {:>7} {:>5}",
+            "{:>8} {:>7} {:>7} {:>5} {:>5} {:>5} {:>9.1} | {:>8} {:>8} {:>8} {:>8} {:>8} | {:>8} {:>8} | {:>7} {:>7} {:>7} {:>5}",
             trim_level(l.level),
             l.requests,
             l.ok,
@@ -432,6 +449,7 @@ pub fn render_human(r: &Report) -> String {
             f(u.map(|p| p.p99)),
             q,
             t,
+            o,
             b,
         );
         if let (Some(w), Some(s)) = (l.windows, l.stable) {

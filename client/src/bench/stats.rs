@@ -249,6 +249,10 @@ pub struct StageMedians {
     pub total: u64,
     /// `StageDurations.batch_size`.
     pub batch_size: u64,
+    /// `StageDurations.outside_us` (0 from servers that predate it, and in
+    /// reports written before it existed).
+    #[serde(default)]
+    pub outside: u64,
 }
 
 /// Nearest-rank percentile of a sorted slice (`q` in 0..=1), `None` when empty.
@@ -279,6 +283,7 @@ impl StageMedians {
             head: med(|t| t.head_us)?,
             total: med(|t| t.total_us)?,
             batch_size: med(|t| u64::from(t.batch_size))?,
+            outside: med(|t| t.outside_us)?,
         })
     }
 }
