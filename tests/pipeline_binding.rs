@@ -52,7 +52,8 @@ fn observation(pkg: &ModelPackage, seed: u64) -> Prepared {
 }
 
 fn pipeline(pkg: &Arc<ModelPackage>, io_binding: IoBindingMode) -> Pipeline {
-    Pipeline::load_with(pkg.clone(), &runtime(), PipelineOptions { io_binding }).unwrap_or_else(|e| panic!("load: {e}"))
+    Pipeline::load_with(pkg.clone(), &runtime(), PipelineOptions { io_binding, ..Default::default() })
+        .unwrap_or_else(|e| panic!("load: {e}"))
 }
 
 fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {

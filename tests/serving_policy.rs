@@ -6,7 +6,7 @@
 use std::time::{Duration, Instant};
 
 use tacsushi_client::{ClientError, PayloadGenerator, PolicyConnection};
-use tacsushi_model::{Pipeline, WorkerConfig};
+use tacsushi_model::{BatchPolicy, Pipeline, SchedulePlan, WorkerConfig, schedule};
 use tacsushi_proto::v1::Chunk;
 use tacsushi_server::RunningServer;
 use tacsushi_tests::{assert_close, in_process, package, runtime, sample, scrape, server_options, start_server, url, wait_serving};
@@ -14,7 +14,7 @@ use tonic::Code;
 use tonic_health::pb::health_check_response::ServingStatus;
 
 fn workers(max_batch: usize, queue_capacity: usize, max_wait: Duration) -> WorkerConfig {
-    WorkerConfig { workers: 1, max_batch, queue_capacity, max_wait }
+    WorkerConfig { workers: 1, max_batch, queue_capacity, max_wait, ..WorkerConfig::default() }
 }
 
 async fn serve(name: &str, workers: WorkerConfig, metrics: bool) -> (RunningServer, PolicyConnection) {
@@ -74,6 +74,65 @@ async fn concurrent_requests_form_batches_equal_to_unbatched_inference() {
         }
     }
     assert!(largest > 1, "8 concurrent calls never shared a batch (largest batch {largest})");
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_measured_policy_does_not_batch_a_model_whose_cost_grows_with_the_batch() {
+    // tiny-slow costs tens of ms per item, linearly in the batch (as small
+    // does on a CPU): a batch only makes its first items wait for the last.
+    // The same calls and wait window that batch greedily above run one by one.
+    let config = WorkerConfig { policy: BatchPolicy::Measured, ..workers(2, 64, Duration::from_millis(50)) };
+    let (server, client) = serve("tiny-slow", config, false).await;
+    let spec = client.spec().await.unwrap();
+    let payload = PayloadGenerator::new(spec, 22);
+    let results = predict_all(&client, &payload, 4, None).await;
+    let sizes: Vec<u32> = results.into_iter().map(|(r, _)| r.unwrap_or_else(|e| panic!("{e}")).timings.unwrap().batch_size).collect();
+    assert_eq!(sizes, vec![1; 4], "batch sizes of 4 concurrent calls");
+    server.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_measured_schedule_reports_its_choice_and_table_and_serves() {
+    let cores = 2;
+    let plan = SchedulePlan {
+        candidates: schedule::candidates(cores),
+        cores,
+        max_batch: 4,
+        budget: Duration::from_millis(120),
+        latency_target: Duration::from_millis(50),
+    };
+    let mut options = server_options("tiny", WorkerConfig { policy: BatchPolicy::Measured, ..WorkerConfig::default() });
+    options.metrics_listen = Some("127.0.0.1:0".parse().expect("address"));
+    options.schedule = Some(plan);
+    let started = Instant::now();
+    let server = start_server(options).await;
+    wait_serving(&server).await;
+    let warm = started.elapsed();
+    assert!(warm < Duration::from_secs(10), "measuring the schedule of tiny took {warm:?}");
+    let client = PolicyConnection::connect(&url(&server), Default::default()).await.unwrap();
+    let spec = client.spec().await.unwrap();
+    let payload = PayloadGenerator::new(spec, 23);
+    let pkg = package("tiny");
+    let mut pipeline = Pipeline::load(pkg.clone(), &runtime()).unwrap();
+    let obs = payload.observation(3, 4);
+    let chunk = client.predict(obs.clone(), None).await.unwrap();
+    assert_close(&chunk.targets, &in_process(&mut pipeline, &pkg, &obs), "served by the measured schedule");
+
+    let m = scrape(&server).await;
+    let info: Vec<&str> = m.lines().filter(|l| l.starts_with("tacsushi_schedule_info{")).collect();
+    assert_eq!(info.len(), 1, "one running schedule in\n{m}");
+    assert!(info[0].contains(r#"batching="measured""#) && info[0].contains(r#"max_batch="4""#), "{}", info[0]);
+    // Every candidate (1x2, 2x1) measured at every bucket (1, 2, 4), with its capacity.
+    for (w, t) in [(1, 2), (2, 1)] {
+        for b in [1, 2, 4] {
+            let name = format!(r#"tacsushi_schedule_batch_seconds{{workers="{w}",intra_threads="{t}",batch="{b}"}}"#);
+            let v = sample(&m, &name).unwrap_or_else(|| panic!("{name} missing in\n{m}"));
+            assert!(v > 0.0 && v < 1.0, "{name} = {v}");
+        }
+        let name = format!(r#"tacsushi_schedule_capacity_rps{{workers="{w}",intra_threads="{t}"}}"#);
+        assert!(sample(&m, &name).is_some_and(|v| v > 0.0), "{name} in\n{m}");
+    }
     server.stop().await.unwrap();
 }
 

@@ -14,8 +14,15 @@
 //!   later job, and since refused jobs are never run, the average would never
 //!   come back down.
 
+//! - **Measured batching** ([`batch_to_run`], [`BatchPolicy::Measured`]). A
+//!   batch only pays when its items together finish sooner than one after
+//!   another: on a GPU a batch of 8 costs little more than one item and
+//!   batching wins; on a CPU running a compute-bound model a batch of 8 costs
+//!   8 items, so a batch only makes its first items wait for the last. The
+//!   worker decides from the cost model which batch to run now.
+
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// Batch sizes a worker warms up and runs, ascending: powers of two below
 /// `max_batch`, then `max_batch` (so 8 gives 1, 2, 4, 8 and 6 gives 1, 2, 4, 6).
@@ -34,6 +41,9 @@ pub fn bucket_for(buckets: &[usize], ready: usize) -> usize {
 /// Weight of the newest run in the moving average of a bucket's run time.
 const SMOOTHING: f64 = 0.2;
 
+/// Bounds of the host's load factor in [`CostModel::estimates`].
+const LOAD_RANGE: (f64, f64) = (0.25, 16.0);
+
 /// Run time per bucket, shared by the workers (which update it) and the
 /// submitting side (which reads it for admission). Values are `f64` seconds
 /// stored as bits; two workers updating at once may lose one sample, which an
@@ -45,13 +55,18 @@ pub struct CostModel {
     mean: Vec<AtomicU64>,
     /// Fastest run per bucket; 0 until measured.
     fastest: Vec<AtomicU64>,
+    /// First measurement per bucket (the warm-up's); 0 until measured.
+    baseline: Vec<AtomicU64>,
+    /// Moving average of later runs' time over their bucket's baseline: how
+    /// much slower (or faster) the host runs now than at warm-up.
+    load: AtomicU64,
 }
 
 impl CostModel {
     /// A model for `buckets` with every estimate at zero (nothing measured yet).
     pub fn new(buckets: &[usize]) -> Self {
         let zeros = || buckets.iter().map(|_| AtomicU64::new(0f64.to_bits())).collect();
-        Self { buckets: buckets.to_vec(), mean: zeros(), fastest: zeros() }
+        Self { buckets: buckets.to_vec(), mean: zeros(), fastest: zeros(), baseline: zeros(), load: AtomicU64::new(1f64.to_bits()) }
     }
 
     /// Records that a batch of `size` took `took`. The first measurement of a
@@ -59,6 +74,14 @@ impl CostModel {
     pub fn observe(&self, size: usize, took: Duration) {
         let Some(i) = self.buckets.iter().position(|&b| b == size) else { return };
         let s = took.as_secs_f64();
+        let base = f64::from_bits(self.baseline[i].load(Ordering::Relaxed));
+        if base == 0.0 {
+            self.baseline[i].store(s.to_bits(), Ordering::Relaxed);
+        } else {
+            let load = f64::from_bits(self.load.load(Ordering::Relaxed));
+            let new = ((1.0 - SMOOTHING) * load + SMOOTHING * s / base).clamp(LOAD_RANGE.0, LOAD_RANGE.1);
+            self.load.store(new.to_bits(), Ordering::Relaxed);
+        }
         let old = f64::from_bits(self.mean[i].load(Ordering::Relaxed));
         let new = if old == 0.0 { s } else { (1.0 - SMOOTHING) * old + SMOOTHING * s };
         self.mean[i].store(new.to_bits(), Ordering::Relaxed);
@@ -72,6 +95,21 @@ impl CostModel {
     /// smallest bucket that holds them.
     pub fn estimate(&self, size: usize) -> Duration {
         self.read(&self.mean, size)
+    }
+
+    /// Every bucket with its expected run time (zero: not measured yet),
+    /// ascending: the table [`batch_to_run`] decides on. Each is its warm-up
+    /// measurement scaled by how loaded the host has been since, over every
+    /// bucket's runs alike. Per-bucket averages would not do here: only the
+    /// buckets that run are updated, so a busy spell that slows the single
+    /// runs would make a batch that has not run since warm-up look cheap.
+    pub fn estimates(&self) -> Vec<(usize, Duration)> {
+        let load = f64::from_bits(self.load.load(Ordering::Relaxed));
+        self.buckets
+            .iter()
+            .zip(&self.baseline)
+            .map(|(&b, m)| (b, Duration::from_secs_f64(f64::from_bits(m.load(Ordering::Relaxed)) * load)))
+            .collect()
     }
 
     /// The fastest a batch of `size` jobs has run: a lower bound on its next run.
@@ -95,6 +133,106 @@ impl CostModel {
         let last = bucket_for(&self.buckets, ahead % per_round + 1);
         self.fastest(max_batch) * full_rounds as u32 + self.fastest(last)
     }
+}
+
+/// How a worker sizes its batches.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub enum BatchPolicy {
+    /// Everything waiting, up to the largest bucket that fits, and wait for
+    /// announced requests (up to `max_wait`): batching whenever there is company.
+    #[default]
+    Greedy,
+    /// The batch [`batch_to_run`] picks from the measured cost of each bucket,
+    /// and wait for company only when a larger batch would pay.
+    Measured,
+}
+
+impl BatchPolicy {
+    /// Its name in logs and metrics.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            BatchPolicy::Greedy => "greedy",
+            BatchPolicy::Measured => "measured",
+        }
+    }
+}
+
+/// The outcome of running `waiting` jobs as a sequence of batches: how many
+/// miss their deadline, and the sum of their completion times (from now).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct PlanScore {
+    misses: usize,
+    completion: Duration,
+}
+
+impl PlanScore {
+    fn better_than(&self, other: &PlanScore) -> bool {
+        (self.misses, self.completion) < (other.misses, other.completion)
+    }
+}
+
+/// The score of running the `deadlines` jobs, in order, as batches of
+/// `first` and then of `next`, each `cost` long; the remainder that fills no
+/// bucket `next` runs as the largest buckets that fit.
+fn score(costs: &[(usize, Duration)], deadlines: &[Option<Instant>], now: Instant, first: usize, next: usize) -> Option<PlanScore> {
+    let cost_of = |b: usize| costs.iter().find(|c| c.0 == b).map(|c| c.1);
+    let sizes: Vec<usize> = costs.iter().map(|c| c.0).collect();
+    let mut t = Duration::ZERO;
+    let mut done = 0;
+    let mut score = PlanScore { misses: 0, completion: Duration::ZERO };
+    let mut size = first;
+    while done < deadlines.len() {
+        let left = deadlines.len() - done;
+        let b = if size <= left { size } else { bucket_for(&sizes, left) };
+        t += cost_of(b)?;
+        for d in &deadlines[done..done + b] {
+            score.completion += t;
+            if d.is_some_and(|d| now + t > d) {
+                score.misses += 1;
+            }
+        }
+        done += b;
+        size = next;
+    }
+    Some(score)
+}
+
+/// How many of the waiting jobs to run now, as one batch: the bucket `b` for
+/// which running the jobs (oldest first, with their `deadlines`) as batches
+/// of `b` misses the fewest deadlines and then finishes them soonest in sum,
+/// compared with every other bucket, one after another (`b` = 1) included.
+/// `costs` holds each bucket's expected run time, ascending by size; buckets
+/// not measured yet (zero) are not used.
+///
+/// So B jobs run together only when together they finish sooner than one
+/// after another. For a batch of all `n` waiting jobs without deadlines that
+/// is `cost(n) < cost(1) * (n + 1) / 2`: a GPU, where a batch of 8 costs
+/// little more than one item, batches; a CPU whose cost grows linearly with
+/// the batch does not. Deadlines tip the balance towards whichever plan gets
+/// more jobs out in time. Ties go to the smaller batch (less waiting).
+pub fn batch_to_run(costs: &[(usize, Duration)], deadlines: &[Option<Instant>], now: Instant) -> usize {
+    let usable: Vec<(usize, Duration)> = costs.iter().copied().filter(|c| !c.1.is_zero()).collect();
+    let n = deadlines.len();
+    if n <= 1 || usable.first().is_none_or(|c| c.0 != 1) {
+        return bucket_for(&costs.iter().map(|c| c.0).collect::<Vec<_>>(), n.max(1)).min(n.max(1));
+    }
+    let mut best = (1, score(&usable, deadlines, now, 1, 1));
+    for &(b, _) in usable.iter().filter(|c| c.0 > 1 && c.0 <= n) {
+        let s = score(&usable, deadlines, now, b, b);
+        if let (Some(s), Some(current)) = (s, best.1)
+            && s.better_than(&current)
+        {
+            best = (b, Some(s));
+        }
+    }
+    best.0
+}
+
+/// The largest bucket [`batch_to_run`] runs when that many jobs without
+/// deadlines wait: 1 when batching never pays on `costs`.
+pub fn batches_up_to(costs: &[(usize, Duration)]) -> usize {
+    let now = Instant::now();
+    costs.iter().map(|c| c.0).filter(|&b| batch_to_run(costs, &vec![None; b], now) == b).max().unwrap_or(1)
 }
 
 #[cfg(test)]
@@ -145,6 +283,95 @@ mod tests {
         assert_eq!(m.least_latency(0, 1, 8), Duration::from_millis(10));
         m.observe(1, Duration::from_millis(7));
         assert_eq!(m.fastest(1), Duration::from_millis(7), "a faster run lowers the bound");
+    }
+
+    fn table(costs_us: &[(usize, u64)]) -> Vec<(usize, Duration)> {
+        costs_us.iter().map(|&(b, us)| (b, Duration::from_micros(us))).collect()
+    }
+
+    #[test]
+    fn a_busy_spell_scales_every_bucket_so_an_unrun_batch_does_not_look_cheap() {
+        let m = CostModel::new(&buckets(2));
+        m.observe(1, Duration::from_millis(100));
+        m.observe(2, Duration::from_millis(200));
+        // Singles run 3x slower for a while; batches of 2 never run.
+        for _ in 0..20 {
+            m.observe(1, Duration::from_millis(300));
+        }
+        let e = m.estimates();
+        let ratio = e[1].1.as_secs_f64() / e[0].1.as_secs_f64();
+        assert!((ratio - 2.0).abs() < 1e-9, "a batch of 2 still costs two singles: {e:?}");
+        assert!((e[0].1.as_secs_f64() - 0.3).abs() < 0.01, "the level follows the host: {e:?}");
+        assert_eq!(batch_to_run(&e, &[None, None], Instant::now()), 1);
+        // The per-bucket average alone would have said: 300 ms singles, 200 ms pairs.
+        assert!(m.estimate(2) < m.estimate(1));
+    }
+
+    #[test]
+    fn a_gpu_like_cost_table_batches_everything_waiting() {
+        // Batch 8 costs 1.2x batch 1 (a GPU's kernels are wider, not longer).
+        let gpu = table(&[(1, 1000), (2, 1020), (4, 1080), (8, 1200)]);
+        let now = Instant::now();
+        for (n, want) in [(1, 1), (2, 2), (3, 2), (5, 4), (8, 8), (20, 8)] {
+            assert_eq!(batch_to_run(&gpu, &vec![None; n], now), want, "{n} waiting");
+        }
+    }
+
+    #[test]
+    fn a_compute_bound_cpu_cost_table_runs_one_at_a_time() {
+        // Cost linear in the batch (small on this CPU): a batch only makes its
+        // first items wait for the last ones.
+        let cpu = table(&[(1, 8000), (2, 16000), (4, 32000), (8, 64000)]);
+        // Even 10 % cheaper per item at 8 does not pay for an 8-way wait.
+        let nearly = table(&[(1, 8000), (2, 15000), (4, 29000), (8, 57600)]);
+        let now = Instant::now();
+        for n in [1, 2, 4, 8, 20] {
+            assert_eq!(batch_to_run(&cpu, &vec![None; n], now), 1, "{n} waiting, linear cost");
+        }
+        for n in [1, 2, 4, 8] {
+            assert_eq!(batch_to_run(&nearly, &vec![None; n], now), 1, "{n} waiting, 10 % cheaper per item");
+        }
+        // A long queue is different: a saving per item adds up over every job
+        // behind. 20 in pairs: 2 x 15 ms x (1 + .. + 10) = 1650 ms in sum,
+        // against 8 ms x (1 + .. + 20) = 1680 ms one at a time.
+        assert_eq!(batch_to_run(&nearly, &[None; 20], now), 2, "20 waiting");
+    }
+
+    #[test]
+    fn the_break_even_is_cost_n_below_half_of_n_plus_one_singles() {
+        // Two jobs: together both finish at cost(2); one after another at
+        // cost(1) and 2 cost(1), 1.5 cost(1) on average.
+        let now = Instant::now();
+        let cheaper = table(&[(1, 1000), (2, 1490)]);
+        let dearer = table(&[(1, 1000), (2, 1510)]);
+        assert_eq!(batch_to_run(&cheaper, &[None, None], now), 2);
+        assert_eq!(batch_to_run(&dearer, &[None, None], now), 1);
+    }
+
+    #[test]
+    fn deadlines_that_only_a_batch_meets_make_it_pay() {
+        // Per item a batch of 4 costs 0.8 of a single run: on mean completion
+        // one at a time wins (1+2+3+4 = 10 vs 4 x 3.2 = 12.8 singles) ...
+        let cpu = table(&[(1, 10_000), (2, 18_000), (4, 32_000)]);
+        let now = Instant::now();
+        assert_eq!(batch_to_run(&cpu, &[None; 4], now), 1);
+        // ... but when all four must be done within 35 ms, one at a time
+        // finishes the last at 40 ms (a miss), the batch of 4 at 32 ms.
+        let d = Some(now + Duration::from_millis(35));
+        assert_eq!(batch_to_run(&cpu, &[d; 4], now), 4);
+        // Deadlines every plan meets change nothing.
+        let far = Some(now + Duration::from_secs(1));
+        assert_eq!(batch_to_run(&cpu, &[far; 4], now), 1);
+    }
+
+    #[test]
+    fn unmeasured_buckets_are_not_used() {
+        let partial = table(&[(1, 1000), (2, 0), (4, 1100), (8, 0)]);
+        let now = Instant::now();
+        assert_eq!(batch_to_run(&partial, &[None; 8], now), 4, "8 unmeasured, 4 cheap");
+        assert_eq!(batch_to_run(&partial, &[None; 3], now), 1, "2 unmeasured: of the measured, only 1 fits");
+        let nothing = table(&[(1, 0), (2, 0)]);
+        assert_eq!(batch_to_run(&nothing, &[None; 2], now), 2, "nothing measured: the largest bucket that fits, as greedy");
     }
 
     #[test]

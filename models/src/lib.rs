@@ -5,7 +5,8 @@
 //! - [`runtime`]: ONNX Runtime loading and execution providers;
 //! - [`pipeline`]: the four graphs run as one policy, with a batch axis;
 //! - [`worker`]: owner threads that serve a pipeline to many callers, with
-//!   dynamic batching ([`batching`] holds its policy).
+//!   dynamic batching ([`batching`] holds its policy);
+//! - [`schedule`]: workers, threads and batching chosen from costs measured at warm-up.
 //!
 //! The format is documented in `models/FORMAT.md`.
 
@@ -17,16 +18,19 @@ pub mod manifest;
 pub mod package;
 pub mod pipeline;
 pub mod runtime;
+pub mod schedule;
 pub mod tactile;
 pub mod text;
 pub mod worker;
 
+pub use batching::BatchPolicy;
 pub use camera::ImageData;
 pub use error::{InputError, LoadError, PackageError, RunError, RuntimeError};
 pub use manifest::{Fusion, Manifest};
 pub use package::{Instruction, ModelPackage, ObservationRef, Prepared};
 pub use pipeline::{BatchOutput, Pipeline, StageTimes};
 pub use runtime::{Device, Runtime, RuntimeConfig};
+pub use schedule::{Schedule, SchedulePlan};
 pub use worker::{
     BatchReport, DropReason, InferenceHandle, JobOutput, NoObserver, Pending, Ticket, WorkerConfig, WorkerObserver, WorkerPool,
 };

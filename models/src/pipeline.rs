@@ -150,6 +150,11 @@ impl fmt::Display for IoBindingMode {
 pub struct PipelineOptions {
     /// Plain path or IoBinding.
     pub io_binding: IoBindingMode,
+    /// `Some(n)`: the pipeline's sessions get their own intra-op pools of `n`
+    /// threads instead of the process's shared pool (the measured schedule
+    /// compares workers x threads this way; the shared pool's size is fixed
+    /// for the life of the process).
+    pub intra_threads: Option<usize>,
 }
 
 impl PipelineOptions {
@@ -231,7 +236,7 @@ impl Pipeline {
                 .into());
             }
             let session = runtime
-                .session_builder()?
+                .session_builder_threads(options.intra_threads)?
                 .commit_from_file(&path)
                 .map_err(|e| PackageError::Graph { path: path.clone(), message: e.to_string() })?;
             Ok(Graph { name, path, session })
@@ -321,18 +326,24 @@ impl Pipeline {
         self.bindings.is_some()
     }
 
-    /// Runs every graph twice per batch size in `sizes` on neutral inputs, so
-    /// the first real request does not pay for lazy initialisation. Returns
-    /// each size with the wall time of its second (warm) run.
+    /// Runs every graph three times per batch size in `sizes` on neutral
+    /// inputs, so the first real request does not pay for lazy
+    /// initialisation. Returns each size with the faster of its two warm runs:
+    /// on a shared host noise only ever adds time, and the measured batching
+    /// policy compares these costs with one another.
     pub fn warm_up(&mut self, sizes: &[usize]) -> Result<Vec<(usize, Duration)>, RunError> {
         let zero = self.package.empty_prepared();
         let mut warm = Vec::with_capacity(sizes.len());
         for &n in sizes {
             let batch: Vec<&Prepared> = std::iter::repeat_n(&zero, n.max(1)).collect();
             self.run(&batch)?;
-            let t = Instant::now();
-            self.run(&batch)?;
-            warm.push((n, t.elapsed()));
+            let mut best = Duration::MAX;
+            for _ in 0..2 {
+                let t = Instant::now();
+                self.run(&batch)?;
+                best = best.min(t.elapsed());
+            }
+            warm.push((n, best));
         }
         Ok(warm)
     }

@@ -229,6 +229,19 @@ impl Runtime {
         self.register_provider(builder)
     }
 
+    /// [`session_builder`](Self::session_builder), with the session's own
+    /// intra-op pool of `threads` threads when `Some` (the shared pool when `None`).
+    pub fn session_builder_threads(&self, threads: Option<usize>) -> Result<SessionBuilder, RuntimeError> {
+        let builder = self.session_builder()?;
+        let Some(n) = threads else { return Ok(builder) };
+        let env_err = |e: String| RuntimeError::Environment(e);
+        builder
+            .with_independent_thread_pool()
+            .map_err(|e| env_err(e.to_string()))?
+            .with_intra_threads(n.max(1))
+            .map_err(|e| env_err(e.to_string()))
+    }
+
     #[allow(clippy::needless_return)]
     fn register_provider(&self, builder: SessionBuilder) -> Result<SessionBuilder, RuntimeError> {
         match self.device {

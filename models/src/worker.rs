@@ -20,18 +20,19 @@
 
 use std::collections::VecDeque;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError};
 use tokio::sync::oneshot;
 
-use crate::batching::{CostModel, bucket_for, buckets};
+use crate::batching::{self, BatchPolicy, CostModel, batch_to_run, bucket_for, buckets};
 use crate::error::{LoadError, PackageError, RunError, RuntimeError};
 use crate::package::{ModelPackage, Prepared};
 use crate::pipeline::{Pipeline, StageTimes};
 use crate::runtime::Runtime;
+use crate::schedule::{self, Schedule, SchedulePlan};
 
 /// Sizing of the worker pool and its batching.
 #[derive(Debug, Clone, Copy)]
@@ -45,11 +46,31 @@ pub struct WorkerConfig {
     /// Longest a job waits for others to join its batch, counted from its
     /// submission. Zero: run whatever is waiting at once.
     pub max_wait: Duration,
+    /// An idle worker woken by an announced request ([`InferenceHandle::announce`])
+    /// spins (yielding) for its job at most this long, instead of sleeping
+    /// until the job is queued, so that its wake-up overlaps the request's
+    /// preprocessing. Only when preprocessing usually takes less than this
+    /// (spinning through a long one would only burn a core). Zero: never.
+    pub spin: Duration,
+    /// How batches are sized: greedy (whatever is waiting, up to `max_batch`)
+    /// or measured (only the batches the cost model says pay).
+    pub policy: BatchPolicy,
 }
+
+/// Default [`WorkerConfig::spin`]: above tiny's preprocessing (tens of µs),
+/// well below small's (about a millisecond), where a wake-up does not matter.
+pub const DEFAULT_SPIN: Duration = Duration::from_micros(200);
 
 impl Default for WorkerConfig {
     fn default() -> Self {
-        Self { workers: 1, max_batch: 8, queue_capacity: 64, max_wait: Duration::from_millis(2) }
+        Self {
+            workers: 1,
+            max_batch: 8,
+            queue_capacity: 64,
+            max_wait: Duration::from_millis(2),
+            spin: DEFAULT_SPIN,
+            policy: BatchPolicy::Greedy,
+        }
     }
 }
 
@@ -131,12 +152,47 @@ impl Pending {
     }
 }
 
+/// What the submitting side and the workers share besides the queue.
+struct Shared {
+    /// Requests announced with a [`Ticket`] and not yet submitted.
+    preparing: AtomicUsize,
+    /// Workers waiting for work.
+    idle: AtomicUsize,
+    /// Moving average of announce-to-submit time (preprocessing), ns.
+    prepare_ns: AtomicU64,
+    /// Wakes an idle worker when a request is announced (a token per idle
+    /// worker at most; a stale token costs one look at the queue).
+    wake_tx: Sender<()>,
+    wake_rx: Receiver<()>,
+    /// [`WorkerConfig::spin`].
+    spin: Duration,
+}
+
+impl Shared {
+    fn preparing(&self) -> usize {
+        self.preparing.load(Ordering::Acquire)
+    }
+
+    /// Whether an announced request is usually submitted within the spin
+    /// budget, so that spinning for it pays.
+    fn spin_pays(&self) -> bool {
+        !self.spin.is_zero() && Duration::from_nanos(self.prepare_ns.load(Ordering::Relaxed)) < self.spin
+    }
+
+    fn prepared_in(&self, took: Duration) {
+        let old = self.prepare_ns.load(Ordering::Relaxed);
+        let new = took.as_nanos().min(u64::MAX as u128) as u64;
+        // The first sample replaces the zero start; later ones weigh 1/8.
+        let avg = if old == 0 { new } else { old - old / 8 + new / 8 };
+        self.prepare_ns.store(avg, Ordering::Relaxed);
+    }
+}
+
 /// Submits jobs to the pool. Cheap to clone.
 #[derive(Clone)]
 pub struct InferenceHandle {
     tx: Sender<Message>,
-    /// Requests announced with a [`Ticket`] and not yet submitted.
-    preparing: Arc<AtomicUsize>,
+    shared: Arc<Shared>,
     /// Run time per bucket, for refusing jobs that cannot meet their deadline.
     cost: Arc<CostModel>,
     lanes: usize,
@@ -148,12 +204,14 @@ pub struct InferenceHandle {
 /// Dropping the ticket without submitting withdraws the announcement.
 pub struct Ticket<'a> {
     handle: &'a InferenceHandle,
+    announced: Instant,
 }
 
 impl Ticket<'_> {
     /// Submits the announced request; see [`InferenceHandle::submit`].
     pub fn submit(self, prepared: Prepared, deadline: Option<Instant>) -> Result<Pending, RunError> {
         let handle = self.handle;
+        handle.shared.prepared_in(self.announced.elapsed());
         // Withdraw first: a worker must never wait for a job already queued.
         drop(self);
         handle.submit(prepared, deadline)
@@ -162,7 +220,7 @@ impl Ticket<'_> {
 
 impl Drop for Ticket<'_> {
     fn drop(&mut self) {
-        self.handle.preparing.fetch_sub(1, Ordering::Release);
+        self.handle.shared.preparing.fetch_sub(1, Ordering::Release);
     }
 }
 
@@ -171,6 +229,7 @@ impl Drop for Ticket<'_> {
 pub struct WorkerPool {
     handle: InferenceHandle,
     threads: Vec<JoinHandle<()>>,
+    config: WorkerConfig,
 }
 
 impl WorkerPool {
@@ -191,11 +250,9 @@ impl WorkerPool {
         let workers = config.workers.max(1);
         let config = WorkerConfig { max_batch: config.max_batch.max(1), ..config };
         let sizes = buckets(config.max_batch);
-        let (tx, rx) = crossbeam_channel::bounded::<Message>(config.queue_capacity.max(1));
-        let preparing = Arc::new(AtomicUsize::new(0));
         let cost = Arc::new(CostModel::new(&sizes));
-        let mut threads = Vec::with_capacity(workers);
-        for i in 0..workers {
+        let mut pipelines = Vec::with_capacity(workers);
+        for _ in 0..workers {
             let mut pipeline = Pipeline::load(package.clone(), runtime)?;
             let warm = pipeline.warm_up(&sizes).map_err(|e| {
                 LoadError::Package(PackageError::Graph { path: package.dir().to_owned(), message: format!("warm-up failed: {e}") })
@@ -203,10 +260,61 @@ impl WorkerPool {
             for (n, took) in warm {
                 cost.observe(n, took);
             }
+            pipelines.push(pipeline);
+        }
+        Self::spawn(pipelines, config, cost, observer)
+    }
+
+    /// Measures the candidate configurations of `plan` ([`crate::schedule`]),
+    /// then runs the chosen one: its workers and threads, buckets up to
+    /// `plan.max_batch`, the cost model seeded with its table. `config` gives
+    /// the queue, the waits, the spin and the batching policy (measured, or
+    /// greedy for an explicit `--max-batch`); its `workers` and `max_batch`
+    /// are replaced by the schedule's.
+    pub fn start_scheduled(
+        package: Arc<ModelPackage>,
+        runtime: &Runtime,
+        config: WorkerConfig,
+        observer: Arc<dyn WorkerObserver>,
+        plan: &SchedulePlan,
+    ) -> Result<(Self, Schedule), LoadError> {
+        let (schedule, pipelines) = schedule::measure(&package, runtime, plan)?;
+        let chosen = schedule.chosen();
+        let sizes = buckets(plan.max_batch);
+        let cost = Arc::new(CostModel::new(&sizes));
+        for b in &chosen.buckets {
+            cost.observe(b.batch, b.run);
+        }
+        let config = WorkerConfig { workers: chosen.candidate.workers, max_batch: plan.max_batch.max(1), ..config };
+        Ok((Self::spawn(pipelines, config, cost, observer)?, schedule))
+    }
+
+    /// Starts one owner thread per warm pipeline.
+    fn spawn(
+        pipelines: Vec<Pipeline>,
+        config: WorkerConfig,
+        cost: Arc<CostModel>,
+        observer: Arc<dyn WorkerObserver>,
+    ) -> Result<Self, LoadError> {
+        let workers = pipelines.len().max(1);
+        let config = WorkerConfig { workers, max_batch: config.max_batch.max(1), ..config };
+        let sizes = buckets(config.max_batch);
+        let (tx, rx) = crossbeam_channel::bounded::<Message>(config.queue_capacity.max(1));
+        let (wake_tx, wake_rx) = crossbeam_channel::bounded::<()>(workers);
+        let shared = Arc::new(Shared {
+            preparing: AtomicUsize::new(0),
+            idle: AtomicUsize::new(0),
+            prepare_ns: AtomicU64::new(0),
+            wake_tx,
+            wake_rx,
+            spin: config.spin,
+        });
+        let mut threads = Vec::with_capacity(workers);
+        for (i, pipeline) in pipelines.into_iter().enumerate() {
             let worker = Worker {
                 index: i,
                 rx: rx.clone(),
-                preparing: preparing.clone(),
+                shared: shared.clone(),
                 config,
                 buckets: sizes.clone(),
                 cost: cost.clone(),
@@ -218,8 +326,13 @@ impl WorkerPool {
                 .map_err(|e| LoadError::Runtime(RuntimeError::Environment(format!("cannot spawn worker: {e}"))))?;
             threads.push(thread);
         }
-        let handle = InferenceHandle { tx, preparing, cost, lanes: workers, max_batch: config.max_batch };
-        Ok(Self { handle, threads })
+        let handle = InferenceHandle { tx, shared, cost, lanes: workers, max_batch: config.max_batch };
+        Ok(Self { handle, threads, config })
+    }
+
+    /// The configuration the pool runs (after [`start_scheduled`](Self::start_scheduled), the schedule's).
+    pub fn config(&self) -> WorkerConfig {
+        self.config
     }
 
     /// A handle to submit jobs.
@@ -230,7 +343,7 @@ impl WorkerPool {
     /// Lets the workers finish what is queued, then stops them and waits.
     /// Jobs submitted afterwards fail with [`RunError::WorkerGone`].
     pub fn shutdown(self) {
-        let Self { handle, threads } = self;
+        let Self { handle, threads, .. } = self;
         for _ in &threads {
             let _ = handle.tx.send(Message::Stop);
         }
@@ -241,6 +354,17 @@ impl WorkerPool {
 }
 
 impl InferenceHandle {
+    /// Each bucket's expected run time now (the cost model's moving average).
+    pub fn cost_estimates(&self) -> Vec<(usize, Duration)> {
+        self.cost.estimates()
+    }
+
+    /// The largest batch the measured policy runs on a full queue without
+    /// deadlines, given the cost model now.
+    pub fn batches_up_to(&self) -> usize {
+        batching::batches_up_to(&self.cost.estimates())
+    }
+
     /// Jobs currently waiting.
     pub fn queue_depth(&self) -> usize {
         self.tx.len()
@@ -249,8 +373,13 @@ impl InferenceHandle {
     /// Announces a request that is about to be prepared, so that a worker
     /// gathering a batch waits for it. Submit it with [`Ticket::submit`].
     pub fn announce(&self) -> Ticket<'_> {
-        self.preparing.fetch_add(1, Ordering::AcqRel);
-        Ticket { handle: self }
+        let shared = &self.shared;
+        shared.preparing.fetch_add(1, Ordering::AcqRel);
+        if shared.idle.load(Ordering::Acquire) > 0 && shared.spin_pays() {
+            // Full: enough tokens are already on their way.
+            let _ = shared.wake_tx.try_send(());
+        }
+        Ticket { handle: self, announced: Instant::now() }
     }
 
     /// Queues `prepared` and waits for its chunk. Fails fast with
@@ -292,7 +421,7 @@ const WAIT_POLL: Duration = Duration::from_micros(200);
 struct Worker {
     index: usize,
     rx: Receiver<Message>,
-    preparing: Arc<AtomicUsize>,
+    shared: Arc<Shared>,
     config: WorkerConfig,
     buckets: Vec<usize>,
     cost: Arc<CostModel>,
@@ -313,9 +442,9 @@ impl Worker {
                 if stopping {
                     break;
                 }
-                match self.rx.recv() {
-                    Ok(Message::Job(job)) => ready.push_back(job),
-                    Ok(Message::Stop) | Err(_) => break,
+                match self.next_message() {
+                    Some(Message::Job(job)) => ready.push_back(job),
+                    Some(Message::Stop) | None => break,
                 }
             }
             stopping = stopping || self.take_waiting(&mut ready) || self.wait_for_company(&mut ready);
@@ -323,9 +452,79 @@ impl Worker {
             if ready.is_empty() {
                 continue;
             }
-            let n = bucket_for(&self.buckets, ready.len().min(max_batch));
+            let n = self.batch_size(&ready);
             let jobs: Vec<Job> = ready.drain(..n).collect();
             self.run_batch(&mut pipeline, jobs, chunk_len);
+        }
+    }
+
+    /// Waits for the next message while idle (`None`: the queue closed).
+    /// Sleeps on the queue, but wakes when a request is announced and then
+    /// spins for it (see [`WorkerConfig::spin`]): the wake-up then overlaps
+    /// the request's preprocessing instead of following its submission.
+    fn next_message(&self) -> Option<Message> {
+        let shared = &self.shared;
+        loop {
+            if let Ok(m) = self.rx.try_recv() {
+                return Some(m);
+            }
+            if shared.preparing() > 0
+                && shared.spin_pays()
+                && let Some(m) = self.spin_for_job()
+            {
+                return Some(m);
+            }
+            shared.idle.fetch_add(1, Ordering::AcqRel);
+            // An announcement between the look above and the count went unseen.
+            let announced = shared.preparing() > 0 && shared.spin_pays();
+            let got = if announced {
+                None
+            } else {
+                crossbeam_channel::select! {
+                    recv(self.rx) -> m => Some(m.ok()),
+                    recv(shared.wake_rx) -> _ => None,
+                }
+            };
+            shared.idle.fetch_sub(1, Ordering::AcqRel);
+            match got {
+                Some(m) => return m,
+                // Woken by an announcement: spin for its job above.
+                None => {
+                    if let Some(m) = self.spin_for_job() {
+                        return Some(m);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Polls the queue, yielding the core between looks, while a request is
+    /// announced and for at most the spin budget. The announced request
+    /// withdraws just before it is queued, so polling goes on for a moment
+    /// after the count drops to zero.
+    fn spin_for_job(&self) -> Option<Message> {
+        const GRACE: Duration = Duration::from_micros(20);
+        let start = Instant::now();
+        let end = start + self.shared.spin;
+        let mut withdrawn: Option<Instant> = None;
+        loop {
+            if let Ok(m) = self.rx.try_recv() {
+                return Some(m);
+            }
+            let now = Instant::now();
+            if self.shared.preparing() == 0 {
+                let since = *withdrawn.get_or_insert(now);
+                if now - since > GRACE {
+                    return None;
+                }
+            } else {
+                withdrawn = None;
+            }
+            if now >= end {
+                return None;
+            }
+            std::hint::spin_loop();
+            std::thread::yield_now();
         }
     }
 
@@ -334,7 +533,18 @@ impl Worker {
     /// worker cannot run now stuck in its own queue while another worker idles.
     /// Returns true when a stop message was taken.
     fn take_waiting(&self, ready: &mut VecDeque<Job>) -> bool {
-        let fill = bucket_for(&self.buckets, (ready.len() + self.rx.len()).min(self.config.max_batch)).max(ready.len());
+        let visible = (ready.len() + self.rx.len()).min(self.config.max_batch);
+        let fill = match self.config.policy {
+            BatchPolicy::Greedy => bucket_for(&self.buckets, visible),
+            // Only what the batch would take: the queued jobs' deadlines are
+            // not known before they are taken, so they count as none.
+            BatchPolicy::Measured => {
+                let mut deadlines: Vec<Option<Instant>> = ready.iter().map(|j| j.deadline).collect();
+                deadlines.resize(visible.max(ready.len()), None);
+                batch_to_run(&self.cost.estimates(), &deadlines, Instant::now())
+            }
+        }
+        .max(ready.len());
         while ready.len() < fill {
             match self.rx.try_recv() {
                 Ok(Message::Job(job)) => ready.push_back(job),
@@ -352,7 +562,7 @@ impl Worker {
         let Some(oldest) = ready.front().map(|j| j.submitted) else { return false };
         let mut end = oldest + self.config.max_wait;
         loop {
-            if ready.len() >= self.config.max_batch || self.preparing.load(Ordering::Acquire) == 0 {
+            if ready.len() >= self.config.max_batch || self.shared.preparing() == 0 || !self.company_pays(ready) {
                 return false;
             }
             if let Some(deadline) = ready.iter().filter_map(|j| j.deadline).min() {
@@ -376,6 +586,36 @@ impl Worker {
         }
     }
 
+    /// How many of `ready` (not empty) to run now: the largest bucket that
+    /// fits (greedy), or the batch the cost model says pays (measured).
+    fn batch_size(&self, ready: &VecDeque<Job>) -> usize {
+        let fits = ready.len().min(self.config.max_batch);
+        match self.config.policy {
+            BatchPolicy::Greedy => bucket_for(&self.buckets, fits),
+            BatchPolicy::Measured => {
+                let deadlines: Vec<Option<Instant>> = ready.iter().take(fits).map(|j| j.deadline).collect();
+                batch_to_run(&self.cost.estimates(), &deadlines, Instant::now()).clamp(1, fits)
+            }
+        }
+    }
+
+    /// Whether waiting for one more job could pay: always when greedy; when
+    /// measured, only if with one more the cost model would run a larger batch
+    /// than it would run now.
+    fn company_pays(&self, ready: &VecDeque<Job>) -> bool {
+        match self.config.policy {
+            BatchPolicy::Greedy => true,
+            BatchPolicy::Measured => {
+                let mut deadlines: Vec<Option<Instant>> = ready.iter().map(|j| j.deadline).collect();
+                let costs = self.cost.estimates();
+                let now = Instant::now();
+                let alone = batch_to_run(&costs, &deadlines, now);
+                deadlines.push(None);
+                batch_to_run(&costs, &deadlines, now) > alone
+            }
+        }
+    }
+
     /// Skips abandoned jobs and answers those that would finish after their
     /// deadline even at the bucket's fastest run, before any compute is spent
     /// on them. (On the average instead, one slow run could doom every later
@@ -391,7 +631,8 @@ impl Worker {
             }
             !gone
         });
-        let run = self.cost.fastest(bucket_for(&self.buckets, ready.len().min(self.config.max_batch)));
+        let Some(size) = (!ready.is_empty()).then(|| self.batch_size(ready)) else { return };
+        let run = self.cost.fastest(size);
         // One pass in place (order kept, no allocation): each job leaves the
         // front and either goes to the back or is answered.
         for _ in 0..ready.len() {

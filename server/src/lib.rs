@@ -27,7 +27,9 @@ use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
-use tacsushi_model::{LoadError, ModelPackage, PackageError, Runtime, RuntimeConfig, RuntimeError, WorkerConfig, WorkerPool};
+use tacsushi_model::{
+    BatchPolicy, LoadError, ModelPackage, PackageError, Runtime, RuntimeConfig, RuntimeError, SchedulePlan, WorkerConfig, WorkerPool,
+};
 use tacsushi_proto::v1::policy_server::PolicyServer;
 use tokio::net::TcpListener;
 use tokio::sync::{oneshot, watch};
@@ -81,6 +83,12 @@ pub struct ServerOptions {
     /// Move every session once it has been open this long (`Reconnect`), so
     /// that a balancer can give new replicas load; `None`: never.
     pub max_session_age: Option<Duration>,
+    /// `Some`: choose workers, intra-op threads and batching from costs
+    /// measured at warm-up ([`tacsushi_model::schedule`]); `workers.workers`,
+    /// `workers.max_batch` and `workers.policy` are then the schedule's.
+    /// `None` (the default for embedders and tests): run `workers` as given,
+    /// on the runtime's shared pool.
+    pub schedule: Option<SchedulePlan>,
 }
 
 impl ServerOptions {
@@ -100,6 +108,7 @@ impl ServerOptions {
             heartbeat: DEFAULT_HEARTBEAT,
             unready_delay: Duration::ZERO,
             max_session_age: None,
+            schedule: None,
         }
     }
 }
@@ -237,7 +246,8 @@ async fn serve_prepared(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<(), ServerError> {
     let Prepared { runtime, package, metrics_listener } = prepared;
-    let metrics = Arc::new(metrics::Metrics::new(options.workers.max_batch));
+    let max_batch = options.schedule.as_ref().map_or(options.workers.max_batch, |p| p.max_batch);
+    let metrics = Arc::new(metrics::Metrics::new(max_batch));
     let addr = listener.local_addr().map_err(|error| ServerError::Bind { addr: "listener".into(), error })?;
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_service_status("", ServingStatus::NotServing).await;
@@ -290,6 +300,7 @@ async fn serve_prepared(
         let core_slot = core_slot.clone();
         let package = package.clone();
         let workers = options.workers;
+        let plan = options.schedule.clone();
         let metrics = metrics.clone();
         let observer: Arc<dyn tacsushi_model::WorkerObserver> = metrics.clone();
         async move {
@@ -298,17 +309,21 @@ async fn serve_prepared(
             }
             let provider = runtime.device().to_string();
             let started = std::time::Instant::now();
-            let pool = tokio::task::spawn_blocking(move || {
-                WorkerPool::start_observed(package.clone(), &runtime, workers, observer).map(|p| (p, package))
+            let pool = tokio::task::spawn_blocking(move || match &plan {
+                Some(plan) => {
+                    WorkerPool::start_scheduled(package.clone(), &runtime, workers, observer, plan).map(|(p, s)| (p, Some(s), package))
+                }
+                None => WorkerPool::start_observed(package.clone(), &runtime, workers, observer).map(|p| (p, None, package)),
             })
             .await;
             match pool {
-                Ok(Ok((pool, package))) => {
+                Ok(Ok((pool, schedule, package))) => {
                     let spec = spec::model_spec(&package, &provider);
                     metrics.model(&spec);
+                    let running = log_schedule(&pool, schedule.as_ref(), &metrics);
                     tracing::info!(
                         model = %spec.model_id, hash = %&spec.model_hash[..12], provider = %provider,
-                        workers = workers.workers, max_batch = workers.max_batch,
+                        workers = running.workers, max_batch = running.max_batch, batching = running.policy.as_str(),
                         warmup_ms = started.elapsed().as_millis() as u64, "model warm; serving"
                     );
                     let core = Arc::new(core::Core { package, spec, inference: pool.handle() });
@@ -425,6 +440,51 @@ async fn serve_prepared(
     }
     tracing::info!("stopped");
     Ok(())
+}
+
+/// Logs the running schedule and, when one was measured, the measured table
+/// (one line per candidate, `*` on the one running); records both in the
+/// metrics. Returns the running configuration.
+fn log_schedule(pool: &WorkerPool, schedule: Option<&tacsushi_model::Schedule>, metrics: &metrics::Metrics) -> WorkerConfig {
+    let running = pool.config();
+    let costs = pool.handle().cost_estimates();
+    let table: Vec<String> = costs.iter().map(|(b, d)| format!("B{b}={:.3}ms", d.as_secs_f64() * 1e3)).collect();
+    match schedule {
+        Some(s) => {
+            let chosen = s.chosen();
+            metrics.schedule_measured(s);
+            metrics.schedule_running(
+                running.workers,
+                Some(chosen.candidate.intra_threads),
+                running.policy,
+                running.max_batch,
+                chosen.batches_up_to(),
+            );
+            tracing::info!(
+                workers = running.workers,
+                intra_threads = chosen.candidate.intra_threads,
+                batching = running.policy.as_str(),
+                batches_up_to = chosen.batches_up_to(),
+                cores = s.cores,
+                latency_target_ms = s.latency_target.as_millis() as u64,
+                measured_ms = s.took.as_millis() as u64,
+                "schedule measured (--workers/--intra-threads/--max-batch override it):\n{}",
+                s.table().trim_end()
+            );
+        }
+        None => {
+            let up_to = if running.policy == BatchPolicy::Greedy { running.max_batch } else { pool.handle().batches_up_to() };
+            metrics.schedule_running(running.workers, None, running.policy, running.max_batch, up_to);
+            tracing::info!(
+                workers = running.workers,
+                batching = running.policy.as_str(),
+                max_batch = running.max_batch,
+                "schedule as configured; warm-up cost per batch: {}",
+                table.join(", ")
+            );
+        }
+    }
+    running
 }
 
 /// Transport limit on one message: a backstop against memory abuse, not the

@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use anyhow::Context as _;
 use clap::Parser;
-use tacsushi_model::{Device, RuntimeConfig, WorkerConfig};
+use tacsushi_model::{BatchPolicy, Device, RuntimeConfig, SchedulePlan, WorkerConfig};
 use tacsushi_server::ServerOptions;
 use tacsushi_server::connections::{self, ConnectionLimits};
 use tacsushi_server::security::{self, BearerToken, SecurityError, SecurityOptions, TlsOptions};
@@ -75,17 +75,35 @@ struct Args {
     #[arg(long, env = "TACSUSHI_DEVICE", default_value = "cpu")]
     device: Device,
 
-    /// Threads of the intra-op pool shared by all sessions (0 = one per core).
-    #[arg(long, env = "TACSUSHI_INTRA_THREADS", default_value_t = 0)]
-    intra_threads: usize,
+    /// Threads of the intra-op pool shared by all sessions (0 = one per
+    /// core). Default: measured at warm-up with --workers (see --schedule-budget);
+    /// giving either fixes both (the other at its old default: 1 worker, 0 threads).
+    #[arg(long, env = "TACSUSHI_INTRA_THREADS")]
+    intra_threads: Option<usize>,
 
     /// Inference owner threads, each with its own copy of the four sessions.
-    #[arg(long, env = "TACSUSHI_WORKERS", default_value_t = 1, value_parser = at_least_one)]
-    workers: usize,
+    /// Default: measured at warm-up (1 x cores, cores x 1, 2 x cores/2 are
+    /// compared, and the most throughput at --latency-target wins).
+    #[arg(long, env = "TACSUSHI_WORKERS", value_parser = at_least_one)]
+    workers: Option<usize>,
 
-    /// Largest batch a worker takes from the queue at once.
-    #[arg(long, env = "TACSUSHI_MAX_BATCH", default_value_t = 8, value_parser = at_least_one)]
-    max_batch: usize,
+    /// Largest batch a worker takes from the queue at once; given, workers
+    /// batch whatever waits up to it (greedy). Default: batches up to 8, and
+    /// only those the measured cost per batch says finish the waiting
+    /// requests sooner than one after another.
+    #[arg(long, env = "TACSUSHI_MAX_BATCH", value_parser = at_least_one)]
+    max_batch: Option<usize>,
+
+    /// Time the warm-up spends timing the candidate schedules (each batch
+    /// size runs at least 3 times, so a slow model takes longer). Only without
+    /// --workers and --intra-threads.
+    #[arg(long, env = "TACSUSHI_SCHEDULE_BUDGET", default_value = "1s", value_parser = humantime::parse_duration)]
+    schedule_budget: Duration,
+
+    /// A batch that runs longer than this does not count towards a
+    /// schedule's throughput when choosing one at warm-up.
+    #[arg(long, env = "TACSUSHI_LATENCY_TARGET", default_value = "50ms", value_parser = positive_duration)]
+    latency_target: Duration,
 
     /// Requests allowed to wait; beyond this the server answers RESOURCE_EXHAUSTED.
     #[arg(long, env = "TACSUSHI_QUEUE", default_value_t = 64, value_parser = at_least_one)]
@@ -96,6 +114,13 @@ struct Args {
     /// being prepared, and never past a request's deadline.
     #[arg(long, env = "TACSUSHI_MAX_WAIT", default_value = "2ms", value_parser = humantime::parse_duration)]
     max_wait: Duration,
+
+    /// An idle inference worker woken by an arriving request spins (yielding)
+    /// at most this long for it while it is preprocessed, instead of sleeping
+    /// until it is queued; only when preprocessing usually takes less. `0s`
+    /// never spins.
+    #[arg(long, env = "TACSUSHI_SPIN", default_value = "200us", value_parser = humantime::parse_duration)]
+    spin: Duration,
 
     /// Prometheus metrics endpoint (`GET /metrics`), or `off`.
     #[arg(long, env = "TACSUSHI_METRICS_LISTEN", default_value = "127.0.0.1:9464", value_parser = parse_metrics_listen)]
@@ -145,6 +170,9 @@ struct Args {
     #[arg(long, env = "TACSUSHI_LOG_FORMAT", value_enum, default_value = "text")]
     log_format: LogFormat,
 }
+
+/// Largest batch bucket when `--max-batch` is not given.
+const AUTO_MAX_BATCH: usize = 8;
 
 /// A count that must be at least 1 (`--max-batch 0` would run no batch at all).
 fn at_least_one(value: &str) -> Result<usize, String> {
@@ -215,10 +243,33 @@ fn run(args: Args) -> anyhow::Result<()> {
         .build()
         .context("cannot start the async runtime")?;
     let result = runtime.block_on(async {
+        let measure = args.workers.is_none() && args.intra_threads.is_none();
+        let max_batch = args.max_batch.unwrap_or(AUTO_MAX_BATCH);
+        let policy = if args.max_batch.is_some() { BatchPolicy::Greedy } else { BatchPolicy::Measured };
+        let schedule = measure.then(|| {
+            let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+            SchedulePlan {
+                candidates: tacsushi_model::schedule::candidates(cores),
+                cores,
+                max_batch,
+                budget: args.schedule_budget,
+                latency_target: args.latency_target,
+            }
+        });
+        // A measured schedule gives each worker's sessions their own pools;
+        // the shared one then only needs the calling thread.
+        let intra_threads = if measure { 1 } else { args.intra_threads.unwrap_or(0) };
         let options = ServerOptions::new(
             args.model_dir,
-            RuntimeConfig { library: args.ort_lib, device: args.device, intra_threads: args.intra_threads },
-            WorkerConfig { workers: args.workers, max_batch: args.max_batch, queue_capacity: args.queue, max_wait: args.max_wait },
+            RuntimeConfig { library: args.ort_lib, device: args.device, intra_threads },
+            WorkerConfig {
+                workers: args.workers.unwrap_or(1),
+                max_batch,
+                queue_capacity: args.queue,
+                max_wait: args.max_wait,
+                spin: args.spin,
+                policy,
+            },
         );
         let options = ServerOptions {
             metrics_listen: args.metrics_listen.0,
@@ -226,6 +277,7 @@ fn run(args: Args) -> anyhow::Result<()> {
             unready_delay: args.unready_delay,
             heartbeat: args.heartbeat,
             max_session_age: args.max_session_age.0,
+            schedule,
             ..options
         };
         let connections = ConnectionLimits { max_connections: args.max_connections, handshake_timeout: args.handshake_timeout };

@@ -16,6 +16,10 @@
 //! | `tacsushi_batch_size` | histogram | jobs per batch run |
 //! | `tacsushi_stage_seconds` | histogram | `stage`: per request `queue`, `preprocess`, `total`, `outside` (`StageDurations.outside_us`) and two of its parts, `decode` (headers to decoded request) and `reply` (batch finished to reply built); per batch `backbone`, `tactile_encoder`, `fusion`, `head`, `batch`, `batch_other` (the batch beyond its four graphs) |
 //! | `tacsushi_model_info` | gauge (1) | `model_id`, `model_hash`, `provider`, `contract` |
+//! | `tacsushi_schedule_info` | gauge (1) | the running schedule: `workers`, `intra_threads` (`shared` for the process's pool), `batching` (`greedy`, `measured`), `max_batch`, `batches_up_to` (the largest batch the measured policy runs; `max_batch` when greedy) |
+//! | `tacsushi_schedule_batch_seconds` | gauge | `workers`, `intra_threads`, `batch`: each candidate's measured time of one batch at warm-up (`--workers`/`--intra-threads` unset) |
+//! | `tacsushi_schedule_cpu_per_item_seconds` | gauge | same labels: CPU time per item while measuring |
+//! | `tacsushi_schedule_capacity_rps` | gauge | `workers`, `intra_threads`: each candidate's estimated capacity at the latency target |
 //!
 //! Each server owns its registry (no global state), so several servers in one
 //! process, tests included, count separately.
@@ -31,7 +35,7 @@ use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
-use tacsushi_model::{BatchReport, DropReason, WorkerObserver};
+use tacsushi_model::{BatchPolicy, BatchReport, DropReason, Schedule, WorkerObserver};
 use tacsushi_proto::v1::{Chunk, ModelSpec};
 use tokio::net::TcpListener;
 use tokio::sync::watch;
@@ -70,6 +74,30 @@ struct InfoLabels {
     contract: String,
 }
 
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct ScheduleLabels {
+    workers: String,
+    intra_threads: String,
+    batching: &'static str,
+    max_batch: String,
+    batches_up_to: String,
+}
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct CandidateLabels {
+    workers: String,
+    intra_threads: String,
+}
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct BucketLabels {
+    workers: String,
+    intra_threads: String,
+    batch: String,
+}
+
+type FloatGauge<L> = Family<L, Gauge<f64, std::sync::atomic::AtomicU64>>;
+
 type HistogramFamily<L> = Family<L, Histogram, fn() -> Histogram>;
 
 /// The server's metrics. Cheap to update from any thread.
@@ -90,6 +118,10 @@ pub struct Metrics {
     /// is no label lookup on the request path.
     stages: [Histogram; Stage::ALL.len()],
     info: Family<InfoLabels, Gauge>,
+    schedule: Family<ScheduleLabels, Gauge>,
+    schedule_batch: FloatGauge<BucketLabels>,
+    schedule_cpu: FloatGauge<BucketLabels>,
+    schedule_capacity: FloatGauge<CandidateLabels>,
 }
 
 /// The `stage` label values of `tacsushi_stage_seconds`.
@@ -194,6 +226,28 @@ impl Metrics {
         let stages = Stage::ALL.map(|s| family.get_or_create(&StageLabels { stage: s.label() }).clone());
         let info = Family::<InfoLabels, Gauge>::default();
         registry.register("model_info", "The model being served (value 1)", info.clone());
+        let schedule = Family::<ScheduleLabels, Gauge>::default();
+        registry.register("schedule_info", "The running schedule: workers, intra-op threads, batching (value 1)", schedule.clone());
+        let schedule_batch = FloatGauge::<BucketLabels>::default();
+        registry.register_with_unit(
+            "schedule_batch",
+            "Measured time of one batch per candidate configuration and bucket, at warm-up",
+            prometheus_client::registry::Unit::Seconds,
+            schedule_batch.clone(),
+        );
+        let schedule_cpu = FloatGauge::<BucketLabels>::default();
+        registry.register_with_unit(
+            "schedule_cpu_per_item",
+            "Measured CPU time per item per candidate configuration and bucket, at warm-up",
+            prometheus_client::registry::Unit::Seconds,
+            schedule_cpu.clone(),
+        );
+        let schedule_capacity = FloatGauge::<CandidateLabels>::default();
+        registry.register(
+            "schedule_capacity_rps",
+            "Estimated requests per second per candidate configuration at the latency target",
+            schedule_capacity.clone(),
+        );
         Self {
             registry,
             requests,
@@ -209,6 +263,41 @@ impl Metrics {
             batch_size,
             stages,
             info,
+            schedule,
+            schedule_batch,
+            schedule_cpu,
+            schedule_capacity,
+        }
+    }
+
+    /// Records the running configuration: `workers` owner threads with
+    /// `intra_threads` each (`None`: the process's shared pool), batching.
+    pub fn schedule_running(&self, workers: usize, intra_threads: Option<usize>, policy: BatchPolicy, max_batch: usize, up_to: usize) {
+        let labels = ScheduleLabels {
+            workers: workers.to_string(),
+            intra_threads: intra_threads.map_or_else(|| "shared".to_owned(), |n| n.to_string()),
+            batching: policy.as_str(),
+            max_batch: max_batch.to_string(),
+            batches_up_to: up_to.to_string(),
+        };
+        self.schedule.get_or_create(&labels).set(1);
+    }
+
+    /// Records what the warm-up measured for every candidate.
+    pub fn schedule_measured(&self, schedule: &Schedule) {
+        for m in &schedule.measured {
+            let (workers, intra_threads) = (m.candidate.workers.to_string(), m.candidate.intra_threads.to_string());
+            let capacity = m.capacity_rps(schedule.cores, schedule.latency_target);
+            self.schedule_capacity
+                .get_or_create(&CandidateLabels { workers: workers.clone(), intra_threads: intra_threads.clone() })
+                .set(capacity);
+            for b in &m.buckets {
+                let labels = BucketLabels { workers: workers.clone(), intra_threads: intra_threads.clone(), batch: b.batch.to_string() };
+                self.schedule_batch.get_or_create(&labels).set(b.run.as_secs_f64());
+                if let Some(cpu) = b.cpu_per_item {
+                    self.schedule_cpu.get_or_create(&labels).set(cpu.as_secs_f64());
+                }
+            }
         }
     }
 

@@ -47,7 +47,14 @@ const BATCH: usize = 8;
 /// The overhead target for `tiny`, in milliseconds.
 const TARGET_MS: f64 = 0.3;
 /// Worker configuration of the server (and of the in-process pool reference).
-const WORKERS: WorkerConfig = WorkerConfig { workers: 1, max_batch: 1, queue_capacity: 64, max_wait: std::time::Duration::ZERO };
+const WORKERS: WorkerConfig = WorkerConfig {
+    workers: 1,
+    max_batch: 1,
+    queue_capacity: 64,
+    max_wait: std::time::Duration::ZERO,
+    spin: tacsushi_model::worker::DEFAULT_SPIN,
+    policy: tacsushi_model::BatchPolicy::Greedy,
+};
 
 /// One kind of measurement taken each round.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -58,6 +65,9 @@ enum Kind {
     InProc8,
     /// `PolicyConnection::predict` round trip.
     Rpc,
+    /// The same round trip to a second server whose worker never spins for an
+    /// announced request (`WorkerConfig::spin` zero): the before of the spin.
+    RpcNoSpin,
     /// Preprocess here, then `InferenceHandle::infer` on an in-process worker
     /// pool configured like the server's (crossbeam queue, owner thread, oneshot).
     Pool,
@@ -95,9 +105,10 @@ enum Kind {
     EchoHandoff,
 }
 
-const KINDS: [Kind; 16] = [
+const KINDS: [Kind; 17] = [
     Kind::InProc1,
     Kind::Rpc,
+    Kind::RpcNoSpin,
     Kind::InProc8,
     Kind::Pool,
     Kind::GetSpec,
@@ -228,6 +239,11 @@ struct Results {
     b1: StageSamples,
     b8: StageSamples,
     rpc: Samples,
+    rpc_no_spin: Samples,
+    /// `outside_us` of the no-spin server's replies.
+    no_spin_outside: Samples,
+    /// `queue_us` of the no-spin server's replies.
+    no_spin_queue: Samples,
     server: ServerTimings,
     /// Per round: round trip − in-process batch-1 total (same observation, same round).
     paired_overhead: Samples,
@@ -285,6 +301,9 @@ struct Model {
     payload_bytes: usize,
     server: Option<RunningServer>,
     conn: PolicyConnection,
+    /// The same server with `spin` zero, and a connection to it.
+    no_spin: Option<RunningServer>,
+    no_spin_conn: PolicyConnection,
     raw: RawClient,
     pool: Option<WorkerPool>,
     handle: InferenceHandle,
@@ -403,7 +422,7 @@ fn main() {
 
     // Close the client connections first, so the servers' graceful stop does
     // not wait out its drain deadline on them.
-    let servers: Vec<RunningServer> = models.iter_mut().filter_map(|m| m.server.take()).collect();
+    let servers: Vec<RunningServer> = models.iter_mut().flat_map(|m| [m.server.take(), m.no_spin.take()]).flatten().collect();
     for mut m in models {
         if let Some(pool) = m.pool.take() {
             pool.shutdown();
@@ -464,6 +483,7 @@ impl Kind {
             Kind::InProc1 => "inproc1",
             Kind::InProc8 => "inproc8",
             Kind::Rpc => "rpc",
+            Kind::RpcNoSpin => "rpc-no-spin",
             Kind::Pool => "pool",
             Kind::GetSpec => "getspec",
             Kind::Refused => "refused",
@@ -513,6 +533,15 @@ fn setup(name: &str, iters: usize, runtime: &Runtime, config: &tacsushi_model::R
         assert_eq!(served.model_hash, package.hash(), "the server runs another package than the bench loaded");
         (server, conn)
     });
+    let (no_spin, no_spin_conn) = rt.block_on(async {
+        let workers = WorkerConfig { spin: Duration::ZERO, ..WORKERS };
+        let server = support::start_server(ServerOptions::new(support::package_dir(name), config.clone(), workers)).await;
+        support::wait_serving(&server).await;
+        let conn =
+            PolicyConnection::connect(&support::url(&server), ConnectOptions::default()).await.unwrap_or_else(|e| panic!("connect: {e}"));
+        conn.spec().await.unwrap_or_else(|e| panic!("GetSpec: {e}"));
+        (server, conn)
+    });
     let raw = conn.raw();
     let local_rt = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("tokio runtime");
     let local_conn = local_rt.block_on(async {
@@ -558,6 +587,8 @@ fn setup(name: &str, iters: usize, runtime: &Runtime, config: &tacsushi_model::R
         payload_bytes,
         server: Some(server),
         conn,
+        no_spin: Some(no_spin),
+        no_spin_conn,
         raw,
         pool: Some(pool),
         handle,
@@ -654,6 +685,20 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
                     let inproc = *r.b1.total.0.last().expect("b1");
                     r.paired_overhead.push_us(rtt.as_secs_f64() * 1e6 - inproc);
                 }
+            }
+            rtt
+        }
+        Kind::RpcNoSpin => {
+            let obs = m.observations[i].clone();
+            let conn = &m.no_spin_conn;
+            let t0 = Instant::now();
+            let chunk = rt.block_on(conn.predict(obs, None)).unwrap_or_else(|e| panic!("Predict: {e}"));
+            let rtt = t0.elapsed();
+            if record {
+                let t = chunk.timings.expect("Chunk.timings");
+                m.res.rpc_no_spin.push(rtt);
+                m.res.no_spin_outside.push_us(t.outside_us as f64);
+                m.res.no_spin_queue.push_us(t.queue_us as f64);
             }
             rtt
         }
@@ -801,7 +846,7 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
 }
 
 /// Kinds run in the CPU accounting phase.
-const CPU_KINDS: [Kind; 11] = [
+const CPU_KINDS: [Kind; 12] = [
     Kind::InProc1,
     Kind::Pool,
     Kind::GetSpec,
@@ -811,6 +856,7 @@ const CPU_KINDS: [Kind; 11] = [
     Kind::EchoBigFrames,
     Kind::EchoHandoff,
     Kind::Rpc,
+    Kind::RpcNoSpin,
     Kind::RpcCurrentThread,
     Kind::WakeThread,
 ];
@@ -1079,6 +1125,17 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
     }
 
     println!();
+    println!("2b. The worker's spin for an announced request (WorkerConfig::spin), same rounds, side by side");
+    header(models, ["median", "p90"]);
+    row2("  round trip, spin (default) (ms)", models, |m| (ms(m.res.rpc.median()), ms(m.res.rpc.p90())));
+    row2("  round trip, no spin (ms)", models, |m| (ms(m.res.rpc_no_spin.median()), ms(m.res.rpc_no_spin.p90())));
+    row2("  queue_us, spin", models, |m| (us(m.res.server.queue.median()), us(m.res.server.queue.p90())));
+    row2("  queue_us, no spin", models, |m| (us(m.res.no_spin_queue.median()), us(m.res.no_spin_queue.p90())));
+    row2("  outside_us, spin", models, |m| (us(m.res.server.outside.median()), us(m.res.server.outside.p90())));
+    row2("  outside_us, no spin", models, |m| (us(m.res.no_spin_outside.median()), us(m.res.no_spin_outside.p90())));
+    row1("  saved by spinning, median round trip (µs)", models, |m| us(m.res.rpc_no_spin.median() - m.res.rpc.median()));
+
+    println!();
     println!("3. Serving overhead (round trip vs in-process preprocess + pipeline at batch 1)");
     header(models, ["", ""]);
     row1("  in-process b1 total, median (ms)", models, |m| ms(m.res.b1.total.median()));
@@ -1183,6 +1240,7 @@ fn kind_label(kind: Kind) -> &'static str {
         Kind::Refused => "D Predict refused",
         Kind::RefusedEmpty => "D0 Predict refused, empty",
         Kind::Rpc => "E Predict",
+        Kind::RpcNoSpin => "E0 Predict, no spin",
         Kind::RpcInTask => "E' Predict in task",
         Kind::GetSpecInTask => "C' GetSpec in task",
         Kind::RpcCurrentThread => "E\" Predict current-thread",
@@ -1214,6 +1272,9 @@ fn report_json(models: &[Model], threads: usize, measure_s: f64) -> Value {
                 },
                 "predict": {
                     "round_trip": r.rpc.json(),
+                    "round_trip_no_spin": r.rpc_no_spin.json(),
+                    "outside_us_no_spin": r.no_spin_outside.json(),
+                    "queue_us_no_spin": r.no_spin_queue.json(),
                     "server_timings": r.server.json(),
                     "round_trip_minus_server_total": r.outside_server.json(),
                 },

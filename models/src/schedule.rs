@@ -1,0 +1,365 @@
+//! A schedule chosen from measured costs: how many workers, how many intra-op
+//! threads each, and whether batching pays, measured at warm-up on this
+//! machine instead of fixed knobs.
+//!
+//! For every candidate configuration (workers x intra-op threads that fit the
+//! cores: 1 x N, N x 1, 2 x N/2), [`measure`] loads its pipelines, and runs
+//! each batch bucket on all of its workers at once for a slice of the
+//! measurement budget, recording the median wall time of one batch and the
+//! CPU time per item. [`choose`] then picks the configuration with the most
+//! throughput at the latency target (see [`Measured::capacity_rps`]); the
+//! workers run it with [`BatchPolicy::Measured`](crate::batching::BatchPolicy)
+//! ([`batching::batch_to_run`] decides each batch),
+//! seeded with its measured table.
+
+use std::time::{Duration, Instant};
+
+use crate::batching::{self, buckets};
+use crate::error::{LoadError, PackageError};
+use crate::package::{ModelPackage, Prepared};
+use crate::pipeline::{Pipeline, PipelineOptions};
+use crate::runtime::Runtime;
+use std::sync::Arc;
+
+/// CPU a request costs the server outside inference (gRPC, HTTP/2, decoding,
+/// preprocessing, the reply): an estimate, from the serving bench's CPU
+/// accounting of a `tiny` Predict on loopback (tests/benches/serving.rs,
+/// section 5: about 0.2 to 0.3 ms over the tokio workers). It stops a
+/// configuration that only computes faster from winning where serving, not
+/// compute, bounds throughput (on `tiny`, a second worker only adds
+/// contention).
+pub const SERVING_CPU_PER_REQUEST: Duration = Duration::from_micros(250);
+
+/// Configurations whose capacity is within this fraction of the best count as
+/// equal; the one with the fastest single request wins among them.
+pub const TIE: f64 = 0.10;
+
+/// Runs of each bucket at least, whatever the budget.
+const MIN_RUNS: usize = 3;
+
+/// A configuration of the worker pool.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Candidate {
+    /// Owner threads, each with its own pipeline.
+    pub workers: usize,
+    /// Intra-op threads of each worker's sessions.
+    pub intra_threads: usize,
+}
+
+/// The candidates for `cores` cores: 1 x N, N x 1 and 2 x N/2, without repeats.
+pub fn candidates(cores: usize) -> Vec<Candidate> {
+    let n = cores.max(1);
+    let mut out: Vec<Candidate> = Vec::new();
+    for (workers, intra_threads) in [(1, n), (n, 1), (2, n / 2)] {
+        let c = Candidate { workers, intra_threads };
+        if workers >= 1 && intra_threads >= 1 && workers * intra_threads <= n && !out.contains(&c) {
+            out.push(c);
+        }
+    }
+    out
+}
+
+/// One bucket of one candidate, measured with all its workers running it at once.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BucketCost {
+    /// Batch size.
+    pub batch: usize,
+    /// Median wall time of one batch on one worker.
+    pub run: Duration,
+    /// Process CPU time per item while measuring (`None` where it cannot be read).
+    pub cpu_per_item: Option<Duration>,
+}
+
+/// What was measured for one candidate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Measured {
+    /// The configuration.
+    pub candidate: Candidate,
+    /// Each bucket, ascending.
+    pub buckets: Vec<BucketCost>,
+}
+
+impl Measured {
+    /// The bucket table, as the cost model and [`batch_to_run`] take it.
+    pub fn costs(&self) -> Vec<(usize, Duration)> {
+        self.buckets.iter().map(|b| (b.batch, b.run)).collect()
+    }
+
+    /// The largest batch the measured policy runs when a full queue of that
+    /// many jobs without deadlines waits: 1 when batching does not pay.
+    pub fn batches_up_to(&self) -> usize {
+        batching::batches_up_to(&self.costs())
+    }
+
+    /// Requests per second this configuration sustains with batches no
+    /// longer than `latency_target`, over the batch sizes the measured policy
+    /// runs: the smaller of what its workers compute (`workers * B / run(B)`)
+    /// and what the cores give when each request also costs
+    /// [`SERVING_CPU_PER_REQUEST`] (`cores / (cpu per item + serving)`).
+    pub fn capacity_rps(&self, cores: usize, latency_target: Duration) -> f64 {
+        let up_to = self.batches_up_to();
+        let w = self.candidate.workers as f64;
+        self.buckets
+            .iter()
+            .filter(|b| b.batch <= up_to && (b.batch == 1 || b.run <= latency_target) && !b.run.is_zero())
+            .map(|b| {
+                let compute = w * b.batch as f64 / b.run.as_secs_f64();
+                let cpu = b.cpu_per_item.unwrap_or(b.run.mul_f64(self.candidate.intra_threads as f64 / b.batch as f64));
+                let cores_bound = cores.max(1) as f64 / (cpu + SERVING_CPU_PER_REQUEST).as_secs_f64();
+                compute.min(cores_bound)
+            })
+            .fold(0.0, f64::max)
+    }
+
+    fn single(&self) -> Duration {
+        self.buckets.first().map_or(Duration::MAX, |b| b.run)
+    }
+}
+
+/// The index of the configuration to run: the most capacity at
+/// `latency_target` ([`Measured::capacity_rps`]); among those within [`TIE`]
+/// of it, the fastest single request, then the fewest workers. When no
+/// candidate runs a single request within the target, the fastest one.
+pub fn choose(measured: &[Measured], cores: usize, latency_target: Duration) -> usize {
+    let feasible: Vec<usize> = (0..measured.len()).filter(|&i| measured[i].single() <= latency_target).collect();
+    if feasible.is_empty() {
+        return (0..measured.len()).min_by_key(|&i| measured[i].single()).unwrap_or(0);
+    }
+    let capacity = |i: usize| measured[i].capacity_rps(cores, latency_target);
+    let best = feasible.iter().map(|&i| capacity(i)).fold(0.0, f64::max);
+    feasible
+        .into_iter()
+        .filter(|&i| capacity(i) >= best * (1.0 - TIE))
+        .min_by_key(|&i| (measured[i].single(), measured[i].candidate.workers))
+        .unwrap_or(0)
+}
+
+/// What the warm-up measured and chose.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Schedule {
+    /// Every candidate measured, in order.
+    pub measured: Vec<Measured>,
+    /// Index of the one running.
+    pub chosen: usize,
+    /// Cores the choice was made for.
+    pub cores: usize,
+    /// The latency target.
+    pub latency_target: Duration,
+    /// Wall time of the whole measurement (loading included).
+    pub took: Duration,
+}
+
+impl Schedule {
+    /// The configuration running.
+    pub fn chosen(&self) -> &Measured {
+        &self.measured[self.chosen]
+    }
+
+    /// The measured table, one line per candidate, for the start-up log.
+    pub fn table(&self) -> String {
+        let mut out = String::new();
+        for (i, m) in self.measured.iter().enumerate() {
+            let c = m.candidate;
+            let mark = if i == self.chosen { "*" } else { " " };
+            let runs: Vec<String> = m
+                .buckets
+                .iter()
+                .map(|b| {
+                    let cpu = b.cpu_per_item.map_or_else(|| "?".to_owned(), |d| format!("{:.2}", d.as_secs_f64() * 1e3));
+                    format!("B{}={:.2}ms (cpu/item {cpu}ms)", b.batch, b.run.as_secs_f64() * 1e3)
+                })
+                .collect();
+            out.push_str(&format!(
+                "{mark} {}x{}: capacity {:.0}/s, batches up to {}; {}\n",
+                c.workers,
+                c.intra_threads,
+                m.capacity_rps(self.cores, self.latency_target),
+                m.batches_up_to(),
+                runs.join(", ")
+            ));
+        }
+        out
+    }
+}
+
+/// What to measure.
+#[derive(Debug, Clone)]
+pub struct SchedulePlan {
+    /// The configurations to compare (see [`candidates`]).
+    pub candidates: Vec<Candidate>,
+    /// Cores to share between them.
+    pub cores: usize,
+    /// Largest batch bucket.
+    pub max_batch: usize,
+    /// Time for the timed runs of all candidates together (each bucket runs
+    /// at least [`MIN_RUNS`] times, so a slow model can take longer).
+    pub budget: Duration,
+    /// A batch longer than this is not counted in a configuration's capacity.
+    pub latency_target: Duration,
+}
+
+/// CPU time of every thread of this process so far (Linux; `None` elsewhere).
+pub fn process_cpu_time() -> Option<Duration> {
+    let mut total = 0u64;
+    for entry in std::fs::read_dir("/proc/self/task").ok()?.flatten() {
+        let stat = std::fs::read_to_string(entry.path().join("schedstat")).ok()?;
+        total += stat.split_whitespace().next()?.parse::<u64>().ok()?;
+    }
+    Some(Duration::from_nanos(total))
+}
+
+fn warm_up_failed(package: &ModelPackage, e: impl std::fmt::Display) -> LoadError {
+    LoadError::Package(PackageError::Graph { path: package.dir().to_owned(), message: format!("warm-up failed: {e}") })
+}
+
+/// Loads and warms up every candidate of `plan`, measures each bucket, and
+/// chooses ([`choose`]). Returns the schedule and the chosen candidate's
+/// warm pipelines (the others are dropped).
+pub fn measure(package: &Arc<ModelPackage>, runtime: &Runtime, plan: &SchedulePlan) -> Result<(Schedule, Vec<Pipeline>), LoadError> {
+    let started = Instant::now();
+    let sizes = buckets(plan.max_batch);
+    let slots = (plan.candidates.len() * sizes.len()).max(1) as u32;
+    let per_bucket = plan.budget / slots;
+    let options = PipelineOptions::from_env()?;
+    let zero = package.empty_prepared();
+    let mut measured = Vec::with_capacity(plan.candidates.len());
+    let mut loaded = Vec::with_capacity(plan.candidates.len());
+    for &candidate in &plan.candidates {
+        let options = PipelineOptions { intra_threads: Some(candidate.intra_threads), ..options };
+        let mut pipelines = Vec::with_capacity(candidate.workers);
+        for _ in 0..candidate.workers.max(1) {
+            let mut p = Pipeline::load_with(package.clone(), runtime, options)?;
+            p.warm_up(&sizes).map_err(|e| warm_up_failed(package, e))?;
+            pipelines.push(p);
+        }
+        let mut costs = Vec::with_capacity(sizes.len());
+        for &b in &sizes {
+            costs.push(time_bucket(&mut pipelines, &zero, b, per_bucket).map_err(|e| warm_up_failed(package, e))?);
+        }
+        measured.push(Measured { candidate, buckets: costs });
+        loaded.push(pipelines);
+    }
+    let chosen = choose(&measured, plan.cores, plan.latency_target);
+    let pipelines = loaded.swap_remove(chosen);
+    let schedule = Schedule { measured, chosen, cores: plan.cores, latency_target: plan.latency_target, took: started.elapsed() };
+    Ok((schedule, pipelines))
+}
+
+/// Runs batches of `b` on every pipeline at once, each for `budget` and at
+/// least [`MIN_RUNS`] times: the median run and the CPU per item.
+fn time_bucket(pipelines: &mut [Pipeline], zero: &Prepared, b: usize, budget: Duration) -> Result<BucketCost, crate::error::RunError> {
+    let batch: Vec<&Prepared> = std::iter::repeat_n(zero, b.max(1)).collect();
+    let barrier = std::sync::Barrier::new(pipelines.len());
+    let cpu0 = process_cpu_time();
+    let results: Vec<Result<Vec<Duration>, crate::error::RunError>> = std::thread::scope(|scope| {
+        let handles: Vec<_> = pipelines
+            .iter_mut()
+            .map(|p| {
+                let batch = &batch;
+                let barrier = &barrier;
+                scope.spawn(move || {
+                    barrier.wait();
+                    let start = Instant::now();
+                    let mut runs = Vec::new();
+                    while runs.len() < MIN_RUNS || start.elapsed() < budget {
+                        let t = Instant::now();
+                        p.run(batch)?;
+                        runs.push(t.elapsed());
+                    }
+                    Ok(runs)
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Ok(Vec::new()))).collect()
+    });
+    let cpu1 = process_cpu_time();
+    let mut runs = Vec::new();
+    for r in results {
+        runs.extend(r?);
+    }
+    runs.sort();
+    let run = runs.get(runs.len() / 2).copied().unwrap_or_default();
+    let items = (runs.len() * b.max(1)) as u32;
+    let cpu_per_item = match (cpu0, cpu1) {
+        (Some(a), Some(z)) if items > 0 => Some(z.saturating_sub(a) / items),
+        _ => None,
+    };
+    Ok(BucketCost { batch: b, run, cpu_per_item })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ms(v: f64) -> Duration {
+        Duration::from_secs_f64(v / 1e3)
+    }
+
+    /// A candidate whose bucket `b` takes `run(b)` ms and `cpu(b)` ms of CPU per item.
+    fn cand(workers: usize, intra_threads: usize, run: impl Fn(usize) -> f64, cpu: impl Fn(usize) -> f64) -> Measured {
+        let buckets = [1, 2, 4, 8].iter().map(|&b| BucketCost { batch: b, run: ms(run(b)), cpu_per_item: Some(ms(cpu(b))) }).collect();
+        Measured { candidate: Candidate { workers, intra_threads }, buckets }
+    }
+
+    #[test]
+    fn candidates_fit_the_cores() {
+        let c = |w, t| Candidate { workers: w, intra_threads: t };
+        assert_eq!(candidates(1), vec![c(1, 1)]);
+        assert_eq!(candidates(2), vec![c(1, 2), c(2, 1)]);
+        assert_eq!(candidates(8), vec![c(1, 8), c(8, 1), c(2, 4)]);
+        assert_eq!(candidates(3), vec![c(1, 3), c(3, 1), c(2, 1)]);
+    }
+
+    #[test]
+    fn a_compute_bound_model_takes_a_worker_per_core_and_does_not_batch() {
+        // `small` on 2 cores, as measured on the shared CPU: one worker on two
+        // threads runs an item in 6 ms but burns 10 ms of CPU on it (the
+        // threads wait on each other); two single-threaded workers take 8 ms
+        // each, side by side. Cost linear in the batch.
+        let one_by_two = cand(1, 2, |b| 6.0 * b as f64, |_| 10.0);
+        let two_by_one = cand(2, 1, |b| 8.0 * b as f64, |_| 8.0);
+        let all = [one_by_two, two_by_one];
+        assert_eq!(all[0].batches_up_to(), 1);
+        let target = ms(50.0);
+        // 1x2: min(1/6 ms, 2/10.25 ms) = 167/s; 2x1: min(2/8 ms, 2/8.25 ms) = 242/s.
+        assert!((all[0].capacity_rps(2, target) - 166.7).abs() < 1.0, "{}", all[0].capacity_rps(2, target));
+        assert!((all[1].capacity_rps(2, target) - 242.4).abs() < 1.0, "{}", all[1].capacity_rps(2, target));
+        assert_eq!(choose(&all, 2, target), 1);
+    }
+
+    #[test]
+    fn a_serving_bound_model_keeps_one_worker() {
+        // `tiny`: compute is a fraction of the serving CPU, so although two
+        // workers compute twice as fast, both fit the cores alike: 2 / (0.18
+        // + 0.25) ms = 4651/s against 2 / (0.15 + 0.25) ms = 5000/s, within
+        // the tie, where the faster single request wins.
+        let one_by_two = cand(1, 2, |b| 0.15 + 0.05 * b as f64, |_| 0.15);
+        let two_by_one = cand(2, 1, |b| 0.2 + 0.05 * b as f64, |_| 0.18);
+        let all = [two_by_one, one_by_two];
+        assert!(all[0].capacity_rps(2, ms(50.0)) < all[1].capacity_rps(2, ms(50.0)));
+        assert_eq!(choose(&all, 2, ms(50.0)), 1);
+        // Given the same single-request time, the fewer workers.
+        let same = [cand(2, 1, |b| 0.15 * b as f64, |_| 0.15), cand(1, 2, |b| 0.15 * b as f64, |_| 0.15)];
+        assert_eq!(choose(&same, 2, ms(50.0)), 1);
+    }
+
+    #[test]
+    fn a_gpu_like_table_batches_and_counts_the_batch_in_capacity() {
+        // Batch 8 costs 1.2x batch 1: the policy batches up to 8, and the
+        // capacity is that of batch 8 (8 / 1.2 ms per worker, CPU permitting).
+        let gpu = cand(1, 1, |b| 1.0 + 0.2 * (b as f64 - 1.0) / 7.0, |b| 0.1 / b as f64);
+        assert_eq!(gpu.batches_up_to(), 8);
+        let cap = gpu.capacity_rps(16, ms(50.0));
+        assert!((cap - 8.0 / 1.2e-3).abs() < 1.0, "{cap}");
+        // A latency target below batch 8's run leaves the smaller batches.
+        let cap = gpu.capacity_rps(16, ms(1.1));
+        assert!((cap - 4.0 / (1.0 + 0.2 * 3.0 / 7.0) * 1e3).abs() < 1.0, "{cap}");
+    }
+
+    #[test]
+    fn when_nothing_meets_the_target_the_fastest_single_request_wins() {
+        let slow = cand(2, 1, |b| 80.0 * b as f64, |_| 80.0);
+        let less_slow = cand(1, 2, |b| 60.0 * b as f64, |_| 100.0);
+        assert_eq!(choose(&[slow, less_slow], 2, ms(50.0)), 1);
+    }
+}
