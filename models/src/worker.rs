@@ -464,20 +464,16 @@ impl Worker {
     /// the request's preprocessing instead of following its submission.
     fn next_message(&self) -> Option<Message> {
         let shared = &self.shared;
-        loop {
-            if let Ok(m) = self.rx.try_recv() {
-                return Some(m);
-            }
-            if shared.preparing() > 0
-                && shared.spin_pays()
-                && let Some(m) = self.spin_for_job()
-            {
-                return Some(m);
-            }
+        if let Ok(m) = self.rx.try_recv() {
+            return Some(m);
+        }
+        // A request already announced (it arrived during the last batch): spin now.
+        let announced = shared.preparing() > 0 && shared.spin_pays();
+        if !announced {
             shared.idle.fetch_add(1, Ordering::AcqRel);
-            // An announcement between the look above and the count went unseen.
-            let announced = shared.preparing() > 0 && shared.spin_pays();
-            let got = if announced {
+            // An announcement between the look above and the count went unseen: look again.
+            let raced = shared.preparing() > 0 && shared.spin_pays();
+            let got = if raced {
                 None
             } else {
                 crossbeam_channel::select! {
@@ -486,16 +482,13 @@ impl Worker {
                 }
             };
             shared.idle.fetch_sub(1, Ordering::AcqRel);
-            match got {
-                Some(m) => return m,
-                // Woken by an announcement: spin for its job above.
-                None => {
-                    if let Some(m) = self.spin_for_job() {
-                        return Some(m);
-                    }
-                }
+            if let Some(m) = got {
+                return m;
             }
         }
+        // Announced: spin for the job, once, then sleep until it is queued
+        // (a preprocessing that outlasts the spin is not chased further).
+        self.spin_for_job().or_else(|| self.rx.recv().ok())
     }
 
     /// Polls the queue, yielding the core between looks, while a request is
