@@ -192,20 +192,30 @@ pub struct SchedulePlan {
     /// Largest batch bucket.
     pub max_batch: usize,
     /// Time for the timed runs of all candidates together (each bucket runs
-    /// at least [`MIN_RUNS`] times, so a slow model can take longer).
+    /// at least [`MIN_RUNS`] times, so a slow model can take longer; buckets
+    /// after the first one over `latency_target` are not measured).
     pub budget: Duration,
     /// A batch longer than this is not counted in a configuration's capacity.
     pub latency_target: Duration,
 }
 
-/// CPU time of every thread of this process so far (Linux; `None` elsewhere).
+/// CPU time so far of every thread of this process alive now (Linux; `None`
+/// elsewhere). Threads that have exited are not in it: see [`thread_cpu_time`].
 pub fn process_cpu_time() -> Option<Duration> {
     let mut total = 0u64;
     for entry in std::fs::read_dir("/proc/self/task").ok()?.flatten() {
-        let stat = std::fs::read_to_string(entry.path().join("schedstat")).ok()?;
-        total += stat.split_whitespace().next()?.parse::<u64>().ok()?;
+        total += schedstat_ns(&entry.path().join("schedstat"))?;
     }
     Some(Duration::from_nanos(total))
+}
+
+/// CPU time so far of the calling thread (Linux; `None` elsewhere).
+pub fn thread_cpu_time() -> Option<Duration> {
+    schedstat_ns(std::path::Path::new("/proc/thread-self/schedstat")).map(Duration::from_nanos)
+}
+
+fn schedstat_ns(path: &std::path::Path) -> Option<u64> {
+    std::fs::read_to_string(path).ok()?.split_whitespace().next()?.parse().ok()
 }
 
 fn warm_up_failed(package: &ModelPackage, e: impl std::fmt::Display) -> LoadError {
@@ -233,8 +243,17 @@ pub fn measure(package: &Arc<ModelPackage>, runtime: &Runtime, plan: &SchedulePl
             pipelines.push(p);
         }
         let mut costs = Vec::with_capacity(sizes.len());
+        let mut over_target = false;
         for &b in &sizes {
-            costs.push(time_bucket(&mut pipelines, &zero, b, per_bucket).map_err(|e| warm_up_failed(package, e))?);
+            if over_target {
+                // A larger batch only runs longer: not worth the warm-up
+                // time, and never run (the policy skips unmeasured buckets).
+                costs.push(BucketCost { batch: b, run: Duration::ZERO, cpu_per_item: None });
+                continue;
+            }
+            let cost = time_bucket(&mut pipelines, &zero, b, per_bucket).map_err(|e| warm_up_failed(package, e))?;
+            over_target = cost.run > plan.latency_target;
+            costs.push(cost);
         }
         measured.push(Measured { candidate, buckets: costs });
         loaded.push(pipelines);
@@ -251,7 +270,9 @@ fn time_bucket(pipelines: &mut [Pipeline], zero: &Prepared, b: usize, budget: Du
     let batch: Vec<&Prepared> = std::iter::repeat_n(zero, b.max(1)).collect();
     let barrier = std::sync::Barrier::new(pipelines.len());
     let cpu0 = process_cpu_time();
-    let results: Vec<Result<Vec<Duration>, crate::error::RunError>> = std::thread::scope(|scope| {
+    // The pools' threads live on and are counted by `process_cpu_time`; the
+    // timing threads exit before the second reading, so each reads its own.
+    let results: Vec<Result<(Vec<Duration>, Option<Duration>), crate::error::RunError>> = std::thread::scope(|scope| {
         let handles: Vec<_> = pipelines
             .iter_mut()
             .map(|p| {
@@ -259,6 +280,7 @@ fn time_bucket(pipelines: &mut [Pipeline], zero: &Prepared, b: usize, budget: Du
                 let barrier = &barrier;
                 scope.spawn(move || {
                     barrier.wait();
+                    let cpu0 = thread_cpu_time();
                     let start = Instant::now();
                     let mut runs = Vec::new();
                     while runs.len() < MIN_RUNS || start.elapsed() < budget {
@@ -266,22 +288,26 @@ fn time_bucket(pipelines: &mut [Pipeline], zero: &Prepared, b: usize, budget: Du
                         p.run(batch)?;
                         runs.push(t.elapsed());
                     }
-                    Ok(runs)
+                    let cpu = thread_cpu_time().zip(cpu0).map(|(z, a)| z.saturating_sub(a));
+                    Ok((runs, cpu))
                 })
             })
             .collect();
-        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Ok(Vec::new()))).collect()
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Ok((Vec::new(), None)))).collect()
     });
     let cpu1 = process_cpu_time();
     let mut runs = Vec::new();
+    let mut own = Some(Duration::ZERO);
     for r in results {
-        runs.extend(r?);
+        let (r, cpu) = r?;
+        runs.extend(r);
+        own = own.zip(cpu).map(|(a, b)| a + b);
     }
     runs.sort();
     let run = runs.get(runs.len() / 2).copied().unwrap_or_default();
     let items = (runs.len() * b.max(1)) as u32;
-    let cpu_per_item = match (cpu0, cpu1) {
-        (Some(a), Some(z)) if items > 0 => Some(z.saturating_sub(a) / items),
+    let cpu_per_item = match (cpu0, cpu1, own) {
+        (Some(a), Some(z), Some(own)) if items > 0 => Some((z.saturating_sub(a) + own) / items),
         _ => None,
     };
     Ok(BucketCost { batch: b, run, cpu_per_item })

@@ -282,7 +282,7 @@ impl WorkerPool {
         let chosen = schedule.chosen();
         let sizes = buckets(plan.max_batch);
         let cost = Arc::new(CostModel::new(&sizes));
-        for b in &chosen.buckets {
+        for b in chosen.buckets.iter().filter(|b| !b.run.is_zero()) {
             cost.observe(b.batch, b.run);
         }
         let config = WorkerConfig { workers: chosen.candidate.workers, max_batch: plan.max_batch.max(1), ..config };
