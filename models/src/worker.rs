@@ -57,9 +57,15 @@ pub struct WorkerConfig {
     pub policy: BatchPolicy,
 }
 
-/// Default [`WorkerConfig::spin`]: above tiny's preprocessing (tens of µs),
-/// well below small's (about a millisecond), where a wake-up does not matter.
-pub const DEFAULT_SPIN: Duration = Duration::from_micros(200);
+/// Default [`WorkerConfig::spin`]: off. Measured on the shared 2-core host
+/// (tests/benches/serving.rs, section 2b, tiny, 150 rounds): 200 µs of spin
+/// cut the median queue time from 31 to 16 µs but not the round trip (0.562
+/// against 0.566 ms), and made its p90 worse (2.47 against 0.95 ms) and the
+/// owner thread's CPU per call higher (223 against 169 µs): a spinning
+/// thread takes the core the request's own preprocessing needs, and the
+/// scheduler then makes it wait its turn. Worth trying on a host with a spare
+/// core per worker.
+pub const DEFAULT_SPIN: Duration = Duration::ZERO;
 
 impl Default for WorkerConfig {
     fn default() -> Self {

@@ -117,9 +117,10 @@ struct Args {
 
     /// An idle inference worker woken by an arriving request spins (yielding)
     /// at most this long for it while it is preprocessed, instead of sleeping
-    /// until it is queued; only when preprocessing usually takes less. `0s`
-    /// never spins.
-    #[arg(long, env = "TACSUSHI_SPIN", default_value = "200us", value_parser = humantime::parse_duration)]
+    /// until it is queued; only when preprocessing usually takes less (for
+    /// example 200us). Off by default: on a host without a spare core it
+    /// costs more than the wake-up it saves. `0s` never spins.
+    #[arg(long, env = "TACSUSHI_SPIN", default_value = "0s", value_parser = humantime::parse_duration)]
     spin: Duration,
 
     /// Prometheus metrics endpoint (`GET /metrics`), or `off`.

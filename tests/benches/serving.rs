@@ -46,6 +46,9 @@ const DISTINCT: usize = 16;
 const BATCH: usize = 8;
 /// The overhead target for `tiny`, in milliseconds.
 const TARGET_MS: f64 = 0.3;
+/// The spin the main server's worker is given (the second server has none),
+/// for section 2b; `--spin` is off by default (see `DEFAULT_SPIN`).
+const SPIN: Duration = Duration::from_micros(200);
 /// Worker configuration of the server (and of the in-process pool reference).
 const WORKERS: WorkerConfig = WorkerConfig {
     workers: 1,
@@ -1127,7 +1130,7 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
     println!();
     println!("2b. The worker's spin for an announced request (WorkerConfig::spin), same rounds, side by side");
     header(models, ["median", "p90"]);
-    row2("  round trip, spin (default) (ms)", models, |m| (ms(m.res.rpc.median()), ms(m.res.rpc.p90())));
+    row2("  round trip, spin 200 us (ms)", models, |m| (ms(m.res.rpc.median()), ms(m.res.rpc.p90())));
     row2("  round trip, no spin (ms)", models, |m| (ms(m.res.rpc_no_spin.median()), ms(m.res.rpc_no_spin.p90())));
     row2("  queue_us, spin", models, |m| (us(m.res.server.queue.median()), us(m.res.server.queue.p90())));
     row2("  queue_us, no spin", models, |m| (us(m.res.no_spin_queue.median()), us(m.res.no_spin_queue.p90())));
