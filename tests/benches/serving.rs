@@ -55,7 +55,7 @@ const WORKERS: WorkerConfig = WorkerConfig {
     max_batch: 1,
     queue_capacity: 64,
     max_wait: std::time::Duration::ZERO,
-    spin: tacsushi_model::worker::DEFAULT_SPIN,
+    spin: SPIN,
     policy: tacsushi_model::BatchPolicy::Greedy,
 };
 
