@@ -4,7 +4,9 @@
 #                               ORT_FLAVOR=gpu takes the pinned onnxruntime-gpu wheel (CUDA and
 #                               TensorRT providers) instead
 #   --ort-only                  only that step (the server's container build runs it)
-#   .venv/                      Python with the pinned generator and interop-test packages
+#   .venv/                      Python with the pinned generator and interop-test packages, and the
+#                               Python peer's of scripts/bench-peer.sh (grpcio-tools, onnxruntime)
+#   --python-only               only the venv (scripts/bench-peer.sh runs it when the peer's are missing)
 #   models/generated/{tiny,small,...}   reference model packages (seeded random weights;
 #                               tiny-* are test variants: concat, nan, static-batch, slow)
 #   ROS 1 (Debian packages)     roscore and rospy for the --hand shadow-ros test
@@ -71,9 +73,10 @@ PY
 }
 
 install_python() {
-  # Every package pinned, transitive ones included: the generator's (onnx, numpy)
-  # and the interop test's generic gRPC client (grpcio, grpcio-reflection).
-  local reqs=(models/generator/requirements.txt tests/interop/requirements.txt) stamp=.venv/.requirements
+  # Every package pinned, transitive ones included: the generator's (onnx, numpy),
+  # the interop test's generic gRPC client (grpcio, grpcio-reflection) and the
+  # bench-peer baseline's stubs and runtime (grpcio-tools, onnxruntime).
+  local reqs=(models/generator/requirements.txt tests/interop/requirements.txt scripts/peer/requirements.txt) stamp=.venv/.requirements
   if [[ -f $stamp ]] && cmp -s <(cat "${reqs[@]}") "$stamp"; then return; fi
   say "Python venv .venv with $(cat "${reqs[@]}" | tr '\n' ' ')"
   "$PYTHON" -m venv .venv
@@ -138,6 +141,7 @@ install_haproxy() {
   have_haproxy || { echo "setup: haproxy not found after apt-get install" >&2; exit 1; }
 }
 
+if [[ ${1:-} == --python-only ]]; then install_python; say "ready (Python venv only)"; exit 0; fi
 install_ort
 if [[ ${1:-} == --ort-only ]]; then say "ready (ONNX Runtime only)"; exit 0; fi
 install_haproxy
