@@ -4,7 +4,9 @@
 #                               ORT_FLAVOR=gpu takes the pinned onnxruntime-gpu wheel (CUDA and
 #                               TensorRT providers) instead
 #   --ort-only                  only that step (the server's container build runs it)
-#   .venv/                      Python with the pinned generator, interop-test and dataset-check packages
+#   .venv/                      Python with the pinned generator, interop-test and dataset-check packages,
+#                               and the Python peer's of scripts/bench-peer.sh (grpcio-tools, onnxruntime)
+#   --python-only               only the venv (scripts/bench-peer.sh runs it when the peer's are missing)
 #   models/generated/{tiny,small,...}   reference model packages (seeded random weights;
 #                               tiny-* are test variants: concat, nan, static-batch, slow)
 #   ROS 1 (Debian packages)     roscore and rospy for the --hand shadow-ros test
@@ -72,9 +74,10 @@ PY
 
 install_python() {
   # Every package pinned, transitive ones included: the generator's (onnx, numpy),
-  # the interop test's generic gRPC client (grpcio, grpcio-reflection) and the dataset
-  # check's parquet reader (pyarrow; it reads what tacsushi-dataset writes, as training does).
-  local reqs=(models/generator/requirements.txt tests/interop/requirements.txt dataset/tests/requirements.txt) stamp=.venv/.requirements
+  # the interop test's generic gRPC client (grpcio, grpcio-reflection), the dataset
+  # check's parquet reader (pyarrow; it reads what tacsushi-dataset writes, as training does)
+  # and the bench-peer baseline's stubs and runtime (grpcio-tools, onnxruntime).
+  local reqs=(models/generator/requirements.txt tests/interop/requirements.txt dataset/tests/requirements.txt scripts/peer/requirements.txt) stamp=.venv/.requirements
   if [[ -f $stamp ]] && cmp -s <(cat "${reqs[@]}") "$stamp"; then return; fi
   say "Python venv .venv with $(cat "${reqs[@]}" | tr '\n' ' ')"
   "$PYTHON" -m venv .venv
@@ -139,6 +142,7 @@ install_haproxy() {
   have_haproxy || { echo "setup: haproxy not found after apt-get install" >&2; exit 1; }
 }
 
+if [[ ${1:-} == --python-only ]]; then install_python; say "ready (Python venv only)"; exit 0; fi
 install_ort
 if [[ ${1:-} == --ort-only ]]; then say "ready (ONNX Runtime only)"; exit 0; fi
 install_haproxy

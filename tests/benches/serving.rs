@@ -46,8 +46,18 @@ const DISTINCT: usize = 16;
 const BATCH: usize = 8;
 /// The overhead target for `tiny`, in milliseconds.
 const TARGET_MS: f64 = 0.3;
+/// The spin the main server's worker is given (the second server has none),
+/// for section 2b; `--spin` is off by default (see `DEFAULT_SPIN`).
+const SPIN: Duration = Duration::from_micros(200);
 /// Worker configuration of the server (and of the in-process pool reference).
-const WORKERS: WorkerConfig = WorkerConfig { workers: 1, max_batch: 1, queue_capacity: 64, max_wait: std::time::Duration::ZERO };
+const WORKERS: WorkerConfig = WorkerConfig {
+    workers: 1,
+    max_batch: 1,
+    queue_capacity: 64,
+    max_wait: std::time::Duration::ZERO,
+    spin: SPIN,
+    policy: tacsushi_model::BatchPolicy::Greedy,
+};
 
 /// One kind of measurement taken each round.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -58,6 +68,9 @@ enum Kind {
     InProc8,
     /// `PolicyConnection::predict` round trip.
     Rpc,
+    /// The same round trip to a second server whose worker never spins for an
+    /// announced request (`WorkerConfig::spin` zero): the before of the spin.
+    RpcNoSpin,
     /// Preprocess here, then `InferenceHandle::infer` on an in-process worker
     /// pool configured like the server's (crossbeam queue, owner thread, oneshot).
     Pool,
@@ -95,9 +108,10 @@ enum Kind {
     EchoHandoff,
 }
 
-const KINDS: [Kind; 16] = [
+const KINDS: [Kind; 17] = [
     Kind::InProc1,
     Kind::Rpc,
+    Kind::RpcNoSpin,
     Kind::InProc8,
     Kind::Pool,
     Kind::GetSpec,
@@ -196,12 +210,15 @@ struct ServerTimings {
     fusion: Samples,
     head: Samples,
     total: Samples,
-    /// total − (queue + preprocess + the four graphs): reply hand-off and chunk building.
+    /// `outside_us`: total − (queue + preprocess + the four graphs), as the server reports it.
+    outside: Samples,
+    /// total − (queue + preprocess + the four graphs), computed here from the
+    /// other fields (a check on `outside`).
     unaccounted: Samples,
 }
 
 impl ServerTimings {
-    fn rows(&self) -> [(&'static str, &Samples); 8] {
+    fn rows(&self) -> [(&'static str, &Samples); 9] {
         [
             ("queue", &self.queue),
             ("preprocess", &self.preprocess),
@@ -210,6 +227,7 @@ impl ServerTimings {
             ("fusion", &self.fusion),
             ("head", &self.head),
             ("total (receipt to reply)", &self.total),
+            ("outside any stage (outside_us)", &self.outside),
             ("total - parts", &self.unaccounted),
         ]
     }
@@ -224,6 +242,11 @@ struct Results {
     b1: StageSamples,
     b8: StageSamples,
     rpc: Samples,
+    rpc_no_spin: Samples,
+    /// `outside_us` of the no-spin server's replies.
+    no_spin_outside: Samples,
+    /// `queue_us` of the no-spin server's replies.
+    no_spin_queue: Samples,
     server: ServerTimings,
     /// Per round: round trip − in-process batch-1 total (same observation, same round).
     paired_overhead: Samples,
@@ -250,6 +273,9 @@ struct Results {
     echo_handoff: Samples,
     /// CPU accounting phase: per kind, per call.
     cpu: Vec<CpuRow>,
+    /// Means over every Predict of the run, from the server's
+    /// `tacsushi_stage_seconds` (µs): (stage, mean).
+    split: Vec<(&'static str, f64)>,
 }
 
 /// Per-call averages of one kind over the CPU accounting phase.
@@ -278,6 +304,9 @@ struct Model {
     payload_bytes: usize,
     server: Option<RunningServer>,
     conn: PolicyConnection,
+    /// The same server with `spin` zero, and a connection to it.
+    no_spin: Option<RunningServer>,
+    no_spin_conn: PolicyConnection,
     raw: RawClient,
     pool: Option<WorkerPool>,
     handle: InferenceHandle,
@@ -379,6 +408,13 @@ fn main() {
         }
     }
 
+    for m in &mut models {
+        if let Some(server) = &m.server {
+            let text = rt.block_on(support::scrape(server));
+            m.res.split = SPLIT_STAGES.iter().map(|&stage| (stage, stage_mean_us(&text, stage))).collect();
+        }
+    }
+
     print_report(&models, threads, measure_s);
     if let Some(path) = json_path {
         let doc = report_json(&models, threads, measure_s);
@@ -389,7 +425,7 @@ fn main() {
 
     // Close the client connections first, so the servers' graceful stop does
     // not wait out its drain deadline on them.
-    let servers: Vec<RunningServer> = models.iter_mut().filter_map(|m| m.server.take()).collect();
+    let servers: Vec<RunningServer> = models.iter_mut().flat_map(|m| [m.server.take(), m.no_spin.take()]).flatten().collect();
     for mut m in models {
         if let Some(pool) = m.pool.take() {
             pool.shutdown();
@@ -397,6 +433,20 @@ fn main() {
     }
     for server in servers {
         rt.block_on(server.stop()).unwrap_or_else(|e| panic!("server stop: {e}"));
+    }
+}
+
+/// Server stages (`tacsushi_stage_seconds`) that split the time outside the
+/// four graphs, in the order of a request.
+const SPLIT_STAGES: [&str; 8] = ["decode", "preprocess", "queue", "batch_other", "reply", "outside", "batch", "total"];
+
+/// Mean of one `tacsushi_stage_seconds` histogram in µs (sum / count).
+fn stage_mean_us(text: &str, stage: &str) -> f64 {
+    let sum = support::sample(text, &format!("tacsushi_stage_seconds_sum{{stage=\"{stage}\"}}"));
+    let count = support::sample(text, &format!("tacsushi_stage_seconds_count{{stage=\"{stage}\"}}"));
+    match (sum, count) {
+        (Some(s), Some(c)) if c > 0.0 => s / c * 1e6,
+        _ => f64::NAN,
     }
 }
 
@@ -436,6 +486,7 @@ impl Kind {
             Kind::InProc1 => "inproc1",
             Kind::InProc8 => "inproc8",
             Kind::Rpc => "rpc",
+            Kind::RpcNoSpin => "rpc-no-spin",
             Kind::Pool => "pool",
             Kind::GetSpec => "getspec",
             Kind::Refused => "refused",
@@ -471,7 +522,11 @@ fn setup(name: &str, iters: usize, runtime: &Runtime, config: &tacsushi_model::R
     let handle = pool.handle();
 
     // Same as `support::serve_and_connect`, with the bench's runtime configuration.
-    let options = ServerOptions::new(support::package_dir(name), config.clone(), WORKERS);
+    // Metrics on a free port: the split of `outside_us` is read from them at the end.
+    let options = ServerOptions {
+        metrics_listen: Some(std::net::SocketAddr::from(([127, 0, 0, 1], 0))),
+        ..ServerOptions::new(support::package_dir(name), config.clone(), WORKERS)
+    };
     let (server, conn) = rt.block_on(async {
         let server = support::start_server(options).await;
         support::wait_serving(&server).await;
@@ -479,6 +534,15 @@ fn setup(name: &str, iters: usize, runtime: &Runtime, config: &tacsushi_model::R
             PolicyConnection::connect(&support::url(&server), ConnectOptions::default()).await.unwrap_or_else(|e| panic!("connect: {e}"));
         let served = conn.spec().await.unwrap_or_else(|e| panic!("GetSpec: {e}"));
         assert_eq!(served.model_hash, package.hash(), "the server runs another package than the bench loaded");
+        (server, conn)
+    });
+    let (no_spin, no_spin_conn) = rt.block_on(async {
+        let workers = WorkerConfig { spin: Duration::ZERO, ..WORKERS };
+        let server = support::start_server(ServerOptions::new(support::package_dir(name), config.clone(), workers)).await;
+        support::wait_serving(&server).await;
+        let conn =
+            PolicyConnection::connect(&support::url(&server), ConnectOptions::default()).await.unwrap_or_else(|e| panic!("connect: {e}"));
+        conn.spec().await.unwrap_or_else(|e| panic!("GetSpec: {e}"));
         (server, conn)
     });
     let raw = conn.raw();
@@ -526,6 +590,8 @@ fn setup(name: &str, iters: usize, runtime: &Runtime, config: &tacsushi_model::R
         payload_bytes,
         server: Some(server),
         conn,
+        no_spin: Some(no_spin),
+        no_spin_conn,
         raw,
         pool: Some(pool),
         handle,
@@ -610,6 +676,7 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
                 s.fusion.push_us(t.fusion_us as f64);
                 s.head.push_us(t.head_us as f64);
                 s.total.push_us(t.total_us as f64);
+                s.outside.push_us(t.outside_us as f64);
                 let parts = t.queue_us + t.preprocess_us + t.backbone_us + t.tactile_encoder_us + t.fusion_us + t.head_us;
                 s.unaccounted.push_us(t.total_us as f64 - parts as f64);
                 r.outside_server.push_us(rtt.as_secs_f64() * 1e6 - t.total_us as f64);
@@ -621,6 +688,20 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
                     let inproc = *r.b1.total.0.last().expect("b1");
                     r.paired_overhead.push_us(rtt.as_secs_f64() * 1e6 - inproc);
                 }
+            }
+            rtt
+        }
+        Kind::RpcNoSpin => {
+            let obs = m.observations[i].clone();
+            let conn = &m.no_spin_conn;
+            let t0 = Instant::now();
+            let chunk = rt.block_on(conn.predict(obs, None)).unwrap_or_else(|e| panic!("Predict: {e}"));
+            let rtt = t0.elapsed();
+            if record {
+                let t = chunk.timings.expect("Chunk.timings");
+                m.res.rpc_no_spin.push(rtt);
+                m.res.no_spin_outside.push_us(t.outside_us as f64);
+                m.res.no_spin_queue.push_us(t.queue_us as f64);
             }
             rtt
         }
@@ -768,7 +849,7 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
 }
 
 /// Kinds run in the CPU accounting phase.
-const CPU_KINDS: [Kind; 11] = [
+const CPU_KINDS: [Kind; 12] = [
     Kind::InProc1,
     Kind::Pool,
     Kind::GetSpec,
@@ -778,6 +859,7 @@ const CPU_KINDS: [Kind; 11] = [
     Kind::EchoBigFrames,
     Kind::EchoHandoff,
     Kind::Rpc,
+    Kind::RpcNoSpin,
     Kind::RpcCurrentThread,
     Kind::WakeThread,
 ];
@@ -1030,6 +1112,31 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
         });
     }
     row2("  round trip - server total (µs)", models, |m| (us(m.res.outside_server.median()), us(m.res.outside_server.p90())));
+    println!("  where the server's time goes, means over every Predict of the run (tacsushi_stage_seconds, µs):");
+    for (i, stage) in SPLIT_STAGES.iter().enumerate() {
+        let label = match *stage {
+            "decode" => "decode (headers to decoded request)",
+            "preprocess" => "preprocess (checks included)",
+            "queue" => "queue (submit to batch start: worker wake-up)",
+            "batch_other" => "batch beyond its graphs (gather, un-normalise)",
+            "reply" => "reply (batch end to reply built: task wake-up)",
+            "outside" => "outside any stage (outside_us)",
+            "batch" => "batch wall",
+            _ => "total",
+        };
+        row1(&format!("    {label}"), models, |m| us(m.res.split.get(i).map_or(f64::NAN, |s| s.1)));
+    }
+
+    println!();
+    println!("2b. The worker's spin for an announced request (WorkerConfig::spin), same rounds, side by side");
+    header(models, ["median", "p90"]);
+    row2("  round trip, spin 200 us (ms)", models, |m| (ms(m.res.rpc.median()), ms(m.res.rpc.p90())));
+    row2("  round trip, no spin (ms)", models, |m| (ms(m.res.rpc_no_spin.median()), ms(m.res.rpc_no_spin.p90())));
+    row2("  queue_us, spin", models, |m| (us(m.res.server.queue.median()), us(m.res.server.queue.p90())));
+    row2("  queue_us, no spin", models, |m| (us(m.res.no_spin_queue.median()), us(m.res.no_spin_queue.p90())));
+    row2("  outside_us, spin", models, |m| (us(m.res.server.outside.median()), us(m.res.server.outside.p90())));
+    row2("  outside_us, no spin", models, |m| (us(m.res.no_spin_outside.median()), us(m.res.no_spin_outside.p90())));
+    row1("  saved by spinning, median round trip (µs)", models, |m| us(m.res.rpc_no_spin.median() - m.res.rpc.median()));
 
     println!();
     println!("3. Serving overhead (round trip vs in-process preprocess + pipeline at batch 1)");
@@ -1136,6 +1243,7 @@ fn kind_label(kind: Kind) -> &'static str {
         Kind::Refused => "D Predict refused",
         Kind::RefusedEmpty => "D0 Predict refused, empty",
         Kind::Rpc => "E Predict",
+        Kind::RpcNoSpin => "E0 Predict, no spin",
         Kind::RpcInTask => "E' Predict in task",
         Kind::GetSpecInTask => "C' GetSpec in task",
         Kind::RpcCurrentThread => "E\" Predict current-thread",
@@ -1167,6 +1275,9 @@ fn report_json(models: &[Model], threads: usize, measure_s: f64) -> Value {
                 },
                 "predict": {
                     "round_trip": r.rpc.json(),
+                    "round_trip_no_spin": r.rpc_no_spin.json(),
+                    "outside_us_no_spin": r.no_spin_outside.json(),
+                    "queue_us_no_spin": r.no_spin_queue.json(),
                     "server_timings": r.server.json(),
                     "round_trip_minus_server_total": r.outside_server.json(),
                 },
@@ -1192,6 +1303,7 @@ fn report_json(models: &[Model], threads: usize, measure_s: f64) -> Value {
                     "predict_current_thread_client": r.rpc_current_thread.json(),
                     "std_thread_ping_pong": r.wake_thread.json(),
                     "block_on_spawn_noop": r.wake_tokio.json(),
+                    "server_stage_means_us": r.split.iter().map(|(k, v)| (k.to_string(), json!(v))).collect::<serde_json::Map<_, _>>(),
                     "cpu_per_call": r.cpu.iter().map(|c| json!({
                         "kind": kind_label(c.kind),
                         "calls": c.calls,
