@@ -23,10 +23,9 @@ use std::time::{Duration, Instant};
 
 use tacsushi_client::{ConnectOptions, PayloadGenerator, PolicyConnection};
 use tacsushi_executor::control::{self, Mode, RunConfig, RunSummary};
-use tacsushi_executor::driver::{DriverError, HandDriver, SensorReading};
 use tacsushi_executor::hand::actuator_limits;
 use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
-use tacsushi_tests::{http_get, package_dir, sample, workspace};
+use tacsushi_tests::{CommandLog, LoggingHand, http_get, package_dir, sample, workspace};
 
 /// Replicas' session heartbeat (`--heartbeat`).
 const HEARTBEAT: &str = "250ms";
@@ -200,27 +199,6 @@ impl Drop for Balancer {
 fn free_port() -> SocketAddr {
     let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind 127.0.0.1:0");
     l.local_addr().expect("address")
-}
-
-/// Every command a hand got, with when it got it.
-type CommandLog = Arc<Mutex<Vec<(Instant, [f64; 13])>>>;
-
-struct LoggingHand {
-    inner: SimHand,
-    log: CommandLog,
-}
-
-impl HandDriver for LoggingHand {
-    fn read(&mut self) -> Result<SensorReading, DriverError> {
-        self.inner.read()
-    }
-    fn command(&mut self, targets: &[f64; 13]) -> Result<(), DriverError> {
-        self.log.lock().expect("log").push((Instant::now(), *targets));
-        self.inner.command(targets)
-    }
-    fn name(&self) -> &str {
-        self.inner.name()
-    }
 }
 
 struct Rollout {

@@ -17,7 +17,7 @@ use tacsushi_proto::v1::policy_server::{Policy, PolicyServer};
 use tacsushi_proto::v1::session_request::Message as In;
 use tacsushi_proto::v1::session_response::Message as Out;
 use tacsushi_proto::v1::{Chunk, GetSpecRequest, ModelSpec, PredictRequest, SessionReady, SessionRequest, SessionResponse, StageDurations};
-use tacsushi_tests::{package, server_options, start_server, url, wait_serving};
+use tacsushi_tests::{CommandLog, LoggingHand, package, server_options, start_server, url, wait_serving};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Request, Response, Status, Streaming};
@@ -60,27 +60,6 @@ fn spawn_rollout_with(config: RunConfig, log: Option<CommandLog>, stall: Duratio
         let last = world.lock().expect("sim world").targets();
         (summary, last)
     })
-}
-
-type CommandLog = Arc<std::sync::Mutex<Vec<(std::time::Instant, [f64; 13])>>>;
-
-/// A hand that logs each command with the time it arrived.
-struct LoggingHand<H> {
-    inner: H,
-    log: CommandLog,
-}
-
-impl<H: HandDriver> HandDriver for LoggingHand<H> {
-    fn read(&mut self) -> Result<tacsushi_executor::driver::SensorReading, tacsushi_executor::driver::DriverError> {
-        self.inner.read()
-    }
-    fn command(&mut self, targets: &[f64; 13]) -> Result<(), tacsushi_executor::driver::DriverError> {
-        self.log.lock().expect("log").push((std::time::Instant::now(), *targets));
-        self.inner.command(targets)
-    }
-    fn name(&self) -> &str {
-        self.inner.name()
-    }
 }
 
 /// A camera whose capture blocks (a slow USB camera on the servo thread).

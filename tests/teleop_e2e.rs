@@ -10,19 +10,20 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
-use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use prost::Message as _;
 use tacsushi_executor::control::{self, RunConfig, RunSummary, TeleopConfig};
-use tacsushi_executor::driver::{Camera, DriverError, HandDriver, SensorReading};
+use tacsushi_executor::driver::{Camera, HandDriver};
 use tacsushi_executor::hand::{Actuator, CollisionModel};
 use tacsushi_executor::record::{self, pb};
 use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
 use tacsushi_executor::teleop::landmarks::LandmarkFrame;
 use tacsushi_executor::teleop::retarget::{Calibration, operator_pose};
 use tacsushi_executor::teleop::source::SourceSpec;
+use tacsushi_tests::{CommandLog, LoggingHand};
 
 /// The paper's constants, written out (not read from the filter's config).
 const ALPHA: f64 = 0.30;
@@ -36,27 +37,6 @@ fn workspace() -> PathBuf {
 
 fn shipped() -> PathBuf {
     workspace().join("executor/teleop/rice_ball_grasp.jsonl")
-}
-
-type CommandLog = Arc<Mutex<Vec<(Instant, [f64; 13])>>>;
-
-/// A hand that logs each command with the time it arrived.
-struct LoggingHand<H> {
-    inner: H,
-    log: CommandLog,
-}
-
-impl<H: HandDriver> HandDriver for LoggingHand<H> {
-    fn read(&mut self) -> Result<SensorReading, DriverError> {
-        self.inner.read()
-    }
-    fn command(&mut self, targets: &[f64; 13]) -> Result<(), DriverError> {
-        self.log.lock().expect("log").push((Instant::now(), *targets));
-        self.inner.command(targets)
-    }
-    fn name(&self) -> &str {
-        self.inner.name()
-    }
 }
 
 /// Min-jerk `10 t^3 - 15 t^4 + 6 t^5`, written out.

@@ -139,3 +139,27 @@ pub async fn http_get(addr: std::net::SocketAddr, path: &str) -> (u16, String) {
 pub fn sample(text: &str, name: &str) -> Option<f64> {
     text.lines().find_map(|l| l.strip_prefix(name).and_then(|rest| rest.strip_prefix(' ')).and_then(|v| v.trim().parse().ok()))
 }
+
+/// Every command a hand got, with when it got it.
+pub type CommandLog = Arc<std::sync::Mutex<Vec<(std::time::Instant, [f64; 13])>>>;
+
+/// A hand that logs each command with the time it arrived, then passes it on.
+pub struct LoggingHand<H> {
+    /// The hand that moves.
+    pub inner: H,
+    /// Where the commands go.
+    pub log: CommandLog,
+}
+
+impl<H: tacsushi_executor::driver::HandDriver> tacsushi_executor::driver::HandDriver for LoggingHand<H> {
+    fn read(&mut self) -> Result<tacsushi_executor::driver::SensorReading, tacsushi_executor::driver::DriverError> {
+        self.inner.read()
+    }
+    fn command(&mut self, targets: &[f64; 13]) -> Result<(), tacsushi_executor::driver::DriverError> {
+        self.log.lock().expect("command log").push((std::time::Instant::now(), *targets));
+        self.inner.command(targets)
+    }
+    fn name(&self) -> &str {
+        self.inner.name()
+    }
+}
