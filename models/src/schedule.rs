@@ -264,6 +264,10 @@ pub fn measure(package: &Arc<ModelPackage>, runtime: &Runtime, plan: &SchedulePl
     Ok((schedule, pipelines))
 }
 
+/// One timing thread's runs and its own CPU time (`None` where the platform
+/// has no per-thread clock).
+type ThreadTiming = (Vec<Duration>, Option<Duration>);
+
 /// Runs batches of `b` on every pipeline at once, each for `budget` and at
 /// least [`MIN_RUNS`] times: the median run and the CPU per item.
 fn time_bucket(pipelines: &mut [Pipeline], zero: &Prepared, b: usize, budget: Duration) -> Result<BucketCost, crate::error::RunError> {
@@ -272,7 +276,7 @@ fn time_bucket(pipelines: &mut [Pipeline], zero: &Prepared, b: usize, budget: Du
     let cpu0 = process_cpu_time();
     // The pools' threads live on and are counted by `process_cpu_time`; the
     // timing threads exit before the second reading, so each reads its own.
-    let results: Vec<Result<(Vec<Duration>, Option<Duration>), crate::error::RunError>> = std::thread::scope(|scope| {
+    let results: Vec<Result<ThreadTiming, crate::error::RunError>> = std::thread::scope(|scope| {
         let handles: Vec<_> = pipelines
             .iter_mut()
             .map(|p| {

@@ -229,6 +229,26 @@ pub fn progress_line(live: bool, elapsed_s: f64, line: &str) {
     let _ = err.flush();
 }
 
+/// Prints a run's summary: one JSON object on stdout with `--json` (the
+/// failure, if any, also on stderr), else the human text. False when the run
+/// failed (the caller's exit 1).
+pub fn print_summary(summary: &control::RunSummary, json: bool) -> anyhow::Result<bool> {
+    if json {
+        println!("{}", serde_json::to_string_pretty(summary)?);
+    } else {
+        println!("{}", summary.human());
+    }
+    match summary.failure() {
+        Some(why) => {
+            if json {
+                eprintln!("tacsushi-executor: {why}");
+            }
+            Ok(false)
+        }
+        None => Ok(true),
+    }
+}
+
 /// Stops the run on Ctrl-C and SIGTERM (the flag the servo loop watches).
 pub fn stop_on_signals() -> anyhow::Result<Arc<AtomicBool>> {
     let stop = Arc::new(AtomicBool::new(false));
@@ -290,15 +310,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
         }
     };
     summary.ros = ros_figures.map(|f| f.figures());
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&summary)?);
-    } else {
-        println!("{}", summary.human());
-    }
-    if let Some(why) = summary.failure() {
-        if args.json {
-            eprintln!("tacsushi-executor: {why}");
-        }
+    if !print_summary(&summary, args.json)? {
         return Ok(1);
     }
     if args.fail_on_miss && summary.missed() > 0 {

@@ -17,7 +17,7 @@ use tacsushi_executor::teleop::landmarks::{FrameGate, GateConfig, Handedness};
 use tacsushi_executor::teleop::retarget::Calibration;
 use tacsushi_executor::teleop::source::{LandmarkSource, SourceSpec};
 
-use super::run::{EpisodeArgs, HandKind, open_hand, progress_line, stop_on_signals};
+use super::run::{EpisodeArgs, HandKind, open_hand, print_summary, progress_line, stop_on_signals};
 
 pub const AFTER_HELP: &str = "\
 Examples:
@@ -276,18 +276,7 @@ fn run_teleop(args: &TeleopArgs) -> anyhow::Result<u8> {
         tacsushi_executor::record::label(std::path::Path::new(path), outcome, "")
             .with_context(|| format!("--outcome: cannot label {path} (label it later with `tacsushi-executor label`)"))?;
     }
-    if args.json {
-        println!("{}", serde_json::to_string_pretty(&summary)?);
-    } else {
-        println!("{}", summary.human());
-    }
-    if let Some(why) = summary.failure() {
-        if args.json {
-            eprintln!("tacsushi-executor: {why}");
-        }
-        return Ok(1);
-    }
-    Ok(0)
+    Ok(if print_summary(&summary, args.json)? { 0 } else { 1 })
 }
 
 pub const CALIBRATE_AFTER_HELP: &str = "\

@@ -273,34 +273,7 @@ impl RunSummary {
                 self.chunks_too_old, self.servo_overruns, self.driver_retries
             ));
         }
-        if let Some(r) = &self.ros {
-            s.push_str(&format!(
-                "\nros: {} joint states, inter-arrival ms p50 {:.2} p99 {:.2} max {:.2} (nominal {:.1}), jitter ms p50 {:.2} p99 {:.2}, \
-                 {} bunched; state to command ms p50 {:.2} p99 {:.2} max {:.2} (read to command p50 {:.2} p99 {:.2})",
-                r.joint_states,
-                r.interarrival_ms.p50,
-                r.interarrival_ms.p99,
-                r.interarrival_ms.max,
-                r.nominal_period_ms,
-                r.jitter_ms.p50,
-                r.jitter_ms.p99,
-                r.bunched,
-                r.state_to_command_ms.p50,
-                r.state_to_command_ms.p99,
-                r.state_to_command_ms.max,
-                r.read_to_command_ms.p50,
-                r.read_to_command_ms.p99,
-            ));
-        }
-        if let Some(path) = &self.record_path {
-            let total: u64 = self.record_messages.values().sum();
-            s.push_str(&format!("\nrecording: {path} ({total} messages)"));
-        }
-        if let Some(why) = &self.stopped_because {
-            s.push_str(&format!("\nstopped early: {why}"));
-        } else if let Some(why) = self.failure() {
-            s.push_str(&format!("\nfailed: {why}"));
-        }
+        self.push_common_tail(&mut s);
         s
     }
 
@@ -335,6 +308,32 @@ impl RunSummary {
             self.servo_lateness_us.p99,
             self.servo_lateness_us.max,
         );
+        self.push_common_tail(&mut s);
+        s
+    }
+
+    /// The lines both kinds of run end with: the ROS driver's figures, the
+    /// recording, and why the run stopped or failed.
+    fn push_common_tail(&self, s: &mut String) {
+        if let Some(r) = &self.ros {
+            s.push_str(&format!(
+                "\nros: {} joint states, inter-arrival ms p50 {:.2} p99 {:.2} max {:.2} (nominal {:.1}), jitter ms p50 {:.2} p99 {:.2}, \
+                 {} bunched; state to command ms p50 {:.2} p99 {:.2} max {:.2} (read to command p50 {:.2} p99 {:.2})",
+                r.joint_states,
+                r.interarrival_ms.p50,
+                r.interarrival_ms.p99,
+                r.interarrival_ms.max,
+                r.nominal_period_ms,
+                r.jitter_ms.p50,
+                r.jitter_ms.p99,
+                r.bunched,
+                r.state_to_command_ms.p50,
+                r.state_to_command_ms.p99,
+                r.state_to_command_ms.max,
+                r.read_to_command_ms.p50,
+                r.read_to_command_ms.p99,
+            ));
+        }
         if let Some(path) = &self.record_path {
             let total: u64 = self.record_messages.values().sum();
             s.push_str(&format!("\nrecording: {path} ({total} messages)"));
@@ -344,7 +343,6 @@ impl RunSummary {
         } else if let Some(why) = self.failure() {
             s.push_str(&format!("\nfailed: {why}"));
         }
-        s
     }
 }
 
