@@ -107,6 +107,10 @@ async fn a_10s_episode_records_300_synchronized_frames() {
     server.stop().await.unwrap();
     let path = dir.path().join("episodes/episode_000001.mcap");
     assert_eq!(s.record_path.as_deref(), Some(path.to_str().unwrap()));
+    // The servo thread asked for its short slice (read back), so that the
+    // recorder's threads cannot delay a waking tick; a kernel before 6.12 says so.
+    use tacsushi_executor::sched::Applied;
+    assert!(matches!(s.servo_sched, Some(Applied::Slice { us: 100 } | Applied::SliceUnsupported)), "{:?}", s.servo_sched);
     let stats = s.recording.clone().expect("recording stats");
     assert!((299..=301).contains(&stats.frames), "{stats:?}");
     assert_eq!((stats.frames_dropped, stats.frames_skipped, stats.events_dropped), (0, 0, 0), "{stats:?}");

@@ -7,6 +7,10 @@
 //! change in the machine's load hits both alike; the verdict is the median over the
 //! rounds of each condition's p99 lateness.
 //!
+//! The servo thread is scheduled as the executor schedules it
+//! (`--servo-sched`, default `slice`; TACSUSHI_SERVO_SCHED picks another, e.g.
+//! `inherit` for the kernel's defaults, to compare).
+//!
 //! `cargo bench -p tacsushi-executor --bench servo` (TACSUSHI_BENCH_SECONDS per run,
 //! default 5; TACSUSHI_BENCH_ROUNDS, default 5).
 
@@ -14,6 +18,7 @@ use std::time::{Duration, Instant};
 
 use tacsushi_executor::driver::{Camera, HandDriver, Tare};
 use tacsushi_executor::hand::joints_to_actuators;
+use tacsushi_executor::sched::{self, ServoSched};
 use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
@@ -22,6 +27,13 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 
 fn main() {
     let seconds: f64 = std::env::var("TACSUSHI_BENCH_SECONDS").ok().and_then(|s| s.parse().ok()).unwrap_or(5.0);
+    let sched: ServoSched = match std::env::var("TACSUSHI_SERVO_SCHED") {
+        Ok(v) => v.parse().expect("TACSUSHI_SERVO_SCHED"),
+        Err(_) => ServoSched::default(),
+    };
+    // The recorder's threads are spawned from this one, as in the executor.
+    let applied = sched::apply_to_current_thread(sched).expect("servo scheduling");
+    println!("servo thread: --servo-sched {sched}: {applied}");
     let mut hand = SimHand::new(SimConfig::default()).expect("sim hand");
     let mut camera = hand.camera(CameraView::top());
     let tare = Tare::identity();

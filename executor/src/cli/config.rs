@@ -45,6 +45,7 @@ const KEYS: &[(&str, &str, Kind)] = &[
     ("run.mode", "--mode", Kind::Str),
     ("run.duration", "--duration", Kind::Str),
     ("run.servo_hz", "--servo-hz", Kind::Num),
+    ("run.servo_sched", "--servo-sched", Kind::Str),
     ("run.exec_steps", "--exec-steps", Kind::Num),
     ("run.prefetch_steps", "--prefetch-steps", Kind::Num),
     ("run.sync_deadline", "--sync-deadline", Kind::Str),

@@ -81,6 +81,10 @@ pub struct RunArgs {
     #[arg(long, default_value_t = 100.0)]
     servo_hz: f64,
 
+    /// Servo thread scheduling (--servo-sched).
+    #[command(flatten)]
+    sched: ServoSchedArg,
+
     /// Steps of each chunk to execute [default: the server's, 12].
     #[arg(long)]
     exec_steps: Option<usize>,
@@ -120,6 +124,17 @@ pub struct RunArgs {
     /// Exit with status 4 when any deadline was missed.
     #[arg(long)]
     fail_on_miss: bool,
+}
+
+/// How the servo thread is scheduled (see the executor's `sched` module).
+#[derive(Debug, Args)]
+pub struct ServoSchedArg {
+    /// Servo thread scheduling: slice[:DUR] asks Linux (6.12+) for a short slice so a
+    /// waking tick preempts the recorder and network threads (no privilege needed);
+    /// fifo[:PRIO] runs it SCHED_FIFO (needs CAP_SYS_NICE or ulimit -r); inherit
+    /// leaves it as started (chrt, systemd).
+    #[arg(long, env = "TACSUSHI_SERVO_SCHED", default_value = "slice", value_name = "SCHED")]
+    pub servo_sched: tacsushi_executor::sched::ServoSched,
 }
 
 /// Where and how the episode is recorded (see executor/RECORDING.md).
@@ -265,6 +280,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
         mode: args.mode,
         duration: args.duration,
         servo_hz: args.servo_hz,
+        servo_sched: args.sched.servo_sched,
         exec_steps: args.exec_steps,
         prefetch_steps: args.prefetch_steps,
         sync_deadline: args.sync_deadline,

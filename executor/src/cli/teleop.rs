@@ -151,6 +151,10 @@ pub struct TeleopArgs {
     #[arg(long, default_value_t = 100.0)]
     servo_hz: f64,
 
+    /// Servo thread scheduling (--servo-sched).
+    #[command(flatten)]
+    sched: super::run::ServoSchedArg,
+
     /// Filter: low-pass weight of each new target, y <- y + alpha (x - y).
     #[arg(long, default_value_t = TeleopFilterConfig::default().alpha)]
     alpha: f64,
@@ -237,6 +241,7 @@ fn run_teleop(args: &TeleopArgs) -> anyhow::Result<u8> {
         // Without --duration: until the source ends or Ctrl-C (a day at most).
         duration: args.duration.unwrap_or(Duration::from_secs(24 * 3600)),
         servo_hz: args.servo_hz,
+        servo_sched: args.sched.servo_sched,
         collision_margin_m: args.margin,
         record: args.record.clone(),
         episode_dir: args.episode.episode_dir.clone(),

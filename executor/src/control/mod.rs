@@ -78,6 +78,8 @@ pub struct RunConfig {
     pub duration: Duration,
     /// Servo rate (Hz).
     pub servo_hz: f64,
+    /// What the servo thread asks the scheduler for (see [`crate::sched`]).
+    pub servo_sched: crate::sched::ServoSched,
     /// Steps of each chunk to execute; `None` = the spec's default (12).
     pub exec_steps: Option<usize>,
     /// Async: request the next chunk this many steps before the current one runs out.
@@ -134,6 +136,7 @@ impl Default for RunConfig {
             mode: Mode::Async,
             duration: Duration::from_secs(10),
             servo_hz: 100.0,
+            servo_sched: crate::sched::ServoSched::default(),
             exec_steps: None,
             prefetch_steps: 4,
             sync_deadline: Duration::from_millis(275),

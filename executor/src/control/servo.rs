@@ -203,6 +203,12 @@ pub(super) fn run(
     if let Some(path) = &config.record {
         tacsushi_client::paths::check_writable("--record", path).map_err(|e| RunError::Config(e.to_string()))?;
     }
+    // The servo thread (this one) wakes ahead of the recorder and network
+    // threads; a refused real-time request stops here, before the hand moves.
+    let servo_sched = crate::sched::apply_to_current_thread(config.servo_sched).map_err(|e| RunError::Config(e.to_string()))?;
+    if servo_sched == crate::sched::Applied::SliceUnsupported {
+        tracing::warn!("servo thread: {servo_sched}; ticks may wake late while the recorder or network runs");
+    }
     // Teleop: the guard at the hand's own velocity limits (the paper's filter
     // peaks above the policy default; see control::teleop).
     let max_rate = if teleop.is_some() { super::teleop::hand_velocity_cap() } else { config.max_rate_rad_s };
@@ -355,6 +361,7 @@ pub(super) fn run(
         latency_ms: Percentiles::of(&stats.latency_ms),
         delay_steps: Percentiles::of(&stats.delay_steps),
         servo_lateness_us: Percentiles::of(&stats.lateness_us),
+        servo_sched: Some(servo_sched),
         interventions: stats.interventions,
         disconnects: stats.disconnects,
         sessions: stats.sessions,

@@ -146,6 +146,8 @@ pub struct RunSummary {
     pub delay_steps: Percentiles,
     /// How late each servo tick woke up, microseconds.
     pub servo_lateness_us: Percentiles,
+    /// The servo thread's scheduling as the kernel took it (`--servo-sched`).
+    pub servo_sched: Option<crate::sched::Applied>,
     /// Guard interventions by kind.
     pub interventions: InterventionSummary,
     /// Times the server went away.
@@ -225,7 +227,7 @@ impl RunSummary {
              executed steps per chunk: mean {:.1} min {} max {} ({} chunks)\n\
              interventions: clamp {}, rate limit {} (steps farther than --max-rate allows, shortened), collision cut {}, \
              rejected chunk {}, command held {}\n\
-             servo lateness us: p50 {:.0}  p99 {:.0}  max {:.0}",
+             servo lateness us: p50 {:.0}  p99 {:.0}  max {:.0} ({})",
             self.mode,
             self.model_id,
             self.model_hash.get(..12).unwrap_or(&self.model_hash),
@@ -262,6 +264,7 @@ impl RunSummary {
             self.servo_lateness_us.p50,
             self.servo_lateness_us.p99,
             self.servo_lateness_us.max,
+            self.servo_sched_text(),
         );
         if !self.rejections_by_code.is_empty() {
             let codes: Vec<String> = self.rejections_by_code.iter().map(|(c, n)| format!("{c} {n}")).collect();
@@ -285,7 +288,7 @@ impl RunSummary {
              {} queue overflow, {} degenerate\n\
              filter updates {} (collision refused {}); operator lost {} times, held {:.1}% of ticks\n\
              guard: clipped {} teleop commands, command held {}\n\
-             servo lateness us: p50 {:.0}  p99 {:.0}  max {:.0}",
+             servo lateness us: p50 {:.0}  p99 {:.0}  max {:.0} ({})",
             t.landmarks,
             self.duration_s,
             self.ticks,
@@ -307,9 +310,14 @@ impl RunSummary {
             self.servo_lateness_us.p50,
             self.servo_lateness_us.p99,
             self.servo_lateness_us.max,
+            self.servo_sched_text(),
         );
         self.push_common_tail(&mut s);
         s
+    }
+
+    fn servo_sched_text(&self) -> String {
+        self.servo_sched.as_ref().map_or_else(|| "scheduling unknown".to_owned(), |a| format!("servo thread: {a}"))
     }
 
     /// The lines both kinds of run end with: the ROS driver's figures, the

@@ -11,9 +11,11 @@
 //! and nominal time, its sample times show the delay, and it is counted in
 //! `frames_late` (more than one period late); one more than [`MAX_LATENESS`]
 //! late is skipped (`frames_skipped`) so the sampler catches up.
-//! The writer (JPEG, protobuf, zstd: the heavy part) runs at a lower
-//! priority than the servo loop; the sampler (a copy and a capture) does not,
-//! so that it keeps its clock on a busy machine.
+//! The writer (JPEG, protobuf, zstd: the heavy part) runs at nice +10; the
+//! sampler (a copy and a capture) at normal priority, so that it keeps its
+//! clock on a busy machine. Both leave whatever the servo thread asked the
+//! scheduler for ([`crate::sched`]): the servo thread's short slice is what
+//! lets a tick preempt them when it wakes.
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -283,19 +285,10 @@ fn signed_ns(at: Instant, epoch: Instant) -> i64 {
     }
 }
 
-/// Lowers the calling thread's priority (nice +10 on Linux, per thread), so
-/// that the recorder yields the CPU to the servo loop when cores are busy.
-/// Best effort: elsewhere, or if refused, the thread keeps its priority.
-fn lower_priority() {
-    #[cfg(target_os = "linux")]
-    // SAFETY: gettid and setpriority take no pointers; they affect only this thread.
-    unsafe {
-        let tid = libc::gettid();
-        let _ = libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, 10);
-    }
-}
-
 fn sample(mut s: Sampler) {
+    // Normal priority (it keeps the frame clock), never what the servo
+    // thread asked for.
+    crate::sched::background(0);
     let mut k = 0u64;
     let mut stop_at: Option<Instant> = None;
     loop {
@@ -384,7 +377,8 @@ fn sample(mut s: Sampler) {
 }
 
 fn write_all(mut recorder: Recorder, frames: Receiver<Msg>, events: Receiver<Msg>) -> Result<RecordingSummary, RecordError> {
-    lower_priority();
+    // The heavy part (JPEG, protobuf, zstd): behind everything else.
+    crate::sched::background(10);
     let mut first_error = None;
     let mut stats: BTreeMap<String, String> = BTreeMap::new();
     let mut last_flush = Instant::now();
