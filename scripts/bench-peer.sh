@@ -97,6 +97,10 @@ for rep in $(seq 1 "$REPEATS"); do
       s=${SERVERS[$(( (i + rep - 1) % n ))]}
       echo "== repeat $rep/$REPEATS, $m, $s" >&2
       start "$s" "$m"
+      # Ready (model loaded, schedule measured) before the first CPU reading,
+      # so that start-up is not charged to the 1-client level.
+      "$BIN/tacsushi-bench" --server "$URL" --wait-ready 120s probe > /dev/null ||
+        { echo "bench-peer: $s on $m did not become ready; its log: $OUT/server-$m-$s.log" >&2; exit 1; }
       IFS=, read -r -a levels <<< "$LEVELS"
       for c in "${levels[@]}"; do
         measure "$m-$s-r$rep-c$c" concurrency --levels "$c" --window "$WINDOW" --max-windows "$MAX_WINDOWS"

@@ -63,8 +63,11 @@ pub struct WorkerConfig {
 /// against 0.566 ms), and made its p90 worse (2.47 against 0.95 ms) and the
 /// owner thread's CPU per call higher (223 against 169 µs): a spinning
 /// thread takes the core the request's own preprocessing needs, and the
-/// scheduler then makes it wait its turn. Worth trying on a host with a spare
-/// core per worker.
+/// scheduler then makes it wait its turn. Again on the quiet host (load
+/// below 1), four runs of 300 rounds: the spin lost 15 to 58 µs of median
+/// round trip in every one, and so did a variant that stopped spinning for
+/// 100 ms whenever a yield gave the core away. Worth trying on a host with a
+/// spare core per worker.
 pub const DEFAULT_SPIN: Duration = Duration::ZERO;
 
 impl Default for WorkerConfig {
