@@ -31,8 +31,12 @@ use std::sync::Arc;
 pub const SERVING_CPU_PER_REQUEST: Duration = Duration::from_micros(250);
 
 /// Configurations whose capacity is within this fraction of the best count as
-/// equal; the one with the fastest single request wins among them.
-pub const TIE: f64 = 0.10;
+/// equal (measurement noise); the one with the fastest single request wins
+/// among them. Narrow on purpose: with 10 %, `small` on 2 cores (1x2 measured
+/// at 0.88 to 0.92 of 2x1's capacity) flipped between the two from one start
+/// to the next. A single request's latency is chosen with `latency_target`
+/// instead: a candidate whose single batch runs past it is not a candidate.
+pub const TIE: f64 = 0.03;
 
 /// Runs of each bucket at least, whatever the budget.
 const MIN_RUNS: usize = 3;
@@ -384,6 +388,30 @@ mod tests {
         // A latency target below batch 8's run leaves the smaller batches.
         let cap = gpu.capacity_rps(16, ms(1.1));
         assert!((cap - 4.0 / (1.0 + 0.2 * 3.0 / 7.0) * 1e3).abs() < 1.0, "{cap}");
+    }
+
+    #[test]
+    fn the_most_throughput_wins_unless_the_latency_target_rules_it_out() {
+        // `small` on 2 cores, as one warm-up on the quiet host measured it:
+        // 1x2 runs one item in 10.74 ms (21.73 ms CPU), 2x1 in 20.10 ms on
+        // each worker (18.96 ms CPU). 1x2: min(1/10.74, 2/21.98) = 91.0/s;
+        // 2x1: min(2/20.10, 2/19.21) = 99.5/s. 1x2 is at 0.915 of it: inside
+        // a 10 % tie (which made the choice flip between starts), outside 3 %.
+        let one_by_two = cand(1, 2, |b| 10.74 * b as f64, |_| 21.73);
+        let two_by_one = cand(2, 1, |b| 20.10 * b as f64, |_| 18.96);
+        let all = [one_by_two, two_by_one];
+        assert!((all[0].capacity_rps(2, ms(50.0)) - 91.0).abs() < 0.1, "{}", all[0].capacity_rps(2, ms(50.0)));
+        assert!((all[1].capacity_rps(2, ms(50.0)) - 99.5).abs() < 0.1, "{}", all[1].capacity_rps(2, ms(50.0)));
+        assert_eq!(choose(&all, 2, ms(50.0)), 1, "the most throughput");
+        // A target below 2x1's single run (20.1 ms) leaves only 1x2.
+        assert_eq!(choose(&all, 2, ms(15.0)), 0, "the latency target");
+        // Within 3 %: a 2x1 at 97/s (2 / 20.62 ms) against 95.2/s is a tie,
+        // which the faster single request (1x2, 10.5 ms) wins.
+        let near = cand(2, 1, |b| 20.62 * b as f64, |_| 17.8);
+        assert!((near.capacity_rps(2, ms(50.0)) - 97.0).abs() < 0.1, "{}", near.capacity_rps(2, ms(50.0)));
+        let close = [cand(1, 2, |b| 10.5 * b as f64, |_| 19.9), near];
+        assert!((close[0].capacity_rps(2, ms(50.0)) - 95.2).abs() < 0.1, "{}", close[0].capacity_rps(2, ms(50.0)));
+        assert_eq!(choose(&close, 2, ms(50.0)), 0, "tied: the faster single request");
     }
 
     #[test]

@@ -101,7 +101,9 @@ struct Args {
     schedule_budget: Duration,
 
     /// A batch that runs longer than this does not count towards a
-    /// schedule's throughput when choosing one at warm-up.
+    /// schedule's throughput when choosing one at warm-up, and a schedule
+    /// whose single request takes longer is not chosen: lower it to trade
+    /// throughput for latency (see the README's schedule section).
     #[arg(long, env = "TACSUSHI_LATENCY_TARGET", default_value = "50ms", value_parser = positive_duration)]
     latency_target: Duration,
 
