@@ -47,7 +47,8 @@ const BATCH: usize = 8;
 /// The overhead target for `tiny`, in milliseconds.
 const TARGET_MS: f64 = 0.3;
 /// The spin the main server's worker is given (the second server has none),
-/// for section 2b; `--spin` is off by default (see `DEFAULT_SPIN`).
+/// for section 2b; `--spin` is off by default (see `DEFAULT_SPIN`), so the
+/// second server is the one that ships: section 3 reports both.
 const SPIN: Duration = Duration::from_micros(200);
 /// Worker configuration of the server (and of the in-process pool reference).
 const WORKERS: WorkerConfig = WorkerConfig {
@@ -1049,6 +1050,11 @@ fn overhead_us(m: &Model) -> f64 {
     m.res.rpc.median() - m.res.b1.total.median()
 }
 
+/// Overhead of the server as it ships (`--spin 0s`), the 2b comparison server.
+fn overhead_no_spin_us(m: &Model) -> f64 {
+    m.res.rpc_no_spin.median() - m.res.b1.total.median()
+}
+
 /// Overhead seen by a client configured like the executor's link.
 fn overhead_executor_us(m: &Model) -> f64 {
     m.res.rpc_current_thread.median() - m.res.b1.total.median()
@@ -1150,10 +1156,14 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
     row1("  compute-matched overhead (ms) [1]", models, |m| ms(compute_matched_us(m)));
     row1("  round trip, executor-style client (ms) [2]", models, |m| ms(m.res.rpc_current_thread.median()));
     row1("  overhead, executor-style client (ms) [2]", models, |m| ms(overhead_executor_us(m)));
+    row1("  round trip, no spin: the server's default (ms)", models, |m| ms(m.res.rpc_no_spin.median()));
+    row1("  overhead, no spin: the server's default (ms)", models, |m| ms(overhead_no_spin_us(m)));
     for m in models.iter().filter(|m| m.name == "tiny") {
         let verdict = |o: f64| if o < TARGET_MS { "MET" } else { "NOT MET" };
         let o = overhead_us(m) / 1e3;
         println!("  TARGET tiny: median loopback overhead < {TARGET_MS} ms, multi-thread client -> {} ({o:.3} ms)", verdict(o));
+        let o = overhead_no_spin_us(m) / 1e3;
+        println!("  TARGET tiny: median loopback overhead < {TARGET_MS} ms, server default (no spin) -> {} ({o:.3} ms)", verdict(o));
         let o = overhead_executor_us(m) / 1e3;
         println!("  TARGET tiny: median loopback overhead < {TARGET_MS} ms, executor-style client -> {} ({o:.3} ms)", verdict(o));
     }
