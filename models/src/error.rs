@@ -93,6 +93,10 @@ pub enum RunError {
     /// The inference worker has stopped.
     #[error("inference worker stopped")]
     WorkerGone,
+    /// A thread running the model panicked (a bug in a library beneath us);
+    /// what it was doing, and the panic's message.
+    #[error("{during}: a thread panicked: {message}")]
+    Panicked { during: String, message: String },
     /// The request's deadline could not be met, so it was not computed.
     #[error("deadline cannot be met: about {needed:?} of compute needed, {left:?} left")]
     DeadlineExceeded { needed: std::time::Duration, left: std::time::Duration },

@@ -301,7 +301,8 @@ fn time_bucket(pipelines: &mut [Pipeline], zero: &Prepared, b: usize, budget: Du
                 })
             })
             .collect();
-        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Ok((Vec::new(), None)))).collect()
+        // A panic is a failure of the warm-up, never an empty (free-looking) measurement.
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|panic| Err(panicked(b, panic.as_ref())))).collect()
     });
     let cpu1 = process_cpu_time();
     let mut runs = Vec::new();
@@ -321,9 +322,29 @@ fn time_bucket(pipelines: &mut [Pipeline], zero: &Prepared, b: usize, budget: Du
     Ok(BucketCost { batch: b, run, cpu_per_item })
 }
 
+/// The error for a timing thread of bucket `b` that panicked with `payload`.
+fn panicked(b: usize, payload: &(dyn std::any::Any + Send)) -> crate::error::RunError {
+    let message = payload
+        .downcast_ref::<&str>()
+        .map(|s| (*s).to_owned())
+        .or_else(|| payload.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "(no message)".to_owned());
+    crate::error::RunError::Panicked { during: format!("schedule warm-up, timing batch {b}"), message }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_panicking_timing_thread_is_an_error_naming_the_bucket_and_the_message() {
+        for payload in [std::thread::spawn(|| panic!("ort exploded")).join(), std::thread::spawn(|| panic!("{} of {}", 3, 4)).join()] {
+            let Err(payload) = payload else { unreachable!() };
+            let e = panicked(4, payload.as_ref()).to_string();
+            assert!(e.starts_with("schedule warm-up, timing batch 4: a thread panicked: "), "{e}");
+            assert!(e.ends_with("ort exploded") || e.ends_with("3 of 4"), "{e}");
+        }
+    }
 
     fn ms(v: f64) -> Duration {
         Duration::from_secs_f64(v / 1e3)

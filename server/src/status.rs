@@ -89,7 +89,7 @@ pub fn run_error(e: &RunError) -> Status {
             needed.as_secs_f64() * 1e3,
             left.as_secs_f64() * 1e3
         )),
-        RunError::Onnx { .. } => Status::internal(format!("inference failed: {e}")),
+        RunError::Onnx { .. } | RunError::Panicked { .. } => Status::internal(format!("inference failed: {e}")),
     }
 }
 
