@@ -222,7 +222,7 @@ fn schedstat_ns(path: &std::path::Path) -> Option<u64> {
     std::fs::read_to_string(path).ok()?.split_whitespace().next()?.parse().ok()
 }
 
-fn warm_up_failed(package: &ModelPackage, e: impl std::fmt::Display) -> LoadError {
+pub(crate) fn warm_up_failed(package: &ModelPackage, e: impl std::fmt::Display) -> LoadError {
     LoadError::Package(PackageError::Graph { path: package.dir().to_owned(), message: format!("warm-up failed: {e}") })
 }
 
@@ -339,7 +339,7 @@ mod tests {
     #[test]
     fn a_panicking_timing_thread_is_an_error_naming_the_bucket_and_the_message() {
         for payload in [std::thread::spawn(|| panic!("ort exploded")).join(), std::thread::spawn(|| panic!("{} of {}", 3, 4)).join()] {
-            let Err(payload) = payload else { unreachable!() };
+            let payload = payload.unwrap_err();
             let e = panicked(4, payload.as_ref()).to_string();
             assert!(e.starts_with("schedule warm-up, timing batch 4: a thread panicked: "), "{e}");
             assert!(e.ends_with("ort exploded") || e.ends_with("3 of 4"), "{e}");

@@ -28,7 +28,7 @@ use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TrySendError};
 use tokio::sync::oneshot;
 
 use crate::batching::{self, BatchPolicy, CostModel, batch_to_run, bucket_for, buckets};
-use crate::error::{LoadError, PackageError, RunError, RuntimeError};
+use crate::error::{LoadError, RunError, RuntimeError};
 use crate::package::{ModelPackage, Prepared};
 use crate::pipeline::{Pipeline, StageTimes};
 use crate::runtime::Runtime;
@@ -220,7 +220,10 @@ impl Ticket<'_> {
     /// Submits the announced request; see [`InferenceHandle::submit`].
     pub fn submit(self, prepared: Prepared, deadline: Option<Instant>) -> Result<Pending, RunError> {
         let handle = self.handle;
-        handle.shared.prepared_in(self.announced.elapsed());
+        // Only the spin decision reads the preprocessing time.
+        if !handle.shared.spin.is_zero() {
+            handle.shared.prepared_in(self.announced.elapsed());
+        }
         // Withdraw first: a worker must never wait for a job already queued.
         drop(self);
         handle.submit(prepared, deadline)
@@ -263,9 +266,7 @@ impl WorkerPool {
         let mut pipelines = Vec::with_capacity(workers);
         for _ in 0..workers {
             let mut pipeline = Pipeline::load(package.clone(), runtime)?;
-            let warm = pipeline.warm_up(&sizes).map_err(|e| {
-                LoadError::Package(PackageError::Graph { path: package.dir().to_owned(), message: format!("warm-up failed: {e}") })
-            })?;
+            let warm = pipeline.warm_up(&sizes).map_err(|e| schedule::warm_up_failed(&package, e))?;
             for (n, took) in warm {
                 cost.observe(n, took);
             }
@@ -294,7 +295,8 @@ impl WorkerPool {
         for b in chosen.buckets.iter().filter(|b| !b.run.is_zero()) {
             cost.observe(b.batch, b.run);
         }
-        let config = WorkerConfig { workers: chosen.candidate.workers, max_batch: plan.max_batch.max(1), ..config };
+        // `spawn` takes the workers from the pipelines (the chosen candidate's).
+        let config = WorkerConfig { max_batch: plan.max_batch, ..config };
         Ok((Self::spawn(pipelines, config, cost, observer)?, schedule))
     }
 
@@ -475,6 +477,10 @@ impl Worker {
         let shared = &self.shared;
         if let Ok(m) = self.rx.try_recv() {
             return Some(m);
+        }
+        // No spin (the default): nothing to be woken for but the job itself.
+        if shared.spin.is_zero() {
+            return self.rx.recv().ok();
         }
         // A request already announced (it arrived during the last batch): spin now.
         let announced = shared.preparing() > 0 && shared.spin_pays();
