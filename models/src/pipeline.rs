@@ -72,6 +72,13 @@ pub struct StageTimes {
     pub head: Duration,
 }
 
+impl StageTimes {
+    /// The four graphs together.
+    pub fn graphs(&self) -> Duration {
+        self.backbone + self.tactile + self.fusion + self.head
+    }
+}
+
 /// Result of one batch.
 #[derive(Debug, Clone)]
 pub struct BatchOutput {

@@ -76,7 +76,7 @@ impl Core {
         let us = |d: Duration| d.as_micros() as u64;
         let total = clock.received.elapsed();
         let split = OutsideSplit { decode: clock.decoded.saturating_duration_since(clock.received), reply: out.finished.elapsed() };
-        let stages = out.queue + clock.preprocess + out.times.backbone + out.times.tactile + out.times.fusion + out.times.head;
+        let stages = out.queue + clock.preprocess + out.times.graphs();
         let chunk = Chunk {
             step_index,
             horizon: self.spec.horizon,

@@ -396,7 +396,7 @@ impl WorkerObserver for Metrics {
         self.stage(Stage::Fusion, s(report.times.fusion));
         self.stage(Stage::Head, s(report.times.head));
         self.stage(Stage::Batch, s(report.took));
-        let graphs = report.times.backbone + report.times.tactile + report.times.fusion + report.times.head;
+        let graphs = report.times.graphs();
         self.stage(Stage::BatchOther, s(report.took.saturating_sub(graphs)));
     }
 

@@ -632,7 +632,7 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
                 s.head.push(out.times.head);
                 s.pipeline.push(t2 - t1);
                 s.total.push(t2 - t0);
-                let graphs = out.times.backbone + out.times.tactile + out.times.fusion + out.times.head;
+                let graphs = out.times.graphs();
                 m.res.b1_non_graph.push((t2 - t0).saturating_sub(graphs));
             }
             t2 - t0
