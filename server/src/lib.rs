@@ -447,24 +447,19 @@ async fn serve_prepared(
 /// metrics. Returns the running configuration.
 fn log_schedule(pool: &WorkerPool, schedule: Option<&tacsushi_model::Schedule>, metrics: &metrics::Metrics) -> WorkerConfig {
     let running = pool.config();
-    let costs = pool.handle().cost_estimates();
-    let table: Vec<String> = costs.iter().map(|(b, d)| format!("B{b}={:.3}ms", d.as_secs_f64() * 1e3)).collect();
+    // Greedy batches whatever waits (an explicit --max-batch, measured
+    // schedule or not); measured, what the cost model says pays.
+    let up_to = if running.policy == BatchPolicy::Greedy { running.max_batch } else { pool.handle().batches_up_to() };
     match schedule {
         Some(s) => {
             let chosen = s.chosen();
             metrics.schedule_measured(s);
-            metrics.schedule_running(
-                running.workers,
-                Some(chosen.candidate.intra_threads),
-                running.policy,
-                running.max_batch,
-                chosen.batches_up_to(),
-            );
+            metrics.schedule_running(running.workers, Some(chosen.candidate.intra_threads), running.policy, running.max_batch, up_to);
             tracing::info!(
                 workers = running.workers,
                 intra_threads = chosen.candidate.intra_threads,
                 batching = running.policy.as_str(),
-                batches_up_to = chosen.batches_up_to(),
+                batches_up_to = up_to,
                 cores = s.cores,
                 latency_target_ms = s.latency_target.as_millis() as u64,
                 measured_ms = s.took.as_millis() as u64,
@@ -473,7 +468,8 @@ fn log_schedule(pool: &WorkerPool, schedule: Option<&tacsushi_model::Schedule>, 
             );
         }
         None => {
-            let up_to = if running.policy == BatchPolicy::Greedy { running.max_batch } else { pool.handle().batches_up_to() };
+            let table: Vec<String> =
+                pool.handle().cost_estimates().iter().map(|(b, d)| format!("B{b}={:.3}ms", d.as_secs_f64() * 1e3)).collect();
             metrics.schedule_running(running.workers, None, running.policy, running.max_batch, up_to);
             tracing::info!(
                 workers = running.workers,
