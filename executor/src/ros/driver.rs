@@ -331,17 +331,18 @@ impl RosHand {
     fn fresh_cameras(&self, now: Instant) -> Result<(), (String, bool)> {
         let c = &self.config;
         for slot in self.cameras.lock().iter() {
-            let label = format!("camera {} ({})", slot.config.name, slot.config.topic);
+            // Built only for an error: this runs on every servo read.
+            let label = || format!("camera {} ({})", slot.config.name, slot.config.topic);
             if let Some(why) = &slot.ended {
-                return Err((format!("{label}: {why}"), true));
+                return Err((format!("{}: {why}", label()), true));
             }
             let Some((arrived, _)) = &slot.latest else {
-                return Err((format!("{label}: no frame yet"), false));
+                return Err((format!("{}: no frame yet", label()), false));
             };
             let age = now.saturating_duration_since(*arrived);
             if age > c.camera_max_age {
                 return Err((
-                    format!("{label}: the latest frame is {age:.0?} old (limit {:?}); holding", c.camera_max_age),
+                    format!("{}: the latest frame is {age:.0?} old (limit {:?}); holding", label(), c.camera_max_age),
                     age > c.loss_timeout.max(c.camera_max_age),
                 ));
             }
