@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 
 use tacsushi_executor::hand::{CollisionModel, Joint, JointVector};
 use tacsushi_model::WorkerConfig;
-use tacsushi_tests::{server_options, start_server, url, wait_serving, workspace};
+use tacsushi_tests::{executor_bin, server_options, start_server, url, wait_serving, workspace};
 
 /// One ROS graph at a time: each case starts its own master, and the
 /// machine this runs on is small.
@@ -112,23 +112,6 @@ fn start_fake_hand(uri: &str, dir: &Path, log: &Path, args: &[&str]) -> Proc {
     let proc = Proc { child };
     rx.recv_timeout(Duration::from_secs(30)).expect("the fake hand did not start within 30 s");
     proc
-}
-
-/// The executor binary, built (or found up to date) by cargo.
-fn executor_bin() -> PathBuf {
-    static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
-    BUILT
-        .get_or_init(|| {
-            let out = Command::new(env!("CARGO"))
-                .current_dir(workspace())
-                .args(["build", "--quiet", "-p", "tacsushi-executor", "--bin", "tacsushi-executor"])
-                .status()
-                .expect("cannot run cargo build");
-            assert!(out.success(), "cargo build -p tacsushi-executor failed");
-            let target = std::env::var_os("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|| workspace().join("target"));
-            target.join("debug/tacsushi-executor")
-        })
-        .clone()
 }
 
 struct Outcome {

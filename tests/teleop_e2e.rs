@@ -23,17 +23,13 @@ use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
 use tacsushi_executor::teleop::landmarks::LandmarkFrame;
 use tacsushi_executor::teleop::retarget::{Calibration, operator_pose};
 use tacsushi_executor::teleop::source::SourceSpec;
-use tacsushi_tests::{CommandLog, LoggingHand};
+use tacsushi_tests::{CommandLog, LoggingHand, executor_bin, workspace};
 
 /// The paper's constants, written out (not read from the filter's config).
 const ALPHA: f64 = 0.30;
 const MAX_STEP: f64 = 0.10;
 const UPDATE_PERIOD: f64 = 0.1;
 const SERVO_PERIOD: f64 = 0.01;
-
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("workspace").to_path_buf()
-}
 
 fn shipped() -> PathBuf {
     workspace().join("executor/teleop/rice_ball_grasp.jsonl")
@@ -276,18 +272,6 @@ fn the_shipped_demonstration_follows_the_papers_filter_touches_the_ball_and_reco
     assert_eq!(info.messages.get("/policy/chunk").copied().unwrap_or(0), 0);
     record::label(&path, record::Outcome::Success, "").expect("label");
     assert_eq!(record::inspect(&path).expect("inspect").metadata[record::EPISODE_METADATA]["outcome"], "success");
-}
-
-/// The executor binary, built (or found up to date) by cargo.
-fn executor_bin() -> PathBuf {
-    let status = Command::new(env!("CARGO"))
-        .current_dir(workspace())
-        .args(["build", "--quiet", "-p", "tacsushi-executor", "--bin", "tacsushi-executor"])
-        .status()
-        .expect("cannot run cargo build");
-    assert!(status.success(), "cargo build -p tacsushi-executor failed");
-    let target = std::env::var_os("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|| workspace().join("target"));
-    target.join("debug/tacsushi-executor")
 }
 
 /// Issue #13's done-when command, from the repository root, with `--json`

@@ -16,6 +16,24 @@ pub fn workspace() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
+/// The debug `tacsushi-executor` binary, built once per test binary (for the
+/// tests that run the CLI as a user would).
+pub fn executor_bin() -> PathBuf {
+    static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    BUILT
+        .get_or_init(|| {
+            let out = std::process::Command::new(env!("CARGO"))
+                .current_dir(workspace())
+                .args(["build", "--quiet", "-p", "tacsushi-executor", "--bin", "tacsushi-executor"])
+                .status()
+                .expect("cannot run cargo build");
+            assert!(out.success(), "cargo build -p tacsushi-executor failed");
+            let target = std::env::var_os("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|| workspace().join("target"));
+            target.join("debug/tacsushi-executor")
+        })
+        .clone()
+}
+
 /// The ONNX Runtime library: `ORT_DYLIB_PATH` or the one `make setup` installs.
 pub fn ort_library() -> PathBuf {
     let path = std::env::var_os("ORT_DYLIB_PATH").map(PathBuf::from).unwrap_or_else(|| workspace().join(".ort/lib/libonnxruntime.so"));
