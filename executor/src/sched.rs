@@ -180,15 +180,16 @@ pub fn background(nice: i32) {
 }
 
 /// The calling thread's scheduler slice as the kernel reports it (`None`
-/// where the kernel reports none, before Linux 6.12 or off Linux).
-pub fn current_slice() -> Option<Duration> {
+/// where the kernel reports none, before Linux 6.12 or off Linux). For the
+/// tests: the summary reports what [`apply_to_current_thread`] read back.
+#[cfg(test)]
+fn current_slice() -> Option<Duration> {
     imp::current_slice()
 }
 
 #[cfg(target_os = "linux")]
 mod imp {
     use super::{Applied, SchedError, ServoSched};
-    use std::time::Duration;
 
     /// `struct sched_attr`, first version (48 bytes), from `linux/sched/types.h`.
     #[repr(C)]
@@ -296,15 +297,15 @@ mod imp {
         }
     }
 
-    pub(super) fn current_slice() -> Option<Duration> {
-        get().ok().filter(|a| !is_realtime(a.policy) && a.runtime > 0).map(|a| Duration::from_nanos(a.runtime))
+    #[cfg(test)]
+    pub(super) fn current_slice() -> Option<std::time::Duration> {
+        get().ok().filter(|a| !is_realtime(a.policy) && a.runtime > 0).map(|a| std::time::Duration::from_nanos(a.runtime))
     }
 }
 
 #[cfg(not(target_os = "linux"))]
 mod imp {
     use super::{Applied, SchedError, ServoSched};
-    use std::time::Duration;
 
     pub(super) fn apply(sched: ServoSched) -> Result<Applied, SchedError> {
         match sched {
@@ -316,7 +317,8 @@ mod imp {
 
     pub(super) fn background(_nice: i32) {}
 
-    pub(super) fn current_slice() -> Option<Duration> {
+    #[cfg(test)]
+    pub(super) fn current_slice() -> Option<std::time::Duration> {
         None
     }
 }

@@ -209,7 +209,6 @@ pub fn open_hand(
     kind: HandKind,
     sim_seed: u64,
     ros: &super::ros_args::RosArgs,
-    servo_hz: f64,
     config: &mut RunConfig,
 ) -> anyhow::Result<Option<OpenedHand>> {
     Ok(match kind {
@@ -222,7 +221,7 @@ pub fn open_hand(
                 None,
             ))
         }
-        HandKind::ShadowRos => match super::ros_args::hand(ros, servo_hz, config)? {
+        HandKind::ShadowRos => match super::ros_args::hand(ros, config.servo_hz, config)? {
             Ok((driver, camera, figures)) => Some((driver, camera, Some(figures))),
             Err(refusal) => {
                 eprintln!("tacsushi-executor: --hand shadow-ros cannot start: {refusal}");
@@ -293,7 +292,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
         task: args.episode.task.clone(),
         ..RunConfig::default()
     };
-    let Some((driver, camera, ros_figures)) = open_hand(args.hand, args.sim_seed, &args.ros, args.servo_hz, &mut config)? else {
+    let Some((driver, camera, ros_figures)) = open_hand(args.hand, args.sim_seed, &args.ros, &mut config)? else {
         return Ok(1);
     };
     let stop = stop_on_signals()?;

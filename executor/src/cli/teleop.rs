@@ -250,7 +250,7 @@ fn run_teleop(args: &TeleopArgs) -> anyhow::Result<u8> {
         ..RunConfig::default()
     };
     let label = teleop.landmarks_label();
-    let Some((driver, camera, ros_figures)) = open_hand(args.hand, args.sim_seed, &args.ros, args.servo_hz, &mut config)? else {
+    let Some((driver, camera, ros_figures)) = open_hand(args.hand, args.sim_seed, &args.ros, &mut config)? else {
         return Ok(1);
     };
     let stop = stop_on_signals()?;

@@ -183,7 +183,7 @@ pub struct Progress {
 
 /// Where the servo loop's targets come from.
 #[derive(Debug, Clone)]
-pub enum Targets {
+pub(crate) enum Targets {
     /// Chunks of the policy server at `RunConfig::server`.
     Policy,
     /// An operator's hand landmarks through the paper's filter.

@@ -183,11 +183,6 @@ impl TeleopFilter {
         self.segment.is_none_or(|seg| now >= seg.start + self.config.update_period_s)
     }
 
-    /// The last accepted output (where the segment in progress ends).
-    pub fn output(&self) -> ActuatorVector {
-        self.output
-    }
-
     /// The interpolated command at time `now` (s).
     pub fn sample(&self, now: f64) -> ActuatorVector {
         let Some(seg) = self.segment else { return self.output };
