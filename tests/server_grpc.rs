@@ -68,8 +68,8 @@ async fn predict_matches_the_in_process_pipeline() {
             assert!(t.total_us >= t.backbone_us + t.head_us && t.batch_size >= 1, "{t:?}");
             // The time outside every stage is its own field: the total less the
             // stages (each rounded to µs on its own, hence the slack), and never
-            // zero, since reading and decoding the request takes time.
-            let parts = t.queue_us + t.preprocess_us + t.backbone_us + t.tactile_encoder_us + t.fusion_us + t.head_us;
+            // zero, since decoding the request and waking for the reply take time.
+            let parts = t.receive_us + t.queue_us + t.preprocess_us + t.backbone_us + t.tactile_encoder_us + t.fusion_us + t.head_us;
             assert!(t.outside_us > 0 && t.outside_us.abs_diff(t.total_us.saturating_sub(parts)) <= 7, "{t:?}");
             let want = in_process(&mut pipeline, &pkg, &obs);
             assert_close(&chunk.targets, &want, &format!("{format:?} step {step}"));
@@ -80,6 +80,38 @@ async fn predict_matches_the_in_process_pipeline() {
     let a = client.predict(payload.observation(1, 4), None).await.unwrap();
     let b = client.predict(payload.observation(2, 4), None).await.unwrap();
     assert!(a.targets.iter().zip(&b.targets).any(|(x, y)| (x - y).abs() > 1e-4));
+    server.stop().await.unwrap();
+}
+
+/// How late the slow client below sends its observation after the headers.
+const LATE_BODY: Duration = Duration::from_millis(100);
+
+/// A client whose observation follows the call's headers late (a slow uplink,
+/// here a client-streaming call on the unary method that yields its one
+/// message after `LATE_BODY`): the wait is the body's time on the wire,
+/// `receive_us`, not the server's own time outside its stages.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_body_that_arrives_late_counts_as_receive_not_outside() {
+    let (server, client) = serve_and_connect("tiny", workers()).await;
+    let spec = client.spec().await.unwrap();
+    let obs = PayloadGenerator::new(spec, 3).observation(9, 8);
+    let channel = tonic::transport::Endpoint::from_shared(url(&server)).unwrap().connect().await.unwrap();
+    let mut grpc = tonic::client::Grpc::new(channel);
+    grpc.ready().await.unwrap();
+    let (tx, rx) = mpsc::channel(1);
+    tokio::spawn(async move {
+        tokio::time::sleep(LATE_BODY).await;
+        let _ = tx.send(PredictRequest { observation: Some(obs) }).await;
+    });
+    let path = tonic::codegen::http::uri::PathAndQuery::from_static("/tacsushi.policy.v1.Policy/Predict");
+    let codec = tonic_prost::ProstCodec::<PredictRequest, tacsushi_proto::v1::Chunk>::default();
+    let chunk = grpc.client_streaming(tonic::Request::new(ReceiverStream::new(rx)), path, codec).await.unwrap().into_inner();
+    assert_eq!(chunk.step_index, 9);
+    let t = chunk.timings.unwrap();
+    let late = LATE_BODY.as_micros() as u64;
+    assert!(t.receive_us >= late, "the late body is receive_us: {t:?}");
+    assert!(t.outside_us < late / 2, "and not outside_us: {t:?}");
+    assert!(t.total_us >= t.receive_us + t.outside_us, "{t:?}");
     server.stop().await.unwrap();
 }
 

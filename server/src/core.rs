@@ -16,6 +16,9 @@ use crate::status;
 pub struct RequestClock {
     /// When the call's headers (Predict) or the message (Session) arrived.
     pub received: Instant,
+    /// Headers to the request body's last data frame: the body on the wire
+    /// (Predict; zero for a Session message, which arrives whole).
+    pub body: Duration,
     /// When the handler had the decoded request (Predict: after the body was
     /// read and decoded; Session: the same as `received`).
     pub decoded: Instant,
@@ -23,13 +26,14 @@ pub struct RequestClock {
     pub preprocess: Duration,
 }
 
-/// The known parts of a request's `outside_us`. The rest is submitting, the
-/// batch's own work beyond its graphs (gathering, un-normalising: the
-/// `batch_other` stage of the metrics) and building the reply; the worker's
-/// wake-up for the job is inside `queue_us`.
+/// The known parts of a request's `outside_us` (beside it, not in it: the
+/// body's time on the wire, `receive_us`). The rest of `outside_us` is submitting, the batch's own work beyond its
+/// graphs (gathering, un-normalising: the `batch_other` stage of the metrics)
+/// and building the reply; the worker's wake-up for the job is inside `queue_us`.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct OutsideSplit {
-    /// Headers to decoded request: reading and decoding the body (Predict).
+    /// Body's last data frame to decoded request: decoding it and tonic's
+    /// dispatch to the handler (Predict).
     pub decode: Duration,
     /// Batch finished to reply built: the worker's reply waking this call's task.
     pub reply: Duration,
@@ -75,8 +79,11 @@ impl Core {
         }
         let us = |d: Duration| d.as_micros() as u64;
         let total = clock.received.elapsed();
-        let split = OutsideSplit { decode: clock.decoded.saturating_duration_since(clock.received), reply: out.finished.elapsed() };
-        let stages = out.queue + clock.preprocess + out.times.graphs();
+        let split = OutsideSplit {
+            decode: clock.decoded.saturating_duration_since(clock.received).saturating_sub(clock.body),
+            reply: out.finished.elapsed(),
+        };
+        let stages = clock.body + out.queue + clock.preprocess + out.times.graphs();
         let chunk = Chunk {
             step_index,
             horizon: self.spec.horizon,
@@ -93,6 +100,7 @@ impl Core {
                 total_us: us(total),
                 batch_size: out.batch_size as u32,
                 outside_us: us(total.saturating_sub(stages)),
+                receive_us: us(clock.body),
             }),
         };
         Ok((chunk, split))

@@ -6,24 +6,6 @@
 use std::time::{Duration, Instant};
 
 use tonic::metadata::MetadataMap;
-use tonic::{Request, Status};
-
-/// When a call's headers arrived, stamped by [`stamp_received`].
-#[derive(Debug, Clone, Copy)]
-pub struct Received(pub Instant);
-
-/// Interceptor that records [`Received`] in the request's extensions. It runs
-/// on the headers, before the body is read: the client's deadline counts from
-/// there (as tonic's own timer does), not from the end of a large upload.
-pub fn stamp_received(mut request: Request<()>) -> Result<Request<()>, Status> {
-    request.extensions_mut().insert(Received(Instant::now()));
-    Ok(request)
-}
-
-/// The header-arrival time of `request`, or now when it was not stamped.
-pub fn received<T>(request: &Request<T>) -> Instant {
-    request.extensions().get::<Received>().map_or_else(Instant::now, |r| r.0)
-}
 
 /// Longest head start the server takes on the client's deadline.
 const MARGIN: Duration = Duration::from_millis(1);

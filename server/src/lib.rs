@@ -8,6 +8,7 @@
 //! the manifest; a mismatch ends the server with that error) and warms up, and
 //! only then health turns SERVING.
 
+mod arrival;
 pub mod connections;
 mod core;
 mod deadline;
@@ -290,7 +291,7 @@ async fn serve_prepared(
     }
     let max_message = max_message_bytes(&package);
     let policy = PolicyServer::new(policy).max_decoding_message_size(max_message);
-    let policy = InterceptedService::new(InterceptedService::new(policy, deadline::stamp_received), auth);
+    let policy = InterceptedService::new(arrival::Stamped::new(policy), auth);
 
     // Warm-up runs beside the listening server, so health can say NOT_SERVING meanwhile.
     let (failed_tx, failed_rx) = oneshot::channel::<ServerError>();

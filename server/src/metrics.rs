@@ -14,7 +14,7 @@
 //! | `tacsushi_connections_refused_total` | counter | connections closed at once because `--max-connections` were open |
 //! | `tacsushi_handshake_timeouts_total` | counter | connections closed for sending no HTTP/2 preface within `--handshake-timeout` (plain text) |
 //! | `tacsushi_batch_size` | histogram | jobs per batch run |
-//! | `tacsushi_stage_seconds` | histogram | `stage`: per request `queue`, `preprocess`, `total`, `outside` (`StageDurations.outside_us`) and two of its parts, `decode` (headers to decoded request) and `reply` (batch finished to reply built); per batch `backbone`, `tactile_encoder`, `fusion`, `head`, `batch`, `batch_other` (the batch beyond its four graphs) |
+//! | `tacsushi_stage_seconds` | histogram | `stage`: per request `queue`, `preprocess`, `total`, `outside` (`StageDurations.outside_us`), `receive` (`receive_us`: headers to the body's last frame, the wire) and two parts of `outside`, `decode` (body's last frame to decoded request) and `reply` (batch finished to reply built); per batch `backbone`, `tactile_encoder`, `fusion`, `head`, `batch`, `batch_other` (the batch beyond its four graphs) |
 //! | `tacsushi_model_info` | gauge (1) | `model_id`, `model_hash`, `provider`, `contract` |
 //! | `tacsushi_schedule_info` | gauge (1) | the running schedule: `workers`, `intra_threads` (`shared` for the process's pool), `batching` (`greedy`, `measured`), `max_batch`, `batches_up_to` (the largest batch the measured policy runs; `max_batch` when greedy) |
 //! | `tacsushi_schedule_batch_seconds` | gauge | `workers`, `intra_threads`, `batch`: each candidate's measured time of one batch at warm-up (`--workers`/`--intra-threads` unset) |
@@ -136,13 +136,14 @@ enum Stage {
     Head,
     Batch,
     Outside,
+    Receive,
     Decode,
     Reply,
     BatchOther,
 }
 
 impl Stage {
-    const ALL: [Stage; 12] = [
+    const ALL: [Stage; 13] = [
         Stage::Queue,
         Stage::Preprocess,
         Stage::Total,
@@ -152,6 +153,7 @@ impl Stage {
         Stage::Head,
         Stage::Batch,
         Stage::Outside,
+        Stage::Receive,
         Stage::Decode,
         Stage::Reply,
         Stage::BatchOther,
@@ -168,6 +170,7 @@ impl Stage {
             Stage::Head => "head",
             Stage::Batch => "batch",
             Stage::Outside => "outside",
+            Stage::Receive => "receive",
             Stage::Decode => "decode",
             Stage::Reply => "reply",
             Stage::BatchOther => "batch_other",
@@ -326,6 +329,7 @@ impl Metrics {
             self.stage(Stage::Preprocess, us(t.preprocess_us));
             self.stage(Stage::Total, us(t.total_us));
             self.stage(Stage::Outside, us(t.outside_us));
+            self.stage(Stage::Receive, us(t.receive_us));
             self.stage(Stage::Decode, split.decode.as_secs_f64());
             self.stage(Stage::Reply, split.reply.as_secs_f64());
         }

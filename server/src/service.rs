@@ -11,6 +11,7 @@ use tokio_stream::wrappers::ReceiverStream;
 use tonic::{Code, Request, Response, Status, Streaming};
 use tracing::Instrument;
 
+use crate::arrival::{self, Arrival};
 use crate::core::{Core, RequestClock};
 use crate::metrics::Metrics;
 use crate::status;
@@ -47,14 +48,14 @@ impl PolicyService {
         self.core.get().ok_or_else(|| Status::unavailable("model is warming up; wait for health SERVING"))
     }
 
-    async fn predict_chunk(&self, request: Request<PredictRequest>, received: Instant) -> Result<Chunk, Status> {
+    async fn predict_chunk(&self, request: Request<PredictRequest>, arrival: Arrival) -> Result<Chunk, Status> {
         let core = self.core()?;
-        let deadline = deadline::from_metadata(request.metadata(), received);
+        let deadline = deadline::from_metadata(request.metadata(), arrival.headers);
         let ticket = core.inference.announce();
         let obs = request.into_inner().observation.ok_or_else(|| Status::invalid_argument("observation: required"))?;
         let decoded = Instant::now();
         let prepared = prepare::observation(&core.package, "observation", &obs).map_err(|e| status::invalid(&e))?;
-        let clock = RequestClock { received, decoded, preprocess: decoded.elapsed() };
+        let clock = RequestClock { received: arrival.headers, body: arrival.body_time(), decoded, preprocess: decoded.elapsed() };
         let pending = ticket.submit(prepared, deadline).map_err(|e| status::run_error(&e))?;
         let out = Core::wait(pending, deadline).await?;
         let (chunk, split) = core.chunk(obs.step_index, out, &clock).inspect_err(|_| self.metrics.withheld())?;
@@ -74,10 +75,10 @@ impl Policy for PolicyService {
     }
 
     async fn predict(&self, request: Request<PredictRequest>) -> Result<Response<Chunk>, Status> {
-        let received = deadline::received(&request);
+        let arrival = arrival::of(&request);
         let span = tracing::info_span!("predict", peer = ?request.remote_addr());
         let call = Counted::new(&self.metrics, "Predict");
-        let result = self.predict_chunk(request, received).instrument(span).await;
+        let result = self.predict_chunk(request, arrival).instrument(span).await;
         call.answered(result.as_ref().map_or_else(Status::code, |_| Code::Ok));
         result.map(Response::new)
     }

@@ -317,7 +317,7 @@ fn chunk_request(core: &Core, state: &State, request: ChunkRequest) -> Reply {
         Ok(p) => p,
         Err(e) => return Reply::Now(error(step, Code::InvalidArgument, &e.field, &e.message)),
     };
-    let clock = RequestClock { received, decoded: received, preprocess: t.elapsed() };
+    let clock = RequestClock { received, body: Duration::ZERO, decoded: received, preprocess: t.elapsed() };
     match ticket.submit(prepared, deadline) {
         Ok(pending) => Reply::Later { step_index: step, pending, clock, deadline },
         Err(e) => {

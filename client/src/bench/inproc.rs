@@ -55,6 +55,7 @@ fn infer(package: &ModelPackage, pipeline: &mut Pipeline, obs: &Observation) -> 
         // In process there is no serving: what is outside the graphs here
         // is the pipeline's own work (binding, un-normalising).
         outside_us: 0,
+        receive_us: 0,
     })
 }
 

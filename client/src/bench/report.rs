@@ -48,6 +48,10 @@ pub struct Floor {
     pub overhead_p50: Vec<Option<f64>>,
     /// Per level: corrected p99 / floor p99.
     pub overhead_p99: Vec<Option<f64>>,
+    /// Per level: corrected p50 − floor p50, ms: the serving overhead as a
+    /// time (absent from reports written before it).
+    #[serde(default)]
+    pub overhead_p50_ms: Vec<Option<f64>>,
 }
 
 impl Report {
@@ -63,6 +67,7 @@ impl Report {
             latency_ms: f,
             overhead_p50: self.levels.iter().map(|l| ratio(l, |p| p.p50)).collect(),
             overhead_p99: self.levels.iter().map(|l| ratio(l, |p| p.p99)).collect(),
+            overhead_p50_ms: self.levels.iter().map(|l| l.latency_ms.corrected.zip(f).map(|(c, f)| c.p50 - f.p50)).collect(),
         });
     }
 }
@@ -403,7 +408,7 @@ pub fn render_human(r: &Report) -> String {
     );
     let _ = writeln!(
         out,
-        "{:>8} {:>7} {:>7} {:>5} {:>5} {:>5} {:>9} | {:>8} {:>8} {:>8} {:>8} {:>8} | {:>8} {:>8} | {:>7} {:>7} {:>7} {:>5}",
+        "{:>8} {:>7} {:>7} {:>5} {:>5} {:>5} {:>9} | {:>8} {:>8} {:>8} {:>8} {:>8} | {:>8} {:>8} | {:>7} {:>7} {:>7} {:>7} {:>5}",
         "level",
         "reqs",
         "ok",
@@ -420,19 +425,20 @@ pub fn render_human(r: &Report) -> String {
         "p99",
         "queue",
         "total",
+        "receive",
         "outside",
         "batch"
     );
     for l in &r.levels {
         let c = l.latency_ms.corrected;
         let u = l.latency_ms.uncorrected;
-        let (q, t, o, b) = l.server_us.map_or_else(
-            || ("-".to_owned(), "-".to_owned(), "-".to_owned(), "-".to_owned()),
-            |s| (s.queue.to_string(), s.total.to_string(), s.outside.to_string(), s.batch_size.to_string()),
+        let (q, t, rx, o, b) = l.server_us.map_or_else(
+            || ("-".to_owned(), "-".to_owned(), "-".to_owned(), "-".to_owned(), "-".to_owned()),
+            |s| (s.queue.to_string(), s.total.to_string(), s.receive.to_string(), s.outside.to_string(), s.batch_size.to_string()),
         );
         let _ = writeln!(
             out,
-            "{:>8} {:>7} {:>7} {:>5} {:>5} {:>5} {:>9.1} | {:>8} {:>8} {:>8} {:>8} {:>8} | {:>8} {:>8} | {:>7} {:>7} {:>7} {:>5}",
+            "{:>8} {:>7} {:>7} {:>5} {:>5} {:>5} {:>9.1} | {:>8} {:>8} {:>8} {:>8} {:>8} | {:>8} {:>8} | {:>7} {:>7} {:>7} {:>7} {:>5}",
             trim_level(l.level),
             l.requests,
             l.ok,
@@ -449,6 +455,7 @@ pub fn render_human(r: &Report) -> String {
             f(u.map(|p| p.p99)),
             q,
             t,
+            rx,
             o,
             b,
         );
@@ -491,9 +498,10 @@ pub fn render_human(r: &Report) -> String {
         for (i, l) in r.levels.iter().enumerate() {
             let _ = writeln!(
                 out,
-                "  level {:>6}: serving overhead p50 x{}  p99 x{}",
+                "  level {:>6}: serving overhead p50 x{} ({} ms)  p99 x{}",
                 trim_level(l.level),
                 f(fl.overhead_p50.get(i).copied().flatten()),
+                fl.overhead_p50_ms.get(i).copied().flatten().map_or_else(|| "-".to_owned(), |v| format!("{v:+.3}")),
                 f(fl.overhead_p99.get(i).copied().flatten())
             );
         }

@@ -253,6 +253,10 @@ pub struct StageMedians {
     /// reports written before it existed).
     #[serde(default)]
     pub outside: u64,
+    /// `StageDurations.receive_us`: the request body on the wire (0 from
+    /// servers that predate it, whose `outside` holds it).
+    #[serde(default)]
+    pub receive: u64,
 }
 
 /// Nearest-rank percentile of a sorted slice (`q` in 0..=1), `None` when empty.
@@ -284,6 +288,7 @@ impl StageMedians {
             total: med(|t| t.total_us)?,
             batch_size: med(|t| u64::from(t.batch_size))?,
             outside: med(|t| t.outside_us)?,
+            receive: med(|t| t.receive_us)?,
         })
     }
 }

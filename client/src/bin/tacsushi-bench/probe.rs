@@ -39,7 +39,7 @@ With --json, one JSON object is printed on stdout instead of the tables:
   predict              {calls, ok, failed, deadline_misses,
                         rtt_ms {p50, p90, max} | null,
                         server_us {queue, preprocess, backbone, tactile_encoder, fusion,
-                                   head, total, batch_size, outside} | null}
+                                   head, total, batch_size, outside, receive} | null}
   session              same fields as predict, plus session_id (string|null),
                        samples_sent
   errors               [string], one per failure
