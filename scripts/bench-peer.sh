@@ -16,7 +16,10 @@
 # virtual robots on Session streams (tacsushi-bench robot). Each server runs
 # alone on the loopback; its process CPU time (utime + stime from /proc) is read
 # around every call, so CPU-ms per request is reported too: on a noisy host it
-# moves much less than throughput does. Prints per level the ratios
+# moves much less than throughput does. Ours at 1 client also runs the
+# in-process floor (tacsushi-bench --floor, at the intra-op threads of the
+# schedule it chose), for the serving overhead: its p50 less the floor's.
+# Prints per level the ratios
 # ours/peer of throughput and p99 for every repeat and their median, ours/mb1
 # p99, CPU-ms per request, and the compute limit (cores / the best CPU-ms per
 # item the warm-up measured). JSON in out/peer/. Loopback only; about 25 s per
@@ -101,9 +104,19 @@ for rep in $(seq 1 "$REPEATS"); do
       # so that start-up is not charged to the 1-client level.
       "$BIN/tacsushi-bench" --server "$URL" --wait-ready 120s probe > /dev/null ||
         { echo "bench-peer: $s on $m did not become ready; its log: $OUT/server-$m-$s.log" >&2; exit 1; }
+      # Ours at 1 client also runs the in-process floor first, with the
+      # intra-op threads of the schedule it chose: the serving overhead is
+      # its p50 less the floor's (issue #15's definition).
+      floor=()
+      if [[ $s == ours ]]; then
+        threads=$(python3 -c 'import re,sys,urllib.request; t=urllib.request.urlopen(sys.argv[1]).read().decode(); m=re.search(r"tacsushi_schedule_info\{[^}]*intra_threads=\"(\d+)\"", t); print(m.group(1) if m else 0)' "$METRICS")
+        floor=(--floor "models/generated/$m" --floor-threads "$threads" --floor-duration 2s)
+      fi
       IFS=, read -r -a levels <<< "$LEVELS"
       for c in "${levels[@]}"; do
-        measure "$m-$s-r$rep-c$c" concurrency --levels "$c" --window "$WINDOW" --max-windows "$MAX_WINDOWS"
+        extra=()
+        [[ $c == 1 ]] && extra=("${floor[@]}")
+        measure "$m-$s-r$rep-c$c" concurrency --levels "$c" --window "$WINDOW" --max-windows "$MAX_WINDOWS" "${extra[@]}"
       done
       measure "$m-$s-r$rep-robots" robot --robots "$ROBOTS" --duration "$ROBOT_DURATION"
       if [[ -n $METRICS ]]; then
@@ -165,6 +178,22 @@ for m in models:
         print(f"   {name:<10} {' '.join(f(x) for x in thr_r):<30} {f(med(thr_r)):>7} | {' '.join(f(x) for x in p99_r):<30} {f(med(p99_r)):>7} | "
               f"{f(med(mb1_r)):>12} | {f(med(get('ours', 'thr')), 0):>9} {f(med(get('peer', 'thr')), 0):>9} | "
               f"{f(med(get('ours', 'cpu_ms')), 3):>15} {f(med(get('peer', 'cpu_ms')), 3):>6} {f(med(get('mb1', 'cpu_ms')), 3):>6} | {errs}")
+    over, outside, receive, threads = [], [], [], None
+    for r in range(1, repeats + 1):
+        try:
+            rep = json.load(open(f"{out}/{m}-ours-r{r}-c1.json"))
+        except (OSError, ValueError):
+            continue
+        fl = rep.get("floor") or {}
+        over += [1e3 * v for v in (fl.get("overhead_p50_ms") or [])[:1] if v is not None]
+        su = ((rep.get("levels") or [{}])[0]).get("server_us") or {}
+        outside += [su["outside"]] if "outside" in su else []
+        receive += [su["receive"]] if "receive" in su else []
+    if over:
+        print(f"   serving overhead at 1 client, ours p50 - in-process floor p50 (floor at the schedule's intra-op threads), us: "
+              f"{' '.join(f(x, 0) for x in over)}; median {f(med(over), 0)} (target <= 350)")
+        print(f"   ours at 1 client, server medians: outside_us {' '.join(f(x, 0) for x in outside)} (target < 50); "
+              f"receive_us (the body on the wire) {' '.join(f(x, 0) for x in receive)}")
 print("\nratios < 1 for p99 and > 1 for throughput favour ours; CPU-ms/req is the server process's CPU over every request of the call")
 print("(warm-up included); 'robots' throughput is set by the robots' clock, so there only p99 and CPU compare.")
 PY

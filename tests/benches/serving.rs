@@ -18,7 +18,8 @@
 //! The report: (1) the pipeline per stage at batch 1 and 8, (2) the `Predict`
 //! round trip and the server's own `Chunk.timings`, (3) the serving overhead
 //! (round trip − in-process preprocess + pipeline) against the 0.3 ms target for
-//! `tiny`, (4) reference points that split that overhead, taken in the same
+//! `tiny`, for the servers in this process and for the shipped release binary
+//! in its own process (as deployed), and `outside_us` against 50 µs, (4) reference points that split that overhead, taken in the same
 //! rounds (see [`Kind`]: worker pool hand-off without gRPC, `GetSpec`, refused
 //! `Predict`s, an echo server of the same contract, client-side variants, bare
 //! thread wake-ups), (5) the same kinds back to back with CPU time and context
@@ -46,6 +47,8 @@ const DISTINCT: usize = 16;
 const BATCH: usize = 8;
 /// The overhead target for `tiny`, in milliseconds.
 const TARGET_MS: f64 = 0.3;
+/// The target for the server's own time outside every stage (`outside_us`), µs.
+const OUTSIDE_TARGET_US: f64 = 50.0;
 /// The spin the main server's worker is given (the second server has none),
 /// for section 2b; `--spin` is off by default (see `DEFAULT_SPIN`), so the
 /// second server is the one that ships: section 3 reports both.
@@ -83,6 +86,10 @@ enum Kind {
     /// `Predict` with no observation (raw client): refused at once, a tiny
     /// request and the same trailers-only reply as [`Kind::Refused`].
     RefusedEmpty,
+    /// The same round trip to the shipped `tacsushi-server` binary in its own
+    /// process, as deployed (its own tokio runtime and threads, nothing else
+    /// of the bench's on them), with the same worker and thread settings.
+    RpcProcess,
     /// `Predict` timed inside a task on the tokio runtime (no hop to and from
     /// the bench thread, as when a client's control loop is itself a task).
     RpcInTask,
@@ -109,10 +116,11 @@ enum Kind {
     EchoHandoff,
 }
 
-const KINDS: [Kind; 17] = [
+const KINDS: [Kind; 18] = [
     Kind::InProc1,
     Kind::Rpc,
     Kind::RpcNoSpin,
+    Kind::RpcProcess,
     Kind::InProc8,
     Kind::Pool,
     Kind::GetSpec,
@@ -211,16 +219,19 @@ struct ServerTimings {
     fusion: Samples,
     head: Samples,
     total: Samples,
-    /// `outside_us`: total − (queue + preprocess + the four graphs), as the server reports it.
+    /// `receive_us`: the request body on the wire after the headers.
+    receive: Samples,
+    /// `outside_us`: total − (receive + queue + preprocess + the four graphs), as the server reports it.
     outside: Samples,
-    /// total − (queue + preprocess + the four graphs), computed here from the
-    /// other fields (a check on `outside`).
+    /// total − (receive + queue + preprocess + the four graphs), computed here
+    /// from the other fields (a check on `outside`).
     unaccounted: Samples,
 }
 
 impl ServerTimings {
-    fn rows(&self) -> [(&'static str, &Samples); 9] {
+    fn rows(&self) -> [(&'static str, &Samples); 10] {
         [
+            ("receive (body on the wire, receive_us)", &self.receive),
             ("queue", &self.queue),
             ("preprocess", &self.preprocess),
             ("backbone", &self.backbone),
@@ -248,6 +259,11 @@ struct Results {
     no_spin_outside: Samples,
     /// `queue_us` of the no-spin server's replies.
     no_spin_queue: Samples,
+    /// Round trips to the server in its own process, and its replies'
+    /// `outside_us` and `receive_us`.
+    rpc_process: Samples,
+    process_outside: Samples,
+    process_receive: Samples,
     server: ServerTimings,
     /// Per round: round trip − in-process batch-1 total (same observation, same round).
     paired_overhead: Samples,
@@ -308,6 +324,9 @@ struct Model {
     /// The same server with `spin` zero, and a connection to it.
     no_spin: Option<RunningServer>,
     no_spin_conn: PolicyConnection,
+    /// The shipped server binary in its own process, and a connection to it.
+    process: Option<ServerProcess>,
+    process_conn: PolicyConnection,
     raw: RawClient,
     pool: Option<WorkerPool>,
     handle: InferenceHandle,
@@ -427,6 +446,7 @@ fn main() {
     // Close the client connections first, so the servers' graceful stop does
     // not wait out its drain deadline on them.
     let servers: Vec<RunningServer> = models.iter_mut().flat_map(|m| [m.server.take(), m.no_spin.take()]).flatten().collect();
+    let processes: Vec<ServerProcess> = models.iter_mut().filter_map(|m| m.process.take()).collect();
     for mut m in models {
         if let Some(pool) = m.pool.take() {
             pool.shutdown();
@@ -435,11 +455,12 @@ fn main() {
     for server in servers {
         rt.block_on(server.stop()).unwrap_or_else(|e| panic!("server stop: {e}"));
     }
+    drop(processes);
 }
 
 /// Server stages (`tacsushi_stage_seconds`) that split the time outside the
 /// four graphs, in the order of a request.
-const SPLIT_STAGES: [&str; 8] = ["decode", "preprocess", "queue", "batch_other", "reply", "outside", "batch", "total"];
+const SPLIT_STAGES: [&str; 9] = ["receive", "decode", "preprocess", "queue", "batch_other", "reply", "outside", "batch", "total"];
 
 /// Mean of one `tacsushi_stage_seconds` histogram in µs (sum / count).
 fn stage_mean_us(text: &str, stage: &str) -> f64 {
@@ -488,6 +509,7 @@ impl Kind {
             Kind::InProc8 => "inproc8",
             Kind::Rpc => "rpc",
             Kind::RpcNoSpin => "rpc-no-spin",
+            Kind::RpcProcess => "rpc-process",
             Kind::Pool => "pool",
             Kind::GetSpec => "getspec",
             Kind::Refused => "refused",
@@ -546,6 +568,7 @@ fn setup(name: &str, iters: usize, runtime: &Runtime, config: &tacsushi_model::R
         conn.spec().await.unwrap_or_else(|e| panic!("GetSpec: {e}"));
         (server, conn)
     });
+    let (process, process_conn) = rt.block_on(ServerProcess::start(&support::package_dir(name), config));
     let raw = conn.raw();
     let local_rt = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("tokio runtime");
     let local_conn = local_rt.block_on(async {
@@ -593,6 +616,8 @@ fn setup(name: &str, iters: usize, runtime: &Runtime, config: &tacsushi_model::R
         conn,
         no_spin: Some(no_spin),
         no_spin_conn,
+        process: Some(process),
+        process_conn,
         raw,
         pool: Some(pool),
         handle,
@@ -677,8 +702,9 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
                 s.fusion.push_us(t.fusion_us as f64);
                 s.head.push_us(t.head_us as f64);
                 s.total.push_us(t.total_us as f64);
+                s.receive.push_us(t.receive_us as f64);
                 s.outside.push_us(t.outside_us as f64);
-                let parts = t.queue_us + t.preprocess_us + t.backbone_us + t.tactile_encoder_us + t.fusion_us + t.head_us;
+                let parts = t.receive_us + t.queue_us + t.preprocess_us + t.backbone_us + t.tactile_encoder_us + t.fusion_us + t.head_us;
                 s.unaccounted.push_us(t.total_us as f64 - parts as f64);
                 r.outside_server.push_us(rtt.as_secs_f64() * 1e6 - t.total_us as f64);
                 let graphs = t.backbone_us + t.tactile_encoder_us + t.fusion_us + t.head_us;
@@ -703,6 +729,21 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
                 m.res.rpc_no_spin.push(rtt);
                 m.res.no_spin_outside.push_us(t.outside_us as f64);
                 m.res.no_spin_queue.push_us(t.queue_us as f64);
+            }
+            rtt
+        }
+        Kind::RpcProcess => {
+            let obs = m.observations[i].clone();
+            let conn = &m.process_conn;
+            let t0 = Instant::now();
+            let chunk = rt.block_on(conn.predict(obs, None)).unwrap_or_else(|e| panic!("Predict (own process): {e}"));
+            let rtt = t0.elapsed();
+            if record {
+                let t = chunk.timings.expect("Chunk.timings");
+                assert_eq!(t.batch_size, 1);
+                m.res.rpc_process.push(rtt);
+                m.res.process_outside.push_us(t.outside_us as f64);
+                m.res.process_receive.push_us(t.receive_us as f64);
             }
             rtt
         }
@@ -907,6 +948,63 @@ fn thread_stats() -> std::collections::HashMap<&'static str, (u64, u64)> {
     out
 }
 
+/// The shipped `tacsushi-server` (release) in its own process on 127.0.0.1:0,
+/// with [`WORKERS`]' settings and the bench's intra-op threads; everything
+/// else (runtime threads, spin, frames) as it ships. Killed on drop.
+struct ServerProcess {
+    child: std::process::Child,
+    /// Its log, kept until the process has ended.
+    _log: tempfile::NamedTempFile,
+}
+
+impl ServerProcess {
+    async fn start(model_dir: &std::path::Path, config: &tacsushi_model::RuntimeConfig) -> (ServerProcess, PolicyConnection) {
+        let log = tempfile::NamedTempFile::new().expect("server log file");
+        let library = config.library.clone().unwrap_or_else(support::ort_library);
+        let child = std::process::Command::new(support::server_release_bin())
+            .arg("--model-dir")
+            .arg(model_dir)
+            .arg("--ort-lib")
+            .arg(&library)
+            .args(["--listen", "127.0.0.1:0", "--metrics-listen", "off", "--unready-delay", "0s", "--drain", "1s"])
+            .args(["--workers", &WORKERS.workers.to_string(), "--max-batch", &WORKERS.max_batch.to_string()])
+            .args(["--intra-threads", &config.intra_threads.to_string()])
+            .env("TACSUSHI_LOG", "info,ort=warn")
+            .stdout(std::process::Stdio::null())
+            .stderr(log.reopen().expect("server log file"))
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {}: {e}", support::server_release_bin().display()));
+        let mut process = ServerProcess { child, _log: log };
+        // Port 0: the address comes from the start-up log's `listening addr=`.
+        let deadline = Instant::now() + Duration::from_secs(60);
+        let addr = loop {
+            let text = std::fs::read_to_string(process._log.path()).unwrap_or_default();
+            if let Some(a) =
+                text.lines().filter(|l| l.contains("listening")).find_map(|l| l.split_whitespace().find_map(|w| w.strip_prefix("addr=")))
+            {
+                break a.to_owned();
+            }
+            if let Ok(Some(status)) = process.child.try_wait() {
+                panic!("tacsushi-server exited ({status}) before listening:\n{text}");
+            }
+            assert!(Instant::now() < deadline, "tacsushi-server did not listen within 60 s:\n{text}");
+            tokio::time::sleep(Duration::from_millis(20)).await;
+        };
+        let url = format!("http://{addr}");
+        support::wait_serving_at(&url).await;
+        let conn = PolicyConnection::connect(&url, ConnectOptions::default()).await.unwrap_or_else(|e| panic!("connect {url}: {e}"));
+        conn.spec().await.unwrap_or_else(|e| panic!("GetSpec {url}: {e}"));
+        (process, conn)
+    }
+}
+
+impl Drop for ServerProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
 /// A minimal server of the same contract whose `Predict` does no work: it
 /// answers a zero chunk of the right shape (after an optional hand-off to a
 /// std thread and a tokio oneshot back, the shape of the worker pool's).
@@ -1055,6 +1153,11 @@ fn overhead_no_spin_us(m: &Model) -> f64 {
     m.res.rpc_no_spin.median() - m.res.b1.total.median()
 }
 
+/// Overhead of the server as deployed: the shipped binary in its own process.
+fn overhead_process_us(m: &Model) -> f64 {
+    m.res.rpc_process.median() - m.res.b1.total.median()
+}
+
 /// Overhead seen by a client configured like the executor's link.
 fn overhead_executor_us(m: &Model) -> f64 {
     m.res.rpc_current_thread.median() - m.res.b1.total.median()
@@ -1121,7 +1224,8 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
     println!("  where the server's time goes, means over every Predict of the run (tacsushi_stage_seconds, µs):");
     for (i, stage) in SPLIT_STAGES.iter().enumerate() {
         let label = match *stage {
-            "decode" => "decode (headers to decoded request)",
+            "receive" => "receive (headers to the body's last frame: the wire)",
+            "decode" => "decode (body's last frame to decoded request)",
             "preprocess" => "preprocess (checks included)",
             "queue" => "queue (submit to batch start: worker wake-up)",
             "batch_other" => "batch beyond its graphs (gather, un-normalise)",
@@ -1158,6 +1262,9 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
     row1("  overhead, executor-style client (ms) [2]", models, |m| ms(overhead_executor_us(m)));
     row1("  round trip, no spin: the server's default (ms)", models, |m| ms(m.res.rpc_no_spin.median()));
     row1("  overhead, no spin: the server's default (ms)", models, |m| ms(overhead_no_spin_us(m)));
+    row1("  round trip, server in its own process (ms) [3]", models, |m| ms(m.res.rpc_process.median()));
+    row1("  overhead, server in its own process (ms) [3]", models, |m| ms(overhead_process_us(m)));
+    row2("  its outside_us, receive_us (median µs)", models, |m| (us(m.res.process_outside.median()), us(m.res.process_receive.median())));
     for m in models.iter().filter(|m| m.name == "tiny") {
         let verdict = |o: f64| if o < TARGET_MS { "MET" } else { "NOT MET" };
         let o = overhead_us(m) / 1e3;
@@ -1166,11 +1273,23 @@ fn print_report(models: &[Model], threads: usize, measure_s: f64) {
         println!("  TARGET tiny: median loopback overhead < {TARGET_MS} ms, server default (no spin) -> {} ({o:.3} ms)", verdict(o));
         let o = overhead_executor_us(m) / 1e3;
         println!("  TARGET tiny: median loopback overhead < {TARGET_MS} ms, executor-style client -> {} ({o:.3} ms)", verdict(o));
+        let o = overhead_process_us(m) / 1e3;
+        println!("  TARGET tiny: median loopback overhead < {TARGET_MS} ms, server in its own process -> {} ({o:.3} ms)", verdict(o));
+        for (label, outside) in
+            [("in-process server, no spin", &m.res.no_spin_outside), ("server in its own process", &m.res.process_outside)]
+        {
+            let o = outside.median();
+            let met = if o < OUTSIDE_TARGET_US { "MET" } else { "NOT MET" };
+            println!("  TARGET tiny: median outside_us < {OUTSIDE_TARGET_US} µs, {label} -> {met} ({o:.1} µs)");
+        }
     }
     println!("  [1] median(round trip - that call's server graph times) - median(in-process total - its graph times):");
     println!("      the four graphs' variance between runs and threads cancels (it dominates the difference for small).");
     println!("  [2] PolicyConnection::predict on its own connection from a current-thread runtime on the calling");
     println!("      thread, which is how the executor's link talks to the server (executor/src/control/servo.rs).");
+    println!("  [3] the release tacsushi-server binary as it ships, in its own process (its own runtime threads,");
+    println!("      no bench threads beside them), --workers/--max-batch/--intra-threads as above; the other servers");
+    println!("      here share the bench's 2-worker runtime with the clients.");
 
     println!();
     println!("4. Where the overhead goes: reference points measured in the same rounds (µs)");
@@ -1254,6 +1373,7 @@ fn kind_label(kind: Kind) -> &'static str {
         Kind::RefusedEmpty => "D0 Predict refused, empty",
         Kind::Rpc => "E Predict",
         Kind::RpcNoSpin => "E0 Predict, no spin",
+        Kind::RpcProcess => "EP Predict, own process",
         Kind::RpcInTask => "E' Predict in task",
         Kind::GetSpecInTask => "C' GetSpec in task",
         Kind::RpcCurrentThread => "E\" Predict current-thread",
@@ -1286,6 +1406,9 @@ fn report_json(models: &[Model], threads: usize, measure_s: f64) -> Value {
                 "predict": {
                     "round_trip": r.rpc.json(),
                     "round_trip_no_spin": r.rpc_no_spin.json(),
+                    "round_trip_own_process": r.rpc_process.json(),
+                    "outside_us_own_process": r.process_outside.json(),
+                    "receive_us_own_process": r.process_receive.json(),
                     "outside_us_no_spin": r.no_spin_outside.json(),
                     "queue_us_no_spin": r.no_spin_queue.json(),
                     "server_timings": r.server.json(),
@@ -1295,6 +1418,7 @@ fn report_json(models: &[Model], threads: usize, measure_s: f64) -> Value {
                     "in_process_b1_total_median_ms": r.b1.total.median() / 1e3,
                     "round_trip_median_ms": r.rpc.median() / 1e3,
                     "overhead_median_ms": overhead_us(m) / 1e3,
+                    "overhead_own_process_median_ms": overhead_process_us(m) / 1e3,
                     "ratio": r.rpc.median() / r.b1.total.median(),
                     "paired": r.paired_overhead.json(),
                     "compute_matched_median_ms": compute_matched_us(m) / 1e3,

@@ -19,19 +19,33 @@ pub fn workspace() -> PathBuf {
 /// The debug `tacsushi-executor` binary, built once per test binary (for the
 /// tests that run the CLI as a user would).
 pub fn executor_bin() -> PathBuf {
-    static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
-    BUILT
-        .get_or_init(|| {
-            let out = std::process::Command::new(env!("CARGO"))
-                .current_dir(workspace())
-                .args(["build", "--quiet", "-p", "tacsushi-executor", "--bin", "tacsushi-executor"])
-                .status()
-                .expect("cannot run cargo build");
-            assert!(out.success(), "cargo build -p tacsushi-executor failed");
-            let target = std::env::var_os("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|| workspace().join("target"));
-            target.join("debug/tacsushi-executor")
-        })
-        .clone()
+    workspace_bin("tacsushi-executor", false)
+}
+
+/// The release `tacsushi-server` binary, built once per bench binary (for the
+/// benchmarks that measure the server as deployed: its own process).
+pub fn server_release_bin() -> PathBuf {
+    workspace_bin("tacsushi-server", true)
+}
+
+/// The binary `name` of the package of that name, built by `cargo build` once
+/// per test binary and profile.
+fn workspace_bin(name: &'static str, release: bool) -> PathBuf {
+    static BUILT: std::sync::Mutex<Vec<(&'static str, bool, PathBuf)>> = std::sync::Mutex::new(Vec::new());
+    let mut built = BUILT.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some((.., path)) = built.iter().find(|(n, r, _)| *n == name && *r == release) {
+        return path.clone();
+    }
+    let mut args = vec!["build", "--quiet", "-p", name, "--bin", name];
+    if release {
+        args.push("--release");
+    }
+    let out = std::process::Command::new(env!("CARGO")).current_dir(workspace()).args(&args).status().expect("cannot run cargo build");
+    assert!(out.success(), "cargo {} failed", args.join(" "));
+    let target = std::env::var_os("CARGO_TARGET_DIR").map(PathBuf::from).unwrap_or_else(|| workspace().join("target"));
+    let path = target.join(if release { "release" } else { "debug" }).join(name);
+    built.push((name, release, path.clone()));
+    path
 }
 
 /// The ONNX Runtime library: `ORT_DYLIB_PATH` or the one `make setup` installs.
@@ -87,7 +101,12 @@ pub fn url(server: &RunningServer) -> String {
 
 /// Waits until the server reports SERVING (bounded: 30 s).
 pub async fn wait_serving(server: &RunningServer) {
-    let channel = tonic::transport::Endpoint::from_shared(url(server)).expect("url").connect_lazy();
+    wait_serving_at(&url(server)).await
+}
+
+/// Waits until the server at `url` (`http://host:port`) reports SERVING, at most 30 s.
+pub async fn wait_serving_at(url: &str) {
+    let channel = tonic::transport::Endpoint::from_shared(url.to_owned()).expect("url").connect_lazy();
     let mut health = tonic_health::pb::health_client::HealthClient::new(channel);
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
     loop {
