@@ -11,7 +11,7 @@ pub mod driver;
 pub mod guard;
 pub mod hand;
 pub mod record;
-pub mod sched;
 pub mod ros;
+pub mod sched;
 pub mod sim;
 pub mod teleop;

@@ -211,9 +211,8 @@ mod imp {
         let mut attr = SchedAttr::default();
         // SAFETY: the kernel writes at most `size` (48) bytes into `attr`, a
         // live, correctly laid-out struct; pid 0 is the calling thread.
-        let r = unsafe {
-            libc::syscall(libc::SYS_sched_getattr, 0, &mut attr as *mut SchedAttr, std::mem::size_of::<SchedAttr>() as u32, 0)
-        };
+        let r =
+            unsafe { libc::syscall(libc::SYS_sched_getattr, 0, &mut attr as *mut SchedAttr, std::mem::size_of::<SchedAttr>() as u32, 0) };
         if r == 0 { Ok(attr) } else { Err(std::io::Error::last_os_error()) }
     }
 
@@ -271,11 +270,7 @@ mod imp {
                     ..SchedAttr::default()
                 };
                 set(&mut attr).map_err(|source| {
-                    if source.raw_os_error() == Some(libc::EPERM) {
-                        SchedError::FifoNotPermitted { priority, source }
-                    } else {
-                        os(source)
-                    }
+                    if source.raw_os_error() == Some(libc::EPERM) { SchedError::FifoNotPermitted { priority, source } } else { os(source) }
                 })?;
                 precise_timers();
                 Ok(Applied::Fifo { priority })
