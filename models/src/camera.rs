@@ -122,6 +122,12 @@ impl CameraPreprocess {
     /// Bilinear resampling with half-pixel centres and edge clamping, the same as
     /// `torch.nn.functional.interpolate(mode="bilinear", align_corners=False,
     /// antialias=False)`, so an export matches its training-time preprocessing.
+    ///
+    /// Separable: each source row the output needs is interpolated across once
+    /// (into planar scratch rows, reused by the next output row when it needs
+    /// the same source row), then each output row blends two of them and
+    /// normalises, plane by plane with contiguous writes. The arithmetic is the
+    /// per-pixel formula's, in the same order, so the result is identical.
     fn resize_normalise(&self, rgb: &[u8], w: usize, h: usize, out: &mut [f32]) {
         let (oh, ow) = (self.out_h, self.out_w);
         let plane = oh * ow;
@@ -134,15 +140,38 @@ impl CameraPreprocess {
             (i0, i1, src - i0 as f32)
         };
         let xs: Vec<(usize, usize, f32)> = (0..ow).map(|x| coord(x, sx, w)).collect();
-        for y in 0..oh {
-            let (y0, y1, fy) = coord(y, sy, h);
-            let (r0, r1) = (&rgb[y0 * w * 3..(y0 + 1) * w * 3], &rgb[y1 * w * 3..(y1 + 1) * w * 3]);
+        let across = |row: usize, dst: &mut [f32]| {
+            let r = &rgb[row * w * 3..(row + 1) * w * 3];
             for (x, &(x0, x1, fx)) in xs.iter().enumerate() {
                 for c in 0..3 {
-                    let top = r0[x0 * 3 + c] as f32 * (1.0 - fx) + r0[x1 * 3 + c] as f32 * fx;
-                    let bottom = r1[x0 * 3 + c] as f32 * (1.0 - fx) + r1[x1 * 3 + c] as f32 * fx;
-                    let v = top * (1.0 - fy) + bottom * fy;
-                    out[c * plane + y * ow + x] = v * self.scale[c] + self.offset[c];
+                    dst[c * ow + x] = r[x0 * 3 + c] as f32 * (1.0 - fx) + r[x1 * 3 + c] as f32 * fx;
+                }
+            }
+        };
+        // Source rows held by `top` and `bottom` (none yet).
+        let (mut top, mut bottom) = (vec![0.0f32; 3 * ow], vec![0.0f32; 3 * ow]);
+        let (mut top_row, mut bottom_row) = (usize::MAX, usize::MAX);
+        for y in 0..oh {
+            let (y0, y1, fy) = coord(y, sy, h);
+            if top_row != y0 {
+                if bottom_row == y0 {
+                    std::mem::swap(&mut top, &mut bottom);
+                    std::mem::swap(&mut top_row, &mut bottom_row);
+                } else {
+                    across(y0, &mut top);
+                    top_row = y0;
+                }
+            }
+            if bottom_row != y1 {
+                across(y1, &mut bottom);
+                bottom_row = y1;
+            }
+            for c in 0..3 {
+                let (t, b) = (&top[c * ow..(c + 1) * ow], &bottom[c * ow..(c + 1) * ow]);
+                let dst = &mut out[c * plane + y * ow..c * plane + (y + 1) * ow];
+                let (scale, offset) = (self.scale[c], self.offset[c]);
+                for ((d, &t), &b) in dst.iter_mut().zip(t).zip(b) {
+                    *d = (t * (1.0 - fy) + b * fy) * scale + offset;
                 }
             }
         }
@@ -189,6 +218,43 @@ mod tests {
         let want = [0.0, 50.0, 150.0, 200.0];
         for (o, w) in out[..4].iter().zip(want) {
             assert!((o - w).abs() < 1e-3, "{out:?}");
+        }
+    }
+
+    /// torch's bilinear (half-pixel centres, clamped) for one output value,
+    /// evaluated pixel by pixel from its definition.
+    fn bilinear_at(rgb: &[u8], (w, h): (usize, usize), (ow, oh): (usize, usize), (x, y, c): (usize, usize, usize)) -> f32 {
+        let src = |o: usize, s: f32, n: usize| {
+            let v = ((o as f32 + 0.5) * s - 0.5).max(0.0);
+            let i0 = (v.floor() as usize).min(n - 1);
+            (i0, (i0 + 1).min(n - 1), v - i0 as f32)
+        };
+        let (x0, x1, fx) = src(x, w as f32 / ow as f32, w);
+        let (y0, y1, fy) = src(y, h as f32 / oh as f32, h);
+        let p = |yy: usize, xx: usize| rgb[(yy * w + xx) * 3 + c] as f32;
+        let top = p(y0, x0) * (1.0 - fx) + p(y0, x1) * fx;
+        let bottom = p(y1, x0) * (1.0 - fx) + p(y1, x1) * fx;
+        top * (1.0 - fy) + bottom * fy
+    }
+
+    #[test]
+    fn resizing_at_uneven_ratios_matches_the_per_pixel_definition() {
+        // 224 -> 192 as `small` does (rows shared between output rows), an
+        // uneven shrink and an uneven stretch; the image is pseudo-random.
+        for ((w, h), (ow, oh)) in [((224, 224), (192, 192)), ((7, 5), (4, 3)), ((3, 4), (8, 6))] {
+            let rgb: Vec<u8> = (0..w * h * 3).map(|i| ((i * 7919 + 13) % 251) as u8).collect();
+            let cam = camera(h as u32, w as u32, [oh as u32, ow as u32], [0.0; 3], [1.0 / 255.0; 3]);
+            let mut out = vec![0.0; cam.output_len()];
+            cam.process(ImageData::Rgb8 { width: w as u32, height: h as u32, data: &rgb }, "img", &mut out).unwrap();
+            for c in 0..3 {
+                for y in 0..oh {
+                    for x in 0..ow {
+                        let want = bilinear_at(&rgb, (w, h), (ow, oh), (x, y, c));
+                        let got = out[c * oh * ow + y * ow + x];
+                        assert!((got - want).abs() <= 1e-3, "{w}x{h} -> {ow}x{oh}, channel {c} ({x}, {y}): {got} vs {want}");
+                    }
+                }
+            }
         }
     }
 
