@@ -38,8 +38,11 @@ pub const SERVING_CPU_PER_REQUEST: Duration = Duration::from_micros(250);
 /// instead: a candidate whose single batch runs past it is not a candidate.
 pub const TIE: f64 = 0.03;
 
-/// Runs of each bucket at least, whatever the budget.
-const MIN_RUNS: usize = 3;
+/// Runs of each bucket per round at least, whatever the budget.
+const MIN_RUNS: usize = 2;
+
+/// Interleaved measuring rounds per candidate and bucket (see [`measure`]).
+const ROUNDS: usize = 3;
 
 /// A configuration of the worker pool.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -229,14 +232,18 @@ pub(crate) fn warm_up_failed(package: &ModelPackage, e: impl std::fmt::Display) 
 /// Loads and warms up every candidate of `plan`, measures each bucket, and
 /// chooses ([`choose`]). Returns the schedule and the chosen candidate's
 /// warm pipelines (the others are dropped).
+///
+/// The candidates are measured in [`ROUNDS`] interleaved rounds (each round
+/// every candidate, the order rotating), and each bucket's cost is the median
+/// over its rounds: a disturbance of a second or so (another process, a
+/// noisy host) then skews one round of one candidate, not the choice.
 pub fn measure(package: &Arc<ModelPackage>, runtime: &Runtime, plan: &SchedulePlan) -> Result<(Schedule, Vec<Pipeline>), LoadError> {
     let started = Instant::now();
     let sizes = buckets(plan.max_batch);
-    let slots = (plan.candidates.len() * sizes.len()).max(1) as u32;
-    let per_bucket = plan.budget / slots;
+    let slots = (plan.candidates.len() * sizes.len() * ROUNDS).max(1) as u32;
+    let per_slot = plan.budget / slots;
     let options = PipelineOptions::from_env()?;
     let zero = package.empty_prepared();
-    let mut measured = Vec::with_capacity(plan.candidates.len());
     let mut loaded = Vec::with_capacity(plan.candidates.len());
     for &candidate in &plan.candidates {
         let options = PipelineOptions { intra_threads: Some(candidate.intra_threads), ..options };
@@ -246,26 +253,54 @@ pub fn measure(package: &Arc<ModelPackage>, runtime: &Runtime, plan: &SchedulePl
             p.warm_up(&sizes).map_err(|e| warm_up_failed(package, e))?;
             pipelines.push(p);
         }
-        let mut costs = Vec::with_capacity(sizes.len());
-        let mut over_target = false;
-        for &b in &sizes {
-            if over_target {
-                // A larger batch only runs longer: not worth the warm-up
-                // time, and never run (the policy skips unmeasured buckets).
-                costs.push(BucketCost { batch: b, run: Duration::ZERO, cpu_per_item: None });
-                continue;
-            }
-            let cost = time_bucket(&mut pipelines, &zero, b, per_bucket).map_err(|e| warm_up_failed(package, e))?;
-            over_target = cost.run > plan.latency_target;
-            costs.push(cost);
-        }
-        measured.push(Measured { candidate, buckets: costs });
         loaded.push(pipelines);
     }
+    // samples[candidate][bucket]: one per round; buckets after the first one
+    // over the latency target stay empty (a larger batch only runs longer:
+    // not worth the warm-up time, and never run, as the policy skips
+    // unmeasured buckets).
+    let mut samples: Vec<Vec<Vec<BucketCost>>> = vec![vec![Vec::with_capacity(ROUNDS); sizes.len()]; loaded.len()];
+    let mut measured_up_to = vec![sizes.len(); loaded.len()];
+    for round in 0..ROUNDS {
+        for k in 0..loaded.len() {
+            let c = (k + round) % loaded.len();
+            for (i, &b) in sizes.iter().enumerate().take(measured_up_to[c]) {
+                let cost = time_bucket(&mut loaded[c], &zero, b, per_slot).map_err(|e| warm_up_failed(package, e))?;
+                let over_target = cost.run > plan.latency_target;
+                samples[c][i].push(cost);
+                if round == 0 && over_target {
+                    measured_up_to[c] = i + 1;
+                    break;
+                }
+            }
+        }
+    }
+    let measured: Vec<Measured> = plan
+        .candidates
+        .iter()
+        .zip(&samples)
+        .map(|(&candidate, per_bucket)| Measured {
+            candidate,
+            buckets: sizes.iter().zip(per_bucket).map(|(&b, rounds)| median_cost(b, rounds)).collect(),
+        })
+        .collect();
     let chosen = choose(&measured, plan.cores, plan.latency_target);
     let pipelines = loaded.swap_remove(chosen);
     let schedule = Schedule { measured, chosen, cores: plan.cores, latency_target: plan.latency_target, took: started.elapsed() };
     Ok((schedule, pipelines))
+}
+
+/// A bucket's cost over its rounds: the median run and the median CPU per
+/// item; an unmeasured bucket (no rounds) has a zero run.
+fn median_cost(batch: usize, rounds: &[BucketCost]) -> BucketCost {
+    fn median<T: Ord + Copy>(mut v: Vec<T>) -> Option<T> {
+        v.sort_unstable();
+        v.get(v.len() / 2).copied()
+    }
+    let run = median(rounds.iter().map(|r| r.run).collect()).unwrap_or_default();
+    // A platform without per-thread CPU clocks has no CPU figure in any round.
+    let cpu_per_item = median(rounds.iter().filter_map(|r| r.cpu_per_item).collect());
+    BucketCost { batch, run, cpu_per_item }
 }
 
 /// One timing thread's runs and its own CPU time (`None` where the platform
@@ -354,6 +389,17 @@ mod tests {
     fn cand(workers: usize, intra_threads: usize, run: impl Fn(usize) -> f64, cpu: impl Fn(usize) -> f64) -> Measured {
         let buckets = [1, 2, 4, 8].iter().map(|&b| BucketCost { batch: b, run: ms(run(b)), cpu_per_item: Some(ms(cpu(b))) }).collect();
         Measured { candidate: Candidate { workers, intra_threads }, buckets }
+    }
+
+    #[test]
+    fn a_disturbed_round_does_not_move_a_bucket_cost() {
+        let round = |run: f64, cpu: Option<f64>| BucketCost { batch: 1, run: ms(run), cpu_per_item: cpu.map(ms) };
+        // The second round ran while something else took the cores.
+        let cost = median_cost(1, &[round(16.0, Some(16.1)), round(22.3, Some(22.9)), round(16.4, Some(16.3))]);
+        assert_eq!((cost.run, cost.cpu_per_item), (ms(16.4), Some(ms(16.3))));
+        // No CPU clock: no CPU figure; no rounds (not measured): a zero run.
+        assert_eq!(median_cost(1, &[round(5.0, None), round(6.0, None)]).cpu_per_item, None);
+        assert_eq!(median_cost(8, &[]).run, Duration::ZERO);
     }
 
     #[test]
