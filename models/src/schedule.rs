@@ -38,6 +38,11 @@ pub const SERVING_CPU_PER_REQUEST: Duration = Duration::from_micros(250);
 /// instead: a candidate whose single batch runs past it is not a candidate.
 pub const TIE: f64 = 0.03;
 
+/// Among configurations tied on capacity, single-request times within this
+/// fraction of the fastest count as equal (measurement noise); the fewest
+/// threads, then the fewest workers, win among them.
+pub const SINGLE_TIE: f64 = 0.10;
+
 /// Runs of each bucket per round at least, whatever the budget.
 const MIN_RUNS: usize = 2;
 
@@ -53,11 +58,15 @@ pub struct Candidate {
     pub intra_threads: usize,
 }
 
-/// The candidates for `cores` cores: 1 x N, N x 1 and 2 x N/2, without repeats.
+/// The candidates for `cores` cores: 1 x N, N x 1, 2 x N/2 and 1 x 1, without
+/// repeats. 1 x 1 is for a serving-bound model: it computes as fast as it
+/// needs on one thread and leaves the other cores to the gRPC threads (on
+/// `tiny`, 2 cores: 2410 req/s at 1 client against 2220 for 2 x 1, and the
+/// same at 8 clients, 5675 against 5802).
 pub fn candidates(cores: usize) -> Vec<Candidate> {
     let n = cores.max(1);
     let mut out: Vec<Candidate> = Vec::new();
-    for (workers, intra_threads) in [(1, n), (n, 1), (2, n / 2)] {
+    for (workers, intra_threads) in [(1, n), (n, 1), (2, n / 2), (1, 1)] {
         let c = Candidate { workers, intra_threads };
         if workers >= 1 && intra_threads >= 1 && workers * intra_threads <= n && !out.contains(&c) {
             out.push(c);
@@ -125,8 +134,9 @@ impl Measured {
 
 /// The index of the configuration to run: the most capacity at
 /// `latency_target` ([`Measured::capacity_rps`]); among those within [`TIE`]
-/// of it, the fastest single request, then the fewest workers. When no
-/// candidate runs a single request within the target, the fastest one.
+/// of it, the fastest single request (within [`SINGLE_TIE`]), then the
+/// fewest threads, then the fewest workers. When no candidate runs a single
+/// request within the target, the fastest one.
 pub fn choose(measured: &[Measured], cores: usize, latency_target: Duration) -> usize {
     let feasible: Vec<usize> = (0..measured.len()).filter(|&i| measured[i].single() <= latency_target).collect();
     if feasible.is_empty() {
@@ -134,10 +144,14 @@ pub fn choose(measured: &[Measured], cores: usize, latency_target: Duration) -> 
     }
     let capacity = |i: usize| measured[i].capacity_rps(cores, latency_target);
     let best = feasible.iter().map(|&i| capacity(i)).fold(0.0, f64::max);
-    feasible
-        .into_iter()
-        .filter(|&i| capacity(i) >= best * (1.0 - TIE))
-        .min_by_key(|&i| (measured[i].single(), measured[i].candidate.workers))
+    let tied: Vec<usize> = feasible.into_iter().filter(|&i| capacity(i) >= best * (1.0 - TIE)).collect();
+    let fastest = tied.iter().map(|&i| measured[i].single()).min().unwrap_or_default();
+    tied.into_iter()
+        .filter(|&i| measured[i].single() <= fastest.mul_f64(1.0 + SINGLE_TIE))
+        .min_by_key(|&i| {
+            let c = measured[i].candidate;
+            (c.workers * c.intra_threads, c.workers, measured[i].single())
+        })
         .unwrap_or(0)
 }
 
@@ -406,9 +420,9 @@ mod tests {
     fn candidates_fit_the_cores() {
         let c = |w, t| Candidate { workers: w, intra_threads: t };
         assert_eq!(candidates(1), vec![c(1, 1)]);
-        assert_eq!(candidates(2), vec![c(1, 2), c(2, 1)]);
-        assert_eq!(candidates(8), vec![c(1, 8), c(8, 1), c(2, 4)]);
-        assert_eq!(candidates(3), vec![c(1, 3), c(3, 1), c(2, 1)]);
+        assert_eq!(candidates(2), vec![c(1, 2), c(2, 1), c(1, 1)]);
+        assert_eq!(candidates(8), vec![c(1, 8), c(8, 1), c(2, 4), c(1, 1)]);
+        assert_eq!(candidates(3), vec![c(1, 3), c(3, 1), c(2, 1), c(1, 1)]);
     }
 
     #[test]
@@ -442,6 +456,24 @@ mod tests {
         // Given the same single-request time, the fewer workers.
         let same = [cand(2, 1, |b| 0.15 * b as f64, |_| 0.15), cand(1, 2, |b| 0.15 * b as f64, |_| 0.15)];
         assert_eq!(choose(&same, 2, ms(50.0)), 1);
+    }
+
+    #[test]
+    fn a_serving_bound_model_with_an_equal_single_request_takes_one_thread() {
+        // `tiny` on 2 cores as warm-up measured it (B1, CPU per item, ms):
+        // 1x2 0.09/0.12, 2x1 0.06/0.07, 1x1 0.062/0.065. All are bound by the
+        // cores' serving CPU (about 6200-6500/s, within the tie); 1x2's single
+        // request is 50 % slower, 2x1's and 1x1's are equal within noise, and
+        // 1x1 needs one thread.
+        let all = [
+            cand(1, 2, |b| 0.09 + 0.03 * (b as f64 - 1.0), |_| 0.12),
+            cand(2, 1, |b| 0.06 + 0.03 * (b as f64 - 1.0), |_| 0.07),
+            cand(1, 1, |b| 0.062 + 0.03 * (b as f64 - 1.0), |_| 0.065),
+        ];
+        assert_eq!(choose(&all, 2, ms(50.0)), 2);
+        // A single request more than SINGLE_TIE slower loses the tie.
+        let slower = [all[1].clone(), cand(1, 1, |b| 0.075 + 0.03 * (b as f64 - 1.0), |_| 0.065)];
+        assert_eq!(choose(&slower, 2, ms(50.0)), 0);
     }
 
     #[test]
