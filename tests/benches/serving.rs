@@ -35,7 +35,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
-use tacsushi_client::proto::{GetSpecRequest, ModelSpec, Observation, PredictRequest};
+use tacsushi_client::proto::{Chunk, GetSpecRequest, ModelSpec, Observation, PredictRequest};
 use tacsushi_client::{ConnectOptions, PayloadGenerator, PolicyConnection, RawClient};
 use tacsushi_model::{InferenceHandle, ModelPackage, Pipeline, Prepared, Runtime, WorkerConfig, WorkerPool};
 use tacsushi_server::{RunningServer, ServerOptions};
@@ -683,11 +683,7 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
             t2 - t0
         }
         Kind::Rpc => {
-            let obs = m.observations[i].clone();
-            let conn = &m.conn;
-            let t0 = Instant::now();
-            let chunk = rt.block_on(conn.predict(obs, None)).unwrap_or_else(|e| panic!("Predict: {e}"));
-            let rtt = t0.elapsed();
+            let (chunk, rtt) = timed_predict(&m.conn, &m.observations[i], rt);
             black_box(&chunk.targets);
             if record {
                 let t = chunk.timings.expect("Chunk.timings");
@@ -719,11 +715,7 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
             rtt
         }
         Kind::RpcNoSpin => {
-            let obs = m.observations[i].clone();
-            let conn = &m.no_spin_conn;
-            let t0 = Instant::now();
-            let chunk = rt.block_on(conn.predict(obs, None)).unwrap_or_else(|e| panic!("Predict: {e}"));
-            let rtt = t0.elapsed();
+            let (chunk, rtt) = timed_predict(&m.no_spin_conn, &m.observations[i], rt);
             if record {
                 let t = chunk.timings.expect("Chunk.timings");
                 m.res.rpc_no_spin.push(rtt);
@@ -733,11 +725,7 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
             rtt
         }
         Kind::RpcProcess => {
-            let obs = m.observations[i].clone();
-            let conn = &m.process_conn;
-            let t0 = Instant::now();
-            let chunk = rt.block_on(conn.predict(obs, None)).unwrap_or_else(|e| panic!("Predict (own process): {e}"));
-            let rtt = t0.elapsed();
+            let (chunk, rtt) = timed_predict(&m.process_conn, &m.observations[i], rt);
             if record {
                 let t = chunk.timings.expect("Chunk.timings");
                 assert_eq!(t.batch_size, 1);
@@ -888,6 +876,14 @@ fn measure(m: &mut Model, kind: Kind, rt: &tokio::runtime::Runtime, record: bool
             d
         }
     }
+}
+
+/// One `PolicyConnection::predict` from the bench thread: the chunk and its round trip.
+fn timed_predict(conn: &PolicyConnection, obs: &Observation, rt: &tokio::runtime::Runtime) -> (Chunk, Duration) {
+    let obs = obs.clone();
+    let t0 = Instant::now();
+    let chunk = rt.block_on(conn.predict(obs, None)).unwrap_or_else(|e| panic!("Predict to {}: {e}", conn.url()));
+    (chunk, t0.elapsed())
 }
 
 /// Kinds run in the CPU accounting phase.
