@@ -553,9 +553,13 @@ async fn serve(
         code: code.map(EndCause::Code),
     };
     let mut tick = tokio::time::interval(Duration::from_millis(50));
+    // When a send fails, the server has ended the call; what it sent before
+    // (the chunks it owed, a `Reconnect`) may still be unread, so the session
+    // keeps reading (not sending) until the stream ends or `io_timeout`.
+    let mut send_closed: Option<Instant> = None;
     loop {
         tokio::select! {
-            msg = from_servo.recv() => {
+            msg = from_servo.recv(), if send_closed.is_none() => {
                 let message = match msg {
                     Some(ToLink::Sample(s)) => {
                         resend.last_sample = Some(s.clone());
@@ -572,7 +576,7 @@ async fn serve(
                 // A server that stops reading fills the queue; do not wait on it forever.
                 match bounded(stop, config.io_timeout, "sending to the server", tx.send(SessionRequest { message: Some(message) })).await {
                     Ok(Ok(())) => {}
-                    Ok(Err(_)) => return ended("session stream closed".into(), healthy, None),
+                    Ok(Err(_)) => send_closed = Some(Instant::now()),
                     Err(Outcome::Lost { reason, .. }) => return ended(reason, healthy, None),
                     Err(other) => return other,
                 }
@@ -608,6 +612,9 @@ async fn serve(
             _ = tick.tick() => {
                 if stop.load(Ordering::Relaxed) {
                     return Outcome::Stopped;
+                }
+                if send_closed.is_some_and(|at| at.elapsed() > config.io_timeout) {
+                    return ended("session stream closed".into(), healthy, None);
                 }
                 if let Some(limit) = silence_limit
                     && last_heard.elapsed() > limit
