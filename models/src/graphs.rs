@@ -89,11 +89,11 @@ fn check_outlet(outlet: &Outlet, expect: &Expect<'_>) -> Result<Vec<i64>, String
         if *got < 0 {
             return Err(format!("has a dynamic axis {} in {}; only the batch axis may be dynamic", axis + 1, describe(shape)));
         }
-        if let Some(want) = want {
-            if got != want {
-                let exp: Vec<String> = expect.dims.iter().map(|d| d.map_or("*".into(), |d| d.to_string())).collect();
-                return Err(format!("has shape {}, expected [batch, {}]", describe(shape), exp.join(", ")));
-            }
+        if let Some(want) = want
+            && got != want
+        {
+            let exp: Vec<String> = expect.dims.iter().map(|d| d.map_or("*".into(), |d| d.to_string())).collect();
+            return Err(format!("has shape {}, expected [batch, {}]", describe(shape), exp.join(", ")));
         }
     }
     Ok(shape[1..].to_vec())

@@ -413,7 +413,10 @@ async fn serve_prepared(
             let _ = signal_rx.await;
             let _ = drained_tx.send(());
         });
-    tokio::pin!(server);
+    // Boxed, not `tokio::pin!`ed: the `drop` below must end the future (and
+    // with it the connections still open past the drain deadline) before the
+    // metrics endpoint and the workers stop, not at the end of this function.
+    let mut server = Box::pin(server);
     let result = tokio::select! {
         r = &mut server => r,
         _ = async { let _ = drained_rx.await; tokio::time::sleep(options.drain).await } => {

@@ -259,13 +259,13 @@ fn handle(core: &Core, state: &mut State, message: In) -> Option<Reply> {
 }
 
 fn add_sample(core: &Core, state: &mut State, sample: SensorSample) -> Result<(), InputError> {
-    if let Some(last) = state.last_step {
-        if sample.step_index <= last {
-            return Err(InputError::new(
-                "sample.step_index",
-                format!("{} is not after the previous sample's {last}; step indices must increase", sample.step_index),
-            ));
-        }
+    if let Some(last) = state.last_step
+        && sample.step_index <= last
+    {
+        return Err(InputError::new(
+            "sample.step_index",
+            format!("{} is not after the previous sample's {last}; step indices must increase", sample.step_index),
+        ));
     }
     validate::finite_vector("sample.joint_positions", &sample.joint_positions, core.joints(), "one per joint in ModelSpec.joint_names")?;
     validate::finite_vector("sample.tactile", &sample.tactile, core.channels(), "one raw sample, TactileLayout.channels")?;

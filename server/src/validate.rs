@@ -30,7 +30,7 @@ pub fn finite(field: &str, values: &[f32]) -> Result<(), InputError> {
 
 /// Checks a flat tactile field of 1..=window samples; returns the sample count.
 pub fn tactile_samples(field: &str, values: &[f32], channels: usize, window: usize) -> Result<usize, InputError> {
-    if values.is_empty() || values.len() % channels != 0 || values.len() / channels > window {
+    if values.is_empty() || !values.len().is_multiple_of(channels) || values.len() / channels > window {
         return Err(InputError::new(
             field,
             format!(

@@ -111,10 +111,10 @@ pub async fn wait_serving_at(url: &str) {
     let deadline = std::time::Instant::now() + std::time::Duration::from_secs(30);
     loop {
         let request = tonic_health::pb::HealthCheckRequest { service: tacsushi_server::SERVICE_NAME.into() };
-        if let Ok(r) = health.check(request).await {
-            if r.into_inner().status == tonic_health::pb::health_check_response::ServingStatus::Serving as i32 {
-                return;
-            }
+        if let Ok(r) = health.check(request).await
+            && r.into_inner().status == tonic_health::pb::health_check_response::ServingStatus::Serving as i32
+        {
+            return;
         }
         assert!(std::time::Instant::now() < deadline, "server did not become SERVING within 30 s");
         tokio::time::sleep(std::time::Duration::from_millis(10)).await;
