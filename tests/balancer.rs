@@ -25,7 +25,7 @@ use tacsushi_client::{ConnectOptions, PayloadGenerator, PolicyConnection};
 use tacsushi_executor::control::{self, Mode, RunConfig, RunSummary};
 use tacsushi_executor::hand::actuator_limits;
 use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
-use tacsushi_tests::{CommandLog, LoggingHand, http_get, package_dir, sample, workspace};
+use tacsushi_tests::{CommandLog, LoggingHand, http_get, log_value, package_dir, sample, workspace};
 
 /// Replicas' session heartbeat (`--heartbeat`).
 const HEARTBEAT: &str = "250ms";
@@ -102,11 +102,8 @@ impl Replica {
         let deadline = Instant::now() + Duration::from_secs(30);
         let (addr, metrics) = loop {
             let text = std::fs::read_to_string(&log).unwrap_or_default();
-            let find = |key: &str| {
-                text.lines()
-                    .find_map(|l| l.split_whitespace().find_map(|w| w.strip_prefix(key)).map(|v| v.trim_end_matches("/metrics").to_owned()))
-            };
-            if let (Some(a), Some(m)) = (find("addr="), find("at=http://")) {
+            let metrics = log_value(&text, "at=http://").map(|v| v.trim_end_matches("/metrics").to_owned());
+            if let (Some(a), Some(m)) = (log_value(&text, "addr="), metrics) {
                 break (a.parse().expect("listen address"), m.parse().expect("metrics address"));
             }
             assert!(Instant::now() < deadline, "{name} did not start within 30 s:\n{text}");

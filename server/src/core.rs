@@ -27,9 +27,10 @@ pub struct RequestClock {
 }
 
 /// The known parts of a request's `outside_us` (beside it, not in it: the
-/// body's time on the wire, `receive_us`). The rest of `outside_us` is submitting, the batch's own work beyond its
-/// graphs (gathering, un-normalising: the `batch_other` stage of the metrics)
-/// and building the reply; the worker's wake-up for the job is inside `queue_us`.
+/// body's time on the wire, `receive_us`). The rest of `outside_us` is
+/// submitting, the batch's own work beyond its graphs (gathering,
+/// un-normalising: the `batch_other` stage of the metrics) and building the
+/// reply; the worker's wake-up for the job is inside `queue_us`.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct OutsideSplit {
     /// Body's last data frame to decoded request: decoding it and tonic's

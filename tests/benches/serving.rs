@@ -975,10 +975,8 @@ impl ServerProcess {
         let deadline = Instant::now() + Duration::from_secs(60);
         let addr = loop {
             let text = std::fs::read_to_string(process._log.path()).unwrap_or_default();
-            if let Some(a) =
-                text.lines().filter(|l| l.contains("listening")).find_map(|l| l.split_whitespace().find_map(|w| w.strip_prefix("addr=")))
-            {
-                break a.to_owned();
+            if let Some(a) = support::log_value(&text, "addr=") {
+                break a;
             }
             if let Ok(Some(status)) = process.child.try_wait() {
                 panic!("tacsushi-server exited ({status}) before listening:\n{text}");
