@@ -191,8 +191,8 @@ for m in models:
         receive += [su["receive"]] if "receive" in su else []
     if over:
         print(f"   serving overhead at 1 client, ours p50 - in-process floor p50 (floor at the schedule's intra-op threads), us: "
-              f"{' '.join(f(x, 0) for x in over)}; median {f(med(over), 0)} (target <= 350)")
-        print(f"   ours at 1 client, server medians: outside_us {' '.join(f(x, 0) for x in outside)} (target < 50); "
+              f"{' '.join(f(x, 0) for x in over)}; median {f(med(over), 0)}" + (" (target <= 350)" if m == "tiny" else ""))
+        print(f"   ours at 1 client, server medians: outside_us {' '.join(f(x, 0) for x in outside)}" + (" (target < 50)" if m == "tiny" else "") + "; "
               f"receive_us (the body on the wire) {' '.join(f(x, 0) for x in receive)}")
 print("\nratios < 1 for p99 and > 1 for throughput favour ours; CPU-ms/req is the server process's CPU over every request of the call")
 print("(warm-up included); 'robots' throughput is set by the robots' clock, so there only p99 and CPU compare.")
