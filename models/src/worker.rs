@@ -64,10 +64,11 @@ pub struct WorkerConfig {
 /// owner thread's CPU per call higher (223 against 169 µs): a spinning
 /// thread takes the core the request's own preprocessing needs, and the
 /// scheduler then makes it wait its turn. Again on the quiet host (load
-/// below 1), four runs of 300 rounds: the spin lost 15 to 58 µs of median
-/// round trip in every one, and so did a variant that stopped spinning for
-/// 100 ms whenever a yield gave the core away. Worth trying on a host with a
-/// spare core per worker.
+/// below 1.5), eight runs of the same section: the spin lost 58, 15, 24, 34
+/// and 50 µs of median round trip and gained 74, 33 and 32 µs, no steady
+/// gain for a core it keeps busy; a variant that stopped spinning for 100 ms
+/// whenever a yield gave the core away lost in both of its runs (58, 24 µs).
+/// Worth trying on a host with a spare core per worker.
 pub const DEFAULT_SPIN: Duration = Duration::ZERO;
 
 impl Default for WorkerConfig {
