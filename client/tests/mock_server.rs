@@ -405,3 +405,30 @@ fn bench_usage_error_exits_2() {
     let out = bench().args(["probe", "--predicts", "many"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
 }
+
+/// The load modes run on a one-thread runtime by default (as the executor's
+/// servo link does) and on a multi-thread one with `--client-threads N`; both
+/// drive the same closed loop. Zero threads is a usage error naming the flag.
+#[tokio::test]
+async fn bench_runs_on_one_client_thread_or_several() {
+    let s = serve(Fault::None, None).await;
+    let outs = tokio::task::spawn_blocking(move || {
+        ["1", "3"].map(|threads| {
+            let args = ["--server", &s.url, "--client-threads", threads, "concurrency", "--levels", "2"];
+            (threads, bench().args(args).args(["--window", "200ms", "--warmup", "0s", "--json", "--quiet"]).output().unwrap())
+        })
+    })
+    .await
+    .unwrap();
+    for (threads, out) in outs {
+        assert!(out.status.success(), "--client-threads {threads}: {}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let level = &v["levels"][0];
+        assert!(level["ok"].as_u64().unwrap() > 0, "--client-threads {threads}: {level}");
+        assert_eq!(level["errors"], 0, "--client-threads {threads}: {level}");
+    }
+    let out = bench().args(["--client-threads", "0", "concurrency"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("--client-threads"), "{err}");
+}

@@ -382,7 +382,10 @@ pub async fn execute(conn: &PolicyConnection, cmd: &LoadCommand) -> anyhow::Resu
                 common: CommonArgs { fail_if: Vec::new(), csv: None, plot: None, floor: None, ..common.clone() },
             };
             progress.set_label("in-process floor".into());
-            let (_, _, levels, _) = tokio::task::block_in_place(|| inproc::run_inproc(&args))?;
+            // Off the runtime's thread, which may be the only one (`--client-threads 1`).
+            let (_, _, levels, _) = tokio::task::spawn_blocking(move || inproc::run_inproc(&args))
+                .await
+                .context("the in-process floor's thread ended abnormally")??;
             levels.into_iter().next()
         }
         _ => None,

@@ -33,6 +33,16 @@ struct Cli {
     #[command(flatten)]
     conn: ConnArgs,
 
+    /// Threads of the bench's own async runtime, which drives every client
+    /// and connection. 1 (the default): one thread, as the executor's servo
+    /// link runs (a current-thread runtime), so a reply reaches its client
+    /// without a hand-off between client threads, and a server on the same
+    /// host keeps the other cores. Raise it only when one thread cannot
+    /// generate the load (the bench's own CPU near 100 %).
+    #[arg(long, global = true, env = "TACSUSHI_BENCH_CLIENT_THREADS", default_value_t = 1, value_name = "N",
+          value_parser = clap::value_parser!(u16).range(1..), help_heading = "Client")]
+    client_threads: u16,
+
     #[command(subcommand)]
     command: Command,
 }
@@ -95,7 +105,14 @@ fn main() -> ExitCode {
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .init();
 
-    let runtime = match tokio::runtime::Builder::new_multi_thread().enable_all().build() {
+    let mut builder = if cli.client_threads == 1 {
+        tokio::runtime::Builder::new_current_thread()
+    } else {
+        let mut b = tokio::runtime::Builder::new_multi_thread();
+        b.worker_threads(usize::from(cli.client_threads));
+        b
+    };
+    let runtime = match builder.enable_all().build() {
         Ok(rt) => rt,
         Err(e) => {
             eprintln!("error: cannot start the async runtime: {e}");
