@@ -133,6 +133,10 @@ async fn a_measured_schedule_reports_its_choice_and_table_and_serves() {
         let name = format!(r#"tacsushi_schedule_capacity_rps{{workers="{w}",intra_threads="{t}"}}"#);
         assert!(sample(&m, &name).is_some_and(|v| v > 0.0), "{name} in\n{m}");
     }
+    // The serving CPU those capacities count: tiny's preprocessing as measured, the transport estimate.
+    let part = |p: &str| sample(&m, &format!(r#"tacsushi_schedule_serving_cpu_seconds{{part="{p}"}}"#));
+    assert!(part("preprocess").is_some_and(|v| v > 0.0 && v < 0.01), "preprocess in\n{m}");
+    assert_eq!(part("transport"), Some(schedule::TRANSPORT_CPU_PER_REQUEST.as_secs_f64()), "transport in\n{m}");
     server.stop().await.unwrap();
 }
 

@@ -15,20 +15,43 @@
 use std::time::{Duration, Instant};
 
 use crate::batching::{self, buckets};
+use crate::camera::ImageData;
 use crate::error::{LoadError, PackageError};
-use crate::package::{ModelPackage, Prepared};
+use crate::package::{Instruction, ModelPackage, ObservationRef, Prepared};
 use crate::pipeline::{Pipeline, PipelineOptions};
 use crate::runtime::Runtime;
 use std::sync::Arc;
 
-/// CPU a request costs the server outside inference (gRPC, HTTP/2, decoding,
-/// preprocessing, the reply): an estimate, from the serving bench's CPU
-/// accounting of a `tiny` Predict on loopback (tests/benches/serving.rs,
-/// section 5: about 0.2 to 0.3 ms over the tokio workers). It stops a
-/// configuration that only computes faster from winning where serving, not
-/// compute, bounds throughput (on `tiny`, a second worker only adds
-/// contention).
-pub const SERVING_CPU_PER_REQUEST: Duration = Duration::from_micros(250);
+/// CPU a request costs the server in gRPC and HTTP/2, decoding the request
+/// and building the reply, beside its preprocessing (which depends on the
+/// package and is measured at warm-up, [`measure_preprocess`]). An estimate,
+/// from the server process's CPU in `scripts/bench-peer.sh`: `tiny` at 8
+/// clients on loopback took 0.338 CPU-ms per request, of which about 0.06
+/// inference and 0.05 preprocessing (its stage time as served): about 0.23 ms.
+pub const TRANSPORT_CPU_PER_REQUEST: Duration = Duration::from_micros(TRANSPORT_US);
+
+const TRANSPORT_US: u64 = 230;
+
+/// CPU each request costs the server outside inference, as the capacity
+/// estimate counts it. It stops a configuration that only computes faster
+/// from winning where serving, not compute, bounds throughput (on `tiny`, a
+/// second worker only adds contention), and it grows with the package's
+/// cameras: preprocessing `small`'s 224x224 frame costs about three times
+/// `tiny`'s.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ServingCpu {
+    /// The package's preprocessing of one observation, measured at warm-up.
+    pub preprocess: Duration,
+    /// Transport, decoding and reply: [`TRANSPORT_CPU_PER_REQUEST`].
+    pub transport: Duration,
+}
+
+impl ServingCpu {
+    /// The whole per-request figure.
+    pub fn per_request(&self) -> Duration {
+        self.preprocess + self.transport
+    }
+}
 
 /// Configurations whose capacity is within this fraction of the best count as
 /// equal (measurement noise); the one with the fastest single request wins
@@ -110,9 +133,10 @@ impl Measured {
     /// Requests per second this configuration sustains with batches no
     /// longer than `latency_target`, over the batch sizes the measured policy
     /// runs: the smaller of what its workers compute (`workers * B / run(B)`)
-    /// and what the cores give when each request also costs
-    /// [`SERVING_CPU_PER_REQUEST`] (`cores / (cpu per item + serving)`).
-    pub fn capacity_rps(&self, cores: usize, latency_target: Duration) -> f64 {
+    /// and what the cores give when each request also costs `serving` of CPU
+    /// outside inference ([`ServingCpu::per_request`]): `cores / (cpu per
+    /// item + serving)`.
+    pub fn capacity_rps(&self, cores: usize, latency_target: Duration, serving: Duration) -> f64 {
         let up_to = self.batches_up_to();
         let w = self.candidate.workers as f64;
         self.buckets
@@ -121,7 +145,7 @@ impl Measured {
             .map(|b| {
                 let compute = w * b.batch as f64 / b.run.as_secs_f64();
                 let cpu = b.cpu_per_item.unwrap_or(b.run.mul_f64(self.candidate.intra_threads as f64 / b.batch as f64));
-                let cores_bound = cores.max(1) as f64 / (cpu + SERVING_CPU_PER_REQUEST).as_secs_f64();
+                let cores_bound = cores.max(1) as f64 / (cpu + serving).as_secs_f64();
                 compute.min(cores_bound)
             })
             .fold(0.0, f64::max)
@@ -133,16 +157,16 @@ impl Measured {
 }
 
 /// The index of the configuration to run: the most capacity at
-/// `latency_target` ([`Measured::capacity_rps`]); among those within [`TIE`]
+/// `latency_target` with `serving` CPU per request ([`Measured::capacity_rps`]); among those within [`TIE`]
 /// of it, the fastest single request (within [`SINGLE_TIE`]), then the
 /// fewest threads, then the fewest workers. When no candidate runs a single
 /// request within the target, the fastest one.
-pub fn choose(measured: &[Measured], cores: usize, latency_target: Duration) -> usize {
+pub fn choose(measured: &[Measured], cores: usize, latency_target: Duration, serving: Duration) -> usize {
     let feasible: Vec<usize> = (0..measured.len()).filter(|&i| measured[i].single() <= latency_target).collect();
     if feasible.is_empty() {
         return (0..measured.len()).min_by_key(|&i| measured[i].single()).unwrap_or(0);
     }
-    let capacity = |i: usize| measured[i].capacity_rps(cores, latency_target);
+    let capacity = |i: usize| measured[i].capacity_rps(cores, latency_target, serving);
     let best = feasible.iter().map(|&i| capacity(i)).fold(0.0, f64::max);
     let tied: Vec<usize> = feasible.into_iter().filter(|&i| capacity(i) >= best * (1.0 - TIE)).collect();
     let fastest = tied.iter().map(|&i| measured[i].single()).min().unwrap_or_default();
@@ -166,6 +190,8 @@ pub struct Schedule {
     pub cores: usize,
     /// The latency target.
     pub latency_target: Duration,
+    /// CPU per request outside inference the capacities count.
+    pub serving: ServingCpu,
     /// Wall time of the whole measurement (loading included).
     pub took: Duration,
 }
@@ -176,7 +202,13 @@ impl Schedule {
         &self.measured[self.chosen]
     }
 
-    /// The measured table, one line per candidate, for the start-up log.
+    /// Candidate `i`'s estimated capacity ([`Measured::capacity_rps`]).
+    pub fn capacity_rps(&self, i: usize) -> f64 {
+        self.measured.get(i).map_or(0.0, |m| m.capacity_rps(self.cores, self.latency_target, self.serving.per_request()))
+    }
+
+    /// The measured table, one line per candidate, for the start-up log,
+    /// then the serving CPU the capacities count.
     pub fn table(&self) -> String {
         let mut out = String::new();
         for (i, m) in self.measured.iter().enumerate() {
@@ -194,11 +226,18 @@ impl Schedule {
                 "{mark} {}x{}: capacity {:.0}/s, batches up to {}; {}\n",
                 c.workers,
                 c.intra_threads,
-                m.capacity_rps(self.cores, self.latency_target),
+                self.capacity_rps(i),
                 m.batches_up_to(),
                 runs.join(", ")
             ));
         }
+        let ms = |d: Duration| d.as_secs_f64() * 1e3;
+        out.push_str(&format!(
+            "  serving cpu/request {:.2}ms (preprocess {:.2}ms measured, transport {:.2}ms estimated)\n",
+            ms(self.serving.per_request()),
+            ms(self.serving.preprocess),
+            ms(self.serving.transport)
+        ));
         out
     }
 }
@@ -298,10 +337,50 @@ pub fn measure(package: &Arc<ModelPackage>, runtime: &Runtime, plan: &SchedulePl
             buckets: sizes.iter().zip(per_bucket).map(|(&b, rounds)| median_cost(b, rounds)).collect(),
         })
         .collect();
-    let chosen = choose(&measured, plan.cores, plan.latency_target);
+    let serving = ServingCpu {
+        preprocess: measure_preprocess(package).map_err(|e| warm_up_failed(package, e))?,
+        transport: TRANSPORT_CPU_PER_REQUEST,
+    };
+    let chosen = choose(&measured, plan.cores, plan.latency_target, serving.per_request());
     let pipelines = loaded.swap_remove(chosen);
-    let schedule = Schedule { measured, chosen, cores: plan.cores, latency_target: plan.latency_target, took: started.elapsed() };
+    let schedule = Schedule { measured, chosen, cores: plan.cores, latency_target: plan.latency_target, serving, took: started.elapsed() };
     Ok((schedule, pipelines))
+}
+
+/// Timed runs of [`measure_preprocess`] (after one untimed).
+const PREPROCESS_RUNS: usize = 15;
+
+/// CPU time of preprocessing one observation of this package: the package's
+/// own [`ModelPackage::prepare_into`] on what a client sends at the least, raw
+/// RGB8 frames at each camera's wire size (JPEG adds its decoding), a full
+/// tactile window and an instruction; the median wall time of
+/// [`PREPROCESS_RUNS`] on the calling thread, which is its CPU time (one
+/// thread computing, nothing waited on; the median drops a preemption). Not
+/// the thread's CPU clock from `schedstat`: it advances at scheduler ticks,
+/// and a run of 0.1 ms often reads 0.
+pub fn measure_preprocess(package: &ModelPackage) -> Result<Duration, crate::error::InputError> {
+    let frames: Vec<Vec<u8>> = package.cameras().iter().map(|c| vec![128; c.height as usize * c.width as usize * 3]).collect();
+    let images: Vec<ImageData<'_>> =
+        package.cameras().iter().zip(&frames).map(|(c, data)| ImageData::Rgb8 { width: c.width, height: c.height, data }).collect();
+    let joints = vec![0.0; package.manifest().robot.joint_names.len()];
+    let sample = vec![0.0; package.tactile().channels()];
+    let tactile: Vec<&[f32]> = vec![&sample; package.tactile().window().max(1)];
+    let obs = ObservationRef {
+        instruction: Instruction::Text("roll the nori over the rice"),
+        joints: &joints,
+        tactile: &tactile,
+        images: &images,
+    };
+    let mut out = package.empty_prepared();
+    package.prepare_into(obs, &mut out)?;
+    let mut runs = Vec::with_capacity(PREPROCESS_RUNS);
+    for _ in 0..PREPROCESS_RUNS {
+        let t0 = Instant::now();
+        package.prepare_into(obs, &mut out)?;
+        runs.push(t0.elapsed());
+    }
+    runs.sort_unstable();
+    Ok(runs[runs.len() / 2])
 }
 
 /// A bucket's cost over its rounds: the median run and the median CPU per
@@ -395,6 +474,9 @@ mod tests {
         }
     }
 
+    /// The serving CPU per request the tables below were reasoned with.
+    const SERVING: Duration = Duration::from_micros(250);
+
     fn ms(v: f64) -> Duration {
         Duration::from_secs_f64(v / 1e3)
     }
@@ -437,9 +519,9 @@ mod tests {
         assert_eq!(all[0].batches_up_to(), 1);
         let target = ms(50.0);
         // 1x2: min(1/6 ms, 2/10.25 ms) = 167/s; 2x1: min(2/8 ms, 2/8.25 ms) = 242/s.
-        assert!((all[0].capacity_rps(2, target) - 166.7).abs() < 1.0, "{}", all[0].capacity_rps(2, target));
-        assert!((all[1].capacity_rps(2, target) - 242.4).abs() < 1.0, "{}", all[1].capacity_rps(2, target));
-        assert_eq!(choose(&all, 2, target), 1);
+        assert!((all[0].capacity_rps(2, target, SERVING) - 166.7).abs() < 1.0, "{}", all[0].capacity_rps(2, target, SERVING));
+        assert!((all[1].capacity_rps(2, target, SERVING) - 242.4).abs() < 1.0, "{}", all[1].capacity_rps(2, target, SERVING));
+        assert_eq!(choose(&all, 2, target, SERVING), 1);
     }
 
     #[test]
@@ -451,11 +533,11 @@ mod tests {
         let one_by_two = cand(1, 2, |b| 0.15 + 0.05 * b as f64, |_| 0.15);
         let two_by_one = cand(2, 1, |b| 0.2 + 0.05 * b as f64, |_| 0.18);
         let all = [two_by_one, one_by_two];
-        assert!(all[0].capacity_rps(2, ms(50.0)) < all[1].capacity_rps(2, ms(50.0)));
-        assert_eq!(choose(&all, 2, ms(50.0)), 1);
+        assert!(all[0].capacity_rps(2, ms(50.0), SERVING) < all[1].capacity_rps(2, ms(50.0), SERVING));
+        assert_eq!(choose(&all, 2, ms(50.0), SERVING), 1);
         // Given the same single-request time, the fewer workers.
         let same = [cand(2, 1, |b| 0.15 * b as f64, |_| 0.15), cand(1, 2, |b| 0.15 * b as f64, |_| 0.15)];
-        assert_eq!(choose(&same, 2, ms(50.0)), 1);
+        assert_eq!(choose(&same, 2, ms(50.0), SERVING), 1);
     }
 
     #[test]
@@ -470,10 +552,28 @@ mod tests {
             cand(2, 1, |b| 0.06 + 0.03 * (b as f64 - 1.0), |_| 0.07),
             cand(1, 1, |b| 0.062 + 0.03 * (b as f64 - 1.0), |_| 0.065),
         ];
-        assert_eq!(choose(&all, 2, ms(50.0)), 2);
+        assert_eq!(choose(&all, 2, ms(50.0), SERVING), 2);
         // A single request more than SINGLE_TIE slower loses the tie.
         let slower = [all[1].clone(), cand(1, 1, |b| 0.075 + 0.03 * (b as f64 - 1.0), |_| 0.065)];
-        assert_eq!(choose(&slower, 2, ms(50.0)), 0);
+        assert_eq!(choose(&slower, 2, ms(50.0), SERVING), 0);
+    }
+
+    #[test]
+    fn costly_preprocessing_leaves_the_cores_to_serving() {
+        // 2x1 computes an item in 1.1 ms on each worker, 1x1 in 1.0 ms (CPU
+        // alike). With 0.25 ms of serving per request 2x1 wins: min(2/1.1,
+        // 2/1.35) = 1481/s against min(1/1.0, 2/1.25) = 1000/s. A package
+        // whose frames cost 3 ms to preprocess bounds both by the cores, 2/4.1
+        // = 488/s and 2/4.0 = 500/s, a tie that one thread wins.
+        let all = [cand(2, 1, |b| 1.1 * b as f64, |_| 1.1), cand(1, 1, |b| 1.0 * b as f64, |_| 1.0)];
+        assert!((all[0].capacity_rps(2, ms(50.0), SERVING) - 1481.5).abs() < 0.1);
+        assert!((all[1].capacity_rps(2, ms(50.0), SERVING) - 1000.0).abs() < 0.1);
+        assert_eq!(choose(&all, 2, ms(50.0), SERVING), 0);
+        let costly = ServingCpu { preprocess: ms(2.75), transport: ms(0.25) };
+        assert_eq!(costly.per_request(), ms(3.0));
+        assert!((all[0].capacity_rps(2, ms(50.0), costly.per_request()) - 487.8).abs() < 0.1);
+        assert!((all[1].capacity_rps(2, ms(50.0), costly.per_request()) - 500.0).abs() < 0.1);
+        assert_eq!(choose(&all, 2, ms(50.0), costly.per_request()), 1);
     }
 
     #[test]
@@ -482,10 +582,10 @@ mod tests {
         // capacity is that of batch 8 (8 / 1.2 ms per worker, CPU permitting).
         let gpu = cand(1, 1, |b| 1.0 + 0.2 * (b as f64 - 1.0) / 7.0, |b| 0.1 / b as f64);
         assert_eq!(gpu.batches_up_to(), 8);
-        let cap = gpu.capacity_rps(16, ms(50.0));
+        let cap = gpu.capacity_rps(16, ms(50.0), SERVING);
         assert!((cap - 8.0 / 1.2e-3).abs() < 1.0, "{cap}");
         // A latency target below batch 8's run leaves the smaller batches.
-        let cap = gpu.capacity_rps(16, ms(1.1));
+        let cap = gpu.capacity_rps(16, ms(1.1), SERVING);
         assert!((cap - 4.0 / (1.0 + 0.2 * 3.0 / 7.0) * 1e3).abs() < 1.0, "{cap}");
     }
 
@@ -499,24 +599,24 @@ mod tests {
         let one_by_two = cand(1, 2, |b| 10.74 * b as f64, |_| 21.73);
         let two_by_one = cand(2, 1, |b| 20.10 * b as f64, |_| 18.96);
         let all = [one_by_two, two_by_one];
-        assert!((all[0].capacity_rps(2, ms(50.0)) - 91.0).abs() < 0.1, "{}", all[0].capacity_rps(2, ms(50.0)));
-        assert!((all[1].capacity_rps(2, ms(50.0)) - 99.5).abs() < 0.1, "{}", all[1].capacity_rps(2, ms(50.0)));
-        assert_eq!(choose(&all, 2, ms(50.0)), 1, "the most throughput");
+        assert!((all[0].capacity_rps(2, ms(50.0), SERVING) - 91.0).abs() < 0.1, "{}", all[0].capacity_rps(2, ms(50.0), SERVING));
+        assert!((all[1].capacity_rps(2, ms(50.0), SERVING) - 99.5).abs() < 0.1, "{}", all[1].capacity_rps(2, ms(50.0), SERVING));
+        assert_eq!(choose(&all, 2, ms(50.0), SERVING), 1, "the most throughput");
         // A target below 2x1's single run (20.1 ms) leaves only 1x2.
-        assert_eq!(choose(&all, 2, ms(15.0)), 0, "the latency target");
+        assert_eq!(choose(&all, 2, ms(15.0), SERVING), 0, "the latency target");
         // Within 3 %: a 2x1 at 97/s (2 / 20.62 ms) against 95.2/s is a tie,
         // which the faster single request (1x2, 10.5 ms) wins.
         let near = cand(2, 1, |b| 20.62 * b as f64, |_| 17.8);
-        assert!((near.capacity_rps(2, ms(50.0)) - 97.0).abs() < 0.1, "{}", near.capacity_rps(2, ms(50.0)));
+        assert!((near.capacity_rps(2, ms(50.0), SERVING) - 97.0).abs() < 0.1, "{}", near.capacity_rps(2, ms(50.0), SERVING));
         let close = [cand(1, 2, |b| 10.5 * b as f64, |_| 19.9), near];
-        assert!((close[0].capacity_rps(2, ms(50.0)) - 95.2).abs() < 0.1, "{}", close[0].capacity_rps(2, ms(50.0)));
-        assert_eq!(choose(&close, 2, ms(50.0)), 0, "tied: the faster single request");
+        assert!((close[0].capacity_rps(2, ms(50.0), SERVING) - 95.2).abs() < 0.1, "{}", close[0].capacity_rps(2, ms(50.0), SERVING));
+        assert_eq!(choose(&close, 2, ms(50.0), SERVING), 0, "tied: the faster single request");
     }
 
     #[test]
     fn when_nothing_meets_the_target_the_fastest_single_request_wins() {
         let slow = cand(2, 1, |b| 80.0 * b as f64, |_| 80.0);
         let less_slow = cand(1, 2, |b| 60.0 * b as f64, |_| 100.0);
-        assert_eq!(choose(&[slow, less_slow], 2, ms(50.0)), 1);
+        assert_eq!(choose(&[slow, less_slow], 2, ms(50.0), SERVING), 1);
     }
 }

@@ -20,6 +20,7 @@
 //! | `tacsushi_schedule_batch_seconds` | gauge | `workers`, `intra_threads`, `batch`: each candidate's measured time of one batch at warm-up (`--workers`/`--intra-threads` unset) |
 //! | `tacsushi_schedule_cpu_per_item_seconds` | gauge | same labels: CPU time per item while measuring |
 //! | `tacsushi_schedule_capacity_rps` | gauge | `workers`, `intra_threads`: each candidate's estimated capacity at the latency target |
+//! | `tacsushi_schedule_serving_cpu_seconds` | gauge | `part`: the CPU per request outside inference those capacities count, `preprocess` (this package's, measured at warm-up) and `transport` (gRPC, decoding, reply: an estimate) |
 //!
 //! Each server owns its registry (no global state), so several servers in one
 //! process, tests included, count separately.
@@ -90,6 +91,11 @@ struct CandidateLabels {
 }
 
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct PartLabels {
+    part: &'static str,
+}
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
 struct BucketLabels {
     workers: String,
     intra_threads: String,
@@ -122,6 +128,7 @@ pub struct Metrics {
     schedule_batch: FloatGauge<BucketLabels>,
     schedule_cpu: FloatGauge<BucketLabels>,
     schedule_capacity: FloatGauge<CandidateLabels>,
+    schedule_serving: FloatGauge<PartLabels>,
 }
 
 /// The `stage` label values of `tacsushi_stage_seconds`.
@@ -251,6 +258,13 @@ impl Metrics {
             "Estimated requests per second per candidate configuration at the latency target",
             schedule_capacity.clone(),
         );
+        let schedule_serving = FloatGauge::<PartLabels>::default();
+        registry.register_with_unit(
+            "schedule_serving_cpu",
+            "CPU per request outside inference that the capacities count, by part (preprocess measured, transport estimated)",
+            prometheus_client::registry::Unit::Seconds,
+            schedule_serving.clone(),
+        );
         Self {
             registry,
             requests,
@@ -270,6 +284,7 @@ impl Metrics {
             schedule_batch,
             schedule_cpu,
             schedule_capacity,
+            schedule_serving,
         }
     }
 
@@ -288,9 +303,12 @@ impl Metrics {
 
     /// Records what the warm-up measured for every candidate.
     pub fn schedule_measured(&self, schedule: &Schedule) {
-        for m in &schedule.measured {
+        for (part, cpu) in [("preprocess", schedule.serving.preprocess), ("transport", schedule.serving.transport)] {
+            self.schedule_serving.get_or_create(&PartLabels { part }).set(cpu.as_secs_f64());
+        }
+        for (i, m) in schedule.measured.iter().enumerate() {
             let (workers, intra_threads) = (m.candidate.workers.to_string(), m.candidate.intra_threads.to_string());
-            let capacity = m.capacity_rps(schedule.cores, schedule.latency_target);
+            let capacity = schedule.capacity_rps(i);
             self.schedule_capacity
                 .get_or_create(&CandidateLabels { workers: workers.clone(), intra_threads: intra_threads.clone() })
                 .set(capacity);
