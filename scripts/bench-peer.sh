@@ -22,11 +22,11 @@
 # Prints per level the ratios
 # ours/peer of throughput and p99 for every repeat and their median, ours/mb1
 # p99, CPU-ms per request, and the compute limit (cores / the best CPU-ms per
-# item the warm-up measured). JSON in out/peer/. Loopback only; about 25 s per
-# server, model and repeat (about 8 minutes with the defaults).
+# item the warm-up measured). JSON in out/peer/. Loopback only; about 35 s per
+# server, model and repeat (about 12 minutes with the defaults).
 #
 # Env: REPEATS (3), LEVELS (1,4,8), ROBOTS (8), WINDOW (1s), MAX_WINDOWS (3),
-# WARMUP (1s), ROBOT_DURATION (6s), SERVERS ("ours peer mb1"), BIN (target/release).
+# WARMUP (1s), ROBOT_DURATION (15s: about 150 chunks, so the p99 is not one chunk's time), SERVERS ("ours peer mb1"), BIN (target/release).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 MODELS=("$@")
@@ -37,7 +37,7 @@ ROBOTS=${ROBOTS:-8}
 WINDOW=${WINDOW:-1s}
 MAX_WINDOWS=${MAX_WINDOWS:-3}
 WARMUP=${WARMUP:-1s}
-ROBOT_DURATION=${ROBOT_DURATION:-6s}
+ROBOT_DURATION=${ROBOT_DURATION:-15s}
 read -r -a SERVERS <<< "${SERVERS:-ours peer mb1}"
 OUT=out/peer
 mkdir -p "$OUT"
@@ -146,7 +146,7 @@ def load(m, s, r, lvl):
     lat = (l.get("latency_ms") or {}).get("corrected") or {}
     reqs = sum(x.get("requests", 0) for x in rep["levels"]) + (rep.get("warmup") or {}).get("requests", 0)
     return {"thr": l.get("throughput_rps", nan), "p50": lat.get("p50", nan), "p99": lat.get("p99", nan),
-            "cpu_ms": 1e3 * cpu / reqs if reqs else nan, "errors": l.get("errors", 0) + l.get("misses", 0)}
+            "cpu_ms": 1e3 * cpu / reqs if reqs else nan, "errors": l.get("errors", 0) + l.get("misses", 0), "n": l.get("ok", 0)}
 
 def med(v):
     v = [x for x in v if x == x]
@@ -178,6 +178,9 @@ for m in models:
         print(f"   {name:<10} {' '.join(f(x) for x in thr_r):<30} {f(med(thr_r)):>7} | {' '.join(f(x) for x in p99_r):<30} {f(med(p99_r)):>7} | "
               f"{f(med(mb1_r)):>12} | {f(med(get('ours', 'thr')), 0):>9} {f(med(get('peer', 'thr')), 0):>9} | "
               f"{f(med(get('ours', 'cpu_ms')), 3):>15} {f(med(get('peer', 'cpu_ms')), 3):>6} {f(med(get('mb1', 'cpu_ms')), 3):>6} | {errs}")
+        if lvl == "robots":
+            print(f"   {'':<10} (each robots p99 is over the chunks of one run: ours {' '.join(f(x, 0) for x in get('ours', 'n'))}, "
+                  f"peer {' '.join(f(x, 0) for x in get('peer', 'n'))})")
     over, outside, receive, threads = [], [], [], None
     for r in range(1, repeats + 1):
         try:
