@@ -28,16 +28,14 @@ use std::sync::Arc;
 /// from the server process's CPU in `scripts/bench-peer.sh`: `tiny` at 8
 /// clients on loopback took 0.338 CPU-ms per request, of which about 0.06
 /// inference and 0.05 preprocessing (its stage time as served): about 0.23 ms.
-pub const TRANSPORT_CPU_PER_REQUEST: Duration = Duration::from_micros(TRANSPORT_US);
-
-const TRANSPORT_US: u64 = 230;
+pub const TRANSPORT_CPU_PER_REQUEST: Duration = Duration::from_micros(230);
 
 /// CPU each request costs the server outside inference, as the capacity
 /// estimate counts it. It stops a configuration that only computes faster
 /// from winning where serving, not compute, bounds throughput (on `tiny`, a
 /// second worker only adds contention), and it grows with the package's
-/// cameras: preprocessing `small`'s 224x224 frame costs about three times
-/// `tiny`'s.
+/// cameras: on the 2-core box, preprocessing `small`'s 224x224 frame took
+/// 0.19 ms at warm-up, `tiny`'s 0.03 ms.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ServingCpu {
     /// The package's preprocessing of one observation, measured at warm-up.
@@ -157,9 +155,10 @@ impl Measured {
 }
 
 /// The index of the configuration to run: the most capacity at
-/// `latency_target` with `serving` CPU per request ([`Measured::capacity_rps`]); among those within [`TIE`]
-/// of it, the fastest single request (within [`SINGLE_TIE`]), then the
-/// fewest threads, then the fewest workers. When no candidate runs a single
+/// `latency_target` with `serving` CPU per request
+/// ([`Measured::capacity_rps`]); among those within [`TIE`] of it, the
+/// fastest single request (within [`SINGLE_TIE`]), then the fewest threads,
+/// then the fewest workers. When no candidate runs a single
 /// request within the target, the fastest one.
 pub fn choose(measured: &[Measured], cores: usize, latency_target: Duration, serving: Duration) -> usize {
     let feasible: Vec<usize> = (0..measured.len()).filter(|&i| measured[i].single() <= latency_target).collect();
