@@ -378,17 +378,18 @@ pub fn measure_preprocess(package: &ModelPackage) -> Result<Duration, crate::err
         package.prepare_into(obs, &mut out)?;
         runs.push(t0.elapsed());
     }
-    runs.sort_unstable();
-    Ok(runs[runs.len() / 2])
+    Ok(median(runs).unwrap_or_default())
+}
+
+/// The middle value (the upper one of an even count); `None` for no values.
+fn median<T: Ord + Copy>(mut v: Vec<T>) -> Option<T> {
+    v.sort_unstable();
+    v.get(v.len() / 2).copied()
 }
 
 /// A bucket's cost over its rounds: the median run and the median CPU per
 /// item; an unmeasured bucket (no rounds) has a zero run.
 fn median_cost(batch: usize, rounds: &[BucketCost]) -> BucketCost {
-    fn median<T: Ord + Copy>(mut v: Vec<T>) -> Option<T> {
-        v.sort_unstable();
-        v.get(v.len() / 2).copied()
-    }
     let run = median(rounds.iter().map(|r| r.run).collect()).unwrap_or_default();
     // A platform without per-thread CPU clocks has no CPU figure in any round.
     let cpu_per_item = median(rounds.iter().filter_map(|r| r.cpu_per_item).collect());
@@ -439,9 +440,8 @@ fn time_bucket(pipelines: &mut [Pipeline], zero: &Prepared, b: usize, budget: Du
         runs.extend(r);
         own = own.zip(cpu).map(|(a, b)| a + b);
     }
-    runs.sort();
-    let run = runs.get(runs.len() / 2).copied().unwrap_or_default();
     let items = (runs.len() * b.max(1)) as u32;
+    let run = median(runs).unwrap_or_default();
     let cpu_per_item = match (cpu0, cpu1, own) {
         (Some(a), Some(z), Some(own)) if items > 0 => Some((z.saturating_sub(a) + own) / items),
         _ => None,
