@@ -181,7 +181,7 @@ for m in models:
         if lvl == "robots":
             print(f"   {'':<10} (each robots p99 is over the chunks of one run: ours {' '.join(f(x, 0) for x in get('ours', 'n'))}, "
                   f"peer {' '.join(f(x, 0) for x in get('peer', 'n'))})")
-    over, outside, receive, threads = [], [], [], None
+    over, outside, receive = [], [], []
     for r in range(1, repeats + 1):
         try:
             rep = json.load(open(f"{out}/{m}-ours-r{r}-c1.json"))
