@@ -288,6 +288,28 @@ fn inproc_and_the_floor_default_to_the_servers_intra_op_threads() {
     assert_eq!(c.common.floor_threads, server, "--floor-threads");
 }
 
+/// `--floor` runs the in-process pipeline off the runtime's thread, so it
+/// works on the one-thread runtime the bench uses by default (a current-thread
+/// test runtime here, where `block_in_place` would panic), and the report
+/// gives the overhead as the served p50 less the floor's.
+#[tokio::test]
+async fn the_floor_runs_beside_a_one_thread_client() {
+    let (server, conn) = serve_and_connect("tiny", workers()).await;
+    let dir = tacsushi_tests::package_dir("tiny");
+    let args = ["concurrency", "--levels", "1", "--window", "200ms", "--max-windows", "2", "--warmup", "0s"];
+    // One ONNX Runtime environment per process: the test servers' thread setting.
+    let floor = ["--floor", dir.to_str().unwrap(), "--floor-threads", "1", "--floor-duration", "200ms"];
+    let o = run(&conn, &[&args[..], &floor[..]].concat()).await;
+    no_errors(&o);
+    let fl = o.report.floor.as_ref().expect("a floor in the report");
+    let served = o.report.levels[0].latency_ms.corrected.expect("served latency").p50;
+    let inproc = fl.latency_ms.expect("floor latency").p50;
+    assert!(fl.requests > 0 && inproc > 0.0, "{fl:?}");
+    let overhead = fl.overhead_p50_ms[0].expect("overhead of level 1");
+    assert!((overhead - (served - inproc)).abs() < 1e-9, "{overhead} vs {served} - {inproc}");
+    server.stop().await.unwrap();
+}
+
 // ---- a deliberately slow server (the `tiny-slow` test package) ------------
 
 /// One worker, batches of at most 2: `tiny-slow` then serves about 20 chunks/s.

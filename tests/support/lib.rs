@@ -13,7 +13,12 @@ use tacsushi_server::{RunningServer, ServerOptions};
 
 /// The workspace root.
 pub fn workspace() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+    // The parent, not `tests/..`: paths built from it then name files the way
+    // the binaries' own lookups do (ONNX Runtime's library from the
+    // executable's directory up), and one process's one ORT environment sees
+    // the same library from both.
+    let tests = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
+    tests.parent().map_or_else(|| tests.join(".."), PathBuf::from)
 }
 
 /// The debug `tacsushi-executor` binary, built once per test binary (for the
