@@ -25,7 +25,7 @@ use tacsushi_client::{ConnectOptions, PayloadGenerator, PolicyConnection};
 use tacsushi_executor::control::{self, Mode, RunConfig, RunSummary};
 use tacsushi_executor::hand::actuator_limits;
 use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
-use tacsushi_tests::{CommandLog, LoggingHand, http_get, log_value, package_dir, sample, workspace};
+use tacsushi_tests::{CommandLog, LoggingHand, http_get, package_dir, sample, server_bin, wait_for_log_values, workspace};
 
 /// Replicas' session heartbeat (`--heartbeat`).
 const HEARTBEAT: &str = "250ms";
@@ -62,20 +62,6 @@ fn haproxy() -> PathBuf {
     })
 }
 
-/// The server binary Cargo built beside this test (`cargo test --workspace`
-/// builds it; `make test` runs that).
-fn server_binary() -> PathBuf {
-    let exe = std::env::current_exe().expect("test binary path");
-    let dir = exe.parent().and_then(Path::parent).expect("target/debug");
-    let bin = dir.join("tacsushi-server");
-    assert!(
-        bin.is_file(),
-        "{} not found: run `make test` (cargo test --workspace builds it), or `cargo build -p tacsushi-server` first",
-        bin.display()
-    );
-    bin
-}
-
 struct Replica {
     name: String,
     /// Locked only to signal, poll or reap it.
@@ -89,7 +75,7 @@ impl Replica {
     fn start(dir: &Path, name: &str) -> Replica {
         let log = dir.join(format!("{name}.log"));
         let file = std::fs::File::create(&log).expect("replica log");
-        let child = Command::new(server_binary())
+        let mut child = Command::new(server_bin())
             .args(["--model-dir".as_ref(), package_dir("tiny").as_os_str()])
             .args(["--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0", "--intra-threads", "1", "--io-threads", "1"])
             .args(["--heartbeat", HEARTBEAT, "--unready-delay", UNREADY_DELAY_ARG, "--drain", "5s"])
@@ -99,16 +85,9 @@ impl Replica {
             .spawn()
             .expect("start tacsushi-server");
         // Port 0 on both: the addresses come from the start-up log.
-        let deadline = Instant::now() + Duration::from_secs(30);
-        let (addr, metrics) = loop {
-            let text = std::fs::read_to_string(&log).unwrap_or_default();
-            let metrics = log_value(&text, "at=http://").map(|v| v.trim_end_matches("/metrics").to_owned());
-            if let (Some(a), Some(m)) = (log_value(&text, "addr="), metrics) {
-                break (a.parse().expect("listen address"), m.parse().expect("metrics address"));
-            }
-            assert!(Instant::now() < deadline, "{name} did not start within 30 s:\n{text}");
-            std::thread::sleep(Duration::from_millis(20));
-        };
+        let values = wait_for_log_values(&log, &["addr=", "at=http://"], &mut child, Duration::from_secs(30));
+        let addr = values[0].parse().expect("listen address");
+        let metrics = values[1].trim_end_matches("/metrics").parse().expect("metrics address");
         Replica { name: name.into(), child: Mutex::new(child), addr, metrics, log }
     }
 

@@ -972,18 +972,7 @@ impl ServerProcess {
             .unwrap_or_else(|e| panic!("cannot start {}: {e}", support::server_release_bin().display()));
         let mut process = ServerProcess { child, _log: log };
         // Port 0: the address comes from the start-up log's `listening addr=`.
-        let deadline = Instant::now() + Duration::from_secs(60);
-        let addr = loop {
-            let text = std::fs::read_to_string(process._log.path()).unwrap_or_default();
-            if let Some(a) = support::log_value(&text, "addr=") {
-                break a;
-            }
-            if let Ok(Some(status)) = process.child.try_wait() {
-                panic!("tacsushi-server exited ({status}) before listening:\n{text}");
-            }
-            assert!(Instant::now() < deadline, "tacsushi-server did not listen within 60 s:\n{text}");
-            tokio::time::sleep(Duration::from_millis(20)).await;
-        };
+        let addr = support::wait_for_log_values(process._log.path(), &["addr="], &mut process.child, Duration::from_secs(60)).remove(0);
         let url = format!("http://{addr}");
         support::wait_serving_at(&url).await;
         let conn = PolicyConnection::connect(&url, ConnectOptions::default()).await.unwrap_or_else(|e| panic!("connect {url}: {e}"));

@@ -27,6 +27,12 @@ pub fn executor_bin() -> PathBuf {
     workspace_bin("tacsushi-executor", false)
 }
 
+/// The debug `tacsushi-server` binary, built once per test binary (for the
+/// tests that run servers as processes, as deployed behind a balancer).
+pub fn server_bin() -> PathBuf {
+    workspace_bin("tacsushi-server", false)
+}
+
 /// The release `tacsushi-server` binary, built once per bench binary (for the
 /// benchmarks that measure the server as deployed: its own process).
 pub fn server_release_bin() -> PathBuf {
@@ -58,6 +64,32 @@ fn workspace_bin(name: &'static str, release: bool) -> PathBuf {
 /// the ports a server started on `127.0.0.1:0` chose.
 pub fn log_value(log: &str, key: &str) -> Option<String> {
     log.lines().find_map(|l| l.split_whitespace().find_map(|w| w.strip_prefix(key))).map(str::to_owned)
+}
+
+/// Waits until the log file `log` of the server process `child` holds a
+/// value for every key of `keys` ([`log_value`]) and returns them in that
+/// order; panics with the log when the process exits first or `timeout`
+/// passes. How tests and benchmarks learn the ports of a server they started
+/// on `127.0.0.1:0`.
+pub fn wait_for_log_values(
+    log: &std::path::Path,
+    keys: &[&str],
+    child: &mut std::process::Child,
+    timeout: std::time::Duration,
+) -> Vec<String> {
+    let deadline = std::time::Instant::now() + timeout;
+    loop {
+        let text = std::fs::read_to_string(log).unwrap_or_default();
+        let values: Option<Vec<String>> = keys.iter().map(|k| log_value(&text, k)).collect();
+        if let Some(values) = values {
+            return values;
+        }
+        if let Ok(Some(status)) = child.try_wait() {
+            panic!("the server exited ({status}) before logging {keys:?}:\n{text}");
+        }
+        assert!(std::time::Instant::now() < deadline, "the server did not log {keys:?} within {timeout:?}:\n{text}");
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
 }
 
 /// The ONNX Runtime library: `ORT_DYLIB_PATH` or the one `make setup` installs.
