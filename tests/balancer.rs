@@ -25,7 +25,7 @@ use tacsushi_client::{ConnectOptions, PayloadGenerator, PolicyConnection};
 use tacsushi_executor::control::{self, Mode, RunConfig, RunSummary};
 use tacsushi_executor::hand::actuator_limits;
 use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
-use tacsushi_tests::{CommandLog, LoggingHand, http_get, package_dir, sample, server_bin, wait_for_log_values, workspace};
+use tacsushi_tests::{CommandLog, LoggingHand, http_get, package_dir, sample, wait_for_log_values, workspace};
 
 /// Replicas' session heartbeat (`--heartbeat`).
 const HEARTBEAT: &str = "250ms";
@@ -62,6 +62,22 @@ fn haproxy() -> PathBuf {
     })
 }
 
+/// The server binary Cargo built beside this test (`cargo test --workspace`
+/// builds it; `make test` runs that). Not `cargo build -p tacsushi-server`
+/// from the test: built alone, with other features unified, it rebuilds the
+/// server and its dependencies (about 2.5 minutes on a fresh clone).
+fn server_binary() -> PathBuf {
+    let exe = std::env::current_exe().expect("test binary path");
+    let dir = exe.parent().and_then(Path::parent).expect("target/debug");
+    let bin = dir.join("tacsushi-server");
+    assert!(
+        bin.is_file(),
+        "{} not found: run `make test` (cargo test --workspace builds it), or `cargo build -p tacsushi-server` first",
+        bin.display()
+    );
+    bin
+}
+
 struct Replica {
     name: String,
     /// Locked only to signal, poll or reap it.
@@ -75,7 +91,7 @@ impl Replica {
     fn start(dir: &Path, name: &str) -> Replica {
         let log = dir.join(format!("{name}.log"));
         let file = std::fs::File::create(&log).expect("replica log");
-        let mut child = Command::new(server_bin())
+        let mut child = Command::new(server_binary())
             .args(["--model-dir".as_ref(), package_dir("tiny").as_os_str()])
             .args(["--listen", "127.0.0.1:0", "--metrics-listen", "127.0.0.1:0", "--intra-threads", "1", "--io-threads", "1"])
             .args(["--heartbeat", HEARTBEAT, "--unready-delay", UNREADY_DELAY_ARG, "--drain", "5s"])

@@ -27,12 +27,6 @@ pub fn executor_bin() -> PathBuf {
     workspace_bin("tacsushi-executor", false)
 }
 
-/// The debug `tacsushi-server` binary, built once per test binary (for the
-/// tests that run servers as processes, as deployed behind a balancer).
-pub fn server_bin() -> PathBuf {
-    workspace_bin("tacsushi-server", false)
-}
-
 /// The release `tacsushi-server` binary, built once per bench binary (for the
 /// benchmarks that measure the server as deployed: its own process).
 pub fn server_release_bin() -> PathBuf {
