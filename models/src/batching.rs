@@ -135,6 +135,29 @@ impl CostModel {
     }
 }
 
+/// Timed rounds through every bucket at warm-up ([`fastest_interleaved`]).
+pub const WARM_ROUNDS: usize = 3;
+
+/// Each of `sizes` with the fastest of `rounds` timed runs of `run`, taken
+/// round by round through all sizes (1, 2, 4, 1, 2, 4, ...) rather than size
+/// by size. Noise on a shared host only adds time, so the fastest run is the
+/// estimate; and a busy spell shorter than a round then inflates at most one
+/// run of each size, where size by size it could inflate every run of one
+/// and make the sizes after it look cheap against it.
+pub fn fastest_interleaved<E>(
+    sizes: &[usize],
+    rounds: usize,
+    mut run: impl FnMut(usize) -> Result<Duration, E>,
+) -> Result<Vec<(usize, Duration)>, E> {
+    let mut best = vec![Duration::MAX; sizes.len()];
+    for _ in 0..rounds.max(1) {
+        for (fastest, &n) in best.iter_mut().zip(sizes) {
+            *fastest = (*fastest).min(run(n)?);
+        }
+    }
+    Ok(sizes.iter().copied().zip(best).collect())
+}
+
 /// How a worker sizes its batches.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub enum BatchPolicy {
@@ -246,6 +269,35 @@ mod tests {
         for (max, want) in cases {
             assert_eq!(buckets(max), want, "max_batch {max}");
         }
+    }
+
+    #[test]
+    fn a_busy_spell_at_warm_up_slows_every_bucket_alike() {
+        // Ten milliseconds per item, and the host busy (every run twice as
+        // long) for the first three runs: a whole round interleaved, all the
+        // first bucket's runs if taken size by size.
+        let sizes = [1, 2, 4];
+        let mut calls = 0;
+        let warm = fastest_interleaved::<()>(&sizes, WARM_ROUNDS, |n| {
+            calls += 1;
+            let busy = if calls <= 3 { 2 } else { 1 };
+            Ok(Duration::from_millis(10 * n as u64 * busy))
+        })
+        .unwrap();
+        assert_eq!(calls, 9);
+        let ms = |v: u64| Duration::from_millis(v);
+        assert_eq!(warm, vec![(1, ms(10)), (2, ms(20)), (4, ms(40))]);
+        assert_eq!(batches_up_to(&warm), 1, "a cost linear in the batch never batches");
+        // The same spell over one size's runs, as a size-by-size warm-up saw it:
+        // the first bucket twice its cost, and batching looks like it pays.
+        let skewed = [(1, ms(20)), (2, ms(20)), (4, ms(40))];
+        assert!(batches_up_to(&skewed) > 1);
+    }
+
+    #[test]
+    fn a_failed_warm_up_run_is_returned() {
+        let r = fastest_interleaved(&[1, 2], 2, |n| if n == 2 { Err("batch of 2 failed") } else { Ok(Duration::ZERO) });
+        assert_eq!(r, Err("batch of 2 failed"));
     }
 
     #[test]

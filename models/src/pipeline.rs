@@ -48,6 +48,7 @@ use ort::memory::MemoryInfo;
 use ort::session::{IoBinding, Session, SessionInputValue};
 use ort::value::{DynValue, PrimitiveTensorElementType, Tensor, TensorRef};
 
+use crate::batching::{WARM_ROUNDS, fastest_interleaved};
 use crate::error::{LoadError, PackageError, RunError, RuntimeError};
 use crate::graphs::{self, Expect};
 use crate::manifest::Fusion;
@@ -333,26 +334,26 @@ impl Pipeline {
         self.bindings.is_some()
     }
 
-    /// Runs every graph three times per batch size in `sizes` on neutral
-    /// inputs, so the first real request does not pay for lazy
-    /// initialisation. Returns each size with the faster of its two warm runs:
-    /// on a shared host noise only ever adds time, and the measured batching
-    /// policy compares these costs with one another.
+    /// Runs every graph on neutral inputs at each batch size in `sizes`, once
+    /// untimed (so the first real request does not pay for lazy
+    /// initialisation), then [`WARM_ROUNDS`] timed rounds through all sizes.
+    /// Returns each size with its fastest timed run ([`fastest_interleaved`]):
+    /// on a shared host noise only ever adds time, and since the rounds
+    /// interleave the sizes, a busy spell slows every size alike instead of
+    /// all runs of one, which the measured batching policy (comparing these
+    /// costs with one another) would take for a cheap batch.
     pub fn warm_up(&mut self, sizes: &[usize]) -> Result<Vec<(usize, Duration)>, RunError> {
         let zero = self.package.empty_prepared();
-        let mut warm = Vec::with_capacity(sizes.len());
         for &n in sizes {
             let batch: Vec<&Prepared> = std::iter::repeat_n(&zero, n.max(1)).collect();
             self.run(&batch)?;
-            let mut best = Duration::MAX;
-            for _ in 0..2 {
-                let t = Instant::now();
-                self.run(&batch)?;
-                best = best.min(t.elapsed());
-            }
-            warm.push((n, best));
         }
-        Ok(warm)
+        fastest_interleaved(sizes, WARM_ROUNDS, |n| {
+            let batch: Vec<&Prepared> = std::iter::repeat_n(&zero, n.max(1)).collect();
+            let t = Instant::now();
+            self.run(&batch)?;
+            Ok(t.elapsed())
+        })
     }
 
     /// Runs one batch. Every item must come from this package's
