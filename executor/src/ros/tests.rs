@@ -171,10 +171,14 @@ fn stale_joint_states_hold_then_stop() {
     // only Stale (transient: hold), never an old reading; then lost.
     let mut stale = 0;
     let lost = loop {
+        // read() checks the age after `asked`, so a reading it returns was at
+        // most 30 ms old then, however long this thread waits afterwards.
+        let asked = Instant::now();
         match hand.read() {
-            // The age is checked inside read(); 20 ms of slack here for this
-            // thread being descheduled between the check and this line.
-            Ok(r) => assert!(r.timestamp.elapsed() <= Duration::from_millis(30 + 20), "an old reading was returned"),
+            Ok(r) => {
+                let age = asked.saturating_duration_since(r.timestamp);
+                assert!(age <= Duration::from_millis(30), "a reading {age:?} old was returned");
+            }
             Err(e @ DriverError::Stale { .. }) => {
                 assert!(e.is_transient() && e.to_string().contains("/joint_states"), "{e}");
                 stale += 1;
