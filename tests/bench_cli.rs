@@ -356,14 +356,21 @@ async fn the_slow_test_package_answers_exactly_like_tiny() {
     );
     assert_ne!(a.model_hash, b.model_hash);
     let payload = tacsushi_client::PayloadGenerator::new(a, 3);
-    for step in [0, 40] {
+    // The fastest backbone of each over three steps: one run preempted on a
+    // busy host only adds time, and must not decide the ratio.
+    let (mut fastest_tiny, mut fastest_slow) = (u64::MAX, u64::MAX);
+    for step in [0, 40, 80] {
         let obs = payload.observation(step, 4);
         let fast = tiny.predict(obs.clone(), None).await.unwrap();
         let slow = slow.predict(obs, None).await.unwrap();
         assert_eq!(fast.targets, slow.targets, "step {step}: the stall must not change the chunk");
-        let (tf, ts) = (fast.timings.unwrap(), slow.timings.unwrap());
-        assert!(ts.backbone_us > 5_000 && ts.backbone_us > 20 * tf.backbone_us, "fast {tf:?} slow {ts:?}");
+        fastest_tiny = fastest_tiny.min(fast.timings.unwrap().backbone_us);
+        fastest_slow = fastest_slow.min(slow.timings.unwrap().backbone_us);
     }
+    assert!(
+        fastest_slow > 5_000 && fastest_slow > 20 * fastest_tiny,
+        "fastest backbone: tiny {fastest_tiny} us, tiny-slow {fastest_slow} us"
+    );
 }
 
 // ---- --replay: observations from a recorded rollout ----------------------

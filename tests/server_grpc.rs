@@ -108,8 +108,11 @@ async fn a_body_that_arrives_late_counts_as_receive_not_outside() {
     let chunk = grpc.client_streaming(tonic::Request::new(ReceiverStream::new(rx)), path, codec).await.unwrap().into_inner();
     assert_eq!(chunk.step_index, 9);
     let t = chunk.timings.unwrap();
+    // The sender's sleep may start before the headers leave, so the wire
+    // wait the server sees is somewhat under LATE_BODY; half of it tells
+    // the two places apart.
     let late = LATE_BODY.as_micros() as u64;
-    assert!(t.receive_us >= late, "the late body is receive_us: {t:?}");
+    assert!(t.receive_us >= late / 2, "the late body is receive_us: {t:?}");
     assert!(t.outside_us < late / 2, "and not outside_us: {t:?}");
     assert!(t.total_us >= t.receive_us + t.outside_us, "{t:?}");
     server.stop().await.unwrap();

@@ -178,33 +178,42 @@ fn resident_kib() -> u64 {
         .expect("VmRSS in /proc/self/status")
 }
 
+/// Polls the metrics endpoint until at least `depth` jobs wait for the
+/// worker (bounded: 10 s).
+async fn wait_for_queue_depth(server: &RunningServer, depth: f64) {
+    let started = Instant::now();
+    while sample(&scrape(server).await, "tacsushi_queue_depth").unwrap_or(0.0) < depth {
+        assert!(started.elapsed() < Duration::from_secs(10), "{depth} calls never queued");
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
+}
+
+/// Calls without a deadline that keep the worker of the deadline test busy.
+const BUSY: u64 = 8;
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_deadline_shorter_than_the_queue_wait_is_refused_without_compute() {
     let (server, client) = serve("tiny-slow", workers(1, 16, Duration::ZERO), true).await;
     let spec = client.spec().await.unwrap();
     let payload = PayloadGenerator::new(spec, 9);
-    // Four calls without a deadline fill the queue for several model runs.
-    let busy: Vec<_> = (0..4)
+    // Eight calls without a deadline fill the queue for several model runs.
+    let busy: Vec<_> = (0..BUSY)
         .map(|i| {
             let client = client.clone();
             let obs = payload.observation(i, 1);
             tokio::spawn(async move { client.predict(obs, None).await })
         })
         .collect();
-    // Wait until they are queued (one runs, the others wait), so the queue is
-    // known to hold at least two model runs of ~45 ms before the next call.
-    let queued = Instant::now();
-    while sample(&scrape(&server).await, "tacsushi_queue_depth").unwrap_or(0.0) < 2.0 {
-        assert!(queued.elapsed() < Duration::from_secs(10), "the four calls never queued");
-        tokio::time::sleep(Duration::from_millis(2)).await;
-    }
-    // 30 ms: far below the queue's wait, yet long enough that receiving the
+    // Wait until six are queued behind the one running, so the queue is known
+    // to hold six model runs of 25-50 ms before the next call.
+    wait_for_queue_depth(&server, 6.0).await;
+    // 100 ms: far below the queue's wait, yet long enough that receiving the
     // request on a loaded machine does not use it up (tonic would then cancel
     // the call itself, before the handler runs).
     let t = Instant::now();
-    let late = client.predict(payload.observation(50, 1), Some(Duration::from_millis(30))).await;
+    let late = client.predict(payload.observation(50, 1), Some(Duration::from_millis(100))).await;
     let took = t.elapsed();
-    let err = late.expect_err("a 30 ms deadline behind two or more slow runs cannot be met");
+    let err = late.expect_err("a 100 ms deadline behind six or more slow runs cannot be met");
     assert_eq!(err.code(), Some(Code::DeadlineExceeded), "{err}");
     assert!(err.to_string().contains("not computed"), "the message says it was not computed: {err}");
     for b in busy {
@@ -215,9 +224,10 @@ async fn a_deadline_shorter_than_the_queue_wait_is_refused_without_compute() {
     client.predict(payload.observation(60, 1), Some(Duration::from_secs(30))).await.unwrap();
 
     let m = scrape(&server).await;
-    assert_eq!(sample(&m, r#"tacsushi_batch_size_count"#), Some(5.0), "only the five admitted calls were computed:\n{m}");
+    let admitted = (BUSY + 1) as f64;
+    assert_eq!(sample(&m, r#"tacsushi_batch_size_count"#), Some(admitted), "only the admitted calls were computed:\n{m}");
     assert_eq!(sample(&m, r#"tacsushi_requests_total{method="Predict",code="DEADLINE_EXCEEDED"}"#), Some(1.0), "{m}");
-    assert_eq!(sample(&m, r#"tacsushi_requests_total{method="Predict",code="OK"}"#), Some(5.0), "{m}");
+    assert_eq!(sample(&m, r#"tacsushi_requests_total{method="Predict",code="OK"}"#), Some(admitted), "{m}");
     server.stop().await.unwrap();
 }
 
@@ -274,7 +284,7 @@ async fn session_chunk_requests_past_their_deadline_are_refused_and_the_session_
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_turns_health_not_serving_first_and_finishes_in_flight_calls() {
-    let (server, client) = serve("tiny-slow", workers(1, 16, Duration::ZERO), false).await;
+    let (server, client) = serve("tiny-slow", workers(1, 16, Duration::ZERO), true).await;
     let spec = client.spec().await.unwrap();
     let payload = PayloadGenerator::new(spec, 5);
     let channel = tonic::transport::Endpoint::from_shared(url(&server)).unwrap().connect().await.unwrap();
@@ -293,7 +303,8 @@ async fn shutdown_turns_health_not_serving_first_and_finishes_in_flight_calls() 
             })
         })
         .collect();
-    tokio::time::sleep(Duration::from_millis(15)).await;
+    // In flight: one running and two queued, all admitted before the stop.
+    wait_for_queue_depth(&server, 2.0).await;
     let stopping = tokio::spawn(server.stop());
     let status = tokio::time::timeout(Duration::from_secs(10), watch.message()).await.expect("health update").unwrap().unwrap();
     let not_serving_at = Instant::now();
