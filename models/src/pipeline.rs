@@ -334,22 +334,31 @@ impl Pipeline {
         self.bindings.is_some()
     }
 
-    /// Runs every graph on neutral inputs at each batch size in `sizes`, once
-    /// untimed (so the first real request does not pay for lazy
-    /// initialisation), then [`WARM_ROUNDS`] timed rounds through all sizes.
-    /// Returns each size with its fastest timed run ([`fastest_interleaved`]):
-    /// on a shared host noise only ever adds time, and since the rounds
-    /// interleave the sizes, a busy spell slows every size alike instead of
-    /// all runs of one, which the measured batching policy (comparing these
-    /// costs with one another) would take for a cheap batch.
-    pub fn warm_up(&mut self, sizes: &[usize]) -> Result<Vec<(usize, Duration)>, RunError> {
+    /// Runs every graph once on neutral inputs at each batch size in `sizes`,
+    /// untimed, so the first real request does not pay for lazy
+    /// initialisation. [`warm_up`](Self::warm_up) does this and then times the
+    /// sizes; the schedule's measurement, which times them its own way, only
+    /// this.
+    pub fn prime(&mut self, sizes: &[usize]) -> Result<(), RunError> {
         let zero = self.package.empty_prepared();
         for &n in sizes {
-            let batch: Vec<&Prepared> = std::iter::repeat_n(&zero, n.max(1)).collect();
-            self.run(&batch)?;
+            self.run(&zero_batch(&zero, n))?;
         }
+        Ok(())
+    }
+
+    /// [`prime`](Self::prime), then [`WARM_ROUNDS`] timed rounds through all
+    /// sizes. Returns each size with its fastest timed run
+    /// ([`fastest_interleaved`]): on a shared host noise only ever adds time,
+    /// and since the rounds interleave the sizes, a busy spell slows every
+    /// size alike instead of all runs of one, which the measured batching
+    /// policy (comparing these costs with one another) would take for a cheap
+    /// batch.
+    pub fn warm_up(&mut self, sizes: &[usize]) -> Result<Vec<(usize, Duration)>, RunError> {
+        self.prime(sizes)?;
+        let zero = self.package.empty_prepared();
         fastest_interleaved(sizes, WARM_ROUNDS, |n| {
-            let batch: Vec<&Prepared> = std::iter::repeat_n(&zero, n.max(1)).collect();
+            let batch = zero_batch(&zero, n);
             let t = Instant::now();
             self.run(&batch)?;
             Ok(t.elapsed())
@@ -482,6 +491,12 @@ impl Pipeline {
         };
         Ok(BatchOutput { actions, times })
     }
+}
+
+/// A batch of `n` (at least one) copies of `zero`, the neutral item warm-up
+/// and the schedule's timing run.
+pub(crate) fn zero_batch(zero: &Prepared, n: usize) -> Vec<&Prepared> {
+    std::iter::repeat_n(zero, n.max(1)).collect()
 }
 
 /// The host inputs of one batch, concatenated along axis 0.

@@ -18,7 +18,7 @@ use crate::batching::{self, buckets};
 use crate::camera::ImageData;
 use crate::error::{LoadError, PackageError};
 use crate::package::{Instruction, ModelPackage, ObservationRef, Prepared};
-use crate::pipeline::{Pipeline, PipelineOptions};
+use crate::pipeline::{Pipeline, PipelineOptions, zero_batch};
 use crate::runtime::Runtime;
 use std::sync::Arc;
 
@@ -281,8 +281,8 @@ pub(crate) fn warm_up_failed(package: &ModelPackage, e: impl std::fmt::Display) 
     LoadError::Package(PackageError::Graph { path: package.dir().to_owned(), message: format!("warm-up failed: {e}") })
 }
 
-/// Loads and warms up every candidate of `plan`, measures each bucket, and
-/// chooses ([`choose`]). Returns the schedule and the chosen candidate's
+/// Loads every candidate of `plan` and primes it ([`Pipeline::prime`]; the
+/// timed runs follow here), measures each bucket, and chooses ([`choose`]). Returns the schedule and the chosen candidate's
 /// warm pipelines (the others are dropped).
 ///
 /// The candidates are measured in [`ROUNDS`] interleaved rounds (each round
@@ -302,7 +302,7 @@ pub fn measure(package: &Arc<ModelPackage>, runtime: &Runtime, plan: &SchedulePl
         let mut pipelines = Vec::with_capacity(candidate.workers);
         for _ in 0..candidate.workers.max(1) {
             let mut p = Pipeline::load_with(package.clone(), runtime, options)?;
-            p.warm_up(&sizes).map_err(|e| warm_up_failed(package, e))?;
+            p.prime(&sizes).map_err(|e| warm_up_failed(package, e))?;
             pipelines.push(p);
         }
         loaded.push(pipelines);
@@ -403,7 +403,7 @@ type ThreadTiming = (Vec<Duration>, Option<Duration>);
 /// Runs batches of `b` on every pipeline at once, each for `budget` and at
 /// least [`MIN_RUNS`] times: the median run and the CPU per item.
 fn time_bucket(pipelines: &mut [Pipeline], zero: &Prepared, b: usize, budget: Duration) -> Result<BucketCost, crate::error::RunError> {
-    let batch: Vec<&Prepared> = std::iter::repeat_n(zero, b.max(1)).collect();
+    let batch = zero_batch(zero, b);
     let barrier = std::sync::Barrier::new(pipelines.len());
     let cpu0 = process_cpu_time();
     // The pools' threads live on and are counted by `process_cpu_time`; the
