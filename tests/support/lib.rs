@@ -54,9 +54,8 @@ fn workspace_bin(name: &'static str, release: bool) -> PathBuf {
 }
 
 /// The first `key=value` word of a server's text log whose key is `key`
-/// (given with its `=`, for example `addr=`): how tests and benchmarks learn
-/// the ports a server started on `127.0.0.1:0` chose.
-pub fn log_value(log: &str, key: &str) -> Option<String> {
+/// (given with its `=`, for example `addr=`).
+fn log_value(log: &str, key: &str) -> Option<String> {
     log.lines().find_map(|l| l.split_whitespace().find_map(|w| w.strip_prefix(key))).map(str::to_owned)
 }
 
