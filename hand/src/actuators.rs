@@ -175,11 +175,6 @@ impl Actuator {
     }
 }
 
-/// The joints driven through a J0 coupling (each finger's J2 and J1): the
-/// only joints whose values depend on how a J0 command splits.
-pub const COUPLED_JOINTS: [Joint; 6] =
-    [COUPLINGS[0].middle, COUPLINGS[0].distal, COUPLINGS[1].middle, COUPLINGS[1].distal, COUPLINGS[2].middle, COUPLINGS[2].distal];
-
 /// The hand's actuator limits in [`Actuator::ALL`] order.
 pub fn actuator_limits() -> [Limits; ACTUATOR_COUNT] {
     ACTUATOR_TABLE.map(|r| r.limits)
@@ -286,7 +281,9 @@ mod tests {
             .flatten()
             .collect();
         from_table.sort();
-        let mut listed = COUPLED_JOINTS.to_vec();
+        // The hand doc: each J0 tendon drives its finger's J1 and J2; the
+        // thumb and the J3/J4 joints are direct (transcribed, not derived).
+        let mut listed = vec![Joint::FFJ2, Joint::FFJ1, Joint::MFJ2, Joint::MFJ1, Joint::RFJ2, Joint::RFJ1];
         listed.sort();
         assert_eq!(from_table, listed);
     }

@@ -233,11 +233,11 @@ pub fn check(args: &ConfigCheckArgs) -> anyhow::Result<u8> {
     match check_file(&args.file) {
         Ok(summary) => {
             println!("{}: ok: {summary}", args.file.display());
-            Ok(0)
+            Ok(super::exit::OK)
         }
         Err(e) => {
             eprintln!("tacsushi-executor: config-check: {e}");
-            Ok(1)
+            Ok(super::exit::REFUSED)
         }
     }
 }

@@ -20,7 +20,7 @@ pub struct LabelArgs {
     file: PathBuf,
 
     /// How the trial ended.
-    #[arg(long, value_parser = super::outcome_parser())]
+    #[arg(long, value_parser = super::named_parser(Outcome::ALL, Outcome::as_str))]
     outcome: Outcome,
 
     /// Free text stored with the outcome.
@@ -31,5 +31,5 @@ pub struct LabelArgs {
 pub fn run(args: &LabelArgs) -> anyhow::Result<u8> {
     record::label(&args.file, args.outcome, &args.note).with_context(|| format!("cannot label {}", args.file.display()))?;
     println!("{}: outcome {}", args.file.display(), args.outcome.as_str());
-    Ok(0)
+    Ok(super::exit::OK)
 }

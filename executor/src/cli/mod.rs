@@ -30,29 +30,16 @@ pub mod exit {
     pub const INTERNAL: u8 = 5;
 }
 
-/// `--outcome`: one of the recording's outcomes by name (the library type
-/// knows nothing of clap; the names and the help's list come from it).
-pub fn outcome_parser() -> impl clap::builder::TypedValueParser<Value = tacsushi_executor::record::Outcome> {
+/// A flag whose values are a library enum's names (`Outcome`, `Mode`,
+/// `CommandMode`): the library types know nothing of clap; the names and the
+/// help's list come from their `ALL` and `as_str`.
+pub fn named_parser<T: Copy + Send + Sync + 'static, const N: usize>(
+    all: [T; N],
+    name: fn(T) -> &'static str,
+) -> impl clap::builder::TypedValueParser<Value = T> {
     use clap::builder::TypedValueParser as _;
-    use tacsushi_executor::record::Outcome;
-    clap::builder::PossibleValuesParser::new(Outcome::ALL.map(Outcome::as_str))
-        .try_map(|s| Outcome::parse(&s).ok_or_else(|| format!("unknown outcome {s:?}")))
-}
-
-/// `--mode`: sync or async (the library's names; it knows nothing of clap).
-pub fn mode_parser() -> impl clap::builder::TypedValueParser<Value = tacsushi_executor::control::Mode> {
-    use clap::builder::TypedValueParser as _;
-    use tacsushi_executor::control::Mode;
-    clap::builder::PossibleValuesParser::new(Mode::ALL.map(Mode::as_str))
-        .try_map(|s| Mode::parse(&s).ok_or_else(|| format!("unknown mode {s:?}")))
-}
-
-/// `--command-mode`: trajectory or position.
-pub fn command_mode_parser() -> impl clap::builder::TypedValueParser<Value = tacsushi_executor::ros::CommandMode> {
-    use clap::builder::TypedValueParser as _;
-    use tacsushi_executor::ros::CommandMode;
-    clap::builder::PossibleValuesParser::new(CommandMode::ALL.map(CommandMode::as_str))
-        .try_map(|s| CommandMode::parse(&s).ok_or_else(|| format!("unknown command mode {s:?}")))
+    clap::builder::PossibleValuesParser::new(all.map(name))
+        .try_map(move |s| all.into_iter().find(|&v| name(v) == s).ok_or_else(|| format!("unknown value {s:?}")))
 }
 
 /// The exit status of a finished run: 0, or the failure's class.

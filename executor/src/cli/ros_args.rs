@@ -19,7 +19,7 @@ pub struct RosArgs {
 
     /// shadow-ros: trajectory (one JointTrajectory per tick, Shadow's default) or
     /// position (the 13 per-joint position controllers). Must match what the hand runs.
-    #[arg(long, default_value = "trajectory", value_parser = super::command_mode_parser())]
+    #[arg(long, default_value = "trajectory", value_parser = super::named_parser(CommandMode::ALL, CommandMode::as_str))]
     command_mode: CommandMode,
 
     /// shadow-ros: joint-name prefix of the hand (rh_ right, lh_ left).

@@ -57,7 +57,7 @@ pub struct RunArgs {
     hand: HandKind,
 
     /// sync: stop, observe, request, wait, execute; async: request while executing.
-    #[arg(long, default_value = "async", value_parser = super::mode_parser())]
+    #[arg(long, default_value = "async", value_parser = super::named_parser(Mode::ALL, Mode::as_str))]
     mode: Mode,
 
     /// How long to run, e.g. 10s, 1m30s.
@@ -172,13 +172,17 @@ impl RunArgs {
         let hand = match self.hand {
             HandKind::Sim => "sim".to_owned(),
             HandKind::ShadowRos => {
+                // A build without the driver refuses here as `run` would.
+                if !cfg!(feature = "ros") {
+                    anyhow::bail!("--hand shadow-ros: {}", tacsushi_executor::ros::WITHOUT_ROS);
+                }
                 self.ros.check_environment()?;
                 if ros.cameras.is_empty() && !self.ros.camera_placeholder {
                     anyhow::bail!("--hand shadow-ros cannot start: {}", super::ros_args::NO_CAMERA);
                 }
                 let cams: Vec<String> = ros.cameras.iter().map(|k| format!("{}={}", k.name, k.topic)).collect();
                 let cams = if self.ros.camera_placeholder { "placeholder-grey".to_owned() } else { cams.join(" ") };
-                let mode = format!("{:?}", ros.command_mode).to_lowercase();
+                let mode = ros.command_mode.as_str();
                 format!("shadow-ros, master {}, {mode} mode, prefix {}, cameras {cams}", ros.master_uri, ros.prefix)
             }
         };

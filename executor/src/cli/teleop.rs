@@ -156,7 +156,7 @@ pub struct TeleopArgs {
 
     /// Label the recorded episode's outcome at the end (as `label` does afterwards)
     /// [default: unlabelled].
-    #[arg(long, value_parser = super::outcome_parser())]
+    #[arg(long, value_parser = super::named_parser(tacsushi_executor::record::Outcome::ALL, tacsushi_executor::record::Outcome::as_str))]
     outcome: Option<tacsushi_executor::record::Outcome>,
 
     /// Size of each recorded camera image, WIDTHxHEIGHT (the reference model's is 128x96).
@@ -180,7 +180,7 @@ pub struct TeleopArgs {
     max_step: f64,
 
     /// Filter: updates per second (at most; each waits for the previous interpolation to end).
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 10.0, value_parser = parse_update_hz)]
     update_hz: f64,
 
     /// Self-collision margin in metres (the filter's check and the guard's).
@@ -202,6 +202,13 @@ pub struct TeleopArgs {
     /// Print the summary as one JSON object on stdout.
     #[arg(long)]
     json: bool,
+}
+
+fn parse_update_hz(text: &str) -> Result<f64, String> {
+    match text.parse::<f64>() {
+        Ok(hz) if hz.is_finite() && hz > 0.0 => Ok(hz),
+        _ => Err(format!("{text:?}: updates per second must be a number above zero")),
+    }
 }
 
 fn parse_size(text: &str) -> Result<(u32, u32), String> {
@@ -230,16 +237,9 @@ pub fn run(args: &TeleopCommand) -> anyhow::Result<u8> {
 }
 
 fn run_teleop(args: &TeleopArgs) -> anyhow::Result<u8> {
-    // Flags that contradict each other, or a value no flag accepts: usage errors.
-    let usage = if args.outcome.is_some() && args.record.is_none() && args.episode.episode_dir.is_none() {
-        Some("--outcome labels the recorded episode: give --record FILE or --episode-dir DIR as well".to_owned())
-    } else if !(args.update_hz.is_finite() && args.update_hz > 0.0) {
-        Some(format!("--update-hz {} must be above zero", args.update_hz))
-    } else {
-        None
-    };
-    if let Some(why) = usage {
-        eprintln!("tacsushi-executor: teleop: {why}");
+    // Flags that contradict each other: a usage error.
+    if args.outcome.is_some() && args.record.is_none() && args.episode.episode_dir.is_none() {
+        eprintln!("tacsushi-executor: teleop: --outcome labels the recorded episode: give --record FILE or --episode-dir DIR as well");
         return Ok(super::exit::USAGE);
     }
     let filter = TeleopFilterConfig {
@@ -397,5 +397,5 @@ fn calibrate(args: &CalibrateArgs) -> anyhow::Result<u8> {
         drops.stale,
         gate.clock_resets()
     )?;
-    Ok(0)
+    Ok(super::exit::OK)
 }

@@ -61,11 +61,6 @@ impl Mode {
     /// Both modes, in the order the CLI lists them.
     pub const ALL: [Mode; 2] = [Mode::Sync, Mode::Async];
 
-    /// The mode of a lowercase name.
-    pub fn parse(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|m| m.as_str() == name)
-    }
-
     /// Lowercase name.
     pub fn as_str(self) -> &'static str {
         match self {

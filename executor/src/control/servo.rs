@@ -171,6 +171,15 @@ struct Stats {
     link_error: Option<String>,
 }
 
+impl Stats {
+    /// A plan ended after executing its first `n` steps: its commitment and
+    /// its transition figures.
+    fn plan_done(&mut self, plan: &Plan, n: usize) {
+        self.executed_steps.push(n as u64);
+        self.transitions.plan_finished(plan.start(), plan.executed_targets(n));
+    }
+}
+
 /// The name of a `MessageError.code` number (for the summary and the
 /// recording); a number outside gRPC's codes is kept as `CODE_<n>`.
 fn code_label(code: i32) -> String {
@@ -240,7 +249,7 @@ pub(super) fn run(
     }
     // Teleop: the guard at the hand's own velocity limits (the paper's filter
     // peaks above the policy default; see control::teleop).
-    let max_rate = if teleop.is_some() { super::teleop::hand_velocity_cap() } else { config.max_rate_rad_s };
+    let max_rate = if teleop.is_some() { crate::guard::fastest_velocity() } else { config.max_rate_rad_s };
     let filter = CommandFilter::new(max_rate, config.collision_margin_m, actuator_limits())?;
     // Tare with the hand open and free, before anything moves.
     let tare_config = TareConfig { samples: config.tare_samples.max(1), interval: period, ..TareConfig::default() };
@@ -339,9 +348,7 @@ pub(super) fn run(
     if let Some(plan) = &lp.plan
         && matches!(plan.target_at(lp.stats.ticks), PlanTarget::Exhausted(_))
     {
-        let n = plan.end_step().saturating_sub(plan.first_step());
-        lp.stats.executed_steps.push(n as u64);
-        lp.stats.transitions.plan_finished(plan.start(), plan.executed_targets(n));
+        lp.stats.plan_done(plan, plan.end_step().saturating_sub(plan.first_step()));
     }
     // Whatever happened, the hand holds its last safe target.
     let hold = lp.command;
@@ -370,7 +377,7 @@ pub(super) fn run(
     let spec = first_spec.as_deref();
     let teleop_is_run = teleop_summary.is_some();
     Ok(RunSummary {
-        mode: if teleop_summary.is_some() { "teleop".into() } else { config.mode.as_str().into() },
+        mode: if teleop_is_run { "teleop".into() } else { config.mode.as_str().into() },
         model_id: spec.map(|s| s.model_id.clone()).unwrap_or_default(),
         model_hash: spec.map(|s| s.model_hash.clone()).unwrap_or_default(),
         duration_s: elapsed.as_secs_f64(),
@@ -589,9 +596,7 @@ impl Loop {
     /// replaced or dropped.
     fn finish_plan(&mut self, tick: u64) {
         if let Some(plan) = self.plan.take() {
-            let n = plan.steps_reached(tick);
-            self.stats.executed_steps.push(n as u64);
-            self.stats.transitions.plan_finished(plan.start(), plan.executed_targets(n));
+            self.stats.plan_done(&plan, plan.steps_reached(tick));
         }
         self.plan_cut = false;
     }

@@ -209,9 +209,9 @@ impl RunSummary {
 
     /// [`Self::failure`], classified for the exit status.
     pub fn failure_kind(&self) -> Option<RunFailure> {
-        let nothing_received = self.teleop.as_ref().map_or(self.chunks_received == 0, |t| t.updates == 0);
         if let Some(why) = self.stopped_because.as_deref().filter(|w| *w != "interrupted") {
-            return Some(if nothing_received && self.sessions == 0 && self.teleop.is_none() {
+            // A policy run that never opened a session never moved the hand.
+            return Some(if self.chunks_received == 0 && self.sessions == 0 && self.teleop.is_none() {
                 RunFailure::NeverStarted(why.to_owned())
             } else {
                 RunFailure::Stopped(why.to_owned())

@@ -45,18 +45,11 @@ use std::time::{Duration, Instant};
 use serde::Serialize;
 
 use super::RunError;
-use crate::hand::{ACTUATOR_COUNT, Actuator, ActuatorVector};
+use crate::hand::{ACTUATOR_COUNT, ActuatorVector};
 use crate::teleop::filter::{TeleopFilter, TeleopFilterConfig, UpdateOutcome};
 use crate::teleop::landmarks::{DropCounts, FrameGate, GateConfig, LandmarkFrame};
 use crate::teleop::retarget::{Calibration, operator_pose};
 use crate::teleop::source::{LandmarkSource, SourceSpec};
-
-/// The fastest actuator velocity limit of the hand (rad/s): the per-command
-/// guard's rate cap in teleop, so each actuator is limited by its own URDF
-/// velocity (the guard takes `min(cap, velocity limit)`).
-pub fn hand_velocity_cap() -> f64 {
-    Actuator::ALL.iter().map(|a| a.velocity_limit()).fold(0.0, f64::max)
-}
 
 /// Everything teleop needs besides the [`super::RunConfig`].
 #[derive(Debug, Clone)]
@@ -310,6 +303,7 @@ impl TeleopTargets {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::hand::Actuator;
     use crate::teleop::landmarks::Handedness;
     use crate::teleop::retarget::{OperatorPose, synthetic_hand};
 
@@ -421,7 +415,7 @@ mod tests {
 
     #[test]
     fn the_guard_cap_is_the_hands_fastest_velocity_limit() {
-        assert_eq!(hand_velocity_cap(), 4.0);
+        assert_eq!(crate::guard::fastest_velocity(), 4.0);
         let mut summary = TeleopSummary::default();
         summary.drops.stale = 2;
         summary.queue_overflow = 1;

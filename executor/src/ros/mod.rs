@@ -63,6 +63,10 @@ pub use unavailable::{RosHand, RosHandError};
 
 use std::time::Duration;
 
+/// Why a build without the `ros` feature refuses `--hand shadow-ros`.
+pub const WITHOUT_ROS: &str = "this tacsushi-executor was built without the `ros` feature, so it has no driver for the \
+                               real hand: build it with the default features (cargo build --release -p tacsushi-executor)";
+
 /// Which of Shadow's two command paths is live on the hand (never both).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -83,11 +87,6 @@ impl CommandMode {
             CommandMode::Trajectory => "trajectory",
             CommandMode::Position => "position",
         }
-    }
-
-    /// The command mode of a lowercase name.
-    pub fn parse(name: &str) -> Option<Self> {
-        Self::ALL.into_iter().find(|m| m.as_str() == name)
     }
 }
 

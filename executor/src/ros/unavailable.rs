@@ -15,10 +15,7 @@ pub enum RosHand {}
 #[derive(Debug, thiserror::Error)]
 pub enum RosHandError {
     /// Built with `--no-default-features` (or without `ros`).
-    #[error(
-        "this tacsushi-executor was built without the `ros` feature, so it has no driver for the real hand: \
-         build it with the default features (cargo build --release -p tacsushi-executor)"
-    )]
+    #[error("{}", super::WITHOUT_ROS)]
     NotBuilt,
 }
 

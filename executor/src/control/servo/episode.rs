@@ -26,7 +26,7 @@ impl Loop {
             "instruction": c.instruction,
             "duration_s": c.duration.as_secs_f64(),
             "servo_hz": c.servo_hz,
-            "max_rate_rad_s": crate::control::teleop::hand_velocity_cap(),
+            "max_rate_rad_s": crate::guard::fastest_velocity(),
             "collision_margin_m": c.collision_margin_m,
             "hand": self.driver.name(),
             "camera": self.camera.name(),
