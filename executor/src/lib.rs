@@ -17,6 +17,7 @@ pub mod record;
 pub mod ros;
 pub mod sched;
 pub mod sim;
+pub mod task;
 pub mod teleop;
 
 pub use tacsushi_hand as hand;

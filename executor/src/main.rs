@@ -33,6 +33,10 @@ enum Command {
     /// or `teleop calibrate` to fit a calibration to your hand.
     #[command(after_help = cli::teleop::AFTER_HELP)]
     Teleop(cli::teleop::TeleopCommand),
+    /// Record a seeded set of scripted, judged demonstrations of the sim task
+    /// (grasp and hold the rice ball), resumable.
+    #[command(after_help = cli::collect::AFTER_HELP)]
+    Collect(cli::collect::CollectArgs),
     /// Validate a `run --config` file without a hand or a server.
     #[command(after_help = cli::config::AFTER_HELP)]
     ConfigCheck(cli::config::ConfigCheckArgs),
@@ -76,6 +80,10 @@ fn main() -> ExitCode {
         Command::Teleop(args) => {
             init_tracing();
             cli::teleop::run(&args)
+        }
+        Command::Collect(args) => {
+            init_tracing();
+            cli::collect::run(&args)
         }
     };
     match result {

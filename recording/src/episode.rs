@@ -45,22 +45,26 @@ pub enum Policy {
     },
     /// A human operator.
     Teleop,
+    /// A scripted demonstrator (`tacsushi-executor collect`).
+    Scripted,
 }
 
 impl Policy {
-    /// `policy` metadata value: the model hash, or `teleop`.
+    /// `policy` metadata value: the model hash, `teleop` or `scripted`.
     pub fn as_metadata(&self) -> String {
         match self {
             Policy::Model { hash, .. } => hash.clone(),
             Policy::Teleop => "teleop".to_owned(),
+            Policy::Scripted => "scripted".to_owned(),
         }
     }
 
-    /// The model id, or `teleop`.
+    /// The model id, `teleop` or `scripted`.
     pub fn model_id(&self) -> &str {
         match self {
             Policy::Model { id, .. } => id,
             Policy::Teleop => "teleop",
+            Policy::Scripted => "scripted",
         }
     }
 }
@@ -171,19 +175,31 @@ pub fn episode_path(dir: &Path) -> Result<PathBuf, RecordError> {
 /// Refuses a file that is not complete (left by a killed run: `mcap recover`
 /// it first) or has no [`EPISODE_METADATA`] record.
 pub fn label(path: &Path, outcome: Outcome, note: &str) -> Result<(), RecordError> {
+    label_with(path, outcome, note, &[])
+}
+
+/// [`label`], and writes the metadata records `extra` (name, key/values)
+/// into the file too, each replacing a record of the same name if there is
+/// one: how an automatic judge stores its inputs and verdict beside the
+/// outcome (the `judge` and `task` records of `recording/RECORDING.md`).
+/// [`EPISODE_METADATA`] cannot be one of them.
+pub fn label_with(path: &Path, outcome: Outcome, note: &str, extra: &[(String, BTreeMap<String, String>)]) -> Result<(), RecordError> {
+    if extra.iter().any(|(name, _)| name == EPISODE_METADATA) {
+        return Err(RecordError::Invalid(format!("the '{EPISODE_METADATA}' record is set by the outcome, not as an extra record")));
+    }
     let tmp = {
         let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
         name.push(".labelling.tmp");
         path.with_file_name(name)
     };
-    let result = rewrite(path, &tmp, outcome, note);
+    let result = rewrite(path, &tmp, outcome, note, extra);
     if result.is_err() {
         let _ = std::fs::remove_file(&tmp);
     }
     result
 }
 
-fn rewrite(path: &Path, tmp: &Path, outcome: Outcome, note: &str) -> Result<(), RecordError> {
+fn rewrite(path: &Path, tmp: &Path, outcome: Outcome, note: &str, extra: &[(String, BTreeMap<String, String>)]) -> Result<(), RecordError> {
     let mut input = File::open(path).map_err(|source| RecordError::Open { path: path.to_owned(), source })?;
     let limit = crate::record_length_limit(input.metadata()?.len());
     let out = File::create(tmp).map_err(|source| RecordError::Open { path: tmp.to_owned(), source })?;
@@ -245,7 +261,12 @@ fn rewrite(path: &Path, tmp: &Path, outcome: Outcome, note: &str) -> Result<(), 
                 m.metadata.insert("outcome_note".to_owned(), note.to_owned());
                 m.metadata.insert("labelled_unix_ns".to_owned(), labelled_ns.to_string());
                 w.write_metadata(&m)?;
+                for (name, metadata) in extra {
+                    w.write_metadata(&Metadata { name: name.clone(), metadata: metadata.clone() })?;
+                }
             }
+            // Replaced by the extra record of the same name.
+            Record::Metadata(m) if !past_data_end && extra.iter().any(|(name, _)| *name == m.name) => {}
             Record::Metadata(m) if !past_data_end => w.write_metadata(&Metadata { name: m.name, metadata: m.metadata })?,
             Record::DataEnd(_) => past_data_end = true,
             _ => {}

@@ -93,7 +93,7 @@ use tacsushi_hand::{Actuator, Joint};
 
 pub mod episode;
 
-pub use episode::{EPISODE_FORMAT, Episode, Outcome, Policy, episode_path, label};
+pub use episode::{EPISODE_FORMAT, Episode, Outcome, Policy, episode_path, label, label_with};
 
 /// Generated protobuf types of the recording (prost) and their descriptor set.
 pub mod pb {

@@ -307,6 +307,25 @@ fn label_rewrites_the_outcome_and_keeps_every_message() {
 }
 
 #[test]
+fn label_with_writes_extra_records_and_replaces_them_on_a_second_label() {
+    let path = TempPath::new("label_with");
+    let mut rec = Recorder::create(&path.0, &episode(), &config()).unwrap();
+    write_all(&mut rec, 3, 0);
+    rec.finish(BTreeMap::new()).unwrap();
+    let before = inspect(&path.0).unwrap();
+    let record = |name: &str, v: &str| (name.to_owned(), BTreeMap::from([("quality".to_owned(), v.to_owned())]));
+    label_with(&path.0, Outcome::Success, "judge: success", &[record("judge", "4")]).unwrap();
+    label_with(&path.0, Outcome::Failure, "judge: failure", &[record("judge", "2")]).unwrap();
+    let after = inspect(&path.0).unwrap();
+    assert_eq!(after.messages, before.messages);
+    assert_eq!(after.metadata["judge"]["quality"], "2", "the second label replaced the first record");
+    assert_eq!(after.metadata[EPISODE_METADATA]["outcome"], "failure");
+    assert_eq!(after.metadata.len(), before.metadata.len() + 1);
+    let err = label_with(&path.0, Outcome::Success, "", &[record(EPISODE_METADATA, "5")]).unwrap_err().to_string();
+    assert!(err.contains("set by the outcome"), "{err}");
+}
+
+#[test]
 fn episode_paths_are_numbered_after_the_highest() {
     let dir = std::env::temp_dir().join(format!("tacsushi-episodes-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);

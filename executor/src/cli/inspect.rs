@@ -48,7 +48,7 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<u8> {
             println!("  {n:>8}  {topic}");
         }
         if let Some(episode) = info.metadata.get(record::EPISODE_METADATA) {
-            for key in ["task", "instruction", "policy", "outcome", "record_hz"] {
+            for key in ["task", "instruction", "policy", "outcome", "outcome_note", "record_hz"] {
                 if let Some(v) = episode.get(key) {
                     println!("  {key}: {v}");
                 }
@@ -57,6 +57,14 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<u8> {
             for key in ["model_id", "model_hash"] {
                 if let Some(v) = run.get(key) {
                     println!("  {key}: {v}");
+                }
+            }
+        }
+        // The sim task's judge (collect, run --task-seed).
+        if let Some(judge) = info.metadata.get("judge") {
+            for key in ["quality", "grades", "inputs"] {
+                if let Some(v) = judge.get(key) {
+                    println!("  judge {key}: {v}");
                 }
             }
         }

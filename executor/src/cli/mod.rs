@@ -1,6 +1,7 @@
 //! Subcommand implementations for the `tacsushi-executor` binary.
 
 pub mod check_pose;
+pub mod collect;
 pub mod config;
 pub mod inspect;
 pub mod label;

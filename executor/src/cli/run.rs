@@ -48,9 +48,10 @@ pub struct RunArgs {
     #[command(flatten)]
     connect: ConnectArgs,
 
-    /// Instruction for the policy.
-    #[arg(long, default_value = "shape the rice ball")]
-    instruction: String,
+    /// Instruction for the policy [default: "shape the rice ball"; with --task-seed the
+    /// task's, "grasp and hold the rice ball", the demonstrations' instruction].
+    #[arg(long)]
+    instruction: Option<String>,
 
     /// Hand driver.
     #[arg(long, value_enum, default_value = "sim")]
@@ -107,6 +108,17 @@ pub struct RunArgs {
     /// Seed of the simulated hand (tactile offsets and noise).
     #[arg(long, default_value_t = 0)]
     sim_seed: u64,
+
+    /// Run the sim task (grasp and hold the rice ball) on the ball of this seed and judge
+    /// the rollout at its end: the verdict goes into the summary (`task`) and labels the
+    /// recorded episode (docs/sim-task.md). Needs --hand sim.
+    #[arg(long, value_name = "SEED")]
+    task_seed: Option<u64>,
+
+    /// With --task-seed: draw the held-out ball (smaller, softer) instead of an
+    /// in-distribution one.
+    #[arg(long, requires = "task_seed")]
+    held_out: bool,
 
     /// --hand shadow-ros settings.
     #[command(flatten)]
@@ -194,8 +206,21 @@ impl RunArgs {
         let notes: String = config.setting_notes().iter().map(|n| format!("; note: {n}")).collect();
         Ok(format!(
             "hand {hand}; server {}; servo {} Hz; max-rate {} rad/s, margin {} m; {record}; instruction {:?}{notes}",
-            self.server, self.servo_hz, self.max_rate, self.margin, self.instruction
+            self.server,
+            self.servo_hz,
+            self.max_rate,
+            self.margin,
+            self.instruction()
         ))
+    }
+
+    /// `--instruction`, or its default (the task's with --task-seed).
+    fn instruction(&self) -> String {
+        match (&self.instruction, self.task_seed) {
+            (Some(text), _) => text.clone(),
+            (None, Some(_)) => tacsushi_executor::task::INSTRUCTION.to_owned(),
+            (None, None) => "shape the rice ball".to_owned(),
+        }
     }
 
     /// The run's typed settings (validated by [`RunConfig::validate`], which
@@ -204,7 +229,7 @@ impl RunArgs {
         Ok(RunConfig {
             server: self.server.clone(),
             connect: self.connect.to_options()?,
-            instruction: self.instruction.clone(),
+            instruction: self.instruction(),
             mode: self.mode,
             duration: self.duration,
             servo_hz: self.servo_hz,
@@ -218,7 +243,10 @@ impl RunArgs {
             record: self.record.clone(),
             episode_dir: self.episode.episode_dir.clone(),
             record_hz: self.episode.record_hz,
-            task: self.episode.task.clone(),
+            task: match self.task_seed {
+                Some(_) if self.episode.task == "unnamed" => tacsushi_executor::task::TASK_NAME.to_owned(),
+                _ => self.episode.task.clone(),
+            },
             max_cut_share: self.max_cut_share,
             connect_budget: self.connect_budget,
             ..RunConfig::default()
@@ -235,12 +263,34 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
         eprintln!("tacsushi-executor: run: {why}");
         return Ok(exit::REFUSED);
     }
+    if args.task_seed.is_some() && args.hand != HandKind::Sim {
+        eprintln!(
+            "tacsushi-executor: run: --task-seed needs --hand sim (the judge reads the simulator's ground truth); \
+             drop --task-seed on the real hand and label the episode with `tacsushi-executor label`"
+        );
+        return Ok(exit::USAGE);
+    }
     let mut config = args.run_config()?;
     for note in config.setting_notes() {
         eprintln!("tacsushi-executor: note: {note}");
     }
-    let Some((driver, camera, ros_figures)) = open_hand(args.hand, args.sim_seed, &args.ros, &mut config)? else {
-        return Ok(exit::REFUSED);
+    if let (Some(_), Some(given)) = (args.task_seed, &args.instruction)
+        && given != tacsushi_executor::task::INSTRUCTION
+    {
+        eprintln!(
+            "tacsushi-executor: note: --instruction {given:?} is not the demonstrations' {:?} (collect's)",
+            tacsushi_executor::task::INSTRUCTION
+        );
+    }
+    let task = args.task_seed.map(|seed| task_hand(seed, args.held_out, args.sim_seed)).transpose()?;
+    let (driver, camera, ros_figures, task) = match task {
+        Some((driver, camera, spec, monitor)) => (driver, camera, None, Some((spec, monitor))),
+        None => {
+            let Some((driver, camera, ros_figures)) = open_hand(args.hand, args.sim_seed, &args.ros, &mut config)? else {
+                return Ok(exit::REFUSED);
+            };
+            (driver, camera, ros_figures, None)
+        }
     };
     let stop = stop_on_signals()?;
 
@@ -271,6 +321,18 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
         }
     };
     summary.ros = ros_figures.map(|f| f.figures());
+    if let Some((spec, monitor)) = task {
+        let inputs = monitor.inputs().map_err(|e| anyhow::anyhow!("--task-seed: cannot read the sim for the judge: {e}"))?;
+        let result =
+            tacsushi_executor::task::outcome::TaskResult { spec, demonstrator: None, judgement: tacsushi_executor::task::judge(&inputs) };
+        if let Some(path) = &summary.record_path {
+            result
+                .label_episode(std::path::Path::new(path))
+                .map_err(|e| anyhow::anyhow!("--task-seed: cannot label {path} with the judge's verdict: {e}"))?;
+        }
+        eprintln!("tacsushi-executor: {}", result.judgement.note());
+        summary.task = Some(result);
+    }
     let status = print_summary(&summary, args.json)?;
     if status != exit::OK {
         return Ok(status);
@@ -280,4 +342,25 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
         return Ok(exit::THRESHOLD);
     }
     Ok(exit::OK)
+}
+
+/// The sim hand of `--task-seed`: the task's ball in it, the judge's monitor
+/// on its world.
+type TaskHand = (
+    Box<dyn tacsushi_executor::driver::HandDriver>,
+    Box<dyn tacsushi_executor::driver::Camera>,
+    tacsushi_executor::task::TaskSpec,
+    tacsushi_executor::task::TaskMonitor,
+);
+
+fn task_hand(seed: u64, held_out: bool, sim_seed: u64) -> anyhow::Result<TaskHand> {
+    use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
+    use tacsushi_executor::task::{JudgedHand, Split, TaskSpec};
+    let spec = TaskSpec::draw(seed, if held_out { Split::HeldOut } else { Split::InDistribution });
+    let hand = SimHand::new(spec.apply(SimConfig { seed: sim_seed, ..SimConfig::default() }))
+        .map_err(|e| anyhow::anyhow!("--task-seed {seed}: cannot set up the simulated hand: {e}"))?;
+    let camera = hand.camera(CameraView::top());
+    let judged = JudgedHand::new(hand);
+    let monitor = judged.monitor();
+    Ok((Box::new(judged), Box::new(camera), spec, monitor))
 }

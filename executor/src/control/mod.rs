@@ -26,6 +26,7 @@
 pub mod link;
 pub mod plan;
 mod recording;
+pub mod scripted;
 mod servo;
 mod settings;
 pub mod summary;
@@ -38,6 +39,7 @@ use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 pub use plan::{Plan, PlanTarget};
+pub use scripted::{ScriptConfig, ScriptSummary};
 pub use servo::RunError;
 pub use settings::{RECORD_HZ_MAX, SettingError};
 pub use summary::{Percentiles, RunFailure, RunSummary, StepCounts};
@@ -209,6 +211,8 @@ pub(crate) enum Targets {
     Policy,
     /// An operator's hand landmarks through the paper's filter.
     Teleop(Box<TeleopConfig>),
+    /// A scripted demonstrator.
+    Scripted(Box<ScriptConfig>),
 }
 
 /// Runs one rollout on `driver` until `config.duration` passes or `stop` is set.
@@ -238,4 +242,21 @@ pub fn run_teleop(
     progress: Option<&mut dyn FnMut(&Progress)>,
 ) -> Result<RunSummary, RunError> {
     servo::run(config, Targets::Teleop(Box::new(teleop)), driver, camera, stop, progress)
+}
+
+/// Runs the hand under a scripted demonstrator (`tacsushi-executor
+/// collect`): the same loop as [`run`], targets from the script of
+/// `script` ([`scripted`]), recorded from the first tick with policy
+/// `scripted`. Ends when `config.duration` passes or `stop` is set.
+/// `config.server`, `mode` and the chunk settings are not used; the
+/// per-command guard runs at the hand's velocity limits.
+pub fn run_scripted(
+    config: RunConfig,
+    script: ScriptConfig,
+    driver: Box<dyn HandDriver>,
+    camera: Box<dyn Camera>,
+    stop: Arc<AtomicBool>,
+    progress: Option<&mut dyn FnMut(&Progress)>,
+) -> Result<RunSummary, RunError> {
+    servo::run(config, Targets::Scripted(Box::new(script)), driver, camera, stop, progress)
 }

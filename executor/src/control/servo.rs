@@ -16,6 +16,7 @@ use tokio::sync::mpsc;
 use super::link::{self, FromLink, LinkConfig, ToLink};
 use super::plan::{Plan, PlanTarget};
 use super::recording::{Record, RecordingHandle};
+use super::scripted::ScriptedTargets;
 use super::summary::{InterventionSummary, Percentiles, RunSummary, StepCounts};
 use super::teleop::TeleopTargets;
 use super::{Mode, Progress, RunConfig, Targets};
@@ -86,6 +87,8 @@ enum TargetSource {
     Policy,
     /// The operator's landmarks through the paper's filter.
     Teleop(Box<TeleopTargets>),
+    /// A scripted demonstrator.
+    Scripted(Box<ScriptedTargets>),
 }
 
 struct Loop {
@@ -93,6 +96,8 @@ struct Loop {
     targets: TargetSource,
     /// Teleop: its configuration (for the recording).
     teleop_config: Option<Box<super::TeleopConfig>>,
+    /// Scripted: its configuration (for the recording).
+    script_config: Option<Box<super::ScriptConfig>>,
     driver: Box<dyn HandDriver>,
     camera: Box<dyn Camera>,
     to_link: mpsc::Sender<ToLink>,
@@ -224,14 +229,17 @@ pub(super) fn run(
     // reaches the hand (a servo rate of 1e-300 Hz, a margin the open hand fails).
     config.validate().map_err(|e| RunError::Config(e.to_string()))?;
     let period = Duration::from_secs_f64(1.0 / config.servo_hz);
-    let teleop = match targets {
-        Targets::Policy => None,
-        Targets::Teleop(t) => Some(t),
+    let (teleop, script) = match targets {
+        Targets::Policy => (None, None),
+        Targets::Teleop(t) => (Some(t), None),
+        Targets::Scripted(s) => (None, Some(s)),
     };
+    // Teleop and scripted runs have no server.
+    let serverless = teleop.is_some() || script.is_some();
     // What will not work anyway is refused before the hand is touched: a
     // server URL or TLS options the client cannot use, a recording file that
     // cannot be written.
-    if teleop.is_none() {
+    if !serverless {
         tacsushi_client::check_target(&config.server, &config.connect).map_err(|e| RunError::Config(e.to_string()))?;
     }
     if let Some(dir) = &config.episode_dir {
@@ -249,7 +257,8 @@ pub(super) fn run(
     }
     // Teleop: the guard at the hand's own velocity limits (the paper's filter
     // peaks above the policy default; see control::teleop).
-    let max_rate = if teleop.is_some() { crate::guard::fastest_velocity() } else { config.max_rate_rad_s };
+    // A script: the same (it stays below 1.6 rad/s; see control::scripted).
+    let max_rate = if serverless { crate::guard::fastest_velocity() } else { config.max_rate_rad_s };
     let filter = CommandFilter::new(max_rate, config.collision_margin_m, actuator_limits())?;
     // Tare with the hand open and free, before anything moves.
     let tare_config = TareConfig { samples: config.tare_samples.max(1), interval: period, ..TareConfig::default() };
@@ -265,9 +274,10 @@ pub(super) fn run(
     driver.command(&command)?;
     let last_sent = Instant::now();
     // The landmark source starts after the tare, so no frame waits for it.
-    let targets = match &teleop {
-        None => TargetSource::Policy,
-        Some(t) => TargetSource::Teleop(Box::new(TeleopTargets::start(t, command)?)),
+    let targets = match (&teleop, &script) {
+        (Some(t), _) => TargetSource::Teleop(Box::new(TeleopTargets::start(t, command)?)),
+        (None, Some(s)) => TargetSource::Scripted(Box::new(ScriptedTargets::start(s, command))),
+        (None, None) => TargetSource::Policy,
     };
 
     let (to_link, link_rx) = mpsc::channel::<ToLink>(1024);
@@ -283,8 +293,8 @@ pub(super) fn run(
         first_connect_budget: config.connect_budget,
     };
     let link_stop = Arc::new(AtomicBool::new(false));
-    // Teleop has no server: no network thread.
-    let net = if teleop.is_some() {
+    // Teleop and scripts have no server: no network thread.
+    let net = if serverless {
         None
     } else {
         let link_stop = link_stop.clone();
@@ -304,6 +314,7 @@ pub(super) fn run(
         config,
         targets,
         teleop_config: teleop,
+        script_config: script,
         driver,
         camera,
         to_link,
@@ -355,9 +366,10 @@ pub(super) fn run(
     let _ = lp.driver.command(&hold);
     link_stop.store(true, Ordering::Relaxed);
     let elapsed = lp.t0.elapsed();
-    let teleop_summary = match &lp.targets {
-        TargetSource::Teleop(t) => Some(t.summary()),
-        TargetSource::Policy => None,
+    let (teleop_summary, script_summary) = match &lp.targets {
+        TargetSource::Teleop(t) => (Some(t.summary()), None),
+        TargetSource::Scripted(s) => (None, Some(s.summary.clone())),
+        TargetSource::Policy => (None, None),
     };
     let Loop { record, stats, first_spec, config, mut stopped_because, to_link, .. } = lp;
     drop(to_link);
@@ -375,9 +387,14 @@ pub(super) fn run(
         let _ = net.join();
     }
     let spec = first_spec.as_deref();
-    let teleop_is_run = teleop_summary.is_some();
+    let serverless = teleop_summary.is_some() || script_summary.is_some();
+    let mode = match (&teleop_summary, &script_summary) {
+        (Some(_), _) => "teleop".into(),
+        (None, Some(_)) => "scripted".into(),
+        (None, None) => config.mode.as_str().into(),
+    };
     Ok(RunSummary {
-        mode: if teleop_is_run { "teleop".into() } else { config.mode.as_str().into() },
+        mode,
         model_id: spec.map(|s| s.model_id.clone()).unwrap_or_default(),
         model_hash: spec.map(|s| s.model_hash.clone()).unwrap_or_default(),
         duration_s: elapsed.as_secs_f64(),
@@ -414,8 +431,10 @@ pub(super) fn run(
         recording,
         stopped_because,
         teleop: teleop_summary,
+        scripted: script_summary,
+        task: None,
         ros: None,
-        server: if teleop_is_run { String::new() } else { config.server.clone() },
+        server: if serverless { String::new() } else { config.server.clone() },
         max_cut_share: config.max_cut_share,
         setting_notes: config.setting_notes(),
     })
@@ -430,6 +449,9 @@ impl Loop {
         // Teleop records from the first tick (no spec to wait for).
         if let (TargetSource::Teleop(_), Some(path)) = (&self.targets, self.config.record.clone()) {
             self.start_teleop_recording(&path, 0)?;
+        }
+        if let (TargetSource::Scripted(_), Some(path)) = (&self.targets, self.config.record.clone()) {
+            self.start_scripted_recording(&path, 0)?;
         }
         while tick < self.end_tick {
             if stop.load(Ordering::Relaxed) {
@@ -463,6 +485,7 @@ impl Loop {
                 let (connected, chunks_executed) = match &self.targets {
                     TargetSource::Policy => (self.link.is_some(), self.stats.chunks_executed),
                     TargetSource::Teleop(t) => (t.tracking(), t.updates()),
+                    TargetSource::Scripted(_) => (true, 0),
                 };
                 p(&Progress {
                     elapsed_s: self.t0.elapsed().as_secs_f64(),
@@ -508,6 +531,7 @@ impl Loop {
                 t.poll(self.t0);
                 self.reading = Some(reading);
             }
+            TargetSource::Scripted(_) => self.reading = Some(reading),
         }
         let result = match self.step_command(tick) {
             Ok(()) => {

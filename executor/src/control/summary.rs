@@ -57,7 +57,7 @@ impl InterventionSummary {
 /// The end-of-run summary (`--json` prints this object; fields are stable).
 #[derive(Debug, Clone, Default, Serialize, PartialEq)]
 pub struct RunSummary {
-    /// `sync` or `async`; `teleop` for `tacsushi-executor teleop`.
+    /// `sync` or `async`; `teleop` for `tacsushi-executor teleop`; `scripted` for `collect`.
     pub mode: String,
     /// Model identifier from the first session's spec; empty if none opened.
     pub model_id: String,
@@ -149,6 +149,11 @@ pub struct RunSummary {
     pub stopped_because: Option<String>,
     /// Teleop: what the operator source did (the policy fields above stay 0).
     pub teleop: Option<super::TeleopSummary>,
+    /// `collect`: what the scripted demonstrator did.
+    pub scripted: Option<super::ScriptSummary>,
+    /// A run of the sim task (`collect`, `run --task-seed`): the ball and
+    /// the judge's verdict (set after the run).
+    pub task: Option<crate::task::outcome::TaskResult>,
     /// `--hand shadow-ros`: joint-state inter-arrival and jitter, and the
     /// state-to-command latency, measured in the driver; `null` for the sim.
     pub ros: Option<crate::ros::RosFigures>,

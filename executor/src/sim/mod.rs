@@ -421,6 +421,12 @@ impl SimWorld {
     }
 }
 
+/// A 64-bit seed derived from `seed` and `stream` (SplitMix64's first
+/// output): how a set of episodes gives each of its episodes its own seed.
+pub fn rng_seed(seed: u64, stream: u64) -> u64 {
+    rng::SplitMix64::new(seed, stream).next_u64()
+}
+
 fn check_frame_size(camera: &str, width: u32, height: u32) -> Result<(), DriverError> {
     let reason = if width == 0 || height == 0 {
         "width and height must be at least 1"

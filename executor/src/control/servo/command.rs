@@ -17,6 +17,17 @@ impl Loop {
             }
             return (step.target, step.holding);
         }
+        let at = self.since_start();
+        if let TargetSource::Scripted(s) = &mut self.targets {
+            let tactile = self.reading.as_ref().map_or([0.0; crate::driver::TACTILE_CHANNELS], |r| r.tactile);
+            let (target, changes) = s.script.tick(&tactile, dt.min(self.period).as_secs_f64());
+            for (digit, phase) in changes {
+                let text = format!("{}:{}", ["ff", "mf", "th"][digit], phase.as_str());
+                self.record.send(Record::Event(at, "script_phase".into(), text.clone()));
+                s.summary.phases.push(text);
+            }
+            return (target, false);
+        }
         let target = match &self.plan {
             Some(plan) => plan.target_at(tick),
             None => PlanTarget::Exhausted(self.command),
@@ -55,6 +66,11 @@ impl Loop {
             CommandDecision::Send(command) => {
                 if let TargetSource::Teleop(t) = &mut self.targets {
                     t.note_sent(&target, &command);
+                }
+                if let TargetSource::Scripted(s) = &mut self.targets
+                    && (0..target.len()).any(|a| (target[a] - command[a]).abs() > 1e-9)
+                {
+                    s.summary.guard_clipped_ticks += 1;
                 }
                 command
             }

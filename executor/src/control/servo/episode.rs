@@ -35,6 +35,26 @@ impl Loop {
         self.start_episode(path, crate::record::Policy::Teleop, teleop.cameras.clone(), &run_config, tick)
     }
 
+    /// Scripted: the episode starts with the loop (policy `scripted`, the
+    /// configured cameras; the run configuration holds the plan and the task).
+    pub(super) fn start_scripted_recording(&mut self, path: &std::path::Path, tick: u64) -> Result<(), RunError> {
+        let Some(script) = self.script_config.clone() else { return Ok(()) };
+        let c = &self.config;
+        let run_config = serde_json::json!({
+            "mode": "scripted",
+            "instruction": c.instruction,
+            "duration_s": c.duration.as_secs_f64(),
+            "servo_hz": c.servo_hz,
+            "max_rate_rad_s": crate::guard::fastest_velocity(),
+            "collision_margin_m": c.collision_margin_m,
+            "hand": self.driver.name(),
+            "camera": self.camera.name(),
+            "demonstrator": script.plan.to_json(),
+            "task": script.task,
+        });
+        self.start_episode(path, crate::record::Policy::Scripted, script.cameras.clone(), &run_config, tick)
+    }
+
     fn start_episode(
         &mut self,
         path: &std::path::Path,

@@ -1,0 +1,32 @@
+//! The simulated task with outcomes: **grasp and hold the rice ball**.
+//!
+//! What `tacsushi-executor collect` records demonstrations of and `run
+//! --hand sim --task-seed N` rolls a policy out on (`docs/sim-task.md`):
+//!
+//! - [`spec`]: each episode's ball (radius, position, stiffness, yield
+//!   depth), drawn from a seed, in distribution or held out;
+//! - [`monitor`]: a sim hand that also watches the ground truth the judge
+//!   needs, without changing what the control loop sees;
+//! - [`judge`]: the automatic judge at the end of an episode, success or
+//!   failure and a 1-5 quality from plain thresholds (it stands in for the
+//!   paper's human and VLM raters and is not one of them);
+//! - [`demonstrator`]: the scripted demonstrator, a target source of the
+//!   servo loop, with failures made the way real ones happen;
+//! - [`outcome`]: writing the verdict into the episode.
+
+pub mod demonstrator;
+pub mod judge;
+pub mod monitor;
+pub mod outcome;
+pub mod spec;
+
+pub use demonstrator::{DemoPlan, Demonstrator, Intent};
+pub use judge::{JudgeInputs, Judgement, judge};
+pub use monitor::{JudgedHand, TaskMonitor};
+pub use spec::{Split, TaskSpec};
+
+/// The instruction of every demonstration and rollout of the task (every
+/// word is in the reference tokenizer's vocabulary).
+pub const INSTRUCTION: &str = "grasp and hold the rice ball";
+/// The episode's task name (`--task`).
+pub const TASK_NAME: &str = "rice_ball_grasp";
