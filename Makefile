@@ -4,7 +4,7 @@
 CARGO ?= cargo
 export CARGO_TERM_COLOR ?= never
 
-.PHONY: demo test bench setup setup-small build check-lerobot clean-generated
+.PHONY: demo test bench setup setup-small setup-train build train-loop check-lerobot clean-generated
 
 ## Run the server on the reference model and drive it end to end.
 demo: build
@@ -14,9 +14,12 @@ demo: build
 build: setup
 	$(CARGO) build --release --locked -p tacsushi-server -p tacsushi-bench -p tacsushi-executor -p tacsushi-dataset -p tacsushi-eval
 
-## All set-up, then every test of the workspace.
-test: setup
+## All set-up (the trainer's PyTorch venv included), then every test of the workspace, and a
+## compile check of the feature-off builds (the executor without ROS, the hand without parry3d).
+test: setup-train
 	$(CARGO) test --workspace --locked
+	$(CARGO) check --locked -p tacsushi-executor --no-default-features
+	$(CARGO) check --locked -p tacsushi-hand --no-default-features
 
 BENCH_MODELS ?=
 BENCH_JSON ?=
@@ -30,6 +33,11 @@ bench: setup-small
 	$(CARGO) bench --locked -p tacsushi-hand
 	$(CARGO) bench --locked -p tacsushi-executor
 
+## The trained-policy loop on the sim task: demonstrations, dataset, training (M3/M5/M6-like),
+## export, parity, closed-loop evaluation (docs/train-your-own-policy.md). About 30 minutes on 2 cores.
+train-loop:
+	scripts/train-loop.sh
+
 ## LeRobot 0.4.4 itself (a throw-away venv, about 8 GB with torch; not part of `make test`)
 ## loads, merges and trains ACT for 2 steps on a dataset tacsushi-dataset wrote.
 check-lerobot: build
@@ -40,6 +48,9 @@ setup:
 
 setup-small:
 	scripts/setup.sh --small
+
+setup-train:
+	scripts/setup.sh --train
 
 clean-generated:
 	rm -rf models/generated

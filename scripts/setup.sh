@@ -7,6 +7,9 @@
 #   .venv/                      Python with the pinned generator, interop-test and dataset-check packages,
 #                               and the Python peer's of scripts/bench-peer.sh (grpcio-tools, onnxruntime)
 #   --python-only               only the venv (scripts/bench-peer.sh runs it when the peer's are missing)
+#   --train                     also .venv-train/: the trainer's Python (train/requirements.txt: PyTorch
+#                               from PyPI, about 7 GB with its CUDA libraries, 2 minutes), for
+#                               `make test` (the trained-policy loop's smoke test) and scripts/train-loop.sh
 #   models/generated/{tiny,small,...}   reference model packages (seeded random weights;
 #                               tiny-* are test variants: concat, nan, static-batch, slow)
 #   ROS 1 (Debian packages)     roscore and rospy for the --hand shadow-ros test
@@ -85,6 +88,15 @@ install_python() {
   cat "${reqs[@]}" > "$stamp"
 }
 
+install_train() {
+  local req=train/requirements.txt stamp=.venv-train/.requirements
+  if [[ -f $stamp ]] && cmp -s "$req" "$stamp"; then return; fi
+  say "Python venv .venv-train for the trainer (train/requirements.txt: torch, about 7 GB; a few minutes)"
+  "$PYTHON" -m venv .venv-train
+  .venv-train/bin/pip install --quiet --disable-pip-version-check -r "$req"
+  cp "$req" "$stamp"
+}
+
 generate() {
   local name=$1; shift
   local out=models/generated/$name stamp=models/generated/$name/.generator-args
@@ -155,5 +167,10 @@ generate tiny-static-batch --size tiny --static-batch
 # Deliberately slow (tens of ms per chunk on one thread, cost linear in the batch), with
 # outputs identical to tiny's: overload, deadline and corrected-latency tests.
 generate tiny-slow --size tiny --stall 500
-if [[ ${1:-} == --small ]]; then generate small --size small; fi
+for arg in "$@"; do
+  case $arg in
+    --small) generate small --size small ;;
+    --train) install_train ;;
+  esac
+done
 say "ready"

@@ -1,0 +1,84 @@
+#!/usr/bin/env bash
+# The trained-policy loop on the sim task, end to end, in one command:
+#   1. demonstrations: the scripted demonstrator, judged (tacsushi-executor collect);
+#   2. the dataset (tacsushi-dataset, LeRobot v3 layout, meta/stats.json);
+#   3. training: M3-like (concat), M5-like (gate), M6-like (gate + consequence supervision)
+#      (train/, PyTorch on the CPU);
+#   4. export of each into a model package (train/export.py: ORT vs torch per graph, check.py);
+#   5. train/serve parity of the M6-like package (server vs torch on recorded frames);
+#   6. closed-loop evaluation: seeded rollouts per condition through the server and the
+#      executor (async, K = 12), judged, scored by tacsushi-eval with Wilson intervals.
+#
+# Usage: scripts/train-loop.sh [--smoke] [--out DIR]
+#   --smoke   the version make test runs (tests/train_loop.rs): 8 demonstrations, 200
+#             training steps of M6 only, parity on 200 frames, 3 rollouts
+#   --out     where everything goes (default out/train-loop, or out/train-loop-smoke)
+# Environment: DEMOS (240), STEPS (1500), ROLLOUTS (50), JOBS (2), SEED (0),
+#   TACSUSHI_TRAIN_THREADS (torch threads; 0: all cores).
+# Set-up (ONNX Runtime, models, both venvs, release binaries) happens first, as in make demo.
+# Loopback only. Exit 0 when every stage succeeded.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+SMOKE=0
+OUT=
+while [[ $# -gt 0 ]]; do
+  case $1 in
+    --smoke) SMOKE=1; shift ;;
+    --out) OUT=$2; shift 2 ;;
+    -h|--help) sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    *) echo "train-loop: unknown argument $1 (see --help)" >&2; exit 2 ;;
+  esac
+done
+
+if [[ $SMOKE == 1 ]]; then
+  OUT=${OUT:-out/train-loop-smoke}
+  DEMOS=${DEMOS:-8}; STEPS=${STEPS:-200}; ROLLOUTS=${ROLLOUTS:-3}; VARIANTS=(m6); SPLITS=ID
+else
+  OUT=${OUT:-out/train-loop}
+  DEMOS=${DEMOS:-240}; STEPS=${STEPS:-1500}; ROLLOUTS=${ROLLOUTS:-50}; VARIANTS=(m3 m5 m6); SPLITS=ID,OOD
+fi
+JOBS=${JOBS:-2}
+SEED=${SEED:-0}
+BIN=${TACSUSHI_LOOP_BIN:-target/release}
+PY=.venv-train/bin/python
+export PYTHONPATH=train
+
+stage() { printf '\n== [%s] %s\n' "$(date +%H:%M:%S)" "$*" >&2; }
+START=$(date +%s)
+
+if [[ -z ${TACSUSHI_LOOP_NO_SETUP:-} ]]; then
+  stage "set-up (scripts/setup.sh --train) and release binaries"
+  scripts/setup.sh --train
+  cargo build --release --locked --quiet -p tacsushi-server -p tacsushi-executor -p tacsushi-dataset -p tacsushi-eval
+fi
+mkdir -p "$OUT"
+
+stage "1. $DEMOS scripted demonstrations (resumable: re-running skips finished episodes)"
+"$BIN/tacsushi-executor" collect --out "$OUT/demos" --episodes "$DEMOS" --seed "$SEED" --jobs "$JOBS" --json > "$OUT/demos.json"
+"$PY" -c 'import json,sys; s=json.load(open(sys.argv[1])); print("demonstrations: %d successful, %d failed (judged), %.0f s" % (s["successes"], s["failures"], s["wall_s"]))' "$OUT/demos.json" >&2
+
+stage "2. dataset"
+# The recorder may drop a frame on a loaded host; --resample holds the previous one.
+"$BIN/tacsushi-dataset" "$OUT/demos" -o "$OUT/dataset" --force --resample > /dev/null
+
+for v in "${VARIANTS[@]}"; do
+  stage "3. train $v ($STEPS steps)"
+  "$PY" -m tacsushi_train.train --dataset "$OUT/dataset" --config "train/configs/$v.toml" --steps "$STEPS" \
+    --threads "${TACSUSHI_TRAIN_THREADS:-0}" \
+    --out "$OUT/runs/$v" > "$OUT/runs-$v.json"
+  stage "4. export $v"
+  "$PY" train/export.py "$OUT/runs/$v/checkpoint.pt" -o "$OUT/packages/$v" --force > "$OUT/export-$v.json"
+done
+
+stage "5. train/serve parity (m6, 200 frames, Predict and Session, six perturbations)"
+"$PY" -m tacsushi_train.parity --checkpoint "$OUT/runs/m6/checkpoint.pt" --package "$OUT/packages/m6" \
+  --dataset "$OUT/dataset" --frames 200 --server-bin "$BIN/tacsushi-server" --json > "$OUT/parity.json"
+
+stage "6. closed-loop evaluation ($ROLLOUTS rollouts per condition and split)"
+POLICIES=(--policy "random=models/generated/tiny")
+for v in "${VARIANTS[@]}"; do POLICIES+=(--policy "${v^^}=$OUT/packages/$v"); done
+"$PY" -m tacsushi_train.closed_loop --out "$OUT/eval" --rollouts "$ROLLOUTS" --jobs "$JOBS" --splits "$SPLITS" \
+  --bin "$BIN" --scripted "${POLICIES[@]}" | tee "$OUT/eval.txt"
+
+stage "done in $(( $(date +%s) - START )) s: $OUT/eval.txt, $OUT/eval/eval.png, $OUT/runs/*/loss.png"
