@@ -54,9 +54,9 @@ fn rate_for(rate: f64, n: u32) -> (f64, String, String) {
 
 fn no_errors(o: &RunOutcome) {
     for l in &o.report.levels {
-        assert_eq!(l.errors, 0, "level {}: {:?}", l.level, l.error_messages);
-        assert_eq!(l.shed, 0, "level {}", l.level);
-        assert_eq!(l.requests, l.ok + l.misses + l.shed + l.errors);
+        assert_eq!(l.outcomes.errors, 0, "level {}: {:?}", l.level, l.outcomes.error_messages);
+        assert_eq!(l.outcomes.shed, 0, "level {}", l.level);
+        assert_eq!(l.outcomes.requests, l.outcomes.ok + l.outcomes.misses + l.outcomes.shed + l.outcomes.errors);
     }
 }
 
@@ -71,7 +71,7 @@ async fn rate_mode_sends_the_scheduled_count() {
     assert_eq!(o.report.model, "tacsushi-reference-tiny");
     assert_eq!(o.report.warmup.requests, 8);
     let l = &o.report.levels[0];
-    assert_eq!((l.level, l.requests, l.ok), (40.0, 40, 40));
+    assert_eq!((l.level, l.outcomes.requests, l.outcomes.ok), (40.0, 40, 40));
     let c = l.latency_ms.corrected.expect("corrected percentiles");
     let u = l.latency_ms.uncorrected.expect("uncorrected percentiles");
     assert!(c.p50 <= c.p90 && c.p90 <= c.p99 && c.p99 <= c.p999 && c.p999 <= c.max, "{c:?}");
@@ -93,7 +93,7 @@ async fn rate_mode_sends_the_scheduled_count() {
     // Poisson arrivals run too.
     let o = run(&conn, &["rate", "--rate", "50", "--arrivals", "poisson", "--duration", "500ms", "--warmup", "0s"]).await;
     no_errors(&o);
-    assert!(o.report.levels[0].requests > 5);
+    assert!(o.report.levels[0].outcomes.requests > 5);
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
@@ -112,7 +112,7 @@ async fn a_saturated_server_shows_corrected_latency_above_uncorrected() {
         .await;
     no_errors(&o);
     let l = &o.report.levels[0];
-    assert_eq!((l.level, l.requests), (rate, 600), "fastest round trip {trip:?}");
+    assert_eq!((l.level, l.outcomes.requests), (rate, 600), "fastest round trip {trip:?}");
     let (c, u) = (l.latency_ms.corrected.unwrap(), l.latency_ms.uncorrected.unwrap());
     assert!(c.p50 > 5.0 * u.p50, "corrected {c:?} vs uncorrected {u:?} at {rate}/s, fastest round trip {trip:?}");
     assert!(c.max > u.max, "corrected {c:?} vs uncorrected {u:?}");
@@ -135,8 +135,8 @@ async fn concurrency_mode_sweeps_levels_in_windows() {
             Some(false) => assert_eq!(w, 3, "unstable level stopped before --max-windows"),
             None => panic!("a concurrency level reports whether it was stable"),
         }
-        assert!(l.ok > 0 && l.throughput_rps > 0.0);
-        assert_eq!(l.misses, 0);
+        assert!(l.outcomes.ok > 0 && l.throughput_rps > 0.0);
+        assert_eq!(l.outcomes.misses, 0);
     }
     assert!(o.report.warmup.requests > 0);
 }
@@ -172,8 +172,8 @@ async fn robot_mode_measures_chunks_on_sessions() {
     assert_eq!((r.robots, r.exec_steps, r.horizon, r.mode.as_str()), (2, 12, 16, "async"));
     // 1 s / 240 ms per chunk: 4 or 5 chunks per robot.
     assert!((6..=12).contains(&r.chunks), "{r:?}");
-    assert_eq!(l.requests, r.chunks);
-    assert_eq!(l.misses, r.deadline_misses);
+    assert_eq!(l.outcomes.requests, r.chunks);
+    assert_eq!(l.outcomes.misses, r.deadline_misses);
     assert!(r.samples_sent >= 2 * 100, "{r:?}");
     assert!(r.stall_fraction >= 0.0 && r.stall_fraction <= 1.0);
     assert!(r.delay_steps.max >= 1.0);
@@ -311,7 +311,7 @@ fn inproc_mode_runs_the_pipeline_without_a_server() {
     // slowest run's pace (half that, for the loop's own work between runs),
     // and more than one; not a constant count, which a slow machine misses.
     let slowest_ms = l.latency_ms.corrected.expect("inproc latency").max;
-    assert!(l.ok >= 2 && l.ok as f64 >= (300.0 / slowest_ms / 2.0).floor(), "slowest run {slowest_ms} ms: {l:?}");
+    assert!(l.outcomes.ok >= 2 && l.outcomes.ok as f64 >= (300.0 / slowest_ms / 2.0).floor(), "slowest run {slowest_ms} ms: {l:?}");
     assert!(l.server_us.unwrap().total > 0);
     assert!(o.report.warmup.requests > 0);
 }
@@ -381,7 +381,7 @@ async fn a_stalled_server_shows_corrected_latency_above_uncorrected() {
     no_errors(&o);
     assert_eq!(o.report.model, "tacsushi-reference-tiny-slow");
     let l = &o.report.levels[0];
-    assert_eq!((l.level, l.requests, l.ok, l.misses), (rate, 50, 50, 0));
+    assert_eq!((l.level, l.outcomes.requests, l.outcomes.ok, l.outcomes.misses), (rate, 50, 50, 0));
     assert!(
         l.throughput_rps < 0.9 * rate,
         "the slow package should not keep up with {rate}/s (4x one chunk per {compute:?}, its fastest here): {l:?}"
@@ -489,12 +489,12 @@ async fn every_mode_replays_a_recorded_rollout() {
 
     let o = run(&conn, &["rate", "--replay", file, "--rate", "40", "--duration", "500ms", "--warmup", "0s", "--timeout", "5s"]).await;
     no_errors(&o);
-    assert_eq!((o.report.levels[0].requests, o.report.levels[0].ok), (20, 20));
+    assert_eq!((o.report.levels[0].outcomes.requests, o.report.levels[0].outcomes.ok), (20, 20));
 
     let o =
         run(&conn, &["concurrency", "--replay", file, "--levels", "2", "--window", "200ms", "--max-windows", "2", "--warmup", "0s"]).await;
     no_errors(&o);
-    assert!(o.report.levels[0].ok > 0);
+    assert!(o.report.levels[0].outcomes.ok > 0);
 
     let o = run(
         &conn,
@@ -520,7 +520,7 @@ async fn every_mode_replays_a_recorded_rollout() {
     no_errors(&o);
     let r = o.report.levels[0].robot.as_ref().unwrap();
     assert!(r.chunks >= 2 && r.samples_sent >= 100, "{r:?}");
-    assert_eq!(o.report.levels[0].requests, r.chunks);
+    assert_eq!(o.report.levels[0].outcomes.requests, r.chunks);
 
     // The in-process floor replays it too.
     let cmd = bench::parse_command([
@@ -544,7 +544,7 @@ async fn every_mode_replays_a_recorded_rollout() {
     let bench::LoadCommand::Inproc(args) = &cmd else { panic!("not inproc: {cmd:?}") };
     let o = bench::execute_inproc(args).unwrap();
     no_errors(&o);
-    assert!(o.report.levels[0].ok > 0);
+    assert!(o.report.levels[0].outcomes.ok > 0);
 }
 
 /// Writes a small recording with the executor's recorder: `ticks` samples of
@@ -701,8 +701,8 @@ async fn fast_refusals_count_at_the_deadline_not_when_they_failed() {
     let o =
         run(&conn, &["rate", "--rate", "40", "--duration", "500ms", "--warmup", "0s", "--timeout", &timeout, "--fail-if", &fail_if]).await;
     let l = &o.report.levels[0];
-    assert_eq!(l.errors, 0, "{:?}", l.error_messages);
-    assert!(l.misses > 0 && l.ok == 0, "deadline {timeout}, fastest chunk {compute:?}: {l:?}");
+    assert_eq!(l.outcomes.errors, 0, "{:?}", l.outcomes.error_messages);
+    assert!(l.outcomes.misses > 0 && l.outcomes.ok == 0, "deadline {timeout}, fastest chunk {compute:?}: {l:?}");
     let (c, u) = (l.latency_ms.corrected.unwrap(), l.latency_ms.uncorrected.unwrap());
     let timeout_ms = timeout_us as f64 / 1e3;
     assert!(c.p50 >= timeout_ms && u.p50 >= timeout_ms, "deadline {timeout}: corrected {c:?} uncorrected {u:?}");
@@ -716,7 +716,7 @@ async fn a_threshold_without_samples_fails_and_errors_are_keyed_without_the_step
     let (_server, conn) = serve_and_connect("tiny-nan", workers()).await;
     let o = run(&conn, &["rate", "--rate", "50", "--duration", "300ms", "--warmup", "0s", "--fail-if", "p99<10s"]).await;
     let l = &o.report.levels[0];
-    assert!(l.errors > 0 && l.ok == 0, "{l:?}");
+    assert!(l.outcomes.errors > 0 && l.outcomes.ok == 0, "{l:?}");
     assert!(l.latency_ms.corrected.is_none());
     let t = &o.report.thresholds[0];
     assert!(!t.ok && t.worst.is_none(), "{t:?}");
@@ -730,8 +730,8 @@ async fn a_threshold_without_samples_fails_and_errors_are_keyed_without_the_step
     let o = run(&conn, &["robot", "--robots", "1", "--duration", "600ms", "--warmup", "0s", "--step-period", "10ms", "--exec-steps", "2"])
         .await;
     let l = &o.report.levels[0];
-    assert!(l.errors > 2, "{l:?}");
-    assert_eq!(l.error_messages.len(), 1, "{:?}", l.error_messages);
-    let key = l.error_messages.keys().next().unwrap();
+    assert!(l.outcomes.errors > 2, "{l:?}");
+    assert_eq!(l.outcomes.error_messages.len(), 1, "{:?}", l.outcomes.error_messages);
+    let key = l.outcomes.error_messages.keys().next().unwrap();
     assert!(key.contains("NaN") && !key.contains("step 1"), "{key}");
 }

@@ -93,7 +93,7 @@ pub(crate) fn run_inproc(args: &InprocArgs) -> anyhow::Result<(String, String, V
             Err(e) => target.record(origin, t0, t0, done, None, Outcome::Error, None, Some(format!("{e:#}"))),
         }
     }
-    let warmup = Warmup { requests: warm.requests, seconds: args.common.warmup.as_secs_f64() };
+    let warmup = Warmup { requests: warm.outcomes.requests, seconds: args.common.warmup.as_secs_f64() };
     let mut level = LevelReport::from_recorder(1.0, &rec, args.duration.as_secs_f64());
     // The timeline's clock starts at the first call (`origin`).
     let secs = |t: Instant| super::run_secs(t, origin);

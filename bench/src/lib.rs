@@ -437,7 +437,7 @@ fn finish(
     common: &CommonArgs,
 ) -> anyhow::Result<RunOutcome> {
     let thresholds: Vec<_> = common.fail_if.iter().map(|t| t.evaluate(&levels)).collect();
-    let any_errors = levels.iter().any(|l| l.errors > 0);
+    let any_errors = levels.iter().any(|l| l.outcomes.errors > 0);
     let any_failed = thresholds.iter().any(|t| !t.ok);
     let (verdict, exit_code) = if any_errors {
         ("errors", EXIT_ERRORS)

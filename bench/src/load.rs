@@ -99,7 +99,7 @@ pub(crate) async fn run_rate(
         let finished = Instant::now();
         let r = rec.lock().map(|r| r.clone()).unwrap_or_default();
         let w = warm_rec.lock().map(|r| r.clone()).unwrap_or_default();
-        warmup.requests += w.requests;
+        warmup.requests += w.outcomes.requests;
         warmup.seconds += warm.as_secs_f64();
         // Throughput over the measured span, or longer when the server fell behind.
         let span = match (r.first, r.last) {
@@ -177,7 +177,7 @@ pub(crate) async fn run_concurrency(
         if li == 0 && !args.common.warmup.is_zero() {
             tokio::time::sleep(args.common.warmup).await;
             let w = std::mem::take(&mut *current.lock().expect("recorder lock"));
-            warmup.requests += w.requests;
+            warmup.requests += w.outcomes.requests;
             warmup.seconds += args.common.warmup.as_secs_f64();
         } else {
             // Discard what the ramp-up of this level recorded so far.
@@ -197,7 +197,7 @@ pub(crate) async fn run_concurrency(
             window_ends.push(now);
             windows.push((w, secs));
             if let [.., (a, sa), (b, sb)] = windows.as_slice() {
-                let thr = |r: &Recorder, s: f64| r.ok as f64 / s;
+                let thr = |r: &Recorder, s: f64| r.outcomes.ok as f64 / s;
                 if let (Some(pa), Some(pb)) = (a.p50_ms(), b.p50_ms())
                     && agree(pa, pb, args.stability)
                     && agree(thr(a, *sa), thr(b, *sb), args.stability)

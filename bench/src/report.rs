@@ -1,12 +1,11 @@
 //! The bench report: JSON schema, human table, CSV, `--fail-if` thresholds
 //! and the SVG plot.
 
-use std::collections::BTreeMap;
 use std::fmt::Write as _;
 
 use serde::{Deserialize, Serialize};
 
-use super::stats::{Percentiles, Recorder, StageMedians};
+use super::stats::{Outcomes, Percentiles, Recorder, StageMedians};
 
 /// Version of the JSON schema below; bumped on incompatible changes.
 pub const SCHEMA_VERSION: u32 = 1;
@@ -63,7 +62,7 @@ impl Report {
             _ => None,
         };
         self.floor = Some(Floor {
-            requests: level.requests,
+            requests: level.outcomes.requests,
             latency_ms: f,
             overhead_p50: self.levels.iter().map(|l| ratio(l, |p| p.p50)).collect(),
             overhead_p99: self.levels.iter().map(|l| ratio(l, |p| p.p99)).collect(),
@@ -95,18 +94,10 @@ pub struct Latency {
 pub struct LevelReport {
     /// Rate (req/s), concurrency, or number of robots.
     pub level: f64,
-    /// Requests measured (all outcomes).
-    pub requests: u64,
-    /// Chunks received.
-    pub ok: u64,
-    /// DEADLINE_EXCEEDED or CANCELLED (robot mode: also chunks that arrived after their deadline).
-    pub misses: u64,
-    /// RESOURCE_EXHAUSTED.
-    pub shed: u64,
-    /// Any other failure.
-    pub errors: u64,
-    /// Error message -> count.
-    pub error_messages: BTreeMap<String, u64>,
+    /// Requests measured by outcome (`requests`, `ok`, `misses`, `shed`,
+    /// `errors`, `error_messages` in the JSON, beside `level`).
+    #[serde(flatten)]
+    pub outcomes: Outcomes,
     /// Measured seconds.
     pub seconds: f64,
     /// Chunks received per second.
@@ -242,14 +233,9 @@ impl LevelReport {
         let seconds = if seconds > 0.0 { seconds } else { 1e-9 };
         LevelReport {
             level,
-            requests: r.requests,
-            ok: r.ok,
-            misses: r.misses,
-            shed: r.shed,
-            errors: r.errors,
-            error_messages: r.error_messages.clone(),
+            outcomes: r.outcomes.clone(),
             seconds,
-            throughput_rps: r.ok as f64 / seconds,
+            throughput_rps: r.outcomes.ok as f64 / seconds,
             latency_ms: Latency { corrected: Percentiles::of(&r.corrected), uncorrected: Percentiles::of(&r.uncorrected) },
             server_us: StageMedians::of(&r.timings),
             windows: None,
@@ -288,12 +274,13 @@ mod plot;
 mod text;
 mod threshold;
 
-pub use plot::{level_label, render_svg};
+pub use plot::render_svg;
 pub use text::{render_csv, render_human};
-pub use threshold::{METRICS, Threshold};
+pub use threshold::Threshold;
 
 #[cfg(test)]
 mod tests {
+    use super::plot::level_label;
     use super::*;
     use std::time::{Duration, Instant};
 
@@ -341,6 +328,18 @@ mod tests {
         assert!(Threshold::parse("slack-min>1ms").unwrap().is_robot_only());
         assert!(!Threshold::parse("miss-rate<0.1").unwrap().is_robot_only());
         assert!(!Threshold::parse("p99<1s").unwrap().evaluate(&[]).ok);
+    }
+
+    #[test]
+    fn a_level_keeps_its_outcome_counts_at_the_top_of_its_json() {
+        let mut l = level();
+        l.outcomes.error_messages.insert("busy".into(), 2);
+        let json = serde_json::to_value(&l).unwrap();
+        assert_eq!((json["requests"].as_u64(), json["ok"].as_u64(), json["misses"].as_u64()), (Some(100), Some(100), Some(0)));
+        assert_eq!((json["shed"].as_u64(), json["errors"].as_u64(), json["error_messages"]["busy"].as_u64()), (Some(0), Some(0), Some(2)));
+        assert!(json.get("outcomes").is_none(), "{json}");
+        let back: LevelReport = serde_json::from_value(json).unwrap();
+        assert_eq!(back.outcomes, l.outcomes);
     }
 
     #[test]

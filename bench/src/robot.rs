@@ -373,13 +373,14 @@ pub(crate) async fn run_robots(
         level.throughput_rps = stats.chunks as f64 / secs.max(1e-9);
         level.robot = Some(stats);
         level.deadline_ms = Some(clock.deadline_after_request().as_secs_f64() * 1e3);
+        let measured_from = run_secs(measure_start.max(first_request), zero);
         level.span = Some(LevelSpan {
             start: run_secs(first_request, zero),
-            measured_from: run_secs(measure_start.max(first_request), zero),
+            measured_from,
             // A robot stops once its next request would fall past `end`, so the
             // level can finish a little before it: the span ends when it did (the
             // next level starts after that, never before).
-            stats: (run_secs(measure_start, zero), run_secs(end.min(finished), zero)),
+            stats: (measured_from, run_secs(end.min(finished), zero)),
             windows: Vec::new(),
             end: run_secs(finished, zero),
         });

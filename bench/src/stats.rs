@@ -44,6 +44,57 @@ impl Outcome {
     }
 }
 
+/// How the requests of a level ended: counts by [`Outcome`] and the error
+/// messages. The same fields in a [`Recorder`] and, flattened, in a level of
+/// the JSON report.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, serde::Deserialize)]
+pub struct Outcomes {
+    /// Requests measured (all outcomes).
+    pub requests: u64,
+    /// Chunks received.
+    pub ok: u64,
+    /// DEADLINE_EXCEEDED or CANCELLED (robot mode: also chunks that arrived after their deadline).
+    pub misses: u64,
+    /// RESOURCE_EXHAUSTED.
+    pub shed: u64,
+    /// Any other failure.
+    pub errors: u64,
+    /// Error message -> count (at most 32 kinds per recorder).
+    pub error_messages: BTreeMap<String, u64>,
+}
+
+impl Outcomes {
+    /// Counts one request that ended with `outcome`, and its error message
+    /// (kept for errors and shed requests, up to 32 kinds).
+    fn count(&mut self, outcome: Outcome, error: Option<String>) {
+        self.requests += 1;
+        match outcome {
+            Outcome::Ok => self.ok += 1,
+            Outcome::Miss => self.misses += 1,
+            Outcome::Shed => self.shed += 1,
+            Outcome::Error => self.errors += 1,
+        }
+        if let Some(msg) = error
+            && matches!(outcome, Outcome::Error | Outcome::Shed)
+            && (self.error_messages.len() < ERROR_KINDS_CAP || self.error_messages.contains_key(&msg))
+        {
+            *self.error_messages.entry(msg).or_insert(0) += 1;
+        }
+    }
+
+    /// Adds another's counts.
+    fn merge(&mut self, other: &Outcomes) {
+        self.requests += other.requests;
+        self.ok += other.ok;
+        self.misses += other.misses;
+        self.shed += other.shed;
+        self.errors += other.errors;
+        for (k, v) in &other.error_messages {
+            *self.error_messages.entry(k.clone()).or_insert(0) += v;
+        }
+    }
+}
+
 /// Measurements of one level (or one window of it).
 #[derive(Debug, Clone)]
 pub struct Recorder {
@@ -51,18 +102,8 @@ pub struct Recorder {
     pub corrected: Histogram<u64>,
     /// Latency from the actual send time, microseconds.
     pub uncorrected: Histogram<u64>,
-    /// Requests recorded (all outcomes).
-    pub requests: u64,
-    /// Outcome counts.
-    pub ok: u64,
-    /// Deadline misses.
-    pub misses: u64,
-    /// Shed requests.
-    pub shed: u64,
-    /// Other errors.
-    pub errors: u64,
-    /// Error message -> count (at most 32 kinds).
-    pub error_messages: BTreeMap<String, u64>,
+    /// How the requests ended.
+    pub outcomes: Outcomes,
     /// Server stage durations of the chunks received.
     pub timings: Vec<StageDurations>,
     /// (seconds since the run's clock origin, corrected latency ms).
@@ -95,12 +136,7 @@ impl Recorder {
         Recorder {
             corrected: hist(),
             uncorrected: hist(),
-            requests: 0,
-            ok: 0,
-            misses: 0,
-            shed: 0,
-            errors: 0,
-            error_messages: BTreeMap::new(),
+            outcomes: Outcomes::default(),
             timings: Vec::new(),
             timeline: Vec::new(),
             timeline_stride: 1,
@@ -131,21 +167,9 @@ impl Recorder {
         timings: Option<StageDurations>,
         error: Option<String>,
     ) {
-        self.requests += 1;
+        self.outcomes.count(outcome, error);
         self.first = Some(self.first.map_or(intended, |f| f.min(intended)));
         self.last = Some(self.last.map_or(done, |l| l.max(done)));
-        match outcome {
-            Outcome::Ok => self.ok += 1,
-            Outcome::Miss => self.misses += 1,
-            Outcome::Shed => self.shed += 1,
-            Outcome::Error => self.errors += 1,
-        }
-        if let Some(msg) = error
-            && matches!(outcome, Outcome::Error | Outcome::Shed)
-            && (self.error_messages.len() < ERROR_KINDS_CAP || self.error_messages.contains_key(&msg))
-        {
-            *self.error_messages.entry(msg).or_insert(0) += 1;
-        }
         if matches!(outcome, Outcome::Ok | Outcome::Miss) {
             let at = match (outcome, deadline) {
                 (Outcome::Miss, Some(d)) => done.max(d),
@@ -175,14 +199,7 @@ impl Recorder {
     pub fn merge(&mut self, other: &Recorder) {
         let _ = self.corrected.add(&other.corrected);
         let _ = self.uncorrected.add(&other.uncorrected);
-        self.requests += other.requests;
-        self.ok += other.ok;
-        self.misses += other.misses;
-        self.shed += other.shed;
-        self.errors += other.errors;
-        for (k, v) in &other.error_messages {
-            *self.error_messages.entry(k.clone()).or_insert(0) += v;
-        }
+        self.outcomes.merge(&other.outcomes);
         self.timings.extend_from_slice(&other.timings);
         self.timeline.extend_from_slice(&other.timeline);
         self.timeline.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -332,8 +349,8 @@ mod tests {
         assert!((c.p50 - 50.0).abs() < 0.1, "{c:?}");
         assert!((u.p50 - 10.0).abs() < 0.1, "{u:?}");
         r.record(t0, t0, t0, done, None, Outcome::Shed, None, Some("busy".into()));
-        assert_eq!((r.requests, r.ok, r.shed), (2, 1, 1));
-        assert_eq!(r.error_messages["busy"], 1);
+        assert_eq!((r.outcomes.requests, r.outcomes.ok, r.outcomes.shed), (2, 1, 1));
+        assert_eq!(r.outcomes.error_messages["busy"], 1);
     }
 
     #[test]
@@ -365,7 +382,7 @@ mod tests {
         assert!(after.p50 >= before.p50, "before {before:?} after {after:?}");
         assert!((after.p99 - 100.0).abs() < 0.2, "{after:?}");
         assert!(u.p99 >= 99.9, "{u:?}");
-        assert_eq!((r.requests, r.ok, r.misses), (20, 10, 10));
+        assert_eq!((r.outcomes.requests, r.outcomes.ok, r.outcomes.misses), (20, 10, 10));
         // A miss measured past its deadline keeps its measured time.
         let mut r = Recorder::new();
         r.record(t0, t0, t0, t0 + Duration::from_millis(300), Some(t0 + timeout), Outcome::Miss, None, None);

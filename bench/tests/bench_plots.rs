@@ -108,7 +108,12 @@ async fn run(conn: &PolicyConnection, args: &[&str], plot: &std::path::Path) -> 
     let outcome = bench::execute(conn, &cmd).await.unwrap();
     let svg = std::fs::read_to_string(plot).unwrap();
     let _ = std::fs::remove_file(plot);
-    assert_eq!(outcome.exit_code, bench::EXIT_OK, "{:?}", outcome.report.levels.iter().map(|l| &l.error_messages).collect::<Vec<_>>());
+    assert_eq!(
+        outcome.exit_code,
+        bench::EXIT_OK,
+        "{:?}",
+        outcome.report.levels.iter().map(|l| &l.outcomes.error_messages).collect::<Vec<_>>()
+    );
     (outcome.report, svg)
 }
 
@@ -169,12 +174,11 @@ async fn concurrency_levels_are_drawn_on_one_clock_with_every_window() {
         let s = l.span.as_ref().unwrap();
         let n = l.windows.unwrap() as usize;
         assert_eq!(s.windows.len(), n, "{s:?}");
-        if n > 2 {
-            // The statistics are the last two windows; the plot has the earlier ones too.
-            assert_eq!(s.stats, (s.windows[n - 3], s.windows[n - 1]));
-            let earliest = l.timeline.first().unwrap().0;
-            assert!(earliest < s.stats.0, "level {}: only the last two windows plotted ({earliest} >= {})", l.level, s.stats.0);
-        }
+        assert_eq!(n, 4, "level {}: --stability 0 runs every window", l.level);
+        // The statistics are the last two windows; the plot has the earlier ones too.
+        assert_eq!(s.stats, (s.windows[n - 3], s.windows[n - 1]));
+        let earliest = l.timeline.first().unwrap().0;
+        assert!(earliest < s.stats.0, "level {}: only the last two windows plotted ({earliest} >= {})", l.level, s.stats.0);
     }
     for name in ["concurrency 1", "concurrency 2", "concurrency 4", "coordinated-omission corrected latency", "warm-up"] {
         assert!(svg.contains(name), "{name:?} missing from the plot");

@@ -2,21 +2,21 @@
 
 use super::*;
 
-pub(super) const COLOURS: &[&str] = &["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf"];
+const COLOURS: &[&str] = &["#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf"];
 
 /// Plot width and the height of one panel, px.
-pub(super) const SVG_W: f64 = 900.0;
-pub(super) const PANEL_H: f64 = 380.0;
+const SVG_W: f64 = 900.0;
+const PANEL_H: f64 = 380.0;
 /// Margins of a panel's plotting area: left, right (the legend), top, bottom.
-pub(super) const ML: f64 = 70.0;
-pub(super) const MR: f64 = 150.0;
-pub(super) const MT: f64 = 30.0;
-pub(super) const MB: f64 = 45.0;
+const ML: f64 = 70.0;
+const MR: f64 = 150.0;
+const MT: f64 = 30.0;
+const MB: f64 = 45.0;
 /// Characters of footnote text per line (11 px sans-serif in 900 px).
-pub(super) const NOTE_CHARS: usize = 150;
+const NOTE_CHARS: usize = 150;
 
 /// How the plot names a level: `8 robots`, `concurrency 4`, `50 req/s`.
-pub fn level_label(mode: &str, level: f64) -> String {
+pub(super) fn level_label(mode: &str, level: f64) -> String {
     let n = trim_level(level);
     match mode {
         "robot" if level == 1.0 => "1 robot".to_owned(),
@@ -29,7 +29,7 @@ pub fn level_label(mode: &str, level: f64) -> String {
 }
 
 /// What "corrected" means in this mode, for the figure's footnote.
-pub(super) fn corrected_note(mode: &str) -> &'static str {
+fn corrected_note(mode: &str) -> &'static str {
     match mode {
         "rate" => {
             "(corrected): coordinated-omission corrected latency, measured from each request's intended send time on the \
@@ -47,7 +47,7 @@ pub(super) fn corrected_note(mode: &str) -> &'static str {
 }
 
 /// What the marks of the latency-over-time panel mean, for the footnote.
-pub(super) fn marks_note(r: &Report) -> String {
+fn marks_note(r: &Report) -> String {
     let mut s = String::from("Time 0 is the run's first request; each level is a band of its colour, named at its top");
     if r.levels.iter().any(|l| l.span.as_ref().is_some_and(LevelSpan::has_warmup)) {
         s.push_str("; grey: warm-up, not measured");
@@ -72,7 +72,7 @@ pub(super) fn marks_note(r: &Report) -> String {
 }
 
 /// Splits `text` into lines of at most `max` characters, at spaces.
-pub(super) fn wrap(text: &str, max: usize) -> Vec<String> {
+fn wrap(text: &str, max: usize) -> Vec<String> {
     let mut lines = Vec::new();
     let mut cur = String::new();
     for word in text.split_whitespace() {
@@ -167,12 +167,12 @@ pub fn render_svg(r: &Report) -> String {
     out
 }
 
-pub(super) fn esc(s: &str) -> String {
+fn esc(s: &str) -> String {
     s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
 }
 
 /// Smallest x, largest x and largest y of the points (0, 1, 0 for none).
-pub(super) fn extent<'a>(pts: impl Iterator<Item = &'a (f64, f64)>) -> (f64, f64, f64) {
+fn extent<'a>(pts: impl Iterator<Item = &'a (f64, f64)>) -> (f64, f64, f64) {
     let (mut xmin, mut xmax, mut ymax) = (f64::INFINITY, f64::NEG_INFINITY, 0.0f64);
     for &(x, y) in pts {
         xmin = xmin.min(x);
@@ -183,7 +183,7 @@ pub(super) fn extent<'a>(pts: impl Iterator<Item = &'a (f64, f64)>) -> (f64, f64
 }
 
 /// One panel's plotting area and scales.
-pub(super) struct Frame {
+struct Frame {
     top: f64,
     x0: f64,
     y0: f64,
@@ -195,23 +195,23 @@ pub(super) struct Frame {
 }
 
 impl Frame {
-    pub(super) fn new(top: f64, w: f64, h: f64, xmin: f64, xmax: f64, ymax: f64) -> Frame {
+    fn new(top: f64, w: f64, h: f64, xmin: f64, xmax: f64, ymax: f64) -> Frame {
         let xmax = if xmax > xmin { xmax } else { xmin + 1.0 };
         let ymax = axis_max(if ymax > 0.0 { ymax * 1.05 } else { 1.0 });
         Frame { top, x0: ML, y0: top + MT, pw: w - ML - MR, ph: h - MT - MB, xmin, xmax, ymax }
     }
 
-    pub(super) fn sx(&self, x: f64) -> f64 {
+    fn sx(&self, x: f64) -> f64 {
         self.x0 + (x - self.xmin) / (self.xmax - self.xmin) * self.pw
     }
 
-    pub(super) fn sy(&self, y: f64) -> f64 {
+    fn sy(&self, y: f64) -> f64 {
         self.y0 + self.ph - y.min(self.ymax) / self.ymax * self.ph
     }
 
     /// Title, frame, grid, tick labels and axis names. `time_axis`: ticks at
     /// round seconds; else a log "nines" axis (0 %, 90 %, 99 %, ...).
-    pub(super) fn axes(&self, out: &mut String, title: &str, xlabel: &str, time_axis: bool) {
+    fn axes(&self, out: &mut String, title: &str, xlabel: &str, time_axis: bool) {
         let (x0, y0, pw, ph) = (self.x0, self.y0, self.pw, self.ph);
         let _ = writeln!(
             out,
@@ -272,7 +272,7 @@ impl Frame {
     /// A level's band on the time axis: tinted background, a line where it
     /// starts, its name, its warm-up in grey, and (`windows`) the window ends
     /// and the windows in its statistics.
-    pub(super) fn band(&self, out: &mut String, s: &LevelSpan, colour: &str, name: &str, windows: bool) {
+    fn band(&self, out: &mut String, s: &LevelSpan, colour: &str, name: &str, windows: bool) {
         let (y0, ph) = (self.y0, self.ph);
         let (a, b) = (self.sx(s.start), self.sx(s.end.max(s.start)));
         let _ = writeln!(out, r#"<rect x="{a:.1}" y="{y0}" width="{:.1}" height="{ph}" fill="{colour}" fill-opacity="0.07"/>"#, b - a);
@@ -305,7 +305,7 @@ impl Frame {
 
     /// A dashed horizontal line at `ms` from x `a` to `b`, labelled; one
     /// above the scale is drawn along the top edge, its label saying so.
-    pub(super) fn deadline(&self, out: &mut String, ms: f64, a: f64, b: f64) {
+    fn deadline(&self, out: &mut String, ms: f64, a: f64, b: f64) {
         let above = ms > self.ymax;
         let (p, q) = (self.sx(a), self.sx(b));
         let (y, label) = if above {
@@ -322,7 +322,7 @@ impl Frame {
         );
     }
 
-    pub(super) fn series(&self, out: &mut String, s: &[(f64, f64)], colour: &str, width: f64) {
+    fn series(&self, out: &mut String, s: &[(f64, f64)], colour: &str, width: f64) {
         if s.is_empty() {
             return;
         }
@@ -337,7 +337,7 @@ impl Frame {
         );
     }
 
-    pub(super) fn legend(&self, out: &mut String, names: &[String]) {
+    fn legend(&self, out: &mut String, names: &[String]) {
         for (i, name) in names.iter().enumerate() {
             let c = COLOURS[i % COLOURS.len()];
             let ly = self.y0 + 10.0 + 16.0 * i as f64;
@@ -356,16 +356,16 @@ impl Frame {
 
 /// A deadline more than this many times the largest latency plotted is
 /// marked at the top edge instead of squashing the latencies to the bottom.
-pub(super) const DEADLINE_SCALE: f64 = 4.0;
+const DEADLINE_SCALE: f64 = 4.0;
 
 /// The largest y to scale to: the data's, and the deadlines within
 /// [`DEADLINE_SCALE`] times it.
-pub(super) fn with_deadlines(ymax: f64, deadlines: &[f64]) -> f64 {
+fn with_deadlines(ymax: f64, deadlines: &[f64]) -> f64 {
     deadlines.iter().copied().filter(|&d| ymax <= 0.0 || d <= DEADLINE_SCALE * ymax).fold(ymax, f64::max)
 }
 
 /// `v` with as many decimals as the tick `step` needs (at most 6).
-pub(super) fn tick_label(v: f64, step: f64) -> String {
+fn tick_label(v: f64, step: f64) -> String {
     let decimals = (0..6).find(|&d| {
         let scaled = step.abs() * 10f64.powi(d);
         (scaled - scaled.round()).abs() < 1e-6 * scaled.max(1.0)
@@ -375,14 +375,14 @@ pub(super) fn tick_label(v: f64, step: f64) -> String {
 }
 
 /// Milliseconds with at most two decimals, trailing zeros dropped.
-pub(super) fn fmt_ms(v: f64) -> String {
+fn fmt_ms(v: f64) -> String {
     let s = format!("{v:.2}");
     s.trim_end_matches('0').trim_end_matches('.').to_owned()
 }
 
 /// The top of a latency axis: `v` rounded up to 1, 1.5, 2, 2.5, 3, 4, 5, 6
 /// or 8 times a power of ten, so that each fifth of it is a round number.
-pub(super) fn axis_max(v: f64) -> f64 {
+fn axis_max(v: f64) -> f64 {
     let p = 10f64.powf(v.log10().floor());
     for m in [1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0] {
         if v <= m * p * (1.0 + 1e-9) {
@@ -393,7 +393,7 @@ pub(super) fn axis_max(v: f64) -> f64 {
 }
 
 /// Rounds up to 1, 2 or 5 times a power of ten.
-pub(super) fn nice(v: f64) -> f64 {
+fn nice(v: f64) -> f64 {
     let p = 10f64.powf(v.log10().floor());
     for m in [1.0, 2.0, 5.0, 10.0] {
         if v <= m * p {

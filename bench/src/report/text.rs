@@ -2,7 +2,7 @@
 
 use super::*;
 
-pub(super) fn f(p: Option<f64>) -> String {
+fn f(p: Option<f64>) -> String {
     p.map_or_else(|| "-".to_owned(), |v| format!("{v:.2}"))
 }
 
@@ -50,11 +50,11 @@ pub fn render_human(r: &Report) -> String {
             out,
             "{:>8} {:>7} {:>7} {:>5} {:>5} {:>5} {:>9.1} | {:>8} {:>8} {:>8} {:>8} {:>8} | {:>8} {:>8} | {:>7} {:>7} {:>7} {:>7} {:>5}",
             trim_level(l.level),
-            l.requests,
-            l.ok,
-            l.misses,
-            l.shed,
-            l.errors,
+            l.outcomes.requests,
+            l.outcomes.ok,
+            l.outcomes.misses,
+            l.outcomes.shed,
+            l.outcomes.errors,
             l.throughput_rps,
             f(c.map(|p| p.p50)),
             f(c.map(|p| p.p90)),
@@ -93,7 +93,7 @@ pub fn render_human(r: &Report) -> String {
                 rb.samples_dropped
             );
         }
-        for (msg, n) in &l.error_messages {
+        for (msg, n) in &l.outcomes.error_messages {
             let _ = writeln!(out, "{:>8}   {n} x {msg}", "");
         }
     }
@@ -142,11 +142,11 @@ srv_queue_us,srv_total_us,srv_batch,robot_miss_rate,robot_stall_fraction,robot_l
             "{},{},{},{},{},{},{},{:.3},{:.3},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             r.mode,
             l.level,
-            l.requests,
-            l.ok,
-            l.misses,
-            l.shed,
-            l.errors,
+            l.outcomes.requests,
+            l.outcomes.ok,
+            l.outcomes.misses,
+            l.outcomes.shed,
+            l.outcomes.errors,
             l.seconds,
             l.throughput_rps,
             pc(|p| p.p50),

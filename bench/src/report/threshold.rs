@@ -3,7 +3,7 @@
 use super::*;
 
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub(super) enum Op {
+enum Op {
     Lt,
     Le,
     Gt,
@@ -20,7 +20,7 @@ pub struct Threshold {
 }
 
 /// Metrics a threshold may name.
-pub const METRICS: &str = "p50 p90 p99 p999 max mean (corrected latency, ms), \
+const METRICS: &str = "p50 p90 p99 p999 max mean (corrected latency, ms), \
 u-p50 u-p90 u-p99 u-p999 u-max (uncorrected), miss-rate, error-rate, shed-rate, \
 throughput (req/s), stall-fraction, deadline-miss-rate (robot), slack-min (robot, ms)";
 
@@ -65,7 +65,7 @@ impl Threshold {
         Ok(Threshold { expr, metric, op, value })
     }
 
-    pub(super) fn holds(&self, v: f64) -> bool {
+    fn holds(&self, v: f64) -> bool {
         match self.op {
             Op::Lt => v < self.value,
             Op::Le => v <= self.value,
@@ -114,13 +114,13 @@ impl Threshold {
     }
 }
 
-pub(super) fn metric_is_latency(m: &str) -> bool {
+fn metric_is_latency(m: &str) -> bool {
     let m = m.strip_prefix("u-").unwrap_or(m);
     matches!(m, "p50" | "p90" | "p99" | "p999" | "p99.9" | "max" | "mean" | "slack-min")
 }
 
-pub(super) fn metric_value(metric: &str, l: &LevelReport) -> Option<f64> {
-    let n = l.requests.max(1) as f64;
+fn metric_value(metric: &str, l: &LevelReport) -> Option<f64> {
+    let n = l.outcomes.requests.max(1) as f64;
     let pick = |p: &Option<Percentiles>, m: &str| {
         p.as_ref().and_then(|p| match m {
             "p50" => Some(p.p50),
@@ -133,9 +133,9 @@ pub(super) fn metric_value(metric: &str, l: &LevelReport) -> Option<f64> {
         })
     };
     match metric {
-        "miss-rate" => Some(l.misses as f64 / n),
-        "error-rate" => Some(l.errors as f64 / n),
-        "shed-rate" => Some(l.shed as f64 / n),
+        "miss-rate" => Some(l.outcomes.misses as f64 / n),
+        "error-rate" => Some(l.outcomes.errors as f64 / n),
+        "shed-rate" => Some(l.outcomes.shed as f64 / n),
         "throughput" => Some(l.throughput_rps),
         "stall-fraction" => l.robot.as_ref().map(|r| r.stall_fraction),
         "deadline-miss-rate" => l.robot.as_ref().map(|r| r.miss_rate),
