@@ -31,12 +31,14 @@ beside the label. The files are ready for `tacsushi-dataset DIR -o OUT` (no `lab
 
 Resumable: an episode is written as episode_NNNNNN.mcap.part and renamed when it is
 complete and labelled, so re-running the same command skips finished episodes and redoes
-an interrupted one. The sim runs in real time: about --duration + 0.4 s per episode,
+an interrupted one (a larger --episodes extends the set). DIR/collect.json holds the set's
+settings; a re-run with other settings (seed, split, share, duration, rates, camera) is
+refused, so a set never mixes two. The sim runs in real time: about --duration + 0.4 s per episode,
 divided by --jobs (episodes run at once, each with its own servo thread; keep it at or
 below the number of cores, the summary's servo_overruns says whether ticks kept time).
 
 Example:
-  tacsushi-executor collect --out out/demos --episodes 240 --seed 0 --jobs 2
+  tacsushi-executor collect --out out/demos --seed 0 --jobs 2   # 240 episodes, 40 failing on purpose
   tacsushi-dataset out/demos -o out/dataset
 
 Exit status (docs/exit-codes.md): 0 every episode is there (or Ctrl-C stopped it: re-run
@@ -63,7 +65,7 @@ pub struct CollectArgs {
     held_out: bool,
 
     /// Share of episodes the demonstrator fails on purpose, in [0, 1].
-    #[arg(long, default_value_t = 0.14, value_name = "SHARE")]
+    #[arg(long, default_value_t = 0.17, value_name = "SHARE")]
     failure_share: f64,
 
     /// Length of each episode (grasp and hold).
@@ -132,6 +134,40 @@ struct CollectSummary {
     episode_list: Vec<EpisodeLine>,
 }
 
+/// Writes `DIR/collect.json` (the set's settings), or refuses a re-run whose
+/// settings differ from the ones the set was started with.
+fn check_manifest(args: &CollectArgs, split: Split) -> anyhow::Result<()> {
+    let manifest = serde_json::json!({
+        "schema": "tacsushi-collect/1",
+        "seed": args.seed,
+        "split": split.as_str(),
+        "failure_share": args.failure_share,
+        "duration_s": args.duration.as_secs_f64(),
+        "camera_size": [args.camera_size.0, args.camera_size.1],
+        "servo_hz": args.servo_hz,
+        "record_hz": args.record_hz,
+    });
+    let path = args.out.join("collect.json");
+    match std::fs::read_to_string(&path) {
+        Ok(text) => {
+            let old: serde_json::Value =
+                serde_json::from_str(&text).with_context(|| format!("{} is not a collect manifest (JSON)", path.display()))?;
+            if old != manifest {
+                bail!(
+                    "--out {} holds a set collected with other settings ({old}); give another --out, or the same \
+                     --seed, --held-out, --failure-share, --duration, --camera-size, --servo-hz and --record-hz",
+                    args.out.display()
+                );
+            }
+            Ok(())
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            std::fs::write(&path, serde_json::to_string_pretty(&manifest)?).with_context(|| format!("cannot write {}", path.display()))
+        }
+        Err(e) => Err(e).with_context(|| format!("cannot read {}", path.display())),
+    }
+}
+
 /// The seed of episode `index` of the set of `seed`.
 pub fn episode_seed(seed: u64, index: usize) -> u64 {
     rng_seed(seed, index as u64)
@@ -171,6 +207,7 @@ pub fn run(args: &CollectArgs) -> anyhow::Result<u8> {
     tacsushi_client::paths::check_writable("--out", &args.out.join(".collect-probe"))?;
     let _ = std::fs::remove_file(args.out.join(".collect-probe"));
     let split = if args.held_out { Split::HeldOut } else { Split::InDistribution };
+    check_manifest(args, split)?;
     let base = RunConfig {
         instruction: task::INSTRUCTION.to_owned(),
         duration: args.duration,
@@ -346,18 +383,17 @@ fn collect_one(
 mod tests {
     use super::*;
 
-    /// 240 episodes at 0.14: floor(240 x 0.14) = 33 failures, 11 of each kind;
-    /// the first failure is episode 7 (floor(8 x 0.14) = 1).
+    /// 240 episodes at 0.17 (the defaults): floor(240 x 0.17) = 40
+    /// failures, 14 over-squeezes and 13 of each other kind; the first
+    /// failure is episode 5 (floor(6 x 0.17) = 1 > floor(5 x 0.17) = 0).
     #[test]
     fn failures_are_spread_evenly_and_take_the_kinds_in_turn() {
-        let intents: Vec<Intent> = (0..240).map(|i| intent_of(i, 0.14)).collect();
+        let intents: Vec<Intent> = (0..240).map(|i| intent_of(i, 0.17)).collect();
         let count = |k: Intent| intents.iter().filter(|&&i| i == k).count();
-        assert_eq!(count(Intent::Grasp), 207);
-        for k in Intent::FAILURES {
-            assert_eq!(count(k), 11, "{k:?}");
-        }
-        assert_eq!(intents.iter().position(|&i| i != Intent::Grasp), Some(7));
-        assert_eq!(intents[7], Intent::OverSqueeze);
+        assert_eq!(count(Intent::Grasp), 200);
+        assert_eq!([count(Intent::OverSqueeze), count(Intent::CloseEarly), count(Intent::CloseLate)], [14, 13, 13]);
+        assert_eq!(intents.iter().position(|&i| i != Intent::Grasp), Some(5));
+        assert_eq!((intents[5], intents[11]), (Intent::OverSqueeze, Intent::CloseEarly));
         assert!((0..240).all(|i| intent_of(i, 0.0) == Intent::Grasp));
         assert!((0..240).all(|i| intent_of(i, 1.0) != Intent::Grasp));
     }

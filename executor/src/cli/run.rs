@@ -255,6 +255,14 @@ impl RunArgs {
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
+    // Flags that contradict each other: a usage error, before anything else.
+    if args.task_seed.is_some() && args.hand != HandKind::Sim {
+        eprintln!(
+            "tacsushi-executor: run: --task-seed needs --hand sim (the judge reads the simulator's ground truth); \
+             drop --task-seed on the real hand and label the episode with `tacsushi-executor label`"
+        );
+        return Ok(exit::USAGE);
+    }
     // What config-check checks, checked the same way before anything starts.
     if let Err(e) = args.check() {
         // With a config file, say which key set the flag at fault.
@@ -262,13 +270,6 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
         let why = if args.config.is_some() { super::config::name_keys(&why) } else { why };
         eprintln!("tacsushi-executor: run: {why}");
         return Ok(exit::REFUSED);
-    }
-    if args.task_seed.is_some() && args.hand != HandKind::Sim {
-        eprintln!(
-            "tacsushi-executor: run: --task-seed needs --hand sim (the judge reads the simulator's ground truth); \
-             drop --task-seed on the real hand and label the episode with `tacsushi-executor label`"
-        );
-        return Ok(exit::USAGE);
     }
     let mut config = args.run_config()?;
     for note in config.setting_notes() {
