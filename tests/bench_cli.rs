@@ -3,12 +3,12 @@
 //! package for a stalled server), with synthetic payloads or replayed from a
 //! rollout the executor recorded. Each run is bounded (a few seconds at most).
 
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use tacsushi_bench::{self as bench, EXIT_OK, EXIT_THRESHOLD, RunOutcome};
 use tacsushi_client::PolicyConnection;
 use tacsushi_model::WorkerConfig;
-use tacsushi_tests::serve_and_connect;
+use tacsushi_tests::{fastest_predict, serve_and_connect};
 
 fn workers() -> WorkerConfig {
     WorkerConfig { workers: 1, max_batch: 8, queue_capacity: 64, ..WorkerConfig::default() }
@@ -31,16 +31,7 @@ async fn run(conn: &PolicyConnection, args: &[&str]) -> RunOutcome {
 /// load on the host only adds time.
 async fn probe(conn: &PolicyConnection, n: u64) -> (Duration, Duration) {
     let payload = tacsushi_client::PayloadGenerator::new(conn.spec().await.unwrap(), 11);
-    let (mut trip, mut compute) = (Duration::MAX, Duration::MAX);
-    for step in 0..n {
-        let sent = Instant::now();
-        let chunk = conn.predict(payload.observation(step, 4), None).await.unwrap_or_else(|e| panic!("probe {step}: {e}"));
-        trip = trip.min(sent.elapsed());
-        let t = chunk.timings.expect("stage timings");
-        let us = t.preprocess_us + t.backbone_us + t.tactile_encoder_us + t.fusion_us + t.head_us;
-        compute = compute.min(Duration::from_micros(us.max(1)));
-    }
-    (trip, compute)
+    fastest_predict(conn, (0..n).map(|step| payload.observation(step, 4))).await
 }
 
 /// `--rate` and `--duration` for exactly `n` constant-rate sends at `rate`

@@ -23,14 +23,18 @@
 use std::net::{IpAddr, SocketAddr};
 use std::time::{Duration, Instant};
 
-use rcgen::{BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair, KeyUsagePurpose};
+use rcgen::ExtendedKeyUsagePurpose;
 use tacsushi_client::{ConnectOptions, PolicyConnection};
 use tacsushi_model::WorkerConfig;
 use tacsushi_server::security::{BearerToken, TlsOptions};
 use tacsushi_server::{ConnectionAdmission, ConnectionLimits, RunningServer, SecurityOptions};
-use tacsushi_tests::{sample, scrape, server_options, start_server, url, wait_serving};
+use tacsushi_tests::{sample, scrape, server_options, start_server, url, wait_for_metric, wait_serving};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpSocket, TcpStream};
+
+#[path = "support/pki.rs"]
+mod pki;
+use pki::{new_ca, new_leaf, tls};
 
 const TOKEN: &str = "connection-limits-test-token";
 
@@ -106,19 +110,6 @@ async fn start_with(admission: ConnectionAdmission, max_connections: usize, tls:
     server
 }
 
-/// Waits (at most 20 s) until the metric `name` satisfies `ok`; returns it.
-async fn wait_for_metric(server: &RunningServer, name: &str, ok: impl Fn(f64) -> bool, want: &str) -> f64 {
-    let deadline = Instant::now() + Duration::from_secs(20);
-    loop {
-        let got = sample(&scrape(server).await, name);
-        if let Some(v) = got.filter(|&v| ok(v)) {
-            return v;
-        }
-        assert!(Instant::now() < deadline, "{name} is {got:?}, not {want}, after 20 s");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
-}
-
 /// Opens `n` connections from `source` that send `first` and then nothing,
 /// and keeps them (those the server closes too: their sockets stay held).
 async fn flood(to: SocketAddr, source: IpAddr, n: usize, first: &[u8]) -> Vec<TcpStream> {
@@ -180,20 +171,31 @@ async fn idle_preface_only_connections_do_not_keep_an_authenticated_client_out()
     let n = flood_size();
     let admission = no_peer_cap();
     let server = start(admission).await;
-    let _flood = flood(server.addr, loopback(), n, PREFACE).await;
-    let idle_since = Instant::now();
-    // The handshake phase is full (the rest of the flood was refused, or
-    // evicted flood connections older than the grace if it took longer).
+    // Every established slot taken first, by connections that finish their
+    // handshake (preface and SETTINGS) and then call nothing.
+    let handshake: Vec<u8> = [PREFACE, EMPTY_SETTINGS].concat();
+    let established = flood(server.addr, loopback(), MAX_CONNECTIONS, &handshake).await;
     wait_for_metric(&server, "tacsushi_open_connections", |v| v == MAX_CONNECTIONS as f64, "--max-connections").await;
-    let refused = sample(&scrape(&server).await, "tacsushi_connections_refused_total").unwrap_or(0.0);
+    let refused_total = |text: &str| sample(text, "tacsushi_connections_refused_total").unwrap_or(0.0);
+    assert_eq!(refused_total(&scrape(&server).await), 0.0, "a connection of the first flood was refused its slot");
+    let preface_only = flood(server.addr, loopback(), n, PREFACE).await;
+    let idle_since = Instant::now();
+    // The preface-only flood stays in the handshake phase and fills its slots
+    // beside the established ones (the rest of the flood was refused, or
+    // evicted flood connections older than the grace if it took longer). Had
+    // the preface ended a handshake, the flood would have been refused at the
+    // full established slots, or closed them, never both phases full.
+    wait_for_metric(&server, "tacsushi_open_connections", |v| v == (2 * MAX_CONNECTIONS) as f64, "both phases full").await;
+    let refused = refused_total(&scrape(&server).await);
     // Idle: sent nothing more for --evict-idle-after.
     tokio::time::sleep(admission.evict_idle_after.saturating_sub(idle_since.elapsed())).await;
 
     let (took, conn, tries) = time_to_first_call(&server).await;
     assert!(took < KEPT_OUT_AT_MOST, "{n} idle preface-only connections kept the client out for {took:?} ({tries} tries)");
-    // Calls go on (a preface-only connection never took an established slot).
+    // Calls go on (its connection is past its handshake, and has made a request).
     conn.spec().await.expect("a second call");
     eprintln!("{n} preface-only connections ({refused} refused): first call after {took:?}, {tries} tries");
+    drop((established, preface_only));
     server.stop().await.unwrap();
 }
 
@@ -258,21 +260,9 @@ async fn one_address_gets_at_most_its_share_and_others_get_in_at_once() {
 /// A throw-away CA and a server certificate for 127.0.0.1 from it (PEM):
 /// (CA, certificate, key).
 fn test_pki() -> (String, String, String) {
-    let mut ca = CertificateParams::new(Vec::<String>::new()).unwrap();
-    ca.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-    ca.distinguished_name.push(DnType::CommonName, "connection limits test CA");
-    ca.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign, KeyUsagePurpose::DigitalSignature];
-    let ca_key = KeyPair::generate().unwrap();
-    let ca_pem = ca.self_signed(&ca_key).unwrap().pem();
-    let issuer = Issuer::new(ca, ca_key);
-    let mut leaf = CertificateParams::new(vec!["127.0.0.1".to_owned(), "localhost".to_owned()]).unwrap();
-    leaf.distinguished_name.push(DnType::CommonName, "127.0.0.1");
-    leaf.key_usages = vec![KeyUsagePurpose::DigitalSignature];
-    leaf.extended_key_usages = vec![ExtendedKeyUsagePurpose::ServerAuth];
-    leaf.use_authority_key_identifier_extension = true;
-    let key = KeyPair::generate().unwrap();
-    let cert = leaf.signed_by(&key, &issuer).unwrap();
-    (ca_pem, cert.pem(), key.serialize_pem())
+    let (ca, issuer) = new_ca("connection limits test CA");
+    let (cert, key) = new_leaf(&issuer, &["127.0.0.1", "localhost"], ExtendedKeyUsagePurpose::ServerAuth);
+    (ca, cert, key)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -282,15 +272,11 @@ async fn under_tls_idle_connections_past_both_handshakes_give_way_too() {
     // flooded three times over.
     let max_connections = 16;
     let (ca, cert, key) = test_pki();
-    let tls = TlsOptions::from_pem(cert.as_str(), key.as_str(), None).unwrap();
+    let server_tls = TlsOptions::from_pem(cert.as_str(), key.as_str(), None).unwrap();
     let admission = no_peer_cap();
-    let server = start_with(admission, max_connections, Some(tls)).await;
+    let server = start_with(admission, max_connections, Some(server_tls)).await;
     let https = format!("https://{}", server.addr);
-    let tls_only = ConnectOptions {
-        tls: Some(tacsushi_client::TlsOptions { ca_pem: ca.into_bytes(), client_identity: None, server_name: None }),
-        connect_timeout: Duration::from_secs(5),
-        ..ConnectOptions::default()
-    };
+    let tls_only = tls(&ca, None, None);
     let client = ConnectOptions { token: Some(TOKEN.into()), ..tls_only.clone() };
     // Warm (a first call answered), then no connection left open.
     drop(time_to_first_call_at(&https, client.clone()).await);
@@ -322,14 +308,10 @@ async fn under_tls_a_connection_leaves_the_handshake_phase_with_its_tls_handshak
     let max_connections = 4;
     let admission = ConnectionAdmission { max_per_peer: 100_000, evict_idle_after: Duration::from_secs(600) };
     let (ca, cert, key) = test_pki();
-    let tls = TlsOptions::from_pem(cert.as_str(), key.as_str(), None).unwrap();
-    let server = start_with(admission, max_connections, Some(tls)).await;
+    let server_tls = TlsOptions::from_pem(cert.as_str(), key.as_str(), None).unwrap();
+    let server = start_with(admission, max_connections, Some(server_tls)).await;
     let https = format!("https://{}", server.addr);
-    let tls_only = ConnectOptions {
-        tls: Some(tacsushi_client::TlsOptions { ca_pem: ca.into_bytes(), client_identity: None, server_name: None }),
-        connect_timeout: Duration::from_secs(5),
-        ..ConnectOptions::default()
-    };
+    let tls_only = tls(&ca, None, None);
     drop(time_to_first_call_at(&https, ConnectOptions { token: Some(TOKEN.into()), ..tls_only.clone() }).await);
     wait_for_metric(&server, "tacsushi_open_connections", |v| v == 0.0, "0").await;
 

@@ -8,16 +8,20 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
 
-use rcgen::{BasicConstraints, CertificateParams, DnType, ExtendedKeyUsagePurpose, IsCa, Issuer, KeyPair, KeyUsagePurpose};
+use rcgen::ExtendedKeyUsagePurpose;
 use tacsushi_client::proto::ModelSpec;
-use tacsushi_client::{BearerAuth, ClientError, ClientIdentity, ConnectOptions, PayloadGenerator, PolicyConnection, TlsFault};
+use tacsushi_client::{BearerAuth, ClientError, ConnectOptions, PayloadGenerator, PolicyConnection, TlsFault};
 use tacsushi_model::WorkerConfig;
 use tacsushi_server::security::{BearerToken, SecurityError, TlsOptions, Transport, check_exposure};
 use tacsushi_server::{ConnectionLimits, RunningServer, SecurityOptions};
-use tacsushi_tests::{sample, scrape, server_options, start_server, url, wait_serving};
+use tacsushi_tests::{sample, scrape, server_options, start_server, url, wait_for_metric, wait_serving};
 use tokio::io::AsyncReadExt;
 use tokio::net::TcpStream;
 use tonic::Code;
+
+#[path = "support/pki.rs"]
+mod pki;
+use pki::{new_ca, new_leaf, tls};
 
 const TOKEN: &str = "correct-horse-battery-staple";
 
@@ -38,27 +42,6 @@ struct Pki {
     rogue_key: String,
 }
 
-fn new_ca(name: &str) -> (String, Issuer<'static, KeyPair>) {
-    let mut params = CertificateParams::new(Vec::<String>::new()).unwrap();
-    params.is_ca = IsCa::Ca(BasicConstraints::Unconstrained);
-    params.distinguished_name.push(DnType::CommonName, name);
-    params.key_usages = vec![KeyUsagePurpose::KeyCertSign, KeyUsagePurpose::CrlSign, KeyUsagePurpose::DigitalSignature];
-    let key = KeyPair::generate().unwrap();
-    let cert = params.self_signed(&key).unwrap();
-    (cert.pem(), Issuer::new(params, key))
-}
-
-fn new_leaf(issuer: &Issuer<'static, KeyPair>, names: &[&str], usage: ExtendedKeyUsagePurpose) -> (String, String) {
-    let mut params = CertificateParams::new(names.iter().map(|n| n.to_string()).collect::<Vec<_>>()).unwrap();
-    params.distinguished_name.push(DnType::CommonName, names[0]);
-    params.key_usages = vec![KeyUsagePurpose::DigitalSignature];
-    params.extended_key_usages = vec![usage];
-    params.use_authority_key_identifier_extension = true;
-    let key = KeyPair::generate().unwrap();
-    let cert = params.signed_by(&key, issuer).unwrap();
-    (cert.pem(), key.serialize_pem())
-}
-
 fn pki() -> Pki {
     let (ca, issuer) = new_ca("TacSushi test CA");
     let (server_cert, server_key) = new_leaf(&issuer, &["localhost", "127.0.0.1"], ExtendedKeyUsagePurpose::ServerAuth);
@@ -76,19 +59,6 @@ async fn start_secured(security: SecurityOptions) -> RunningServer {
 
 fn https(server: &RunningServer) -> String {
     format!("https://{}", server.addr)
-}
-
-fn tls(ca: &str, identity: Option<(&str, &str)>, server_name: Option<&str>) -> ConnectOptions {
-    ConnectOptions {
-        tls: Some(tacsushi_client::TlsOptions {
-            ca_pem: ca.as_bytes().to_vec(),
-            client_identity: identity
-                .map(|(cert, key)| ClientIdentity { cert_pem: cert.as_bytes().to_vec(), key_pem: key.as_bytes().to_vec() }),
-            server_name: server_name.map(str::to_owned),
-        }),
-        connect_timeout: Duration::from_secs(5),
-        ..ConnectOptions::default()
-    }
 }
 
 /// Connects and makes the first call (GetSpec).
@@ -456,21 +426,8 @@ async fn start_limited(limits: ConnectionLimits) -> RunningServer {
     options.metrics_listen = Some("127.0.0.1:0".parse().unwrap());
     let server = start_server(options).await;
     wait_serving(&server).await;
-    wait_for_metric(&server, "tacsushi_open_connections", 0.0).await;
+    wait_for_metric(&server, "tacsushi_open_connections", |v| v == 0.0, "0").await;
     server
-}
-
-/// Waits (at most 10 s) until the metric `name` reads `want`.
-async fn wait_for_metric(server: &RunningServer, name: &str, want: f64) {
-    let deadline = std::time::Instant::now() + Duration::from_secs(10);
-    loop {
-        let got = sample(&scrape(server).await, name);
-        if got == Some(want) {
-            return;
-        }
-        assert!(std::time::Instant::now() < deadline, "{name} is {got:?}, not {want}, after 10 s");
-        tokio::time::sleep(Duration::from_millis(20)).await;
-    }
 }
 
 /// Opens `n` connections that never send a byte.
@@ -508,8 +465,8 @@ async fn silent_plaintext_connections_are_closed_after_the_handshake_timeout() {
         assert!(closed_by_server(stream, Duration::from_secs(10)).await, "silent connection {i} still open after 10 s");
     }
     assert!(started.elapsed() >= timeout - Duration::from_millis(50), "closed before the deadline: {:?}", started.elapsed());
-    wait_for_metric(&server, "tacsushi_handshake_timeouts_total", 20.0).await;
-    wait_for_metric(&server, "tacsushi_open_connections", 0.0).await;
+    wait_for_metric(&server, "tacsushi_handshake_timeouts_total", |v| v == 20.0, "20").await;
+    wait_for_metric(&server, "tacsushi_open_connections", |v| v == 0.0, "0").await;
 
     // A client that sent its preface may then stay quiet past the timeout.
     let client = PolicyConnection::connect(&url(&server), ConnectOptions::default()).await.expect("connect");
@@ -527,19 +484,19 @@ async fn connections_beyond_max_connections_are_closed_at_once_and_counted() {
     let limits = ConnectionLimits { max_connections: 3, handshake_timeout: Duration::from_secs(60) };
     let server = start_limited(limits).await;
     let mut silent = silent_connections(&server, 3).await;
-    wait_for_metric(&server, "tacsushi_open_connections", 3.0).await;
+    wait_for_metric(&server, "tacsushi_open_connections", |v| v == 3.0, "3").await;
     let mut extra = silent_connections(&server, 2).await;
     for (i, stream) in extra.iter_mut().enumerate() {
         assert!(closed_by_server(stream, Duration::from_secs(5)).await, "connection {} beyond the cap was kept", i + 4);
     }
-    wait_for_metric(&server, "tacsushi_connections_refused_total", 2.0).await;
+    wait_for_metric(&server, "tacsushi_connections_refused_total", |v| v == 2.0, "2").await;
     // The three admitted ones are still open (the handshake timeout is a minute).
     for (i, stream) in silent.iter_mut().enumerate() {
         assert!(!closed_by_server(stream, Duration::from_millis(200)).await, "admitted connection {i} was closed");
     }
     // Once they go, a real client gets in.
     drop(silent);
-    wait_for_metric(&server, "tacsushi_open_connections", 0.0).await;
+    wait_for_metric(&server, "tacsushi_open_connections", |v| v == 0.0, "0").await;
     let client = PolicyConnection::connect(&url(&server), ConnectOptions::default()).await.expect("connect after the cap freed up");
     client.spec().await.expect("GetSpec");
     server.stop().await.unwrap();

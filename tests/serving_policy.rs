@@ -9,7 +9,9 @@ use tacsushi_client::{ClientError, PayloadGenerator, PolicyConnection};
 use tacsushi_model::{BatchPolicy, Pipeline, SchedulePlan, WorkerConfig, schedule};
 use tacsushi_proto::v1::Chunk;
 use tacsushi_server::RunningServer;
-use tacsushi_tests::{assert_close, in_process, package, runtime, sample, scrape, server_options, start_server, url, wait_serving};
+use tacsushi_tests::{
+    assert_close, fastest_predict, in_process, package, runtime, sample, scrape, server_options, start_server, url, wait_serving,
+};
 use tonic::Code;
 use tonic_health::pb::health_check_response::ServingStatus;
 
@@ -33,14 +35,7 @@ async fn serve(name: &str, workers: WorkerConfig, metrics: bool) -> (RunningServ
 /// need a queue of a given length in time derive its length from this, never
 /// from a constant: `tiny-slow` takes 18 ms a run on one host, 50 on another.
 async fn fastest_run(client: &PolicyConnection, payload: &PayloadGenerator, n: u64) -> Duration {
-    let mut fastest = Duration::MAX;
-    for i in 0..n {
-        let chunk = client.predict(payload.observation(200 + i, 1), None).await.unwrap_or_else(|e| panic!("probe {i}: {e}"));
-        let t = chunk.timings.expect("stage timings");
-        let us = t.preprocess_us + t.backbone_us + t.tactile_encoder_us + t.fusion_us + t.head_us;
-        fastest = fastest.min(Duration::from_micros(us.max(1)));
-    }
-    fastest
+    fastest_predict(client, (0..n).map(|i| payload.observation(200 + i, 1))).await.1
 }
 
 /// `n` Predict calls at once, each with its own observation; results in call order.

@@ -216,6 +216,41 @@ pub async fn http_get(addr: std::net::SocketAddr, path: &str) -> (u16, String) {
     (code, response)
 }
 
+/// Waits (at most 20 s) until the metric `name` of `server` satisfies `ok`,
+/// and returns its value; `want` says what it should be in the failure.
+pub async fn wait_for_metric(server: &RunningServer, name: &str, ok: impl Fn(f64) -> bool, want: &str) -> f64 {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    loop {
+        let got = sample(&scrape(server).await, name);
+        if let Some(v) = got.filter(|&v| ok(v)) {
+            return v;
+        }
+        assert!(std::time::Instant::now() < deadline, "{name} is {got:?}, not {want}, after 20 s");
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
+}
+
+/// The fastest of the Predict calls of `observations`, made one at a time on
+/// `conn`: the client's round trip, and the server's pipeline time for the
+/// observation (preprocessing and the four graphs, from the chunk's stage
+/// timings; at least 1 µs). The fastest call bounds what the server can do on
+/// this machine, as load on the host only adds time.
+pub async fn fastest_predict(
+    conn: &PolicyConnection,
+    observations: impl IntoIterator<Item = Observation>,
+) -> (std::time::Duration, std::time::Duration) {
+    let (mut trip, mut compute) = (std::time::Duration::MAX, std::time::Duration::MAX);
+    for (i, obs) in observations.into_iter().enumerate() {
+        let sent = std::time::Instant::now();
+        let chunk = conn.predict(obs, None).await.unwrap_or_else(|e| panic!("probe {i}: {e}"));
+        trip = trip.min(sent.elapsed());
+        let t = chunk.timings.expect("stage timings");
+        let us = t.preprocess_us + t.backbone_us + t.tactile_encoder_us + t.fusion_us + t.head_us;
+        compute = compute.min(std::time::Duration::from_micros(us.max(1)));
+    }
+    (trip, compute)
+}
+
 /// The value of the sample line `name` (with its labels, as exposed).
 pub fn sample(text: &str, name: &str) -> Option<f64> {
     text.lines().find_map(|l| l.strip_prefix(name).and_then(|rest| rest.strip_prefix(' ')).and_then(|v| v.trim().parse().ok()))
