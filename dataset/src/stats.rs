@@ -40,6 +40,7 @@ use serde_json::{Value, json};
 
 use crate::DatasetError;
 use crate::source::Camera;
+use crate::targets::quantile_sorted;
 use crate::write::Columns;
 
 /// Where the file goes (LeRobot's `STATS_PATH`).
@@ -63,21 +64,6 @@ pub struct Summary {
     pub var: Vec<f64>,
     /// Per [`QUANTILES`] entry, per dimension.
     pub q: [Vec<f64>; 5],
-}
-
-/// Linear interpolation as numpy's `_lerp` does it (from `b` backwards when `t >= 0.5`).
-fn lerp(a: f64, b: f64, t: f64) -> f64 {
-    let d = b - a;
-    if t >= 0.5 { b - d * (1.0 - t) } else { a + d * t }
-}
-
-/// `numpy.quantile(x, q)` (method `linear`) of an ascending slice, given as `at(k)` = the
-/// k-th smallest of `n` values (`n >= 1`).
-fn quantile_sorted(n: u64, q: f64, at: impl Fn(u64) -> f64) -> f64 {
-    let h = (n - 1) as f64 * q;
-    let lo = (h.floor() as u64).min(n - 1);
-    let hi = (lo + 1).min(n - 1);
-    lerp(at(lo), at(hi), h - lo as f64)
 }
 
 /// Statistics of `rows` rows of `width` values, `value(row, dim)`; rows with a non-finite

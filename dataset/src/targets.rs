@@ -131,10 +131,23 @@ pub fn magnitudes(r: &[f32]) -> Vec<f64> {
 pub fn quantile_linear(values: &[f64], alpha: f64) -> f64 {
     let mut v = values.to_vec();
     v.sort_by(f64::total_cmp);
-    let h = (v.len() - 1) as f64 * alpha;
-    let lo = h.floor() as usize;
-    let hi = (lo + 1).min(v.len() - 1);
-    v[lo] + (h - lo as f64) * (v[hi] - v[lo])
+    quantile_sorted(v.len() as u64, alpha, |k| v[k as usize])
+}
+
+/// `numpy.quantile(x, q)` (method `linear`, [`QUANTILE_RULE`]) of `n >= 1` values in
+/// ascending order, given as `at(k)` = the k-th smallest (0-based): [`quantile_linear`] on
+/// its sorted copy, and the dataset statistics on sorted columns and pixel histograms.
+pub(crate) fn quantile_sorted(n: u64, q: f64, at: impl Fn(u64) -> f64) -> f64 {
+    let h = (n - 1) as f64 * q;
+    let lo = (h.floor() as u64).min(n - 1);
+    let hi = (lo + 1).min(n - 1);
+    lerp(at(lo), at(hi), h - lo as f64)
+}
+
+/// Linear interpolation as numpy's `_lerp` does it (from `b` backwards when `t >= 0.5`).
+fn lerp(a: f64, b: f64, t: f64) -> f64 {
+    let d = b - a;
+    if t >= 0.5 { b - d * (1.0 - t) } else { a + d * t }
 }
 
 /// The targets of every sample of an episode (`samples[i]` is `r_{i+1}`).
