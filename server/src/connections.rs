@@ -172,7 +172,6 @@ pub(crate) fn incoming(
     // Hand-off only: the slots are the admission's, not this buffer.
     let (tx, rx) = mpsc::channel(4);
     tokio::spawn(async move {
-        let mut warned = Warned::default();
         loop {
             let accepted = tokio::select! {
                 accepted = listener.accept() => accepted,
@@ -182,7 +181,7 @@ pub(crate) fn incoming(
                 Ok(accepted) => accepted,
                 Err(e) if is_about_one_connection(&e) => continue,
                 Err(e) => {
-                    if due(&mut warned.accept) {
+                    if admission.warn_due(|w| &mut w.accept) {
                         tracing::warn!(error = %e, "cannot accept connections; retrying (out of file descriptors? see --max-connections)");
                     }
                     tokio::select! {
@@ -196,14 +195,14 @@ pub(crate) fn incoming(
                 Ok(admitted) => admitted,
                 Err(refusal) => {
                     metrics.connection_refused();
-                    if due(&mut warned.refused) {
+                    if admission.warn_due(|w| &mut w.refused) {
                         tracing::warn!(%peer, "connection refused: {refusal} (tacsushi_connections_refused_total counts refusals)");
                     }
                     drop(stream);
                     continue;
                 }
             };
-            if evicted.handshake && due(&mut warned.evicted) {
+            if evicted.handshake && admission.warn_due(|w| &mut w.evicted) {
                 tracing::warn!(
                     %peer, "closed the oldest connection still in its handshake to admit this one: --max-connections are \
                      in their handshake (a flood of silent connections?)"
@@ -237,7 +236,9 @@ pub(crate) fn incoming(
     ReceiverStream::new(rx)
 }
 
-/// When each kind of warning was last logged.
+/// When each kind of warning was last logged, for the accept loop and the
+/// ends of handshakes alike ([`Admission::warn_due`]): one refusal or
+/// eviction warning per [`WARN_EVERY`], wherever it happened.
 #[derive(Debug, Default)]
 struct Warned {
     accept: Option<Instant>,

@@ -119,8 +119,8 @@ struct Args {
     /// exceeds this is answered RESOURCE_EXHAUSTED at once, however much room
     /// --queue has left. Default: --latency-target. `off`: only a full queue
     /// refuses.
-    #[arg(long, env = "TACSUSHI_MAX_QUEUE_WAIT", value_parser = parse_max_queue_wait)]
-    max_queue_wait: Option<MaxQueueWait>,
+    #[arg(long, env = "TACSUSHI_MAX_QUEUE_WAIT", value_parser = or_off(positive_duration))]
+    max_queue_wait: Option<OrOff<Duration>>,
 
     /// Longest a request waits for others to join its batch (for example 2ms;
     /// 0 turns waiting off). A worker only waits while other requests are
@@ -137,8 +137,8 @@ struct Args {
     spin: Duration,
 
     /// Prometheus metrics endpoint (`GET /metrics`), or `off`.
-    #[arg(long, env = "TACSUSHI_METRICS_LISTEN", default_value = "127.0.0.1:9464", value_parser = parse_metrics_listen)]
-    metrics_listen: MetricsListen,
+    #[arg(long, env = "TACSUSHI_METRICS_LISTEN", default_value = "127.0.0.1:9464", value_parser = or_off(parse_listen))]
+    metrics_listen: OrOff<SocketAddr>,
 
     /// After SIGTERM or Ctrl-C, and after --unready-delay: how long in-flight
     /// calls get to finish (new calls are refused, sessions are moved).
@@ -162,8 +162,8 @@ struct Args {
     /// Move each session once it has been open this long (the client
     /// reconnects through its balancer, so new replicas get load), for
     /// example 30m; `off` never.
-    #[arg(long, env = "TACSUSHI_MAX_SESSION_AGE", default_value = "off", value_parser = parse_max_session_age)]
-    max_session_age: MaxSessionAge,
+    #[arg(long, env = "TACSUSHI_MAX_SESSION_AGE", default_value = "off", value_parser = or_off(positive_duration))]
+    max_session_age: OrOff<Duration>,
 
     /// Established connections open at once on --listen (past the HTTP/2
     /// preface and SETTINGS, and TLS), and as many again in their handshake.
@@ -185,7 +185,7 @@ struct Args {
     /// A connection that has made no authenticated request this long after
     /// connecting is closed, oldest first, when a new connection needs its
     /// slot (see --max-connections); one that has made a request never is.
-    #[arg(long, env = "TACSUSHI_EVICT_IDLE_AFTER", default_value = "1s", value_parser = humantime::parse_duration)]
+    #[arg(long, env = "TACSUSHI_EVICT_IDLE_AFTER", default_value = "1s", value_parser = positive_duration)]
     evict_idle_after: Duration,
 
     /// Time a new connection gets to send the HTTP/2 preface and SETTINGS
@@ -224,42 +224,28 @@ fn positive_duration(value: &str) -> Result<Duration, String> {
     }
 }
 
-/// `--max-session-age`: a positive duration, or `off`.
-#[derive(Debug, Clone, Copy)]
-struct MaxSessionAge(Option<Duration>);
+/// A flag's value or `off` (any case), which is `None`: `--max-session-age`,
+/// `--max-queue-wait` (positive durations) and `--metrics-listen` (an address).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct OrOff<T>(Option<T>);
 
-fn parse_max_session_age(value: &str) -> Result<MaxSessionAge, String> {
-    if value.eq_ignore_ascii_case("off") {
-        return Ok(MaxSessionAge(None));
+/// The parser of an [`OrOff`] flag whose values `parse` reads; its errors end
+/// with ", or `off`".
+fn or_off<T>(parse: fn(&str) -> Result<T, String>) -> impl Fn(&str) -> Result<OrOff<T>, String> + Clone + Send + Sync + 'static
+where
+    T: 'static,
+{
+    move |value: &str| {
+        if value.eq_ignore_ascii_case("off") {
+            return Ok(OrOff(None));
+        }
+        parse(value).map(|v| OrOff(Some(v))).map_err(|e| format!("{e}, or `off`"))
     }
-    positive_duration(value).map(|d| MaxSessionAge(Some(d))).map_err(|e| format!("{e}, or `off`"))
-}
-
-/// `--max-queue-wait`: a positive duration, or `off`.
-#[derive(Debug, Clone, Copy)]
-struct MaxQueueWait(Option<Duration>);
-
-fn parse_max_queue_wait(value: &str) -> Result<MaxQueueWait, String> {
-    if value.eq_ignore_ascii_case("off") {
-        return Ok(MaxQueueWait(None));
-    }
-    positive_duration(value).map(|d| MaxQueueWait(Some(d))).map_err(|e| format!("{e}, or `off`"))
 }
 
 /// The queue-wait bound: `--max-queue-wait`, by default `--latency-target`.
 fn max_queue_wait(args: &Args) -> Option<Duration> {
     args.max_queue_wait.map_or(Some(args.latency_target), |w| w.0)
-}
-
-/// `--metrics-listen`: an address, or `off`.
-#[derive(Debug, Clone, Copy)]
-struct MetricsListen(Option<SocketAddr>);
-
-fn parse_metrics_listen(value: &str) -> Result<MetricsListen, String> {
-    if value.eq_ignore_ascii_case("off") {
-        return Ok(MetricsListen(None));
-    }
-    parse_listen(value).map(|a| MetricsListen(Some(a))).map_err(|e| format!("{e}, or `off`"))
 }
 
 /// A listen address: `IP:PORT`, `[IPv6]:PORT` or `NAME:PORT` (resolved,
@@ -431,9 +417,10 @@ mod tests {
 
     #[test]
     fn max_queue_wait_is_a_positive_duration_or_off_and_defaults_to_the_latency_target() {
-        assert_eq!(parse_max_queue_wait("20ms").map(|w| w.0), Ok(Some(Duration::from_millis(20))));
-        assert_eq!(parse_max_queue_wait("OFF").map(|w| w.0), Ok(None));
-        assert!(parse_max_queue_wait("0s").unwrap_err().contains("or `off`"));
+        let parse = or_off(positive_duration);
+        assert_eq!(parse("20ms"), Ok(OrOff(Some(Duration::from_millis(20)))));
+        assert_eq!(parse("OFF"), Ok(OrOff(None)));
+        assert!(parse("0s").unwrap_err().contains("or `off`"));
         let args = Args::parse_from(["tacsushi-server", "--model-dir", "m", "--latency-target", "30ms"]);
         assert_eq!(max_queue_wait(&args), Some(Duration::from_millis(30)));
         let args = Args::parse_from(["tacsushi-server", "--model-dir", "m", "--max-queue-wait", "off"]);
@@ -441,6 +428,12 @@ mod tests {
         let args =
             Args::parse_from(["tacsushi-server", "--model-dir", "m", "--max-connections-per-peer", "8", "--evict-idle-after", "250ms"]);
         assert_eq!((args.max_connections_per_peer, args.evict_idle_after), (8, Duration::from_millis(250)));
+        assert!(Args::try_parse_from(["tacsushi-server", "--model-dir", "m", "--evict-idle-after", "0s"]).is_err());
+        let args = Args::parse_from(["tacsushi-server", "--model-dir", "m", "--max-session-age", "30m", "--metrics-listen", "off"]);
+        assert_eq!((args.max_session_age, args.metrics_listen), (OrOff(Some(Duration::from_secs(1800))), OrOff(None)));
+        let args = Args::parse_from(["tacsushi-server", "--model-dir", "m"]);
+        assert_eq!((args.max_session_age, args.metrics_listen), (OrOff(None), OrOff(Some("127.0.0.1:9464".parse().unwrap()))));
+        assert!(or_off(parse_listen)("http://x:1").unwrap_err().ends_with(", or `off`"));
     }
 
     #[test]

@@ -10,9 +10,9 @@
 //! | `tacsushi_open_sessions` | gauge | Session streams open |
 //! | `tacsushi_sessions_moved_total` | counter | `reason` (`draining`, `session_age`): sessions the server ended so that the client reconnects (`Reconnect`, or UNAVAILABLE to old clients) |
 //! | `tacsushi_draining` | gauge | 1 from SIGTERM until exit (`/ready` answers 503 meanwhile) |
-//! | `tacsushi_open_connections` | gauge | gRPC connections open (TLS handshakes in progress included) |
-//! | `tacsushi_connections_refused_total` | counter | connections closed at once because `--max-connections` were open |
-//! | `tacsushi_handshake_timeouts_total` | counter | connections closed for sending no HTTP/2 preface within `--handshake-timeout` (plain text) |
+//! | `tacsushi_open_connections` | gauge | gRPC connections open, those in their handshake (plain text or TLS) included |
+//! | `tacsushi_connections_refused_total` | counter | connections closed without being served because no slot could be made for them: at accept, their peer had `--max-connections-per-peer` open or `--max-connections` were in their handshake; at the end of their handshake, `--max-connections` were established. Connections closed to make room (idle past `--evict-idle-after`) are not counted |
+//! | `tacsushi_handshake_timeouts_total` | counter | plain-text connections closed for not sending the HTTP/2 preface and the frame after it (SETTINGS) within `--handshake-timeout`; TLS handshakes that time out are not counted |
 //! | `tacsushi_batch_size` | histogram | jobs per batch run |
 //! | `tacsushi_stage_seconds` | histogram | `stage`: per request `queue`, `preprocess`, `total`, `outside` (`StageDurations.outside_us`), `receive` (`receive_us`: headers to the body's last frame, the wire) and two parts of `outside`, `decode` (body's last frame to decoded request) and `reply` (batch finished to reply built); per batch `backbone`, `tactile_encoder`, `fusion`, `head`, `batch`, `batch_other` (the batch beyond its four graphs) |
 //! | `tacsushi_model_info` | gauge (1) | `model_id`, `model_hash`, `provider`, `contract` |
@@ -215,13 +215,13 @@ impl Metrics {
         let connections_refused = Counter::default();
         registry.register(
             "connections_refused",
-            "Connections closed at once because --max-connections connections were open",
+            "Connections closed without being served: no slot free for them (--max-connections-per-peer, or --max-connections in their handshake or established) and none idle past --evict-idle-after to take",
             connections_refused.clone(),
         );
         let handshake_timeouts = Counter::default();
         registry.register(
             "handshake_timeouts",
-            "Plain-text connections closed for sending no HTTP/2 preface within --handshake-timeout",
+            "Plain-text connections closed for sending no HTTP/2 preface and SETTINGS within --handshake-timeout",
             handshake_timeouts.clone(),
         );
         let batch_size = Histogram::new((1..=max_batch.max(1)).map(|b| b as f64));
@@ -383,12 +383,14 @@ impl Metrics {
         OpenConnection(self.clone())
     }
 
-    /// Counts a connection refused at the `--max-connections` cap.
+    /// Counts a connection refused: no slot free and none to make (see the
+    /// module's table), at accept or at the end of its handshake.
     pub fn connection_refused(&self) {
         self.connections_refused.inc();
     }
 
-    /// Counts a connection closed for sending no preface in time.
+    /// Counts a plain-text connection closed for sending no preface and
+    /// SETTINGS within `--handshake-timeout`.
     pub fn handshake_timed_out(&self) {
         self.handshake_timeouts.inc();
     }

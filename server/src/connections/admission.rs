@@ -167,7 +167,7 @@ pub(crate) struct Admission {
     pub(super) rules: ConnectionAdmission,
     pub(super) registry: Mutex<Registry>,
     pub(super) by_addr: RwLock<HashMap<(SocketAddr, SocketAddr), Arc<Tracked>>>,
-    /// When a refusal or an eviction at the end of a handshake was last logged.
+    /// When each kind of warning (accept errors, refusals, evictions) was last logged.
     pub(super) warned: Mutex<Warned>,
 }
 
