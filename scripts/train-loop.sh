@@ -72,8 +72,10 @@ for v in "${VARIANTS[@]}"; do
 done
 
 stage "5. train/serve parity (m6, 200 frames, Predict and Session, six perturbations)"
+# A parity failure is reported at the end; the evaluation still runs.
+PARITY=0
 "$PY" -m tacsushi_train.parity --checkpoint "$OUT/runs/m6/checkpoint.pt" --package "$OUT/packages/m6" \
-  --dataset "$OUT/dataset" --frames 200 --server-bin "$BIN/tacsushi-server" --json > "$OUT/parity.json"
+  --dataset "$OUT/dataset" --frames 200 --server-bin "$BIN/tacsushi-server" --json > "$OUT/parity.json" || PARITY=$?
 
 stage "6. closed-loop evaluation ($ROLLOUTS rollouts per condition and split)"
 POLICIES=(--policy "random=models/generated/tiny")
@@ -82,3 +84,7 @@ for v in "${VARIANTS[@]}"; do POLICIES+=(--policy "${v^^}=$OUT/packages/$v"); do
   --bin "$BIN" --scripted "${POLICIES[@]}" | tee "$OUT/eval.txt"
 
 stage "done in $(( $(date +%s) - START )) s: $OUT/eval.txt, $OUT/eval/eval.png, $OUT/runs/*/loss.png"
+if [[ $PARITY != 0 ]]; then
+  echo "train-loop: train/serve parity FAILED (exit $PARITY): see $OUT/parity.json and the [parity] lines above" >&2
+  exit 1
+fi

@@ -74,6 +74,8 @@ fn demonstrations_train_export_serve_at_parity_and_roll_out_judged() {
     for key in ["predict_max_abs_diff", "session_max_abs_diff"] {
         assert!(p[key].as_f64().unwrap() <= 1e-4, "{key}: {p}");
     }
+    // With the image sent raw, only float rounding is left between the two sides.
+    assert!(p["predict_rgb8_max_abs_diff"].as_f64().unwrap() <= 1e-5, "{p}");
     let perturbations = p["perturbations"].as_object().unwrap();
     assert_eq!(perturbations.len(), 6, "{p}");
     for (name, r) in perturbations {

@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -38,7 +39,9 @@ import numpy as np
 from .server import REPO, Server
 
 SPLITS = (("ID", False), ("OOD", True))
-TASK = "rice ball"
+# tacsushi-eval keeps one split per task, as the paper's held-out ingredients are tasks of
+# their own: the held-out balls are the task "held-out rice ball".
+TASK = {"ID": "rice ball", "OOD": "held-out rice ball"}
 
 
 def log(msg: str) -> None:
@@ -61,6 +64,8 @@ def rollout(bin_dir: Path, url: str, seed: int, held_out: bool, duration: str, r
 
 
 def scripted(bin_dir: Path, out: Path, seed: int, n: int, held_out: bool, jobs: int) -> list[dict]:
+    # A fresh set: resuming an earlier one would report its episodes as skipped, unjudged.
+    shutil.rmtree(out, ignore_errors=True)
     cmd = [str(bin_dir / "tacsushi-executor"), "collect", "--out", str(out), "--episodes", str(n), "--seed", str(seed),
            "--failure-share", "0", "--jobs", str(jobs), "--json"]
     if held_out:
@@ -119,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
 
     def add(name: str, split: str, i: int, summary_or_episode: dict, judged: dict):
         q = int(judged["quality"])
-        rows.append({"rollout_id": f"{name}/{split}/{i}", "method": name, "task": TASK, "split": split,
+        rows.append({"rollout_id": f"{name}/{split}/{i}", "method": name, "task": TASK[split], "split": split,
                      "human": [q] * 5, "vlm": [q] * 3})
         per_condition.setdefault(name, {}).setdefault(split, []).append({"quality": q, "success": bool(judged["success"]),
                                                                           "summary": summary_or_episode})

@@ -11,7 +11,10 @@ frame):
 * **torch**: the training path on the dataset row (`data`/`spec` preprocessing of the
   recorded JPEG, instruction, joints and tactile window; the model; denormalisation);
 * **Predict**: one call per frame with the recorded JPEG, instruction, joints and the
-  tactile samples the window rule picks, with their timestamps;
+  tactile samples the window rule picks, with their timestamps; then again with the JPEG
+  decoded here and sent as RGB8, which takes the server's JPEG decoder out of the
+  comparison (reported as `predict_rgb8_max_abs_diff`: decoders may differ by one level
+  on some pixels, the one skew a lab cannot remove by configuration);
 * **Session**: one session per episode replaying its observation stream at the recorded
   rate (one `SensorSample` per frame, `timestamp_ns` from the dataset, paced in real
   time, and a `ChunkRequest` with the frame's image after each).
@@ -133,7 +136,14 @@ def jpeg_image(pb, cam: S.CameraSpec, data: bytes):
     return pb.Image(camera=cam.name, encoding=pb.IMAGE_ENCODING_JPEG, width=cam.width, height=cam.height, data=data)
 
 
-def predict_chunks(pb, stub, spec: S.PreprocessSpec, ds: Dataset, rows: list[int], ep_start: dict[int, int]) -> np.ndarray:
+def rgb8_image(pb, cam: S.CameraSpec, data: bytes):
+    """The recorded JPEG decoded here (Pillow), sent as raw RGB8: the server's decoder out of the loop."""
+    return pb.Image(camera=cam.name, encoding=pb.IMAGE_ENCODING_RGB8, width=cam.width, height=cam.height,
+                    data=S.decode_rgb(data).tobytes())
+
+
+def predict_chunks(pb, stub, spec: S.PreprocessSpec, ds: Dataset, rows: list[int], ep_start: dict[int, int],
+                   encode=jpeg_image) -> np.ndarray:
     texts = ds.instructions()
     ts = timestamps_ns(np.asarray(ds.table.column("timestamp").to_pylist()))
     state = ds.column("observation.state")
@@ -145,7 +155,7 @@ def predict_chunks(pb, stub, spec: S.PreprocessSpec, ds: Dataset, rows: list[int
         obs = pb.Observation(
             step_index=r, timestamp_ns=int(ts[r]), instruction=texts[r], joint_positions=state[r].tolist(),
             tactile=raw[idx].reshape(-1).tolist(), tactile_timestamps_ns=[int(ts[i]) for i in idx],
-            images=[jpeg_image(pb, c, ds.jpeg(c.name, r)) for c in spec.cameras],
+            images=[encode(pb, c, ds.jpeg(c.name, r)) for c in spec.cameras],
         )
         chunk = stub.Predict(pb.PredictRequest(observation=obs), timeout=30)
         out.append(np.asarray(chunk.targets, np.float32).reshape(chunk.horizon, chunk.action_dim))
@@ -235,6 +245,13 @@ def main(argv: list[str] | None = None) -> int:
     results["predict_max_abs_diff"] = float(np.max(np.abs(got_predict - want)))
     log(f"Predict: {len(rows)} chunks in {time.monotonic() - t0:.1f} s, max |server - torch| = {results['predict_max_abs_diff']:.3g} rad")
     ok = results["predict_max_abs_diff"] <= args.tolerance
+    # The same frames with the image decoded here and sent raw: what remains of the
+    # difference above is then the JPEG decoders' (the server's Rust decoder, Pillow's
+    # libjpeg-turbo), which can differ by a level on some pixels.
+    got_rgb8 = predict_chunks(pb, stub, served, ds, rows, ep_start, rgb8_image)
+    results["predict_rgb8_max_abs_diff"] = float(np.max(np.abs(got_rgb8 - want)))
+    log(f"Predict with the image sent as RGB8 (decoded by Pillow): max |server - torch| = {results['predict_rgb8_max_abs_diff']:.3g} rad"
+        " (the rest of the JPEG figure is the two JPEG decoders' difference)")
     if not args.no_session:
         t0 = time.monotonic()
         got_session = np.concatenate([session_chunks(pb, stub, served, ds, sl, [a.name for a in spec_msg.actuators]) for sl in slices])
