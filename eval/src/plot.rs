@@ -143,7 +143,7 @@ pub fn figure(eval: &Evaluation) -> Figure {
     };
 
     shapes.push(Shape::Rect { x: 0, y: 0, w: width, h: height, fill: WHITE });
-    shapes.push(text(LEFT, 16, "Real-robot success (s_j >= 3), two-sided 95 % Wilson intervals", 2, Anchor::Start, false));
+    shapes.push(text(LEFT, 16, "Success (s_j >= 3), two-sided 95 % Wilson", 2, Anchor::Start, false));
     // Legend: one swatch per method.
     let mut lx = LEFT;
     for (i, m) in eval.methods.iter().enumerate() {

@@ -20,18 +20,7 @@ impl Loop {
     /// configured cameras).
     pub(super) fn start_teleop_recording(&mut self, path: &std::path::Path, tick: u64) -> Result<(), RunError> {
         let Some(teleop) = self.teleop_config.clone() else { return Ok(()) };
-        let c = &self.config;
-        let run_config = serde_json::json!({
-            "mode": "teleop",
-            "instruction": c.instruction,
-            "duration_s": c.duration.as_secs_f64(),
-            "servo_hz": c.servo_hz,
-            "max_rate_rad_s": crate::guard::fastest_velocity(),
-            "collision_margin_m": c.collision_margin_m,
-            "hand": self.driver.name(),
-            "camera": self.camera.name(),
-            "teleop": teleop.to_json(),
-        });
+        let run_config = self.local_run_config("teleop", [("teleop", teleop.to_json())]);
         self.start_episode(path, crate::record::Policy::Teleop, teleop.cameras.clone(), &run_config, tick)
     }
 
@@ -39,9 +28,16 @@ impl Loop {
     /// configured cameras; the run configuration holds the plan and the task).
     pub(super) fn start_scripted_recording(&mut self, path: &std::path::Path, tick: u64) -> Result<(), RunError> {
         let Some(script) = self.script_config.clone() else { return Ok(()) };
+        let run_config = self.local_run_config("scripted", [("demonstrator", script.plan.to_json()), ("task", script.task)]);
+        self.start_episode(path, crate::record::Policy::Scripted, script.cameras.clone(), &run_config, tick)
+    }
+
+    /// The run configuration of an episode whose targets come from this
+    /// machine (teleop, scripted): the settings both record, then `extra`.
+    fn local_run_config<const N: usize>(&self, mode: &str, extra: [(&str, serde_json::Value); N]) -> serde_json::Value {
         let c = &self.config;
-        let run_config = serde_json::json!({
-            "mode": "scripted",
+        let mut run_config = serde_json::json!({
+            "mode": mode,
             "instruction": c.instruction,
             "duration_s": c.duration.as_secs_f64(),
             "servo_hz": c.servo_hz,
@@ -49,10 +45,11 @@ impl Loop {
             "collision_margin_m": c.collision_margin_m,
             "hand": self.driver.name(),
             "camera": self.camera.name(),
-            "demonstrator": script.plan.to_json(),
-            "task": script.task,
         });
-        self.start_episode(path, crate::record::Policy::Scripted, script.cameras.clone(), &run_config, tick)
+        for (key, value) in extra {
+            run_config[key] = value;
+        }
+        run_config
     }
 
     fn start_episode(
