@@ -135,6 +135,15 @@ async fn a_10s_episode_records_300_synchronized_frames() {
     eprintln!("recording: {stats:?}");
     let info = record::inspect(&path).unwrap();
     assert!(info.complete);
+    // The run's motion figures are in the file too, the summary's values.
+    let rs = &info.metadata[record::STATS_METADATA];
+    let figure = |k: &str| rs.get(k).unwrap_or_else(|| panic!("recording_stats has no {k}: {rs:?}")).parse::<f64>().unwrap();
+    let t = &s.transitions;
+    assert!(t.boundary_jump_rad.count > 5, "a 10 s async run crosses many chunk boundaries: {t:?}");
+    assert_eq!(figure("boundary_jump_rad_count"), t.boundary_jump_rad.count as f64);
+    assert_eq!(figure("boundary_jump_rad_p50"), t.boundary_jump_rad.p50);
+    assert_eq!(figure("boundary_velocity_cosine_p99"), t.boundary_velocity_cosine.p99);
+    assert_eq!(figure("intra_chunk_accel_rad_max"), t.intra_chunk_accel_rad.max);
     for topic in ["/hand/joints", "/hand/tactile", "/hand/targets", "/hand/frame", "/tf", "/hand/scene", "/camera/workspace"] {
         assert_eq!(info.messages[topic], stats.frames, "{topic}: {:?}", info.messages);
     }

@@ -152,7 +152,7 @@ fn servo_row(hand: &mut SimHand, tare: &Tare, seconds: f64, recording: bool) -> 
         percentile(&work, 0.99)
     );
     if let Some(live) = live {
-        let (summary, stats) = live.finish().expect("finish recording");
+        let (summary, stats) = live.finish(Default::default()).expect("finish recording");
         let mb = summary.bytes as f64 / 1e6;
         row.push_str(&format!(
             "\n  recording: {} frames ({} dropped, {} skipped, {} late) of 2x224x224 JPEG at 30 Hz in {elapsed:.1} s: {mb:.1} MB, {:.2} GB per hour",

@@ -51,8 +51,9 @@ impl RecordingHandle {
         self.live.is_some()
     }
 
-    /// Writes what is queued, finishes the file.
-    pub fn finish(self) -> Result<Option<(RecordingSummary, LiveStats)>, RecordError> {
-        self.live.map(LiveRecorder::finish).transpose()
+    /// Writes what is queued, finishes the file; `extra` joins the counts in
+    /// its `recording_stats` record.
+    pub fn finish(self, extra: std::collections::BTreeMap<String, String>) -> Result<Option<(RecordingSummary, LiveStats)>, RecordError> {
+        self.live.map(|live| live.finish(extra)).transpose()
     }
 }

@@ -375,7 +375,8 @@ pub(super) fn run(
     drop(to_link);
     // The recording first: it must be complete even if the link thread is
     // slow to notice the stop.
-    let (record_messages, recording) = match record.finish() {
+    let transitions = stats.transitions.summary();
+    let (record_messages, recording) = match record.finish(transitions.stats_entries()) {
         Ok(Some((summary, stats))) => (summary.messages, Some(stats)),
         Ok(None) => Default::default(),
         Err(e) => {
@@ -413,7 +414,7 @@ pub(super) fn run(
         deadline_misses: stats.deadline_misses,
         outage_steps: stats.outage_steps,
         executed_steps: StepCounts::of(&stats.executed_steps),
-        transitions: stats.transitions.summary(),
+        transitions,
         link_error: stats.link_error,
         longest_miss_streak: stats.longest_miss_streak,
         stall_fraction: if stats.ticks == 0 { 0.0 } else { stats.stall_ticks as f64 / stats.ticks as f64 },

@@ -36,6 +36,25 @@ pub struct TransitionSummary {
     pub intra_chunk_accel_rad: Percentiles,
 }
 
+impl TransitionSummary {
+    /// The figures as the recording's `recording_stats` entries:
+    /// `{figure}_{count,p50,p99,max}`, e.g. `boundary_jump_rad_p50`.
+    pub fn stats_entries(&self) -> std::collections::BTreeMap<String, String> {
+        let mut out = std::collections::BTreeMap::new();
+        for (name, p) in [
+            ("boundary_jump_rad", &self.boundary_jump_rad),
+            ("boundary_velocity_cosine", &self.boundary_velocity_cosine),
+            ("intra_chunk_accel_rad", &self.intra_chunk_accel_rad),
+        ] {
+            out.insert(format!("{name}_count"), p.count.to_string());
+            for (stat, v) in [("p50", p.p50), ("p99", p.p99), ("max", p.max)] {
+                out.insert(format!("{name}_{stat}"), v.to_string());
+            }
+        }
+        out
+    }
+}
+
 /// Collects the figures plan by plan.
 #[derive(Debug, Clone, Default)]
 pub struct TransitionTracker {

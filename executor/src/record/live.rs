@@ -221,8 +221,9 @@ impl LiveRecorder {
     }
 
     /// Stops the sampler, writes what is queued, finishes the file (with the
-    /// counts in its `recording_stats` metadata).
-    pub fn finish(mut self) -> Result<(RecordingSummary, LiveStats), RecordError> {
+    /// counts and `extra`, the run's motion figures, in its `recording_stats`
+    /// metadata).
+    pub fn finish(mut self, extra: std::collections::BTreeMap<String, String>) -> Result<(RecordingSummary, LiveStats), RecordError> {
         drop(self.stop.take());
         if let Some(s) = self.sampler.take() {
             let _ = s.join();
@@ -242,7 +243,9 @@ impl LiveRecorder {
         drop(self.tx.take());
         if let Some(tx) = self.events.take() {
             let counts = serde_json::to_value(&stats)?;
-            let counts = counts.as_object().into_iter().flatten().map(|(k, v)| (k.clone(), v.to_string())).collect();
+            let mut counts: std::collections::BTreeMap<String, String> =
+                counts.as_object().into_iter().flatten().map(|(k, v)| (k.clone(), v.to_string())).collect();
+            counts.extend(extra);
             let _ = tx.send(Msg::Finish(counts));
         }
         let summary = match self.writer.take() {
