@@ -212,7 +212,7 @@ mod tests {
         assert!(DEFAULT_COLLISION_MARGIN_M < c);
         assert_eq!(fastest_velocity(), 4.0);
         // The absolute step binds only below 40 Hz for a 2 rad/s finger, 80 Hz for the thumb.
-        assert!(4.0 / 100.0 < MAX_COMMAND_STEP_RAD && 2.0 / 40.0 <= MAX_COMMAND_STEP_RAD + 1e-15);
+        const { assert!(4.0 / 100.0 < MAX_COMMAND_STEP_RAD && 2.0 / 40.0 <= MAX_COMMAND_STEP_RAD + 1e-15) };
     }
 
     #[test]
