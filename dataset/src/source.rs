@@ -4,9 +4,19 @@
 use std::path::{Path, PathBuf};
 
 use tacsushi_hand::tactile::TACTILE_CHANNELS;
+use tacsushi_hand::{Actuator, Joint};
 use tacsushi_recording::{self as record, EPISODE_FORMAT, EPISODE_METADATA, Outcome, RecordedEpisode, STATS_METADATA};
 
 use crate::targets::TARGET_HZ;
+
+/// Highest recording rate an episode may declare (Hz): the executor records at most this.
+pub const MAX_RECORD_HZ: f64 = 1000.0;
+/// Largest camera side an episode may declare (pixels), as the sim renders at most.
+pub const MAX_CAMERA_SIDE: u64 = 4096;
+/// Longest episode taken (s): a later frame time is a corrupt timestamp, not a trial.
+pub const MAX_EPISODE_S: f64 = 3600.0;
+/// Largest gap between a frame's time and its number's nominal time `k / record_hz` (ns).
+pub const MAX_FRAME_TIME_ERROR_NS: f64 = 1e6;
 
 /// A camera of the episodes (all episodes of a dataset have the same ones).
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
@@ -116,8 +126,8 @@ pub fn check(path: &Path, allow: Allow) -> Result<Source, Vec<String>> {
         _ => {}
     }
     let record_hz: f64 = get("record_hz").parse().unwrap_or(f64::NAN);
-    if !(record_hz.is_finite() && record_hz > 0.0) {
-        problems.push(format!("record_hz {:?} is not a rate", get("record_hz")));
+    if !(record_hz.is_finite() && record_hz > 0.0 && record_hz <= MAX_RECORD_HZ) {
+        problems.push(format!("record_hz {:?} is not a recording rate in (0, {MAX_RECORD_HZ}] Hz", get("record_hz")));
     } else if (record_hz - TARGET_HZ).abs() > 1e-9 && !allow.resample {
         problems.push(format!(
             "recorded at {record_hz} Hz; the targets assume {TARGET_HZ} Hz (H_c = 33 samples = 1.10 s): \
@@ -153,6 +163,7 @@ pub fn check(path: &Path, allow: Allow) -> Result<Source, Vec<String>> {
             Vec::new()
         }
     };
+    problems.extend(camera_problems(&get("cameras")));
     if !problems.is_empty() {
         return Err(problems);
     }
@@ -166,6 +177,69 @@ pub fn check(path: &Path, allow: Allow) -> Result<Source, Vec<String>> {
         record_hz,
         cameras,
     })
+}
+
+/// What is wrong with the episode metadata's camera list (JSON): none, or a camera
+/// without a name or with a side outside 1..=[`MAX_CAMERA_SIDE`].
+fn camera_problems(cameras: &str) -> Vec<String> {
+    let Ok(list) = serde_json::from_str::<Vec<serde_json::Value>>(cameras) else { return Vec::new() };
+    if list.is_empty() {
+        return vec!["episode metadata 'cameras' is empty: the dataset needs at least one camera".to_owned()];
+    }
+    let mut problems = Vec::new();
+    for (i, c) in list.iter().enumerate() {
+        if c["name"].as_str().is_none_or(str::is_empty) {
+            problems.push(format!("cameras[{i}] has no name"));
+        }
+        for side in ["width", "height"] {
+            if !c[side].as_u64().is_some_and(|v| (1..=MAX_CAMERA_SIDE).contains(&v)) {
+                problems.push(format!("cameras[{i}].{side} is {}, not 1..={MAX_CAMERA_SIDE} pixels", c[side]));
+            }
+        }
+    }
+    problems
+}
+
+/// The first frame whose values cannot be training data, said: a joint, target or
+/// tactile value that is not finite; a frame number or time that does not increase; a
+/// time that is not its number's nominal time; an episode longer than
+/// [`MAX_EPISODE_S`]. Bad data that reaches a training set is worse than a refusal:
+/// nobody notices it.
+pub fn check_frames(ep: &RecordedEpisode, record_hz: f64) -> Result<(), String> {
+    let Some(first) = ep.frames.first() else { return Err("the episode has no frame".to_owned()) };
+    for (i, f) in ep.frames.iter().enumerate() {
+        let k = f.index;
+        if let Some(j) = f.joints.iter().position(|v| !v.is_finite()) {
+            return Err(format!("frame {k}: joint {:?} is {}", Joint::ALL[j], f.joints[j]));
+        }
+        if let Some(a) = f.targets.iter().position(|v| !v.is_finite()) {
+            return Err(format!("frame {k}: target {:?} is {}", Actuator::ALL[a], f.targets[a]));
+        }
+        if let Some(c) = f.tactile.iter().position(|v| !v.is_finite()) {
+            return Err(format!("frame {k}: tactile channel {c} is {}", f.tactile[c]));
+        }
+        if i > 0 {
+            let prev = &ep.frames[i - 1];
+            if k <= prev.index || f.time_ns <= prev.time_ns {
+                return Err(format!(
+                    "frame {k} (at {} ns) does not follow frame {} (at {} ns): frame numbers and times must increase",
+                    f.time_ns, prev.index, prev.time_ns
+                ));
+            }
+        }
+        let nominal = k as f64 * 1e9 / record_hz;
+        if (f.time_ns as f64 - nominal).abs() > MAX_FRAME_TIME_ERROR_NS {
+            return Err(format!(
+                "frame {k} is at {} ns, but frame {k} at {record_hz} Hz is due at {nominal:.0} ns: a corrupt frame number or time",
+                f.time_ns
+            ));
+        }
+        let span_s = (f.time_ns as f64 - first.time_ns as f64) / 1e9;
+        if span_s > MAX_EPISODE_S {
+            return Err(format!("frame {k} is {span_s:.0} s after the first: longer than {MAX_EPISODE_S} s, a corrupt timestamp"));
+        }
+    }
+    Ok(())
 }
 
 /// For each output frame at 30 Hz, the index into `ep.frames` it comes from.
@@ -187,7 +261,8 @@ pub fn frame_map(ep: &RecordedEpisode, record_hz: f64, resample: bool) -> Result
             ));
         }
     }
-    let contiguous = frames.iter().enumerate().all(|(i, f)| f.index == first.index + i as u64);
+    check_frames(ep, record_hz)?;
+    let contiguous = frames.iter().enumerate().all(|(i, f)| first.index.checked_add(i as u64) == Some(f.index));
     if contiguous && (record_hz - TARGET_HZ).abs() <= 1e-9 {
         return Ok((0..frames.len()).collect());
     }
@@ -238,6 +313,47 @@ mod tests {
             })
             .collect();
         RecordedEpisode { metadata: Default::default(), cameras: Vec::new(), frames }
+    }
+
+    /// Issue #27's bad episodes, each refused with the frame and field at fault.
+    #[test]
+    fn bad_frames_are_refused_naming_the_frame() {
+        type Spoil = fn(&mut RecordedEpisode);
+        let cases: [(&str, Spoil, &str); 7] = [
+            ("NaN joint", |e| e.frames[3].joints[1] = f64::NAN, "frame 3: joint FFJ3 is NaN"),
+            ("inf target", |e| e.frames[4].targets[0] = f64::INFINITY, "frame 4: target FFJ0 is inf"),
+            ("NaN tactile", |e| e.frames[2].tactile[7] = f32::NAN, "frame 2: tactile channel 7 is NaN"),
+            ("time backwards", |e| e.frames[5].time_ns = e.frames[4].time_ns - 1, "does not follow frame 4"),
+            ("last time 2^40 ns", |e| e.frames[9].time_ns = 1 << 40, "frame 9 is at 1099511627776 ns"),
+            ("index 2^63", |e| e.frames[9].index = 1 << 63, "a corrupt frame number or time"),
+            ("index out of order", |e| e.frames.swap(6, 7), "does not follow frame 7"),
+        ];
+        for (what, spoil, want) in cases {
+            let mut ep = episode(30.0, &(0..10).collect::<Vec<_>>());
+            assert_eq!(check_frames(&ep, 30.0), Ok(()), "{what}: the unspoilt episode passes");
+            spoil(&mut ep);
+            let err = frame_map(&ep, 30.0, true).expect_err(what);
+            assert!(err.contains(want), "{what}: {err}");
+        }
+    }
+
+    #[test]
+    fn a_consistent_but_day_long_episode_is_refused_before_resampling() {
+        // Frame numbers and times agree, so only the length gives it away (and
+        // resampling it would allocate one entry per 33 ms of it).
+        let hz = 30.0;
+        let ep = episode(hz, &[0, 1, (2.0 * 3600.0 * hz) as u64]);
+        let err = frame_map(&ep, hz, true).unwrap_err();
+        assert!(err.contains("longer than 3600 s"), "{err}");
+    }
+
+    #[test]
+    fn camera_lists_need_a_named_camera_of_a_sane_size() {
+        assert_eq!(camera_problems(r#"[{"name": "workspace", "width": 128, "height": 96}]"#), Vec::<String>::new());
+        assert_eq!(camera_problems("[]"), vec!["episode metadata 'cameras' is empty: the dataset needs at least one camera"]);
+        let p = camera_problems(r#"[{"name": "", "width": 4294967424, "height": 0}]"#);
+        assert_eq!(p.len(), 3, "{p:?}");
+        assert!(p[1].contains("cameras[0].width is 4294967424"), "{p:?}");
     }
 
     #[test]
