@@ -15,18 +15,7 @@ use std::path::PathBuf;
 use std::process::Command;
 
 use serde_json::Value;
-use tacsushi_tests::{debug_bin, workspace};
-
-/// The trainer's Python, which `make test` installs.
-fn train_python() -> PathBuf {
-    let path = workspace().join(".venv-train/bin/python");
-    assert!(
-        path.is_file(),
-        "the trainer's venv is missing at {}: run `make test` (or `scripts/setup.sh --train`) to create it",
-        path.display()
-    );
-    path
-}
+use tacsushi_tests::{debug_bin, train_python, workspace};
 
 fn json(path: PathBuf) -> Value {
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));

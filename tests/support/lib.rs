@@ -192,8 +192,17 @@ pub fn assert_close(a: &[f32], b: &[f32], what: &str) {
 
 /// The project's Python (the venv `make test` creates), for interop clients.
 pub fn python() -> PathBuf {
-    let path = workspace().join(".venv/bin/python");
-    assert!(path.is_file(), "Python venv not found at {}: run `make test` (or `scripts/setup.sh`) to create it", path.display());
+    venv_python(".venv", "scripts/setup.sh")
+}
+
+/// The trainer's Python with PyTorch (`.venv-train`, which `make test` creates).
+pub fn train_python() -> PathBuf {
+    venv_python(".venv-train", "scripts/setup.sh --train")
+}
+
+fn venv_python(venv: &str, setup: &str) -> PathBuf {
+    let path = workspace().join(venv).join("bin/python");
+    assert!(path.is_file(), "Python venv not found at {}: run `make test` (or `{setup}`) to create it", path.display());
     path
 }
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +83,27 @@ class Dataset:
     def instructions(self) -> list[str]:
         return [self.tasks[i] for i in self.table.column("task_index").to_pylist()]
 
+    # The per-frame columns, converted once: parity reads them for every pass.
+    @cached_property
+    def texts(self) -> list[str]:
+        """Each row's instruction (its task's text)."""
+        return self.instructions()
+
+    @cached_property
+    def frame_times_ns(self) -> np.ndarray:
+        """Each row's time, as the executor streams it."""
+        return timestamps_ns(np.asarray(self.table.column("timestamp").to_pylist(), np.float64))
+
+    @cached_property
+    def state(self) -> np.ndarray:
+        """`[N, 16]` joints, rad."""
+        return self.column("observation.state")
+
+    @cached_property
+    def tactile_raw(self) -> np.ndarray:
+        """`[N, 204]` tactile samples as recorded."""
+        return self.column("observation.tactile")
+
     def jpeg(self, camera: str, row: int) -> bytes:
         return self.table.column(f"observation.images.{camera}")[row].as_py()["bytes"]
 
@@ -120,9 +142,9 @@ def load_frames(ds: Dataset, spec: S.PreprocessSpec, tokenizer: S.InstructionTok
     episode = np.asarray(ds.table.column("episode_index").to_pylist(), np.int64)
     frame = np.asarray(ds.table.column("frame_index").to_pylist(), np.int64)
     ts = np.asarray(ds.table.column("timestamp").to_pylist(), np.float64)
-    state = ds.column("observation.state")
+    state = ds.state
     action = ds.column("action")
-    raw_tactile = ds.column("observation.tactile")
+    raw_tactile = ds.tactile_raw
     tactile = np.empty((n, S.TACTILE_FEATURES), np.float32)
     chunk = np.empty((n, spec.horizon, spec.action_dim), np.float32)
     steps = S.chunk_times(spec.horizon, spec.step_period_s)
@@ -141,7 +163,7 @@ def load_frames(ds: Dataset, spec: S.PreprocessSpec, tokenizer: S.InstructionTok
                 progress(f"decoded {min(n, start + 512)}/{n} frames of camera {cam.name}")
         images[cam.name] = torch.cat(batches)
     token_cache: dict[str, np.ndarray] = {}
-    tokens = np.stack([token_cache.setdefault(text, tokenizer(text)) for text in ds.instructions()])
+    tokens = np.stack([token_cache.setdefault(text, tokenizer(text)) for text in ds.texts])
     b_tac = ds.column("b_tac").copy()
     b_tac[:, :136] *= np.float32(spec.tactile.scale)
     y_value = np.nan_to_num(ds.column("y_value"), nan=0.0)

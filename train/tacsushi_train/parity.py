@@ -43,7 +43,7 @@ import torch
 import torch.nn.functional as F
 
 from . import spec as S
-from .data import Dataset, episode_slices, timestamps_ns
+from .data import Dataset, episode_slices
 from .server import Server
 from .train import load_checkpoint
 
@@ -109,10 +109,7 @@ def torch_chunks(model, spec: S.PreprocessSpec, ds: Dataset, rows: list[int], ep
     """The trained model's chunks (rad) on dataset rows, through the training path."""
     sp = perturbed(spec, perturb)
     tok = S.InstructionTokens(sp.tokenizer)
-    texts = ds.instructions()
-    ts = timestamps_ns(np.asarray(ds.table.column("timestamp").to_pylist()))
-    state = ds.column("observation.state")
-    raw = ds.column("observation.tactile")
+    texts, ts, state, raw = ds.texts, ds.frame_times_ns, ds.state, ds.tactile_raw
     images = [torch.cat([image(S.decode_rgb(ds.jpeg(c.name, r)), c, perturb) for r in rows]) for c in sp.cameras]
     tokens, feats = [], []
     for r in rows:
@@ -144,10 +141,7 @@ def rgb8_image(pb, cam: S.CameraSpec, data: bytes):
 
 def predict_chunks(pb, stub, spec: S.PreprocessSpec, ds: Dataset, rows: list[int], ep_start: dict[int, int],
                    encode=jpeg_image) -> np.ndarray:
-    texts = ds.instructions()
-    ts = timestamps_ns(np.asarray(ds.table.column("timestamp").to_pylist()))
-    state = ds.column("observation.state")
-    raw = ds.column("observation.tactile")
+    texts, ts, state, raw = ds.texts, ds.frame_times_ns, ds.state, ds.tactile_raw
     out = []
     for r in rows:
         s0 = ep_start[r]
@@ -164,10 +158,7 @@ def predict_chunks(pb, stub, spec: S.PreprocessSpec, ds: Dataset, rows: list[int
 
 def session_chunks(pb, stub, spec: S.PreprocessSpec, ds: Dataset, sl: slice, actuators: list[str]) -> np.ndarray:
     """One session replaying an episode's frames `sl` at their recorded times."""
-    texts = ds.instructions()
-    ts = timestamps_ns(np.asarray(ds.table.column("timestamp").to_pylist()))
-    state = ds.column("observation.state")
-    raw = ds.column("observation.tactile")
+    texts, ts, state, raw = ds.texts, ds.frame_times_ns, ds.state, ds.tactile_raw
 
     def requests():
         yield pb.SessionRequest(open=pb.SessionOpen(instruction=texts[sl.start], actuator_names=actuators))

@@ -27,7 +27,6 @@ Each function is one step of the observation path:
 from __future__ import annotations
 
 import io
-import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -274,6 +273,3 @@ def resample_targets(times_s: np.ndarray, targets: np.ndarray, at_s: np.ndarray)
         out[:, a] = np.interp(at_s, times_s, targets[:, a])
     return out
 
-
-def isclose_period(a: float, b: float) -> bool:
-    return math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-12)
