@@ -215,6 +215,14 @@ pub(crate) enum Targets {
     Scripted(Box<ScriptConfig>),
 }
 
+impl Targets {
+    /// Teleop and scripted runs compute their targets here: no server, no
+    /// network thread, and the guard at the hand's own velocity limits.
+    pub(crate) fn serverless(&self) -> bool {
+        !matches!(self, Targets::Policy)
+    }
+}
+
 /// Runs one rollout on `driver` until `config.duration` passes or `stop` is set.
 /// The hand holds its last safe target when this returns.
 pub fn run(

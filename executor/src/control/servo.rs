@@ -94,10 +94,8 @@ enum TargetSource {
 struct Loop {
     config: RunConfig,
     targets: TargetSource,
-    /// Teleop: its configuration (for the recording).
-    teleop_config: Option<Box<super::TeleopConfig>>,
-    /// Scripted: its configuration (for the recording).
-    script_config: Option<Box<super::ScriptConfig>>,
+    /// Where the targets come from, as configured (for the recording).
+    source: Targets,
     driver: Box<dyn HandDriver>,
     camera: Box<dyn Camera>,
     to_link: mpsc::Sender<ToLink>,
@@ -229,13 +227,7 @@ pub(super) fn run(
     // reaches the hand (a servo rate of 1e-300 Hz, a margin the open hand fails).
     config.validate().map_err(|e| RunError::Config(e.to_string()))?;
     let period = Duration::from_secs_f64(1.0 / config.servo_hz);
-    let (teleop, script) = match targets {
-        Targets::Policy => (None, None),
-        Targets::Teleop(t) => (Some(t), None),
-        Targets::Scripted(s) => (None, Some(s)),
-    };
-    // Teleop and scripted runs have no server.
-    let serverless = teleop.is_some() || script.is_some();
+    let serverless = targets.serverless();
     // What will not work anyway is refused before the hand is touched: a
     // server URL or TLS options the client cannot use, a recording file that
     // cannot be written.
@@ -274,10 +266,11 @@ pub(super) fn run(
     driver.command(&command)?;
     let last_sent = Instant::now();
     // The landmark source starts after the tare, so no frame waits for it.
-    let targets = match (&teleop, &script) {
-        (Some(t), _) => TargetSource::Teleop(Box::new(TeleopTargets::start(t, command)?)),
-        (None, Some(s)) => TargetSource::Scripted(Box::new(ScriptedTargets::start(s, command))),
-        (None, None) => TargetSource::Policy,
+    let source = targets;
+    let targets = match &source {
+        Targets::Teleop(t) => TargetSource::Teleop(Box::new(TeleopTargets::start(t, command)?)),
+        Targets::Scripted(s) => TargetSource::Scripted(Box::new(ScriptedTargets::start(s, command))),
+        Targets::Policy => TargetSource::Policy,
     };
 
     let (to_link, link_rx) = mpsc::channel::<ToLink>(1024);
@@ -313,8 +306,7 @@ pub(super) fn run(
     let mut lp = Loop {
         config,
         targets,
-        teleop_config: teleop,
-        script_config: script,
+        source,
         driver,
         camera,
         to_link,

@@ -19,7 +19,7 @@ impl Loop {
     /// Teleop: the episode starts with the loop (policy `teleop`, the
     /// configured cameras).
     pub(super) fn start_teleop_recording(&mut self, path: &std::path::Path, tick: u64) -> Result<(), RunError> {
-        let Some(teleop) = self.teleop_config.clone() else { return Ok(()) };
+        let Targets::Teleop(teleop) = self.source.clone() else { return Ok(()) };
         let run_config = self.local_run_config("teleop", [("teleop", teleop.to_json())]);
         self.start_episode(path, crate::record::Policy::Teleop, teleop.cameras.clone(), &run_config, tick)
     }
@@ -27,7 +27,7 @@ impl Loop {
     /// Scripted: the episode starts with the loop (policy `scripted`, the
     /// configured cameras; the run configuration holds the plan and the task).
     pub(super) fn start_scripted_recording(&mut self, path: &std::path::Path, tick: u64) -> Result<(), RunError> {
-        let Some(script) = self.script_config.clone() else { return Ok(()) };
+        let Targets::Scripted(script) = self.source.clone() else { return Ok(()) };
         let run_config = self.local_run_config("scripted", [("demonstrator", script.plan.to_json()), ("task", script.task)]);
         self.start_episode(path, crate::record::Policy::Scripted, script.cameras.clone(), &run_config, tick)
     }
