@@ -92,8 +92,17 @@ install_train() {
   local req=train/requirements.txt stamp=.venv-train/.requirements
   if [[ -f $stamp ]] && cmp -s "$req" "$stamp"; then return; fi
   say "Python venv .venv-train for the trainer (train/requirements.txt: torch, about 7 GB; a few minutes)"
+  # PyPI's Linux torch carries its CUDA libraries (no CPU-only build is on PyPI): about
+  # 7.5 GB installed. Refuse early, with the figure, rather than fail half-way through.
+  local free_kb need_kb=$((9 * 1024 * 1024))
+  free_kb=$(df -Pk . | awk 'NR==2 {print $4}')
+  if [[ -n $free_kb && $free_kb -lt $need_kb ]]; then
+    echo "setup: the trainer's venv needs about 9 GB free here; $((free_kb / 1024)) MB are." >&2
+    echo "setup: free disk space (e.g. cargo clean, old clones) and run it again." >&2
+    exit 1
+  fi
   "$PYTHON" -m venv .venv-train
-  .venv-train/bin/pip install --quiet --disable-pip-version-check -r "$req"
+  .venv-train/bin/pip install --quiet --no-cache-dir --disable-pip-version-check -r "$req"
   cp "$req" "$stamp"
 }
 
