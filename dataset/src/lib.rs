@@ -94,11 +94,15 @@ pub struct Options {
     pub file_size_mb: u64,
     /// Replace an existing output directory.
     pub force: bool,
+    /// Leave a refused episode out (reported in [`Progress::Skipped`] and
+    /// [`Summary::skipped`]) instead of refusing the whole run. At least one episode
+    /// must remain.
+    pub skip_bad: bool,
 }
 
 impl Default for Options {
     fn default() -> Self {
-        Self { allow_unlabelled: false, resample: false, file_size_mb: 100, force: false }
+        Self { allow_unlabelled: false, resample: false, file_size_mb: 100, force: false, skip_bad: false }
     }
 }
 
@@ -119,6 +123,17 @@ pub enum Progress<'a> {
         /// Its row of `meta/episodes`.
         row: &'a EpisodeRow,
     },
+    /// An episode was left out (`--skip-bad`).
+    Skipped(&'a Skipped),
+}
+
+/// An episode left out by `--skip-bad`, and why.
+#[derive(Debug, Clone, Serialize)]
+pub struct Skipped {
+    /// The episode file.
+    pub path: PathBuf,
+    /// Every reason (each naming the frame and field where one is at fault).
+    pub problems: Vec<String>,
 }
 
 /// The `--json` summary.
@@ -142,13 +157,19 @@ pub struct Summary {
     pub data_files: Vec<String>,
     /// Per episode.
     pub episodes: Vec<EpisodeRow>,
+    /// Episodes left out by `--skip-bad` (0 without it: a bad episode refuses the run).
+    pub skipped_episodes: usize,
+    /// Those episodes, with their reasons.
+    pub skipped: Vec<Skipped>,
 }
 
 /// Converts the episodes named by `inputs` (directories of `*.mcap`, or files) into a
 /// LeRobotDataset v3 at `output`. Every episode's metadata is checked first and every
-/// problem reported at once ([`DatasetError::Refused`]); the dataset is built in a
-/// sibling temporary directory and renamed into place, so a failure leaves no partial
-/// dataset.
+/// problem reported at once ([`DatasetError::Refused`]); each episode's frames are checked
+/// ([`source::check_frames`]) as it is read. With [`Options::skip_bad`] a refused episode
+/// is left out instead ([`Progress::Skipped`], [`Summary::skipped`]). The dataset is built
+/// in a sibling `<output>.partial` directory and renamed into place; every error path
+/// (and a panic) removes it, so a failure leaves no partial dataset.
 pub fn convert(inputs: &[PathBuf], output: &Path, opts: &Options, progress: &mut dyn FnMut(Progress)) -> Result<Summary, DatasetError> {
     let files = source::expand(inputs).map_err(DatasetError::Inputs)?;
     if output.exists() && !opts.force {
@@ -156,50 +177,76 @@ pub fn convert(inputs: &[PathBuf], output: &Path, opts: &Options, progress: &mut
     }
     let allow = Allow { unlabelled: opts.allow_unlabelled, resample: opts.resample };
     let mut sources = Vec::new();
-    let mut problems = Vec::new();
+    let mut bad: Vec<Skipped> = Vec::new();
     for f in &files {
         match source::check(f, allow) {
             Ok(s) => sources.push(s),
-            Err(list) => problems.extend(list.into_iter().map(|p| format!("{}: {p}", f.display()))),
+            Err(problems) => bad.push(Skipped { path: f.clone(), problems }),
         }
     }
-    if let Some(first) = sources.first() {
-        for s in &sources[1..] {
-            if s.cameras != first.cameras {
-                problems.push(format!(
-                    "{}: cameras {:?} differ from {:?} of {}: one dataset has one set of cameras; convert them separately",
-                    s.path.display(),
-                    names(&s.cameras),
-                    names(&first.cameras),
-                    first.path.display()
-                ));
-            }
+    // One dataset has one set of cameras: the first good episode's.
+    if let Some(first) = sources.first().cloned() {
+        let (same, other): (Vec<Source>, Vec<Source>) = sources.into_iter().partition(|s| s.cameras == first.cameras);
+        sources = same;
+        for s in other {
+            let problem = format!(
+                "cameras {:?} differ from {:?} of {}: one dataset has one set of cameras; convert them separately",
+                names(&s.cameras),
+                names(&first.cameras),
+                first.path.display()
+            );
+            bad.push(Skipped { path: s.path, problems: vec![problem] });
         }
     }
-    if !problems.is_empty() {
+    if !bad.is_empty() && !opts.skip_bad {
+        let problems = bad.iter().flat_map(|b| b.problems.iter().map(|p| format!("{}: {p}", b.path.display()))).collect();
         return Err(DatasetError::Refused(problems));
+    }
+    for b in &bad {
+        progress(Progress::Skipped(b));
+    }
+    if sources.is_empty() {
+        return Err(DatasetError::Refused(vec![format!(
+            "every one of the {} episode(s) was left out (--skip-bad); nothing to convert",
+            files.len()
+        )]));
     }
     progress(Progress::Checked { episodes: sources.len() });
 
-    let tmp = sibling(output, ".partial");
-    let _ = std::fs::remove_dir_all(&tmp);
-    let result = build(&tmp, &sources, opts, progress);
-    match result {
-        Ok(mut summary) => {
-            if output.exists() {
-                let old = sibling(output, ".old");
-                let _ = std::fs::remove_dir_all(&old);
-                std::fs::rename(output, &old).map_err(|source| DatasetError::Write { path: output.to_owned(), source })?;
-                let _ = std::fs::remove_dir_all(&old);
-            }
-            std::fs::rename(&tmp, output).map_err(|source| DatasetError::Write { path: output.to_owned(), source })?;
-            summary.output = output.to_owned();
-            Ok(summary)
+    let tmp = Partial::new(sibling(output, ".partial"));
+    let mut summary = build(&tmp.0, &sources, opts, bad, progress)?;
+    // --force: the old output moves aside until the new one is in place (and back if
+    // that fails), then goes.
+    let old = Partial::new(sibling(output, ".old"));
+    let replacing = output.exists();
+    if replacing {
+        std::fs::rename(output, &old.0).map_err(|source| DatasetError::Write { path: output.to_owned(), source })?;
+    }
+    if let Err(source) = std::fs::rename(&tmp.0, output) {
+        if replacing {
+            let _ = std::fs::rename(&old.0, output);
         }
-        Err(e) => {
-            let _ = std::fs::remove_dir_all(&tmp);
-            Err(e)
-        }
+        return Err(DatasetError::Write { path: output.to_owned(), source });
+    }
+    summary.output = output.to_owned();
+    Ok(summary)
+}
+
+/// A directory beside the output that exists only while the conversion runs: removed
+/// (with whatever is in it) when dropped, on success (renamed away by then), on every
+/// error return and on a panic's unwinding. One left by a killed run is removed first.
+struct Partial(PathBuf);
+
+impl Partial {
+    fn new(path: PathBuf) -> Self {
+        let _ = std::fs::remove_dir_all(&path);
+        Self(path)
+    }
+}
+
+impl Drop for Partial {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
     }
 }
 
@@ -213,18 +260,42 @@ fn sibling(path: &Path, suffix: &str) -> PathBuf {
     path.with_file_name(name)
 }
 
-fn build(root: &Path, sources: &[Source], opts: &Options, progress: &mut dyn FnMut(Progress)) -> Result<Summary, DatasetError> {
+fn build(
+    root: &Path,
+    sources: &[Source],
+    opts: &Options,
+    mut skipped: Vec<Skipped>,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<Summary, DatasetError> {
     std::fs::create_dir_all(root).map_err(|source| DatasetError::Write { path: root.to_owned(), source })?;
     let cameras = sources.first().map(|s| s.cameras.clone()).unwrap_or_default();
     let schema = write::frame_schema(&cameras);
-    let mut data = DataWriter::new(root, schema, opts.file_size_mb.max(1) * 1024 * 1024);
+    let mut data = DataWriter::new(root, schema, opts.file_size_mb.clamp(1, u64::MAX >> 20) << 20);
     let mut tasks: Vec<String> = Vec::new();
     let mut rows: Vec<EpisodeRow> = Vec::new();
     let mut stats = stats::Stats::new(&cameras);
-    for (episode_index, src) in sources.iter().enumerate() {
+    for (i, src) in sources.iter().enumerate() {
+        let episode_index = rows.len();
         let frames_err = |detail: String| DatasetError::Frames { path: src.path.clone(), detail };
-        let ep = record::read_episode(&src.path).map_err(|source| DatasetError::Read { path: src.path.clone(), source })?;
-        let map = source::frame_map(&ep, src.record_hz, opts.resample).map_err(frames_err)?;
+        // A bad episode (unreadable frames, or frames that cannot be training data) is
+        // refused, or left out with --skip-bad; an I/O error of the output never is.
+        let checked = record::read_episode(&src.path)
+            .map_err(|source| DatasetError::Read { path: src.path.clone(), source })
+            .and_then(|ep| Ok((source::frame_map(&ep, src.record_hz, &src.cameras, opts.resample).map_err(frames_err)?, ep)));
+        let (map, ep) = match checked {
+            Ok(v) => v,
+            Err(e) if opts.skip_bad => {
+                let problem = match e {
+                    DatasetError::Frames { detail, .. } => detail,
+                    DatasetError::Read { source, .. } => source.to_string(),
+                    other => other.to_string(),
+                };
+                skipped.push(Skipped { path: src.path.clone(), problems: vec![problem] });
+                progress(Progress::Skipped(&skipped[skipped.len() - 1]));
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
         let label = match src.outcome {
             Outcome::Success => Label::Success,
             Outcome::Failure => Label::Failure,
@@ -246,10 +317,8 @@ fn build(root: &Path, sources: &[Source], opts: &Options, progress: &mut dyn FnM
             c.state.extend(f.joints.iter().map(|&v| v as f32));
             c.action.extend(f.targets.iter().map(|&v| v as f32));
             c.tactile.extend_from_slice(&f.tactile);
+            // JPEG at the camera's size: source::check_frames.
             for (k, img) in f.images.iter().enumerate() {
-                if img.format != "jpeg" {
-                    return Err(frames_err(format!("frame {}: camera {} has format {:?}; expected jpeg", f.index, img.camera, img.format)));
-                }
                 c.images[k].push(img.data.clone());
             }
             c.timestamp.push((j as f64 / TARGET_HZ) as f32);
@@ -279,7 +348,13 @@ fn build(root: &Path, sources: &[Source], opts: &Options, progress: &mut dyn FnM
             resampled,
             tactile_quantile: t.quantile,
         });
-        progress(Progress::Episode { index: episode_index, of: sources.len(), row: &rows[episode_index] });
+        progress(Progress::Episode { index: i, of: sources.len(), row: &rows[episode_index] });
+    }
+    if rows.is_empty() {
+        return Err(DatasetError::Refused(vec![format!(
+            "every one of the {} episode(s) was left out (--skip-bad); nothing to convert",
+            sources.len() + skipped.len()
+        )]));
     }
     let data_files = data.finish()?;
     write::write_episodes(root, &rows)?;
@@ -300,6 +375,8 @@ fn build(root: &Path, sources: &[Source], opts: &Options, progress: &mut dyn FnM
         cameras,
         data_files,
         episodes: rows,
+        skipped_episodes: skipped.len(),
+        skipped,
     })
 }
 

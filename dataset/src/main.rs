@@ -38,7 +38,13 @@ REFUSED (each message names the file and the fix; nothing is written):
   unlabelled episodes (label them, or --allow-unlabelled: m = 0, y_value = NaN); episodes not
   recorded at 30 Hz, or with dropped frames (--resample: hold the last frame on a 30 Hz grid);
   killed runs' files (mcap recover); cameras differing between episodes; an existing output
-  (--force).
+  (--force). Frames that cannot be training data, naming the file, frame and field: a joint,
+  target or tactile value that is not finite; frame numbers or times that do not increase or
+  disagree with record_hz (1 ms); an episode over an hour; record_hz outside (0, 1000]; an empty
+  or absurd camera list; an image that is not JPEG at its camera's width x height (0 px).
+  --skip-bad leaves such an episode out instead, with a warning on stderr and the count in the
+  summary (skipped_episodes, skipped[] in --json); at least one episode must remain. A failed
+  run leaves neither the output nor OUTPUT.partial behind.
 
 EXAMPLE:
   tacsushi-dataset out/episodes -o out/dataset
@@ -71,6 +77,10 @@ struct Cli {
     /// Replace the output directory if it exists.
     #[arg(long)]
     force: bool,
+    /// Leave a refused episode out (a warning naming the file, frame and field; the count
+    /// in the summary) instead of refusing the whole run.
+    #[arg(long)]
+    skip_bad: bool,
     /// Print the summary as JSON (schema "tacsushi-dataset/1") on stdout.
     #[arg(long)]
     json: bool,
@@ -81,13 +91,26 @@ struct Cli {
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
-    let opts = Options { allow_unlabelled: cli.allow_unlabelled, resample: cli.resample, file_size_mb: cli.file_size_mb, force: cli.force };
+    let opts = Options {
+        allow_unlabelled: cli.allow_unlabelled,
+        resample: cli.resample,
+        file_size_mb: cli.file_size_mb,
+        force: cli.force,
+        skip_bad: cli.skip_bad,
+    };
     let quiet = cli.quiet;
     let mut progress = |p: Progress| {
+        // A left-out episode is a warning even with --quiet.
+        if let Progress::Skipped(s) = &p {
+            for problem in &s.problems {
+                eprintln!("tacsushi-dataset: warning: skipped {}: {problem}", s.path.display());
+            }
+        }
         if quiet {
             return;
         }
         match p {
+            Progress::Skipped(_) => {}
             Progress::Checked { episodes } => eprintln!("tacsushi-dataset: {episodes} episode(s) checked; converting"),
             Progress::Episode { index, of, row } => eprintln!(
                 "tacsushi-dataset: [{}/{of}] {}: {} frames, {}, task {:?} -> data/chunk-{:03}/file-{:03}.parquet",
@@ -146,5 +169,12 @@ fn print(s: &Summary, json: bool) -> std::io::Result<()> {
         let m = if e.outcome == "success" { 1 } else { 0 };
         writeln!(out, "  {:>7}  {:>6}  {:<10} {:>2}  {:>9.2}  {}", e.episode_index, e.length, e.outcome, m, e.tactile_quantile, e.source)?;
     }
-    writeln!(out, "  data: {}", s.data_files.join(", "))
+    writeln!(out, "  data: {}", s.data_files.join(", "))?;
+    if s.skipped_episodes > 0 {
+        writeln!(out, "  skipped: {} episode(s) (--skip-bad):", s.skipped_episodes)?;
+        for k in &s.skipped {
+            writeln!(out, "    {}: {}", k.path.display(), k.problems.join("; "))?;
+        }
+    }
+    Ok(())
 }

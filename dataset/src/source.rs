@@ -3,31 +3,13 @@
 
 use std::path::{Path, PathBuf};
 
-use tacsushi_hand::tactile::TACTILE_CHANNELS;
-use tacsushi_hand::{Actuator, Joint};
-use tacsushi_recording::{self as record, EPISODE_FORMAT, EPISODE_METADATA, Outcome, RecordedEpisode, STATS_METADATA};
+use tacsushi_recording::{self as record, EPISODE_FORMAT, EPISODE_METADATA, Outcome, RecordedEpisode, STATS_METADATA, check};
 
 use crate::targets::TARGET_HZ;
 
-/// Highest recording rate an episode may declare (Hz): the executor records at most this.
-pub const MAX_RECORD_HZ: f64 = 1000.0;
-/// Largest camera side an episode may declare (pixels), as the sim renders at most.
-pub const MAX_CAMERA_SIDE: u64 = 4096;
-/// Longest episode taken (s): a later frame time is a corrupt timestamp, not a trial.
-pub const MAX_EPISODE_S: f64 = 3600.0;
-/// Largest gap between a frame's time and its number's nominal time `k / record_hz` (ns).
-pub const MAX_FRAME_TIME_ERROR_NS: f64 = 1e6;
-
-/// A camera of the episodes (all episodes of a dataset have the same ones).
-#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize)]
-pub struct Camera {
-    /// Name (`observation.images.<name>`).
-    pub name: String,
-    /// Width in pixels.
-    pub width: u32,
-    /// Height in pixels.
-    pub height: u32,
-}
+pub use tacsushi_recording::check::{
+    Camera, IMAGE_SIZE_TOLERANCE_PX, MAX_CAMERA_SIDE, MAX_EPISODE_S, MAX_FRAME_TIME_ERROR_NS, MAX_RECORD_HZ, check_episode, check_frames,
+};
 
 /// An episode file that passed the checks of [`check`].
 #[derive(Debug, Clone)]
@@ -125,10 +107,14 @@ pub fn check(path: &Path, allow: Allow) -> Result<Source, Vec<String>> {
         None => problems.push(format!("outcome {:?} is none of success, failure, unlabelled", get("outcome"))),
         _ => {}
     }
-    let record_hz: f64 = get("record_hz").parse().unwrap_or(f64::NAN);
-    if !(record_hz.is_finite() && record_hz > 0.0 && record_hz <= MAX_RECORD_HZ) {
-        problems.push(format!("record_hz {:?} is not a recording rate in (0, {MAX_RECORD_HZ}] Hz", get("record_hz")));
-    } else if (record_hz - TARGET_HZ).abs() > 1e-9 && !allow.resample {
+    let record_hz = match check::record_hz(&get("record_hz")) {
+        Ok(hz) => hz,
+        Err(p) => {
+            problems.push(p);
+            f64::NAN
+        }
+    };
+    if record_hz.is_finite() && (record_hz - TARGET_HZ).abs() > 1e-9 && !allow.resample {
         problems.push(format!(
             "recorded at {record_hz} Hz; the targets assume {TARGET_HZ} Hz (H_c = 33 samples = 1.10 s): \
              record at --record-hz 30, or pass --resample to resample it to 30 Hz (hold the last frame)"
@@ -136,7 +122,7 @@ pub fn check(path: &Path, allow: Allow) -> Result<Source, Vec<String>> {
     }
     if let Some(stats) = inspection.metadata.get(STATS_METADATA) {
         let n = |k: &str| stats.get(k).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
-        let missing = n("frames_dropped") + n("frames_skipped");
+        let missing = n("frames_dropped").saturating_add(n("frames_skipped"));
         if missing > 0 && !allow.resample {
             problems.push(format!(
                 "{missing} frame(s) missing (recording_stats: frames_dropped {}, frames_skipped {}): the rate is not uniform; \
@@ -149,21 +135,10 @@ pub fn check(path: &Path, allow: Allow) -> Result<Source, Vec<String>> {
     if inspection.messages.get(record::topics::FRAME).copied().unwrap_or(0) == 0 {
         problems.push("the episode has no frame (nothing on /hand/frame)".to_owned());
     }
-    let cameras = match serde_json::from_str::<Vec<serde_json::Value>>(&get("cameras")) {
-        Ok(list) => list
-            .iter()
-            .map(|c| Camera {
-                name: c["name"].as_str().unwrap_or_default().to_owned(),
-                width: c["width"].as_u64().unwrap_or(0) as u32,
-                height: c["height"].as_u64().unwrap_or(0) as u32,
-            })
-            .collect(),
-        Err(e) => {
-            problems.push(format!("episode metadata 'cameras' is not JSON: {e}"));
-            Vec::new()
-        }
-    };
-    problems.extend(camera_problems(&get("cameras")));
+    let cameras = check::cameras(&get("cameras")).unwrap_or_else(|p| {
+        problems.extend(p);
+        Vec::new()
+    });
     if !problems.is_empty() {
         return Err(problems);
     }
@@ -179,89 +154,18 @@ pub fn check(path: &Path, allow: Allow) -> Result<Source, Vec<String>> {
     })
 }
 
-/// What is wrong with the episode metadata's camera list (JSON): none, or a camera
-/// without a name or with a side outside 1..=[`MAX_CAMERA_SIDE`].
-fn camera_problems(cameras: &str) -> Vec<String> {
-    let Ok(list) = serde_json::from_str::<Vec<serde_json::Value>>(cameras) else { return Vec::new() };
-    if list.is_empty() {
-        return vec!["episode metadata 'cameras' is empty: the dataset needs at least one camera".to_owned()];
-    }
-    let mut problems = Vec::new();
-    for (i, c) in list.iter().enumerate() {
-        if c["name"].as_str().is_none_or(str::is_empty) {
-            problems.push(format!("cameras[{i}] has no name"));
-        }
-        for side in ["width", "height"] {
-            if !c[side].as_u64().is_some_and(|v| (1..=MAX_CAMERA_SIDE).contains(&v)) {
-                problems.push(format!("cameras[{i}].{side} is {}, not 1..={MAX_CAMERA_SIDE} pixels", c[side]));
-            }
-        }
-    }
-    problems
-}
-
-/// The first frame whose values cannot be training data, said: a joint, target or
-/// tactile value that is not finite; a frame number or time that does not increase; a
-/// time that is not its number's nominal time; an episode longer than
-/// [`MAX_EPISODE_S`]. Bad data that reaches a training set is worse than a refusal:
-/// nobody notices it.
-pub fn check_frames(ep: &RecordedEpisode, record_hz: f64) -> Result<(), String> {
-    let Some(first) = ep.frames.first() else { return Err("the episode has no frame".to_owned()) };
-    for (i, f) in ep.frames.iter().enumerate() {
-        let k = f.index;
-        if let Some(j) = f.joints.iter().position(|v| !v.is_finite()) {
-            return Err(format!("frame {k}: joint {:?} is {}", Joint::ALL[j], f.joints[j]));
-        }
-        if let Some(a) = f.targets.iter().position(|v| !v.is_finite()) {
-            return Err(format!("frame {k}: target {:?} is {}", Actuator::ALL[a], f.targets[a]));
-        }
-        if let Some(c) = f.tactile.iter().position(|v| !v.is_finite()) {
-            return Err(format!("frame {k}: tactile channel {c} is {}", f.tactile[c]));
-        }
-        if i > 0 {
-            let prev = &ep.frames[i - 1];
-            if k <= prev.index || f.time_ns <= prev.time_ns {
-                return Err(format!(
-                    "frame {k} (at {} ns) does not follow frame {} (at {} ns): frame numbers and times must increase",
-                    f.time_ns, prev.index, prev.time_ns
-                ));
-            }
-        }
-        let nominal = k as f64 * 1e9 / record_hz;
-        if (f.time_ns as f64 - nominal).abs() > MAX_FRAME_TIME_ERROR_NS {
-            return Err(format!(
-                "frame {k} is at {} ns, but frame {k} at {record_hz} Hz is due at {nominal:.0} ns: a corrupt frame number or time",
-                f.time_ns
-            ));
-        }
-        let span_s = (f.time_ns as f64 - first.time_ns as f64) / 1e9;
-        if span_s > MAX_EPISODE_S {
-            return Err(format!("frame {k} is {span_s:.0} s after the first: longer than {MAX_EPISODE_S} s, a corrupt timestamp"));
-        }
-    }
-    Ok(())
-}
-
 /// For each output frame at 30 Hz, the index into `ep.frames` it comes from.
 ///
 /// As recorded (30 Hz, no frame number missing) this is `0..n`. Otherwise, only when
 /// `resample`: output frame `j` is at `t_0 + j / 30 s` (`t_0` the first frame's nominal
 /// time) up to the last frame's time, and takes the last recorded frame at or before
 /// that time (zero-order hold, images included); a missing frame is thereby the one
-/// before it, repeated.
-pub fn frame_map(ep: &RecordedEpisode, record_hz: f64, resample: bool) -> Result<Vec<usize>, String> {
+/// before it, repeated. Refused, naming the frame and field, unless the frames pass
+/// [`check_frames`] (`cameras`: the episode's, whose image sizes are checked).
+pub fn frame_map(ep: &RecordedEpisode, record_hz: f64, cameras: &[Camera], resample: bool) -> Result<Vec<usize>, String> {
     let frames = &ep.frames;
     let Some(first) = frames.first() else { return Err("the episode has no frame".to_owned()) };
-    for f in frames {
-        if f.tactile.len() != TACTILE_CHANNELS {
-            return Err(format!(
-                "frame {}: {} tactile channels, expected {TACTILE_CHANNELS} (4 tips x 17 taxels x 3 axes)",
-                f.index,
-                f.tactile.len()
-            ));
-        }
-    }
-    check_frames(ep, record_hz)?;
+    check_frames(ep, record_hz, cameras)?;
     let contiguous = frames.iter().enumerate().all(|(i, f)| first.index.checked_add(i as u64) == Some(f.index));
     if contiguous && (record_hz - TARGET_HZ).abs() <= 1e-9 {
         return Ok((0..frames.len()).collect());
@@ -294,6 +198,7 @@ pub fn frame_map(ep: &RecordedEpisode, record_hz: f64, resample: bool) -> Result
 #[cfg(test)]
 mod tests {
     use super::*;
+    use tacsushi_hand::tactile::TACTILE_CHANNELS;
     use tacsushi_recording::RecordedFrame;
 
     /// Frames `index` at the recorder's nominal time `round(index / hz)`.
@@ -330,9 +235,9 @@ mod tests {
         ];
         for (what, spoil, want) in cases {
             let mut ep = episode(30.0, &(0..10).collect::<Vec<_>>());
-            assert_eq!(check_frames(&ep, 30.0), Ok(()), "{what}: the unspoilt episode passes");
+            assert_eq!(check_frames(&ep, 30.0, &[]), Ok(()), "{what}: the unspoilt episode passes");
             spoil(&mut ep);
-            let err = frame_map(&ep, 30.0, true).expect_err(what);
+            let err = frame_map(&ep, 30.0, &[], true).expect_err(what);
             assert!(err.contains(want), "{what}: {err}");
         }
     }
@@ -343,15 +248,16 @@ mod tests {
         // resampling it would allocate one entry per 33 ms of it).
         let hz = 30.0;
         let ep = episode(hz, &[0, 1, (2.0 * 3600.0 * hz) as u64]);
-        let err = frame_map(&ep, hz, true).unwrap_err();
+        let err = frame_map(&ep, hz, &[], true).unwrap_err();
         assert!(err.contains("longer than 3600 s"), "{err}");
     }
 
     #[test]
     fn camera_lists_need_a_named_camera_of_a_sane_size() {
-        assert_eq!(camera_problems(r#"[{"name": "workspace", "width": 128, "height": 96}]"#), Vec::<String>::new());
-        assert_eq!(camera_problems("[]"), vec!["episode metadata 'cameras' is empty: the dataset needs at least one camera"]);
-        let p = camera_problems(r#"[{"name": "", "width": 4294967424, "height": 0}]"#);
+        let ok = check::cameras(r#"[{"name": "workspace", "width": 128, "height": 96}]"#).unwrap();
+        assert_eq!(ok, [Camera { name: "workspace".to_owned(), width: 128, height: 96 }]);
+        assert_eq!(check::cameras("[]").unwrap_err(), vec!["episode metadata 'cameras' is empty: the dataset needs at least one camera"]);
+        let p = check::cameras(r#"[{"name": "", "width": 4294967424, "height": 0}]"#).unwrap_err();
         assert_eq!(p.len(), 3, "{p:?}");
         assert!(p[1].contains("cameras[0].width is 4294967424"), "{p:?}");
     }
@@ -359,31 +265,31 @@ mod tests {
     #[test]
     fn thirty_hz_without_gaps_is_taken_as_recorded() {
         let ep = episode(30.0, &[0, 1, 2]);
-        assert_eq!(frame_map(&ep, 30.0, false).unwrap(), [0, 1, 2]);
-        assert_eq!(frame_map(&ep, 30.0, true).unwrap(), [0, 1, 2]);
+        assert_eq!(frame_map(&ep, 30.0, &[], false).unwrap(), [0, 1, 2]);
+        assert_eq!(frame_map(&ep, 30.0, &[], true).unwrap(), [0, 1, 2]);
     }
 
     #[test]
     fn a_gap_is_refused_unless_resampled_then_held() {
         // Frame 2 (at 66.67 ms) dropped: output 2 holds frame 1.
         let ep = episode(30.0, &[0, 1, 3, 4]);
-        let err = frame_map(&ep, 30.0, false).unwrap_err();
+        let err = frame_map(&ep, 30.0, &[], false).unwrap_err();
         assert!(err.contains("frames 2..2 are missing") && err.contains("--resample"), "{err}");
-        assert_eq!(frame_map(&ep, 30.0, true).unwrap(), [0, 1, 1, 2, 3]);
+        assert_eq!(frame_map(&ep, 30.0, &[], true).unwrap(), [0, 1, 1, 2, 3]);
     }
 
     /// 60 Hz frames at 0, 16.7, 33.3, ... ms: every second one lands on the 30 Hz grid.
     #[test]
     fn sixty_hz_is_resampled_to_every_second_frame() {
         let ep = episode(60.0, &[0, 1, 2, 3, 4, 5, 6]);
-        assert!(frame_map(&ep, 60.0, false).unwrap_err().contains("60 Hz"));
-        assert_eq!(frame_map(&ep, 60.0, true).unwrap(), [0, 2, 4, 6]);
+        assert!(frame_map(&ep, 60.0, &[], false).unwrap_err().contains("60 Hz"));
+        assert_eq!(frame_map(&ep, 60.0, &[], true).unwrap(), [0, 2, 4, 6]);
     }
 
     /// 20 Hz frames at 0, 50, 100 ms; 30 Hz outputs at 0, 33.3, 66.7, 100 ms hold 0, 0, 1, 2.
     #[test]
     fn twenty_hz_is_held_up_to_thirty() {
         let ep = episode(20.0, &[0, 1, 2]);
-        assert_eq!(frame_map(&ep, 20.0, true).unwrap(), [0, 0, 1, 2]);
+        assert_eq!(frame_map(&ep, 20.0, &[], true).unwrap(), [0, 0, 1, 2]);
     }
 }

@@ -64,6 +64,21 @@ fn record(dir: &Path, hz: f64, n: u64, skip: &[u64], outcome: Outcome, seed: u64
 
 /// [`record`] with these cameras (name, width, height).
 fn record_with_cameras(dir: &Path, hz: f64, n: u64, skip: &[u64], outcome: Outcome, seed: u64, cameras: &[(&str, u32, u32)]) -> PathBuf {
+    record_spoilt(dir, hz, n, skip, outcome, seed, cameras, &|_| {})
+}
+
+/// [`record_with_cameras`], each frame passed through `spoil` before it is recorded.
+#[allow(clippy::too_many_arguments)]
+fn record_spoilt(
+    dir: &Path,
+    hz: f64,
+    n: u64,
+    skip: &[u64],
+    outcome: Outcome,
+    seed: u64,
+    cameras: &[(&str, u32, u32)],
+    spoil: &dyn Fn(&mut FrameSample),
+) -> PathBuf {
     let path = episode_path(dir).unwrap();
     let episode = Episode {
         task: "rice_ball".to_owned(),
@@ -75,7 +90,7 @@ fn record_with_cameras(dir: &Path, hz: f64, n: u64, skip: &[u64], outcome: Outco
     let mut rec = Recorder::create(&path, &episode, &serde_json::json!({})).unwrap();
     for i in (0..n).filter(|i| !skip.contains(i)) {
         let t_ns = (i as f64 * 1e9 / hz).round() as i64;
-        rec.frame(&FrameSample {
+        let mut sample = FrameSample {
             index: i,
             time: Duration::from_nanos(t_ns as u64),
             servo_tick: i * 3,
@@ -91,8 +106,9 @@ fn record_with_cameras(dir: &Path, hz: f64, n: u64, skip: &[u64], outcome: Outco
                 .iter()
                 .map(|&(name, w, h)| FrameImage { camera: name.to_owned(), time_ns: t_ns, width: w, height: h, rgb: rgb(w, h, i) })
                 .collect(),
-        })
-        .unwrap();
+        };
+        spoil(&mut sample);
+        rec.frame(&sample).unwrap();
     }
     let mut stats = BTreeMap::new();
     stats.insert("frames_dropped".to_owned(), skip.len().to_string());
@@ -294,6 +310,64 @@ fn other_rates_and_dropped_frames_are_refused_or_resampled_explicitly() {
     let summary: serde_json::Value = serde_json::from_str(&text(&o).0).unwrap();
     assert_eq!((summary["total_frames"].as_u64(), summary["episodes"][0]["frames_recorded"].as_u64()), (Some(45), Some(43)));
     check_with_numpy(&out2, &["--outcomes", "failure", "--frames", "45"]);
+}
+
+/// Issue #27: a bad episode refuses the run naming the file, frame and field, and leaves
+/// neither the output nor `<output>.partial`; `--skip-bad` leaves it out with a warning
+/// and counts it.
+#[test]
+fn bad_episodes_are_refused_or_skipped_with_a_count() {
+    let tmp = tempfile::tempdir().unwrap();
+    let episodes = tmp.path().join("episodes");
+    let cams: &[(&str, u32, u32)] = &[("top", 16, 12), ("workspace", 8, 8)];
+    record(&episodes, 30.0, 40, &[], Outcome::Success, 11);
+    let nan = record_spoilt(&episodes, 30.0, 40, &[], Outcome::Success, 12, cams, &|f| {
+        if f.index == 17 {
+            f.joints[2] = f64::NAN; // FFJ2
+        }
+    });
+    // The metadata says top is 16x12; frame 5's image is 16x8.
+    let small = record_spoilt(&episodes, 30.0, 40, &[], Outcome::Failure, 13, cams, &|f| {
+        if f.index == 5 {
+            f.images[0].height = 8;
+            f.images[0].rgb.truncate(16 * 8 * 3);
+        }
+    });
+    record(&episodes, 30.0, 40, &[], Outcome::Failure, 14);
+    let out = tmp.path().join("dataset");
+    let partial = tmp.path().join("dataset.partial");
+
+    let o = run(&[s(&episodes), "-o", s(&out), "-q"]);
+    let (_, stderr) = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert!(stderr.contains(&format!("{}: frame 17: joint FFJ2 is NaN", nan.display())), "{stderr}");
+    assert!(!out.exists() && !partial.exists(), "a failed run leaves nothing behind");
+
+    let o = run(&[s(&episodes), "-o", s(&out), "--skip-bad", "--json", "-q"]);
+    let (stdout, stderr) = text(&o);
+    assert!(o.status.success(), "{stderr}");
+    assert!(stderr.contains(&format!("warning: skipped {}: frame 17: joint FFJ2 is NaN", nan.display())), "{stderr}");
+    let want = format!(
+        "warning: skipped {}: frame 5: camera top: the image is 16x8, the camera metadata says 16x12 (tolerance 0 px)",
+        small.display()
+    );
+    assert!(stderr.contains(&want), "{stderr}");
+    let summary: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!((summary["total_episodes"].as_u64(), summary["skipped_episodes"].as_u64()), (Some(2), Some(2)), "{summary}");
+    assert_eq!(summary["skipped"][0]["path"].as_str(), Some(s(&nan)));
+    assert_eq!(summary["total_frames"].as_u64(), Some(80));
+    assert!(!partial.exists());
+    check_with_numpy(&out, &["--outcomes", "success,failure", "--frames", "40,40"]);
+
+    // Nothing left: refused, and again nothing behind.
+    let only_bad = tmp.path().join("only_bad");
+    std::fs::create_dir_all(&only_bad).unwrap();
+    std::fs::copy(&nan, only_bad.join("episode_000001.mcap")).unwrap();
+    let out2 = tmp.path().join("dataset2");
+    let o = run(&[s(&only_bad), "-o", s(&out2), "--skip-bad", "-q"]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o).1);
+    assert!(text(&o).1.contains("was left out (--skip-bad); nothing to convert"), "{}", text(&o).1);
+    assert!(!out2.exists() && !tmp.path().join("dataset2.partial").exists());
 }
 
 #[test]

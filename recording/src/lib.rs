@@ -91,6 +91,7 @@ use tacsushi_hand::kinematics::{Frame, Kinematics, palm_in_forearm};
 #[allow(unused_imports)] // doc links
 use tacsushi_hand::{Actuator, Joint};
 
+pub mod check;
 pub mod episode;
 
 pub use episode::{EPISODE_FORMAT, Episode, Outcome, Policy, episode_path, label, label_with};

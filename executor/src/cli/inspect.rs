@@ -17,14 +17,25 @@ pub struct InspectArgs {
 }
 
 /// Exit 0 for a complete file, 1 for a truncated one (readable up to the cut;
-/// `mcap recover` rebuilds its index), 3 when it cannot be read at all (not
-/// an MCAP file, unreadable).
+/// `mcap recover` rebuilds its index), for an episode whose frames `tacsushi-dataset`
+/// would refuse (the same check, [`record::check::check_episode`]), and when it cannot
+/// be read at all (not an MCAP file, unreadable).
 pub fn run(args: &InspectArgs) -> anyhow::Result<u8> {
     let info = match record::inspect(&args.file) {
         Ok(info) => info,
         // Names the file already.
         Err(e @ record::RecordError::NotMcap { .. }) => return Err(e.into()),
         Err(e) => return Err(e).with_context(|| format!("cannot read {}", args.file.display())),
+    };
+    // An episode's frames, checked as tacsushi-dataset checks them (a complete file
+    // only: a truncated one is refused for that already).
+    let problems: Vec<String> = if info.complete && info.metadata.contains_key(record::EPISODE_METADATA) {
+        match record::read_episode(&args.file) {
+            Ok(ep) => record::check::check_episode(&ep),
+            Err(e) => vec![e.to_string()],
+        }
+    } else {
+        Vec::new()
     };
     if args.json {
         let obj = serde_json::json!({
@@ -34,6 +45,7 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<u8> {
             "messages": info.messages,
             "metadata": info.metadata,
             "log_time_range_ns": info.log_time_range,
+            "episode_problems": problems,
         });
         println!("{}", serde_json::to_string_pretty(&obj)?);
     } else {
@@ -72,6 +84,12 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<u8> {
             let line: Vec<String> = stats.iter().map(|(k, v)| format!("{k} {v}")).collect();
             println!("  recording: {}", line.join(", "));
         }
+        for p in &problems {
+            println!("  problem: {p}");
+        }
+        if !problems.is_empty() {
+            println!("  tacsushi-dataset refuses this episode ({} problem(s); --skip-bad leaves it out)", problems.len());
+        }
     }
-    Ok(if info.complete { 0 } else { 1 })
+    Ok(if info.complete && problems.is_empty() { 0 } else { 1 })
 }
