@@ -40,7 +40,7 @@ REFUSED (each message names the file and the fix; nothing is written):
   killed runs' files (mcap recover); cameras differing between episodes; an existing output
   (--force). Frames that cannot be training data, naming the file, frame and field: a joint,
   target or tactile value that is not finite; frame numbers or times that do not increase or
-  disagree with record_hz (1 ms); an episode over an hour; record_hz outside (0, 1000]; an empty
+  disagree with record_hz (1 ms); an episode over an hour; record_hz outside [1, 1000]; an empty
   or absurd camera list; an image that is not JPEG at its camera's width x height (0 px).
   --skip-bad leaves such an episode out instead, with a warning on stderr and the count in the
   summary (skipped_episodes, skipped[] in --json); at least one episode must remain. A failed

@@ -8,7 +8,8 @@ use tacsushi_recording::{self as record, EPISODE_FORMAT, EPISODE_METADATA, Outco
 use crate::targets::TARGET_HZ;
 
 pub use tacsushi_recording::check::{
-    Camera, IMAGE_SIZE_TOLERANCE_PX, MAX_CAMERA_SIDE, MAX_EPISODE_S, MAX_FRAME_TIME_ERROR_NS, MAX_RECORD_HZ, check_episode, check_frames,
+    Camera, IMAGE_SIZE_TOLERANCE_PX, MAX_CAMERA_SIDE, MAX_EPISODE_S, MAX_FRAME_TIME_ERROR_NS, MAX_RECORD_HZ, MIN_RECORD_HZ, check_episode,
+    check_frames,
 };
 
 /// An episode file that passed the checks of [`check`].

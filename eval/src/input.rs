@@ -285,6 +285,30 @@ fn raw_csv(text: &str, errors: &mut Vec<InputError>) -> Vec<RawRow> {
     rows
 }
 
+/// The first top-level key that `line` (a JSON object) repeats, if one.
+fn repeated_key(line: &str) -> Option<String> {
+    struct Keys;
+    impl<'de> serde::de::Visitor<'de> for Keys {
+        type Value = Option<String>;
+        fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+            f.write_str("a JSON object")
+        }
+        fn visit_map<A: serde::de::MapAccess<'de>>(self, mut map: A) -> Result<Self::Value, A::Error> {
+            let mut seen = std::collections::HashSet::new();
+            let mut repeated = None;
+            while let Some(key) = map.next_key::<String>()? {
+                map.next_value::<serde::de::IgnoredAny>()?;
+                if !seen.insert(key.clone()) && repeated.is_none() {
+                    repeated = Some(key);
+                }
+            }
+            Ok(repeated)
+        }
+    }
+    let mut de = serde_json::Deserializer::from_str(line);
+    serde::Deserializer::deserialize_map(&mut de, Keys).ok().flatten()
+}
+
 fn raw_jsonl(text: &str, errors: &mut Vec<InputError>) -> Vec<RawRow> {
     let mut rows = Vec::new();
     for (i, text_line) in text.lines().enumerate() {
@@ -293,7 +317,15 @@ fn raw_jsonl(text: &str, errors: &mut Vec<InputError>) -> Vec<RawRow> {
             continue;
         }
         let object = match serde_json::from_str::<serde_json::Value>(text_line) {
-            Ok(serde_json::Value::Object(o)) => o,
+            Ok(serde_json::Value::Object(o)) => {
+                // serde_json keeps the last of a repeated key: a row that says two
+                // things is refused, as a CSV header that repeats a column is.
+                if let Some(key) = repeated_key(text_line) {
+                    err(errors, line, &key, format!("key {key} appears more than once; each key appears once"));
+                    continue;
+                }
+                o
+            }
             Ok(_) => {
                 err(errors, line, "", "not a JSON object");
                 continue;
@@ -603,6 +635,13 @@ mod tests {
         assert_eq!(Format::from_path(Path::new("b.ndjson")), Some(Format::Jsonl));
         assert_eq!(Format::from_path(Path::new("b.txt")), None);
         assert_eq!(Format::from_path(Path::new("b")), None);
+    }
+
+    #[test]
+    fn jsonl_refuses_a_repeated_key() {
+        let line = r#"{"rollout_id":"r1","rollout_id":"r2","method":"M1","task":"t","split":"ID","human":[4,3,3,3,3],"vlm":[3,3,2]}"#;
+        let e = parse(line, Format::Jsonl).unwrap_err();
+        assert_eq!(e[0].to_string(), "line 1, field rollout_id: key rollout_id appears more than once; each key appears once");
     }
 
     #[test]

@@ -15,6 +15,9 @@ use crate::{EPISODE_METADATA, RecordedEpisode};
 
 /// Highest recording rate an episode may declare (Hz): the executor records at most this.
 pub const MAX_RECORD_HZ: f64 = 1000.0;
+/// Lowest recording rate an episode may declare (Hz): slower, a frame is no observation
+/// of a grasp (and `1e-300` puts frame 1 at an infinite time).
+pub const MIN_RECORD_HZ: f64 = 1.0;
 /// Largest camera side an episode may declare (pixels), as the sim renders at most.
 pub const MAX_CAMERA_SIDE: u64 = 4096;
 /// Longest episode taken (s): a later frame time is a corrupt timestamp, not a trial.
@@ -39,13 +42,15 @@ pub struct Camera {
     pub height: u32,
 }
 
-/// The episode metadata's `record_hz` (text) as a rate in (0, [`MAX_RECORD_HZ`]] Hz.
+/// The episode metadata's `record_hz` (text) as a rate in [[`MIN_RECORD_HZ`],
+/// [`MAX_RECORD_HZ`]] Hz.
 pub fn record_hz(text: &str) -> Result<f64, String> {
     let hz: f64 = text.trim().parse().unwrap_or(f64::NAN);
-    if hz.is_finite() && hz > 0.0 && hz <= MAX_RECORD_HZ {
+    if (MIN_RECORD_HZ..=MAX_RECORD_HZ).contains(&hz) {
         Ok(hz)
     } else {
-        Err(format!("record_hz {text:?} is not a recording rate in (0, {MAX_RECORD_HZ}] Hz"))
+        let shown = if text.len() > 40 { format!("{hz:e}") } else { format!("{text:?}") };
+        Err(format!("record_hz {shown} is not a recording rate in [{MIN_RECORD_HZ}, {MAX_RECORD_HZ}] Hz"))
     }
 }
 

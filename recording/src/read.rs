@@ -212,6 +212,8 @@ pub fn read_episode(path: &Path) -> Result<RecordedEpisode, RecordError> {
     let mut frame_at: HashMap<u64, u64> = HashMap::new();
     let mut visit = |topic: &str, header: &MessageHeader, data: &[u8]| -> Result<(), RecordError> {
         let bad = |e: prost::DecodeError| invalid(format!("{topic}: not a valid protobuf message: {e}"));
+        // Two messages of one frame on one topic: which one is the frame's is unknown.
+        let twice = |frame: u64, topic: &str| invalid(format!("frame {frame} has two {topic} messages: a frame number repeats"));
         match topic {
             topics::JOINTS => {
                 let j = pb::tacsushi::JointState::decode(data).map_err(bad)?;
@@ -220,22 +222,33 @@ pub fn read_episode(path: &Path) -> Result<RecordedEpisode, RecordError> {
                     j.ffj4, j.ffj3, j.ffj2, j.ffj1, j.mfj4, j.mfj3, j.mfj2, j.mfj1, j.rfj4, j.rfj3, j.rfj2, j.rfj1, j.thj5, j.thj4, j.thj2,
                     j.thj1,
                 ];
-                parts.entry(j.frame).or_default().joints = Some(v);
+                let part = parts.entry(j.frame).or_default();
+                if part.joints.replace(v).is_some() {
+                    return Err(twice(j.frame, topic));
+                }
             }
             topics::TARGETS => {
                 let a = pb::tacsushi::ActuatorTargets::decode(data).map_err(bad)?;
                 let v = [a.ffj0, a.ffj3, a.ffj4, a.mfj0, a.mfj3, a.mfj4, a.rfj0, a.rfj3, a.rfj4, a.thj1, a.thj2, a.thj4, a.thj5];
-                parts.entry(a.frame).or_default().targets = Some(v);
+                let part = parts.entry(a.frame).or_default();
+                if part.targets.replace(v).is_some() {
+                    return Err(twice(a.frame, topic));
+                }
             }
             topics::TACTILE => {
                 let t = pb::tacsushi::Tactile::decode(data).map_err(bad)?;
-                parts.entry(t.frame).or_default().tactile = Some(t.raw);
+                let part = parts.entry(t.frame).or_default();
+                if part.tactile.replace(t.raw).is_some() {
+                    return Err(twice(t.frame, topic));
+                }
             }
             topics::FRAME => {
                 let f = pb::tacsushi::SyncFrame::decode(data).map_err(bad)?;
                 frame_at.insert(header.log_time, f.frame);
                 let frame = f.frame;
-                parts.entry(frame).or_default().sync = Some(f);
+                if parts.entry(frame).or_default().sync.replace(f).is_some() {
+                    return Err(twice(frame, topic));
+                }
             }
             _ => {
                 if let Some(camera) = topic.strip_prefix(topics::CAMERA_PREFIX) {
@@ -246,7 +259,9 @@ pub fn read_episode(path: &Path) -> Result<RecordedEpisode, RecordError> {
                         return Err(invalid(format!("{topic}: image at log time {} belongs to no /hand/frame message", header.log_time)));
                     };
                     let image = RecordedImage { camera: camera.to_owned(), format: img.format, data: img.data };
-                    parts.entry(frame).or_default().images.insert(camera.to_owned(), image);
+                    if parts.entry(frame).or_default().images.insert(camera.to_owned(), image).is_some() {
+                        return Err(twice(frame, topic));
+                    }
                 }
             }
         }
