@@ -28,6 +28,11 @@
 //! | `/tf`              | `foxglove.FrameTransforms`             |
 //! | `/hand/scene`      | `foxglove.SceneUpdate`                 |
 //!
+//! At the servo rate, in blocks (about one per frame), written by
+//! [`Recorder::commands`]: `/hand/commands` (`tacsushi.recording.v1.CommandBlock`),
+//! every command sent to the hand with its servo tick and time, so that the
+//! guard's limits can be audited afterwards ([`read_commands`]).
+//!
 //! Per event (JSON, `jsonschema`): `/policy/chunk`, `/executor/intervention`,
 //! `/executor/deadline_miss`, `/executor/event`, and every event also as a
 //! `foxglove.Log` on `/log`.
@@ -41,8 +46,8 @@
 //! [`EPISODE_METADATA`] (`"episode"`): task, instruction, policy (model hash
 //! or `teleop`), outcome (`unlabelled` until [`label`] sets it), record rate,
 //! cameras, names. [`RUN_METADATA`] (`"run"`): the run configuration.
-//! [`STATS_METADATA`] (`"recording_stats"`, at finish): frames written and
-//! dropped.
+//! [`STATS_METADATA`] (`"recording_stats"`, at finish): frames and commands
+//! written and dropped.
 //!
 //! # Clock
 //!
@@ -139,6 +144,9 @@ pub mod topics {
     pub const EVENT: &str = "/executor/event";
     /// Every event as a `foxglove.Log` (Foxglove's Log panel).
     pub const LOG: &str = "/log";
+    /// Every servo command sent to the hand, in blocks of consecutive commands,
+    /// [`super::Recorder::commands`] (not a frame topic: about one block per frame).
+    pub const COMMANDS: &str = "/hand/commands";
 
     /// The topic of camera `name`.
     pub fn camera(name: &str) -> String {
@@ -362,6 +370,76 @@ pub struct FrameSample {
     pub images: Vec<FrameImage>,
 }
 
+/// Consecutive servo commands for [`Recorder::commands`]: command
+/// `first_index + i` was sent on tick `ticks[i]` at `times_ns[i]` with `targets[i]`.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct CommandBlock {
+    /// Index of the first command in the episode's command stream (0-based).
+    pub first_index: u64,
+    /// Servo tick of each command.
+    pub ticks: Vec<u64>,
+    /// When each was sent, ns since the episode start (negative: before it).
+    pub times_ns: Vec<i64>,
+    /// The 13 values of each command (rad), [`Actuator::ALL`] order.
+    pub targets: Vec<[f64; 13]>,
+}
+
+impl CommandBlock {
+    /// An empty block starting at command `first_index`, with room for `capacity` commands.
+    pub fn with_capacity(first_index: u64, capacity: usize) -> Self {
+        Self {
+            first_index,
+            ticks: Vec::with_capacity(capacity),
+            times_ns: Vec::with_capacity(capacity),
+            targets: Vec::with_capacity(capacity),
+        }
+    }
+
+    /// Commands in the block.
+    pub fn len(&self) -> usize {
+        self.targets.len()
+    }
+
+    /// True when it holds no command.
+    pub fn is_empty(&self) -> bool {
+        self.targets.is_empty()
+    }
+
+    /// Appends a command.
+    pub fn push(&mut self, tick: u64, time_ns: i64, targets: &[f64; 13]) {
+        self.ticks.push(tick);
+        self.times_ns.push(time_ns);
+        self.targets.push(*targets);
+    }
+}
+
+/// One servo command read back from `/hand/commands` ([`read_commands`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RecordedCommand {
+    /// Index in the episode's command stream (0 = in force at the start).
+    pub index: u64,
+    /// Servo tick it was sent on.
+    pub tick: u64,
+    /// When it was sent, ns since the episode start.
+    pub time_ns: i64,
+    /// The 13 values (rad), [`Actuator::ALL`] order.
+    pub targets: [f64; 13],
+}
+
+/// The command stream of a recording, as [`read_commands`] read it.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct CommandStream {
+    /// Whether the file has a `/hand/commands` channel at all (recordings made
+    /// before the stream existed have none).
+    pub present: bool,
+    /// Blocks read.
+    pub blocks: u64,
+    /// The commands, in file order (index order unless the file is corrupt).
+    pub commands: Vec<RecordedCommand>,
+    /// What the scan read (counts, metadata, completeness).
+    pub inspection: Inspection,
+}
+
 mod read;
 mod scene;
 mod schemas;
@@ -369,7 +447,7 @@ mod schemas;
 mod tests;
 mod writer;
 
-pub use read::{RecordedEpisode, RecordedFrame, RecordedImage, inspect, read_counts, read_episode};
+pub use read::{RecordedEpisode, RecordedFrame, RecordedImage, inspect, read_commands, read_counts, read_episode};
 use scene::hand_scene;
 pub use scene::{ALL_FRAMES, frame_name, tip_color, tip_magnitudes};
 use schemas::*;

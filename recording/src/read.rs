@@ -308,3 +308,44 @@ pub fn read_episode(path: &Path) -> Result<RecordedEpisode, RecordError> {
     }
     Ok(RecordedEpisode { metadata: inspection.metadata, cameras, frames })
 }
+
+/// Reads the command stream of a recording (`/hand/commands`, every servo
+/// command sent to the hand), finished or left by a killed run (what is
+/// readable; `inspection.complete` says which). A file without the channel
+/// (recorded before the stream existed) gives `present: false` and no
+/// commands. A block whose fields disagree in length, or that is not a valid
+/// `CommandBlock`, is refused naming the block. Memory: every command of the
+/// file (13 doubles each), in proportion to the file's size.
+pub fn read_commands(path: &Path) -> Result<CommandStream, RecordError> {
+    use prost::Message as _;
+    let invalid = |what: String| RecordError::Invalid(format!("{}: {}: {what}", path.display(), topics::COMMANDS));
+    let mut commands = Vec::new();
+    let mut blocks = 0u64;
+    let mut visit = |topic: &str, _: &MessageHeader, data: &[u8]| -> Result<(), RecordError> {
+        if topic != topics::COMMANDS {
+            return Ok(());
+        }
+        let b =
+            pb::tacsushi::CommandBlock::decode(data).map_err(|e| invalid(format!("block {blocks}: not a valid protobuf message: {e}")))?;
+        let n = b.servo_tick.len();
+        if b.time_ns.len() != n || b.targets.len() != n * 13 {
+            return Err(invalid(format!(
+                "block {blocks} (commands from {}): {n} ticks, {} times and {} values (13 per command) disagree",
+                b.first_index,
+                b.time_ns.len(),
+                b.targets.len()
+            )));
+        }
+        for (i, ((tick, time_ns), values)) in b.servo_tick.iter().zip(&b.time_ns).zip(b.targets.chunks_exact(13)).enumerate() {
+            let mut targets = [0.0; 13];
+            targets.copy_from_slice(values);
+            let index = b.first_index.saturating_add(i as u64);
+            commands.push(RecordedCommand { index, tick: *tick, time_ns: *time_ns, targets });
+        }
+        blocks += 1;
+        Ok(())
+    };
+    let inspection = scan(path, &mut visit)?;
+    let present = inspection.messages.contains_key(topics::COMMANDS);
+    Ok(CommandStream { present, blocks, commands, inspection })
+}

@@ -149,6 +149,8 @@ fn expected(n: u64) -> BTreeMap<String, u64> {
     .map(|t| ((*t).to_owned(), n))
     .collect();
     m.insert(topics::LOG.to_owned(), 3 * n);
+    // The command stream's channel is in every recording, used or not.
+    m.insert(topics::COMMANDS.to_owned(), 0);
     m
 }
 
@@ -396,7 +398,7 @@ fn record_killed_after_flush_keeps_flushed_messages() {
             let why = inspection.truncation.clone().unwrap_or_default();
             assert!(why.contains("middle of a record"), "cut to {len}: {why}");
         }
-        for (topic, &n) in &inspection.messages {
+        for (topic, &n) in inspection.messages.iter().filter(|(t, _)| *t != topics::COMMANDS) {
             let per = if topic == topics::LOG { 3 } else { 1 };
             assert!((4 * per..=6 * per).contains(&n), "{topic}: {n} after cutting to {len}");
         }
@@ -480,4 +482,68 @@ fn read_episode_refuses_a_killed_runs_file() {
         Err(RecordError::Incomplete { messages, .. }) => assert_eq!(messages[topics::JOINTS], 3),
         other => panic!("{other:?}"),
     }
+}
+
+/// `/hand/commands` round trip: blocks of consecutive commands come back as one
+/// stream, exact (doubles), with ticks and signed times; a recording counts them in
+/// `recording_stats`; a block whose fields disagree is refused on write.
+#[test]
+fn command_blocks_round_trip_as_one_stream() {
+    let path = TempPath::new("commands");
+    let mut rec = Recorder::create(&path.0, &episode(), &config()).unwrap();
+    let value = |i: u64, a: usize| 0.001 * i as f64 + 0.1 * a as f64 + 1e-13;
+    let mut next = 0u64;
+    for b in 0..5u64 {
+        let mut block = CommandBlock::with_capacity(next, 4);
+        for _ in 0..4 {
+            let i = next;
+            // Command 0 was sent before the episode start.
+            block.push(i + 7, i as i64 * 8_000_000 - 1_000_000, &std::array::from_fn(|a| value(i, a)));
+            next += 1;
+        }
+        rec.commands(&block).unwrap();
+        if b == 2 {
+            rec.frame(&sample(0, 0)).unwrap();
+        }
+    }
+    rec.commands(&CommandBlock::with_capacity(next, 1)).unwrap();
+    let bad = CommandBlock { first_index: next, ticks: vec![1], times_ns: vec![], targets: vec![[0.0; 13]] };
+    assert!(matches!(rec.commands(&bad), Err(RecordError::Invalid(_))));
+    assert_eq!(rec.commands_written(), 20);
+    rec.finish(BTreeMap::new()).unwrap();
+    let stream = read_commands(&path.0).unwrap();
+    assert!(stream.present && stream.inspection.complete);
+    assert_eq!((stream.blocks, stream.commands.len()), (5, 20));
+    for (k, c) in stream.commands.iter().enumerate() {
+        let i = k as u64;
+        assert_eq!((c.index, c.tick, c.time_ns), (i, i + 7, i as i64 * 8_000_000 - 1_000_000));
+        assert_eq!(c.targets, std::array::from_fn(|a| value(i, a)), "command {i}");
+    }
+    assert_eq!(stream.inspection.metadata[STATS_METADATA]["commands"], "20");
+    let msgs = messages(&path.0, topics::COMMANDS);
+    assert_eq!(msgs[0].3, "tacsushi.recording.v1.CommandBlock");
+    // Logged at the block's last command: 3 x 8 ms - 1 ms after the start.
+    let start: u64 = stream.inspection.metadata[EPISODE_METADATA]["start_unix_ns"].parse().unwrap();
+    assert_eq!(msgs[0].0, start + 23_000_000);
+    // The frame topics are untouched by it: one frame, one message each.
+    assert_eq!(stream.inspection.messages[topics::TARGETS], 1);
+}
+
+/// A recording made before the stream existed has no channel: absent, not empty.
+#[test]
+fn a_recording_without_the_command_channel_reads_as_absent() {
+    let path = TempPath::new("no-commands");
+    // An MCAP file with only a frame topic, as an older recorder wrote.
+    {
+        let file = std::io::BufWriter::new(File::create(&path.0).unwrap());
+        let mut w = mcap::Writer::new(file).unwrap();
+        let schema = w.add_schema("tacsushi.recording.v1.ActuatorTargets", "protobuf", pb::DESCRIPTOR_SET).unwrap();
+        let ch = w.add_channel(schema, topics::TARGETS, "protobuf", &BTreeMap::new()).unwrap();
+        let header = mcap::records::MessageHeader { channel_id: ch, sequence: 0, log_time: 1, publish_time: 1 };
+        w.write_to_known_channel(&header, &[]).unwrap();
+        w.finish().unwrap();
+    }
+    let stream = read_commands(&path.0).unwrap();
+    assert!(!stream.present);
+    assert!(stream.commands.is_empty() && stream.inspection.complete);
 }

@@ -24,6 +24,7 @@ enum Ch {
     DeadlineMiss,
     Event,
     Log,
+    Commands,
 }
 
 /// Writes one episode to an MCAP file. See the [crate docs](crate).
@@ -40,6 +41,8 @@ pub struct Recorder {
     buf: Vec<u8>,
     kinematics: Kinematics,
     frames: u64,
+    /// Servo commands written by [`Recorder::commands`].
+    commands: u64,
 }
 
 fn stamp(ns: u64) -> prost_types::Timestamp {
@@ -132,6 +135,9 @@ impl Recorder {
         let log_schema = writer.add_schema("foxglove.Log", "protobuf", pb::DESCRIPTOR_SET)?;
         let id = writer.add_channel(log_schema, topics::LOG, "protobuf", &BTreeMap::new())?;
         channels.push(ChannelState { id, topic: topics::LOG.to_owned(), sequence: 0, count: 0 });
+        let commands_schema = writer.add_schema("tacsushi.recording.v1.CommandBlock", "protobuf", pb::DESCRIPTOR_SET)?;
+        let id = writer.add_channel(commands_schema, topics::COMMANDS, "protobuf", &BTreeMap::new())?;
+        channels.push(ChannelState { id, topic: topics::COMMANDS.to_owned(), sequence: 0, count: 0 });
         let image_schema = writer.add_schema("foxglove.CompressedImage", "protobuf", pb::DESCRIPTOR_SET)?;
 
         Ok(Self {
@@ -146,6 +152,7 @@ impl Recorder {
             buf: Vec::with_capacity(4096),
             kinematics: Kinematics::new(),
             frames: 0,
+            commands: 0,
         })
     }
 
@@ -174,6 +181,39 @@ impl Recorder {
     /// Frames written so far by [`Recorder::frame`].
     pub fn frames(&self) -> u64 {
         self.frames
+    }
+
+    /// Servo commands written so far by [`Recorder::commands`].
+    pub fn commands_written(&self) -> u64 {
+        self.commands
+    }
+
+    /// Writes a block of consecutive servo commands on `/hand/commands`
+    /// (`tacsushi.recording.v1.CommandBlock`), logged at its last command's
+    /// time (0 if before the episode start). An empty block writes nothing.
+    pub fn commands(&mut self, block: &CommandBlock) -> Result<(), RecordError> {
+        let n = block.len();
+        if block.ticks.len() != n || block.times_ns.len() != n {
+            return Err(RecordError::Invalid(format!(
+                "command block at {}: {} ticks and {} times for {n} commands",
+                block.first_index,
+                block.ticks.len(),
+                block.times_ns.len()
+            )));
+        }
+        let (Some(&first), Some(&last)) = (block.times_ns.first(), block.times_ns.last()) else { return Ok(()) };
+        let at = |ns: i64| Duration::from_nanos(u64::try_from(ns).unwrap_or(0));
+        let log_time = self.log_time(at(last));
+        let msg = pb::tacsushi::CommandBlock {
+            timestamp: Some(stamp(self.start_unix_ns.saturating_add_signed(first))),
+            first_index: block.first_index,
+            servo_tick: block.ticks.clone(),
+            time_ns: block.times_ns.clone(),
+            targets: block.targets.iter().flatten().copied().collect(),
+        };
+        self.write_proto(Ch::Commands as usize, log_time, &msg)?;
+        self.commands += n as u64;
+        Ok(())
     }
 
     /// Writes one synchronized frame: one message on every synchronized
@@ -291,9 +331,10 @@ impl Recorder {
     /// and footer, flushes and syncs the file. Consumes the recorder; a
     /// recorder dropped without it is finished on drop with errors ignored.
     pub fn finish(self, stats: BTreeMap<String, String>) -> Result<RecordingSummary, RecordError> {
-        let Self { mut writer, path, channels, frames, .. } = self;
+        let Self { mut writer, path, channels, frames, commands, .. } = self;
         let mut stats = stats;
         stats.insert("frames".to_owned(), frames.to_string());
+        stats.insert("commands".to_owned(), commands.to_string());
         writer.write_metadata(&Metadata { name: STATS_METADATA.to_owned(), metadata: stats })?;
         writer.finish()?;
         let file = writer.into_inner().into_inner().into_inner().map_err(io::IntoInnerError::into_error)?;
