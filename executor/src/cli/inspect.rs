@@ -18,7 +18,9 @@ pub struct InspectArgs {
 
 /// Exit 0 for a complete file, 1 for a truncated one (readable up to the cut;
 /// `mcap recover` rebuilds its index), for an episode whose frames `tacsushi-dataset`
-/// would refuse (the same check, [`record::check::check_episode`]), and when it cannot
+/// would refuse (the same check, [`record::check::check_episode`]), for a command
+/// stream that does not prove the guard's limits held ([`record::audit`]; a recording
+/// made before the stream existed has none, which is no problem), and when it cannot
 /// be read at all (not an MCAP file, unreadable).
 pub fn run(args: &InspectArgs) -> anyhow::Result<u8> {
     let info = match record::inspect(&args.file) {
@@ -37,6 +39,16 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<u8> {
     } else {
         Vec::new()
     };
+    // Every servo command, audited against the guard's limits (what is readable of a
+    // truncated file too).
+    let audit = match record::read_commands(&args.file) {
+        Ok(stream) => Ok(record::audit::audit(&stream)),
+        Err(e) => Err(format!("{}: {e}", record::topics::COMMANDS)),
+    };
+    let command_problems: Vec<String> = match &audit {
+        Ok(a) => a.problems.clone(),
+        Err(e) => vec![e.clone()],
+    };
     if args.json {
         let obj = serde_json::json!({
             "file": args.file.display().to_string(),
@@ -46,6 +58,8 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<u8> {
             "metadata": info.metadata,
             "log_time_range_ns": info.log_time_range,
             "episode_problems": problems,
+            "command_audit": audit.as_ref().ok(),
+            "command_problems": command_problems,
         });
         println!("{}", serde_json::to_string_pretty(&obj)?);
     } else {
@@ -84,12 +98,21 @@ pub fn run(args: &InspectArgs) -> anyhow::Result<u8> {
             let line: Vec<String> = stats.iter().map(|(k, v)| format!("{k} {v}")).collect();
             println!("  recording: {}", line.join(", "));
         }
+        if let Ok(a) = &audit {
+            println!("  commands: {}", a.line());
+        }
         for p in &problems {
             println!("  problem: {p}");
         }
         if !problems.is_empty() {
             println!("  tacsushi-dataset refuses this episode ({} problem(s); --skip-bad leaves it out)", problems.len());
         }
+        for p in &command_problems {
+            println!("  problem: {p}");
+        }
+        if !command_problems.is_empty() {
+            println!("  the command stream does not show the guard's limits held ({} problem(s))", command_problems.len());
+        }
     }
-    Ok(if info.complete && problems.is_empty() { 0 } else { 1 })
+    Ok(if info.complete && problems.is_empty() && command_problems.is_empty() { 0 } else { 1 })
 }

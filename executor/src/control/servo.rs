@@ -126,6 +126,8 @@ struct Loop {
     filter: CommandFilter,
     /// When the last command was handed to the driver (after it returned).
     last_sent: Instant,
+    /// The tick it was sent on (0 for the start pose's, sent before tick 0).
+    last_sent_tick: u64,
     /// Consecutive chunk requests refused with INTERNAL.
     internal_streak: u32,
     /// Consecutive ticks that ended in a transient driver failure.
@@ -329,6 +331,7 @@ pub(super) fn run(
         stopped_because: None,
         filter,
         last_sent,
+        last_sent_tick: 0,
         internal_streak: 0,
         driver_streak: 0,
         plan_request: 0,
@@ -355,7 +358,10 @@ pub(super) fn run(
     }
     // Whatever happened, the hand holds its last safe target.
     let hold = lp.command;
-    let _ = lp.driver.command(&hold);
+    if lp.driver.command(&hold).is_ok() {
+        // Sent after the last tick: recorded with the next tick's number.
+        lp.record.command(lp.stats.ticks, Instant::now(), &hold);
+    }
     link_stop.store(true, Ordering::Relaxed);
     let elapsed = lp.t0.elapsed();
     let (teleop_summary, script_summary) = match &lp.targets {

@@ -411,6 +411,12 @@ impl RunSummary {
         if let Some(path) = &self.record_path {
             let total: u64 = self.record_messages.values().sum();
             s.push_str(&format!("\nrecording: {path} ({total} messages)"));
+            if let Some(r) = &self.recording {
+                s.push_str(&format!(
+                    "; frames {} ({} dropped), servo commands {} ({} dropped)",
+                    r.frames, r.frames_dropped, r.commands, r.commands_dropped
+                ));
+            }
         }
         for note in &self.setting_notes {
             s.push_str(&format!("\nsetting: {note}"));

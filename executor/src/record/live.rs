@@ -2,7 +2,10 @@
 //! a writer, behind a bounded queue. The servo loop only copies its state
 //! into a [`StateTap`] (never blocking: a `try_lock`) and `try_send`s events;
 //! a full queue drops the message and counts it, so a slow disk or a slow
-//! JPEG encoder never delays a servo tick.
+//! JPEG encoder never delays a servo tick. Every command sent to the hand
+//! goes the same way, batched: the servo side fills a [`CommandBlock`] and
+//! `try_send`s it when full (about one per frame); a block that meets a full
+//! queue is dropped and its commands counted (`commands_dropped`).
 //!
 //! Frame `k` is sampled at `epoch + k / record_hz` on the monotonic clock:
 //! the latest servo state (joints, tactile, targets, chunk step, with the
@@ -26,7 +29,8 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::{Receiver, Sender, TrySendError};
 
 use super::{
-    ChunkRecord, ChunkStep, DeadlineMissRecord, FrameImage, FrameSample, InterventionRecord, RecordError, Recorder, RecordingSummary,
+    ChunkRecord, ChunkStep, CommandBlock, DeadlineMissRecord, FrameImage, FrameSample, InterventionRecord, RecordError, Recorder,
+    RecordingSummary,
 };
 use crate::driver::{Camera, TACTILE_CHANNELS};
 
@@ -104,6 +108,8 @@ pub enum Event {
 enum Msg {
     Frame(Box<FrameSample>),
     Event(Event),
+    /// `/hand/commands`.
+    Commands(CommandBlock),
     /// The last message: the counts for the `recording_stats` metadata.
     Finish(BTreeMap<String, String>),
 }
@@ -136,6 +142,10 @@ pub struct LiveStats {
     pub frames_missing: u64,
     /// Events dropped because the queue was full.
     pub events_dropped: u64,
+    /// Servo commands handed to the writer (`/hand/commands`).
+    pub commands: u64,
+    /// Servo commands dropped because the queue was full (their block was lost).
+    pub commands_dropped: u64,
     /// Servo ticks whose state was not stored (the sampler held the tap).
     pub tap_busy: u64,
 }
@@ -147,6 +157,8 @@ struct Counters {
     frames_skipped: AtomicU64,
     frames_missing: AtomicU64,
     events_dropped: AtomicU64,
+    commands: AtomicU64,
+    commands_dropped: AtomicU64,
 }
 
 /// A [`Recorder`] running on its own thread with a frame sampler. See the
@@ -220,6 +232,17 @@ impl LiveRecorder {
         }
     }
 
+    /// Queues a block of servo commands for `/hand/commands`; never blocks:
+    /// when the queue is full the block is dropped and its commands counted.
+    pub fn send_commands(&self, block: CommandBlock) {
+        let n = block.len() as u64;
+        let counter = match &self.events {
+            Some(tx) if tx.try_send(Msg::Commands(block)).is_ok() => &self.counters.commands,
+            _ => &self.counters.commands_dropped,
+        };
+        counter.fetch_add(n, Ordering::Relaxed);
+    }
+
     /// Stops the sampler, writes what is queued, finishes the file (with the
     /// counts and `extra`, the run's motion figures, in its `recording_stats`
     /// metadata).
@@ -236,6 +259,8 @@ impl LiveRecorder {
             frames_skipped: c.frames_skipped.load(Ordering::Relaxed),
             frames_missing: c.frames_missing.load(Ordering::Relaxed),
             events_dropped: c.events_dropped.load(Ordering::Relaxed),
+            commands: c.commands.load(Ordering::Relaxed),
+            commands_dropped: c.commands_dropped.load(Ordering::Relaxed),
             tap_busy: self.tap.busy.load(Ordering::Relaxed),
         };
         // The writer finishes with these counts: the last message (a
@@ -429,6 +454,7 @@ fn write_all(mut recorder: Recorder, frames: Receiver<Msg>, events: Receiver<Msg
                 stats = counts;
                 break;
             }
+            Msg::Commands(block) => recorder.commands(&block),
             Msg::Event(Event::Chunk(t, c)) => recorder.chunk(t, &c),
             Msg::Event(Event::Intervention(t, i)) => recorder.intervention(t, &i),
             Msg::Event(Event::DeadlineMiss(t, m)) => recorder.deadline_miss(t, &m),
@@ -444,7 +470,9 @@ fn write_all(mut recorder: Recorder, frames: Receiver<Msg>, events: Receiver<Msg
             break;
         }
     }
+    // The recorder writes what it wrote.
     stats.remove("frames");
+    stats.remove("commands");
     let summary = recorder.finish(stats)?;
     match first_error {
         Some(e) => Err(e),

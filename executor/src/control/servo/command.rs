@@ -92,7 +92,10 @@ impl Loop {
         };
         self.driver.command(&command)?;
         self.last_sent = Instant::now();
+        self.last_sent_tick = tick;
         self.command = command;
+        // `/hand/commands`: batched on this thread, handed over without a wait.
+        self.record.command(tick, self.last_sent, &command);
         Ok(())
     }
 }

@@ -80,7 +80,12 @@ impl Loop {
         let config =
             live::LiveConfig { record_hz: self.config.record_hz, max_frames: Some(max_frames), queue: live::DEFAULT_QUEUE, cameras };
         let live = live::LiveRecorder::start(recorder, Instant::now(), camera, config)?;
-        self.record = RecordingHandle::new(live, self.t0);
+        // About one block of servo commands per frame.
+        let per_block = (self.config.servo_hz / self.config.record_hz).ceil() as usize;
+        self.record = RecordingHandle::new(live, self.t0, per_block);
+        // Command 0: the one in force at the start (the hand holds it until
+        // the first tick's), so the first step is audited too.
+        self.record.command(self.last_sent_tick, self.last_sent, &self.command);
         // Frame 0 is due now: the sampler has this tick's state already.
         self.publish_state(tick);
         let total_ticks = (self.config.duration.as_secs_f64() * self.config.servo_hz).round() as u64;
