@@ -636,3 +636,129 @@ fn transient_driver_timeouts_are_retried_a_bounded_number_of_times() {
     assert!(why.contains("no sensor sample"), "{s:#?}");
     assert!(s.ticks < 40, "{s:#?}");
 }
+
+/// `tacsushi-executor inspect FILE --json`: its exit status and its JSON.
+fn inspect_json(path: &std::path::Path) -> (Option<i32>, serde_json::Value, String) {
+    let out = std::process::Command::new(tacsushi_tests::executor_bin()).arg("inspect").arg(path).arg("--json").output().expect("inspect");
+    let json =
+        serde_json::from_slice(&out.stdout).unwrap_or_else(|e| panic!("inspect --json: {e}: {}", String::from_utf8_lossy(&out.stdout)));
+    let text = std::process::Command::new(tacsushi_tests::executor_bin()).arg("inspect").arg(path).output().expect("inspect");
+    (out.status.code(), json, String::from_utf8_lossy(&text.stdout).into_owned())
+}
+
+/// Copies the recording `from` to `to` message by message (and its metadata
+/// records), passing each `/hand/commands` payload through `edit`; `None` drops
+/// it (with every message of a topic dropped, so is its channel).
+fn rewrite(from: &std::path::Path, to: &std::path::Path, mut edit: impl FnMut(&[u8]) -> Option<Vec<u8>>) {
+    let bytes = std::fs::read(from).unwrap();
+    let mut w = mcap::Writer::new(std::io::BufWriter::new(std::fs::File::create(to).unwrap())).unwrap();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let data = if m.channel.topic == "/hand/commands" {
+            match edit(&m.data) {
+                Some(d) => std::borrow::Cow::Owned(d),
+                None => continue,
+            }
+        } else {
+            m.data.clone()
+        };
+        w.write(&mcap::Message { data, ..m }).unwrap();
+    }
+    for r in mcap::read::ChunkFlattener::new(&bytes).unwrap() {
+        if let mcap::records::Record::Metadata(md) = r.unwrap() {
+            w.write_metadata(&md).unwrap();
+        }
+    }
+    w.finish().unwrap();
+}
+
+/// Issue #27, item 7: a sim run's recording holds every command the hand got
+/// (about servo_hz x duration) and `inspect` audits it clean; the same file with
+/// one doctored step and one doctored value fails the audit naming the command
+/// and the actuator; without the stream (an older recording) it still inspects.
+/// The limits and the step bound are the docs' (hand-model.md, executor.md).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+#[allow(clippy::approx_constant)] // 1.570796 is the doc table's FFJ3 limit, typed from it
+async fn every_servo_command_is_recorded_and_inspect_audits_it() {
+    use prost::Message as _;
+    use tacsushi_executor::record::pb::tacsushi::CommandBlock;
+    const FFJ3: (usize, f64, f64) = (1, -0.261799, 1.570796);
+    const THJ4: (usize, f64) = (11, 1.221730);
+    let server = start_server(server_options("tiny", workers())).await;
+    wait_serving(&server).await;
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("rollout.mcap");
+    let (server_url, path) = (url(&server), file.clone());
+    let out = tokio::task::spawn_blocking(move || {
+        std::process::Command::new(tacsushi_tests::executor_bin())
+            .args(["run", "--server", &server_url, "--hand", "sim", "--duration", "3s", "--json", "--record"])
+            .arg(&path)
+            .output()
+            .expect("run")
+    })
+    .await
+    .expect("join");
+    server.stop().await.unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    // 0, or 4 when the random model's chunks were mostly cut by the guard.
+    assert!(matches!(out.status.code(), Some(0 | 4)), "run failed: {stderr}");
+    let summary: serde_json::Value = serde_json::from_slice(&out.stdout).expect("run --json");
+    let rec = &summary["recording"];
+    assert_eq!(rec["commands_dropped"].as_u64(), Some(0), "{rec}");
+    eprintln!("servo lateness with --record: {}", summary["servo_lateness_us"]);
+
+    let (code, json, text) = inspect_json(&file);
+    let audit = &json["command_audit"];
+    assert_eq!(code, Some(0), "{json:#}");
+    assert_eq!(audit["problems"].as_array().map(Vec::len), Some(0), "{audit:#}");
+    // 3 s at the default 100 Hz, the command in force at the start and the final hold.
+    let n = audit["commands"].as_u64().expect("commands");
+    assert!((270..=332).contains(&n), "{n} commands for 3 s at 100 Hz: {audit:#}");
+    assert_eq!(rec["commands"].as_u64(), Some(n), "{rec}");
+    assert_eq!(json["metadata"]["recording_stats"]["commands"].as_str(), Some(n.to_string().as_str()));
+    let hz = audit["achieved_hz"].as_f64().expect("rate");
+    assert!((90.0..=110.0).contains(&hz), "{hz}");
+    assert!(audit["largest_step"]["step_rad"].as_f64().expect("step") <= 0.05 + 1e-9, "{audit:#}");
+    assert_eq!(audit["step_bound_rad"].as_f64(), Some(0.05));
+    assert!(text.contains(&format!("  commands: {n} in ")), "{text}");
+    // The frame stream is what it was: one message per frame on every frame topic.
+    let frames = json["messages"]["/hand/frame"].as_u64().expect("frames");
+    assert!(frames >= 85, "{json:#}");
+    assert_eq!(json["messages"]["/hand/targets"].as_u64(), Some(frames));
+
+    // Doctored: command 50's FFJ3 jumps 0.3 rad (inside its limits), command 120's
+    // THJ4 is past its upper limit.
+    let doctored = dir.path().join("doctored.mcap");
+    rewrite(&file, &doctored, |data| {
+        let mut b = CommandBlock::decode(data).expect("block");
+        let first = b.first_index as usize;
+        for k in first..first + b.servo_tick.len() {
+            let v = &mut b.targets[(k - first) * 13..(k - first + 1) * 13];
+            if k == 50 {
+                v[FFJ3.0] = if v[FFJ3.0] + 0.3 <= FFJ3.2 { v[FFJ3.0] + 0.3 } else { v[FFJ3.0] - 0.3 };
+                assert!(v[FFJ3.0] >= FFJ3.1);
+            }
+            if k == 120 {
+                v[THJ4.0] = THJ4.1 + 0.08;
+            }
+        }
+        Some(b.encode_to_vec())
+    });
+    let (code, json, text) = inspect_json(&doctored);
+    assert_eq!(code, Some(1), "{text}");
+    let problems: Vec<&str> = json["command_problems"].as_array().expect("problems").iter().filter_map(|p| p.as_str()).collect();
+    let named = |needles: &[&str]| problems.iter().any(|p| needles.iter().all(|n| p.contains(n)));
+    assert!(named(&["command 50 ", "FFJ3", "above the guard's per-command bound 0.05 rad"]), "{problems:#?}");
+    assert!(named(&["command 120 ", "THJ4", "outside its limits [0, 1.22173]"]), "{problems:#?}");
+    assert_eq!(json["command_audit"]["values_outside_limits"].as_u64(), Some(1), "{problems:#?}");
+    assert!(text.contains("  problem: command 50 "), "{text}");
+    assert!(text.contains("the command stream does not show the guard's limits held"), "{text}");
+
+    // An older recording, without the stream: it inspects, and the audit says so.
+    let older = dir.path().join("older.mcap");
+    rewrite(&file, &older, |_| None);
+    let (code, json, text) = inspect_json(&older);
+    assert_eq!(code, Some(0), "{text}");
+    assert_eq!(json["command_audit"]["present"].as_bool(), Some(false));
+    assert!(text.contains("commands: absent"), "{text}");
+}

@@ -327,6 +327,7 @@ impl CommandAudit {
 }
 
 #[cfg(test)]
+#[allow(clippy::approx_constant)] // 1.570796 is the doc table's FFJ3 limit, typed from it
 mod tests {
     use std::collections::BTreeMap;
 
