@@ -15,8 +15,11 @@
 //!
 //! A recording made before the stream existed has no `/hand/commands`
 //! channel: its audit says the stream is absent, which is not a problem (there
-//! is nothing to audit, and such a file claims nothing). A recording that has
-//! the channel and frames but no command is a problem.
+//! is nothing to audit, and such a file claims nothing). Nor is a file with the
+//! channel but no command and none dropped: the executor always records the
+//! command in force at the start, so only a tool that commands no hand writes
+//! one (the bench's replay, a test). No command because all were dropped is a
+//! problem.
 
 use serde::Serialize;
 
@@ -149,10 +152,18 @@ pub fn audit(stream: &CommandStream) -> CommandAudit {
     if !stream.present {
         return out;
     }
-    let frames = stream.inspection.messages.get(topics::FRAME).copied().unwrap_or(0);
+    let reported = stream.inspection.metadata.get(STATS_METADATA).and_then(|s| s.get("commands_dropped")).and_then(|v| v.parse().ok());
     if stream.commands.is_empty() {
-        if frames > 0 {
-            out.problems.push(format!("{} has no command, but the recording has {frames} frames", topics::COMMANDS));
+        // The executor records at least the command in force at the start; a file with
+        // the channel and no command, none dropped, was written by a tool that sends
+        // the hand nothing (a replay, a converter): nothing to audit.
+        out.dropped = reported.unwrap_or(0);
+        if out.dropped > 0 {
+            out.problems.push(format!(
+                "{} has no command: all {} were dropped (the recorder's queue was full)",
+                topics::COMMANDS,
+                out.dropped
+            ));
         }
         return out;
     }
@@ -257,7 +268,6 @@ pub fn audit(stream: &CommandStream) -> CommandAudit {
     problems.append(&mut collisions);
     problems.append(&mut order);
 
-    let reported = stream.inspection.metadata.get(STATS_METADATA).and_then(|s| s.get("commands_dropped")).and_then(|v| v.parse().ok());
     out.dropped = gap_commands.max(reported.unwrap_or(0));
     if out.dropped > 0 {
         problems.push(format!(
@@ -296,6 +306,9 @@ impl CommandAudit {
     pub fn line(&self) -> String {
         if !self.present {
             return format!("absent: no {} channel (recorded before the command stream existed); nothing to audit", topics::COMMANDS);
+        }
+        if self.commands == 0 {
+            return format!("none recorded ({} dropped); nothing to audit", self.dropped);
         }
         let mut s = format!("{} in {} blocks", self.commands, self.blocks);
         if let (Some(hz), Some(span)) = (self.achieved_hz, self.span_s) {
@@ -455,8 +468,11 @@ mod tests {
         let a = audit(&s);
         assert!(!a.present && a.problems.is_empty(), "{a:?}");
         assert!(a.line().starts_with("absent"), "{}", a.line());
-        // With the channel but no command while there are frames: a problem.
+        // With the channel but no command: a tool's file, nothing to audit; all dropped: a problem.
         s.present = true;
+        assert!(audit(&s).problems.is_empty(), "{:?}", audit(&s).problems);
+        assert!(audit(&s).line().starts_with("none recorded"), "{}", audit(&s).line());
+        s.inspection.metadata.insert(STATS_METADATA.to_owned(), BTreeMap::from([("commands_dropped".to_owned(), "7".to_owned())]));
         assert_eq!(audit(&s).problems.len(), 1, "{:?}", audit(&s).problems);
     }
 }
