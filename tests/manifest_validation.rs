@@ -231,3 +231,50 @@ fn a_tactile_sample_rate_that_is_not_a_positive_number_is_refused() {
         assert!(msg.contains("tactile") && msg.contains("sample_rate_hz must be a positive number"), "{bad}: {msg}");
     }
 }
+
+#[test]
+fn relative_to_must_name_known_joints_once() {
+    for (to, needle) in [
+        ("name = \"FFJ0\"\nrelative_to = [\"FFJ9\"]", "relative_to names joint 'FFJ9'"),
+        ("name = \"FFJ0\"\nrelative_to = [\"FFJ1\", \"FFJ1\"]", "lists joint 'FFJ1' twice"),
+    ] {
+        let (_tmp, dir) = copy_package("tiny");
+        edit_manifest(&dir, "name = \"FFJ0\"", to);
+        let msg = manifest_refusal(&dir);
+        assert!(msg.contains("robot.actuators") && msg.contains("'FFJ0'") && msg.contains(needle), "{msg}");
+    }
+}
+
+#[test]
+fn relative_actions_are_offsets_from_the_observed_joints() {
+    // FFJ0 (the coupled distal pair) relative to FFJ1 + FFJ2, FFJ3 to FFJ3; the rest absolute.
+    let (_tmp, dir) = copy_package("tiny");
+    edit_manifest(&dir, "name = \"FFJ0\"", "name = \"FFJ0\"\nrelative_to = [\"FFJ1\", \"FFJ2\"]");
+    edit_manifest(&dir, "name = \"FFJ3\"", "name = \"FFJ3\"\nrelative_to = [\"FFJ3\"]");
+    let pkg = ModelPackage::load(&dir).unwrap();
+    assert!(pkg.has_relative_actions());
+    let m = pkg.manifest();
+    let n = &m.normalization;
+    let pos = |name: &str| m.robot.joint_names.iter().position(|j| j == name).unwrap();
+    // Two observations: raw joints FFJ1 = 0.3, FFJ2 = 0.2, FFJ3 = 0.5, then all zero.
+    let mut joints = vec![0.0f32; 2 * 16];
+    for (b, raw) in [(0usize, [0.3f32, 0.2, 0.5]), (1, [0.0, 0.0, 0.0])] {
+        for j in 0..16 {
+            joints[b * 16 + j] = (0.0 - n.joint_mean[j]) / n.joint_std[j];
+        }
+        for (name, v) in ["FFJ1", "FFJ2", "FFJ3"].iter().zip(raw) {
+            let j = pos(name);
+            joints[b * 16 + j] = (v - n.joint_mean[j]) / n.joint_std[j];
+        }
+    }
+    let mut a = vec![0.0f32; 2 * 16 * 13];
+    pkg.denormalize_actions(&mut a, &joints);
+    for step in 0..16 {
+        let first = &a[step * 13..(step + 1) * 13];
+        let second = &a[(16 + step) * 13..(16 + step + 1) * 13];
+        assert!((first[0] - (n.action_mean[0] + 0.5)).abs() < 1e-5, "FFJ0 {}", first[0]);
+        assert!((first[1] - (n.action_mean[1] + 0.5)).abs() < 1e-5, "FFJ3 {}", first[1]);
+        assert!((first[2] - n.action_mean[2]).abs() < 1e-6, "FFJ4 is absolute");
+        assert!((second[0] - n.action_mean[0]).abs() < 1e-5 && (second[1] - n.action_mean[1]).abs() < 1e-5);
+    }
+}

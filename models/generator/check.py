@@ -105,6 +105,9 @@ def check_manifest(m: dict):
     require(len(r["actuators"]) == ch["action_dim"], "actuators count != action_dim")
     for a in r["actuators"]:
         require(a["lower"] < a["upper"], f"actuator {a['name']}: lower >= upper")
+        rel = a.get("relative_to", [])
+        require(len(set(rel)) == len(rel), f"actuator {a['name']}: relative_to names a joint twice")
+        require(all(j in r["joint_names"] for j in rel), f"actuator {a['name']}: relative_to names a joint not in joint_names")
     n = m["normalization"]
     for key, length in (("joint_mean", 16), ("joint_std", 16), ("action_mean", 13), ("action_std", 13)):
         require(len(n[key]) == length, f"normalization.{key} has {len(n[key])} values, expected {length}")
@@ -232,6 +235,13 @@ def check_package(d: Path, rng) -> dict:
         lo = np.array([a["lower"] for a in m["robot"]["actuators"]], dtype=np.float32)
         hi = np.array([a["upper"] for a in m["robot"]["actuators"]], dtype=np.float32)
         real = actions * std + mean
+        # Relative actuators are offsets from the sum of their joints' positions.
+        names = m["robot"]["joint_names"]
+        q = feeds_b[gr["backbone"]["joints"]] * np.array(m["normalization"]["joint_std"], np.float32) \
+            + np.array(m["normalization"]["joint_mean"], np.float32)
+        for k, a in enumerate(m["robot"]["actuators"]):
+            for j in a.get("relative_to", []):
+                real[..., k] += q[:, None, names.index(j)]
         report["a_norm_std"] = float(actions.std())
         report["within_limits"] = float(((real >= lo) & (real <= hi)).mean())
 

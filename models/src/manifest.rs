@@ -77,6 +77,11 @@ pub struct ActuatorSection {
     pub name: String,
     pub lower: f64,
     pub upper: f64,
+    /// Joints (names from `robot.joint_names`) whose positions at the observation,
+    /// summed, are this actuator's reference: the head's un-normalised value is an
+    /// offset from it (a relative action). Empty (the default): absolute targets.
+    #[serde(default)]
+    pub relative_to: Vec<String>,
 }
 
 /// `[normalization]`: `x_norm = (x - mean) / std`, `action = a_norm * std + mean`.
@@ -243,6 +248,16 @@ impl Manifest {
                 return Err(bad(
                     "robot.actuators",
                     format!("'{}' limits must be finite with lower < upper, got [{}, {}]", a.name, a.lower, a.upper),
+                ));
+            }
+        }
+        for a in &r.actuators {
+            unique(a.relative_to.iter().map(String::as_str))
+                .map_err(|n| bad("robot.actuators", format!("'{}': relative_to lists joint '{n}' twice", a.name)))?;
+            if let Some(j) = a.relative_to.iter().find(|j| !r.joint_names.contains(j)) {
+                return Err(bad(
+                    "robot.actuators",
+                    format!("'{}': relative_to names joint '{j}', which is not in robot.joint_names", a.name),
                 ));
             }
         }

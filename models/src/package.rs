@@ -26,6 +26,8 @@ pub struct ModelPackage {
     tokenizer: InstructionTokenizer,
     cameras: Vec<CameraPreprocess>,
     tactile: TactileFeatures,
+    /// Per actuator, the joint indices of its `relative_to` reference (empty: absolute).
+    relative: Vec<Vec<usize>>,
 }
 
 /// The model inputs of one observation, ready to batch.
@@ -109,7 +111,10 @@ impl ModelPackage {
         let tokenizer = InstructionTokenizer::load(&tokenizer_path, &manifest.tokenizer)?;
         let cameras = manifest.cameras.iter().map(CameraPreprocess::new).collect();
         let tactile = TactileFeatures::new(&manifest.tactile);
-        Ok(Self { dir, manifest, hash, tokenizer, cameras, tactile })
+        // `Manifest::parse` has checked that every name is a joint.
+        let joint_index = |name: &String| manifest.robot.joint_names.iter().position(|j| j == name);
+        let relative = manifest.robot.actuators.iter().map(|a| a.relative_to.iter().filter_map(joint_index).collect()).collect();
+        Ok(Self { dir, manifest, hash, tokenizer, cameras, tactile, relative })
     }
 
     /// Directory the package was loaded from.
@@ -231,15 +236,35 @@ impl ModelPackage {
         Ok(out)
     }
 
-    /// Un-normalises a chunk in place: `action = a_norm * std + mean`, per column.
-    pub fn denormalize_actions(&self, actions: &mut [f32]) {
+    /// Un-normalises the chunks of a batch in place: `action = a_norm * std + mean`,
+    /// per column, plus, for an actuator with `relative_to`, the sum of those joints'
+    /// positions in its observation. `joints` holds the batch's normalised joints
+    /// (`[B, J]`, as [`Prepared::joints`]); `actions` is `[B, horizon, action_dim]`.
+    pub fn denormalize_actions(&self, actions: &mut [f32], joints: &[f32]) {
         let norm = &self.manifest.normalization;
         let dim = self.manifest.chunk.action_dim;
-        for row in actions.chunks_exact_mut(dim) {
-            for ((a, mean), std) in row.iter_mut().zip(&norm.action_mean).zip(&norm.action_std) {
-                *a = *a * std + mean;
+        let per_obs = self.manifest.chunk.horizon * dim;
+        let n_joints = self.manifest.robot.joint_names.len();
+        let relative = self.relative.iter().any(|r| !r.is_empty());
+        for (b, chunk) in actions.chunks_exact_mut(per_obs).enumerate() {
+            let mut reference = vec![0.0f32; if relative { dim } else { 0 }];
+            if let Some(q) = joints.get(b * n_joints..(b + 1) * n_joints).filter(|_| relative) {
+                let raw = |j: usize| q[j] * norm.joint_std[j] + norm.joint_mean[j];
+                for (r, idx) in reference.iter_mut().zip(&self.relative) {
+                    *r = idx.iter().map(|&j| raw(j)).sum();
+                }
+            }
+            for row in chunk.chunks_exact_mut(dim) {
+                for (k, ((a, mean), std)) in row.iter_mut().zip(&norm.action_mean).zip(&norm.action_std).enumerate() {
+                    *a = *a * std + mean + reference.get(k).copied().unwrap_or(0.0);
+                }
             }
         }
+    }
+
+    /// Whether any actuator's actions are offsets from joint positions (`relative_to`).
+    pub fn has_relative_actions(&self) -> bool {
+        self.relative.iter().any(|r| !r.is_empty())
     }
 }
 

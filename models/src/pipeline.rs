@@ -399,7 +399,7 @@ impl Pipeline {
                 return Err(RunError::Onnx { graph: head_name, message });
             }
             let mut actions = data.to_vec();
-            package.denormalize_actions(&mut actions);
+            package.denormalize_actions(&mut actions, src.joints);
             Ok(actions)
         };
 

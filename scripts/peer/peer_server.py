@@ -118,6 +118,9 @@ class Model:
         open_ = lambda key: ort.InferenceSession(str(d / g[key]["file"]), so, providers=["CPUExecutionProvider"])
         self.backbone, self.tactile, self.fusion, self.head = (open_(k) for k in ("backbone", "tactile", "fusion", "head"))
         self.cams = [(c, Resizer((c["height"], c["width"]), c["resize"], c["mean"], c["std"])) for c in self.m["cameras"]]
+        if any(a.get("relative_to") for a in self.m["robot"]["actuators"]):
+            # A benchmark peer for the reference packages; it does not add joints back.
+            raise SystemExit(f"{d}: relative actions (relative_to) are not supported by this peer")
         n = self.m["normalization"]
         self.jmean, self.jstd = np.asarray(n["joint_mean"], np.float32), np.asarray(n["joint_std"], np.float32)
         self.amean, self.astd = np.asarray(n["action_mean"], np.float32), np.asarray(n["action_std"], np.float32)

@@ -172,7 +172,7 @@ def load_frames(ds: Dataset, spec: S.PreprocessSpec, tokenizer: S.InstructionTok
         tokens=torch.from_numpy(tokens),
         joints=torch.from_numpy(S.normalise_joints(state, spec.norm)),
         tactile=torch.from_numpy(tactile),
-        chunk=torch.from_numpy(S.normalise_actions(chunk, spec.norm)),
+        chunk=torch.from_numpy(S.normalise_actions(chunk, spec.norm, state)),
         m=torch.from_numpy(ds.column("m")),
         y_value=torch.from_numpy(y_value),
         y_risk=torch.from_numpy(ds.column("y_risk")),
@@ -182,10 +182,12 @@ def load_frames(ds: Dataset, spec: S.PreprocessSpec, tokenizer: S.InstructionTok
     )
 
 
-def normalisation_from_stats(stats: dict, std_floor: float) -> S.Normalisation:
+def normalisation_from_stats(stats: dict, std_floor: float, relative: tuple[tuple[int, ...], ...] = (),
+                             ds: "Dataset | None" = None) -> S.Normalisation:
     """Joint and action statistics from `meta/stats.json`; a standard deviation below
     `std_floor` (an actuator the demonstrations never move) is raised to it, so that
-    normalised values stay bounded."""
+    normalised values stay bounded. With `relative` actions the action statistics are
+    those of the offsets `action - reference(state)` over the frames of `ds`."""
 
     def mean_std(key: str, n: int):
         if key not in stats:
@@ -196,4 +198,11 @@ def normalisation_from_stats(stats: dict, std_floor: float) -> S.Normalisation:
 
     jm, js = mean_std("observation.state", S.JOINTS)
     am, as_ = mean_std("action", S.ACTION_DIM)
-    return S.Normalisation(jm, js, am, as_)
+    if any(relative):
+        if ds is None:
+            raise ValueError("relative actions need the dataset for their offsets' statistics")
+        probe = S.Normalisation(jm, js, np.zeros(S.ACTION_DIM, np.float32), np.ones(S.ACTION_DIM, np.float32), relative)
+        offsets = S.normalise_actions(ds.column("action"), probe, ds.state)
+        am = offsets.mean(0).astype(np.float32)
+        as_ = np.maximum(offsets.std(0), np.float32(std_floor)).astype(np.float32)
+    return S.Normalisation(jm, js, am, as_, tuple(relative))

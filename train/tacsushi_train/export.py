@@ -86,9 +86,11 @@ def manifest(spec: S.PreprocessSpec, model_id: str, fusion: str, graphs: dict[st
         "[robot]",
         f"joint_names = {toml_list(spec.joint_names)}",
     ]
-    for name in spec.actuator_names:
+    for k, name in enumerate(spec.actuator_names):
         lo, hi = HAND_ACTUATORS[name]
         lines += ["", "[[robot.actuators]]", f'name = "{name}"', f"lower = {lo!r}", f"upper = {hi!r}"]
+        if n.relative and n.relative[k]:
+            lines.append(f"relative_to = {toml_list([spec.joint_names[j] for j in n.relative[k]])}")
     lines += [
         "",
         "[normalization]",

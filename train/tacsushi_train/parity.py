@@ -123,7 +123,7 @@ def torch_chunks(model, spec: S.PreprocessSpec, ds: Dataset, rows: list[int], ep
     joints = S.normalise_joints(state[rows], sp.norm)
     with torch.no_grad():
         a = model(images, torch.from_numpy(np.stack(tokens)), torch.from_numpy(joints), torch.from_numpy(np.stack(feats)))
-    return S.denormalise_actions(a.numpy(), sp.norm)
+    return S.denormalise_actions(a.numpy(), sp.norm, state[rows])
 
 
 # --- the server side ----------------------------------------------------------------

@@ -90,6 +90,10 @@ class Normalisation:
     joint_std: np.ndarray
     action_mean: np.ndarray
     action_std: np.ndarray
+    # Per actuator, the joint indices whose summed positions its actions are offsets
+    # from (the manifest's `relative_to`); empty: absolute. The action statistics are
+    # then the offsets'.
+    relative: tuple[tuple[int, ...], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -135,6 +139,7 @@ class PreprocessSpec:
                 np.asarray(n["joint_std"], np.float32),
                 np.asarray(n["action_mean"], np.float32),
                 np.asarray(n["action_std"], np.float32),
+                tuple(tuple(m["robot"]["joint_names"].index(j) for j in a.get("relative_to", ())) for a in m["robot"]["actuators"]),
             ),
             horizon=m["chunk"]["horizon"],
             action_dim=m["chunk"]["action_dim"],
@@ -204,12 +209,46 @@ def normalise_joints(q: np.ndarray, norm: Normalisation) -> np.ndarray:
     return ((np.asarray(q, np.float32) - norm.joint_mean) / norm.joint_std).astype(np.float32)
 
 
-def normalise_actions(a: np.ndarray, norm: Normalisation) -> np.ndarray:
-    return ((np.asarray(a, np.float32) - norm.action_mean) / norm.action_std).astype(np.float32)
+def relative_reference(actuators: tuple[str, ...], joints: tuple[str, ...]) -> tuple[tuple[int, ...], ...]:
+    """The Shadow Hand's relative-action references: a coupled distal actuator (`FFJ0`)
+    is an offset from its pair's sum (`FFJ1 + FFJ2`), every other one from its joint."""
+    out = []
+    for a in actuators:
+        names = (a[:-1] + "1", a[:-1] + "2") if a.endswith("J0") else (a,)
+        missing = [n for n in names if n not in joints]
+        if missing:
+            raise ValueError(f"actuator {a}: no joint {missing[0]} among {joints} for its relative reference")
+        out.append(tuple(joints.index(n) for n in names))
+    return tuple(out)
 
 
-def denormalise_actions(a: np.ndarray, norm: Normalisation) -> np.ndarray:
-    return (np.asarray(a, np.float32) * norm.action_std + norm.action_mean).astype(np.float32)
+def action_reference(q: np.ndarray, norm: Normalisation) -> np.ndarray:
+    """`[N, action_dim]`: each actuator's reference at raw joints `q` `[N, J]` (0 where absolute)."""
+    q = np.asarray(q, np.float32)
+    ref = np.zeros((q.shape[0], len(norm.action_mean)), np.float32)
+    for k, idx in enumerate(norm.relative):
+        for j in idx:
+            ref[:, k] += q[:, j]
+    return ref
+
+
+def normalise_actions(a: np.ndarray, norm: Normalisation, q: np.ndarray | None = None) -> np.ndarray:
+    """`a` `[N, ..., action_dim]` (rad) to the head's targets; `q` `[N, J]`, the raw joints
+    of each row's observation, when the actions are relative."""
+    a = np.asarray(a, np.float32)
+    if any(norm.relative):
+        ref = action_reference(q, norm)
+        a = a - ref.reshape(ref.shape[0], *([1] * (a.ndim - 2)), ref.shape[1])
+    return ((a - norm.action_mean) / norm.action_std).astype(np.float32)
+
+
+def denormalise_actions(a: np.ndarray, norm: Normalisation, q: np.ndarray | None = None) -> np.ndarray:
+    """The inverse of `normalise_actions`: what the server does to the head's output."""
+    a = np.asarray(a, np.float32) * norm.action_std + norm.action_mean
+    if any(norm.relative):
+        ref = action_reference(q, norm)
+        a = a + ref.reshape(ref.shape[0], *([1] * (a.ndim - 2)), ref.shape[1])
+    return a.astype(np.float32)
 
 
 # --- tactile ------------------------------------------------------------------------

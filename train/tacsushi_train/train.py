@@ -66,13 +66,19 @@ def build_spec(cfg: dict, ds: Dataset, tokenizer: Path) -> S.PreprocessSpec:
         h, w = ds.camera_size(name)
         cams.append(S.CameraSpec(name, h, w, f"image_{name}", tuple(inp["resize"]), tuple(inp["mean"]), tuple(inp["std"])))
     rate = float(inp.get("tactile_sample_rate_hz", ds.fps))
+    joints = tuple(ds.info["features"]["observation.state"]["names"])
+    actuators = tuple(ds.info["features"]["action"]["names"])
+    actions = inp.get("actions", "absolute")
+    if actions not in ("absolute", "relative"):
+        raise SystemExit(f'[inputs] actions must be "absolute" or "relative", got {actions!r}')
+    relative = S.relative_reference(actuators, joints) if actions == "relative" else ()
     return S.PreprocessSpec(
         cameras=tuple(cams),
         tactile=S.TactileSpec(int(inp["tactile_window"]), float(inp["tactile_scale"]), rate),
         tokenizer=S.TokenizerSpec(Path(tokenizer), int(inp["max_tokens"]), int(inp.get("pad_id", 0)), 512),
-        norm=normalisation_from_stats(ds.stats, float(inp["std_floor"])),
-        joint_names=tuple(ds.info["features"]["observation.state"]["names"]),
-        actuator_names=tuple(ds.info["features"]["action"]["names"]),
+        norm=normalisation_from_stats(ds.stats, float(inp["std_floor"]), relative, ds),
+        joint_names=joints,
+        actuator_names=actuators,
     )
 
 
@@ -120,7 +126,7 @@ def vocab_size(tokenizer: Path) -> int:
 def spec_to_json(spec: S.PreprocessSpec) -> dict:
     d = dataclasses.asdict(spec)
     d["tokenizer"]["file"] = str(spec.tokenizer.file)
-    d["norm"] = {k: np.asarray(v).tolist() for k, v in d["norm"].items()}
+    d["norm"] = {k: [list(r) for r in v] if k == "relative" else np.asarray(v).tolist() for k, v in d["norm"].items()}
     return d
 
 
@@ -129,7 +135,8 @@ def spec_from_json(d: dict) -> S.PreprocessSpec:
         cameras=tuple(S.CameraSpec(**{**c, "resize": tuple(c["resize"]), "mean": tuple(c["mean"]), "std": tuple(c["std"])}) for c in d["cameras"]),
         tactile=S.TactileSpec(**{**d["tactile"], "baseline": None if d["tactile"]["baseline"] is None else tuple(d["tactile"]["baseline"])}),
         tokenizer=S.TokenizerSpec(**{**d["tokenizer"], "file": Path(d["tokenizer"]["file"])}),
-        norm=S.Normalisation(**{k: np.asarray(v, np.float32) for k, v in d["norm"].items()}),
+        norm=S.Normalisation(**{k: np.asarray(v, np.float32) for k, v in d["norm"].items() if k != "relative"},
+                             relative=tuple(tuple(int(j) for j in r) for r in d["norm"].get("relative", ()))),
         horizon=d["horizon"],
         action_dim=d["action_dim"],
         step_period_s=d["step_period_s"],
