@@ -5,9 +5,6 @@ use std::path::Path;
 use std::sync::Arc;
 use std::time::Duration;
 
-use rustls_pki_types::pem::{self, PemObject};
-use rustls_pki_types::{CertificateDer, PrivateKeyDer};
-
 use tacsushi_proto::v1::policy_client::PolicyClient;
 use tacsushi_proto::v1::{GetSpecRequest, ModelSpec, Observation, PredictRequest, SessionOpen};
 use tokio::sync::OnceCell;
@@ -163,32 +160,15 @@ fn read_pem_file(flag: &str, path: &Path) -> Result<Vec<u8>> {
 }
 
 fn check_certificates(pem_bytes: &[u8], origin: &str) -> Result<()> {
-    let mut count = 0;
-    for cert in CertificateDer::pem_slice_iter(pem_bytes) {
-        cert.map_err(|e| pem_error(origin, e, "CERTIFICATE"))?;
-        count += 1;
-    }
-    if count == 0 {
-        return Err(pem_error(origin, pem::Error::NoItemsFound, "CERTIFICATE"));
-    }
-    Ok(())
+    pem_result(tacsushi_proto::pem::certificates_problem(pem_bytes), origin)
 }
 
 fn check_key(pem_bytes: &[u8], origin: &str) -> Result<()> {
-    PrivateKeyDer::from_pem_slice(pem_bytes).map(|_| ()).map_err(|e| pem_error(origin, e, "PRIVATE KEY"))
+    pem_result(tacsushi_proto::pem::private_key_problem(pem_bytes), origin)
 }
 
-fn pem_error(origin: &str, error: pem::Error, wanted: &str) -> ClientError {
-    let reason = match error {
-        pem::Error::NoItemsFound => {
-            format!("no PEM `{wanted}` block found (expected `-----BEGIN {wanted}-----`)")
-        }
-        pem::Error::MissingSectionEnd { end_marker } => format!("invalid PEM: missing `{}`", String::from_utf8_lossy(&end_marker).trim()),
-        pem::Error::IllegalSectionStart { line } => format!("invalid PEM: malformed line `{}`", String::from_utf8_lossy(&line).trim()),
-        pem::Error::Base64Decode(e) => format!("invalid PEM: bad base64 ({e})"),
-        other => format!("invalid PEM: {other}"),
-    };
-    ClientError::InvalidOptions(format!("{origin}: {reason}"))
+fn pem_result(problem: Option<String>, origin: &str) -> Result<()> {
+    problem.map_or(Ok(()), |reason| Err(ClientError::InvalidOptions(format!("{origin}: {reason}"))))
 }
 
 /// A connection to a policy server.

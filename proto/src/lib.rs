@@ -2,7 +2,8 @@
 //!
 //! The `.proto` in `proto/tacsushi/policy/v1/` is the source of truth and is
 //! documented field by field; this crate compiles it, and holds the few rules
-//! of the contract both sides compute ([`tactile`], [`code_name`]).
+//! of the contract both sides compute ([`tactile`], [`code_name`]), and the checks both
+//! run on their TLS files ([`pem`]).
 
 /// `tacsushi.policy.v1`: the policy service, its messages and the client/server stubs.
 pub mod v1 {
@@ -10,6 +11,7 @@ pub mod v1 {
     include!(concat!(env!("OUT_DIR"), "/tacsushi.policy.v1.rs"));
 }
 
+pub mod pem;
 pub mod tactile;
 
 /// Encoded `FileDescriptorSet` of the contract, for gRPC server reflection.

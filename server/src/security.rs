@@ -37,8 +37,6 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Duration;
 
-use rustls_pki_types::pem::{self, PemObject};
-use rustls_pki_types::{CertificateDer, PrivateKeyDer};
 use sha2::{Digest, Sha256};
 use subtle::ConstantTimeEq;
 use tonic::service::Interceptor;
@@ -193,7 +191,7 @@ impl TlsOptions {
         ca_origin: Option<String>,
     ) -> Result<Self, SecurityError> {
         check_certificates(&cert_pem, &cert_origin)?;
-        PrivateKeyDer::from_pem_slice(&key_pem).map_err(|e| pem_error(&key_origin, e, "PRIVATE KEY"))?;
+        pem_result(tacsushi_proto::pem::private_key_problem(&key_pem), &key_origin)?;
         if let (Some(ca), Some(origin)) = (&client_ca_pem, &ca_origin) {
             check_certificates(ca, origin)?;
         }
@@ -370,32 +368,11 @@ fn read_file(origin: &str, path: &Path) -> Result<Vec<u8>, SecurityError> {
 }
 
 fn check_certificates(pem_bytes: &[u8], origin: &str) -> Result<(), SecurityError> {
-    let mut count = 0;
-    for cert in CertificateDer::pem_slice_iter(pem_bytes) {
-        cert.map_err(|e| pem_error(origin, e, "CERTIFICATE"))?;
-        count += 1;
-    }
-    if count == 0 {
-        return Err(pem_error(origin, pem::Error::NoItemsFound, "CERTIFICATE"));
-    }
-    Ok(())
+    pem_result(tacsushi_proto::pem::certificates_problem(pem_bytes), origin)
 }
 
-fn pem_error(origin: &str, error: pem::Error, wanted: &str) -> SecurityError {
-    let reason = match error {
-        pem::Error::NoItemsFound => {
-            format!("no PEM `{wanted}` block found (expected `-----BEGIN {wanted}-----`)")
-        }
-        pem::Error::MissingSectionEnd { end_marker } => {
-            format!("invalid PEM: missing `{}`", String::from_utf8_lossy(&end_marker).trim())
-        }
-        pem::Error::IllegalSectionStart { line } => {
-            format!("invalid PEM: malformed line `{}`", String::from_utf8_lossy(&line).trim())
-        }
-        pem::Error::Base64Decode(e) => format!("invalid PEM: bad base64 ({e})"),
-        other => format!("invalid PEM: {other}"),
-    };
-    SecurityError::Pem { origin: origin.to_owned(), reason }
+fn pem_result(problem: Option<String>, origin: &str) -> Result<(), SecurityError> {
+    problem.map_or(Ok(()), |reason| Err(SecurityError::Pem { origin: origin.to_owned(), reason }))
 }
 
 fn root_cause(err: &(dyn std::error::Error + 'static)) -> String {
