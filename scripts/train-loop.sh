@@ -43,6 +43,8 @@ SEED=${SEED:-0}
 BIN=${TACSUSHI_LOOP_BIN:-target/release}
 PY=.venv-train/bin/python
 export PYTHONPATH=train
+# Training decodes camera frames with the server's decoder (train/tacsushi_train/spec.py).
+export TACSUSHI_IMAGE_DECODE=${TACSUSHI_IMAGE_DECODE:-$BIN/tacsushi-image-decode}
 
 stage() { printf '\n== [%s] %s\n' "$(date +%H:%M:%S)" "$*" >&2; }
 START=$(date +%s)

@@ -20,6 +20,7 @@
 //! are copied byte for byte (no second lossy encoding, no `ffmpeg` to install, every frame
 //! decodable on its own), at the cost of files a few times larger than AV1 video.
 
+pub mod decode;
 pub mod source;
 pub mod stats;
 pub mod targets;

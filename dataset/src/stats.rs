@@ -136,7 +136,7 @@ impl Pixels {
     }
 
     fn add_jpeg(&mut self, jpeg: &[u8]) -> Result<(), String> {
-        let img = image::load_from_memory_with_format(jpeg, image::ImageFormat::Jpeg).map_err(|e| e.to_string())?.to_rgb8();
+        let img = crate::decode::decode_rgb8(jpeg).map_err(|e| e.to_string())?;
         let f = downsample_factor(img.width(), img.height());
         for y in (0..img.height()).step_by(f as usize) {
             for x in (0..img.width()).step_by(f as usize) {

@@ -12,9 +12,9 @@ frame):
   recorded JPEG, instruction, joints and tactile window; the model; denormalisation);
 * **Predict**: one call per frame with the recorded JPEG, instruction, joints and the
   tactile samples the window rule picks, with their timestamps; then again with the JPEG
-  decoded here and sent as RGB8, which takes the server's JPEG decoder out of the
-  comparison (reported as `predict_rgb8_max_abs_diff`: decoders may differ by one level
-  on some pixels, the one skew a lab cannot remove by configuration);
+  decoded here (by `tacsushi-image-decode`, the server's decoder, as training decodes)
+  and sent as RGB8, which checks the raw-image path of the contract
+  (`predict_rgb8_max_abs_diff`);
 * **Session**: one session per episode replaying its observation stream at the recorded
   rate (one `SensorSample` per frame, `timestamp_ns` from the dataset, paced in real
   time, and a `ChunkRequest` with the frame's image after each).
@@ -134,7 +134,7 @@ def jpeg_image(pb, cam: S.CameraSpec, data: bytes):
 
 
 def rgb8_image(pb, cam: S.CameraSpec, data: bytes):
-    """The recorded JPEG decoded here (Pillow), sent as raw RGB8: the server's decoder out of the loop."""
+    """The recorded JPEG decoded here (the server's decoder, as training does), sent as raw RGB8."""
     return pb.Image(camera=cam.name, encoding=pb.IMAGE_ENCODING_RGB8, width=cam.width, height=cam.height,
                     data=S.decode_rgb(data).tobytes())
 
@@ -236,13 +236,10 @@ def main(argv: list[str] | None = None) -> int:
     results["predict_max_abs_diff"] = float(np.max(np.abs(got_predict - want)))
     log(f"Predict: {len(rows)} chunks in {time.monotonic() - t0:.1f} s, max |server - torch| = {results['predict_max_abs_diff']:.3g} rad")
     ok = results["predict_max_abs_diff"] <= args.tolerance
-    # The same frames with the image decoded here and sent raw: what remains of the
-    # difference above is then the JPEG decoders' (the server's Rust decoder, Pillow's
-    # libjpeg-turbo), which can differ by a level on some pixels.
+    # The same frames with the image decoded here and sent raw (the RGB8 path of the contract).
     got_rgb8 = predict_chunks(pb, stub, served, ds, rows, ep_start, rgb8_image)
     results["predict_rgb8_max_abs_diff"] = float(np.max(np.abs(got_rgb8 - want)))
-    log(f"Predict with the image sent as RGB8 (decoded by Pillow): max |server - torch| = {results['predict_rgb8_max_abs_diff']:.3g} rad"
-        " (the rest of the JPEG figure is the two JPEG decoders' difference)")
+    log(f"Predict with the image sent as RGB8: max |server - torch| = {results['predict_rgb8_max_abs_diff']:.3g} rad")
     if not args.no_session:
         t0 = time.monotonic()
         got_session = np.concatenate([session_chunks(pb, stub, served, ds, sl, [a.name for a in spec_msg.actuators]) for sl in slices])

@@ -8,7 +8,10 @@ checks that the two agree, output for output, on recorded frames.
 
 Each function is one step of the observation path:
 
-* `image_input`: JPEG/PNG decode (Pillow), bilinear resize with half-pixel centres and
+* `decode_rgb`: JPEG/PNG decode by the server's own decoder (`tacsushi-image-decode`, the
+  `image` crate over a pipe: Pillow's libjpeg-turbo differs by a level here and there,
+  which a trained model turns into 1e-4 rad of skew).
+* `image_input`: bilinear resize with half-pixel centres and
   edge clamping (`torch.nn.functional.interpolate(mode="bilinear",
   align_corners=False, antialias=False)`, the server's filter), scale to [0, 1],
   per-channel normalisation, planar `[3, H, W]`.
@@ -26,7 +29,6 @@ Each function is one step of the observation path:
 
 from __future__ import annotations
 
-import io
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,7 +36,6 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from PIL import Image
 
 TACTILE_TIPS = ("ff", "mf", "rf", "th")
 TAXELS_PER_TIP = 17
@@ -152,10 +153,53 @@ class PreprocessSpec:
 # --- images -------------------------------------------------------------------------
 
 
+REPO = Path(__file__).resolve().parents[2]
+
+
+class ServerDecoder:
+    """`tacsushi-image-decode` as a subprocess: frames decoded exactly as the server does.
+
+    The binary is `$TACSUSHI_IMAGE_DECODE`, else the release or debug build in the
+    repository's `target/`."""
+
+    def __init__(self, binary: Path | None = None):
+        import os
+        import subprocess
+
+        if binary is None:
+            env = os.environ.get("TACSUSHI_IMAGE_DECODE")
+            candidates = [Path(env)] if env else [REPO / "target" / d / "tacsushi-image-decode" for d in ("release", "debug")]
+            binary = next((c for c in candidates if c.is_file()), None)
+            if binary is None:
+                raise SystemExit(
+                    f"tacsushi-image-decode not found ({', '.join(map(str, candidates))}): build it with "
+                    "`cargo build --release -p tacsushi-dataset`, or set TACSUSHI_IMAGE_DECODE"
+                )
+        self.proc = subprocess.Popen([str(binary)], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+
+    def __call__(self, data: bytes) -> np.ndarray:
+        p = self.proc
+        p.stdin.write(len(data).to_bytes(4, "little") + data)
+        p.stdin.flush()
+        head = p.stdout.read(8)
+        if len(head) != 8:
+            raise RuntimeError(f"tacsushi-image-decode exited ({p.poll()}) without an answer")
+        w, h = int.from_bytes(head[:4], "little"), int.from_bytes(head[4:], "little")
+        if w == 0 or h == 0:
+            n = int.from_bytes(p.stdout.read(4), "little")
+            raise ValueError(f"the image does not decode: {p.stdout.read(n).decode(errors='replace')}")
+        return np.frombuffer(p.stdout.read(w * h * 3), np.uint8).reshape(h, w, 3)
+
+
+_decoder: ServerDecoder | None = None
+
+
 def decode_rgb(data: bytes) -> np.ndarray:
-    """JPEG or PNG bytes to `[H, W, 3]` uint8 RGB."""
-    with Image.open(io.BytesIO(data)) as im:
-        return np.asarray(im.convert("RGB"), dtype=np.uint8)
+    """JPEG or PNG bytes to `[H, W, 3]` uint8 RGB, as the server decodes them."""
+    global _decoder
+    if _decoder is None or _decoder.proc.poll() is not None:
+        _decoder = ServerDecoder()
+    return _decoder(data)
 
 
 def image_input(rgb: np.ndarray, cam: CameraSpec) -> torch.Tensor:
