@@ -34,7 +34,7 @@ bench: setup-small
 	$(CARGO) bench --locked -p tacsushi-executor
 
 ## The trained-policy loop on the sim task: demonstrations, dataset, training (M3/M5/M6-like),
-## export, parity, closed-loop evaluation (docs/train-your-own-policy.md). About 20 minutes on 2 cores,
+## export, parity, closed-loop evaluation (docs/train-your-own-policy.md). About 24 minutes on 2 cores,
 ## plus the set-up on a fresh machine (the trainer venv, release binaries).
 train-loop:
 	scripts/train-loop.sh
