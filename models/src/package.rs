@@ -245,14 +245,17 @@ impl ModelPackage {
         let dim = self.manifest.chunk.action_dim;
         let per_obs = self.manifest.chunk.horizon * dim;
         let n_joints = self.manifest.robot.joint_names.len();
-        let relative = self.relative.iter().any(|r| !r.is_empty());
+        let relative = self.has_relative_actions();
+        // One buffer for the batch; empty (no allocation) when every actuator is absolute.
+        let mut reference = vec![0.0f32; if relative { dim } else { 0 }];
         for (b, chunk) in actions.chunks_exact_mut(per_obs).enumerate() {
-            let mut reference = vec![0.0f32; if relative { dim } else { 0 }];
             if let Some(q) = joints.get(b * n_joints..(b + 1) * n_joints).filter(|_| relative) {
                 let raw = |j: usize| q[j] * norm.joint_std[j] + norm.joint_mean[j];
                 for (r, idx) in reference.iter_mut().zip(&self.relative) {
                     *r = idx.iter().map(|&j| raw(j)).sum();
                 }
+            } else {
+                reference.fill(0.0);
             }
             for row in chunk.chunks_exact_mut(dim) {
                 for (k, ((a, mean), std)) in row.iter_mut().zip(&norm.action_mean).zip(&norm.action_std).enumerate() {
