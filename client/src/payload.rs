@@ -34,6 +34,7 @@ use std::time::Duration;
 use image::codecs::jpeg::JpegEncoder;
 use image::codecs::png::PngEncoder;
 use image::{ExtendedColorType, ImageEncoder};
+use rand_core::{Rng, SeedableRng};
 use tacsushi_proto::tactile::window_indices;
 use tacsushi_proto::v1::{
     Actuator, Camera, ChunkRequest, FusionKind, Image, ImageEncoding, ModelSpec, Observation, SensorSample, SessionOpen, TactileLayout,
@@ -448,16 +449,16 @@ fn truncate_utf8(s: &str, max_bytes: usize) -> String {
     s[..end].to_owned()
 }
 
-/// SplitMix64 (Steele, Lea and Flood): tiny, fast, and good enough for
-/// synthetic sensor data. Keyed by (seed, stream tag, index) so each value is
-/// independent of call order.
+/// A SplitMix64 stream (Steele, Lea and Flood; `rand_xoshiro`'s): tiny, fast,
+/// and good enough for synthetic sensor data. Keyed by (seed, stream tag,
+/// index) so each value is independent of call order.
 #[derive(Debug, Clone)]
-pub struct SplitMix64(u64);
+pub struct SplitMix64(rand_xoshiro::SplitMix64);
 
 impl SplitMix64 {
     /// A plain stream from `seed` (the bench's arrivals and phases).
     pub fn seeded(seed: u64) -> Self {
-        SplitMix64(seed ^ 0x9E37_79B9_7F4A_7C15)
+        Self::from_state(seed ^ 0x9E37_79B9_7F4A_7C15)
     }
 
     /// Uniform in [0, 1).
@@ -465,23 +466,26 @@ impl SplitMix64 {
         self.uniform(0.0, 1.0)
     }
 
+    fn from_state(state: u64) -> Self {
+        SplitMix64(rand_xoshiro::SplitMix64::seed_from_u64(state))
+    }
+
     fn keyed(seed: u64, tag: u64, index: u64) -> Self {
-        let k = mix(seed ^ mix(tag.wrapping_mul(0xA24B_AED4_963E_E407) ^ mix(index.wrapping_add(0x9FB2_1C65_1E98_DF25))));
-        SplitMix64(k)
+        Self::from_state(mix(seed ^ mix(tag.wrapping_mul(0xA24B_AED4_963E_E407) ^ mix(index.wrapping_add(0x9FB2_1C65_1E98_DF25)))))
     }
 
     fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        mix(self.0)
+        self.0.next_u64()
     }
 
-    /// Uniform in [lo, hi).
+    /// Uniform in [lo, hi): the top 53 bits, as `rand` makes an `f64`.
     fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
         let unit = (self.next_u64() >> 11) as f64 * (1.0 / (1u64 << 53) as f64);
         lo + (hi - lo) * unit
     }
 }
 
+/// SplitMix64's output function, here as a hash of the stream key.
 fn mix(mut z: u64) -> u64 {
     z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
     z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
@@ -548,6 +552,14 @@ mod tests {
 
     fn spec() -> ModelSpec {
         example_spec()
+    }
+
+    #[test]
+    fn streams_keep_their_published_values() {
+        // Worked out apart (Python) from the seeding rules: the bench's and
+        // the payloads' figures were published from these streams.
+        assert_eq!(SplitMix64::seeded(1).next_u64(), 0xE99F_F867_DBF6_82C9);
+        assert_eq!(SplitMix64::keyed(3, 5, 7).next_u64(), 0x2D01_C849_7200_4426);
     }
 
     #[test]
