@@ -24,14 +24,11 @@ it for throughput, latency and CPU, not for outputs.
 """
 
 import argparse
-import atexit
 import hashlib
 import json
 import os
 import re
-import shutil
 import sys
-import tempfile
 import tomllib
 from concurrent import futures
 from pathlib import Path
@@ -44,19 +41,14 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def load_stubs():
-    """Compiles the project's proto with grpcio-tools into a temp dir and imports it."""
-    from grpc_tools import protoc
+    """The contract's stubs, compiled from the project's proto (proto/python/policy_stubs.py)."""
+    sys.path.insert(0, str(ROOT / "proto" / "python"))
+    import policy_stubs  # noqa: E402
 
-    out = Path(tempfile.mkdtemp(prefix="tacsushi-peer-"))
-    atexit.register(shutil.rmtree, out, ignore_errors=True)
-    proto_root = ROOT / "proto"
-    rc = protoc.main(["protoc", f"-I{proto_root}", f"--python_out={out}", f"--grpc_python_out={out}",
-                      str(proto_root / "tacsushi/policy/v1/policy.proto")])
-    if rc != 0:
-        sys.exit(f"peer: protoc failed ({rc})")
-    sys.path.insert(0, str(out))
-    from tacsushi.policy.v1 import policy_pb2, policy_pb2_grpc  # noqa: E402
-    return policy_pb2, policy_pb2_grpc
+    try:
+        return policy_stubs.load("tacsushi-peer-")
+    except RuntimeError as e:
+        sys.exit(f"peer: {e}")
 
 
 def simple_tokenize(tok: dict, text: str, max_tokens: int, pad_id: int) -> list:

@@ -29,12 +29,9 @@ bad usage. `--json` prints the figures as one JSON object.
 from __future__ import annotations
 
 import argparse
-import atexit
 import dataclasses
 import json
-import shutil
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -64,19 +61,14 @@ def log(msg: str) -> None:
 
 
 def load_stubs():
-    from grpc_tools import protoc
+    """The contract's stubs, compiled from the project's proto (proto/python/policy_stubs.py)."""
+    sys.path.insert(0, str(REPO / "proto" / "python"))
+    import policy_stubs  # noqa: E402
 
-    out = Path(tempfile.mkdtemp(prefix="tacsushi-parity-"))
-    atexit.register(shutil.rmtree, out, ignore_errors=True)
-    root = REPO / "proto"
-    rc = protoc.main(["protoc", f"-I{root}", f"--python_out={out}", f"--grpc_python_out={out}",
-                      str(root / "tacsushi/policy/v1/policy.proto")])
-    if rc != 0:
-        raise SystemExit(f"parity: protoc failed ({rc})")
-    sys.path.insert(0, str(out))
-    from tacsushi.policy.v1 import policy_pb2, policy_pb2_grpc  # noqa: E402
-
-    return policy_pb2, policy_pb2_grpc
+    try:
+        return policy_stubs.load("tacsushi-parity-")
+    except RuntimeError as e:
+        raise SystemExit(f"parity: {e}") from e
 
 
 # --- the torch side -----------------------------------------------------------------
