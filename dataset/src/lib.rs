@@ -19,6 +19,10 @@
 //! Images stay JPEG in Parquet (the `image` feature) rather than mp4: the recorder's JPEGs
 //! are copied byte for byte (no second lossy encoding, no `ffmpeg` to install, every frame
 //! decodable on its own), at the cost of files a few times larger than AV1 video.
+//!
+//! Offline only: it reads episodes through `tacsushi-recording` and the hand's tables
+//! through `tacsushi-hand` (without its collision feature), and must never depend on the
+//! executor, the client, tokio or a network.
 
 pub mod decode;
 pub mod source;

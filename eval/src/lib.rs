@@ -5,6 +5,9 @@
 //! intervals, ID/OOD/pooled rates and the human-VLM MAE per category, [`report`] prints them
 //! as a table or versioned JSON, and [`plot`] draws the paper's success figure (PNG and SVG).
 //! The rules are those of the TacSushi paper (Eq. 6), as set out in `docs/scoring.md`.
+//!
+//! Standalone: it depends on no other crate of the workspace (ratings from anywhere
+//! can be scored), and must never depend on the server, the executor or a network.
 
 pub mod input;
 pub mod plot;

@@ -4,6 +4,9 @@
 //! documented field by field; this crate compiles it, and holds the few rules
 //! of the contract both sides compute ([`tactile`], [`code_name`]), and the checks both
 //! run on their TLS files ([`pem`]).
+//!
+//! Both ends and any third-party client build from it alone: it must never
+//! depend on the model crate, the server, the executor or an async runtime.
 
 /// `tacsushi.policy.v1`: the policy service, its messages and the client/server stubs.
 pub mod v1 {
