@@ -12,7 +12,7 @@ pub use tacsushi_recording::check::{
     check_frames,
 };
 
-/// An episode file that passed the checks of [`check`].
+/// An episode file that passed the checks of [`check()`].
 #[derive(Debug, Clone)]
 pub struct Source {
     /// The file.
