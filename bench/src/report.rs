@@ -188,6 +188,47 @@ pub struct RobotStats {
     pub samples_sent: u64,
     /// Sensor samples dropped because the session queue was full.
     pub samples_dropped: u64,
+    /// Chunk transitions over the raw chunk steps the robots executed (the
+    /// executor's figures, before any guard or transition rule).
+    #[serde(default)]
+    pub transitions: TransitionStats,
+}
+
+/// The chunk-transition figures of a level ([`tacsushi_client::transitions`]),
+/// over the raw chunk steps each virtual robot executes: it skips the steps
+/// that elapsed since its request (async; sync waits and skips none), then
+/// runs K_exec, as the executor does; boundaries of the warm-up excluded.
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
+pub struct TransitionStats {
+    /// L2 jump between a chunk's last executed step and the next chunk's first (rad).
+    pub boundary_jump_rad: FigureStats,
+    /// Cosine between the step before and the step across each boundary.
+    pub boundary_velocity_cosine: FigureStats,
+    /// RMS second difference of each chunk's executed steps (rad/step²).
+    pub intra_chunk_accel_rad: FigureStats,
+}
+
+/// Count and nearest-rank percentiles of one figure (0 when `count` is 0).
+#[derive(Debug, Clone, Copy, Default, Serialize, Deserialize)]
+pub struct FigureStats {
+    /// Values summarised.
+    pub count: u64,
+    /// Median.
+    pub p50: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// Maximum.
+    pub max: f64,
+}
+
+impl FigureStats {
+    /// The figures of `values` (any order).
+    pub fn of(values: &[f64]) -> Self {
+        let mut v = values.to_vec();
+        v.sort_by(f64::total_cmp);
+        let pct = |q| super::stats::percentile(&v, q).unwrap_or(0.0);
+        Self { count: v.len() as u64, p50: pct(0.5), p99: pct(0.99), max: v.last().copied().unwrap_or(0.0) }
+    }
 }
 
 /// Slack summary, ms.

@@ -6,12 +6,13 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context as _;
 
-use super::report::{DelayStats, LevelReport, LevelSpan, RobotStats, SlackStats, Warmup};
+use super::report::{DelayStats, FigureStats, LevelReport, LevelSpan, RobotStats, SlackStats, TransitionStats, Warmup};
 use super::stats::percentile;
 use super::stats::{Outcome, Recorder};
 use super::{Feed, Phases, Progress, RobotArgs, RobotMode, before, run_secs, until};
 use tacsushi_client::payload::SplitMix64;
-use tacsushi_client::proto::{ChunkRequest, Image, ModelSpec};
+use tacsushi_client::proto::{Chunk, ChunkRequest, Image, ModelSpec};
+use tacsushi_client::transitions::TransitionTracker;
 use tacsushi_client::{ClientError, ImageFormat, PayloadGenerator, PolicyConnection, SessionEvent, SessionHandle};
 
 /// Longest control step period taken from a spec.
@@ -43,6 +44,24 @@ struct RobotResult {
     longest_streak: u64,
     samples_sent: u64,
     samples_dropped: u64,
+    transitions: TransitionTracker,
+}
+
+/// The raw chunk steps a virtual robot executes from the chunk it switches
+/// to, as the executor picks them: `skip` steps elapsed since the request,
+/// then `K_exec` (fewer when the horizon ends first); none when `K_exec` or
+/// more steps elapsed (the executor drops such a chunk as late) or the
+/// chunk is shorter than its claimed shape.
+fn executed_rows(chunk: &Chunk, skip: usize, exec: usize) -> Vec<Vec<f64>> {
+    let (horizon, dim) = (chunk.horizon as usize, chunk.action_dim as usize);
+    if skip >= exec || dim == 0 {
+        return Vec::new();
+    }
+    let end = (skip + exec).min(horizon);
+    match chunk.targets.get(skip * dim..end * dim) {
+        Some(rows) => rows.chunks_exact(dim).map(|row| row.iter().map(|&v| f64::from(v)).collect()).collect(),
+        None => Vec::new(),
+    }
 }
 
 struct Pending {
@@ -96,6 +115,10 @@ async fn robot_loop(
     let mut streak = 0u64;
     let mut req_no = 0usize;
     let far = end + Duration::from_secs(3600);
+    // The last executed raw step (where the virtual hand is), and whether
+    // the transition figures are measured yet (the warm-up's are not).
+    let mut last_row: Option<Vec<f64>> = None;
+    let mut measuring = false;
 
     loop {
         if pending.is_none() && next_request_at.is_none() {
@@ -143,6 +166,20 @@ async fn robot_loop(
                             _ => a,
                         };
                         cur_start = start;
+                        if counted && !measuring {
+                            res.transitions.discard_figures();
+                            measuring = true;
+                        }
+                        let skip = match clock.mode {
+                            RobotMode::Async => (start.saturating_duration_since(q.intended).as_secs_f64() / p.as_secs_f64()).floor() as usize,
+                            RobotMode::Sync => 0,
+                        };
+                        let rows = executed_rows(&chunk, skip, clock.exec as usize);
+                        if let Some(first) = rows.first() {
+                            let from = last_row.take().unwrap_or_else(|| first.clone());
+                            res.transitions.plan_finished(&from, &rows);
+                            last_row = rows.last().cloned();
+                        }
                         let (next, out) = match clock.mode {
                             RobotMode::Async => (
                                 start + steps(clock.exec.saturating_sub(clock.prefetch)),
@@ -346,6 +383,7 @@ pub(crate) async fn run_robots(
             ..RobotStats::default()
         };
         let (mut slack, mut delay, mut stall) = (Vec::new(), Vec::new(), Duration::ZERO);
+        let (mut jumps, mut cosines, mut accels) = (Vec::new(), Vec::new(), Vec::new());
         for t in tasks {
             let r = t.await.context("robot task panicked")?;
             rec.merge(&r.rec);
@@ -358,11 +396,19 @@ pub(crate) async fn run_robots(
             slack.extend(r.slack_ms);
             delay.extend(r.delay_steps);
             stall += r.stall;
+            jumps.extend_from_slice(r.transitions.jumps());
+            cosines.extend_from_slice(r.transitions.cosines());
+            accels.extend_from_slice(r.transitions.accels());
         }
         let finished = Instant::now();
         warmup.seconds += args.common.warmup.as_secs_f64();
         slack.sort_by(f64::total_cmp);
         delay.sort_by(f64::total_cmp);
+        stats.transitions = TransitionStats {
+            boundary_jump_rad: FigureStats::of(&jumps),
+            boundary_velocity_cosine: FigureStats::of(&cosines),
+            intra_chunk_accel_rad: FigureStats::of(&accels),
+        };
         stats.miss_rate = if stats.chunks > 0 { stats.deadline_misses as f64 / stats.chunks as f64 } else { 0.0 };
         stats.slack_ms = SlackStats { p50: pct(&slack, 0.5), p1: pct(&slack, 0.01), min: slack.first().copied().unwrap_or(0.0) };
         stats.delay_steps = DelayStats { p50: pct(&delay, 0.5), p99: pct(&delay, 0.99), max: delay.last().copied().unwrap_or(0.0) };

@@ -433,3 +433,42 @@ async fn bench_runs_on_one_client_thread_or_several() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--client-threads"), "{err}");
 }
+
+/// Robot mode's chunk-transition figures against the mock's known chunk
+/// (`chunk_for`: target `i` of the flat chunk is `(i % 7) * 0.1`, every
+/// chunk the same). A sync robot waits for each chunk and executes its steps
+/// 0..12 (K_exec 12), so every boundary goes from row 11 to row 0 of the
+/// same table: the jump and the cosine are worked out here from that
+/// definition, not from the bench's code.
+#[tokio::test]
+async fn robot_mode_reports_the_boundary_jump_of_a_known_chunk() {
+    let s = serve(Fault::None, None).await;
+    let out = tokio::task::spawn_blocking(move || {
+        let args = ["--server", &s.url, "robot", "--robots", "1", "--mode", "sync", "--sync-deadline", "2s"];
+        bench()
+            .args(args)
+            .args(["--step-period", "10ms", "--duration", "600ms", "--warmup", "100ms", "--json", "--quiet"])
+            .output()
+            .unwrap()
+    })
+    .await
+    .unwrap();
+    assert!(out.status.success(), "stderr: {}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let t = &v["levels"][0]["robot"]["transitions"];
+    let row = |k: usize| -> Vec<f64> { (0..13).map(|a| f64::from(((13 * k + a) % 7) as f32 * 0.1)).collect() };
+    let (r10, r11, r0) = (row(10), row(11), row(0));
+    let jump = r0.iter().zip(&r11).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt();
+    let before: Vec<f64> = r11.iter().zip(&r10).map(|(a, b)| a - b).collect();
+    let after: Vec<f64> = r0.iter().zip(&r11).map(|(a, b)| a - b).collect();
+    let norm = |x: &[f64]| x.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let cosine = before.iter().zip(&after).map(|(a, b)| a * b).sum::<f64>() / (norm(&before) * norm(&after));
+    assert!(t["boundary_jump_rad"]["count"].as_u64().unwrap() >= 2, "{t}");
+    for stat in ["p50", "p99", "max"] {
+        let got = t["boundary_jump_rad"][stat].as_f64().unwrap();
+        assert!((got - jump).abs() < 1e-9, "jump {stat}: {got} want {jump}: {t}");
+    }
+    let got = t["boundary_velocity_cosine"]["p50"].as_f64().unwrap();
+    assert!((got - cosine).abs() < 1e-9, "cosine: {got} want {cosine}: {t}");
+    assert!(t["intra_chunk_accel_rad"]["count"].as_u64().unwrap() >= 2, "{t}");
+}

@@ -73,6 +73,7 @@ pub mod error;
 pub mod paths;
 pub mod payload;
 pub mod session;
+pub mod transitions;
 pub mod validate;
 
 pub use connect::{BearerAuth, ClientIdentity, ConnectOptions, PolicyConnection, RawClient, TlsOptions, check_target};

@@ -92,6 +92,19 @@ pub fn render_human(r: &Report) -> String {
                 rb.samples_sent,
                 rb.samples_dropped
             );
+            let t = &rb.transitions;
+            let _ = writeln!(
+                out,
+                "{:>8}   transitions over {} boundaries: jump rad p50 {:.4} p99 {:.4}, velocity cosine p50 {:.2} p99 {:.2}, intra-chunk accel rad/step² p50 {:.4} p99 {:.4}",
+                "",
+                t.boundary_jump_rad.count,
+                t.boundary_jump_rad.p50,
+                t.boundary_jump_rad.p99,
+                t.boundary_velocity_cosine.p50,
+                t.boundary_velocity_cosine.p99,
+                t.intra_chunk_accel_rad.p50,
+                t.intra_chunk_accel_rad.p99
+            );
         }
         for (msg, n) in &l.outcomes.error_messages {
             let _ = writeln!(out, "{:>8}   {n} x {msg}", "");

@@ -1,29 +1,18 @@
 //! How smooth the executed motion is at and between chunk boundaries: the
-//! figures robot users ask of chunked policies (GR00T's deployment guide
-//! gives the same three).
+//! run summary's and the recording's `transitions` figures.
 //!
-//! Over the **executed** step targets of each plan (the guarded targets of
-//! the steps the plan reached before the next chunk took over), in radians:
-//!
-//! - **boundary jump**: the L2 norm over the 13 actuators between the last
-//!   committed target of a plan and the first executed target of the next;
-//! - **boundary velocity cosine**: the cosine between the last step of a plan
-//!   (its last target minus the one before) and the step into the next plan
-//!   (the next plan's first target minus the last one): 1 when the motion
-//!   goes on in the same direction, -1 when it reverses. Left out when
-//!   either step is shorter than [`MIN_STEP_RAD`] (a hand at rest has no
-//!   direction);
-//! - **intra-chunk acceleration**: per plan, the RMS over its steps of the
-//!   L2 norm of the second difference `x[i+1] - 2 x[i] + x[i-1]` (rad per
-//!   step squared), the plan's start target counting as `x[-1]`.
+//! The definitions (boundary jump, boundary velocity cosine, intra-chunk
+//! acceleration) and the tracker live in [`tacsushi_client::transitions`],
+//! shared with the bench's robot mode; here they are taken over the
+//! **guarded** step targets of each plan (the steps the plan reached before
+//! the next chunk took over), in hand order, and summarised as p50/p99/max.
 
 use serde::Serialize;
 
 use crate::hand::ActuatorVector;
 use crate::percentiles::Percentiles;
 
-/// Steps shorter than this (rad, L2) have no direction for the cosine.
-pub const MIN_STEP_RAD: f64 = 1e-6;
+pub use tacsushi_client::transitions::MIN_STEP_RAD;
 
 /// The three figures over a run, as p50/p99/max.
 #[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
@@ -57,59 +46,23 @@ impl TransitionSummary {
 
 /// Collects the figures plan by plan.
 #[derive(Debug, Clone, Default)]
-pub struct TransitionTracker {
-    /// The previous plan's last two executed targets (the one before may be
-    /// its start target when it executed one step).
-    tail: Option<(ActuatorVector, ActuatorVector)>,
-    jumps: Vec<f64>,
-    cosines: Vec<f64>,
-    accels: Vec<f64>,
-}
-
-fn diff(a: &ActuatorVector, b: &ActuatorVector) -> ActuatorVector {
-    std::array::from_fn(|i| a[i] - b[i])
-}
-
-fn norm(v: &ActuatorVector) -> f64 {
-    v.iter().map(|x| x * x).sum::<f64>().sqrt()
-}
+pub struct TransitionTracker(tacsushi_client::transitions::TransitionTracker);
 
 impl TransitionTracker {
     /// A plan that started from `start` finished after executing `executed`
     /// (its reached step targets, in order). A plan that executed nothing
-    /// leaves the boundary to the next one that does.
+    /// leaves the boundary to the next one that does. After the first plan
+    /// no call allocates (the servo thread calls it).
     pub fn plan_finished(&mut self, start: &ActuatorVector, executed: &[ActuatorVector]) {
-        let Some(first) = executed.first() else { return };
-        if let Some((before_last, last)) = &self.tail {
-            self.jumps.push(norm(&diff(first, last)));
-            let (v_before, v_after) = (diff(last, before_last), diff(first, last));
-            let (nb, na) = (norm(&v_before), norm(&v_after));
-            if nb >= MIN_STEP_RAD && na >= MIN_STEP_RAD {
-                let dot: f64 = v_before.iter().zip(&v_after).map(|(a, b)| a * b).sum();
-                self.cosines.push((dot / (nb * na)).clamp(-1.0, 1.0));
-            }
-        }
-        // The path start, executed[0], ...: second differences as it goes
-        // (on the servo thread: no allocation).
-        let (mut before, mut last) = (*start, *first);
-        let (mut sum, mut count) = (0.0, 0usize);
-        for next in &executed[1..] {
-            sum += norm(&std::array::from_fn(|i| next[i] - 2.0 * last[i] + before[i])).powi(2);
-            count += 1;
-            (before, last) = (last, *next);
-        }
-        if count > 0 {
-            self.accels.push((sum / count as f64).sqrt());
-        }
-        self.tail = Some((before, last));
+        self.0.plan_finished(start, executed);
     }
 
     /// The figures so far.
     pub fn summary(&self) -> TransitionSummary {
         TransitionSummary {
-            boundary_jump_rad: Percentiles::of(&self.jumps),
-            boundary_velocity_cosine: Percentiles::of(&self.cosines),
-            intra_chunk_accel_rad: Percentiles::of(&self.accels),
+            boundary_jump_rad: Percentiles::of(self.0.jumps()),
+            boundary_velocity_cosine: Percentiles::of(self.0.cosines()),
+            intra_chunk_accel_rad: Percentiles::of(self.0.accels()),
         }
     }
 }
