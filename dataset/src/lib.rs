@@ -56,6 +56,21 @@ pub enum DatasetError {
     /// The output exists.
     #[error("{0} already exists; pass --force to replace it, or pick another --output")]
     OutputExists(PathBuf),
+    /// `--force` would move the old output aside to a path that is taken.
+    #[error(
+        "{0} exists (a backup, or left by an interrupted --force run); --force moves the old output there while the new one goes in: move or delete it first"
+    )]
+    BackupExists(PathBuf),
+    /// The new output could not go in and the old one could not be put back.
+    #[error("cannot write {output}: {source}; the previous output is kept at {kept}: rename it back by hand")]
+    Restore {
+        /// The output directory.
+        output: PathBuf,
+        /// Where the old output is.
+        kept: PathBuf,
+        /// Why the new one could not go in.
+        source: std::io::Error,
+    },
     /// Reading an episode failed.
     #[error("{path}: {source}")]
     Read {
@@ -177,8 +192,13 @@ pub struct Summary {
 /// (and a panic) removes it, so a failure leaves no partial dataset.
 pub fn convert(inputs: &[PathBuf], output: &Path, opts: &Options, progress: &mut dyn FnMut(Progress)) -> Result<Summary, DatasetError> {
     let files = source::expand(inputs).map_err(DatasetError::Inputs)?;
-    if output.exists() && !opts.force {
+    let replacing = output.exists();
+    if replacing && !opts.force {
         return Err(DatasetError::OutputExists(output.to_owned()));
+    }
+    let backup = sibling(output, ".old");
+    if replacing && backup.exists() {
+        return Err(DatasetError::BackupExists(backup));
     }
     let allow = Allow { unlabelled: opts.allow_unlabelled, resample: opts.resample };
     let mut sources = Vec::new();
@@ -221,17 +241,19 @@ pub fn convert(inputs: &[PathBuf], output: &Path, opts: &Options, progress: &mut
     let tmp = Partial::new(sibling(output, ".partial"));
     let mut summary = build(&tmp.0, &sources, opts, bad, progress)?;
     // --force: the old output moves aside until the new one is in place (and back if
-    // that fails), then goes.
-    let old = Partial::new(sibling(output, ".old"));
-    let replacing = output.exists();
-    if replacing {
-        std::fs::rename(output, &old.0).map_err(|source| DatasetError::Write { path: output.to_owned(), source })?;
-    }
-    if let Err(source) = std::fs::rename(&tmp.0, output) {
-        if replacing {
-            let _ = std::fs::rename(&old.0, output);
+    // that fails), then goes. Nothing beside the output is touched otherwise.
+    if !replacing {
+        std::fs::rename(&tmp.0, output).map_err(|source| DatasetError::Write { path: output.to_owned(), source })?;
+    } else {
+        std::fs::rename(output, &backup).map_err(|source| DatasetError::Write { path: output.to_owned(), source })?;
+        let old = Partial(backup);
+        if let Err(source) = std::fs::rename(&tmp.0, output) {
+            let kept = old.keep();
+            return Err(match std::fs::rename(&kept, output) {
+                Ok(()) => DatasetError::Write { path: output.to_owned(), source },
+                Err(_) => DatasetError::Restore { output: output.to_owned(), kept, source },
+            });
         }
-        return Err(DatasetError::Write { path: output.to_owned(), source });
     }
     summary.output = output.to_owned();
     Ok(summary)
@@ -246,6 +268,14 @@ impl Partial {
     fn new(path: PathBuf) -> Self {
         let _ = std::fs::remove_dir_all(&path);
         Self(path)
+    }
+
+    /// Disarms the guard: the directory stays.
+    fn keep(self) -> PathBuf {
+        let mut this = self;
+        let path = std::mem::take(&mut this.0);
+        std::mem::forget(this);
+        path
     }
 }
 

@@ -274,6 +274,19 @@ fn unlabelled_episodes_are_refused_unless_allowed() {
     assert_eq!(o.status.code(), Some(1));
     assert!(text(&o).1.contains("already exists; pass --force"), "{}", text(&o).1);
     assert!(run(&[s(&episodes), "-o", s(&out), "--allow-unlabelled", "--force", "-q"]).status.success());
+
+    // `<output>.old` is the user's: a new output leaves it alone, and --force refuses to
+    // move the old output onto it (both stay as they were).
+    let backup = tmp.path().join("dataset.old");
+    std::fs::create_dir_all(&backup).unwrap();
+    std::fs::write(backup.join("mine.txt"), "keep").unwrap();
+    let o = run(&[s(&episodes), "-o", s(&out), "--allow-unlabelled", "--force"]);
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o).1);
+    assert!(text(&o).1.contains(&format!("{} exists", backup.display())) && text(&o).1.contains("move or delete it"), "{}", text(&o).1);
+    assert!(out.join("meta/info.json").exists(), "the old output stays in place");
+    std::fs::remove_dir_all(&out).unwrap();
+    assert!(run(&[s(&episodes), "-o", s(&out), "--allow-unlabelled", "-q"]).status.success());
+    assert_eq!(std::fs::read_to_string(backup.join("mine.txt")).unwrap(), "keep");
 }
 
 #[test]
