@@ -6,7 +6,7 @@
 use std::time::{Duration, Instant};
 
 use tacsushi_client::{ClientError, PayloadGenerator, PolicyConnection};
-use tacsushi_model::{BatchPolicy, Pipeline, SchedulePlan, WorkerConfig, schedule};
+use tacsushi_model::{BatchPolicy, LatencySet, PathCosts, Pipeline, SchedulePlan, WorkerConfig, schedule};
 use tacsushi_proto::v1::Chunk;
 use tacsushi_server::RunningServer;
 use tacsushi_tests::{
@@ -112,6 +112,7 @@ async fn a_measured_schedule_reports_its_choice_and_table_and_serves() {
         max_batch: 4,
         budget: Duration::from_millis(120),
         latency_target: Duration::from_millis(50),
+        latency_path: true,
     };
     let mut options = server_options("tiny", WorkerConfig { policy: BatchPolicy::Measured, ..WorkerConfig::default() });
     options.metrics_listen = Some("127.0.0.1:0".parse().expect("address"));
@@ -151,6 +152,62 @@ async fn a_measured_schedule_reports_its_choice_and_table_and_serves() {
     let here = schedule::measure_preprocess(&pkg).unwrap().as_secs_f64();
     assert!(part("preprocess").is_some_and(|v| v > 0.0 && v < 10.0 * here), "preprocess (measured here: {here} s) in\n{m}");
     assert_eq!(part("transport"), Some(schedule::TRANSPORT_CPU_PER_REQUEST.as_secs_f64()), "transport in\n{m}");
+    server.stop().await.unwrap();
+}
+
+/// The share of requests on `path` (`latency`, `throughput`) in a scrape.
+fn path_requests(m: &str, path: &str) -> f64 {
+    sample(m, &format!(r#"tacsushi_path_requests_total{{path="{path}"}}"#)).unwrap_or_else(|| panic!("path {path} missing in\n{m}"))
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn both_paths_serve_the_chunks_of_unbatched_inference() {
+    // Two single-threaded workers and a two-thread latency set, chosen on
+    // costs where the latency set is faster for one request (1 ms) and two
+    // workers drain two or more sooner (1.5 ms each, side by side).
+    let costs = PathCosts { latency: Duration::from_millis(1), throughput: Duration::from_micros(1500), workers: 2 };
+    let workers = WorkerConfig { workers: 2, policy: BatchPolicy::Measured, ..WorkerConfig::default() };
+    let mut options = server_options("tiny-slow", workers);
+    options.metrics_listen = Some("127.0.0.1:0".parse().expect("address"));
+    options.latency_set = Some(LatencySet { threads: 2, costs });
+    let server = start_server(options).await;
+    wait_serving(&server).await;
+    let client = PolicyConnection::connect(&url(&server), Default::default()).await.unwrap();
+    let payload = PayloadGenerator::new(client.spec().await.unwrap(), 29);
+    // tiny-slow computes tiny's outputs: the reference is tiny in process.
+    let pkg = package("tiny");
+    let mut pipeline = Pipeline::load(pkg.clone(), &runtime()).unwrap();
+    let m = scrape(&server).await;
+    assert_eq!((path_requests(&m, "latency"), path_requests(&m, "throughput")), (0.0, 0.0), "nothing served yet");
+
+    // One at a time: alone in the queue, each takes the latency path.
+    for i in 0..3 {
+        let obs = payload.observation(300 + i, 1 + i as usize);
+        let chunk = client.predict(obs.clone(), None).await.unwrap();
+        assert_close(&chunk.targets, &in_process(&mut pipeline, &pkg, &obs), "a lone request, on the latency set");
+    }
+    let m = scrape(&server).await;
+    assert_eq!((path_requests(&m, "latency"), path_requests(&m, "throughput")), (3.0, 0.0), "three lone requests");
+
+    // Bursts of 8 at once: while one computes (tens of ms) the others queue,
+    // and a queue of two or more takes the workers. Bursts until one did.
+    for burst in 0..5 {
+        let results = predict_all(&client, &payload, 8, None).await;
+        for (i, (r, _)) in results.into_iter().enumerate() {
+            let chunk = r.unwrap_or_else(|e| panic!("burst {burst}, call {i}: {e}"));
+            let obs = payload.observation(100 + i as u64, 1 + i % 8);
+            assert_close(&chunk.targets, &in_process(&mut pipeline, &pkg, &obs), "a request of a burst");
+        }
+        if path_requests(&scrape(&server).await, "throughput") > 0.0 {
+            break;
+        }
+    }
+    let m = scrape(&server).await;
+    assert!(path_requests(&m, "throughput") > 0.0, "no burst of 8 reached the workers:\n{m}");
+    // Every request on one path or the other.
+    let total = path_requests(&m, "latency") + path_requests(&m, "throughput");
+    assert_eq!(total % 8.0, 3.0, "3 lone requests and whole bursts of 8: {total}");
+    assert!(sample(&m, r#"tacsushi_path_single_seconds{path="latency"}"#) == Some(0.001), "costs exported:\n{m}");
     server.stop().await.unwrap();
 }
 

@@ -1,39 +1,114 @@
 //! Servo timing: how late 100 Hz ticks wake up while the loop does a tick's
-//! work on the simulated hand (read, tare, command), without and with the
-//! episode recorder running beside it (and the recording's size per hour),
-//! and what a camera frame costs. Reports medians and p99; never fails on speed.
+//! work on the simulated hand (read, tare, command), with the episode
+//! recorder off and on (and the recording's size per hour), each without
+//! and with the real-time options, beside a CPU hog; and what a camera
+//! frame costs. Reports p50, p99 and max lateness; never fails on speed.
 //!
-//! Recording off and on run interleaved, in rounds (off-on, then on-off, ...), so a
-//! change in the machine's load hits both alike; the verdict is the median over the
-//! rounds of each condition's p99 lateness.
+//! Four conditions: recording off / on x real-time off / on. Real-time off
+//! is the executor's default scheduling (`--servo-sched slice`;
+//! TACSUSHI_SERVO_SCHED picks another, e.g. `inherit`); real-time on is
+//! `--servo-sched fifo:50 --lock-memory --servo-cpu K` (K the last allowed
+//! CPU; TACSUSHI_BENCH_SERVO_CPU picks another). The hog is two threads that
+//! spin for the whole bench at normal priority on any CPU (TACSUSHI_BENCH_HOG
+//! sets how many, 0 for none). The conditions run interleaved, in rounds whose
+//! order rotates, so a change in the machine's load hits all alike; each
+//! figure is the median over the rounds.
 //!
-//! The servo thread is scheduled as the executor schedules it
-//! (`--servo-sched`, default `slice`; TACSUSHI_SERVO_SCHED picks another, e.g.
-//! `inherit` for the kernel's defaults, to compare).
+//! The real-time options need CAP_SYS_NICE (or `ulimit -r 50`) and
+//! CAP_IPC_LOCK (or `ulimit -l unlimited`): without them the bench says
+//! which was refused and runs the real-time off conditions only.
 //!
 //! `cargo bench -p tacsushi-executor --bench servo` (TACSUSHI_BENCH_SECONDS per run,
 //! default 5; TACSUSHI_BENCH_ROUNDS, default 5).
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
 use tacsushi_executor::driver::{Camera, HandDriver, Tare};
 use tacsushi_executor::hand::joints_to_actuators;
-use tacsushi_executor::sched::{self, ServoSched};
+use tacsushi_executor::sched::{self, ServoCpu, ServoSched};
 use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {
     sorted[((p * sorted.len() as f64).ceil() as usize).clamp(1, sorted.len()) - 1]
 }
 
+fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+}
+
+fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
+    std::env::var(name).ok().and_then(|s| s.parse().ok()).unwrap_or(default)
+}
+
+/// The real-time options' SCHED_FIFO priority (ros2_control's controller manager uses 50).
+const RT_PRIORITY: u8 = 50;
+
+/// One condition's scheduling: the executor's default, or the real-time options.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Sched {
+    Default(ServoSched),
+    Realtime(usize),
+}
+
+/// What a condition changed, undone when it drops.
+struct Applied {
+    _pin: Option<sched::PinnedServo>,
+    locked: bool,
+}
+
+impl Drop for Applied {
+    fn drop(&mut self) {
+        if self.locked {
+            sched::unlock_memory();
+        }
+    }
+}
+
+impl Sched {
+    /// Applies it to the calling (servo) thread, from a thread at normal policy.
+    fn apply(self) -> Result<Applied, String> {
+        // Back to the normal policy first (a previous condition's FIFO).
+        sched::Background::new(0).enter();
+        match self {
+            Sched::Default(s) => {
+                sched::apply_to_current_thread(s).map_err(|e| e.to_string())?;
+                Ok(Applied { _pin: None, locked: false })
+            }
+            Sched::Realtime(cpu) => {
+                sched::lock_memory().map_err(|e| e.to_string())?;
+                let mut applied = Applied { _pin: None, locked: true };
+                let plan = ServoCpu::for_current_thread(cpu).map_err(|e| e.to_string())?;
+                applied._pin = Some(plan.pin_current_thread().map_err(|e| e.to_string())?);
+                sched::apply_to_current_thread(ServoSched::Fifo(RT_PRIORITY)).map_err(|e| e.to_string())?;
+                Ok(applied)
+            }
+        }
+    }
+
+    fn label(self) -> String {
+        match self {
+            Sched::Default(s) => format!("{s}"),
+            Sched::Realtime(cpu) => format!("fifo:{RT_PRIORITY} + lock + cpu {cpu}"),
+        }
+    }
+}
+
 fn main() {
-    let seconds: f64 = std::env::var("TACSUSHI_BENCH_SECONDS").ok().and_then(|s| s.parse().ok()).unwrap_or(5.0);
-    let sched: ServoSched = match std::env::var("TACSUSHI_SERVO_SCHED") {
+    let seconds: f64 = env("TACSUSHI_BENCH_SECONDS", 5.0);
+    let rounds: usize = env("TACSUSHI_BENCH_ROUNDS", 5usize).max(1);
+    let hogs: usize = env("TACSUSHI_BENCH_HOG", 2usize);
+    let base: ServoSched = match std::env::var("TACSUSHI_SERVO_SCHED") {
         Ok(v) => v.parse().expect("TACSUSHI_SERVO_SCHED"),
         Err(_) => ServoSched::default(),
     };
-    // The recorder's threads are spawned from this one, as in the executor.
-    let applied = sched::apply_to_current_thread(sched).expect("servo scheduling");
-    println!("servo thread: --servo-sched {sched}: {applied}");
+    let allowed = sched::affinity::current_thread_cpus().expect("the allowed CPUs");
+    let cpu = env("TACSUSHI_BENCH_SERVO_CPU", allowed.cpus().last().copied().unwrap_or(0));
+    println!("allowed CPUs {allowed}; load average {}", loadavg());
     let mut hand = SimHand::new(SimConfig::default()).expect("sim hand");
     let mut camera = hand.camera(CameraView::top());
     let tare = Tare::identity();
@@ -50,38 +125,80 @@ fn main() {
         println!("camera {w}x{h}: median {:.0} us, p99 {:.0} us", percentile(&t, 0.5), percentile(&t, 0.99));
     }
 
-    // The same loop without and with the episode recorder running beside
-    // it (the paper's rates: two 224x224 cameras, JPEG, at 30 Hz; joints,
-    // targets, tactile, /tf, scene), interleaved on the same machine.
-    let rounds: usize = std::env::var("TACSUSHI_BENCH_ROUNDS").ok().and_then(|s| s.parse().ok()).unwrap_or(5).max(1);
-    let mut p99 = [Vec::new(), Vec::new()];
-    let mut p50 = [Vec::new(), Vec::new()];
+    // Whether the real-time options are permitted here, tried once.
+    let realtime = Sched::Realtime(cpu);
+    let mut scheds = vec![Sched::Default(base)];
+    match realtime.apply() {
+        Ok(applied) => {
+            drop(applied);
+            scheds.push(realtime);
+        }
+        Err(e) => println!("real-time options refused here, measured without them: {e}"),
+    }
+    sched::Background::new(0).enter();
+
+    // The hog: spinning threads, started before any pin (any CPU, normal priority).
+    let stop = Arc::new(AtomicBool::new(false));
+    let hog: Vec<_> = (0..hogs)
+        .map(|_| {
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                let mut x = 1u64;
+                while !stop.load(Ordering::Relaxed) {
+                    x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+                }
+            })
+        })
+        .collect();
+    println!("CPU hog: {hogs} busy threads");
+
+    // Conditions: (scheduling, recording), the same loop (the paper's rates:
+    // two 224x224 cameras, JPEG, at 30 Hz; joints, targets, tactile, /tf, scene).
+    let conditions: Vec<(Sched, bool)> = scheds.iter().flat_map(|&s| [(s, false), (s, true)]).collect();
+    let n = conditions.len();
+    let mut runs: Vec<Vec<ServoRun>> = (0..n).map(|_| Vec::new()).collect();
     for round in 0..rounds {
-        let order = if round % 2 == 0 { [false, true] } else { [true, false] };
-        for recording in order {
+        for i in 0..n {
+            let c = (i + round) % n;
+            let (sched, recording) = conditions[c];
+            let applied = sched.apply().expect("the scheduling permitted above");
             let run = servo_row(&mut hand, &tare, seconds, recording);
-            println!("round {}/{rounds}: {}", round + 1, run.text);
-            p99[recording as usize].push(run.p99);
-            p50[recording as usize].push(run.p50);
+            drop(applied);
+            sched::Background::new(0).enter();
+            println!("round {}/{rounds}, {}: {}", round + 1, sched.label(), run.text);
+            runs[c].push(run);
         }
     }
-    let median = |v: &mut Vec<f64>| {
-        v.sort_by(f64::total_cmp);
-        let n = v.len();
-        if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
-    };
-    let (off99, on99) = (median(&mut p99[0]), median(&mut p99[1]));
-    let (off50, on50) = (median(&mut p50[0]), median(&mut p50[1]));
+    stop.store(true, Ordering::Relaxed);
+    for h in hog {
+        let _ = h.join();
+    }
+
     println!(
-        "servo lateness, median over {rounds} interleaved rounds: p99 recording off {off99:.0} us, on {on99:.0} us (on/off {:.2}); \
-         median off {off50:.0} us, on {on50:.0} us",
-        on99 / off99.max(1.0)
+        "\nservo lateness, us, median over {rounds} interleaved rounds of {seconds} s, beside {hogs} busy threads (load average {}):",
+        loadavg()
     );
-    println!(
-        "  p99 per round, off: [{}]  on: [{}]",
-        p99[0].iter().map(|v| format!("{v:.0}")).collect::<Vec<_>>().join(", "),
-        p99[1].iter().map(|v| format!("{v:.0}")).collect::<Vec<_>>().join(", ")
-    );
+    println!("{:<34} {:>9} {:>7} {:>7} {:>7}", "scheduling", "recording", "p50", "p99", "max");
+    let mut p99 = Vec::new();
+    for (c, &(sched, recording)) in conditions.iter().enumerate() {
+        let get = |f: fn(&ServoRun) -> f64| median(&runs[c].iter().map(f).collect::<Vec<_>>());
+        let (p50, q99, max) = (get(|r| r.p50), get(|r| r.p99), get(|r| r.max));
+        println!("{:<34} {:>9} {p50:>7.0} {q99:>7.0} {max:>7.0}", sched.label(), if recording { "on" } else { "off" });
+        p99.push(q99);
+    }
+    for (k, sched) in scheds.iter().enumerate() {
+        let (off, on) = (p99[2 * k], p99[2 * k + 1]);
+        println!("{}: p99 recording on / off {:.2}", sched.label(), on / off.max(1.0));
+        println!(
+            "  p99 per round, off: [{}]  on: [{}]",
+            runs[2 * k].iter().map(|r| format!("{:.0}", r.p99)).collect::<Vec<_>>().join(", "),
+            runs[2 * k + 1].iter().map(|r| format!("{:.0}", r.p99)).collect::<Vec<_>>().join(", ")
+        );
+    }
+}
+
+fn loadavg() -> String {
+    std::fs::read_to_string("/proc/loadavg").map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" ")).unwrap_or_default()
 }
 
 /// One run of the servo loop.
@@ -92,6 +209,8 @@ struct ServoRun {
     p50: f64,
     /// p99 lateness, us.
     p99: f64,
+    /// Largest lateness, us.
+    max: f64,
 }
 
 fn servo_row(hand: &mut SimHand, tare: &Tare, seconds: f64, recording: bool) -> ServoRun {
@@ -164,5 +283,5 @@ fn servo_row(hand: &mut SimHand, tare: &Tare, seconds: f64, recording: bool) -> 
         ));
         let _ = std::fs::remove_file(&path);
     }
-    ServoRun { text: row, p50: percentile(&lateness, 0.5), p99: percentile(&lateness, 0.99) }
+    ServoRun { text: row, p50: percentile(&lateness, 0.5), p99: percentile(&lateness, 0.99), max: lateness[lateness.len() - 1] }
 }

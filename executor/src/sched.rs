@@ -24,8 +24,27 @@
 //!
 //! Either request sets `reset-on-fork`, so threads the servo thread spawns do
 //! not inherit it, and its timer slack is set to 1 ns, so its sleeps end when
-//! due instead of up to 50 us later. [`background`] is for the recorder's
-//! threads: normal policy, default slice, and a nice value.
+//! due instead of up to 50 us later. [`Background`] is for the recorder's
+//! threads: normal policy, default slice, a nice value, and off the servo
+//! CPU.
+//!
+//! Two more opt-in settings make the servo thread real-time the way
+//! controllers run theirs (ros2_control, dora's real-time guide), each
+//! refused at start-up with the fix when the process may not have it:
+//! - `--lock-memory` ([`memory`]): `mlockall`, no page faults mid-run; needs
+//!   `CAP_IPC_LOCK` or `ulimit -l unlimited` (`LimitMEMLOCK=infinity`).
+//! - `--servo-cpu K` ([`affinity`]): the servo thread alone on CPU K, the
+//!   recorder's threads (camera render, JPEG, zstd) and the network on the
+//!   other allowed CPUs; needs K in the allowed set and one CPU more.
+//!
+//! With `--servo-sched fifo:PRIO` (the real-time priority other tools call
+//! `--rt-priority`), these are what the shipped systemd unit runs with.
+
+pub mod affinity;
+pub mod memory;
+
+pub use affinity::{AffinityError, CpuSet, Pinned, PinnedServo, ServoCpu};
+pub use memory::{LockError, MemoryLock, check_lock_memory, lock_memory, memory_lock_state, unlock_memory};
 
 use std::fmt;
 use std::str::FromStr;
@@ -170,13 +189,34 @@ pub fn apply_to_current_thread(sched: ServoSched) -> Result<Applied, SchedError>
     imp::apply(sched)
 }
 
-/// Puts the calling thread in the background: normal policy, the default
-/// slice, and `nice` (0 to 19). For the threads beside the servo loop (the
-/// recorder's sampler and writer), so they never take over a request the
-/// servo thread made, even when the whole process was started real-time.
-/// Best effort: a refusal leaves the thread as it was.
-pub fn background(nice: i32) {
-    imp::background(nice);
+/// How a thread beside the servo loop runs (the recorder's sampler and
+/// writer, the network): normal policy, the default slice, `nice` (0 to 19),
+/// and, when the servo thread is pinned (`--servo-cpu`), the other CPUs. So
+/// these threads never take over a request the servo thread made, even when
+/// the whole process was started real-time.
+///
+/// Made on the spawning thread ([`Background::new`], which notes where the
+/// pinned servo thread wants its helpers), entered on the new thread
+/// ([`Background::enter`]). Best effort: a refusal leaves the thread as it was.
+#[derive(Debug, Clone)]
+pub struct Background {
+    nice: i32,
+    cpus: Option<CpuSet>,
+}
+
+impl Background {
+    /// For a thread the calling thread is about to spawn.
+    pub fn new(nice: i32) -> Self {
+        Self { nice, cpus: affinity::beside_current_thread() }
+    }
+
+    /// Applies it to the calling thread (the new one).
+    pub fn enter(&self) {
+        imp::background(self.nice);
+        if let Some(cpus) = &self.cpus {
+            affinity::move_current_thread(cpus);
+        }
+    }
 }
 
 /// The calling thread's scheduler slice as the kernel reports it (`None`
@@ -389,7 +429,7 @@ mod tests {
         let (before, after) = on_thread(|| {
             let _ = apply_to_current_thread(ServoSched::Slice(Duration::from_micros(200)));
             let before = current_slice();
-            background(10);
+            Background::new(10).enter();
             (before, current_slice())
         });
         if before == Some(Duration::from_micros(200)) {

@@ -6,7 +6,8 @@
 //! - [`pipeline`]: the four graphs run as one policy, with a batch axis;
 //! - [`worker`]: owner threads that serve a pipeline to many callers, with
 //!   dynamic batching ([`batching`] holds its policy);
-//! - [`schedule`]: workers, threads and batching chosen from costs measured at warm-up.
+//! - [`schedule`]: workers, threads and batching chosen from costs measured at warm-up;
+//! - [`path`]: per batch, the latency set (all cores) or the schedule's workers.
 //!
 //! The format is documented in `models/FORMAT.md`.
 
@@ -16,6 +17,7 @@ pub mod error;
 mod graphs;
 pub mod manifest;
 pub mod package;
+pub mod path;
 pub mod pipeline;
 pub mod runtime;
 pub mod schedule;
@@ -28,9 +30,10 @@ pub use camera::ImageData;
 pub use error::{InputError, LoadError, PackageError, RunError, RuntimeError};
 pub use manifest::{Fusion, Manifest};
 pub use package::{Instruction, ModelPackage, ObservationRef, Prepared};
+pub use path::{ComputePath, PathCosts};
 pub use pipeline::{BatchOutput, Pipeline, StageTimes};
 pub use runtime::{Device, Runtime, RuntimeConfig};
 pub use schedule::{Schedule, SchedulePlan};
 pub use worker::{
-    BatchReport, DropReason, InferenceHandle, JobOutput, NoObserver, Pending, Ticket, WorkerConfig, WorkerObserver, WorkerPool,
+    BatchReport, DropReason, InferenceHandle, JobOutput, LatencySet, NoObserver, Pending, Ticket, WorkerConfig, WorkerObserver, WorkerPool,
 };

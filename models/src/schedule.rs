@@ -149,7 +149,8 @@ impl Measured {
             .fold(0.0, f64::max)
     }
 
-    fn single(&self) -> Duration {
+    /// One batch of one request (bucket 1).
+    pub fn single(&self) -> Duration {
         self.buckets.first().map_or(Duration::MAX, |b| b.run)
     }
 }
@@ -178,6 +179,22 @@ pub fn choose(measured: &[Measured], cores: usize, latency_target: Duration, ser
         .unwrap_or(0)
 }
 
+/// A latency set counts as faster than the chosen workers only when its
+/// single request is at least this fraction faster (measurement noise): on
+/// `small`, 2 cores, 3.4 against 5.7 ms; on `tiny` 1 x 2 is the slower one.
+pub const LATENCY_PAYS: f64 = 0.10;
+
+/// The candidate to keep warm beside `chosen` as the latency path
+/// ([`crate::path`]): one worker on every core's thread (`1 x cores`), when it
+/// is not the chosen one and its single request beats the chosen one's by
+/// more than [`LATENCY_PAYS`]. `None`: one set serves every load.
+pub fn latency_candidate(measured: &[Measured], chosen: usize, cores: usize) -> Option<usize> {
+    let all_cores = Candidate { workers: 1, intra_threads: cores.max(1) };
+    let i = measured.iter().position(|m| m.candidate == all_cores)?;
+    let single = |i: usize| measured.get(i).map_or(Duration::MAX, |m| m.single());
+    (i != chosen && !single(i).is_zero() && single(i) < single(chosen).mul_f64(1.0 - LATENCY_PAYS)).then_some(i)
+}
+
 /// What the warm-up measured and chose.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Schedule {
@@ -185,6 +202,9 @@ pub struct Schedule {
     pub measured: Vec<Measured>,
     /// Index of the one running.
     pub chosen: usize,
+    /// Index of the candidate kept warm as the latency path, when one is
+    /// ([`latency_candidate`]; `None` also when [`SchedulePlan::latency_path`] is off).
+    pub latency: Option<usize>,
     /// Cores the choice was made for.
     pub cores: usize,
     /// The latency target.
@@ -212,7 +232,11 @@ impl Schedule {
         let mut out = String::new();
         for (i, m) in self.measured.iter().enumerate() {
             let c = m.candidate;
-            let mark = if i == self.chosen { "*" } else { " " };
+            let mark = match (i == self.chosen, Some(i) == self.latency) {
+                (true, _) => "*",
+                (false, true) => "L",
+                _ => " ",
+            };
             let runs: Vec<String> = m
                 .buckets
                 .iter()
@@ -256,6 +280,10 @@ pub struct SchedulePlan {
     pub budget: Duration,
     /// A batch longer than this is not counted in a configuration's capacity.
     pub latency_target: Duration,
+    /// Keep the `1 x cores` candidate warm beside the chosen one as the
+    /// latency path when its single request is faster ([`latency_candidate`]);
+    /// it costs a second set of sessions in memory.
+    pub latency_path: bool,
 }
 
 /// CPU time so far of every thread of this process alive now (Linux; `None`
@@ -282,14 +310,20 @@ pub(crate) fn warm_up_failed(package: &ModelPackage, e: impl std::fmt::Display) 
 }
 
 /// Loads every candidate of `plan` and primes it ([`Pipeline::prime`]; the
-/// timed runs follow here), measures each bucket, and chooses ([`choose`]). Returns the schedule and the chosen candidate's
-/// warm pipelines (the others are dropped).
+/// timed runs follow here), measures each bucket, and chooses ([`choose`]).
+/// Returns the schedule, the chosen candidate's warm pipelines and, when
+/// [`SchedulePlan::latency_path`] asks and it pays, the latency candidate's
+/// one pipeline ([`latency_candidate`]); the others are dropped.
 ///
 /// The candidates are measured in [`ROUNDS`] interleaved rounds (each round
 /// every candidate, the order rotating), and each bucket's cost is the median
 /// over its rounds: a disturbance of a second or so (another process, a
 /// noisy host) then skews one round of one candidate, not the choice.
-pub fn measure(package: &Arc<ModelPackage>, runtime: &Runtime, plan: &SchedulePlan) -> Result<(Schedule, Vec<Pipeline>), LoadError> {
+pub fn measure(
+    package: &Arc<ModelPackage>,
+    runtime: &Runtime,
+    plan: &SchedulePlan,
+) -> Result<(Schedule, Vec<Pipeline>, Option<Pipeline>), LoadError> {
     let started = Instant::now();
     let sizes = buckets(plan.max_batch);
     let slots = (plan.candidates.len() * sizes.len() * ROUNDS).max(1) as u32;
@@ -341,9 +375,13 @@ pub fn measure(package: &Arc<ModelPackage>, runtime: &Runtime, plan: &SchedulePl
         transport: TRANSPORT_CPU_PER_REQUEST,
     };
     let chosen = choose(&measured, plan.cores, plan.latency_target, serving.per_request());
-    let pipelines = loaded.swap_remove(chosen);
-    let schedule = Schedule { measured, chosen, cores: plan.cores, latency_target: plan.latency_target, serving, took: started.elapsed() };
-    Ok((schedule, pipelines))
+    let latency = if plan.latency_path { latency_candidate(&measured, chosen, plan.cores) } else { None };
+    let pipelines = std::mem::take(&mut loaded[chosen]);
+    let latency_pipeline = latency.and_then(|i| loaded[i].pop());
+    drop(loaded);
+    let schedule =
+        Schedule { measured, chosen, latency, cores: plan.cores, latency_target: plan.latency_target, serving, took: started.elapsed() };
+    Ok((schedule, pipelines, latency_pipeline))
 }
 
 /// Timed runs of [`measure_preprocess`] (after one untimed).
@@ -610,6 +648,23 @@ mod tests {
         let close = [cand(1, 2, |b| 10.5 * b as f64, |_| 19.9), near];
         assert!((close[0].capacity_rps(2, ms(50.0), SERVING) - 95.2).abs() < 0.1, "{}", close[0].capacity_rps(2, ms(50.0), SERVING));
         assert_eq!(choose(&close, 2, ms(50.0), SERVING), 0, "tied: the faster single request");
+    }
+
+    #[test]
+    fn the_latency_set_is_kept_only_when_its_single_request_is_faster() {
+        // `small` on 2 cores (issue #26): 1x2 B1 3.39 ms, chosen 2x1 5.74 ms.
+        let small = [cand(1, 2, |b| 3.39 * b as f64, |_| 6.8), cand(2, 1, |b| 5.74 * b as f64, |_| 5.7)];
+        assert_eq!(latency_candidate(&small, 1, 2), Some(0));
+        // The chosen one is 1 x cores itself: nothing to keep beside it.
+        assert_eq!(latency_candidate(&small, 0, 2), None);
+        // `tiny`: 1x2 0.09 ms against 1x1's 0.062: slower, not kept; within
+        // LATENCY_PAYS, not kept either.
+        let tiny = [cand(1, 2, |b| 0.09 * b as f64, |_| 0.12), cand(1, 1, |b| 0.062 * b as f64, |_| 0.065)];
+        assert_eq!(latency_candidate(&tiny, 1, 2), None);
+        let near = [cand(1, 2, |b| 5.3 * b as f64, |_| 10.0), cand(2, 1, |b| 5.74 * b as f64, |_| 5.7)];
+        assert_eq!(latency_candidate(&near, 1, 2), None);
+        // No 1 x cores candidate measured (1 core: 1x1 is all there is).
+        assert_eq!(latency_candidate(&small[1..], 0, 2), None);
     }
 
     #[test]

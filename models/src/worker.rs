@@ -17,6 +17,12 @@
 //! answered [`RunError::DeadlineExceeded`] without being computed. The batch
 //! then runs on the largest warmed-up bucket that fits
 //! ([`crate::batching`]); the rest wait for the next run, first in line.
+//!
+//! With a latency lane ([`WorkerPool::start_scheduled`] when the schedule
+//! keeps one), each batch also gets its path ([`crate::path`]): the worker
+//! that formed it runs it on its own sessions or on the lane's all-core set,
+//! never both paths at once. A lone job with nothing queued or announced
+//! skips batch assembly altogether: no wait for company, no cost table.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
@@ -30,7 +36,8 @@ use tokio::sync::oneshot;
 use crate::batching::{self, BatchPolicy, CostModel, batch_to_run, bucket_for, buckets};
 use crate::error::{LoadError, RunError, RuntimeError};
 use crate::package::{ModelPackage, Prepared};
-use crate::pipeline::{Pipeline, StageTimes};
+use crate::path::{ComputePath, Gate, PathCosts};
+use crate::pipeline::{Pipeline, PipelineOptions, StageTimes};
 use crate::runtime::Runtime;
 use crate::schedule::{self, Schedule, SchedulePlan};
 
@@ -123,6 +130,8 @@ pub struct BatchReport {
     pub times: StageTimes,
     /// Wall time of the whole run.
     pub took: Duration,
+    /// The session set it ran on.
+    pub path: ComputePath,
 }
 
 /// Receives what the workers do, for metrics. Called on the worker threads:
@@ -149,6 +158,26 @@ pub struct WorkerPool {
     handle: InferenceHandle,
     threads: Vec<JoinHandle<()>>,
     config: WorkerConfig,
+    lane: Option<Arc<LatencyLane>>,
+}
+
+/// A latency set given rather than measured ([`WorkerPool::start_with_latency_set`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct LatencySet {
+    /// Intra-op threads of its sessions (the host's cores, typically).
+    pub threads: usize,
+    /// The costs each batch's path is chosen on.
+    pub costs: PathCosts,
+}
+
+/// The latency path's session set (every core as intra-op threads), shared
+/// by the workers behind the [`Gate`] that picks each batch's path.
+struct LatencyLane {
+    gate: Gate,
+    /// Only the batch holding the gate's latency entry locks it: never contended.
+    pipeline: std::sync::Mutex<Pipeline>,
+    /// Its own run times (the workers' model holds theirs).
+    cost: CostModel,
 }
 
 impl WorkerPool {
@@ -179,7 +208,40 @@ impl WorkerPool {
             }
             pipelines.push(pipeline);
         }
-        Self::spawn(pipelines, config, cost, observer)
+        Self::spawn(pipelines, config, cost, observer, None)
+    }
+
+    /// [`start_observed`](Self::start_observed) plus a latency set of
+    /// `set.threads` intra-op threads beside the workers, each batch's path
+    /// chosen on `set.costs` ([`crate::path`]): for embedders and tests that
+    /// know their costs; the server measures them ([`start_scheduled`](Self::start_scheduled)).
+    pub fn start_with_latency_set(
+        package: Arc<ModelPackage>,
+        runtime: &Runtime,
+        config: WorkerConfig,
+        observer: Arc<dyn WorkerObserver>,
+        set: LatencySet,
+    ) -> Result<Self, LoadError> {
+        let workers = config.workers.max(1);
+        let config = WorkerConfig { max_batch: config.max_batch.max(1), ..config };
+        let sizes = buckets(config.max_batch);
+        let cost = Arc::new(CostModel::new(&sizes));
+        let mut pipelines = Vec::with_capacity(workers);
+        for _ in 0..workers {
+            let mut pipeline = Pipeline::load(package.clone(), runtime)?;
+            for (n, took) in pipeline.warm_up(&sizes).map_err(|e| schedule::warm_up_failed(&package, e))? {
+                cost.observe(n, took);
+            }
+            pipelines.push(pipeline);
+        }
+        let options = PipelineOptions { intra_threads: Some(set.threads.max(1)), ..PipelineOptions::from_env()? };
+        let mut latency = Pipeline::load_with(package.clone(), runtime, options)?;
+        let lane_cost = CostModel::new(&sizes);
+        for (n, took) in latency.warm_up(&sizes).map_err(|e| schedule::warm_up_failed(&package, e))? {
+            lane_cost.observe(n, took);
+        }
+        let lane = LatencyLane { gate: Gate::new(set.costs), pipeline: std::sync::Mutex::new(latency), cost: lane_cost };
+        Self::spawn(pipelines, config, cost, observer, Some(Arc::new(lane)))
     }
 
     /// Measures the candidate configurations of `plan` ([`crate::schedule`]),
@@ -187,7 +249,8 @@ impl WorkerPool {
     /// `plan.max_batch`, the cost model seeded with its table. `config` gives
     /// the queue, the waits, the spin and the batching policy (measured, or
     /// greedy for an explicit `--max-batch`); its `workers` and `max_batch`
-    /// are replaced by the schedule's.
+    /// are replaced by the schedule's. When the schedule keeps a latency set
+    /// ([`Schedule::latency`]), it serves the batches [`crate::path`] gives it.
     pub fn start_scheduled(
         package: Arc<ModelPackage>,
         runtime: &Runtime,
@@ -195,16 +258,27 @@ impl WorkerPool {
         observer: Arc<dyn WorkerObserver>,
         plan: &SchedulePlan,
     ) -> Result<(Self, Schedule), LoadError> {
-        let (schedule, pipelines) = schedule::measure(&package, runtime, plan)?;
+        let (schedule, pipelines, latency) = schedule::measure(&package, runtime, plan)?;
         let chosen = schedule.chosen();
         let sizes = buckets(plan.max_batch);
-        let cost = Arc::new(CostModel::new(&sizes));
-        for b in chosen.buckets.iter().filter(|b| !b.run.is_zero()) {
-            cost.observe(b.batch, b.run);
-        }
+        let seeded = |m: &schedule::Measured| {
+            let cost = CostModel::new(&sizes);
+            for b in m.buckets.iter().filter(|b| !b.run.is_zero()) {
+                cost.observe(b.batch, b.run);
+            }
+            cost
+        };
+        let cost = Arc::new(seeded(chosen));
+        let lane = match (latency, schedule.latency.and_then(|i| schedule.measured.get(i))) {
+            (Some(pipeline), Some(m)) => {
+                let costs = PathCosts { latency: m.single(), throughput: chosen.single(), workers: chosen.candidate.workers };
+                Some(Arc::new(LatencyLane { gate: Gate::new(costs), pipeline: std::sync::Mutex::new(pipeline), cost: seeded(m) }))
+            }
+            _ => None,
+        };
         // `spawn` takes the workers from the pipelines (the chosen candidate's).
         let config = WorkerConfig { max_batch: plan.max_batch, ..config };
-        Ok((Self::spawn(pipelines, config, cost, observer)?, schedule))
+        Ok((Self::spawn(pipelines, config, cost, observer, lane)?, schedule))
     }
 
     /// Starts one owner thread per warm pipeline.
@@ -213,6 +287,7 @@ impl WorkerPool {
         config: WorkerConfig,
         cost: Arc<CostModel>,
         observer: Arc<dyn WorkerObserver>,
+        lane: Option<Arc<LatencyLane>>,
     ) -> Result<Self, LoadError> {
         let workers = pipelines.len().max(1);
         let config = WorkerConfig { workers, max_batch: config.max_batch.max(1), ..config };
@@ -229,6 +304,7 @@ impl WorkerPool {
                 buckets: sizes.clone(),
                 cost: cost.clone(),
                 observer: observer.clone(),
+                lane: lane.clone(),
             };
             let thread = std::thread::Builder::new()
                 .name(format!("tacsushi-infer-{i}"))
@@ -236,8 +312,14 @@ impl WorkerPool {
                 .map_err(|e| LoadError::Runtime(RuntimeError::Environment(format!("cannot spawn worker: {e}"))))?;
             threads.push(thread);
         }
-        let handle = InferenceHandle::new(tx, shared, cost, workers, config.max_batch, config.policy);
-        Ok(Self { handle, threads, config })
+        let mut handle = InferenceHandle::new(tx, shared, cost, workers, config.max_batch, config.policy);
+        handle.latency_single = lane.as_ref().map(|l| l.gate.costs().latency);
+        Ok(Self { handle, threads, config, lane })
+    }
+
+    /// The costs the latency path is chosen on, when the pool keeps one.
+    pub fn latency_path(&self) -> Option<PathCosts> {
+        self.lane.as_ref().map(|l| l.gate.costs())
     }
 
     /// The configuration the pool runs (after [`start_scheduled`](Self::start_scheduled), the schedule's).
@@ -275,6 +357,7 @@ struct Worker {
     buckets: Vec<usize>,
     cost: Arc<CostModel>,
     observer: Arc<dyn WorkerObserver>,
+    lane: Option<Arc<LatencyLane>>,
 }
 
 impl Worker {
@@ -296,14 +379,39 @@ impl Worker {
                     Some(Message::Stop) | None => break,
                 }
             }
-            stopping = stopping || self.take_waiting(&mut ready) || self.wait_for_company(&mut ready);
+            // Alone: one job, nothing queued or being prepared. Nothing to
+            // wait for or to batch with: straight to compute.
+            let alone = ready.len() == 1 && self.rx.is_empty() && self.shared.preparing() == 0;
+            if !alone {
+                stopping = stopping || self.take_waiting(&mut ready) || self.wait_for_company(&mut ready);
+            }
             self.drop_hopeless(&mut ready);
             if ready.is_empty() {
                 continue;
             }
-            let n = self.batch_size(&ready);
+            let n = if alone { 1 } else { self.batch_size(&ready) };
             let jobs: Vec<Job> = ready.drain(..n).collect();
-            self.run_batch(&mut pipeline, jobs, chunk_len);
+            let Some(lane) = self.lane.as_deref() else {
+                self.run_batch(&mut pipeline, jobs, chunk_len, ComputePath::Throughput, &self.cost);
+                continue;
+            };
+            // The jobs waiting, this batch first; those still queued or being
+            // prepared without their deadlines (not known before they are taken).
+            let entry = lane.gate.enter(|| {
+                let mut d: Vec<Option<Instant>> = jobs.iter().chain(ready.iter()).map(|j| j.deadline).collect();
+                d.resize(d.len() + self.rx.len() + self.shared.preparing(), None);
+                d
+            });
+            let path = entry.path();
+            tracing::debug!(worker = self.index, path = path.as_str(), batch = n, "path chosen");
+            match path {
+                ComputePath::Latency => {
+                    let mut latency = lane.pipeline.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+                    self.run_batch(&mut latency, jobs, chunk_len, path, &lane.cost);
+                }
+                ComputePath::Throughput => self.run_batch(&mut pipeline, jobs, chunk_len, path, &self.cost),
+            }
+            drop(entry);
         }
     }
 
@@ -478,7 +586,11 @@ impl Worker {
             !gone
         });
         let Some(size) = (!ready.is_empty()).then(|| self.batch_size(ready)) else { return };
-        let run = self.cost.fastest(size);
+        // With a latency lane, the faster of the two paths bounds the run.
+        let run = match self.lane.as_deref() {
+            Some(lane) if !lane.cost.fastest(size).is_zero() => self.cost.fastest(size).min(lane.cost.fastest(size)),
+            _ => self.cost.fastest(size),
+        };
         // One pass in place (order kept, no allocation): each job leaves the
         // front and either goes to the back or is answered.
         for _ in 0..ready.len() {
@@ -493,9 +605,9 @@ impl Worker {
         }
     }
 
-    fn run_batch(&self, pipeline: &mut Pipeline, jobs: Vec<Job>, chunk_len: usize) {
+    fn run_batch(&self, pipeline: &mut Pipeline, jobs: Vec<Job>, chunk_len: usize, path: ComputePath, cost: &CostModel) {
         let n = jobs.len();
-        let span = tracing::info_span!("batch", worker = self.index, size = n);
+        let span = tracing::info_span!("batch", worker = self.index, size = n, path = path.as_str());
         for job in &jobs {
             span.follows_from(job.span.id());
         }
@@ -507,8 +619,8 @@ impl Worker {
         let took = finished - started;
         match result {
             Ok(out) => {
-                self.cost.observe(n, took);
-                self.observer.batch(&BatchReport { size: n, times: out.times, took });
+                cost.observe(n, took);
+                self.observer.batch(&BatchReport { size: n, times: out.times, took, path });
                 for (i, job) in jobs.into_iter().enumerate() {
                     let actions = out.actions[i * chunk_len..(i + 1) * chunk_len].to_vec();
                     let queue = started.saturating_duration_since(job.submitted);

@@ -28,7 +28,9 @@ use std::path::PathBuf;
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
-use tacsushi_model::{LoadError, ModelPackage, PackageError, Runtime, RuntimeConfig, RuntimeError, SchedulePlan, WorkerConfig, WorkerPool};
+use tacsushi_model::{
+    LatencySet, LoadError, ModelPackage, PackageError, Runtime, RuntimeConfig, RuntimeError, SchedulePlan, WorkerConfig, WorkerPool,
+};
 use tacsushi_proto::v1::policy_server::PolicyServer;
 use tokio::net::TcpListener;
 use tokio::sync::{oneshot, watch};
@@ -96,6 +98,11 @@ pub struct ServerOptions {
     /// `None` (the default for embedders and tests): run `workers` as given,
     /// on the runtime's shared pool.
     pub schedule: Option<SchedulePlan>,
+    /// Without a schedule: `Some` keeps a latency set of its threads beside
+    /// `workers`, each batch's path chosen on its costs
+    /// ([`WorkerPool::start_with_latency_set`]); `None` (the default): none.
+    /// A measured schedule decides this itself ([`SchedulePlan::latency_path`]).
+    pub latency_set: Option<LatencySet>,
 }
 
 impl ServerOptions {
@@ -118,6 +125,7 @@ impl ServerOptions {
             unready_delay: Duration::ZERO,
             max_session_age: None,
             schedule: None,
+            latency_set: None,
         }
     }
 }
@@ -313,6 +321,7 @@ async fn serve_prepared(
         let package = package.clone();
         let workers = options.workers;
         let plan = options.schedule.clone();
+        let latency_set = options.latency_set;
         let max_queue_wait = options.max_queue_wait;
         let metrics = metrics.clone();
         let observer: Arc<dyn tacsushi_model::WorkerObserver> = metrics.clone();
@@ -326,7 +335,11 @@ async fn serve_prepared(
                 Some(plan) => {
                     WorkerPool::start_scheduled(package.clone(), &runtime, workers, observer, plan).map(|(p, s)| (p, Some(s), package))
                 }
-                None => WorkerPool::start_observed(package.clone(), &runtime, workers, observer).map(|p| (p, None, package)),
+                None => match latency_set {
+                    Some(set) => WorkerPool::start_with_latency_set(package.clone(), &runtime, workers, observer, set),
+                    None => WorkerPool::start_observed(package.clone(), &runtime, workers, observer),
+                }
+                .map(|p| (p, None, package)),
             })
             .await;
             match pool {
@@ -337,6 +350,8 @@ async fn serve_prepared(
                     tracing::info!(
                         model = %spec.model_id, hash = %&spec.model_hash[..12], provider = %provider,
                         workers = running.workers, max_batch = running.max_batch, batching = running.policy.as_str(),
+                        latency_path = pool.latency_path().is_some(),
+                        rss_mib = resident_mib().unwrap_or(0),
                         warmup_ms = started.elapsed().as_millis() as u64, "model warm; serving"
                     );
                     let inference = pool.handle().with_wait_bound(max_queue_wait);
@@ -475,9 +490,17 @@ fn log_schedule(pool: &WorkerPool, schedule: Option<&tacsushi_model::Schedule>, 
             let chosen = s.chosen();
             metrics.schedule_measured(s);
             metrics.schedule_running(running.workers, Some(chosen.candidate.intra_threads), running.policy, running.max_batch, up_to);
+            let lane = pool.latency_path();
+            metrics.latency_path(lane.as_ref());
+            let ms = |d: std::time::Duration| format!("{:.2}ms", d.as_secs_f64() * 1e3);
+            let lane = lane.map_or_else(
+                || "off (--latency-path off, or no faster single request than the workers')".to_owned(),
+                |c| format!("1x{} (one request {} against {} on a worker), chosen per batch", s.cores, ms(c.latency), ms(c.throughput)),
+            );
             tracing::info!(
                 workers = running.workers,
                 intra_threads = chosen.candidate.intra_threads,
+                latency_path = %lane,
                 batching = running.policy.as_str(),
                 batches_up_to = up_to,
                 cores = s.cores,
@@ -491,6 +514,7 @@ fn log_schedule(pool: &WorkerPool, schedule: Option<&tacsushi_model::Schedule>, 
             let table: Vec<String> =
                 pool.handle().cost_estimates().iter().map(|(b, d)| format!("B{b}={:.3}ms", d.as_secs_f64() * 1e3)).collect();
             metrics.schedule_running(running.workers, None, running.policy, running.max_batch, up_to);
+            metrics.latency_path(pool.latency_path().as_ref());
             tracing::info!(
                 workers = running.workers,
                 batching = running.policy.as_str(),
@@ -501,6 +525,13 @@ fn log_schedule(pool: &WorkerPool, schedule: Option<&tacsushi_model::Schedule>, 
         }
     }
     running
+}
+
+/// The process's resident memory (VmRSS), MiB; `None` off Linux.
+fn resident_mib() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kib: u64 = status.lines().find_map(|l| l.strip_prefix("VmRSS:"))?.split_whitespace().next()?.parse().ok()?;
+    Some(kib / 1024)
 }
 
 /// Transport limit on one message: a backstop against memory abuse, not the

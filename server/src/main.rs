@@ -110,6 +110,16 @@ struct Args {
     #[arg(long, env = "TACSUSHI_LATENCY_TARGET", default_value = "50ms", value_parser = positive_duration)]
     latency_target: Duration,
 
+    /// Keep a second, all-core session set warm beside the measured workers
+    /// and run each batch on whichever its queue and deadlines favour: an
+    /// idle server answers a lone robot on every core, a loaded one on the
+    /// workers side by side (never both at once). `auto` keeps it when
+    /// warm-up measures its single request faster than a worker's; `off`
+    /// saves its memory (one more copy of the four sessions; the start-up
+    /// log gives the process's RSS). Only with a measured schedule.
+    #[arg(long, env = "TACSUSHI_LATENCY_PATH", value_enum, default_value = "auto")]
+    latency_path: LatencyPath,
+
     /// Requests allowed to wait; beyond this the server answers RESOURCE_EXHAUSTED.
     #[arg(long, env = "TACSUSHI_QUEUE", default_value_t = 64, value_parser = at_least_one)]
     queue: usize,
@@ -278,6 +288,15 @@ fn parse_listen(value: &str) -> Result<SocketAddr, String> {
         .ok_or_else(|| format!("{value:?}: the host resolves to no address: {FORM}"))
 }
 
+/// `--latency-path`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum LatencyPath {
+    /// Kept when warm-up measures it faster for a single request.
+    Auto,
+    /// Never: the measured workers serve every load.
+    Off,
+}
+
 #[derive(Debug, Clone, Copy, clap::ValueEnum)]
 enum LogFormat {
     Text,
@@ -319,6 +338,7 @@ fn run(args: Args) -> anyhow::Result<()> {
                 max_batch,
                 budget: args.schedule_budget,
                 latency_target: args.latency_target,
+                latency_path: args.latency_path == LatencyPath::Auto,
             }
         });
         // A measured schedule gives each worker's sessions their own pools;
@@ -433,6 +453,9 @@ mod tests {
         assert_eq!((args.max_session_age, args.metrics_listen), (OrOff(Some(Duration::from_secs(1800))), OrOff(None)));
         let args = Args::parse_from(["tacsushi-server", "--model-dir", "m"]);
         assert_eq!((args.max_session_age, args.metrics_listen), (OrOff(None), OrOff(Some("127.0.0.1:9464".parse().unwrap()))));
+        assert_eq!(args.latency_path, LatencyPath::Auto);
+        let args = Args::parse_from(["tacsushi-server", "--model-dir", "m", "--latency-path", "off"]);
+        assert_eq!(args.latency_path, LatencyPath::Off);
         assert!(or_off(parse_listen)("http://x:1").unwrap_err().ends_with(", or `off`"));
     }
 

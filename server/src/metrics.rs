@@ -21,6 +21,8 @@
 //! | `tacsushi_schedule_cpu_per_item_seconds` | gauge | same labels: CPU time per item while measuring |
 //! | `tacsushi_schedule_capacity_rps` | gauge | `workers`, `intra_threads`: each candidate's estimated capacity at the latency target |
 //! | `tacsushi_schedule_serving_cpu_seconds` | gauge | `part`: the CPU per request outside inference those capacities count, `preprocess` (this package's, measured at warm-up) and `transport` (gRPC, decoding, reply: an estimate) |
+//! | `tacsushi_path_requests_total` | counter | `path` (`latency`, `throughput`): requests computed on each session set ([`tacsushi_model::path`]); without a latency set every one is `throughput` |
+//! | `tacsushi_path_single_seconds` | gauge | `path`: one request's measured time on each set, the costs the path is chosen on (only when a latency set is kept) |
 //!
 //! Each server owns its registry (no global state), so several servers in one
 //! process, tests included, count separately.
@@ -36,7 +38,7 @@ use prometheus_client::metrics::family::Family;
 use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
-use tacsushi_model::{BatchPolicy, BatchReport, DropReason, Schedule, WorkerObserver};
+use tacsushi_model::{BatchPolicy, BatchReport, ComputePath, DropReason, PathCosts, Schedule, WorkerObserver};
 use tacsushi_proto::v1::{Chunk, ModelSpec};
 use tokio::net::TcpListener;
 use tokio::sync::watch;
@@ -129,6 +131,14 @@ pub struct Metrics {
     schedule_cpu: FloatGauge<BucketLabels>,
     schedule_capacity: FloatGauge<CandidateLabels>,
     schedule_serving: FloatGauge<PartLabels>,
+    /// Requests per path, resolved once: `[latency, throughput]`.
+    path_requests: [Counter; 2],
+    path_single: FloatGauge<PathLabels>,
+}
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct PathLabels {
+    path: &'static str,
 }
 
 /// The `stage` label values of `tacsushi_stage_seconds`.
@@ -265,6 +275,22 @@ impl Metrics {
             prometheus_client::registry::Unit::Seconds,
             schedule_serving.clone(),
         );
+        let path_family = Family::<PathLabels, Counter>::default();
+        registry.register(
+            "path_requests",
+            "Requests computed on each session set: latency (all cores) or throughput (the workers)",
+            path_family.clone(),
+        );
+        // Both exported from the start, so a share can be read at zero load too.
+        let path_requests =
+            [ComputePath::Latency, ComputePath::Throughput].map(|p| path_family.get_or_create(&PathLabels { path: p.as_str() }).clone());
+        let path_single = FloatGauge::<PathLabels>::default();
+        registry.register_with_unit(
+            "path_single",
+            "One request's measured time on each session set, the costs the per-batch path is chosen on",
+            prometheus_client::registry::Unit::Seconds,
+            path_single.clone(),
+        );
         Self {
             registry,
             requests,
@@ -285,6 +311,8 @@ impl Metrics {
             schedule_cpu,
             schedule_capacity,
             schedule_serving,
+            path_requests,
+            path_single,
         }
     }
 
@@ -299,6 +327,14 @@ impl Metrics {
             batches_up_to: up_to.to_string(),
         };
         self.schedule.get_or_create(&labels).set(1);
+    }
+
+    /// Records the latency path's costs, when the pool keeps one.
+    pub fn latency_path(&self, costs: Option<&PathCosts>) {
+        if let Some(c) = costs {
+            self.path_single.get_or_create(&PathLabels { path: ComputePath::Latency.as_str() }).set(c.latency.as_secs_f64());
+            self.path_single.get_or_create(&PathLabels { path: ComputePath::Throughput.as_str() }).set(c.throughput.as_secs_f64());
+        }
     }
 
     /// Records what the warm-up measured for every candidate.
@@ -414,6 +450,11 @@ impl Metrics {
 impl WorkerObserver for Metrics {
     fn batch(&self, report: &BatchReport) {
         self.batch_size.observe(report.size as f64);
+        let i = match report.path {
+            ComputePath::Latency => 0,
+            ComputePath::Throughput => 1,
+        };
+        self.path_requests[i].inc_by(report.size as u64);
         let s = |d: Duration| d.as_secs_f64();
         self.stage(Stage::Backbone, s(report.times.backbone));
         self.stage(Stage::TactileEncoder, s(report.times.tactile));

@@ -46,6 +46,8 @@ const KEYS: &[(&str, &str, Kind)] = &[
     ("run.duration", "--duration", Kind::Str),
     ("run.servo_hz", "--servo-hz", Kind::Num),
     ("run.servo_sched", "--servo-sched", Kind::Str),
+    ("run.lock_memory", "--lock-memory", Kind::Bool),
+    ("run.servo_cpu", "--servo-cpu", Kind::Num),
     ("run.exec_steps", "--exec-steps", Kind::Num),
     ("run.prefetch_steps", "--prefetch-steps", Kind::Num),
     ("run.sync_deadline", "--sync-deadline", Kind::Str),
@@ -367,6 +369,22 @@ mod tests {
     #[test]
     fn name_keys_annotates_flags() {
         assert_eq!(
+    #[test]
+    fn real_time_keys_become_the_run_flags() {
+        let (_dir, path) = write("[run]\nservo_sched = \"fifo:50\"\nlock_memory = true\nservo_cpu = 1\n");
+        let flags: Vec<String> = flags_of(&path).unwrap().into_iter().map(|f| f.into_string().unwrap()).collect();
+        assert_eq!(flags, ["--servo-sched=fifo:50", "--lock-memory", "--servo-cpu=1"]);
+        let cmd = RunArgs::augment_args(clap::Command::new("run")).args_override_self(true);
+        let m = cmd.try_get_matches_from(std::iter::once("run".to_owned()).chain(flags)).unwrap();
+        assert!(m.get_flag("lock_memory"));
+        assert_eq!(m.get_one::<usize>("servo_cpu"), Some(&1));
+        let (_dir, path) = write("[run]\nlock_memory = false\n");
+        assert!(flags_of(&path).unwrap().is_empty());
+        let (_dir, path) = write("[run]\nservo_cpu = \"1\"\n");
+        let e = flags_of(&path).unwrap_err().to_string();
+        assert!(e.contains("key `run.servo_cpu` (--servo-cpu) must be a number"), "{e}");
+    }
+
             name_keys("--ros-loss-timeout (1ms) must be at least --ros-stale-after (30ms)"),
             "--ros-loss-timeout (config key `ros.loss_timeout`) (1ms) must be at least --ros-stale-after (config key `ros.stale_after`) (30ms)"
         );

@@ -30,7 +30,14 @@ Exit status (docs/exit-codes.md):
      no chunk at all
   4  ran to the end but a threshold failed: the guard cut more than --max-cut-share
      of the chunks, or --fail-on-miss with deadline misses (a refused sync request
-     counts) or steps held through an outage (outage_steps)";
+     counts) or steps held through an outage (outage_steps)
+
+Real-time servo thread (docs/executor.md), opt-in; each is refused at start (exit 1),
+naming the fix, when the process may not have it, and the summary says what the kernel took:
+  --servo-sched fifo:50  SCHED_FIFO at priority 50 (CAP_SYS_NICE, or ulimit -r 50 / LimitRTPRIO=50)
+  --lock-memory          mlockall (CAP_IPC_LOCK, or ulimit -l unlimited / LimitMEMLOCK=infinity)
+  --servo-cpu 1          the servo thread alone on CPU 1, the recorder and network on the others
+deploy/systemd/tacsushi-executor.service runs with all three.";
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
@@ -80,6 +87,10 @@ pub struct RunArgs {
     /// Servo thread scheduling (--servo-sched).
     #[command(flatten)]
     sched: ServoSchedArg,
+
+    /// Real-time options of the servo thread (--lock-memory, --servo-cpu).
+    #[command(flatten)]
+    realtime: RealtimeArgs,
 
     /// Steps of each chunk to execute [default: the server's, 12].
     #[arg(long)]
@@ -148,8 +159,9 @@ pub struct RunArgs {
 pub struct ServoSchedArg {
     /// Servo thread scheduling: slice[:DUR] asks Linux (6.12+) for a short slice so a
     /// waking tick preempts the recorder and network threads (no privilege needed);
-    /// fifo[:PRIO] runs it SCHED_FIFO (needs CAP_SYS_NICE or ulimit -r); inherit
-    /// leaves it as started (chrt, systemd).
+    /// fifo[:PRIO] runs it SCHED_FIFO at real-time priority PRIO, 1-99, default 40 (what
+    /// other controllers call --rt-priority PRIO; needs CAP_SYS_NICE or ulimit -r PRIO,
+    /// LimitRTPRIO= in systemd); inherit leaves it as started (chrt, systemd).
     #[arg(long, env = "TACSUSHI_SERVO_SCHED", default_value = "slice", value_name = "SCHED")]
     pub servo_sched: tacsushi_executor::sched::ServoSched,
 }
@@ -158,6 +170,49 @@ pub struct ServoSchedArg {
 #[derive(Debug, Args)]
 pub struct EpisodeArgs {
     /// Record into the next episode_NNNNNN.mcap of this directory (created if missing).
+/// The servo thread's real-time options besides its scheduling (`run` and
+/// `teleop`; see the executor's `sched` module). Each is refused at start-up,
+/// with the fix, when the process may not have it: never silently left out.
+#[derive(Debug, Args)]
+pub struct RealtimeArgs {
+    /// Lock all of the executor's memory, now and as it grows (mlockall), so no servo
+    /// tick waits on a page fault. Needs CAP_IPC_LOCK or `ulimit -l unlimited`
+    /// (LimitMEMLOCK=infinity in systemd); refused at start otherwise.
+    #[arg(long, env = "TACSUSHI_LOCK_MEMORY", value_parser = clap::builder::BoolishValueParser::new())]
+    pub lock_memory: bool,
+
+    /// Run the servo thread alone on CPU K; the recorder's threads (camera render, JPEG,
+    /// zstd) and the network thread run on the other CPUs the process may use. K must be
+    /// one of those (`taskset -cp $$` lists them), and not the only one.
+    #[arg(long, env = "TACSUSHI_SERVO_CPU", value_name = "K")]
+    pub servo_cpu: Option<usize>,
+}
+
+impl RealtimeArgs {
+    /// What `run` would refuse at start-up, checked without locking or pinning (config-check).
+    pub fn check(&self) -> anyhow::Result<()> {
+        if self.lock_memory {
+            tacsushi_executor::sched::check_lock_memory()?;
+        }
+        if let Some(cpu) = self.servo_cpu {
+            tacsushi_executor::sched::ServoCpu::for_current_thread(cpu)?;
+        }
+        Ok(())
+    }
+
+    /// The one-line summary's part, empty when neither is set.
+    fn note(&self) -> String {
+        let mut s = String::new();
+        if let Some(cpu) = self.servo_cpu {
+            s.push_str(&format!(", servo thread on CPU {cpu}"));
+        }
+        if self.lock_memory {
+            s.push_str(", memory locked");
+        }
+        s
+    }
+}
+
     #[arg(long, value_name = "DIR")]
     pub episode_dir: Option<PathBuf>,
 
@@ -205,10 +260,11 @@ impl RunArgs {
         };
         let notes: String = config.setting_notes().iter().map(|n| format!("; note: {n}")).collect();
         Ok(format!(
-            "hand {hand}; server {}; servo {} Hz; max-rate {} rad/s, margin {} m; {record}; instruction {:?}{notes}",
+            "hand {hand}; server {}; servo {} Hz{}; max-rate {} rad/s, margin {} m; {record}; instruction {:?}{notes}",
             self.server,
             self.servo_hz,
             self.max_rate,
+        self.realtime.check()?;
             self.margin,
             self.instruction()
         ))
@@ -239,6 +295,7 @@ impl RunArgs {
             sync_deadline: self.sync_deadline,
             max_rate_rad_s: self.max_rate,
             low_pass_alpha: self.low_pass,
+            self.realtime.note(),
             collision_margin_m: self.margin,
             record: self.record.clone(),
             episode_dir: self.episode.episode_dir.clone(),
@@ -265,6 +322,8 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
     }
     // What config-check checks, checked the same way before anything starts.
     if let Err(e) = args.check() {
+            lock_memory: self.realtime.lock_memory,
+            servo_cpu: self.realtime.servo_cpu,
         // With a config file, say which key set the flag at fault.
         let why = format!("{e:#}");
         let why = if args.config.is_some() { super::config::name_keys(&why) } else { why };

@@ -35,7 +35,8 @@ Landmark frames: executor/src/teleop/landmarks.rs (JSON lines, version 1). The r
 when a --landmarks file or stdin has ended and the hand is at rest, at --duration, or on
 Ctrl-C. Exit status (docs/exit-codes.md): 0 it ran; 1 refused before the hand moved (a
 setting out of range, an unusable file) or no landmark frame was applied; 2 usage error;
-3 it stopped early for the reason it prints.";
+3 it stopped early for the reason it prints. The real-time servo thread (--servo-sched
+fifo:PRIO, --lock-memory, --servo-cpu K) works as for `run` (see `run --help`).";
 
 /// `teleop` and its `calibrate` step.
 #[derive(Debug, Args)]
@@ -171,6 +172,10 @@ pub struct TeleopArgs {
     #[command(flatten)]
     sched: super::run::ServoSchedArg,
 
+    /// Real-time options of the servo thread (--lock-memory, --servo-cpu).
+    #[command(flatten)]
+    realtime: super::run::RealtimeArgs,
+
     /// Filter: low-pass weight of each new target, y <- y + alpha (x - y).
     #[arg(long, default_value_t = TeleopFilterConfig::default().alpha)]
     alpha: f64,
@@ -264,6 +269,8 @@ fn run_teleop(args: &TeleopArgs) -> anyhow::Result<u8> {
         duration: args.duration.unwrap_or(Duration::from_secs(24 * 3600)),
         servo_hz: args.servo_hz,
         servo_sched: args.sched.servo_sched,
+        lock_memory: args.realtime.lock_memory,
+        servo_cpu: args.realtime.servo_cpu,
         collision_margin_m: args.margin,
         record: args.record.clone(),
         episode_dir: args.episode.episode_dir.clone(),

@@ -243,6 +243,13 @@ pub(super) fn run(
     if let Some(path) = &config.record {
         tacsushi_client::paths::check_writable("--record", path).map_err(|e| RunError::Config(e.to_string()))?;
     }
+    // The real-time options, refused here with the fix, before the hand is
+    // touched: memory locked for the rest of the process, the servo CPU
+    // checked against the allowed set (pinned below, once the threads that
+    // may share it have started).
+    let locked = if config.lock_memory { Some(crate::sched::lock_memory().map_err(|e| RunError::Config(e.to_string()))?) } else { None };
+    let servo_cpu =
+        config.servo_cpu.map(crate::sched::ServoCpu::for_current_thread).transpose().map_err(|e| RunError::Config(e.to_string()))?;
     // The servo thread (this one) wakes ahead of the recorder and network
     // threads; a refused real-time request stops here, before the hand moves.
     let servo_sched = crate::sched::apply_to_current_thread(config.servo_sched).map_err(|e| RunError::Config(e.to_string()))?;
@@ -275,6 +282,10 @@ pub(super) fn run(
         Targets::Policy => TargetSource::Policy,
     };
 
+    // Pinned from here on; threads this one spawns later (the network, the
+    // recorder) enter the other CPUs (`sched::Background`). Undone on return.
+    let pinned = servo_cpu.map(|c| c.pin_current_thread()).transpose().map_err(|e| RunError::Config(e.to_string()))?;
+
     let (to_link, link_rx) = mpsc::channel::<ToLink>(1024);
     let (link_tx, from_link) = crossbeam_channel::unbounded::<FromLink>();
     let link_config = LinkConfig {
@@ -293,12 +304,16 @@ pub(super) fn run(
         None
     } else {
         let link_stop = link_stop.clone();
+        let link_sched = crate::sched::Background::new(0);
         std::thread::Builder::new()
             .name("tacsushi-link".into())
-            .spawn(move || match tokio::runtime::Builder::new_current_thread().enable_all().build() {
-                Ok(rt) => rt.block_on(link::run(link_config, link_rx, link_tx, link_stop)),
-                Err(e) => {
-                    let _ = link_tx.send(FromLink::Fatal { reason: format!("cannot start the network runtime: {e}") });
+            .spawn(move || {
+                link_sched.enter();
+                match tokio::runtime::Builder::new_current_thread().enable_all().build() {
+                    Ok(rt) => rt.block_on(link::run(link_config, link_rx, link_tx, link_stop)),
+                    Err(e) => {
+                        let _ = link_tx.send(FromLink::Fatal { reason: format!("cannot start the network runtime: {e}") });
+                    }
                 }
             })
             .map_err(RunError::Thread)
@@ -421,6 +436,9 @@ pub(super) fn run(
         servo_lateness_us: Percentiles::of(&stats.lateness_us),
         servo_sched: Some(servo_sched),
         interventions: stats.interventions,
+        servo_cpu: pinned.as_ref().map(|p| p.report().clone()),
+        // Read again at the end: MCL_FUTURE also locked what the run mapped since.
+        memory_lock: locked.map(|at_start| crate::sched::memory_lock_state().unwrap_or(at_start)),
         disconnects: stats.disconnects,
         sessions: stats.sessions,
         moves: stats.moves,

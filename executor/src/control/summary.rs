@@ -131,6 +131,12 @@ pub struct RunSummary {
     /// Guard interventions by kind.
     pub interventions: InterventionSummary,
     /// Times the server went away.
+    /// `--servo-cpu` as the kernel took it (the servo thread's CPUs read
+    /// back, the others'); `None` when not pinned.
+    pub servo_cpu: Option<crate::sched::Pinned>,
+    /// `--lock-memory`: the process's locked and resident memory at the end
+    /// of the run; `None` when not locked.
+    pub memory_lock: Option<crate::sched::MemoryLock>,
     pub disconnects: u64,
     /// Sessions opened (1 + reconnects + moves).
     pub sessions: u64,
@@ -383,7 +389,14 @@ impl RunSummary {
     }
 
     fn servo_sched_text(&self) -> String {
-        self.servo_sched.as_ref().map_or_else(|| "scheduling unknown".to_owned(), |a| format!("servo thread: {a}"))
+        let mut s = self.servo_sched.as_ref().map_or_else(|| "scheduling unknown".to_owned(), |a| format!("servo thread: {a}"));
+        if let Some(p) = &self.servo_cpu {
+            s.push_str(&format!("; {p}"));
+        }
+        if let Some(m) = &self.memory_lock {
+            s.push_str(&format!("; {m}"));
+        }
+        s
     }
 
     /// The lines both kinds of run end with: the ROS driver's figures, the

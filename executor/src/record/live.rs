@@ -18,7 +18,9 @@
 //! sampler (a copy and a capture) at normal priority, so that it keeps its
 //! clock on a busy machine. Both leave whatever the servo thread asked the
 //! scheduler for ([`crate::sched`]): the servo thread's short slice is what
-//! lets a tick preempt them when it wakes.
+//! lets a tick preempt them when it wakes. With `--servo-cpu K` both run on
+//! the other CPUs (they are spawned by the servo thread, so they would
+//! inherit K).
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -189,16 +191,20 @@ impl LiveRecorder {
         let counters = Arc::new(Counters::default());
         let tap = Arc::new(StateTap::default());
         let period = Duration::from_secs_f64(1.0 / config.record_hz);
+        // Taken here, on the servo thread: where a pinned servo thread
+        // (`--servo-cpu`) wants the threads it spawns.
+        let writer_sched = crate::sched::Background::new(10);
         let writer = std::thread::Builder::new()
             .name("tacsushi-record".into())
-            .spawn(move || write_all(recorder, rx, events_rx))
+            .spawn(move || write_all(recorder, rx, events_rx, writer_sched))
             .map_err(RecordError::Io)?;
         let (stop_tx, stop_rx) = crossbeam_channel::bounded::<()>(1);
         let sampler = {
             let (tx, tap, counters) = (tx.clone(), tap.clone(), counters.clone());
+            let sched = crate::sched::Background::new(0);
             std::thread::Builder::new()
                 .name("tacsushi-frames".into())
-                .spawn(move || sample(Sampler { epoch, period, config, camera, tap, counters, tx, stop: stop_rx }))
+                .spawn(move || sample(Sampler { epoch, period, config, camera, tap, counters, tx, stop: stop_rx, sched }))
                 .map_err(RecordError::Io)?
         };
         Ok(Self {
@@ -305,6 +311,8 @@ struct Sampler {
     counters: Arc<Counters>,
     tx: Sender<Msg>,
     stop: Receiver<()>,
+    /// Normal priority, off the servo CPU.
+    sched: crate::sched::Background,
 }
 
 fn signed_ns(at: Instant, epoch: Instant) -> i64 {
@@ -316,8 +324,8 @@ fn signed_ns(at: Instant, epoch: Instant) -> i64 {
 
 fn sample(mut s: Sampler) {
     // Normal priority (it keeps the frame clock), never what the servo
-    // thread asked for.
-    crate::sched::background(0);
+    // thread asked for; the camera renders here, off the servo CPU.
+    s.sched.enter();
     let mut k = 0u64;
     let mut stop_at: Option<Instant> = None;
     loop {
@@ -405,9 +413,14 @@ fn sample(mut s: Sampler) {
     }
 }
 
-fn write_all(mut recorder: Recorder, frames: Receiver<Msg>, events: Receiver<Msg>) -> Result<RecordingSummary, RecordError> {
-    // The heavy part (JPEG, protobuf, zstd): behind everything else.
-    crate::sched::background(10);
+fn write_all(
+    mut recorder: Recorder,
+    frames: Receiver<Msg>,
+    events: Receiver<Msg>,
+    sched: crate::sched::Background,
+) -> Result<RecordingSummary, RecordError> {
+    // The heavy part (JPEG, protobuf, zstd): behind everything else, off the servo CPU.
+    sched.enter();
     let mut first_error = None;
     let mut stats: BTreeMap<String, String> = BTreeMap::new();
     let mut last_flush = Instant::now();

@@ -83,6 +83,9 @@ pub struct InferenceHandle {
     pub(super) drain_batch: usize,
     /// Shed a job whose expected wait exceeds this ([`InferenceHandle::with_wait_bound`]).
     pub(super) wait_bound: Option<Duration>,
+    /// One request on the latency path, when the pool keeps one: a job with
+    /// nothing ahead of it can be done this soon.
+    pub(super) latency_single: Option<Duration>,
 }
 
 /// A request that will be submitted soon (it is being decoded and
@@ -129,7 +132,7 @@ impl InferenceHandle {
             BatchPolicy::Greedy => max_batch,
             BatchPolicy::Measured => batching::batches_up_to(&cost.estimates()),
         };
-        Self { tx, shared, cost, lanes, max_batch, drain_batch, wait_bound: None }
+        Self { tx, shared, cost, lanes, max_batch, drain_batch, wait_bound: None, latency_single: None }
     }
 
     /// Each bucket's expected run time now (the cost model's moving average).
@@ -204,7 +207,10 @@ impl InferenceHandle {
         let now = Instant::now();
         let ahead = self.tx.len();
         if let Some(deadline) = deadline {
-            let needed = self.cost.least_latency(ahead, self.lanes, self.max_batch);
+            let mut needed = self.cost.least_latency(ahead, self.lanes, self.max_batch);
+            if let Some(single) = self.latency_single.filter(|s| ahead == 0 && !s.is_zero()) {
+                needed = needed.min(single);
+            }
             if now + needed > deadline {
                 return Err(RunError::DeadlineExceeded { needed, left: deadline.saturating_duration_since(now) });
             }
