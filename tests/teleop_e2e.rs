@@ -3,7 +3,8 @@
 //! through the same servo loop, guard and recording as a policy rollout.
 //! Every executed command is checked here against the paper's filter with
 //! its constants written out (alpha 0.30, 0.10 rad per update, at most
-//! 10 Hz, min-jerk interpolation, within limits, collision-free), the rice
+//! 10 Hz, the monotone cubic Hermite interpolation one update behind,
+//! within limits, collision-free), the rice
 //! ball must be touched on at least three tips, and the recording must be a
 //! valid `teleop` episode. A second test runs the documented command line.
 
@@ -35,19 +36,70 @@ fn shipped() -> PathBuf {
     workspace().join("executor/teleop/rice_ball_grasp.jsonl")
 }
 
-/// Min-jerk `10 t^3 - 15 t^4 + 6 t^5`, written out.
-fn min_jerk(t: f64) -> f64 {
-    t * t * t * (10.0 - 15.0 * t + 6.0 * t * t)
+/// Fritsch-Carlson tangent at a knot between the slopes `before` and
+/// `after`, written out: zero at an extremum or a flat side, else their
+/// mean, at most three times the smaller.
+fn tangent(before: f64, after: f64) -> f64 {
+    if before * after <= 0.0 {
+        return 0.0;
+    }
+    let mean = 0.5 * (before + after);
+    let cap = 3.0 * before.abs().min(after.abs());
+    mean.signum() * mean.abs().min(cap)
 }
 
-/// Its inverse on [0, 1] (monotone: bisection).
-fn min_jerk_inverse(s: f64) -> f64 {
+/// One segment of the teleop curve, rebuilt by the test.
+#[derive(Debug, Clone, Copy)]
+struct Segment {
+    start: f64,
+    from: [f64; 13],
+    to: [f64; 13],
+    m_from: [f64; 13],
+    m_to: [f64; 13],
+    /// Starts when the previous one ends (not after a rest).
+    chained: bool,
+}
+
+impl Segment {
+    fn is_still(&self) -> bool {
+        self.from == self.to
+    }
+
+    /// The cubic Hermite in its textbook basis at `tau` in [0, 1].
+    fn at(&self, tau: f64) -> [f64; 13] {
+        let (t2, t3) = (tau * tau, tau * tau * tau);
+        let h00 = 2.0 * t3 - 3.0 * t2 + 1.0;
+        let h10 = t3 - 2.0 * t2 + tau;
+        let h01 = -2.0 * t3 + 3.0 * t2;
+        let h11 = t3 - t2;
+        std::array::from_fn(|a| {
+            h00 * self.from[a] + h10 * UPDATE_PERIOD * self.m_from[a] + h01 * self.to[a] + h11 * UPDATE_PERIOD * self.m_to[a]
+        })
+    }
+}
+
+/// Where `q` lies on `seg`: `Some(Some(tau))` on a moving segment,
+/// `Some(None)` at a still segment's knot, `None` off it. Each actuator's
+/// curve is monotone, so their sum signed by direction is too: bisection.
+fn on_segment(seg: &Segment, q: &[f64; 13]) -> Option<Option<f64>> {
+    let close = |x: &[f64; 13]| (0..13).all(|a| (x[a] - q[a]).abs() < 1e-9);
+    if seg.is_still() {
+        return close(&seg.from).then_some(None);
+    }
+    let direction = |a: usize| match seg.to[a].partial_cmp(&seg.from[a]) {
+        Some(std::cmp::Ordering::Greater) => 1.0,
+        Some(std::cmp::Ordering::Less) => -1.0,
+        _ => 0.0,
+    };
+    let signed = |x: &[f64; 13]| (0..13).map(|a| direction(a) * (x[a] - seg.from[a])).sum::<f64>();
+    let want = signed(q);
     let (mut lo, mut hi) = (0.0f64, 1.0f64);
     for _ in 0..60 {
         let mid = 0.5 * (lo + hi);
-        if min_jerk(mid) < s { lo = mid } else { hi = mid }
+        if signed(&seg.at(mid)) < want { lo = mid } else { hi = mid }
     }
-    0.5 * (lo + hi)
+    let tau = 0.5 * (lo + hi);
+    close(&seg.at(tau)).then_some(Some(tau))
 }
 
 /// `(event time s, kind, detail)` of an `/executor/event`.
@@ -139,20 +191,36 @@ fn the_shipped_demonstration_follows_the_papers_filter_touches_the_ball_and_reco
         .filter_map(|l| LandmarkFrame::parse(l).ok())
         .map(|f| ((f.t * 1e6).round() as u64, f))
         .collect();
-    let updates: Vec<(f64, f64, [f64; 13], [f64; 13])> = events
-        .iter()
-        .filter(|(_, kind, _)| kind == "teleop_update")
-        .map(|(at, _, detail)| {
-            let v: serde_json::Value = serde_json::from_str(detail).expect("update detail");
-            let target: Vec<f64> = v["target"].as_array().expect("target").iter().map(|x| x.as_f64().expect("number")).collect();
-            let frame_t = v["frame_t"].as_f64().expect("frame_t");
-            let frame = &frames[&((frame_t * 1e6).round() as u64)];
-            let raw = calibration.apply(&operator_pose(&frame.points, frame.hand).expect("pose"));
-            (*at, v["clock_s"].as_f64().expect("clock"), target.try_into().expect("13 targets"), raw)
-        })
-        .collect();
+    // Each update (its decision on the teleop clock, the start of the
+    // segment it began, its target, the frame's raw target), and the start
+    // of every segment of the curve: one per update, one per settle (no new
+    // knot when one was due), in order.
+    let mut updates: Vec<(f64, f64, [f64; 13], [f64; 13])> = Vec::new();
+    let mut starts: Vec<(f64, Option<usize>)> = Vec::new();
+    for (_, kind, detail) in &events {
+        let v = || serde_json::from_str::<serde_json::Value>(detail).expect("event detail");
+        match kind.as_str() {
+            "teleop_update" => {
+                let v = v();
+                let target: Vec<f64> = v["target"].as_array().expect("target").iter().map(|x| x.as_f64().expect("number")).collect();
+                let frame_t = v["frame_t"].as_f64().expect("frame_t");
+                let frame = &frames[&((frame_t * 1e6).round() as u64)];
+                let raw = calibration.apply(&operator_pose(&frame.points, frame.hand).expect("pose"));
+                let segment_start = v["segment_start_s"].as_f64().expect("segment_start_s");
+                starts.push((segment_start, Some(updates.len())));
+                updates.push((v["clock_s"].as_f64().expect("clock"), segment_start, target.try_into().expect("13 targets"), raw));
+            }
+            "teleop_settle" => {
+                let v = v();
+                let (clock, segment_start) = (v["clock_s"].as_f64().expect("clock"), v["segment_start_s"].as_f64().expect("start"));
+                assert!(segment_start <= clock + 1e-9 && clock < segment_start + SERVO_PERIOD + 1e-9, "settle at {clock}: {v}");
+                starts.push((segment_start, None));
+            }
+            _ => {}
+        }
+    }
     assert_eq!(updates.len() as u64, t.updates);
-    // About 60 at 100 Hz on an idle machine; fewer when servo ticks stall
+    // About 80 at 100 Hz on an idle machine; fewer when servo ticks stall
     // (the teleop clock then advances by at most one period per tick).
     assert!(updates.len() >= 30, "{} updates in 8 s", updates.len());
 
@@ -163,10 +231,13 @@ fn the_shipped_demonstration_follows_the_papers_filter_touches_the_ball_and_reco
     // Each update, recomputed by hand: clip, low-pass 0.30, step limit 0.10;
     // at most 10 Hz; within limits; collision-free over the J1/J2 interval.
     let (mut smoothed, mut out) = (start, start);
-    let mut prev_clock = f64::NEG_INFINITY;
-    for (k, (_, clock, target, raw)) in updates.iter().enumerate() {
-        // On the teleop clock (exact); in real time, from the commands, below.
-        assert!(clock - prev_clock >= UPDATE_PERIOD - 1e-9, "update {k}: {clock} after {prev_clock}: faster than 10 Hz");
+    for (k, (clock, segment_start, target, raw)) in updates.iter().enumerate() {
+        // Decided on the tick its segment began (teleop clock, exact): never
+        // before the segment in progress ended, at most one tick after.
+        assert!(
+            *segment_start <= clock + 1e-9 && *clock < segment_start + SERVO_PERIOD + 1e-9,
+            "update {k} at {clock}: its segment starts at {segment_start}"
+        );
         for a in 0..13 {
             let clipped = raw[a].clamp(limits[a].lower, limits[a].upper);
             smoothed[a] += ALPHA * (clipped - smoothed[a]);
@@ -181,26 +252,59 @@ fn the_shipped_demonstration_follows_the_papers_filter_touches_the_ball_and_reco
             assert!(limits[a].contains(target[a]), "update {k}: {} outside its limits", Actuator::ALL[a].name());
         }
         assert_eq!(model.collides_actuators(target, 0.001).ok(), Some(false), "update {k} collides");
-        prev_clock = *clock;
+    }
+    // At most 10 Hz on the teleop clock (exact): each segment, and so each
+    // update, starts at least one update period after the previous one. In
+    // real time, from the commands, below.
+    for (k, w) in starts.windows(2).enumerate() {
+        assert!(w[1].0 - w[0].0 >= UPDATE_PERIOD - 1e-9, "segment {}: {} after {}: faster than 10 Hz", k + 1, w[1].0, w[0].0);
     }
 
-    // Every executed command: on the min-jerk segment of its update, never
-    // ahead of real time along it (so velocity is continuous and zero at each
-    // update, peak 1.875 step / period), within the hand's velocity limits
+    // The curve, rebuilt by hand from the knots (the start, each update's
+    // target; a settle repeats the newest knot): segment k runs from knot k
+    // to knot k + 1 (one update behind the newest), tangents from the
+    // neighbouring slopes (Fritsch-Carlson, written out above), chained to
+    // the previous segment unless that one was idle (at rest, nothing
+    // pending: the next then starts when its update comes).
+    let segments: Vec<Segment> = {
+        let (mut b, mut c, mut m_b) = (start, start, [0.0; 13]);
+        let mut segments: Vec<Segment> = Vec::new();
+        for (k, (segment_start, update)) in starts.iter().enumerate() {
+            let d = update.map_or(c, |u| updates[u].2);
+            let idle = segments.last().is_none_or(Segment::is_still) && b == c;
+            let m_c: [f64; 13] = std::array::from_fn(|a| tangent((c[a] - b[a]) / UPDATE_PERIOD, (d[a] - c[a]) / UPDATE_PERIOD));
+            if let Some(prev) = segments.last()
+                && !idle
+            {
+                assert!(
+                    (segment_start - (prev.start + UPDATE_PERIOD)).abs() < 1e-9,
+                    "segment {k} at {segment_start} is not chained to {}",
+                    prev.start
+                );
+            }
+            segments.push(Segment { start: *segment_start, from: b, to: c, m_from: m_b, m_to: m_c, chained: !idle });
+            (b, c, m_b) = (c, d, m_c);
+        }
+        segments
+    };
+    let moving = |k: usize| !segments[k].is_still();
+    // Every executed command: on the curve (so velocity is continuous and,
+    // per actuator, between the segment's two knots: at most 0.10 rad per
+    // update), never ahead of real time along it (the curve's time advances
+    // at most one servo period a tick), within the hand's velocity limits
     // for the wall time since the previous command, within limits, clear of
-    // self-collision. A linear interpolation fails the segment check (its
-    // first tick is already 0.1 of the way: min-jerk time 0.2 > 0.1).
-    let segments: Vec<([f64; 13], [f64; 13])> =
-        std::iter::once(start).chain(updates.iter().map(|u| u.2)).collect::<Vec<_>>().windows(2).map(|w| (w[0], w[1])).collect();
+    // self-collision. The min-jerk curve of earlier versions fails the curve
+    // check (it reaches each update's target one update earlier, at rest);
+    // a linear interpolation fails it too.
     let mut seg = 0usize;
-    let mut prev_tau = 0.0f64;
+    let (mut prev_seg, mut prev_tau): (usize, Option<f64>) = (0, None);
     let mut checked = 0;
-    // For the real-time spacing of the updates: per segment (= update) k, the
-    // command before its first one (at or after update k's tick), and the
-    // last command clearly inside an earlier segment (before that tick).
-    let mut update_tick_or_later: Vec<Option<usize>> = vec![None; segments.len()];
-    let mut before_update_tick: Vec<Option<usize>> = vec![None; segments.len()];
-    let mut last_inside: Option<usize> = None;
+    // For the real-time spacing of the segments: per moving segment k, the
+    // first command seen on it (sent at or after the tick it began on) and
+    // the last command strictly inside it.
+    let mut first_seen: Vec<Option<usize>> = vec![None; segments.len()];
+    let mut last_inside: Vec<Option<usize>> = vec![None; segments.len()];
+    let mut ticks_checked = 0;
     for (i, w) in commands.windows(2).enumerate() {
         let ((t_prev, q_prev), (t_now, q)) = (w[0], w[1]);
         let dt = (t_now - t_prev).as_secs_f64().min(SERVO_PERIOD);
@@ -215,73 +319,98 @@ fn the_shipped_demonstration_follows_the_papers_filter_touches_the_ball_and_reco
             assert!(limits[a].contains(q[a]));
         }
         assert_eq!(model.collides_actuators(&q, 0.001).ok(), Some(false), "command {i} collides");
-        // Which segment: the current one, or the next once it has begun.
-        let progress = |(from, to): &([f64; 13], [f64; 13]), q: &[f64; 13]| -> Option<f64> {
-            let (mut num, mut den) = (0.0, 0.0);
-            for a in 0..13 {
-                num += (q[a] - from[a]) * (to[a] - from[a]);
-                den += (to[a] - from[a]) * (to[a] - from[a]);
-            }
-            let p = if den < 1e-18 { 1.0 } else { num / den };
-            let on_line = (0..13).all(|a| (from[a] + p * (to[a] - from[a]) - q[a]).abs() < 1e-9);
-            (on_line && (-1e-9..=1.0 + 1e-9).contains(&p)).then_some(p.clamp(0.0, 1.0))
-        };
-        if seg >= segments.len() {
-            break;
-        }
-        let p = match progress(&segments[seg], &q) {
-            Some(p) if min_jerk_inverse(p) >= prev_tau - 1e-6 => p,
-            _ => {
-                seg += 1;
-                prev_tau = 0.0;
-                assert!(seg < segments.len(), "command {i} is on no segment after the last update: {q:?}");
-                // `q` (command i + 1) is the first seen on this segment: the
-                // update's tick was command i or earlier (a first tick that
-                // moved less than the on-line tolerance counts as the old
-                // segment's end). Commands clearly inside an earlier segment
-                // came before that tick.
-                update_tick_or_later[seg] = Some(i);
-                before_update_tick[seg] = last_inside;
-                progress(&segments[seg], &q).unwrap_or_else(|| panic!("command {i} is not on the min-jerk segment of update {seg}"))
+        // Which segment: the current one (never backwards along it), or a
+        // later one: the next, past still segments that earlier commands
+        // executed at their knot.
+        let here = on_segment(&segments[seg], &q).filter(|tau| match (tau, prev_tau) {
+            (Some(tau), Some(prev)) => *tau >= prev - 1e-6,
+            _ => true,
+        });
+        let (tau, continuous) = match here {
+            Some(tau) => (tau, true),
+            None => {
+                let mut j = seg + 1;
+                let found = loop {
+                    assert!(j < segments.len(), "command {i} is on no segment after segment {seg}: {q:?}");
+                    if let Some(tau) = on_segment(&segments[j], &q) {
+                        break tau;
+                    }
+                    assert!(!moving(j), "command {i} is not on segment {j} of the curve: {q:?}");
+                    j += 1;
+                };
+                // The curve's time is comparable across one chained step
+                // between two moving segments (not past a still one, whose
+                // time a command at its knot does not tell).
+                let continuous = j == seg + 1 && segments[j].chained && moving(seg);
+                seg = j;
+                (found, continuous)
             }
         };
-        let tau = min_jerk_inverse(p);
-        assert!(
-            tau - prev_tau <= SERVO_PERIOD / UPDATE_PERIOD + 1e-4,
-            "command {i}: the interpolation jumped from time {prev_tau} to {tau} of segment {seg} in one tick"
-        );
-        prev_tau = tau;
-        if (1e-6..=1.0 - 1e-6).contains(&p) {
-            last_inside = Some(i + 1);
+        if let (Some(tau), Some(prev), true) = (tau, prev_tau, continuous) {
+            // The previous command was on this segment or the one before.
+            let advance = segments[seg].start + tau * UPDATE_PERIOD - (segments[prev_seg].start + prev * UPDATE_PERIOD);
+            assert!(
+                (-1e-9..=SERVO_PERIOD + 1e-4 * UPDATE_PERIOD).contains(&advance),
+                "command {i}: the curve advanced {advance} s in one tick (segment {seg})"
+            );
+            ticks_checked += 1;
         }
+        if let Some(tau) = tau {
+            if tau > 1e-6 {
+                first_seen[seg].get_or_insert(i + 1);
+            }
+            if (1e-6..=1.0 - 1e-6).contains(&tau) {
+                last_inside[seg] = Some(i + 1);
+            }
+            assert!(
+                (0..13).all(|a| q[a] >= segments[seg].from[a].min(segments[seg].to[a]) - 1e-12
+                    && q[a] <= segments[seg].from[a].max(segments[seg].to[a]) + 1e-12),
+                "command {i} leaves the interval between the knots of segment {seg}"
+            );
+        }
+        (prev_seg, prev_tau) = (seg, tau);
         checked += 1;
     }
-    assert!(seg + 1 >= segments.len(), "only {seg} of {} segments executed", segments.len());
+    let last_moving = (0..segments.len()).rev().find(|&k| moving(k)).expect("the hand moved");
+    assert!(seg >= last_moving, "only {seg} of {} segments executed", segments.len());
     // Every command the hand got was checked (one a tick, and those before
     // and after the loop).
     assert_eq!(checked + 1, commands.len(), "{checked} commands checked");
     assert!(commands.len() as u64 >= s.ticks, "{} commands in {} ticks", commands.len(), s.ticks);
-    // Not a vacuous check: each update's segment lasts at least 10 ticks (the
-    // teleop clock advances at most one servo period a tick), so at least 10
-    // commands were checked per update, however fast or loaded the machine
-    // (a count in the 8 s, such as 600, is a claim on its speed instead).
-    assert!(checked >= 10 * updates.len(), "{checked} commands checked for {} updates", updates.len());
-    // At most 10 Hz in real time as well. Update k + 1 is at least 0.1 s of
-    // the guard's wall-clock time steps after update k. Bounded from the
+    // Not a vacuous check: each segment lasts at least 10 ticks (the teleop
+    // clock advances at most one servo period a tick), so at least 10
+    // commands were checked per segment, however fast or loaded the machine
+    // (a count in the 8 s, such as 600, is a claim on its speed instead);
+    // and the per-tick advance was checked on most ticks.
+    assert!(checked >= 10 * segments.len(), "{checked} commands checked for {} segments", segments.len());
+    assert!(2 * ticks_checked >= checked, "the advance was checked on {ticks_checked} of {checked} ticks");
+    // At most 10 Hz in real time as well. Segment k + 1 begins at least 0.1
+    // s of the guard's wall-clock time steps after segment k. Bounded from the
     // command log without a margin for how late a thread ran: command
-    // `update_tick_or_later[k + 1]` was sent after update k + 1 was decided,
-    // command `before_update_tick[k]` before update k was (it is an earlier
-    // tick's), so their times are at least as far apart as the updates.
-    let (mut spaced, mut closest) = (0, f64::INFINITY);
+    // `first_seen[k + 1]` was sent at or after the tick segment k + 1 began
+    // on, command `last_inside[k - 1]` before the tick segment k began on
+    // (the teleop clock had not reached segment k's start), and between them
+    // the teleop clock advanced by more than one period (all of segment k)
+    // with no catch-up (none while the curve moves), by at most the wall time.
+    let (mut spaced, mut eligible, mut closest) = (0, 0, f64::INFINITY);
     for k in 1..segments.len().saturating_sub(1) {
-        let (Some(later), Some(earlier)) = (update_tick_or_later[k + 1], before_update_tick[k]) else { continue };
+        if !(moving(k - 1) && moving(k) && moving(k + 1) && segments[k].chained && segments[k + 1].chained) {
+            continue;
+        }
+        eligible += 1;
+        let (Some(later), Some(earlier)) = (first_seen[k + 1], last_inside[k - 1]) else { continue };
         let gap = commands[later].0.duration_since(commands[earlier].0).as_secs_f64();
-        assert!(gap >= UPDATE_PERIOD - 1e-9, "updates {k} and {}: at most {gap} s apart in real time: faster than 10 Hz", k + 1);
+        assert!(gap >= UPDATE_PERIOD - 1e-9, "segments {k} and {}: at most {gap} s apart in real time: faster than 10 Hz", k + 1);
         spaced += 1;
         closest = closest.min(gap);
     }
-    eprintln!("real-time spacing checked for {spaced} of {} updates, closest {closest:.4} s", segments.len());
-    assert!(spaced + 3 >= segments.len(), "real-time spacing checked for {spaced} of {} updates", segments.len());
+    eprintln!(
+        "{} segments ({} moving), real-time spacing checked for {spaced} of {eligible} between moving segments, closest {closest:.4} s; per-tick advance on {ticks_checked} of {checked} ticks",
+        segments.len(),
+        (0..segments.len()).filter(|&k| moving(k)).count()
+    );
+    assert_eq!(spaced, eligible, "real-time spacing checked for {spaced} of {eligible} segments");
+    assert!(2 * eligible >= segments.len(), "{eligible} of {} segments between moving ones", segments.len());
 
     // The rice ball was touched: tactile above the noise on at least three tips.
     if std::env::var_os("TELEOP_DUMP").is_some() {

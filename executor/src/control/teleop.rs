@@ -2,43 +2,49 @@
 //! teleop`): landmark lines from a [`LandmarkSource`] pass the
 //! [`FrameGate`], are retargeted ([`operator_pose`], [`Calibration`]) and run
 //! through the paper's filter ([`TeleopFilter`]); the servo loop samples the
-//! filter's min-jerk interpolation on every tick and sends the result through
-//! the same per-command guard, driver and recording as a policy rollout.
+//! filter's monotone Hermite interpolation on every tick and sends the result
+//! through the same per-command guard, driver and recording as a policy
+//! rollout.
 //!
 //! # The teleop clock (why the guard never clips a teleop command)
 //!
 //! Teleop runs the per-command guard at the hand's own velocity limits (2
 //! rad/s for J0, J3, J4 and THJ2; 4 for THJ1, THJ4, THJ5), not the policy
-//! default of 1 rad/s, which the min-jerk interpolation of a 0.10 rad step in
-//! 0.1 s (peak 1.875 rad/s) would exceed; [`TeleopFilter::new`] refuses
-//! constants whose peak exceeds any of those limits. The guard moves a
-//! command at most `speed * min(dt, period)`, where `dt` is the wall time
-//! since the previous command was sent. So the interpolation is sampled on a
-//! **teleop clock** that advances by exactly that `min(dt, period)` on each
-//! tick: each tick's change is at most `1.875 rad/s * min(dt, period)`, below
-//! the guard's `2 rad/s * min(dt, period)` whatever the servo jitter, and a
-//! stalled tick cannot make the interpolation jump ahead. While the
-//! interpolation is at rest (between segments, zero velocity) the teleop
-//! clock catches up with the wall clock, so it never lags by more than the
-//! jitter of one update period. Updates start only at rest, so they are at
-//! least one update period (0.1 s) apart on the teleop clock, which never runs
-//! ahead of the wall clock: at most 10 Hz.
+//! default of 1 rad/s, which the interpolation of 0.10 rad steps every 0.1 s
+//! (at most 1.5 rad/s) would exceed; [`TeleopFilter::new`] refuses constants
+//! whose bound exceeds any of those limits. The guard moves a command at most
+//! `speed * min(dt, period)`, where `dt` is the wall time since the previous
+//! command was sent. So the interpolation is sampled on a **teleop clock**
+//! that advances by exactly that `min(dt, period)` on each tick: each tick's
+//! change is at most `1.5 rad/s * min(dt, period)`, below the guard's `2
+//! rad/s * min(dt, period)` whatever the servo jitter, and a stalled tick
+//! cannot make the interpolation jump ahead. The curve's segments follow
+//! each other on this clock without a gap (the velocity is continuous), so
+//! the clock catches up with the wall clock only while the curve is idle (at
+//! rest, nothing pending); it never runs ahead of it.
 //!
-//! The price: the guard's `dt` is measured from when the previous command
-//! was *sent*, a little less than a servo period, so a segment ends on its
-//! 11th tick at 100 Hz (at most about 9 updates per second), and a stalled
-//! tick advances the teleop clock by one period only (the guard would not let
-//! the hand move further anyway), so on a loaded machine the hand follows the
-//! operator more slowly (47 to 60 updates in the shipped 8 s replay here,
-//! servo ticks up to 290 ms late). It never moves faster.
+//! # Updates
+//!
+//! An update is due when the segment in progress ends on the teleop clock
+//! (every 0.1 s of it: at most 10 Hz). On that tick the newest admitted frame
+//! is filtered and becomes the curve's newest knot, which starts the next
+//! segment (towards the previous knot: one update behind). Without one (no
+//! frame since the last update, the operator lost, a refused or degenerate
+//! target) the curve settles instead: the next segment ends at the newest
+//! knot at rest. The guard's `dt` is measured from when the previous command
+//! was *sent*, a little less than a servo period, so on the wall clock the
+//! updates come a little under 10 Hz, and slower when ticks stall (the
+//! teleop clock then advances by one period only).
 //!
 //! # Losing the operator
 //!
 //! No admitted frame for `operator_timeout` holds the hand: no new update is
-//! taken; the segment in progress (at most one 0.10 rad step, at most 0.1 s)
-//! runs to its end, so even the stop is smooth. The hand stays there until a
-//! fresh frame arrives. Each loss is counted and recorded (`operator_lost`,
-//! `operator_back` events).
+//! taken; the segment in progress runs to its end and the next one settles at
+//! the newest knot (at most two segments, 0.2 s and 0.20 rad), so even the
+//! stop is smooth. The hand stays there until a fresh frame arrives; from
+//! rest, the first update starts a still segment (the one-update delay) and
+//! the hand moves from the second. Each loss is counted and recorded
+//! (`operator_lost`, `operator_back` events).
 
 use std::time::{Duration, Instant};
 
@@ -98,7 +104,7 @@ impl TeleopConfig {
             "alpha": f.alpha,
             "max_step_rad": f.max_step_rad,
             "update_period_s": f.update_period_s,
-            "interpolation": "min-jerk (10 t^3 - 15 t^4 + 6 t^5)",
+            "interpolation": "monotone cubic Hermite (Fritsch-Carlson tangents), one update behind",
             "filter_collision_margin_m": f.collision_margin_m,
             "min_score": self.gate.min_score,
             "operator_hand": format!("{:?}", self.gate.hand).to_lowercase(),
@@ -129,7 +135,7 @@ pub struct TeleopSummary {
     pub queue_overflow: u64,
     /// Admitted frames whose landmarks gave no pose (degenerate).
     pub retarget_failures: u64,
-    /// Filter updates that started a new segment (at most 10 Hz).
+    /// Filter updates that gave the curve a new knot (at most 10 Hz).
     pub updates: u64,
     /// Filter updates refused because the filtered target self-collides.
     pub collision_refusals: u64,
@@ -225,8 +231,7 @@ impl TeleopTargets {
     pub fn tick(&mut self, now: Instant, wall_s: f64, dt_s: f64) -> TeleopTick {
         let mut events = Vec::new();
         self.clock += dt_s;
-        let at_rest = self.filter.at_rest(self.clock);
-        if at_rest {
+        if self.filter.idle(self.clock) {
             self.clock = self.clock.max(wall_s);
         }
         let present = self.operator_present(now);
@@ -241,24 +246,51 @@ impl TeleopTargets {
         if !present {
             self.stats.operator_hold_ticks += 1;
         }
-        if present
-            && at_rest
-            && let Some(frame) = self.latest.take()
-        {
-            match operator_pose(&frame.points, frame.hand) {
-                Ok(pose) => match self.filter.update(&self.calibration.apply(&pose), self.clock) {
-                    UpdateOutcome::Moving(out) => {
-                        self.stats.updates += 1;
-                        let detail = serde_json::json!({ "clock_s": self.clock, "frame_t": frame.t, "target": out.to_vec() });
-                        events.push(("teleop_update", detail.to_string()));
-                    }
-                    UpdateOutcome::RefusedCollision => {
-                        self.stats.collision_refusals += 1;
-                        events.push(("teleop_collision", format!("frame t {}: the filtered target self-collides; holding", frame.t)));
+        // The segment in progress has ended: the next one starts on this
+        // tick, from the newest frame or settling (see the module docs).
+        if self.filter.ready(self.clock) {
+            let before = self.filter.segment().start;
+            let frame = if present { self.latest.take() } else { None };
+            let settled = match frame {
+                Some(frame) => match operator_pose(&frame.points, frame.hand) {
+                    Ok(pose) => match self.filter.update(&self.calibration.apply(&pose), self.clock) {
+                        UpdateOutcome::Moving(out) => {
+                            self.stats.updates += 1;
+                            let detail = serde_json::json!({
+                                "clock_s": self.clock,
+                                "frame_t": frame.t,
+                                "target": out.to_vec(),
+                                "segment_start_s": self.filter.segment().start,
+                            });
+                            events.push(("teleop_update", detail.to_string()));
+                            None
+                        }
+                        // `update` has settled the curve.
+                        UpdateOutcome::RefusedCollision => {
+                            self.stats.collision_refusals += 1;
+                            events.push(("teleop_collision", format!("frame t {}: the filtered target self-collides; holding", frame.t)));
+                            Some("collision")
+                        }
+                        UpdateOutcome::NotDue => None,
+                    },
+                    // Degenerate landmarks (coinciding points): not applied, counted.
+                    Err(_) => {
+                        self.stats.retarget_failures += 1;
+                        self.filter.settle(self.clock);
+                        Some("degenerate frame")
                     }
                 },
-                // Degenerate landmarks (coinciding points): not applied, counted.
-                Err(_) => self.stats.retarget_failures += 1,
+                None => {
+                    self.filter.settle(self.clock);
+                    Some(if present { "no new frame" } else { "operator lost" })
+                }
+            };
+            // A settling segment started (not when the curve was idle already).
+            if let Some(reason) = settled
+                && self.filter.segment().start != before
+            {
+                let detail = serde_json::json!({ "clock_s": self.clock, "reason": reason, "segment_start_s": self.filter.segment().start });
+                events.push(("teleop_settle", detail.to_string()));
             }
         }
         TeleopTick { target: self.filter.sample(self.clock), holding: !present, events }
@@ -273,10 +305,10 @@ impl TeleopTargets {
     }
 
     /// The source has ended (a file or stdin), its last frame is older than
-    /// the operator timeout, and the interpolation is at rest: nothing more
-    /// will move the hand.
+    /// the operator timeout, and the interpolation is idle (at rest at its
+    /// newest knot): nothing more will move the hand.
     pub fn finished(&self, now: Instant) -> bool {
-        self.source.is_finished() && !self.operator_present(now) && self.filter.at_rest(self.clock)
+        self.source.is_finished() && !self.operator_present(now) && self.filter.idle(self.clock)
     }
 
     /// Frames applied so far (for progress lines).
@@ -313,8 +345,8 @@ mod tests {
         OperatorPose { fingers: [[0.0, 0.8, 0.7, 0.5], [0.0, 0.8, 0.7, 0.5], [0.0; 4]], thumb: [0.6, 0.1, 0.0, 0.0] };
 
     /// Ten frames (every 3 ticks), silence until the operator is lost and
-    /// 20 ticks more, ten frames again: the silence holds the hand (after the segment in
-    /// progress ends), counts one loss, and the operator's return moves it
+    /// 30 ticks more, ten frames again: the silence holds the hand (after the
+    /// curve settles), counts one loss, and the operator's return moves it
     /// again. Every condition is checked on the tick it decides, from the
     /// state the tick saw (frame arrivals, the teleop clock), not against
     /// wall-clock windows: a loaded machine delays ticks and frames, and the
@@ -352,9 +384,9 @@ mod tests {
             assert!(tick < 3000, "no end after {tick} ticks: lost {lost_tick:?}, back {back_tick:?}, {sent} sent");
             let due = t0 + Duration::from_millis(10 * tick as u64);
             std::thread::sleep(due.saturating_duration_since(Instant::now()));
-            // The second batch once the hand has held for a while: 20 ticks
-            // after the loss, past the end of the segment in progress.
-            let second_batch = lost_tick.is_some_and(|l| tick >= l + 20);
+            // The second batch once the hand has held for a while: 30 ticks
+            // after the loss, past the end of the settling (two segments).
+            let second_batch = lost_tick.is_some_and(|l| tick >= l + 30);
             if tick.is_multiple_of(3) && (sent < 10 || (second_batch && sent < 20)) {
                 send(&mut sent);
             }
@@ -362,16 +394,16 @@ mod tests {
             let now = Instant::now();
             // What this tick must do, from the state it starts from.
             let present = targets.operator_present(now);
-            let at_rest = targets.filter.at_rest(targets.clock + dt);
+            let due = targets.filter.ready(targets.clock + dt);
             let pending = targets.latest.is_some();
             let (was_lost, arrival) = (targets.lost, targets.last_fresh);
             let took_before = targets.stats.updates + targets.stats.collision_refusals + targets.stats.retarget_failures;
             let step = targets.tick(now, now.duration_since(t0).as_secs_f64(), dt);
             let took = targets.stats.updates + targets.stats.collision_refusals + targets.stats.retarget_failures > took_before;
             // A frame is applied exactly when the operator is present, one
-            // waits, and the interpolation is at rest: never faster than 10 Hz
-            // on the teleop clock, never idle while there is a frame to take.
-            assert_eq!(took, present && at_rest && pending, "tick {tick}: present {present}, at rest {at_rest}, frame waiting {pending}");
+            // waits, and the segment in progress has ended: never faster than
+            // 10 Hz on the teleop clock, never idle while there is a frame to take.
+            assert_eq!(took, present && due && pending, "tick {tick}: present {present}, update due {due}, frame waiting {pending}");
             let kinds: Vec<&str> = step.events.iter().map(|(k, _)| *k).collect();
             // Lost on the first tick more than the timeout after the last
             // frame's arrival; back on the first tick after a frame arrived.
@@ -390,8 +422,9 @@ mod tests {
             assert_eq!(step.holding, !present, "tick {tick}");
             log.push((step.target[Actuator::FFJ0.index()], step.holding));
             // Ends once the second batch is in and has had time to move the
-            // hand: its first frame is applied on the tick it is back (at
-            // rest), and a segment lasts 11 ticks of 10 ms on the teleop clock.
+            // hand: its first frame is applied on the tick it is back (idle)
+            // and starts a still segment (one update behind), and a segment
+            // lasts 10 or 11 ticks of 10 ms on the teleop clock.
             if back_tick.is_some_and(|b| tick > b + 40) && sent == 20 {
                 break;
             }
@@ -402,15 +435,119 @@ mod tests {
         assert_eq!((s.collision_refusals, s.retarget_failures), (0, 0), "{s:?}");
         let (lost, back) = (lost_tick.expect("lost"), back_tick.expect("back"));
         assert!(log[lost..back].iter().all(|(_, h)| *h), "held from the loss until the return");
-        // Held: from the end of the segment in progress (at most 11 ticks of
-        // 10 ms on the teleop clock) until the frames return, FFJ0 does not move.
-        let still: Vec<f64> = log.get(lost + 11..back).unwrap_or_default().iter().map(|(v, _)| *v).collect();
+        // Held: from the end of the settling (the segment in progress and
+        // one more, at most 2 x 11 ticks of 10 ms on the teleop clock; it
+        // began at the first due update without a frame, at or before the
+        // loss) until the frames return, FFJ0 does not move.
+        let still: Vec<f64> = log.get(lost + 22..back).unwrap_or_default().iter().map(|(v, _)| *v).collect();
         assert!(!still.is_empty() && still.iter().all(|v| *v == still[0]), "{still:?}");
         let after = log.last().map(|(v, _)| *v).expect("ticks");
         assert!(after > still[0] + 0.05, "moved again after the operator returned: {} -> {after}", still[0]);
         // At least one update in each batch; at most one per 10 ticks and one per frame.
         assert!(s.updates >= 2 && s.updates <= (log.len() as u64).div_ceil(10) && s.updates <= 20, "{s:?} in {} ticks", log.len());
         assert_eq!(s.frames_admitted, 20);
+    }
+
+    /// The operator closes index and middle at a constant speed (FFJ0 0.4
+    /// rad/s) from `MOVE_FROM` for 3 s, frames at 30 Hz, then holds still.
+    const MOVE_FROM: f64 = 0.2;
+    const MOVE_FOR: f64 = 3.0;
+
+    fn steady_pose(t: f64) -> OperatorPose {
+        let b = ((t - MOVE_FROM) / MOVE_FOR).clamp(0.0, 1.0);
+        let open = crate::teleop::retarget::REFERENCE_OPEN;
+        OperatorPose {
+            fingers: std::array::from_fn(|f| std::array::from_fn(|k| open.fingers[f][k] + b * (CLOSED.fingers[f][k] - open.fingers[f][k]))),
+            thumb: open.thumb,
+        }
+    }
+
+    /// Runs the operator source tick by tick on a simulated clock (no wall
+    /// time: ticks every 10 ms, each sent 10 us less than a period after the
+    /// previous one, as the servo loop measures), every command through the
+    /// guard at the hand's velocity limits as in the servo loop. Returns the
+    /// sent commands, one a tick, and the source's summary.
+    fn follow_steady_operator(ticks: usize) -> (Vec<ActuatorVector>, TeleopSummary) {
+        let probe = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
+        let addr = probe.local_addr().expect("addr");
+        drop(probe);
+        let config = TeleopConfig::new(SourceSpec::Udp(addr), Calibration::default_for_lite().expect("shipped"));
+        let start = config.calibration.apply(&steady_pose(0.0));
+        let mut targets = TeleopTargets::start(&config, start).expect("start");
+        let guard =
+            crate::guard::CommandFilter::new(crate::guard::fastest_velocity(), 0.001, crate::hand::actuator_limits()).expect("guard");
+        let (period, dt) = (Duration::from_millis(10), Duration::from_micros(9990));
+        let t0 = Instant::now();
+        let mut command = start;
+        let mut sent = vec![command];
+        let mut next_frame = 0usize;
+        for k in 1..ticks {
+            let wall = k as f64 * 0.01;
+            let now = t0 + period * k as u32;
+            // Frames at 30 Hz on the tracker's clock, taken as they arrive.
+            while next_frame as f64 / 30.0 <= wall {
+                let t = next_frame as f64 / 30.0;
+                targets.latest =
+                    Some(LandmarkFrame { t: 1000.0 + t, hand: Handedness::Right, score: 0.95, points: synthetic_hand(&steady_pose(t)) });
+                targets.last_fresh = Some(now);
+                next_frame += 1;
+            }
+            let step = targets.tick(now, wall, dt.as_secs_f64());
+            match targets_guard_next(&guard, &command, &step.target, dt, period) {
+                Some(c) => {
+                    targets.note_sent(&step.target, &c);
+                    command = c;
+                }
+                None => panic!("tick {k}: the guard held a teleop command"),
+            }
+            sent.push(command);
+        }
+        (sent, targets.summary())
+    }
+
+    fn targets_guard_next(
+        guard: &crate::guard::CommandFilter,
+        prev: &ActuatorVector,
+        target: &ActuatorVector,
+        dt: Duration,
+        period: Duration,
+    ) -> Option<ActuatorVector> {
+        match guard.next(prev, target, dt, period) {
+            crate::guard::CommandDecision::Send(c) => Some(c),
+            crate::guard::CommandDecision::Hold { .. } => None,
+        }
+    }
+
+    /// Issue 25: an operator moving at constant speed is followed at a
+    /// steady speed, not stop-and-go. The executed speed (L2 over the 13
+    /// actuators, per 10 ms tick) from 1 s after the operator starts (the
+    /// low-pass's start-up: 0.7^9 = 4 % left after 9 updates) until the
+    /// operator stops never falls below 70 % of its median.
+    #[test]
+    fn a_steady_operator_is_followed_at_a_steady_speed() {
+        let (sent, summary) = follow_steady_operator(450);
+        assert_eq!((summary.collision_refusals, summary.retarget_failures, summary.guard_clipped_ticks), (0, 0, 0), "{summary:?}");
+        let speed: Vec<f64> =
+            sent.windows(2).map(|w| (0..ACTUATOR_COUNT).map(|a| (w[1][a] - w[0][a]).powi(2)).sum::<f64>().sqrt() / 0.01).collect();
+        // speed[i] is the move of tick i + 1 (wall time (i + 1) * 10 ms).
+        let window: Vec<f64> =
+            (((MOVE_FROM + 1.0) / 0.01) as usize..((MOVE_FROM + MOVE_FOR) / 0.01) as usize).map(|i| speed[i - 1]).collect();
+        let mut sorted = window.clone();
+        sorted.sort_by(f64::total_cmp);
+        let median = sorted[sorted.len() / 2];
+        let min = sorted[0];
+        eprintln!(
+            "steady operator: {} ticks, executed speed median {median:.4} rad/s, min {min:.4} rad/s ({:.1} % of the median), {} updates",
+            window.len(),
+            100.0 * min / median,
+            summary.updates
+        );
+        // The operator's own speed (L2 of the retargeted targets' rate).
+        let calibration = Calibration::default_for_lite().expect("shipped");
+        let (a, b) = (calibration.apply(&steady_pose(MOVE_FROM)), calibration.apply(&steady_pose(MOVE_FROM + MOVE_FOR)));
+        let operator = (0..ACTUATOR_COUNT).map(|i| (b[i] - a[i]).powi(2)).sum::<f64>().sqrt() / MOVE_FOR;
+        assert!((median - operator).abs() < 0.15 * operator, "median {median} vs the operator's {operator} rad/s");
+        assert!(min >= 0.7 * median, "the executed speed fell to {min} rad/s, {:.1} % of its median {median}", 100.0 * min / median);
     }
 
     #[test]

@@ -5,21 +5,28 @@
 //! 1. clip each target to its actuator's limits;
 //! 2. low-pass: `y <- y + alpha (x - y)`, alpha 0.30;
 //! 3. step-limit: move `y` at most 0.10 rad from the previous output;
-//! 4. interpolate from the previous output to the new one over one update
-//!    period with a **minimum-jerk (quintic) segment**,
-//!    `s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5`: position, velocity and
-//!    acceleration are continuous (velocity and acceleration are zero at
-//!    every update), and the peak velocity is exactly `1.875 * step / period`;
-//! 5. the self-collision check over the whole J1/J2 interval: an update
-//!    whose target collides is refused and the hand stays at the previous one.
+//! 4. the self-collision check over the whole J1/J2 interval: an update
+//!    whose target collides is refused (not a knot) and the hand settles at
+//!    the previous output;
+//! 5. interpolate through the outputs with a **monotone cubic Hermite**
+//!    curve ([`super::hermite`]), one segment per update period, one update
+//!    behind the newest output (it never extrapolates): velocity is
+//!    continuous and is not forced to zero at an update, each actuator
+//!    stays between the segment's two knots (so it moves at most one step per
+//!    update and stays within its limits), and the speed is at most
+//!    `1.5 * step / period` ([`TeleopFilterConfig::peak_velocity`]).
+//!
+//! Earlier versions used a minimum-jerk segment from rest to rest per
+//! update, which stopped the hand at every update (about 9 Hz stutter,
+//! issue 25).
 //!
 //! **The rate conflict, resolved.** The paper's step limit (0.10 rad per
 //! 0.1 s) averages 1 rad/s, the guard's default rate limit; any smooth
-//! interpolation peaks above its average (min-jerk at 1.875 rad/s), so the
+//! interpolation peaks above its average (this one at 1.5 rad/s), so the
 //! guard would clip it and put the velocity jumps back. Teleop therefore
 //! runs the guard's per-command rate limit at the hand's own velocity
 //! limits (2 rad/s for J0, J3, J4, THJ2; 4 for THJ1, THJ4, THJ5): the filter's
-//! peak, 1.875 rad/s, is below every one of them, so the guard never has to
+//! peak, 1.5 rad/s, is below every one of them, so the guard never has to
 //! clip a teleop command ([`TeleopFilterConfig::peak_velocity`] is checked
 //! against them when the filter is built), and still refuses anything faster.
 //! The servo loop samples the interpolation on a clock that advances by the
@@ -28,10 +35,8 @@
 
 use thiserror::Error;
 
+use super::hermite::{HERMITE_PEAK, HermiteSegment, KnotCurve};
 use crate::hand::{ACTUATOR_COUNT, Actuator, ActuatorVector, CollisionModel, Limits, actuator_limits};
-
-/// Peak of the min-jerk velocity profile, in units of `step / period`.
-pub const MIN_JERK_PEAK: f64 = 1.875;
 
 /// The filter's constants; defaults are the paper's.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -53,9 +58,9 @@ impl Default for TeleopFilterConfig {
 }
 
 impl TeleopFilterConfig {
-    /// The interpolation's peak velocity (rad/s).
+    /// The bound on the interpolation's velocity (rad/s): 1.5 step / period.
     pub fn peak_velocity(&self) -> f64 {
-        MIN_JERK_PEAK * self.max_step_rad / self.update_period_s
+        HERMITE_PEAK * self.max_step_rad / self.update_period_s
     }
 }
 
@@ -83,22 +88,18 @@ pub enum TeleopFilterError {
     },
 }
 
-/// One interpolation segment.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Segment {
-    from: ActuatorVector,
-    to: ActuatorVector,
-    /// Start time (s, on the caller's clock).
-    start: f64,
-}
-
 /// What one update did.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum UpdateOutcome {
-    /// A new segment towards this target.
+    /// A new knot: this output. The next segment (towards the previous
+    /// output) started.
     Moving(ActuatorVector),
-    /// The filtered target collides: the hand stays at the previous one.
+    /// The filtered target collides: not a knot; the curve settles (comes
+    /// to rest at the previous output).
     RefusedCollision,
+    /// The segment in progress has not ended: nothing was done (at most one
+    /// update per segment, so at most one per update period).
+    NotDue,
 }
 
 /// The filter state of one teleop session.
@@ -109,9 +110,9 @@ pub struct TeleopFilter {
     model: CollisionModel,
     /// The low-pass state (before the step limit), hand order.
     smoothed: ActuatorVector,
-    /// The last accepted output (the current segment's end).
+    /// The last accepted output (the curve's newest knot).
     output: ActuatorVector,
-    segment: Option<Segment>,
+    curve: KnotCurve,
 }
 
 impl TeleopFilter {
@@ -140,7 +141,8 @@ impl TeleopFilter {
         }
         let limits = actuator_limits();
         let start = std::array::from_fn(|a| limits[a].clamp(start[a]));
-        Ok(Self { config, limits, model: CollisionModel::new(), smoothed: start, output: start, segment: None })
+        let curve = KnotCurve::at_rest(start, c.update_period_s);
+        Ok(Self { config, limits, model: CollisionModel::new(), smoothed: start, output: start, curve })
     }
 
     /// The constants.
@@ -162,40 +164,61 @@ impl TeleopFilter {
     }
 
     /// One update at time `now` (s) with the retargeted target `x`: stages
-    /// 1-3, the collision check, and a new segment from where the hand is
-    /// commanded now.
+    /// 1-4, then the output becomes the curve's newest knot and the next
+    /// segment starts. Only once the segment in progress has ended
+    /// ([`Self::ready`]); a refused target settles the curve instead.
     pub fn update(&mut self, x: &ActuatorVector, now: f64) -> UpdateOutcome {
+        if !self.ready(now) {
+            return UpdateOutcome::NotDue;
+        }
         let (smoothed, out) = self.filtered(x);
         if !matches!(self.model.collides_actuators(&out, self.config.collision_margin_m), Ok(false)) {
+            self.settle(now);
             return UpdateOutcome::RefusedCollision;
         }
-        let from = self.sample(now);
         self.smoothed = smoothed;
         self.output = out;
-        self.segment = Some(Segment { from, to: out, start: now });
+        self.curve.push(out, now);
         UpdateOutcome::Moving(out)
     }
 
-    /// True when the segment in progress has reached its end at `now` (s),
-    /// or there is none: the interpolation is at rest (zero velocity), so the
-    /// next update may start without a velocity jump.
-    pub fn at_rest(&self, now: f64) -> bool {
-        self.segment.is_none_or(|seg| now >= seg.start + self.config.update_period_s)
+    /// No new target when one is due (no frame, the operator lost, a refused
+    /// or degenerate one): the segment it starts ends at the newest knot with
+    /// zero velocity, as if the operator had stopped there, so the curve
+    /// comes to rest one segment later without a velocity jump. Returns the new
+    /// segment's start, or `None` when nothing started (not [`Self::ready`],
+    /// or already [`Self::idle`]).
+    pub fn settle(&mut self, now: f64) -> Option<f64> {
+        if self.curve.idle(now) {
+            return None;
+        }
+        self.curve.push(self.output, now)
+    }
+
+    /// True when the segment in progress has ended at `now` (s): the next
+    /// update is due, and the caller must [`Self::update`] or
+    /// [`Self::settle`] on this tick so that the curve goes on without a
+    /// velocity jump.
+    pub fn ready(&self, now: f64) -> bool {
+        self.curve.ready(now)
+    }
+
+    /// True when the curve is at rest at `now` and stays there until an
+    /// update: zero velocity, nothing pending (the teleop clock may catch up
+    /// with the wall clock).
+    pub fn idle(&self, now: f64) -> bool {
+        self.curve.idle(now)
+    }
+
+    /// The segment in progress (for the recording).
+    pub fn segment(&self) -> &HermiteSegment {
+        self.curve.segment()
     }
 
     /// The interpolated command at time `now` (s).
     pub fn sample(&self, now: f64) -> ActuatorVector {
-        let Some(seg) = self.segment else { return self.output };
-        let tau = ((now - seg.start) / self.config.update_period_s).clamp(0.0, 1.0);
-        let s = min_jerk(tau);
-        std::array::from_fn(|a| seg.from[a] + s * (seg.to[a] - seg.from[a]))
+        self.curve.sample(now)
     }
-}
-
-/// The min-jerk profile `10 t^3 - 15 t^4 + 6 t^5` on `[0, 1]`.
-pub fn min_jerk(tau: f64) -> f64 {
-    let t = tau.clamp(0.0, 1.0);
-    t * t * t * (10.0 + t * (-15.0 + 6.0 * t))
 }
 
 #[cfg(test)]
@@ -230,11 +253,46 @@ mod tests {
         let outs: Vec<f64> = (0..7)
             .map(|k| match g.update(&x, 0.1 * f64::from(k)) {
                 UpdateOutcome::Moving(o) => o[Actuator::FFJ3.index()],
-                UpdateOutcome::RefusedCollision => f64::NAN,
+                UpdateOutcome::RefusedCollision | UpdateOutcome::NotDue => f64::NAN,
             })
             .collect();
         let want = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7];
         assert!(outs.iter().zip(want).all(|(a, b)| (a - b).abs() < 1e-12), "{outs:?}");
+    }
+
+    /// Issue 25: a step input is still step-limited where it is executed.
+    /// On the servo clock (1 ms samples), each segment (one update period)
+    /// moves FFJ3 from one knot to the next and stays between them: at most
+    /// 0.10 rad per update, the knots being the hand-computed 0.1, 0.2, ...,
+    /// one update behind (the segment update k starts runs from output
+    /// k - 2 to output k - 1).
+    #[test]
+    fn a_step_input_is_step_limited_on_the_executed_curve() {
+        let mut f = filter();
+        let mut x = REST;
+        let a = Actuator::FFJ3.index();
+        x[a] = 1.0;
+        let want = [0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7];
+        let mut prev = 0.0f64;
+        for k in 0..=want.len() {
+            let now = 0.1 * k as f64;
+            assert!(f.ready(now), "update {k} due");
+            assert!(matches!(f.update(&x, now), UpdateOutcome::Moving(_)));
+            // Segment k runs from output k - 2 to output k - 1 (0 before).
+            let (from, to) = (if k >= 2 { want[k - 2] } else { 0.0 }, if k >= 1 { want[k - 1] } else { 0.0 });
+            let seg = *f.segment();
+            assert!((seg.from[a] - from).abs() < 1e-12 && (seg.to[a] - to).abs() < 1e-12, "segment {k}: {seg:?}");
+            assert!((f.sample(now)[a] - prev).abs() < 1e-12, "segment {k} starts where the last ended");
+            for i in 1..=100 {
+                let q = f.sample(now + 0.001 * f64::from(i))[a];
+                assert!(q >= from - 1e-12 && q <= to + 1e-12, "segment {k} at {i} ms: {q} outside [{from}, {to}]");
+                assert!(q - prev >= -1e-12, "backwards at segment {k}");
+                prev = q;
+            }
+            assert!((prev - to).abs() < 1e-12 && to - from <= 0.1 + 1e-12);
+            // Not due again until the segment ends.
+            assert_eq!(f.update(&x, now + 0.05), UpdateOutcome::NotDue);
+        }
     }
 
     #[test]
@@ -249,11 +307,14 @@ mod tests {
         assert!((out[Actuator::FFJ3.index()] - std::f64::consts::FRAC_PI_2).abs() < 1e-6, "{out:?}");
     }
 
-    /// Min-jerk: ends where it should, velocity continuous and zero at the
-    /// updates, peak exactly 1.875 step / period, below every velocity limit.
+    /// The curve ends where it should, velocity continuous (also at the
+    /// updates, where it is not zero), peak below 1.5 step / period and
+    /// every velocity limit. (The min-jerk curve this replaced peaked at
+    /// exactly 1.875 step / period with zero velocity at each update; the
+    /// Hermite curve here peaks at 4/3 on this input, in its first moving
+    /// segment: from rest, into steady 0.10 rad steps.)
     #[test]
     fn interpolation_is_smooth_and_within_the_hand_limits() {
-        assert_eq!((min_jerk(0.0), min_jerk(1.0), min_jerk(0.5)), (0.0, 1.0, 0.5));
         let mut f = filter();
         let mut x = REST;
         x[Actuator::MFJ0.index()] = 2.0;
@@ -261,6 +322,7 @@ mod tests {
         let mut prev = f.sample(0.0);
         let mut prev_v = 0.0f64;
         let mut peak = 0.0f64;
+        let mut at_updates = Vec::new();
         for k in 0..30 {
             f.update(&x, 0.1 * f64::from(k));
             for i in 1..=100 {
@@ -268,16 +330,24 @@ mod tests {
                 let now = f.sample(t);
                 let v = (now[Actuator::MFJ0.index()] - prev[Actuator::MFJ0.index()]) / dt;
                 // Continuous velocity: per 1 ms it changes by at most the
-                // profile's peak acceleration (5.77 step / period^2 = 57.7
+                // curve's largest acceleration (6 step / period^2 = 60
                 // rad/s^2) times 1 ms; linear interpolation would jump 1 rad/s.
                 assert!((v - prev_v).abs() < 0.065, "velocity jump at {t}: {prev_v} -> {v}");
                 peak = peak.max(v.abs());
+                if i == 100 {
+                    at_updates.push(v);
+                }
                 prev = now;
                 prev_v = v;
             }
         }
-        assert!((peak - 1.875).abs() < 0.01, "{peak}");
+        assert!((peak - 4.0 / 3.0).abs() < 0.01, "{peak}");
+        assert!(
+            peak <= TeleopFilterConfig::default().peak_velocity() && (TeleopFilterConfig::default().peak_velocity() - 1.5).abs() < 1e-12
+        );
         assert!(Actuator::ALL.iter().all(|a| a.velocity_limit() > peak));
+        // No stop at the updates while the output steps 0.10 rad each time.
+        assert!(at_updates[3..15].iter().all(|v| *v > 0.9), "{at_updates:?}");
     }
 
     #[test]
@@ -292,10 +362,59 @@ mod tests {
         assert_eq!(f.sample(1.0), REST);
     }
 
+    /// A target refused mid-motion is not a knot: the curve settles at the
+    /// last accepted output (zero velocity there), without a velocity jump,
+    /// never past it, every sample clear of self-collision over the split
+    /// interval.
+    #[test]
+    fn a_target_refused_mid_motion_settles_at_the_last_output() {
+        let model = CollisionModel::new();
+        let a = Actuator::FFJ4.index();
+        // From spread away from the middle finger towards it.
+        let mut start = REST;
+        start[a] = -0.3;
+        let mut f = TeleopFilter::new(TeleopFilterConfig { alpha: 1.0, ..Default::default() }, start).expect("valid");
+        let mut x = REST;
+        x[a] = 0.349; // far enough to hit the middle finger
+        let mut last_out = start;
+        let mut refused_at = None;
+        for k in 0..10 {
+            match f.update(&x, 0.1 * f64::from(k)) {
+                UpdateOutcome::Moving(out) => last_out = out,
+                UpdateOutcome::RefusedCollision => {
+                    refused_at = Some(k);
+                    break;
+                }
+                UpdateOutcome::NotDue => panic!("update {k} not due"),
+            }
+        }
+        let k = refused_at.expect("the target collides before it is reached");
+        assert!(k >= 2 && last_out[a] > -0.15, "moving before the refusal: {k}, {last_out:?}");
+        let (t0, dt) = (0.1 * f64::from(k), 0.001);
+        let mut prev = f.sample(t0);
+        let mut prev_v = f.segment().velocity(t0)[a];
+        for i in 1..=300 {
+            let t = t0 + dt * f64::from(i);
+            if f.ready(t) {
+                f.settle(t);
+            }
+            let q = f.sample(t);
+            let v = (q[a] - prev[a]) / dt;
+            assert!((v - prev_v).abs() < 0.065, "velocity jump at {t}: {prev_v} -> {v}");
+            assert!(q[a] <= last_out[a] + 1e-12, "past the last output at {t}: {}", q[a]);
+            assert_eq!(model.collides_actuators(&q, 0.001).ok(), Some(false), "{q:?} collides");
+            prev = q;
+            prev_v = v;
+        }
+        assert_eq!(prev, last_out);
+        assert!(f.idle(t0 + 0.3));
+    }
+
     #[test]
     fn constants_that_outrun_the_hand_are_refused() {
         let e = TeleopFilter::new(TeleopFilterConfig { max_step_rad: 0.2, ..Default::default() }, REST).unwrap_err();
-        assert!(e.to_string().contains("3.750 rad/s"), "{e}");
+        // 1.5 * 0.2 / 0.1 (the min-jerk curve this replaced: 1.875 * 2 = 3.750).
+        assert!(e.to_string().contains("3.000 rad/s"), "{e}");
         assert!(TeleopFilter::new(TeleopFilterConfig { alpha: 0.0, ..Default::default() }, REST).is_err());
     }
 }
