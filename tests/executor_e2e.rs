@@ -718,7 +718,13 @@ async fn every_servo_command_is_recorded_and_inspect_audits_it() {
     assert_eq!(json["metadata"]["recording_stats"]["commands"].as_str(), Some(n.to_string().as_str()));
     let hz = audit["achieved_hz"].as_f64().expect("rate");
     assert!((90.0..=110.0).contains(&hz), "{hz}");
-    assert!(audit["largest_step"]["step_rad"].as_f64().expect("step") <= 0.05 + 1e-9, "{audit:#}");
+    // The run's rates were read: at the default 1 rad/s and 100 Hz no actuator may move
+    // more than 0.01 rad per command (docs/executor.md), well inside the absolute 0.05.
+    assert_eq!(audit["servo_hz"].as_f64(), Some(100.0), "{audit:#}");
+    assert_eq!(audit["max_rate_rad_s"].as_f64(), Some(1.0), "{audit:#}");
+    assert_eq!(audit["step_bound_basis"].as_str(), Some("run"), "{audit:#}");
+    assert_eq!(audit["step_bounds_rad"]["FFJ3"].as_f64(), Some(0.01), "{audit:#}");
+    assert!(audit["largest_step"]["step_rad"].as_f64().expect("step") <= 0.01 + 1e-9, "{audit:#}");
     assert_eq!(audit["step_bound_rad"].as_f64(), Some(0.05));
     assert!(text.contains(&format!("  commands: {n} in ")), "{text}");
     // The frame stream is what it was: one message per frame on every frame topic.
@@ -748,7 +754,7 @@ async fn every_servo_command_is_recorded_and_inspect_audits_it() {
     assert_eq!(code, Some(1), "{text}");
     let problems: Vec<&str> = json["command_problems"].as_array().expect("problems").iter().filter_map(|p| p.as_str()).collect();
     let named = |needles: &[&str]| problems.iter().any(|p| needles.iter().all(|n| p.contains(n)));
-    assert!(named(&["command 50 ", "FFJ3", "above the guard's per-command bound 0.05 rad"]), "{problems:#?}");
+    assert!(named(&["command 50 ", "FFJ3", "above the guard's per-command bound 0.010000 rad (run)"]), "{problems:#?}");
     assert!(named(&["command 120 ", "THJ4", "outside its limits [0, 1.22173]"]), "{problems:#?}");
     assert_eq!(json["command_audit"]["values_outside_limits"].as_u64(), Some(1), "{problems:#?}");
     assert!(text.contains("  problem: command 50 "), "{text}");

@@ -4,14 +4,23 @@
 //! (nothing re-derived here):
 //!
 //! - every value finite and inside its actuator's limits ([`Actuator::limits`]);
-//! - the step from the previous command at most the guard's absolute
-//!   per-command bound ([`MAX_COMMAND_STEP_RAD`]), on every actuator;
+//! - the step from the previous command at most what the guard lets that
+//!   actuator move in one command: `min(speed / servo_hz, MAX_COMMAND_STEP_RAD)`,
+//!   where `speed` is the filter's for the run's `max_rate_rad_s`
+//!   ([`CommandFilter::speed`]: the rate capped by the actuator's URDF
+//!   velocity). The filter moves at most `speed * min(dt, period)`, so this
+//!   holds whatever the ticks' lateness. Without the run's rate, the hand's
+//!   fastest velocity stands in (the loosest the guard ever runs); without its
+//!   servo rate, only the absolute [`MAX_COMMAND_STEP_RAD`];
 //! - the collision verdict of the command filter ([`CommandFilter::is_safe`]:
 //!   clear of self-collision by the run's margin over the whole J1/J2 split
 //!   interval of every coupled finger);
 //! - ticks and times that never go back, command indices without gaps (a gap
 //!   is a block the recorder's queue dropped: those commands are not audited);
-//! - the achieved command rate against the run's servo rate.
+//! - the achieved command rate at most [`MAX_RATE_SHARE`] of the run's servo
+//!   rate (commands coming faster than the ticks would move the hand faster
+//!   than the per-command bound allows). A lower rate is a figure, not a
+//!   problem: a tick whose command the guard held sends nothing.
 //!
 //! A recording made before the stream existed has no `/hand/commands`
 //! channel: its audit says the stream is absent, which is not a problem (there
@@ -31,9 +40,6 @@ use crate::hand::{Actuator, actuator_limits};
 /// `prev + clamp(target - prev, ±bound)` rounds, and the difference read back
 /// can exceed the bound by an ulp or two.
 pub const STEP_TOLERANCE_RAD: f64 = 1e-9;
-/// The achieved command rate may fall to this share of the servo rate (ticks
-/// whose command the guard held send nothing) before it is a problem.
-pub const MIN_RATE_SHARE: f64 = 0.5;
 /// The achieved command rate may exceed the servo rate by this share (late
 /// ticks catch up back to back, but on average keep the rate) before it is a problem.
 pub const MAX_RATE_SHARE: f64 = 1.1;
@@ -76,8 +82,16 @@ pub struct CommandAudit {
     pub longest_gap_ms: Option<f64>,
     /// The largest per-command step, any actuator.
     pub largest_step: Option<LargestStep>,
-    /// The guard's absolute per-command step bound (rad).
+    /// The guard's absolute per-command step bound (rad), whatever the rates.
     pub step_bound_rad: f64,
+    /// The run's guard rate (`max_rate_rad_s` of its `run` metadata).
+    pub max_rate_rad_s: Option<f64>,
+    /// The per-command step bound applied to each actuator (rad), by name.
+    pub step_bounds_rad: std::collections::BTreeMap<&'static str, f64>,
+    /// Where the bounds come from: `run` (its servo and guard rates),
+    /// `servo_hz only` (the hand's fastest velocity for the rate) or
+    /// `absolute cap only` (no servo rate recorded).
+    pub step_bound_basis: &'static str,
     /// Steps above the bound.
     pub steps_over_bound: u64,
     /// Values outside their actuator's limits (or not finite).
@@ -129,7 +143,8 @@ impl<'a> Kind<'a> {
 
 /// Audits `stream` (see the [module docs](self)).
 pub fn audit(stream: &CommandStream) -> CommandAudit {
-    let servo_hz = run_number(stream, "servo_hz");
+    let servo_hz = run_number(stream, "servo_hz").filter(|hz| hz.is_finite() && *hz > 0.0);
+    let max_rate = run_number(stream, "max_rate_rad_s").filter(|r| r.is_finite() && *r > 0.0);
     let margin = run_number(stream, "collision_margin_m").unwrap_or(DEFAULT_COLLISION_MARGIN_M);
     let mut out = CommandAudit {
         present: stream.present,
@@ -142,6 +157,13 @@ pub fn audit(stream: &CommandStream) -> CommandAudit {
         longest_gap_ms: None,
         largest_step: None,
         step_bound_rad: MAX_COMMAND_STEP_RAD,
+        max_rate_rad_s: max_rate,
+        step_bounds_rad: Default::default(),
+        step_bound_basis: match (servo_hz, max_rate) {
+            (Some(_), Some(_)) => "run",
+            (Some(_), None) => "servo_hz only",
+            (None, _) => "absolute cap only",
+        },
         steps_over_bound: 0,
         values_outside_limits: 0,
         collision_margin_m: margin,
@@ -167,14 +189,20 @@ pub fn audit(stream: &CommandStream) -> CommandAudit {
         }
         return out;
     }
-    // The guard's own filter, for its collision verdict (the rate does not matter here).
-    let filter = match CommandFilter::new(fastest_velocity(), margin, actuator_limits()) {
+    // The guard's own filter at the run's rate: its speeds give the step bounds, its
+    // verdict the collisions.
+    let filter = match CommandFilter::new(max_rate.unwrap_or_else(fastest_velocity), margin, actuator_limits()) {
         Ok(f) => Some(f),
         Err(e) => {
-            out.problems.push(format!("the run's collision margin cannot be checked against: {e}"));
+            out.problems.push(format!("the run's guard settings cannot be checked against: {e}"));
             None
         }
     };
+    let bounds: [f64; 13] = std::array::from_fn(|a| {
+        let speed = filter.as_ref().map_or(fastest_velocity(), |f| f.speed()[a]);
+        servo_hz.map_or(MAX_COMMAND_STEP_RAD, |hz| (speed / hz).min(MAX_COMMAND_STEP_RAD))
+    });
+    out.step_bounds_rad = Actuator::ALL.iter().map(|a| (a.name(), bounds[a.index()])).collect();
     let mut problems = Vec::new();
     let (mut limits, mut steps, mut collisions, mut order) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let (mut limit_kind, mut step_kind) = (Kind::new(&mut limits), Kind::new(&mut steps));
@@ -222,15 +250,17 @@ pub fn audit(stream: &CommandStream) -> CommandAudit {
                 if step > largest {
                     out.largest_step = Some(LargestStep { command: c.index, tick: c.tick, actuator: a.name(), step_rad: step });
                 }
-                if step > MAX_COMMAND_STEP_RAD + STEP_TOLERANCE_RAD {
+                let bound = bounds[a.index()];
+                if step > bound + STEP_TOLERANCE_RAD {
                     out.steps_over_bound += 1;
                     step_kind.push(|| {
                         format!(
-                            "command {} (tick {}): {} moved {step:.6} rad from command {}, above the guard's per-command bound {MAX_COMMAND_STEP_RAD} rad",
+                            "command {} (tick {}): {} moved {step:.6} rad from command {}, above the guard's per-command bound {bound:.6} rad ({})",
                             c.index,
                             c.tick,
                             a.name(),
-                            p.index
+                            p.index,
+                            out.step_bound_basis
                         )
                     });
                 }
@@ -288,11 +318,11 @@ pub fn audit(stream: &CommandStream) -> CommandAudit {
         out.achieved_hz = Some(hz);
         out.longest_gap_ms = Some(longest_gap_ns as f64 / 1e6);
         if let Some(servo) = servo_hz
-            && !(MIN_RATE_SHARE * servo..=MAX_RATE_SHARE * servo).contains(&hz)
+            && hz > MAX_RATE_SHARE * servo
         {
             problems.push(format!(
-                "{hz:.1} commands/s over {span_s:.2} s, but the run's servo rate is {servo} Hz (allowed {:.0}-{:.0}/s)",
-                MIN_RATE_SHARE * servo,
+                "{hz:.1} commands/s over {span_s:.2} s, but the run's servo rate is {servo} Hz (at most {:.0}/s): \
+                 commands faster than the ticks move the hand faster than the per-command bound allows",
                 MAX_RATE_SHARE * servo
             ));
         }
@@ -322,8 +352,12 @@ impl CommandAudit {
         }
         match &self.largest_step {
             Some(st) => s.push_str(&format!(
-                ", largest step {:.4} rad ({} at command {}; bound {})",
-                st.step_rad, st.actuator, st.command, self.step_bound_rad
+                ", largest step {:.4} rad ({} at command {}; its bound {:.4}, {})",
+                st.step_rad,
+                st.actuator,
+                st.command,
+                self.step_bounds_rad.get(st.actuator).copied().unwrap_or(self.step_bound_rad),
+                self.step_bound_basis
             )),
             None => s.push_str(", no step"),
         }
@@ -348,12 +382,19 @@ mod tests {
     use crate::record::{Inspection, RecordedCommand};
 
     // Independent figures, typed from the docs, not read from the code under test:
-    // docs/hand-model.md's actuator table (index in Actuator::ALL order, lower, upper)
-    // and docs/executor.md's per-command step bound.
+    // docs/hand-model.md's actuator table (index in Actuator::ALL order, lower, upper,
+    // URDF velocity in rad/s) and docs/executor.md's absolute per-command step bound.
     const FFJ3: (usize, f64, f64) = (1, -0.261799, 1.570796);
+    const FFJ3_VELOCITY: f64 = 2.0;
     const FFJ4: usize = 2;
     const THJ4: (usize, f64, f64) = (11, 0.0, 1.221730);
+    const THJ4_VELOCITY: f64 = 4.0;
     const DOC_STEP_BOUND_RAD: f64 = 0.05;
+
+    fn with_run(mut s: CommandStream, config: serde_json::Value) -> CommandStream {
+        s.inspection.metadata.insert(RUN_METADATA.to_owned(), BTreeMap::from([("config".to_owned(), config.to_string())]));
+        s
+    }
 
     /// A stream of `n` commands at 100 Hz (command 0 sent 3 ms before the start),
     /// FFJ3 rising 0.01 rad per command, THJ4 held at 1.2; a run at 100 Hz, margin 1 mm.
@@ -380,6 +421,10 @@ mod tests {
         assert!(a.problems.is_empty(), "{:?}", a.problems);
         assert_eq!((a.commands, a.dropped, a.steps_over_bound, a.values_outside_limits, a.colliding), (100, 0, 0, 0, 0));
         assert_eq!(a.step_bound_rad, DOC_STEP_BOUND_RAD);
+        // No max_rate_rad_s recorded: the hand's own velocities at 100 Hz.
+        assert_eq!(a.step_bound_basis, "servo_hz only");
+        assert!((a.step_bounds_rad["FFJ3"] - FFJ3_VELOCITY / 100.0).abs() < 1e-12, "{:?}", a.step_bounds_rad);
+        assert!((a.step_bounds_rad["THJ4"] - THJ4_VELOCITY / 100.0).abs() < 1e-12, "{:?}", a.step_bounds_rad);
         let hz = a.achieved_hz.expect("rate");
         assert!((hz - 100.0).abs() < 1e-6, "{hz}");
         let step = a.largest_step.clone().expect("a step");
@@ -403,10 +448,11 @@ mod tests {
         let step = a.largest_step.clone().expect("a step");
         assert_eq!((step.command, step.actuator), (40, "FFJ3"));
         let named = |needles: &[&str]| a.problems.iter().any(|p| needles.iter().all(|n| p.contains(n)));
-        assert!(named(&["command 40 ", "FFJ3", "0.05 rad"]), "{:?}", a.problems);
+        assert!(named(&["command 40 ", "FFJ3", "bound 0.020000 rad"]), "{:?}", a.problems);
         assert!(named(&["command 70 ", "THJ4", "outside its limits [0, 1.22173]"]), "{:?}", a.problems);
-        // Exactly at a limit is inside; a step of exactly the bound passes.
-        let mut s = stream(100);
+        // Exactly at a limit is inside; at 10 Hz the absolute bound binds (2 rad/s x 0.1 s
+        // is 0.2 rad, above it) and a step of exactly the bound passes.
+        let mut s = with_run(stream(100), serde_json::json!({ "servo_hz": 10.0, "max_rate_rad_s": 2.0 }));
         s.commands[50].targets[THJ4.0] = THJ4.2;
         s.commands[20].targets[FFJ3.0] = FFJ3.1;
         for k in 21..100 {
@@ -414,9 +460,36 @@ mod tests {
             s.commands[k].targets[FFJ3.0] = s.commands[k].targets[FFJ3.0].min(FFJ3.2);
         }
         let a = audit(&s);
+        assert_eq!(a.step_bounds_rad["FFJ3"], DOC_STEP_BOUND_RAD);
         // Command 20 itself drops from 0.19 to the lower limit: the one step over the bound.
         assert_eq!(a.steps_over_bound, 1, "{:?}", a.problems);
         assert_eq!(a.values_outside_limits, 0, "{:?}", a.problems);
+    }
+
+    /// At 100 Hz with the guard at 1 rad/s a command may move FFJ3 0.01 rad: 0.012 is
+    /// over (a guard running 1.2x its rate), the 0.01 of the stream is not; THJ4 may
+    /// move 0.01 too (its 4 rad/s capped at the run's 1).
+    #[test]
+    fn steps_are_bounded_by_the_runs_rates_not_only_the_absolute_cap() {
+        let run = serde_json::json!({ "servo_hz": 100.0, "max_rate_rad_s": 1.0, "collision_margin_m": 0.001 });
+        let a = audit(&with_run(stream(100), run.clone()));
+        assert!(a.problems.is_empty(), "{:?}", a.problems);
+        assert_eq!(a.step_bound_basis, "run");
+        assert!((a.step_bounds_rad["FFJ3"] - 0.01).abs() < 1e-12 && (a.step_bounds_rad["THJ4"] - 0.01).abs() < 1e-12);
+        let mut s = with_run(stream(100), run);
+        for k in 50..100 {
+            s.commands[k].targets[FFJ3.0] = 0.49 + 0.012 * (k - 49) as f64;
+        }
+        let a = audit(&s);
+        assert_eq!(a.steps_over_bound, 50, "{:?}", a.problems);
+        assert!(
+            a.problems.iter().any(|p| p.contains("command 50 ") && p.contains("FFJ3") && p.contains("0.010000 rad (run)")),
+            "{:?}",
+            a.problems
+        );
+        // Without a servo rate only the absolute cap is known.
+        let a = audit(&with_run(stream(100), serde_json::json!({})));
+        assert_eq!((a.step_bound_basis, a.step_bounds_rad["FFJ3"]), ("absolute cap only", DOC_STEP_BOUND_RAD));
     }
 
     /// FFJ4 = +20 deg with the rest open puts the first finger into the middle one
@@ -448,11 +521,12 @@ mod tests {
         let mut s = stream(100);
         s.commands[60].time_ns = 0;
         assert!(audit(&s).problems.iter().any(|p| p.contains("command 60 ") && p.contains("goes back")));
-        // Recorded at 100 Hz, claimed at 250: the rate is a problem.
-        let mut s = stream(100);
-        let config = serde_json::json!({ "servo_hz": 250.0 }).to_string();
-        s.inspection.metadata.insert(RUN_METADATA.to_owned(), BTreeMap::from([("config".to_owned(), config)]));
-        assert!(audit(&s).problems.iter().any(|p| p.contains("servo rate is 250 Hz")), "{:?}", audit(&s).problems);
+        // Recorded at 100 Hz, claimed at 50: commands come faster than the ticks, a problem.
+        let s = with_run(stream(100), serde_json::json!({ "servo_hz": 50.0 }));
+        assert!(audit(&s).problems.iter().any(|p| p.contains("servo rate is 50 Hz")), "{:?}", audit(&s).problems);
+        // Claimed at 250: fewer commands than ticks (held ticks send nothing) is a figure only.
+        let s = with_run(stream(100), serde_json::json!({ "servo_hz": 250.0 }));
+        assert!(!audit(&s).problems.iter().any(|p| p.contains("servo rate")), "{:?}", audit(&s).problems);
         // Drops only the stats know of (the last block) count too.
         let mut s = stream(100);
         s.inspection.metadata.insert(STATS_METADATA.to_owned(), BTreeMap::from([("commands_dropped".to_owned(), "4".to_owned())]));
