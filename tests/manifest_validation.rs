@@ -256,9 +256,11 @@ fn relative_actions_are_offsets_from_the_observed_joints() {
     let m = pkg.manifest();
     let n = &m.normalization;
     let pos = |name: &str| m.robot.joint_names.iter().position(|j| j == name).unwrap();
-    // Two observations: raw joints FFJ1 = 0.3, FFJ2 = 0.2, FFJ3 = 0.5, then all zero.
+    // Two observations: raw joints FFJ1 = 0.3, FFJ2 = 0.2, FFJ3 = 0.7, then all zero.
+    // FFJ0's reference is FFJ1 + FFJ2 = 0.5 and FFJ3's is 0.7: different, so swapped
+    // references fail.
     let mut joints = vec![0.0f32; 2 * 16];
-    for (b, raw) in [(0usize, [0.3f32, 0.2, 0.5]), (1, [0.0, 0.0, 0.0])] {
+    for (b, raw) in [(0usize, [0.3f32, 0.2, 0.7]), (1, [0.0, 0.0, 0.0])] {
         for j in 0..16 {
             joints[b * 16 + j] = (0.0 - n.joint_mean[j]) / n.joint_std[j];
         }
@@ -267,14 +269,21 @@ fn relative_actions_are_offsets_from_the_observed_joints() {
             joints[b * 16 + j] = (v - n.joint_mean[j]) / n.joint_std[j];
         }
     }
-    let mut a = vec![0.0f32; 2 * 16 * 13];
-    pkg.denormalize_actions(&mut a, &joints);
+    // A normalised output of 0.5 everywhere, so the std term is in every value.
+    let mut a = vec![0.5f32; 2 * 16 * 13];
+    pkg.denormalize_actions(&mut a, &joints).expect("two observations' joints");
+    let absolute = |k: usize| 0.5 * n.action_std[k] + n.action_mean[k];
     for step in 0..16 {
         let first = &a[step * 13..(step + 1) * 13];
         let second = &a[(16 + step) * 13..(16 + step + 1) * 13];
-        assert!((first[0] - (n.action_mean[0] + 0.5)).abs() < 1e-5, "FFJ0 {}", first[0]);
-        assert!((first[1] - (n.action_mean[1] + 0.5)).abs() < 1e-5, "FFJ3 {}", first[1]);
-        assert!((first[2] - n.action_mean[2]).abs() < 1e-6, "FFJ4 is absolute");
-        assert!((second[0] - n.action_mean[0]).abs() < 1e-5 && (second[1] - n.action_mean[1]).abs() < 1e-5);
+        assert!((first[0] - (absolute(0) + 0.5)).abs() < 1e-5, "FFJ0 {}", first[0]);
+        assert!((first[1] - (absolute(1) + 0.7)).abs() < 1e-5, "FFJ3 {}", first[1]);
+        assert!((first[2] - absolute(2)).abs() < 1e-6, "FFJ4 is absolute");
+        assert!((second[0] - absolute(0)).abs() < 1e-5 && (second[1] - absolute(1)).abs() < 1e-5);
     }
+    // One observation's joints for two chunks: refused, never served as absolute.
+    let mut a = vec![0.5f32; 2 * 16 * 13];
+    let err = pkg.denormalize_actions(&mut a, &joints[..16]).expect_err("short joints");
+    assert_eq!(err.field, "joint_positions", "{err}");
+    assert!(err.to_string().contains("16 joint positions for each of the 2 chunk(s), got 16"), "{err}");
 }

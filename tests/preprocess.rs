@@ -101,7 +101,7 @@ fn denormalisation_uses_the_action_statistics() {
     let pkg = package("tiny");
     let n = &pkg.manifest().normalization;
     let mut a = vec![1.0f32; 16 * 13];
-    pkg.denormalize_actions(&mut a, &[0.0; 16]);
+    pkg.denormalize_actions(&mut a, &[0.0; 16]).expect("one chunk, one observation's joints");
     for (i, v) in a.iter().enumerate() {
         let k = i % 13;
         assert!((v - (n.action_mean[k] + n.action_std[k])).abs() < 1e-6);

@@ -240,22 +240,33 @@ impl ModelPackage {
     /// per column, plus, for an actuator with `relative_to`, the sum of those joints'
     /// positions in its observation. `joints` holds the batch's normalised joints
     /// (`[B, J]`, as [`Prepared::joints`]); `actions` is `[B, horizon, action_dim]`.
-    pub fn denormalize_actions(&self, actions: &mut [f32], joints: &[f32]) {
+    /// With relative actuators, `joints` must hold exactly `B` observations' joints:
+    /// an offset never goes out as an absolute target.
+    pub fn denormalize_actions(&self, actions: &mut [f32], joints: &[f32]) -> Result<(), InputError> {
         let norm = &self.manifest.normalization;
         let dim = self.manifest.chunk.action_dim;
         let per_obs = self.manifest.chunk.horizon * dim;
         let n_joints = self.manifest.robot.joint_names.len();
         let relative = self.has_relative_actions();
+        let batch = actions.len() / per_obs.max(1);
+        if actions.len() % per_obs.max(1) != 0 {
+            return Err(InputError::new("actions", format!("{} values are not whole chunks of {per_obs}", actions.len())));
+        }
+        if relative && joints.len() != batch * n_joints {
+            return Err(InputError::new(
+                "joint_positions",
+                format!("relative actions need {n_joints} joint positions for each of the {batch} chunk(s), got {}", joints.len()),
+            ));
+        }
         // One buffer for the batch; empty (no allocation) when every actuator is absolute.
         let mut reference = vec![0.0f32; if relative { dim } else { 0 }];
         for (b, chunk) in actions.chunks_exact_mut(per_obs).enumerate() {
-            if let Some(q) = joints.get(b * n_joints..(b + 1) * n_joints).filter(|_| relative) {
+            if relative {
+                let q = &joints[b * n_joints..(b + 1) * n_joints];
                 let raw = |j: usize| q[j] * norm.joint_std[j] + norm.joint_mean[j];
                 for (r, idx) in reference.iter_mut().zip(&self.relative) {
                     *r = idx.iter().map(|&j| raw(j)).sum();
                 }
-            } else {
-                reference.fill(0.0);
             }
             for row in chunk.chunks_exact_mut(dim) {
                 for (k, ((a, mean), std)) in row.iter_mut().zip(&norm.action_mean).zip(&norm.action_std).enumerate() {
@@ -263,6 +274,7 @@ impl ModelPackage {
                 }
             }
         }
+        Ok(())
     }
 
     /// Whether any actuator's actions are offsets from joint positions (`relative_to`).

@@ -399,7 +399,10 @@ impl Pipeline {
                 return Err(RunError::Onnx { graph: head_name, message });
             }
             let mut actions = data.to_vec();
-            package.denormalize_actions(&mut actions, src.joints);
+            // The joints are the batch's own (prepared above), so a mismatch is ours.
+            package
+                .denormalize_actions(&mut actions, src.joints)
+                .map_err(|e| RunError::Onnx { graph: head_name, message: format!("un-normalising its output: {e}") })?;
             Ok(actions)
         };
 
