@@ -15,7 +15,7 @@ use std::path::PathBuf;
 use std::process::Command;
 
 use serde_json::Value;
-use tacsushi_tests::{debug_bin, train_python, workspace};
+use tacsushi_tests::{debug_bin, package_debug_bin, train_python, workspace};
 
 fn json(path: PathBuf) -> Value {
     let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
@@ -25,9 +25,11 @@ fn json(path: PathBuf) -> Value {
 #[test]
 fn demonstrations_train_export_serve_at_parity_and_roll_out_judged() {
     train_python();
-    // The debug binaries, built once (the script uses a directory of them).
-    let bins: Vec<PathBuf> =
+    // The debug binaries, built once (the script uses a directory of them), the
+    // trainer's image decoder among them.
+    let mut bins: Vec<PathBuf> =
         ["tacsushi-server", "tacsushi-executor", "tacsushi-dataset", "tacsushi-eval"].into_iter().map(debug_bin).collect();
+    bins.push(package_debug_bin("tacsushi-dataset", "tacsushi-image-decode"));
     let bin_dir = bins[0].parent().unwrap().to_path_buf();
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("loop");

@@ -24,31 +24,37 @@ pub fn workspace() -> PathBuf {
 /// The debug `tacsushi-executor` binary, built once per test binary (for the
 /// tests that run the CLI as a user would).
 pub fn executor_bin() -> PathBuf {
-    workspace_bin("tacsushi-executor", false)
+    workspace_bin("tacsushi-executor", "tacsushi-executor", false)
 }
 
 /// The debug binary `name` (`tacsushi-server`, `tacsushi-bench`,
 /// `tacsushi-dataset`, `tacsushi-eval`, ...) of the package of that name,
 /// built once per test binary (for tests of a binary's exit statuses).
 pub fn debug_bin(name: &'static str) -> PathBuf {
-    workspace_bin(name, false)
+    workspace_bin(name, name, false)
+}
+
+/// The debug binary `bin` of package `package`, for a package with more than one
+/// binary (`tacsushi-dataset`'s `tacsushi-image-decode`), built once per test binary.
+pub fn package_debug_bin(package: &'static str, bin: &'static str) -> PathBuf {
+    workspace_bin(package, bin, false)
 }
 
 /// The release `tacsushi-server` binary, built once per bench binary (for the
 /// benchmarks that measure the server as deployed: its own process).
 pub fn server_release_bin() -> PathBuf {
-    workspace_bin("tacsushi-server", true)
+    workspace_bin("tacsushi-server", "tacsushi-server", true)
 }
 
-/// The binary `name` of the package of that name, built by `cargo build` once
-/// per test binary and profile.
-fn workspace_bin(name: &'static str, release: bool) -> PathBuf {
+/// The binary `name` of `package`, built by `cargo build` once per test binary
+/// and profile.
+fn workspace_bin(package: &'static str, name: &'static str, release: bool) -> PathBuf {
     static BUILT: std::sync::Mutex<Vec<(&'static str, bool, PathBuf)>> = std::sync::Mutex::new(Vec::new());
     let mut built = BUILT.lock().unwrap_or_else(|e| e.into_inner());
     if let Some((.., path)) = built.iter().find(|(n, r, _)| *n == name && *r == release) {
         return path.clone();
     }
-    let mut args = vec!["build", "--quiet", "-p", name, "--bin", name];
+    let mut args = vec!["build", "--quiet", "-p", package, "--bin", name];
     if release {
         args.push("--release");
     }
