@@ -160,7 +160,8 @@ class ServerDecoder:
     """`tacsushi-image-decode` as a subprocess: frames decoded exactly as the server does.
 
     The binary is `$TACSUSHI_IMAGE_DECODE`, else the release or debug build in the
-    repository's `target/`."""
+    repository's `target/`. [`close`](ServerDecoder.close) ends the child (and is
+    registered at exit for the module's shared decoder)."""
 
     def __init__(self, binary: Path | None = None):
         import os
@@ -175,29 +176,70 @@ class ServerDecoder:
                     f"tacsushi-image-decode not found ({', '.join(map(str, candidates))}): build it with "
                     "`cargo build --release -p tacsushi-dataset`, or set TACSUSHI_IMAGE_DECODE"
                 )
-        self.proc = subprocess.Popen([str(binary)], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        self.binary = Path(binary).resolve()
+        self.proc = subprocess.Popen([str(self.binary)], stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+
+    def _gone(self, what: str) -> RuntimeError:
+        code = self.proc.poll()
+        status = "is still running" if code is None else f"exited with status {code}"
+        return RuntimeError(f"{self.binary} {what}; it {status} (its error, if any, is above on stderr)")
+
+    def _read(self, n: int, what: str) -> bytes:
+        data = self.proc.stdout.read(n)
+        if len(data) != n:
+            raise self._gone(f"answered {len(data)} of the {n} bytes of {what}")
+        return data
 
     def __call__(self, data: bytes) -> np.ndarray:
         p = self.proc
-        p.stdin.write(len(data).to_bytes(4, "little") + data)
-        p.stdin.flush()
-        head = p.stdout.read(8)
-        if len(head) != 8:
-            raise RuntimeError(f"tacsushi-image-decode exited ({p.poll()}) without an answer")
+        try:
+            p.stdin.write(len(data).to_bytes(4, "little") + data)
+            p.stdin.flush()
+        except BrokenPipeError:
+            raise self._gone("stopped reading frames") from None
+        head = self._read(8, "a frame's size")
         w, h = int.from_bytes(head[:4], "little"), int.from_bytes(head[4:], "little")
         if w == 0 or h == 0:
-            n = int.from_bytes(p.stdout.read(4), "little")
-            raise ValueError(f"the image does not decode: {p.stdout.read(n).decode(errors='replace')}")
-        return np.frombuffer(p.stdout.read(w * h * 3), np.uint8).reshape(h, w, 3)
+            n = int.from_bytes(self._read(4, "an error's length"), "little")
+            raise ValueError(f"the image does not decode: {self._read(n, 'an error').decode(errors='replace')}")
+        return np.frombuffer(self._read(w * h * 3, f"a {w}x{h} frame"), np.uint8).reshape(h, w, 3)
+
+    def close(self) -> None:
+        """Closes the pipe (the child ends at end of input) and reaps the child."""
+        import subprocess
+
+        if self.proc.stdin and not self.proc.stdin.closed:
+            try:
+                self.proc.stdin.close()
+            except BrokenPipeError:
+                pass
+        try:
+            self.proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        if self.proc.stdout:
+            self.proc.stdout.close()
 
 
 _decoder: ServerDecoder | None = None
+
+
+def _close_decoder() -> None:
+    if _decoder is not None:
+        _decoder.close()
 
 
 def decode_rgb(data: bytes) -> np.ndarray:
     """JPEG or PNG bytes to `[H, W, 3]` uint8 RGB, as the server decodes them."""
     global _decoder
     if _decoder is None or _decoder.proc.poll() is not None:
+        if _decoder is None:
+            import atexit
+
+            atexit.register(_close_decoder)
+        else:
+            _decoder.close()  # reap the one that died
         _decoder = ServerDecoder()
     return _decoder(data)
 
