@@ -243,6 +243,23 @@ mod tests {
         }
     }
 
+    /// A frame's images must be the camera metadata's, one each, in its order: a
+    /// missing image or another camera's is refused before any JPEG is decoded.
+    #[test]
+    fn images_must_match_the_camera_metadata() {
+        let cams = [Camera { name: "workspace".to_owned(), width: 8, height: 8 }];
+        let ep = episode(30.0, &[0, 1, 2]);
+        assert_eq!(check_frames(&ep, 30.0, &cams), Err("frame 0: 0 image(s), but the camera metadata names 1".to_owned()));
+        let mut ep = episode(30.0, &[0, 1, 2]);
+        for f in &mut ep.frames {
+            f.images = vec![record::RecordedImage { camera: "wrist".to_owned(), format: "jpeg".to_owned(), data: Vec::new() }];
+        }
+        assert_eq!(
+            check_frames(&ep, 30.0, &cams),
+            Err("frame 0: an image of camera \"wrist\" where the camera metadata has \"workspace\"".to_owned())
+        );
+    }
+
     #[test]
     fn a_consistent_but_day_long_episode_is_refused_before_resampling() {
         // Frame numbers and times agree, so only the length gives it away (and

@@ -133,7 +133,13 @@ pub fn check_frames(ep: &RecordedEpisode, record_hz: f64, cameras: &[Camera]) ->
         if span_s > MAX_EPISODE_S {
             return Err(format!("frame {k} is {span_s:.0} s after the first: longer than {MAX_EPISODE_S} s, a corrupt timestamp"));
         }
+        if f.images.len() != cameras.len() {
+            return Err(format!("frame {k}: {} image(s), but the camera metadata names {}", f.images.len(), cameras.len()));
+        }
         for (img, cam) in f.images.iter().zip(cameras) {
+            if img.camera != cam.name {
+                return Err(format!("frame {k}: an image of camera {:?} where the camera metadata has {:?}", img.camera, cam.name));
+            }
             if img.format != "jpeg" {
                 return Err(format!("frame {k}: camera {}: format {:?}, expected jpeg", img.camera, img.format));
             }
