@@ -136,6 +136,21 @@ def tactile_windows(raw: np.ndarray, ts_ns: np.ndarray, tactile: S.TactileSpec) 
     return out
 
 
+def chunk_targets(ds: Dataset, horizon: int, step_period_s: float) -> np.ndarray:
+    """`[N, horizon, action_dim]`: for every frame, the executed targets at its chunk's
+    step times (`S.resample_targets` within its episode): what the head learns to say."""
+    episode = np.asarray(ds.table.column("episode_index").to_pylist(), np.int64)
+    ts = np.asarray(ds.table.column("timestamp").to_pylist(), np.float64)
+    action = ds.column("action")
+    chunk = np.empty((len(ts), horizon, action.shape[1]), np.float32)
+    steps = S.chunk_times(horizon, step_period_s)
+    for sl in episode_slices(episode):
+        t_ep = ts[sl] - ts[sl][0]
+        for i, t in enumerate(t_ep):
+            chunk[sl.start + i] = S.resample_targets(t_ep, action[sl], t + steps)
+    return chunk
+
+
 def load_frames(ds: Dataset, spec: S.PreprocessSpec, tokenizer: S.InstructionTokens, progress=None) -> Frames:
     """Every frame of `ds`, preprocessed by `spec`."""
     n = ds.table.num_rows
@@ -143,16 +158,11 @@ def load_frames(ds: Dataset, spec: S.PreprocessSpec, tokenizer: S.InstructionTok
     frame = np.asarray(ds.table.column("frame_index").to_pylist(), np.int64)
     ts = np.asarray(ds.table.column("timestamp").to_pylist(), np.float64)
     state = ds.state
-    action = ds.column("action")
     raw_tactile = ds.tactile_raw
     tactile = np.empty((n, S.TACTILE_FEATURES), np.float32)
-    chunk = np.empty((n, spec.horizon, spec.action_dim), np.float32)
-    steps = S.chunk_times(spec.horizon, spec.step_period_s)
     for sl in episode_slices(episode):
         tactile[sl] = tactile_windows(raw_tactile[sl], timestamps_ns(ts[sl]), spec.tactile)
-        t_ep = ts[sl] - ts[sl][0]
-        for i, t in enumerate(t_ep):
-            chunk[sl.start + i] = S.resample_targets(t_ep, action[sl], t + steps)
+    chunk = chunk_targets(ds, spec.horizon, spec.step_period_s)
     images = {}
     for cam in spec.cameras:
         batches = []
@@ -183,11 +193,14 @@ def load_frames(ds: Dataset, spec: S.PreprocessSpec, tokenizer: S.InstructionTok
 
 
 def normalisation_from_stats(stats: dict, std_floor: float, relative: tuple[tuple[int, ...], ...] = (),
-                             ds: "Dataset | None" = None) -> S.Normalisation:
+                             ds: "Dataset | None" = None, horizon: int = S.HORIZON,
+                             step_period_s: float = 1.1 / 16) -> S.Normalisation:
     """Joint and action statistics from `meta/stats.json`; a standard deviation below
     `std_floor` (an actuator the demonstrations never move) is raised to it, so that
     normalised values stay bounded. With `relative` actions the action statistics are
-    those of the offsets `action - reference(state)` over the frames of `ds`."""
+    those of what the head is trained on: the offsets `chunk[t, k] - reference(state[t])`
+    over every frame of `ds` and every step `k` of its chunk (offsets grow with the lag,
+    so the zero-lag `action[t] - reference(state[t])` alone would under-state them)."""
 
     def mean_std(key: str, n: int):
         if key not in stats:
@@ -202,7 +215,8 @@ def normalisation_from_stats(stats: dict, std_floor: float, relative: tuple[tupl
         if ds is None:
             raise ValueError("relative actions need the dataset for their offsets' statistics")
         probe = S.Normalisation(jm, js, np.zeros(S.ACTION_DIM, np.float32), np.ones(S.ACTION_DIM, np.float32), relative)
-        offsets = S.normalise_actions(ds.column("action"), probe, ds.state)
+        offsets = S.normalise_actions(chunk_targets(ds, horizon, step_period_s), probe, ds.state)
+        offsets = offsets.reshape(-1, offsets.shape[-1]).astype(np.float64)
         am = offsets.mean(0).astype(np.float32)
-        as_ = np.maximum(offsets.std(0), np.float32(std_floor)).astype(np.float32)
+        as_ = np.maximum(offsets.std(0), std_floor).astype(np.float32)
     return S.Normalisation(jm, js, am, as_, tuple(relative))
