@@ -84,7 +84,8 @@ pub struct ActuatorSection {
     pub relative_to: Vec<String>,
 }
 
-/// `[normalization]`: `x_norm = (x - mean) / std`, `action = a_norm * std + mean`.
+/// `[normalization]`: `x_norm = (x - mean) / std`, `action = a_norm * std + mean`
+/// (plus the observed joints' sum for an actuator with `relative_to`).
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Normalization {
