@@ -158,8 +158,10 @@ pub fn check_frames(ep: &RecordedEpisode, record_hz: f64, cameras: &[Camera]) ->
 
 /// Every reason `ep` (as [`crate::read_episode`] read it) cannot be training data: its
 /// episode metadata's `record_hz` and `cameras`, then the first bad frame
-/// ([`check_frames`]). Empty when it can. `tacsushi-dataset` refuses (or with
-/// `--skip-bad` leaves out) an episode with any; `tacsushi-executor inspect` lists them.
+/// ([`check_frames`]). Empty when none of them rules it out. `tacsushi-dataset` refuses
+/// (or with `--skip-bad` leaves out) an episode with any; `tacsushi-executor inspect`
+/// lists them. The dataset tool asks more of an episode than this (a label, 30 Hz, no
+/// dropped frames unless `--resample`), so a clean check is not a promise it converts.
 pub fn check_episode(ep: &RecordedEpisode) -> Vec<String> {
     let Some(meta) = ep.metadata.get(EPISODE_METADATA) else {
         return vec![format!("no '{EPISODE_METADATA}' metadata record: not an episode written by `tacsushi-executor run --episode-dir`")];
