@@ -104,6 +104,10 @@ pub struct RunArgs {
     #[arg(long, default_value = "275ms", value_parser = humantime::parse_duration)]
     sync_deadline: Duration,
 
+    /// How a new chunk takes over (--chunk-transition, --blend-weight, --ramp-steps).
+    #[command(flatten)]
+    transition: TransitionArgs,
+
     /// Guard: largest actuator speed, rad/s (the paper's teleoperation filter: 0.10 rad per 0.1 s).
     #[arg(long, default_value_t = tacsushi_executor::guard::DEFAULT_MAX_RATE_RAD_S)]
     max_rate: f64,
@@ -152,6 +156,33 @@ pub struct RunArgs {
     /// is not there. Once a session opened, losses are outages and are retried.
     #[arg(long, default_value = "10s", value_parser = humantime::parse_duration, value_name = "DURATION")]
     connect_budget: Duration,
+}
+
+/// How a new chunk takes over from the plan it replaces (see the executor's
+/// `control::chunk_transition`). The guard checks the result like any chunk.
+#[derive(Debug, Args)]
+pub struct TransitionArgs {
+    /// How a new chunk takes over from the current one: none (as the model gave it),
+    /// blend (weighted average with the old chunk's unexecuted steps where they overlap,
+    /// --blend-weight), ramp (the executed steps stay, the new chunk is entered through an
+    /// exponential ramp over --ramp-steps). Figures: docs/executor.md, chunk transitions.
+    #[arg(
+        long,
+        env = "TACSUSHI_CHUNK_TRANSITION",
+        default_value = "none",
+        value_name = "RULE",
+        value_parser = super::named_parser(control::TransitionRule::ALL, control::TransitionRule::as_str)
+    )]
+    pub chunk_transition: control::TransitionRule,
+
+    /// blend: the old chunk's weight where the chunks overlap, in [0, 1] (0.3: LeRobot's
+    /// 0.3 old / 0.7 new).
+    #[arg(long, env = "TACSUSHI_BLEND_WEIGHT", default_value_t = control::chunk_transition::DEFAULT_BLEND_WEIGHT, value_name = "W")]
+    pub blend_weight: f64,
+
+    /// ramp: chunk steps over which a new chunk is ramped into, 1 to 64.
+    #[arg(long, env = "TACSUSHI_RAMP_STEPS", default_value_t = control::chunk_transition::DEFAULT_RAMP_STEPS, value_name = "N")]
+    pub ramp_steps: usize,
 }
 
 /// How the servo thread is scheduled (see the executor's `sched` module).
@@ -293,6 +324,9 @@ impl RunArgs {
             exec_steps: self.exec_steps,
             prefetch_steps: self.prefetch_steps,
             sync_deadline: self.sync_deadline,
+            chunk_transition: self.transition.chunk_transition,
+            blend_weight: self.transition.blend_weight,
+            ramp_steps: self.transition.ramp_steps,
             max_rate_rad_s: self.max_rate,
             low_pass_alpha: self.low_pass,
             self.realtime.note(),

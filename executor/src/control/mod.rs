@@ -23,6 +23,7 @@
 //! (the per-command guard, the driver, the cameras, the episode recording)
 //! is the same loop.
 
+pub mod chunk_transition;
 pub mod link;
 pub mod plan;
 mod recording;
@@ -38,6 +39,7 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
+pub use chunk_transition::ChunkTransition;
 pub use plan::{Plan, PlanTarget};
 pub use scripted::{ScriptConfig, ScriptSummary};
 pub use servo::RunError;
@@ -100,6 +102,13 @@ pub struct RunConfig {
     pub prefetch_steps: usize,
     /// Sync: a chunk later than this after its request counts as a deadline miss.
     pub sync_deadline: Duration,
+    /// How a new chunk takes over from the plan it replaces (`--chunk-transition`;
+    /// see [`chunk_transition`]); its parameters are the next two fields.
+    pub chunk_transition: TransitionRule,
+    /// `blend`: the old chunk's weight over the overlap, in [0, 1] (`--blend-weight`).
+    pub blend_weight: f64,
+    /// `ramp`: steps the ramp into a new chunk lasts (`--ramp-steps`).
+    pub ramp_steps: usize,
     /// A request unanswered after this is abandoned and asked again.
     pub request_timeout: Duration,
     /// Guard: largest actuator speed (rad/s).
@@ -166,6 +175,9 @@ impl Default for RunConfig {
             exec_steps: None,
             prefetch_steps: 4,
             sync_deadline: Duration::from_millis(275),
+            chunk_transition: TransitionRule::None,
+            blend_weight: chunk_transition::DEFAULT_BLEND_WEIGHT,
+            ramp_steps: chunk_transition::DEFAULT_RAMP_STEPS,
             request_timeout: Duration::from_secs(2),
             max_rate_rad_s: crate::guard::DEFAULT_MAX_RATE_RAD_S,
             low_pass_alpha: None,
@@ -186,6 +198,43 @@ impl Default for RunConfig {
             max_driver_timeouts: 3,
             max_cut_share: DEFAULT_MAX_CUT_SHARE,
             connect_budget: DEFAULT_CONNECT_BUDGET,
+        }
+    }
+}
+
+/// The names `--chunk-transition` takes (the rule without its parameter;
+/// [`RunConfig::transition`] adds it).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TransitionRule {
+    /// The new chunk as the model gave it.
+    None,
+    /// Weighted average with the old chunk's tail over their overlap.
+    Blend,
+    /// Frozen prefix, exponential ramp into the new chunk.
+    Ramp,
+}
+
+impl TransitionRule {
+    /// The three, in the order the CLI lists them.
+    pub const ALL: [TransitionRule; 3] = [TransitionRule::None, TransitionRule::Blend, TransitionRule::Ramp];
+
+    /// Lowercase name.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            TransitionRule::None => "none",
+            TransitionRule::Blend => "blend",
+            TransitionRule::Ramp => "ramp",
+        }
+    }
+}
+
+impl RunConfig {
+    /// The transition rule with its parameter.
+    pub fn transition(&self) -> ChunkTransition {
+        match self.chunk_transition {
+            TransitionRule::None => ChunkTransition::None,
+            TransitionRule::Blend => ChunkTransition::Blend { old_weight: self.blend_weight },
+            TransitionRule::Ramp => ChunkTransition::Ramp { steps: self.ramp_steps },
         }
     }
 }

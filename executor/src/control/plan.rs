@@ -16,6 +16,9 @@ pub struct Plan {
     targets: Vec<ActuatorVector>,
     start: ActuatorVector,
     start_tick: u64,
+    /// The chunk's raw (unguarded) steps after the plan's last one, hand
+    /// order: what a `blend` transition averages the next chunk with.
+    tail: Vec<ActuatorVector>,
 }
 
 /// What the plan says for a tick.
@@ -43,7 +46,26 @@ impl Plan {
         start: ActuatorVector,
         start_tick: u64,
     ) -> Self {
-        Self { anchor_tick, ticks_per_step, first_step, targets, start, start_tick }
+        Self { anchor_tick, ticks_per_step, first_step, targets, start, start_tick, tail: Vec::new() }
+    }
+
+    /// The plan with its chunk's uncommitted tail: `tail[i]` is the raw
+    /// target of chunk step [`Self::end_step`]` + i` (hand order), never
+    /// executed by this plan (see [`super::chunk_transition`]).
+    pub fn with_tail(mut self, tail: Vec<ActuatorVector>) -> Self {
+        self.tail = tail;
+        self
+    }
+
+    /// The chunk's uncommitted tail (empty unless set by [`Self::with_tail`]).
+    pub fn tail(&self) -> &[ActuatorVector] {
+        &self.tail
+    }
+
+    /// The tick the chunk is anchored at (its observation's in async, the
+    /// adoption's in sync).
+    pub fn anchor_tick(&self) -> u64 {
+        self.anchor_tick
     }
 
     /// Chunk steps whose due tick is at or before `tick` (steps that elapsed

@@ -428,6 +428,7 @@ pub(super) fn run(
         outage_steps: stats.outage_steps,
         executed_steps: StepCounts::of(&stats.executed_steps),
         transitions,
+        chunk_transition: config.transition(),
         link_error: stats.link_error,
         longest_miss_streak: stats.longest_miss_streak,
         stall_fraction: if stats.ticks == 0 { 0.0 } else { stats.stall_ticks as f64 / stats.ticks as f64 },

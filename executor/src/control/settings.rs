@@ -11,7 +11,8 @@
 
 use std::time::Duration;
 
-use super::RunConfig;
+use super::chunk_transition::{DEFAULT_BLEND_WEIGHT, DEFAULT_RAMP_STEPS, MAX_RAMP_STEPS};
+use super::{RunConfig, TransitionRule};
 use crate::guard::{MAX_COMMAND_STEP_RAD, SERVO_HZ_MAX, SERVO_HZ_MIN, fastest_velocity, rest_clearance_m};
 use crate::hand::Actuator;
 
@@ -94,6 +95,26 @@ impl RunConfig {
         if !(rec.is_finite() && rec > 0.0 && rec <= RECORD_HZ_MAX) {
             return Err(refuse("--record-hz", rec, format!("must be in (0, {RECORD_HZ_MAX}] frames per second")));
         }
+        let w = self.blend_weight;
+        if !(w.is_finite() && (0.0..=1.0).contains(&w)) {
+            return Err(refuse(
+                "--blend-weight",
+                w,
+                "must be in [0, 1]: the old chunk's weight where it overlaps the new one (0.3 = LeRobot's 0.3 old / 0.7 new; \
+                 0 keeps the new chunk, 1 the old tail)",
+            ));
+        }
+        let n = self.ramp_steps;
+        if !(1..=MAX_RAMP_STEPS).contains(&n) {
+            return Err(refuse(
+                "--ramp-steps",
+                n,
+                format!(
+                    "must be in [1, {MAX_RAMP_STEPS}]: the chunk steps over which a new chunk is ramped into (a chunk \
+                     commits 12 of 16; longer ramps never finish)"
+                ),
+            ));
+        }
         let share = self.max_cut_share;
         if !(share.is_finite() && (0.0..=1.0).contains(&share)) {
             return Err(refuse("--max-cut-share", share, "must be in [0, 1] (the share of chunks the guard may cut before the run fails)"));
@@ -128,6 +149,20 @@ impl RunConfig {
                 MAX_COMMAND_STEP_RAD * self.servo_hz
             ));
         }
+        if self.chunk_transition != TransitionRule::Blend && self.blend_weight != DEFAULT_BLEND_WEIGHT {
+            notes.push(format!(
+                "--blend-weight {} has no effect with --chunk-transition {}",
+                self.blend_weight,
+                self.chunk_transition.as_str()
+            ));
+        }
+        if self.chunk_transition != TransitionRule::Ramp && self.ramp_steps != DEFAULT_RAMP_STEPS {
+            notes.push(format!(
+                "--ramp-steps {} has no effect with --chunk-transition {}",
+                self.ramp_steps,
+                self.chunk_transition.as_str()
+            ));
+        }
         if self.collision_margin_m == 0.0 {
             notes.push("--margin 0: links may touch; only interpenetration is refused".to_owned());
         }
@@ -158,7 +193,7 @@ mod tests {
     fn the_reviewed_bad_values_are_refused_by_their_flag() {
         assert_eq!(RunConfig::default().validate(), Ok(()));
         type Case = (&'static str, fn(&mut RunConfig));
-        let cases: [Case; 20] = [
+        let cases: [Case; 26] = [
             ("--servo-hz", |c| c.servo_hz = 1e-300),
             ("--servo-hz", |c| c.servo_hz = 5e-324),
             ("--servo-hz", |c| c.servo_hz = 0.01),
@@ -179,6 +214,12 @@ mod tests {
             ("--record-hz", |c| c.record_hz = f64::NEG_INFINITY),
             ("--record-hz", |c| c.record_hz = 0.0),
             ("--low-pass", |c| c.low_pass_alpha = Some(0.0)),
+            ("--blend-weight", |c| c.blend_weight = -0.1),
+            ("--blend-weight", |c| c.blend_weight = 1.5),
+            ("--blend-weight", |c| c.blend_weight = f64::NAN),
+            ("--ramp-steps", |c| c.ramp_steps = 0),
+            ("--ramp-steps", |c| c.ramp_steps = 65),
+            ("--ramp-steps", |c| c.ramp_steps = usize::MAX),
         ];
         for (flag, f) in cases {
             let mut c = RunConfig::default();
@@ -218,5 +259,22 @@ mod tests {
         let slow = RunConfig { servo_hz: 10.0, ..RunConfig::default() }.setting_notes();
         assert!(slow.len() == 1 && slow[0].contains("0.50 rad/s"), "{slow:?}");
         assert_eq!(RunConfig { collision_margin_m: 0.0, ..RunConfig::default() }.setting_notes().len(), 1);
+    }
+
+    /// The ends of the transition parameters' ranges are accepted, and a
+    /// parameter of a rule not in force is noted, not silently ignored.
+    #[test]
+    fn transition_parameters_have_closed_ranges_and_unused_ones_are_noted() {
+        for (w, n) in [(0.0, 1), (1.0, MAX_RAMP_STEPS)] {
+            assert_eq!(with(|c| (c.blend_weight, c.ramp_steps) = (w, n)), Ok(()));
+        }
+        let e = with(|c| c.blend_weight = 1.5).expect_err("above 1");
+        assert!(e.to_string().starts_with("--blend-weight 1.5: must be in [0, 1]"), "{e}");
+        let unused = RunConfig { chunk_transition: TransitionRule::None, blend_weight: 0.5, ..RunConfig::default() };
+        assert_eq!(unused.setting_notes(), ["--blend-weight 0.5 has no effect with --chunk-transition none"]);
+        let used = RunConfig { chunk_transition: TransitionRule::Blend, blend_weight: 0.5, ..RunConfig::default() };
+        assert!(used.setting_notes().iter().all(|n| !n.contains("--blend-weight")), "{:?}", used.setting_notes());
+        let ramp = RunConfig { chunk_transition: TransitionRule::Blend, ramp_steps: 8, ..RunConfig::default() };
+        assert!(ramp.setting_notes().iter().any(|n| n == "--ramp-steps 8 has no effect with --chunk-transition blend"));
     }
 }

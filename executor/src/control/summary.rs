@@ -113,6 +113,9 @@ pub struct RunSummary {
     /// velocity cosine across it, the intra-chunk acceleration (see
     /// [`super::transitions`]).
     pub transitions: super::TransitionSummary,
+    /// The rule new chunks took over with (`--chunk-transition`, with its
+    /// parameter; see [`super::chunk_transition`]).
+    pub chunk_transition: super::ChunkTransition,
     /// Why the last session was lost or could not be opened (the first
     /// failure of each outage), if one was.
     pub link_error: Option<String>,
@@ -286,7 +289,7 @@ impl RunSummary {
              latency ms: p50 {:.2}  p99 {:.2}  max {:.2}   delay steps p50 {:.0} max {:.0}\n\
              deadline misses {} (longest streak {}), outage steps {}, stall {:.1}% of ticks\n\
              executed steps per chunk: mean {:.1} min {} max {} ({} chunks)\n\
-             transitions: boundary jump rad p50 {:.4} p99 {:.4}, velocity cosine p50 {:.2} p99 {:.2}, \
+             transitions ({}): boundary jump rad p50 {:.4} p99 {:.4}, velocity cosine p50 {:.2} p99 {:.2}, \
              intra-chunk accel rad/step2 p50 {:.4} p99 {:.4}\n\
              interventions: clamp {}, rate limit {} (steps farther than --max-rate allows, shortened), collision cut {}, \
              rejected chunk {}, command held {}\n\
@@ -320,6 +323,7 @@ impl RunSummary {
             self.executed_steps.min,
             self.executed_steps.max,
             self.executed_steps.chunks,
+            self.chunk_transition,
             self.transitions.boundary_jump_rad.p50,
             self.transitions.boundary_jump_rad.p99,
             self.transitions.boundary_velocity_cosine.p50,

@@ -3,6 +3,7 @@
 //! after `K_exec` steps of the current plan).
 
 use super::*;
+use crate::control::chunk_transition::{self, ChunkTransition};
 
 impl Loop {
     /// A chunk for the outstanding request. Checked in this order, so that a
@@ -84,10 +85,12 @@ impl Loop {
     }
 
     /// Makes `pending` the plan from `tick`: skips the chunk steps already
-    /// due (async: counted in ticks from its observation), guards the next
-    /// `K_exec` of them (fewer when the horizon ends first) and blends into
-    /// them from the current command. A chunk with no committed step left
-    /// (`K_exec` steps elapsed) is dropped as late.
+    /// due (async: counted in ticks from its observation), takes the next
+    /// `K_exec` of them (fewer when the horizon ends first) through the
+    /// transition rule ([`chunk_transition::propose`], against the plan it
+    /// replaces), guards the result and blends into it from the current
+    /// command. A chunk with no committed step left (`K_exec` steps elapsed)
+    /// is dropped as late.
     pub(super) fn adopt(&mut self, tick: u64, pending: Pending) {
         let Pending { chunk, mut record } = pending;
         let t = self.since_start();
@@ -112,9 +115,22 @@ impl Loop {
         let measured = self.reading.as_ref().map(|r| joints_to_actuators(&r.joints)).unwrap_or(self.command);
         let ticks_per_step = link.ticks_per_step;
         let Some(link) = self.link.as_mut() else { return };
+        let rule = self.config.transition();
+        let incoming = chunk_transition::Incoming { switch_tick: tick, anchor_tick: anchor, first_step: skip, ticks_per_step };
         let guarded = match chunk.targets.get(skip * dim..end * dim) {
-            Some(rows) => link.guard.filter_chunk(rows, end - skip, &measured, Some(&self.command)),
+            Some(rows) => {
+                // The rule changes what is proposed, never what is checked:
+                // the guard sees the proposal like any chunk.
+                let proposal = chunk_transition::propose(rule, rows, link.guard.actuator_map(), self.plan.as_ref(), incoming);
+                link.guard.filter_chunk(proposal.as_deref().unwrap_or(rows), end - skip, &measured, Some(&self.command))
+            }
             None => Err(Rejection::WrongShape { len: chunk.targets.len(), horizon, max_horizon: horizon, action_dim: dim }),
+        };
+        // `blend` averages the next chunk with this one's steps after the
+        // plan's: kept unless the guard cut the plan (its next step collides).
+        let tail = match (rule, chunk.targets.get(end * dim..horizon * dim)) {
+            (ChunkTransition::Blend { .. }, Some(rest)) => raw_rows(rest, link.guard.actuator_map()),
+            _ => Vec::new(),
         };
         match guarded {
             Err(rejection) => {
@@ -143,7 +159,8 @@ impl Loop {
                 } else {
                     self.stats.chunks_executed += 1;
                     self.plan_cut = guarded.targets.len() < end - skip;
-                    self.plan = Some(Plan::new(anchor, ticks_per_step, skip, guarded.targets, self.command, tick));
+                    let tail = if self.plan_cut { Vec::new() } else { tail };
+                    self.plan = Some(Plan::new(anchor, ticks_per_step, skip, guarded.targets, self.command, tick).with_tail(tail));
                     self.plan_request = chunk.step_index;
                 }
                 self.stats.miss_streak = 0;
@@ -151,6 +168,17 @@ impl Loop {
         }
         self.record.send(Record::Flush);
     }
+}
+
+/// Raw chunk rows (the spec's order, row-major) in hand order; empty when
+/// a row is not one value per actuator (the shape was checked before).
+fn raw_rows(rows: &[f32], map: &crate::hand::ActuatorMap) -> Vec<ActuatorVector> {
+    let mut out = Vec::with_capacity(rows.len() / crate::hand::ACTUATOR_COUNT);
+    for row in rows.chunks(crate::hand::ACTUATOR_COUNT) {
+        let Ok(row) = <&[f32; crate::hand::ACTUATOR_COUNT]>::try_from(row) else { return Vec::new() };
+        out.push(map.to_hand(&row.map(f64::from)));
+    }
+    out
 }
 
 fn server_timings(chunk: &Chunk) -> ServerTimings {

@@ -106,6 +106,7 @@ impl Loop {
             "sync_deadline_ms": c.sync_deadline.as_secs_f64() * 1e3,
             "max_rate_rad_s": c.max_rate_rad_s,
             "low_pass_alpha": c.low_pass_alpha,
+            "chunk_transition": c.transition(),
             "collision_margin_m": c.collision_margin_m,
             "hand": self.driver.name(),
             "camera": self.camera.name(),
