@@ -12,27 +12,29 @@
 #
 # For each model, REPEATS times, the three servers in turn (the order rotates
 # each repeat, so no server always runs after another): closed-loop Predict at
-# 1, 4 and 8 clients (tacsushi-bench concurrency, one level per call) and 8
+# 1, 2, 4 and 8 clients (tacsushi-bench concurrency, one level per call) and 8
 # virtual robots on Session streams (tacsushi-bench robot). Each server runs
 # alone on the loopback; its process CPU time (utime + stime from /proc) is read
 # around every call, so CPU-ms per request is reported too: on a noisy host it
 # moves much less than throughput does. Ours at 1 client also runs the
-# in-process floor (tacsushi-bench --floor, at the intra-op threads of the
-# schedule it chose), for the serving overhead: its p50 less the floor's.
+# in-process floor (tacsushi-bench --floor, at the intra-op threads a lone
+# request runs on: every core when the server keeps its latency path, else
+# the schedule's), for the serving overhead: its p50 less the floor's, and
+# its p50 over the floor's.
 # Prints per level the ratios
 # ours/peer of throughput and p99 for every repeat and their median, ours/mb1
 # p99, CPU-ms per request, and the compute limit (cores / the best CPU-ms per
 # item the warm-up measured). JSON in out/peer/. Loopback only; about 35 s per
 # server, model and repeat (about 12 minutes with the defaults).
 #
-# Env: REPEATS (3), LEVELS (1,4,8), ROBOTS (8), WINDOW (1s), MAX_WINDOWS (3),
+# Env: REPEATS (3), LEVELS (1,2,4,8), ROBOTS (8), WINDOW (1s), MAX_WINDOWS (3),
 # WARMUP (1s), ROBOT_DURATION (15s: about 150 chunks, so the p99 is not one chunk's time), SERVERS ("ours peer mb1"), BIN (target/release).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 MODELS=("$@")
 [[ ${#MODELS[@]} -gt 0 ]] || MODELS=(tiny small)
 REPEATS=${REPEATS:-3}
-LEVELS=${LEVELS:-1,4,8}
+LEVELS=${LEVELS:-1,2,4,8}
 ROBOTS=${ROBOTS:-8}
 WINDOW=${WINDOW:-1s}
 MAX_WINDOWS=${MAX_WINDOWS:-3}
@@ -105,11 +107,12 @@ for rep in $(seq 1 "$REPEATS"); do
       "$BIN/tacsushi-bench" --server "$URL" --wait-ready 120s probe > /dev/null ||
         { echo "bench-peer: $s on $m did not become ready; its log: $OUT/server-$m-$s.log" >&2; exit 1; }
       # Ours at 1 client also runs the in-process floor first, with the
-      # intra-op threads of the schedule it chose: the serving overhead is
-      # its p50 less the floor's (issue #15's definition).
+      # intra-op threads a lone request runs on (every core on the latency
+      # path, else the schedule's): the serving overhead is its p50 less the
+      # floor's (issue #15's definition).
       floor=()
       if [[ $s == ours ]]; then
-        threads=$(python3 -c 'import re,sys,urllib.request; t=urllib.request.urlopen(sys.argv[1]).read().decode(); m=re.search(r"tacsushi_schedule_info\{[^}]*intra_threads=\"(\d+)\"", t); print(m.group(1) if m else 0)' "$METRICS")
+        threads=$(python3 -c 'import re,sys,urllib.request; t=urllib.request.urlopen(sys.argv[1]).read().decode(); m=re.search(r"tacsushi_schedule_info\{[^}]*intra_threads=\"(\d+)\"", t); print(sys.argv[2] if "tacsushi_path_single_seconds{path=\"latency\"}" in t else (m.group(1) if m else 0))' "$METRICS" "$(nproc)")
         floor=(--floor "models/generated/$m" --floor-threads "$threads" --floor-duration 2s)
       fi
       IFS=, read -r -a levels <<< "$LEVELS"
@@ -160,11 +163,22 @@ for m in models:
     for s in ("ours", "mb1"):
         text = open(f"{out}/{m}-{s}-r1.metrics").read() if os.path.exists(f"{out}/{m}-{s}-r1.metrics") else ""
         info = re.search(r"tacsushi_schedule_info\{([^}]*)\}", text)
+        lane = re.search(r'tacsushi_path_single_seconds\{path="latency"\} (\S+)', text)
         cpus = [float(v) for v in re.findall(r"tacsushi_schedule_cpu_per_item_seconds\{[^}]*\} (\S+)", text)]
         if info:
             limit = cores / min(cpus) if cpus else nan
             print(f"   {s} schedule: {info.group(1)}; best CPU per item at warm-up {f(1e3 * min(cpus), 3) if cpus else '-'} ms "
-                  f"-> compute limit {cores} cores / that = {f(limit, 0)}/s")
+                  f"-> compute limit {cores} cores / that = {f(limit, 0)}/s; latency path "
+                  + (f"kept (1x{cores}, one request {f(1e3 * float(lane.group(1)), 2)} ms)" if lane else "off"))
+        shares = []
+        for r in range(1, repeats + 1):
+            t = open(f"{out}/{m}-{s}-r{r}.metrics").read() if os.path.exists(f"{out}/{m}-{s}-r{r}.metrics") else ""
+            lat = re.search(r'tacsushi_path_requests_total\{path="latency"\} (\S+)', t)
+            thr = re.search(r'tacsushi_path_requests_total\{path="throughput"\} (\S+)', t)
+            if lat and thr and float(lat.group(1)) + float(thr.group(1)) > 0:
+                shares.append(float(lat.group(1)) / (float(lat.group(1)) + float(thr.group(1))))
+        if shares:
+            print(f"   {s} share of requests on the latency path, whole run per repeat: {' '.join(f(x) for x in shares)}")
     print(f"   {'level':<10} {'thr ours/peer (per repeat)':<30} {'median':>7} | {'p99 ours/peer (per repeat)':<30} {'median':>7} | "
           f"{'p99 ours/mb1':>12} | {'ours ok/s':>9} {'peer ok/s':>9} | {'CPU-ms/req ours':>15} {'peer':>6} {'mb1':>6} | err")
     for lvl in levels + ["robots"]:
@@ -181,7 +195,7 @@ for m in models:
         if lvl == "robots":
             print(f"   {'':<10} (each robots p99 is over the chunks of one run: ours {' '.join(f(x, 0) for x in get('ours', 'n'))}, "
                   f"peer {' '.join(f(x, 0) for x in get('peer', 'n'))})")
-    over, outside, receive = [], [], []
+    over, outside, receive, queue, ratio = [], [], [], [], []
     for r in range(1, repeats + 1):
         try:
             rep = json.load(open(f"{out}/{m}-ours-r{r}-c1.json"))
@@ -189,14 +203,19 @@ for m in models:
             continue
         fl = rep.get("floor") or {}
         over += [1e3 * v for v in (fl.get("overhead_p50_ms") or [])[:1] if v is not None]
+        ratio += [v for v in (fl.get("overhead_p50") or [])[:1] if v is not None]
         su = ((rep.get("levels") or [{}])[0]).get("server_us") or {}
+        queue += [su["queue"]] if "queue" in su else []
         outside += [su["outside"]] if "outside" in su else []
         receive += [su["receive"]] if "receive" in su else []
     if over:
         print(f"   serving overhead at 1 client, ours p50 - in-process floor p50 (floor at the schedule's intra-op threads), us: "
               f"{' '.join(f(x, 0) for x in over)}; median {f(med(over), 0)}" + (" (target <= 350)" if m == "tiny" else ""))
         print(f"   ours at 1 client, server medians: outside_us {' '.join(f(x, 0) for x in outside)}" + (" (target < 50)" if m == "tiny" else "") + "; "
-              f"receive_us (the body on the wire) {' '.join(f(x, 0) for x in receive)}")
+              f"receive_us (the body on the wire) {' '.join(f(x, 0) for x in receive)}; queue_us {' '.join(f(x, 0) for x in queue)}")
+    if ratio:
+        print(f"   ours p50 / in-process floor p50 at 1 client: {' '.join(f(x) for x in ratio)}; median {f(med(ratio))}"
+              + (" (target <= 1.15)" if m == "small" else ""))
 print("\nratios < 1 for p99 and > 1 for throughput favour ours; CPU-ms/req is the server process's CPU over every request of the call")
 print("(warm-up included); 'robots' throughput is set by the robots' clock, so there only p99 and CPU compare.")
 PY

@@ -113,6 +113,7 @@ async fn a_measured_schedule_reports_its_choice_and_table_and_serves() {
         budget: Duration::from_millis(120),
         latency_target: Duration::from_millis(50),
         latency_path: true,
+        transport: None,
     };
     let mut options = server_options("tiny", WorkerConfig { policy: BatchPolicy::Measured, ..WorkerConfig::default() });
     options.metrics_listen = Some("127.0.0.1:0".parse().expect("address"));
@@ -151,7 +152,11 @@ async fn a_measured_schedule_reports_its_choice_and_table_and_serves() {
     // constant bound is missed on a slow or loaded machine): the same order.
     let here = schedule::measure_preprocess(&pkg).unwrap().as_secs_f64();
     assert!(part("preprocess").is_some_and(|v| v > 0.0 && v < 10.0 * here), "preprocess (measured here: {here} s) in\n{m}");
-    assert_eq!(part("transport"), Some(schedule::TRANSPORT_CPU_PER_REQUEST.as_secs_f64()), "transport in\n{m}");
+    // Transport measured at start-up (loopback calls): a figure of the same
+    // order as the estimate's, not a copy of it.
+    let transport = part("transport").unwrap_or_else(|| panic!("transport in\n{m}"));
+    assert!(transport > 0.0 && transport < 100.0 * schedule::TRANSPORT_CPU_PER_REQUEST.as_secs_f64(), "transport {transport} s");
+    assert_ne!(transport, schedule::TRANSPORT_CPU_PER_REQUEST.as_secs_f64(), "the estimate, not a measurement");
     server.stop().await.unwrap();
 }
 

@@ -24,7 +24,9 @@ use std::sync::Arc;
 
 /// CPU a request costs the server in gRPC and HTTP/2, decoding the request
 /// and building the reply, beside its preprocessing (which depends on the
-/// package and is measured at warm-up, [`measure_preprocess`]). An estimate,
+/// package and is measured at warm-up, [`measure_preprocess`]). The server
+/// measures it at start-up ([`SchedulePlan::transport`]); this is the
+/// fallback where it cannot (TLS, a token, not Linux). An estimate,
 /// from the server process's CPU in `scripts/bench-peer.sh`: `tiny` at 8
 /// clients on loopback took 0.338 CPU-ms per request, of which about 0.06
 /// inference and 0.05 preprocessing (its stage time as served): about 0.23 ms.
@@ -40,8 +42,11 @@ pub const TRANSPORT_CPU_PER_REQUEST: Duration = Duration::from_micros(230);
 pub struct ServingCpu {
     /// The package's preprocessing of one observation, measured at warm-up.
     pub preprocess: Duration,
-    /// Transport, decoding and reply: [`TRANSPORT_CPU_PER_REQUEST`].
+    /// Transport, decoding and reply: [`SchedulePlan::transport`], else
+    /// [`TRANSPORT_CPU_PER_REQUEST`].
     pub transport: Duration,
+    /// Whether `transport` was measured (else it is the estimate).
+    pub transport_measured: bool,
 }
 
 impl ServingCpu {
@@ -114,6 +119,11 @@ pub struct Measured {
     pub candidate: Candidate,
     /// Each bucket, ascending.
     pub buckets: Vec<BucketCost>,
+    /// How much the process's resident memory grew while this candidate's
+    /// pipelines loaded and ran their first batches, bytes (`None` off
+    /// Linux): what keeping its sessions costs, roughly (the first candidate
+    /// loaded also pays the runtime's one-time allocations).
+    pub memory: Option<u64>,
 }
 
 impl Measured {
@@ -245,8 +255,9 @@ impl Schedule {
                     format!("B{}={:.2}ms (cpu/item {cpu}ms)", b.batch, b.run.as_secs_f64() * 1e3)
                 })
                 .collect();
+            let memory = m.memory.map_or_else(|| "?".to_owned(), |b| format!("{:.0}", b as f64 / (1u64 << 20) as f64));
             out.push_str(&format!(
-                "{mark} {}x{}: capacity {:.0}/s, batches up to {}; {}\n",
+                "{mark} {}x{}: capacity {:.0}/s, batches up to {}, memory +{memory} MiB; {}\n",
                 c.workers,
                 c.intra_threads,
                 self.capacity_rps(i),
@@ -256,10 +267,11 @@ impl Schedule {
         }
         let ms = |d: Duration| d.as_secs_f64() * 1e3;
         out.push_str(&format!(
-            "  serving cpu/request {:.2}ms (preprocess {:.2}ms measured, transport {:.2}ms estimated)\n",
+            "  serving cpu/request {:.2}ms (preprocess {:.2}ms measured, transport {:.2}ms {})\n",
             ms(self.serving.per_request()),
             ms(self.serving.preprocess),
-            ms(self.serving.transport)
+            ms(self.serving.transport),
+            if self.serving.transport_measured { "measured" } else { "estimated" }
         ));
         out
     }
@@ -284,6 +296,16 @@ pub struct SchedulePlan {
     /// latency path when its single request is faster ([`latency_candidate`]);
     /// it costs a second set of sessions in memory.
     pub latency_path: bool,
+    /// The transport part of the serving CPU per request, measured at
+    /// start-up (the server's loopback calls); `None`: [`TRANSPORT_CPU_PER_REQUEST`].
+    pub transport: Option<Duration>,
+}
+
+/// The process's resident memory (`VmRSS`), bytes (Linux; `None` elsewhere).
+pub fn resident_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let kib: u64 = status.lines().find_map(|l| l.strip_prefix("VmRSS:"))?.split_whitespace().next()?.parse().ok()?;
+    Some(kib * 1024)
 }
 
 /// CPU time so far of every thread of this process alive now (Linux; `None`
@@ -331,7 +353,9 @@ pub fn measure(
     let options = PipelineOptions::from_env()?;
     let zero = package.empty_prepared();
     let mut loaded = Vec::with_capacity(plan.candidates.len());
+    let mut memory = Vec::with_capacity(plan.candidates.len());
     for &candidate in &plan.candidates {
+        let before = resident_bytes();
         let options = PipelineOptions { intra_threads: Some(candidate.intra_threads), ..options };
         let mut pipelines = Vec::with_capacity(candidate.workers);
         for _ in 0..candidate.workers.max(1) {
@@ -340,6 +364,7 @@ pub fn measure(
             pipelines.push(p);
         }
         loaded.push(pipelines);
+        memory.push(resident_bytes().zip(before).map(|(after, before)| after.saturating_sub(before)));
     }
     // samples[candidate][bucket]: one per round; buckets after the first one
     // over the latency target stay empty (a larger batch only runs longer:
@@ -365,14 +390,17 @@ pub fn measure(
         .candidates
         .iter()
         .zip(&samples)
-        .map(|(&candidate, per_bucket)| Measured {
+        .zip(memory)
+        .map(|((&candidate, per_bucket), memory)| Measured {
             candidate,
             buckets: sizes.iter().zip(per_bucket).map(|(&b, rounds)| median_cost(b, rounds)).collect(),
+            memory,
         })
         .collect();
     let serving = ServingCpu {
         preprocess: measure_preprocess(package).map_err(|e| warm_up_failed(package, e))?,
-        transport: TRANSPORT_CPU_PER_REQUEST,
+        transport: plan.transport.unwrap_or(TRANSPORT_CPU_PER_REQUEST),
+        transport_measured: plan.transport.is_some(),
     };
     let chosen = choose(&measured, plan.cores, plan.latency_target, serving.per_request());
     let latency = if plan.latency_path { latency_candidate(&measured, chosen, plan.cores) } else { None };
@@ -521,7 +549,7 @@ mod tests {
     /// A candidate whose bucket `b` takes `run(b)` ms and `cpu(b)` ms of CPU per item.
     fn cand(workers: usize, intra_threads: usize, run: impl Fn(usize) -> f64, cpu: impl Fn(usize) -> f64) -> Measured {
         let buckets = [1, 2, 4, 8].iter().map(|&b| BucketCost { batch: b, run: ms(run(b)), cpu_per_item: Some(ms(cpu(b))) }).collect();
-        Measured { candidate: Candidate { workers, intra_threads }, buckets }
+        Measured { candidate: Candidate { workers, intra_threads }, buckets, memory: None }
     }
 
     #[test]
@@ -606,7 +634,7 @@ mod tests {
         assert!((all[0].capacity_rps(2, ms(50.0), SERVING) - 1481.5).abs() < 0.1);
         assert!((all[1].capacity_rps(2, ms(50.0), SERVING) - 1000.0).abs() < 0.1);
         assert_eq!(choose(&all, 2, ms(50.0), SERVING), 0);
-        let costly = ServingCpu { preprocess: ms(2.75), transport: ms(0.25) };
+        let costly = ServingCpu { preprocess: ms(2.75), transport: ms(0.25), transport_measured: true };
         assert_eq!(costly.per_request(), ms(3.0));
         assert!((all[0].capacity_rps(2, ms(50.0), costly.per_request()) - 487.8).abs() < 0.1);
         assert!((all[1].capacity_rps(2, ms(50.0), costly.per_request()) - 500.0).abs() < 0.1);

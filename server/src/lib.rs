@@ -20,6 +20,7 @@ mod session;
 pub mod spec;
 mod status;
 mod tactile_window;
+mod transport_cpu;
 mod validate;
 
 use std::future::Future;
@@ -320,8 +321,11 @@ async fn serve_prepared(
         let core_slot = core_slot.clone();
         let package = package.clone();
         let workers = options.workers;
-        let plan = options.schedule.clone();
+        let mut plan = options.schedule.clone();
         let latency_set = options.latency_set;
+        // The loopback calls that measure the transport CPU speak plain text
+        // and carry no token: with TLS or a token the estimate stands.
+        let self_measure = options.security.tls.is_none() && options.security.token.is_none();
         let max_queue_wait = options.max_queue_wait;
         let metrics = metrics.clone();
         let observer: Arc<dyn tacsushi_model::WorkerObserver> = metrics.clone();
@@ -331,6 +335,15 @@ async fn serve_prepared(
             }
             let provider = runtime.device().to_string();
             let started = std::time::Instant::now();
+            if let Some(plan) = plan.as_mut().filter(|p| self_measure && p.transport.is_none()) {
+                let package = package.clone();
+                let max_message = max_message_bytes(&package);
+                plan.transport =
+                    tokio::task::spawn_blocking(move || transport_cpu::measure(addr, &package, max_message)).await.ok().flatten();
+                if plan.transport.is_none() {
+                    tracing::warn!("could not measure the transport CPU per request at start-up; the schedule counts the estimate");
+                }
+            }
             let pool = tokio::task::spawn_blocking(move || match &plan {
                 Some(plan) => {
                     WorkerPool::start_scheduled(package.clone(), &runtime, workers, observer, plan).map(|(p, s)| (p, Some(s), package))
@@ -351,7 +364,7 @@ async fn serve_prepared(
                         model = %spec.model_id, hash = %&spec.model_hash[..12], provider = %provider,
                         workers = running.workers, max_batch = running.max_batch, batching = running.policy.as_str(),
                         latency_path = pool.latency_path().is_some(),
-                        rss_mib = resident_mib().unwrap_or(0),
+                        rss_mib = tacsushi_model::schedule::resident_bytes().unwrap_or(0) >> 20,
                         warmup_ms = started.elapsed().as_millis() as u64, "model warm; serving"
                     );
                     let inference = pool.handle().with_wait_bound(max_queue_wait);
@@ -525,13 +538,6 @@ fn log_schedule(pool: &WorkerPool, schedule: Option<&tacsushi_model::Schedule>, 
         }
     }
     running
-}
-
-/// The process's resident memory (VmRSS), MiB; `None` off Linux.
-fn resident_mib() -> Option<u64> {
-    let status = std::fs::read_to_string("/proc/self/status").ok()?;
-    let kib: u64 = status.lines().find_map(|l| l.strip_prefix("VmRSS:"))?.split_whitespace().next()?.parse().ok()?;
-    Some(kib / 1024)
 }
 
 /// Transport limit on one message: a backstop against memory abuse, not the

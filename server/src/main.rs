@@ -339,6 +339,8 @@ fn run(args: Args) -> anyhow::Result<()> {
                 budget: args.schedule_budget,
                 latency_target: args.latency_target,
                 latency_path: args.latency_path == LatencyPath::Auto,
+                // Measured by the server at start-up (loopback calls).
+                transport: None,
             }
         });
         // A measured schedule gives each worker's sessions their own pools;
