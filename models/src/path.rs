@@ -229,7 +229,7 @@ mod tests {
         // be deeper than 2 before the workers drain it sooner... never, with
         // two workers: 3 x n ms one after another against n x 9 / 2 side by side.
         let fast = PathCosts { latency: ms(3.0), throughput: ms(9.0), workers: 2 };
-        assert_eq!(choose_path(&fast, &vec![None; 8], now), ComputePath::Latency);
+        assert_eq!(choose_path(&fast, &[None; 8], now), ComputePath::Latency);
     }
 
     #[test]
@@ -238,7 +238,7 @@ mod tests {
         let tiny = PathCosts { latency: ms(0.09), throughput: ms(0.062), workers: 1 };
         let now = Instant::now();
         assert_eq!(choose_path(&tiny, &[None], now), ComputePath::Throughput);
-        assert_eq!(choose_path(&tiny, &vec![None; 4], now), ComputePath::Throughput);
+        assert_eq!(choose_path(&tiny, &[None; 4], now), ComputePath::Throughput);
     }
 
     #[test]

@@ -93,7 +93,7 @@ fn observation(package: &ModelPackage) -> Observation {
             encoding: ImageEncoding::Rgb8 as i32,
             width: c.width,
             height: c.height,
-            data: vec![128; c.width as usize * c.height as usize * 3].into(),
+            data: vec![128; c.width as usize * c.height as usize * 3],
         })
         .collect();
     Observation {
