@@ -165,11 +165,12 @@ pub struct TransitionArgs {
     /// How a new chunk takes over from the current one: none (as the model gave it),
     /// blend (weighted average with the old chunk's unexecuted steps where they overlap,
     /// --blend-weight), ramp (the executed steps stay, the new chunk is entered through an
-    /// exponential ramp over --ramp-steps). Figures: docs/executor.md, chunk transitions.
+    /// exponential ramp over --ramp-steps; the default: the smallest boundary jumps and the
+    /// steadiest direction across boundaries, measured in docs/executor.md, chunk transitions).
     #[arg(
         long,
         env = "TACSUSHI_CHUNK_TRANSITION",
-        default_value = "none",
+        default_value = "ramp",
         value_name = "RULE",
         value_parser = super::named_parser(control::TransitionRule::ALL, control::TransitionRule::as_str)
     )]

@@ -41,8 +41,10 @@ use super::Plan;
 
 /// Default `--blend-weight`: the old chunk's weight (LeRobot's 0.3 old / 0.7 new).
 pub const DEFAULT_BLEND_WEIGHT: f64 = 0.3;
-/// Default `--ramp-steps`.
-pub const DEFAULT_RAMP_STEPS: usize = 4;
+/// Default `--ramp-steps`: of 2, 4, 8 and 12 steps, 8 gave the smallest
+/// boundary jump p99 on the trained package and within 5 % of the smallest
+/// on the reference model (docs/executor.md, chunk transitions).
+pub const DEFAULT_RAMP_STEPS: usize = 8;
 /// Longest `--ramp-steps` (four chunks of 16 steps: a ramp beyond that never ends
 /// within a chunk's commitment).
 pub const MAX_RAMP_STEPS: usize = 64;

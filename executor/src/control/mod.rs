@@ -175,7 +175,7 @@ impl Default for RunConfig {
             exec_steps: None,
             prefetch_steps: 4,
             sync_deadline: Duration::from_millis(275),
-            chunk_transition: TransitionRule::None,
+            chunk_transition: TransitionRule::Ramp,
             blend_weight: chunk_transition::DEFAULT_BLEND_WEIGHT,
             ramp_steps: chunk_transition::DEFAULT_RAMP_STEPS,
             request_timeout: Duration::from_secs(2),

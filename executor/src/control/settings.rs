@@ -274,7 +274,7 @@ mod tests {
         assert_eq!(unused.setting_notes(), ["--blend-weight 0.5 has no effect with --chunk-transition none"]);
         let used = RunConfig { chunk_transition: TransitionRule::Blend, blend_weight: 0.5, ..RunConfig::default() };
         assert!(used.setting_notes().iter().all(|n| !n.contains("--blend-weight")), "{:?}", used.setting_notes());
-        let ramp = RunConfig { chunk_transition: TransitionRule::Blend, ramp_steps: 8, ..RunConfig::default() };
-        assert!(ramp.setting_notes().iter().any(|n| n == "--ramp-steps 8 has no effect with --chunk-transition blend"));
+        let ramp = RunConfig { chunk_transition: TransitionRule::Blend, ramp_steps: 6, ..RunConfig::default() };
+        assert!(ramp.setting_notes().iter().any(|n| n == "--ramp-steps 6 has no effect with --chunk-transition blend"));
     }
 }
