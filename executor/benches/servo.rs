@@ -197,6 +197,14 @@ fn main() {
     }
 }
 
+/// Steal time of all CPUs so far, ms (`/proc/stat`; 0 where not reported).
+fn steal_ms() -> u64 {
+    let stat = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+    let ticks: u64 = stat.lines().next().and_then(|l| l.split_whitespace().nth(8)).and_then(|v| v.parse().ok()).unwrap_or(0);
+    // USER_HZ is 100 on Linux.
+    ticks * 10
+}
+
 fn loadavg() -> String {
     std::fs::read_to_string("/proc/loadavg").map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" ")).unwrap_or_default()
 }
@@ -230,6 +238,7 @@ fn servo_row(hand: &mut SimHand, tare: &Tare, seconds: f64, recording: bool) -> 
     });
     let mut lateness = Vec::with_capacity(ticks as usize);
     let mut work = Vec::with_capacity(ticks as usize);
+    let steal0 = steal_ms();
     let t0 = Instant::now();
     for tick in 0..ticks {
         let due = t0 + period.mul_f64(tick as f64);
@@ -259,16 +268,19 @@ fn servo_row(hand: &mut SimHand, tare: &Tare, seconds: f64, recording: bool) -> 
         work.push(woke.elapsed().as_secs_f64() * 1e6);
     }
     let elapsed = t0.elapsed().as_secs_f64();
+    let steal = steal_ms() - steal0;
     lateness.sort_by(f64::total_cmp);
     work.sort_by(f64::total_cmp);
     let mut row = format!(
-        "servo {hz:.0} Hz, {ticks} ticks, recording {}: lateness median {:.0} us, p99 {:.0} us, max {:.0} us; tick work median {:.1} us, p99 {:.1} us",
+        "servo {hz:.0} Hz, {ticks} ticks, recording {}: lateness median {:.0} us, p99 {:.0} us, max {:.0} us; tick work median {:.1} us, p99 {:.1} us; \
+         {} ticks over 1 ms late; steal {steal} ms (vCPU time the host took, all CPUs)",
         if recording { "on " } else { "off" },
         percentile(&lateness, 0.5),
         percentile(&lateness, 0.99),
         lateness[lateness.len() - 1],
         percentile(&work, 0.5),
-        percentile(&work, 0.99)
+        percentile(&work, 0.99),
+        lateness.iter().filter(|&&l| l > 1000.0).count()
     );
     if let Some(live) = live {
         let (summary, stats) = live.finish(Default::default()).expect("finish recording");

@@ -320,8 +320,10 @@ mod imp {
 
     pub(super) fn background(nice: i32) {
         // Normal policy, runtime 0 (the default slice), the nice value; also
-        // leaves a real-time class the thread inherited.
-        let mut attr = SchedAttr { policy: libc::SCHED_OTHER as u32, nice: nice.clamp(0, 19), ..SchedAttr::default() };
+        // leaves a real-time class the thread inherited. A reset-on-fork flag
+        // the thread has is kept: only a privileged thread may clear it.
+        let flags = get().map_or(0, |a| a.flags & SCHED_FLAG_RESET_ON_FORK);
+        let mut attr = SchedAttr { policy: libc::SCHED_OTHER as u32, flags, nice: nice.clamp(0, 19), ..SchedAttr::default() };
         if set(&mut attr).is_err() {
             // Old kernels without sched_setattr: at least the nice value.
             // SAFETY: gettid and setpriority take no pointers; they affect only this thread.
