@@ -20,6 +20,7 @@ log=$(mktemp)
 PID=
 cleanup() { if [[ -n $PID ]]; then kill "$PID" 2>/dev/null || true; wait "$PID" 2>/dev/null || true; PID=; fi; rm -f "$log"; }
 trap cleanup EXIT
+uptime
 choices=()
 for i in $(seq 1 "$N"); do
   port=$(python3 -c 'import socket; s=socket.socket(); s.bind(("127.0.0.1",0)); print(s.getsockname()[1])')

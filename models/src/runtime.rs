@@ -125,6 +125,8 @@ pub struct Runtime {
     device: Device,
     version: String,
     library: PathBuf,
+    /// Threads of the shared intra-op pool (0 resolved to the cores).
+    shared_threads: usize,
 }
 
 impl fmt::Debug for Runtime {
@@ -181,12 +183,22 @@ impl Runtime {
             .map_err(|e| RuntimeError::Environment(e.to_string()))?;
         let env =
             builder.with_name("tacsushi").with_global_thread_pool(pool).build().map_err(|e| RuntimeError::Environment(e.to_string()))?;
-        Ok(Self { env, device: config.device, version, library: path })
+        let shared_threads = match config.intra_threads {
+            0 => std::thread::available_parallelism().map_or(1, |n| n.get()),
+            n => n,
+        };
+        Ok(Self { env, device: config.device, version, library: path, shared_threads })
     }
 
     /// The library actually loaded (absolute), for start-up logs.
     pub fn library(&self) -> &Path {
         &self.library
+    }
+
+    /// Threads of the intra-op pool shared by sessions that have none of
+    /// their own ([`RuntimeConfig::intra_threads`], 0 resolved to the cores).
+    pub fn shared_threads(&self) -> usize {
+        self.shared_threads
     }
 
     /// The execution provider sessions run on.

@@ -356,7 +356,7 @@ pub fn measure(
     let mut memory = Vec::with_capacity(plan.candidates.len());
     for &candidate in &plan.candidates {
         let before = resident_bytes();
-        let options = PipelineOptions { intra_threads: Some(candidate.intra_threads), ..options };
+        let options = PipelineOptions { intra_threads: own_pool(candidate, runtime.shared_threads()), ..options };
         let mut pipelines = Vec::with_capacity(candidate.workers);
         for _ in 0..candidate.workers.max(1) {
             let mut p = Pipeline::load_with(package.clone(), runtime, options)?;
@@ -410,6 +410,19 @@ pub fn measure(
     let schedule =
         Schedule { measured, chosen, latency, cores: plan.cores, latency_target: plan.latency_target, serving, took: started.elapsed() };
     Ok((schedule, pipelines, latency_pipeline))
+}
+
+/// The intra-op pool of a candidate's sessions: the process's shared pool
+/// (`None`) for one worker on as many threads as that pool has, else a pool
+/// of their own per session. One shared pool for the four graphs of a
+/// multi-threaded set: with a pool per session, each graph wakes helper
+/// threads of its own, and on the 2-core box `small`'s backbone took 19-20 ms
+/// on 1 x 2 with a pool per session against 12-14 ms on the shared pool (1 client, two
+/// interleaved runs each, load average 4). A single-threaded set runs on the
+/// calling thread either way.
+fn own_pool(candidate: Candidate, shared_threads: usize) -> Option<usize> {
+    let shared = candidate.workers == 1 && candidate.intra_threads > 1 && candidate.intra_threads == shared_threads;
+    (!shared).then_some(candidate.intra_threads)
 }
 
 /// Timed runs of [`measure_preprocess`] (after one untimed).
@@ -676,6 +689,16 @@ mod tests {
         let close = [cand(1, 2, |b| 10.5 * b as f64, |_| 19.9), near];
         assert!((close[0].capacity_rps(2, ms(50.0), SERVING) - 95.2).abs() < 0.1, "{}", close[0].capacity_rps(2, ms(50.0), SERVING));
         assert_eq!(choose(&close, 2, ms(50.0), SERVING), 0, "tied: the faster single request");
+    }
+
+    #[test]
+    fn one_worker_on_every_shared_thread_uses_the_shared_pool() {
+        let c = |w, t| Candidate { workers: w, intra_threads: t };
+        assert_eq!(own_pool(c(1, 2), 2), None);
+        assert_eq!(own_pool(c(1, 2), 1), Some(2), "a shared pool of 1 thread cannot run 1 x 2");
+        assert_eq!(own_pool(c(2, 1), 2), Some(1));
+        assert_eq!(own_pool(c(1, 1), 1), Some(1));
+        assert_eq!(own_pool(c(2, 4), 8), Some(4));
     }
 
     #[test]

@@ -343,9 +343,11 @@ fn run(args: Args) -> anyhow::Result<()> {
                 transport: None,
             }
         });
-        // A measured schedule gives each worker's sessions their own pools;
-        // the shared one then only needs the calling thread.
-        let intra_threads = if measure { 1 } else { args.intra_threads.unwrap_or(0) };
+        // A measured schedule gives each worker's sessions their own pools,
+        // except one worker on every core (the latency set), which runs on the
+        // shared pool: so that pool has a thread per core (idle otherwise).
+        let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+        let intra_threads = if measure { cores } else { args.intra_threads.unwrap_or(0) };
         let options = ServerOptions::new(
             args.model_dir,
             RuntimeConfig { library: args.ort_lib, device: args.device, intra_threads },
