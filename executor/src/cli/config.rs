@@ -370,9 +370,6 @@ mod tests {
     }
 
     #[test]
-    fn name_keys_annotates_flags() {
-        assert_eq!(
-    #[test]
     fn real_time_keys_become_the_run_flags() {
         let (_dir, path) = write("[run]\nservo_sched = \"fifo:50\"\nlock_memory = true\nservo_cpu = 1\n");
         let flags: Vec<String> = flags_of(&path).unwrap().into_iter().map(|f| f.into_string().unwrap()).collect();
@@ -388,6 +385,9 @@ mod tests {
         assert!(e.contains("key `run.servo_cpu` (--servo-cpu) must be a number"), "{e}");
     }
 
+    #[test]
+    fn name_keys_annotates_flags() {
+        assert_eq!(
             name_keys("--ros-loss-timeout (1ms) must be at least --ros-stale-after (30ms)"),
             "--ros-loss-timeout (config key `ros.loss_timeout`) (1ms) must be at least --ros-stale-after (config key `ros.stale_after`) (30ms)"
         );

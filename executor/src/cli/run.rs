@@ -198,10 +198,6 @@ pub struct ServoSchedArg {
     pub servo_sched: tacsushi_executor::sched::ServoSched,
 }
 
-/// Where and how the episode is recorded (see recording/RECORDING.md).
-#[derive(Debug, Args)]
-pub struct EpisodeArgs {
-    /// Record into the next episode_NNNNNN.mcap of this directory (created if missing).
 /// The servo thread's real-time options besides its scheduling (`run` and
 /// `teleop`; see the executor's `sched` module). Each is refused at start-up,
 /// with the fix, when the process may not have it: never silently left out.
@@ -245,6 +241,10 @@ impl RealtimeArgs {
     }
 }
 
+/// Where and how the episode is recorded (see recording/RECORDING.md).
+#[derive(Debug, Args)]
+pub struct EpisodeArgs {
+    /// Record into the next episode_NNNNNN.mcap of this directory (created if missing).
     #[arg(long, value_name = "DIR")]
     pub episode_dir: Option<PathBuf>,
 
@@ -265,6 +265,7 @@ impl RunArgs {
         let config = self.run_config()?;
         tacsushi_client::check_target(&self.server, &config.connect)?;
         config.validate()?;
+        self.realtime.check()?;
         // Every ROS setting given is checked, whichever --hand runs: a bad value in
         // the file is a mistake even on a run that overrides --hand sim.
         let ros = self.ros.config(self.servo_hz)?;
@@ -295,8 +296,8 @@ impl RunArgs {
             "hand {hand}; server {}; servo {} Hz{}; max-rate {} rad/s, margin {} m; {record}; instruction {:?}{notes}",
             self.server,
             self.servo_hz,
+            self.realtime.note(),
             self.max_rate,
-        self.realtime.check()?;
             self.margin,
             self.instruction()
         ))
@@ -322,6 +323,8 @@ impl RunArgs {
             duration: self.duration,
             servo_hz: self.servo_hz,
             servo_sched: self.sched.servo_sched,
+            lock_memory: self.realtime.lock_memory,
+            servo_cpu: self.realtime.servo_cpu,
             exec_steps: self.exec_steps,
             prefetch_steps: self.prefetch_steps,
             sync_deadline: self.sync_deadline,
@@ -330,7 +333,6 @@ impl RunArgs {
             ramp_steps: self.transition.ramp_steps,
             max_rate_rad_s: self.max_rate,
             low_pass_alpha: self.low_pass,
-            self.realtime.note(),
             collision_margin_m: self.margin,
             record: self.record.clone(),
             episode_dir: self.episode.episode_dir.clone(),
@@ -357,8 +359,6 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
     }
     // What config-check checks, checked the same way before anything starts.
     if let Err(e) = args.check() {
-            lock_memory: self.realtime.lock_memory,
-            servo_cpu: self.realtime.servo_cpu,
         // With a config file, say which key set the flag at fault.
         let why = format!("{e:#}");
         let why = if args.config.is_some() { super::config::name_keys(&why) } else { why };

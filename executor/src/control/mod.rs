@@ -91,13 +91,13 @@ pub struct RunConfig {
     pub servo_hz: f64,
     /// What the servo thread asks the scheduler for (see [`crate::sched`]).
     pub servo_sched: crate::sched::ServoSched,
-    /// Steps of each chunk to execute; `None` = the spec's default (12).
-    pub exec_steps: Option<usize>,
     /// Lock the process's memory at start-up (`--lock-memory`, see [`crate::sched::memory`]).
     pub lock_memory: bool,
     /// Pin the servo thread to this CPU, the recorder and network threads to
     /// the others (`--servo-cpu`, see [`crate::sched::affinity`]).
     pub servo_cpu: Option<usize>,
+    /// Steps of each chunk to execute; `None` = the spec's default (12).
+    pub exec_steps: Option<usize>,
     /// Async: request the next chunk this many steps before the current one runs out.
     pub prefetch_steps: usize,
     /// Sync: a chunk later than this after its request counts as a deadline miss.
@@ -172,6 +172,8 @@ impl Default for RunConfig {
             duration: Duration::from_secs(10),
             servo_hz: 100.0,
             servo_sched: crate::sched::ServoSched::default(),
+            lock_memory: false,
+            servo_cpu: None,
             exec_steps: None,
             prefetch_steps: 4,
             sync_deadline: Duration::from_millis(275),
@@ -184,8 +186,6 @@ impl Default for RunConfig {
             collision_margin_m: crate::guard::DEFAULT_COLLISION_MARGIN_M,
             tare_samples: 20,
             record: None,
-            lock_memory: false,
-            servo_cpu: None,
             episode_dir: None,
             record_hz: crate::record::DEFAULT_RECORD_HZ,
             task: "unnamed".into(),

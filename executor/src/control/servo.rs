@@ -436,10 +436,10 @@ pub(super) fn run(
         delay_steps: Percentiles::of(&stats.delay_steps),
         servo_lateness_us: Percentiles::of(&stats.lateness_us),
         servo_sched: Some(servo_sched),
-        interventions: stats.interventions,
         servo_cpu: pinned.as_ref().map(|p| p.report().clone()),
         // Read again at the end: MCL_FUTURE also locked what the run mapped since.
         memory_lock: locked.map(|at_start| crate::sched::memory_lock_state().unwrap_or(at_start)),
+        interventions: stats.interventions,
         disconnects: stats.disconnects,
         sessions: stats.sessions,
         moves: stats.moves,

@@ -131,15 +131,15 @@ pub struct RunSummary {
     pub servo_lateness_us: Percentiles,
     /// The servo thread's scheduling as the kernel took it (`--servo-sched`).
     pub servo_sched: Option<crate::sched::Applied>,
-    /// Guard interventions by kind.
-    pub interventions: InterventionSummary,
-    /// Times the server went away.
     /// `--servo-cpu` as the kernel took it (the servo thread's CPUs read
     /// back, the others'); `None` when not pinned.
     pub servo_cpu: Option<crate::sched::Pinned>,
     /// `--lock-memory`: the process's locked and resident memory at the end
     /// of the run; `None` when not locked.
     pub memory_lock: Option<crate::sched::MemoryLock>,
+    /// Guard interventions by kind.
+    pub interventions: InterventionSummary,
+    /// Times the server went away.
     pub disconnects: u64,
     /// Sessions opened (1 + reconnects + moves).
     pub sessions: u64,
