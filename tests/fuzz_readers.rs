@@ -113,7 +113,7 @@ fn config_mutations_are_refused_or_in_range() {
         ("guard", "max_rate", |v| v > 0.0 && v <= 4.0),
         ("guard", "margin", |v| (0.0..0.0028).contains(&v)),
         ("run", "exec_steps", |v| v >= 1.0 && v.fract() == 0.0 && v < 1.8e19),
-        ("record", "hz", |v| v > 0.0 && v <= 1000.0),
+        ("record", "hz", |v| (1.0..=1000.0).contains(&v)),
     ];
     let values = prop_oneof![
         Just(f64::NAN),

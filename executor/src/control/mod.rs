@@ -43,7 +43,7 @@ pub use chunk_transition::ChunkTransition;
 pub use plan::{Plan, PlanTarget};
 pub use scripted::{ScriptConfig, ScriptSummary};
 pub use servo::RunError;
-pub use settings::{RECORD_HZ_MAX, SettingError};
+pub use settings::{RECORD_HZ_MAX, RECORD_HZ_MIN, SettingError};
 pub use summary::{Percentiles, RunFailure, RunSummary, StepCounts};
 pub use teleop::{TeleopConfig, TeleopSummary};
 pub use transitions::TransitionSummary;

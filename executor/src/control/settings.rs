@@ -16,8 +16,10 @@ use super::{RunConfig, TransitionRule};
 use crate::guard::{MAX_COMMAND_STEP_RAD, SERVO_HZ_MAX, SERVO_HZ_MIN, fastest_velocity, rest_clearance_m};
 use crate::hand::Actuator;
 
-/// Largest recording rate (frames per second) the recorder accepts.
-pub const RECORD_HZ_MAX: f64 = 1000.0;
+/// The recording rates (frames per second) the recorder accepts: those the episode
+/// check accepts (`tacsushi_recording::check`), so that every recording it makes can
+/// be inspected and converted.
+pub use tacsushi_recording::check::{MAX_RECORD_HZ as RECORD_HZ_MAX, MIN_RECORD_HZ as RECORD_HZ_MIN};
 
 /// A setting outside the range the hand can run with.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -92,8 +94,8 @@ impl RunConfig {
         positive("--request-timeout", self.request_timeout, "an unanswered request is asked again after it")?;
         positive("--link-timeout", self.link_timeout, "the longest wait for one network step")?;
         let rec = self.record_hz;
-        if !(rec.is_finite() && rec > 0.0 && rec <= RECORD_HZ_MAX) {
-            return Err(refuse("--record-hz", rec, format!("must be in (0, {RECORD_HZ_MAX}] frames per second")));
+        if !(rec.is_finite() && (RECORD_HZ_MIN..=RECORD_HZ_MAX).contains(&rec)) {
+            return Err(refuse("--record-hz", rec, format!("must be in [{RECORD_HZ_MIN}, {RECORD_HZ_MAX}] frames per second")));
         }
         let w = self.blend_weight;
         if !(w.is_finite() && (0.0..=1.0).contains(&w)) {
@@ -193,7 +195,7 @@ mod tests {
     fn the_reviewed_bad_values_are_refused_by_their_flag() {
         assert_eq!(RunConfig::default().validate(), Ok(()));
         type Case = (&'static str, fn(&mut RunConfig));
-        let cases: [Case; 26] = [
+        let cases: [Case; 27] = [
             ("--servo-hz", |c| c.servo_hz = 1e-300),
             ("--servo-hz", |c| c.servo_hz = 5e-324),
             ("--servo-hz", |c| c.servo_hz = 0.01),
@@ -213,6 +215,8 @@ mod tests {
             ("--record-hz", |c| c.record_hz = f64::INFINITY),
             ("--record-hz", |c| c.record_hz = f64::NEG_INFINITY),
             ("--record-hz", |c| c.record_hz = 0.0),
+            // Below what the episode check accepts: the recording could not be used.
+            ("--record-hz", |c| c.record_hz = 0.5),
             ("--low-pass", |c| c.low_pass_alpha = Some(0.0)),
             ("--blend-weight", |c| c.blend_weight = -0.1),
             ("--blend-weight", |c| c.blend_weight = 1.5),

@@ -182,9 +182,9 @@ impl LiveRecorder {
     /// frames without images). `epoch` is the episode start: frame 0's time,
     /// and `t = 0` of events.
     pub fn start(recorder: Recorder, epoch: Instant, camera: Option<Box<dyn Camera>>, config: LiveConfig) -> Result<Self, RecordError> {
-        let max = crate::control::RECORD_HZ_MAX;
-        if !(config.record_hz.is_finite() && config.record_hz > 0.0 && config.record_hz <= max) {
-            return Err(RecordError::Invalid(format!("record rate {} Hz must be in (0, {max}]", config.record_hz)));
+        let (min, max) = (crate::control::RECORD_HZ_MIN, crate::control::RECORD_HZ_MAX);
+        if !(config.record_hz.is_finite() && (min..=max).contains(&config.record_hz)) {
+            return Err(RecordError::Invalid(format!("record rate {} Hz must be in [{min}, {max}]", config.record_hz)));
         }
         let (tx, rx) = crossbeam_channel::bounded::<Msg>(config.queue.max(1));
         let (events, events_rx) = crossbeam_channel::bounded::<Msg>(EVENT_QUEUE);
