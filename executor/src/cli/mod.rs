@@ -3,6 +3,7 @@
 pub mod check_pose;
 pub mod collect;
 pub mod config;
+pub mod config_keys;
 pub mod inspect;
 pub mod label;
 pub mod ros_args;

@@ -361,7 +361,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
     if let Err(e) = args.check() {
         // With a config file, say which key set the flag at fault.
         let why = format!("{e:#}");
-        let why = if args.config.is_some() { super::config::name_keys(&why) } else { why };
+        let why = if args.config.is_some() { super::config_keys::name_keys(&why) } else { why };
         eprintln!("tacsushi-executor: run: {why}");
         return Ok(exit::REFUSED);
     }

@@ -23,11 +23,11 @@
 //! of every source (UDP, stdin, a file); a file's replay paces its lines by
 //! the same [`Timeline`].
 
+use std::time::Instant;
+
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
-
-use super::source::Received;
 
 /// The protocol version this executor speaks.
 pub const LANDMARK_PROTOCOL_VERSION: u32 = 1;
@@ -373,6 +373,33 @@ impl FrameGate {
             self.timeline.commit(step, frame.t, arrival_s);
         }
         Some(frame)
+    }
+}
+
+/// A received line and when it arrived (this machine's clock).
+#[derive(Debug, Clone)]
+pub struct Received {
+    /// The line, without its line ending and trailing whitespace; or, when its
+    /// bytes are not UTF-8, why (the gate drops it as malformed).
+    pub line: Result<String, std::str::Utf8Error>,
+    /// Arrival time.
+    pub at: Instant,
+}
+
+impl Received {
+    /// One line's bytes as received at `at`; `None` for a blank line (skipped).
+    pub fn decode(bytes: &[u8], at: Instant) -> Option<Self> {
+        let line = match std::str::from_utf8(bytes) {
+            Ok(text) => {
+                let text = text.trim_end();
+                if text.is_empty() {
+                    return None;
+                }
+                Ok(text.to_owned())
+            }
+            Err(e) => Err(e),
+        };
+        Some(Self { line, at })
     }
 }
 

@@ -23,6 +23,7 @@ use std::time::{Duration, Instant};
 use crossbeam_channel::{Receiver, Sender, TrySendError, bounded};
 use thiserror::Error;
 
+pub use super::landmarks::Received;
 use super::landmarks::{GateConfig, LandmarkFrame, Timeline};
 
 /// Lines waiting for the teleop loop; more means the loop is far behind and
@@ -77,33 +78,6 @@ impl SourceSpec {
             return Err(SourceError::Spec(text.to_owned()));
         }
         Ok(Self::File(PathBuf::from(text)))
-    }
-}
-
-/// A received line and when it arrived (this machine's clock).
-#[derive(Debug, Clone)]
-pub struct Received {
-    /// The line, without its line ending and trailing whitespace; or, when its
-    /// bytes are not UTF-8, why (the gate drops it as malformed).
-    pub line: Result<String, std::str::Utf8Error>,
-    /// Arrival time.
-    pub at: Instant,
-}
-
-impl Received {
-    /// One line's bytes as received at `at`; `None` for a blank line (skipped).
-    pub fn decode(bytes: &[u8], at: Instant) -> Option<Self> {
-        let line = match std::str::from_utf8(bytes) {
-            Ok(text) => {
-                let text = text.trim_end();
-                if text.is_empty() {
-                    return None;
-                }
-                Ok(text.to_owned())
-            }
-            Err(e) => Err(e),
-        };
-        Some(Self { line, at })
     }
 }
 
