@@ -17,7 +17,7 @@
 //!   and blends into them; a chunk that arrives after `K_exec` of its steps
 //!   have passed is dropped and counted.
 //!
-//! The loop has two target sources ([`Targets`]): the policy server's
+//! The loop has two target sources (`Targets`): the policy server's
 //! chunks (above, [`run`]) or an operator's hand landmarks through the
 //! paper's teleoperation filter ([`teleop`], [`run_teleop`]). Everything else
 //! (the per-command guard, the driver, the cameras, the episode recording)

@@ -7,7 +7,7 @@
 //!   depth), drawn from a seed, in distribution or held out;
 //! - [`monitor`]: a sim hand that also watches the ground truth the judge
 //!   needs, without changing what the control loop sees;
-//! - [`judge`]: the automatic judge at the end of an episode, success or
+//! - [`mod@judge`]: the automatic judge at the end of an episode, success or
 //!   failure and a 1-5 quality from plain thresholds (it stands in for the
 //!   paper's human and VLM raters and is not one of them);
 //! - [`demonstrator`]: the scripted demonstrator, a target source of the

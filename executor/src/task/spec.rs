@@ -23,7 +23,7 @@
 //! paths (checked for the corners of both ranges in the tests).
 //!
 //! A spec is a pure function of `(seed, split)`: the same seed gives the
-//! same ball on any machine ([`super::super::sim::rng`]'s SplitMix64, one
+//! same ball on any machine (the sim's SplitMix64, one
 //! stream per quantity, so adding a quantity later does not move the others).
 
 use serde::{Deserialize, Serialize};
