@@ -16,6 +16,7 @@ pub mod percentiles;
 pub mod record;
 pub mod ros;
 pub mod sched;
+#[cfg(feature = "sim")]
 pub mod sim;
 pub mod task;
 pub mod teleop;

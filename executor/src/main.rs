@@ -35,8 +35,17 @@ enum Command {
     Teleop(cli::teleop::TeleopCommand),
     /// Record a seeded set of scripted, judged demonstrations of the sim task
     /// (grasp and hold the rice ball), resumable.
+    #[cfg(feature = "sim")]
     #[command(after_help = cli::collect::AFTER_HELP)]
     Collect(cli::collect::CollectArgs),
+    /// Record scripted demonstrations of the sim task: not in this build
+    /// (it has no `sim` feature).
+    #[cfg(not(feature = "sim"))]
+    Collect {
+        /// Ignored: the command is refused.
+        #[arg(trailing_var_arg = true, allow_hyphen_values = true, hide = true)]
+        args: Vec<String>,
+    },
     /// Validate a `run --config` file without a hand or a server.
     #[command(after_help = cli::config::AFTER_HELP)]
     ConfigCheck(cli::config::ConfigCheckArgs),
@@ -81,9 +90,15 @@ fn main() -> ExitCode {
             init_tracing();
             cli::teleop::run(&args)
         }
+        #[cfg(feature = "sim")]
         Command::Collect(args) => {
             init_tracing();
             cli::collect::run(&args)
+        }
+        #[cfg(not(feature = "sim"))]
+        Command::Collect { .. } => {
+            eprintln!("tacsushi-executor: collect: {}", tacsushi_executor::task::WITHOUT_SIM);
+            Ok(cli::exit::REFUSED)
         }
     };
     match result {

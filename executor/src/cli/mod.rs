@@ -1,6 +1,7 @@
 //! Subcommand implementations for the `tacsushi-executor` binary.
 
 pub mod check_pose;
+#[cfg(feature = "sim")]
 pub mod collect;
 pub mod config;
 pub mod config_keys;
@@ -8,6 +9,7 @@ pub mod inspect;
 pub mod label;
 pub mod ros_args;
 pub mod run;
+pub mod sim_task;
 pub mod startup;
 pub mod teleop;
 

@@ -270,7 +270,13 @@ impl RunArgs {
         // the file is a mistake even on a run that overrides --hand sim.
         let ros = self.ros.config(self.servo_hz)?;
         let hand = match self.hand {
-            HandKind::Sim => "sim".to_owned(),
+            HandKind::Sim => {
+                // A build without the sim refuses here as `run` would.
+                if !cfg!(feature = "sim") {
+                    anyhow::bail!("--hand sim: {}", tacsushi_executor::task::WITHOUT_SIM);
+                }
+                "sim".to_owned()
+            }
             HandKind::ShadowRos => {
                 // A build without the driver refuses here as `run` would.
                 if !cfg!(feature = "ros") {
@@ -377,9 +383,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
             tacsushi_executor::task::INSTRUCTION
         );
     }
-    let task = args.task_seed.map(|seed| task_hand(seed, args.held_out, args.sim_seed)).transpose()?;
+    let task = args.task_seed.map(|seed| super::sim_task::task_hand(seed, args.held_out, args.sim_seed)).transpose()?;
     let (driver, camera, ros_figures, task) = match task {
-        Some((driver, camera, spec, monitor)) => (driver, camera, None, Some((spec, monitor))),
+        Some((driver, camera, task)) => (driver, camera, None, Some(task)),
         None => {
             let Some((driver, camera, ros_figures)) = open_hand(args.hand, args.sim_seed, &args.ros, &mut config)? else {
                 return Ok(exit::REFUSED);
@@ -416,17 +422,8 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
         }
     };
     summary.ros = ros_figures.map(|f| f.figures());
-    if let Some((spec, monitor)) = task {
-        let inputs = monitor.inputs().map_err(|e| anyhow::anyhow!("--task-seed: cannot read the sim for the judge: {e}"))?;
-        let result =
-            tacsushi_executor::task::outcome::TaskResult { spec, demonstrator: None, judgement: tacsushi_executor::task::judge(&inputs) };
-        if let Some(path) = &summary.record_path {
-            result
-                .label_episode(std::path::Path::new(path))
-                .map_err(|e| anyhow::anyhow!("--task-seed: cannot label {path} with the judge's verdict: {e}"))?;
-        }
-        eprintln!("tacsushi-executor: {}", result.judgement.note());
-        summary.task = Some(result);
+    if let Some(task) = task {
+        task.finish(&mut summary)?;
     }
     let status = print_summary(&summary, args.json)?;
     if status != exit::OK {
@@ -437,25 +434,4 @@ pub fn run(args: &RunArgs) -> anyhow::Result<u8> {
         return Ok(exit::THRESHOLD);
     }
     Ok(exit::OK)
-}
-
-/// The sim hand of `--task-seed`: the task's ball in it, the judge's monitor
-/// on its world.
-type TaskHand = (
-    Box<dyn tacsushi_executor::driver::HandDriver>,
-    Box<dyn tacsushi_executor::driver::Camera>,
-    tacsushi_executor::task::TaskSpec,
-    tacsushi_executor::task::TaskMonitor,
-);
-
-fn task_hand(seed: u64, held_out: bool, sim_seed: u64) -> anyhow::Result<TaskHand> {
-    use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
-    use tacsushi_executor::task::{JudgedHand, Split, TaskSpec};
-    let spec = TaskSpec::draw(seed, if held_out { Split::HeldOut } else { Split::InDistribution });
-    let hand = SimHand::new(spec.apply(SimConfig { seed: sim_seed, ..SimConfig::default() }))
-        .map_err(|e| anyhow::anyhow!("--task-seed {seed}: cannot set up the simulated hand: {e}"))?;
-    let camera = hand.camera(CameraView::top());
-    let judged = JudgedHand::new(hand);
-    let monitor = judged.monitor();
-    Ok((Box::new(judged), Box::new(camera), spec, monitor))
 }

@@ -8,6 +8,7 @@ use std::sync::atomic::AtomicBool;
 
 use anyhow::Context as _;
 use tacsushi_executor::control::{self, RunConfig};
+#[cfg(feature = "sim")]
 use tacsushi_executor::sim::{CameraView, SimConfig, SimHand};
 
 /// Which hand to drive.
@@ -37,6 +38,13 @@ pub fn open_hand(
     config: &mut RunConfig,
 ) -> anyhow::Result<Option<OpenedHand>> {
     Ok(match kind {
+        #[cfg(not(feature = "sim"))]
+        HandKind::Sim => {
+            let _ = sim_seed;
+            eprintln!("tacsushi-executor: --hand sim cannot start: {}", tacsushi_executor::task::WITHOUT_SIM);
+            None
+        }
+        #[cfg(feature = "sim")]
         HandKind::Sim => {
             let hand = SimHand::new(SimConfig { seed: sim_seed, ..SimConfig::default() }).context("cannot set up the simulated hand")?;
             let camera = hand.camera(CameraView::top());

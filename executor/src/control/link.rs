@@ -282,18 +282,21 @@ pub async fn run(config: LinkConfig, mut from_servo: mpsc::Receiver<ToLink>, to_
 
 /// Spreads reconnect waits over [backoff / 2, backoff) ("equal jitter"):
 /// never shorter than half the backoff, and different for every executor.
-struct Jitter(crate::sim::rng::SplitMix64);
+struct Jitter(rand_xoshiro::SplitMix64);
 
 impl Jitter {
-    /// Seeded from the process's random hash keys (no extra dependency).
+    /// Seeded from the process's random hash keys.
     fn new() -> Self {
+        use rand_core::SeedableRng;
         use std::hash::{BuildHasher, Hasher};
         let seed = std::collections::hash_map::RandomState::new().build_hasher().finish();
-        Self(crate::sim::rng::SplitMix64::new(seed, 0x6a69_7474_6572))
+        Self(rand_xoshiro::SplitMix64::seed_from_u64(seed))
     }
 
     fn apply(&mut self, backoff: Duration) -> Duration {
-        jittered(backoff, self.0.next_f64())
+        use rand_core::Rng;
+        // The top 53 bits as a unit in [0, 1).
+        jittered(backoff, (self.0.next_u64() >> 11) as f64 / (1u64 << 53) as f64)
     }
 }
 

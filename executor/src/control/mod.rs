@@ -27,6 +27,7 @@ pub mod chunk_transition;
 pub mod link;
 pub mod plan;
 mod recording;
+#[cfg(feature = "sim")]
 pub mod scripted;
 mod servo;
 mod settings;
@@ -41,6 +42,7 @@ use std::time::Duration;
 
 pub use chunk_transition::ChunkTransition;
 pub use plan::{Plan, PlanTarget};
+#[cfg(feature = "sim")]
 pub use scripted::{ScriptConfig, ScriptSummary};
 pub use servo::RunError;
 pub use settings::{RECORD_HZ_MAX, RECORD_HZ_MIN, SettingError};
@@ -268,6 +270,7 @@ pub(crate) enum Targets {
     /// An operator's hand landmarks through the paper's filter.
     Teleop(Box<TeleopConfig>),
     /// A scripted demonstrator.
+    #[cfg(feature = "sim")]
     Scripted(Box<ScriptConfig>),
 }
 
@@ -308,6 +311,7 @@ pub fn run_teleop(
     servo::run(config, Targets::Teleop(Box::new(teleop)), driver, camera, stop, progress)
 }
 
+#[cfg(feature = "sim")]
 /// Runs the hand under a scripted demonstrator (`tacsushi-executor
 /// collect`): the same loop as [`run`], targets from the script of
 /// `script` ([`scripted`]), recorded from the first tick with policy

@@ -16,6 +16,7 @@ use tokio::sync::mpsc;
 use super::link::{self, FromLink, LinkConfig, ToLink};
 use super::plan::{Plan, PlanTarget};
 use super::recording::{Record, RecordingHandle};
+#[cfg(feature = "sim")]
 use super::scripted::ScriptedTargets;
 use super::summary::{InterventionSummary, Percentiles, RunSummary, StepCounts};
 use super::teleop::TeleopTargets;
@@ -88,6 +89,7 @@ enum TargetSource {
     /// The operator's landmarks through the paper's filter.
     Teleop(Box<TeleopTargets>),
     /// A scripted demonstrator.
+    #[cfg(feature = "sim")]
     Scripted(Box<ScriptedTargets>),
 }
 
@@ -278,6 +280,7 @@ pub(super) fn run(
     let source = targets;
     let targets = match &source {
         Targets::Teleop(t) => TargetSource::Teleop(Box::new(TeleopTargets::start(t, command)?)),
+        #[cfg(feature = "sim")]
         Targets::Scripted(s) => TargetSource::Scripted(Box::new(ScriptedTargets::start(s, command))),
         Targets::Policy => TargetSource::Policy,
     };
@@ -379,10 +382,14 @@ pub(super) fn run(
     }
     link_stop.store(true, Ordering::Relaxed);
     let elapsed = lp.t0.elapsed();
-    let (teleop_summary, script_summary) = match &lp.targets {
-        TargetSource::Teleop(t) => (Some(t.summary()), None),
-        TargetSource::Scripted(s) => (None, Some(s.summary.clone())),
-        TargetSource::Policy => (None, None),
+    let teleop_summary = match &lp.targets {
+        TargetSource::Teleop(t) => Some(t.summary()),
+        _ => None,
+    };
+    #[cfg(feature = "sim")]
+    let script_summary = match &lp.targets {
+        TargetSource::Scripted(s) => Some(s.summary.clone()),
+        _ => None,
     };
     let Loop { record, stats, first_spec, config, mut stopped_because, to_link, .. } = lp;
     drop(to_link);
@@ -401,11 +408,15 @@ pub(super) fn run(
         let _ = net.join();
     }
     let spec = first_spec.as_deref();
-    let serverless = teleop_summary.is_some() || script_summary.is_some();
-    let mode = match (&teleop_summary, &script_summary) {
+    #[cfg(feature = "sim")]
+    let scripted = script_summary.is_some();
+    #[cfg(not(feature = "sim"))]
+    let scripted = false;
+    let serverless = teleop_summary.is_some() || scripted;
+    let mode = match (&teleop_summary, scripted) {
         (Some(_), _) => "teleop".into(),
-        (None, Some(_)) => "scripted".into(),
-        (None, None) => config.mode.as_str().into(),
+        (None, true) => "scripted".into(),
+        (None, false) => config.mode.as_str().into(),
     };
     Ok(RunSummary {
         mode,
@@ -449,7 +460,9 @@ pub(super) fn run(
         recording,
         stopped_because,
         teleop: teleop_summary,
+        #[cfg(feature = "sim")]
         scripted: script_summary,
+        #[cfg(feature = "sim")]
         task: None,
         ros: None,
         server: if serverless { String::new() } else { config.server.clone() },
@@ -468,6 +481,7 @@ impl Loop {
         if let (TargetSource::Teleop(_), Some(path)) = (&self.targets, self.config.record.clone()) {
             self.start_teleop_recording(&path, 0)?;
         }
+        #[cfg(feature = "sim")]
         if let (TargetSource::Scripted(_), Some(path)) = (&self.targets, self.config.record.clone()) {
             self.start_scripted_recording(&path, 0)?;
         }
@@ -503,6 +517,7 @@ impl Loop {
                 let (connected, chunks_executed) = match &self.targets {
                     TargetSource::Policy => (self.link.is_some(), self.stats.chunks_executed),
                     TargetSource::Teleop(t) => (t.tracking(), t.updates()),
+                    #[cfg(feature = "sim")]
                     TargetSource::Scripted(_) => (true, 0),
                 };
                 p(&Progress {
@@ -549,6 +564,7 @@ impl Loop {
                 t.poll(self.t0);
                 self.reading = Some(reading);
             }
+            #[cfg(feature = "sim")]
             TargetSource::Scripted(_) => self.reading = Some(reading),
         }
         let result = match self.step_command(tick) {

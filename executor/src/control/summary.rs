@@ -159,9 +159,11 @@ pub struct RunSummary {
     /// Teleop: what the operator source did (the policy fields above stay 0).
     pub teleop: Option<super::TeleopSummary>,
     /// `collect`: what the scripted demonstrator did.
+    #[cfg(feature = "sim")]
     pub scripted: Option<super::ScriptSummary>,
     /// A run of the sim task (`collect`, `run --task-seed`): the ball and
     /// the judge's verdict (set after the run).
+    #[cfg(feature = "sim")]
     pub task: Option<crate::task::outcome::TaskResult>,
     /// `--hand shadow-ros`: joint-state inter-arrival and jitter, and the
     /// state-to-command latency, measured in the driver; `null` for the sim.

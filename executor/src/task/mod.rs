@@ -13,17 +13,32 @@
 //! - [`demonstrator`]: the scripted demonstrator, a target source of the
 //!   servo loop, with failures made the way real ones happen;
 //! - [`outcome`]: writing the verdict into the episode.
+//!
+//! Everything here but the task's instruction and name is the `sim` feature.
 
+#[cfg(feature = "sim")]
 pub mod demonstrator;
+#[cfg(feature = "sim")]
 pub mod judge;
+#[cfg(feature = "sim")]
 pub mod monitor;
+#[cfg(feature = "sim")]
 pub mod outcome;
+#[cfg(feature = "sim")]
 pub mod spec;
 
+#[cfg(feature = "sim")]
 pub use demonstrator::{DemoPlan, Demonstrator, Intent};
+#[cfg(feature = "sim")]
 pub use judge::{JudgeInputs, Judgement, judge};
+#[cfg(feature = "sim")]
 pub use monitor::{JudgedHand, TaskMonitor};
+#[cfg(feature = "sim")]
 pub use spec::{Split, TaskSpec};
+
+/// Why a build without the `sim` feature refuses `--hand sim`, `--task-seed` and `collect`.
+pub const WITHOUT_SIM: &str = "this tacsushi-executor was built without the `sim` feature, so it has no simulated hand: \
+                               build it with the default features (cargo build --release -p tacsushi-executor)";
 
 /// The instruction of every demonstration and rollout of the task (every
 /// word is in the reference tokenizer's vocabulary).

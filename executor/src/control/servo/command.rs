@@ -17,7 +17,9 @@ impl Loop {
             }
             return (step.target, step.holding);
         }
+        #[cfg(feature = "sim")]
         let at = self.since_start();
+        #[cfg(feature = "sim")]
         if let TargetSource::Scripted(s) = &mut self.targets {
             let tactile = self.reading.as_ref().map_or([0.0; crate::driver::TACTILE_CHANNELS], |r| r.tactile);
             let (target, changes) = s.script.tick(&tactile, dt.min(self.period).as_secs_f64());
@@ -67,6 +69,7 @@ impl Loop {
                 if let TargetSource::Teleop(t) = &mut self.targets {
                     t.note_sent(&target, &command);
                 }
+                #[cfg(feature = "sim")]
                 if let TargetSource::Scripted(s) = &mut self.targets
                     && (0..target.len()).any(|a| (target[a] - command[a]).abs() > 1e-9)
                 {

@@ -24,6 +24,7 @@ impl Loop {
         self.start_episode(path, crate::record::Policy::Teleop, teleop.cameras.clone(), &run_config, tick)
     }
 
+    #[cfg(feature = "sim")]
     /// Scripted: the episode starts with the loop (policy `scripted`, the
     /// configured cameras; the run configuration holds the plan and the task).
     pub(super) fn start_scripted_recording(&mut self, path: &std::path::Path, tick: u64) -> Result<(), RunError> {
