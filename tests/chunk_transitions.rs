@@ -2,12 +2,14 @@
 //! whose right answer is known: every chunk is the same smooth sinusoid on
 //! the three finger flexions (FFJ0, MFJ0, RFJ0), its phase following the
 //! chunk's step index, `x(k) = 0.4 + 0.05 sin(2 pi k / 48)`, so a chunk
-//! starts again from its step 0 where the last one left off at step 11. In
-//! sync mode every chunk executes its steps 0..12, so each boundary goes
-//! from `x(11)` to `x(0)`: with `none` the jump is
-//! `sqrt(3) * |x(11) - x(0)|`, worked out here from that definition. `blend`
+//! starts again from its step 0 where the last one left off. The runs
+//! execute 8 steps of each chunk (`--exec-steps 8`: the old chunk's unrun
+//! tail is then 8 steps long, so `blend` overlaps even when a loaded host
+//! answers late). In sync mode every chunk executes its steps 0..8, so each
+//! boundary goes from `x(7)` to `x(0)`: with `none` the jump is
+//! `sqrt(3) * |x(7) - x(0)|`, worked out here from that definition. `blend`
 //! and `ramp` must jump less, and `ramp` by exactly `1 - W_0` of it (the
-//! hand waited for the chunk, so it is at rest at `x(11)`; `W_0` the first
+//! hand waited for the chunk, so it is at rest at `x(7)`; `W_0` the first
 //! ramp weight). Every command still passes the guard.
 
 use std::pin::Pin;
@@ -31,6 +33,13 @@ const CENTRE: f64 = 0.4;
 const AMPLITUDE: f64 = 0.05;
 const PERIOD_STEPS: f64 = 48.0;
 const FLEXIONS: [&str; 3] = ["FFJ0", "MFJ0", "RFJ0"];
+/// Steps of each chunk the runs execute.
+const EXEC_STEPS: usize = 8;
+/// `ramp`'s length: it ends inside the executed steps, so each chunk's last
+/// executed target is the model's own.
+const RAMP_STEPS: usize = 4;
+/// Its first weight, `c (e^c - 1) / (e - 1)` with `c = 4 / 5`, worked out apart.
+const RAMP_W0: f64 = 0.570_589_018_958;
 
 /// The synthetic policy's target of a flexion at chunk step `k`, as the
 /// wire carries it (f32).
@@ -116,6 +125,8 @@ fn rollout(server: String, rule: TransitionRule, seconds: f64) -> std::thread::J
             mode: Mode::Sync,
             duration: Duration::from_secs_f64(seconds),
             chunk_transition: rule,
+            exec_steps: Some(EXEC_STEPS),
+            ramp_steps: RAMP_STEPS,
             // A loaded test host must not turn a slow answer into a miss.
             sync_deadline: Duration::from_secs(2),
             ..RunConfig::default()
@@ -132,14 +143,14 @@ async fn none_jumps_by_the_policys_own_gap_and_blend_and_ramp_jump_less() {
     let spec = tacsushi_server::spec::model_spec(&package("tiny"), "cpu");
     assert_eq!((spec.horizon, spec.default_exec_steps), (16, 12), "the test's arithmetic assumes 12 of 16 steps");
     let url = serve(Sinusoid { spec }).await;
-    // Each chunk takes 12 steps of 68.75 ms plus the wait: 4.5 s is 4 or more boundaries.
+    // Each chunk takes 8 steps of 68.75 ms plus the wait: 4.5 s is 5 or more boundaries.
     let rules = [TransitionRule::None, TransitionRule::Blend, TransitionRule::Ramp];
     let handles: Vec<_> = rules.iter().map(|&rule| rollout(url.clone(), rule, 4.5)).collect();
     let mut summaries = Vec::new();
     for h in handles {
         summaries.push(tokio::task::spawn_blocking(move || h.join().expect("rollout thread")).await.unwrap());
     }
-    let want_none = 3f64.sqrt() * (f64::from(x(11)) - f64::from(x(0))).abs();
+    let want_none = 3f64.sqrt() * (f64::from(x(EXEC_STEPS - 1)) - f64::from(x(0))).abs();
     for (rule, s) in rules.iter().zip(&summaries) {
         let t = &s.transitions;
         eprintln!("{rule:?}: {t:?}, interventions {:?}", s.interventions);
@@ -153,11 +164,11 @@ async fn none_jumps_by_the_policys_own_gap_and_blend_and_ramp_jump_less() {
     for (stat, v) in [("p50", none.p50), ("p99", none.p99), ("max", none.max)] {
         assert!((v - want_none).abs() < 1e-6, "none: jump {stat} {v}, want {want_none}: {none:?}");
     }
-    // Blend: 0.3 of the old chunk's step 12 or 13 (about x(11)) and 0.7 of x(0):
+    // Blend: 0.3 of the old chunk's step 8 or 9 (about x(7)) and 0.7 of x(0):
     // about 0.7 of the gap, never more.
     assert!(blend.max < 0.8 * want_none && blend.p50 > 0.5 * want_none, "blend {blend:?} vs none {want_none}");
     // Ramp from rest: exactly (1 - W_0) of the gap.
-    let want_ramp = (1.0 - chunk_transition::ramp_weight(0, chunk_transition::DEFAULT_RAMP_STEPS)) * want_none;
+    let want_ramp = (1.0 - RAMP_W0) * want_none;
     assert!((ramp.p50 - want_ramp).abs() < 1e-5 && (ramp.max - want_ramp).abs() < 1e-5, "ramp {ramp:?}, want {want_ramp}");
     assert_eq!(summaries[1].chunk_transition, control::ChunkTransition::Blend { old_weight: chunk_transition::DEFAULT_BLEND_WEIGHT });
 }

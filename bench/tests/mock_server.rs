@@ -447,7 +447,7 @@ async fn robot_mode_reports_the_boundary_jump_of_a_known_chunk() {
         let args = ["--server", &s.url, "robot", "--robots", "1", "--mode", "sync", "--sync-deadline", "2s"];
         bench()
             .args(args)
-            .args(["--step-period", "10ms", "--duration", "600ms", "--warmup", "100ms", "--json", "--quiet"])
+            .args(["--step-period", "10ms", "--duration", "2s", "--warmup", "100ms", "--json", "--quiet"])
             .output()
             .unwrap()
     })

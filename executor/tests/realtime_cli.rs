@@ -13,10 +13,10 @@ fn replay() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("teleop/rice_ball_grasp.jsonl")
 }
 
-/// `teleop --hand sim` on the replay for 0.5 s with `extra`: (exit code, stdout, stderr).
+/// `teleop --hand sim` on the replay for 2 s with `extra` (a loaded host still gets updates in): (exit code, stdout, stderr).
 fn teleop(extra: &[&str]) -> (Option<i32>, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_tacsushi-executor"))
-        .args(["teleop", "--hand", "sim", "--duration", "500ms", "--json", "--landmarks"])
+        .args(["teleop", "--hand", "sim", "--duration", "2s", "--json", "--landmarks"])
         .arg(replay())
         .args(extra)
         .env_remove("TACSUSHI_SERVO_CPU")

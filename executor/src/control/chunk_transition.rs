@@ -187,6 +187,9 @@ pub struct Incoming {
     pub first_step: usize,
     /// Servo ticks per chunk step.
     pub ticks_per_step: f64,
+    /// The plan it replaces was cut by the guard (its next step collides):
+    /// `ramp` enters from rest at its last target, not along its motion.
+    pub old_cut: bool,
 }
 
 /// The proposal `rule` makes of `rows` (the new chunk's steps to execute, in
@@ -205,6 +208,8 @@ pub fn propose(rule: ChunkTransition, rows: &[f32], map: &ActuatorMap, old: Opti
     }
     match rule {
         ChunkTransition::None => return None,
+        // Weight 0 keeps the new chunk as it is (and 0 x a bad old value is no number).
+        ChunkTransition::Blend { old_weight } if old_weight <= 0.0 => return None,
         ChunkTransition::Blend { old_weight } => {
             let offset = step_offset(new.anchor_tick, old.anchor_tick(), new.ticks_per_step);
             if blend(&mut hand, new.first_step, old.tail(), old.end_step(), offset, old_weight) == 0 {
@@ -214,7 +219,8 @@ pub fn propose(rule: ChunkTransition, rows: &[f32], map: &ActuatorMap, old: Opti
         ChunkTransition::Ramp { steps } => {
             let prefix = Prefix::of(old, new.switch_tick)?;
             let first_due = new.anchor_tick as f64 + (new.first_step as f64 + 1.0) * new.ticks_per_step;
-            ramp(&mut hand, &prefix.reference(new.switch_tick, first_due, new.ticks_per_step), steps);
+            let reference = if new.old_cut { prefix.last } else { prefix.reference(new.switch_tick, first_due, new.ticks_per_step) };
+            ramp(&mut hand, &reference, steps);
         }
     }
     Some(hand.iter().flat_map(|row| map.to_spec(row).map(|v| v as f32)).collect())
@@ -319,7 +325,7 @@ mod tests {
         let rows: Vec<f32> = [1.0f32, 1.0].iter().flat_map(|&x| [x; ACTUATOR_COUNT]).collect();
         // New chunk anchored at tick 20 (2 steps after the old one), from step
         // 1: its steps 1 and 2 are old steps 3 and 4, the tail.
-        let new = Incoming { switch_tick: 31, anchor_tick: 20, first_step: 1, ticks_per_step: 10.0 };
+        let new = Incoming { switch_tick: 31, anchor_tick: 20, first_step: 1, ticks_per_step: 10.0, old_cut: false };
         let old = plan_with_tail();
         assert_eq!(propose(ChunkTransition::None, &rows, &map, Some(&old), new), None);
         assert_eq!(propose(ChunkTransition::Blend { old_weight: 0.3 }, &rows, &map, None, new), None);
@@ -332,5 +338,12 @@ mod tests {
         let want = [1.0 - 0.6 * ramp_weight(0, 4), 1.0 - 0.6 * ramp_weight(1, 4)];
         assert!((f64::from(ramped[0]) - want[0]).abs() < 1e-6, "{ramped:?} want {want:?}");
         assert!((f64::from(ramped[ACTUATOR_COUNT]) - want[1]).abs() < 1e-6, "{ramped:?} want {want:?}");
+        // The guard cut the old plan: the ramp starts from rest at 0.3 (gap
+        // 0.3 - 1.0 = -0.7), never along the motion into the refused step.
+        let cut = Incoming { old_cut: true, ..new };
+        let ramped = propose(ChunkTransition::Ramp { steps: 4 }, &rows, &map, Some(&old), cut).expect("prefix");
+        assert!((f64::from(ramped[0]) - (1.0 - 0.7 * ramp_weight(0, 4))).abs() < 1e-6, "{ramped:?}");
+        // Blend at weight 0 proposes nothing: the model's rows go to the guard.
+        assert_eq!(propose(ChunkTransition::Blend { old_weight: 0.0 }, &rows, &map, Some(&old), new), None);
     }
 }

@@ -236,23 +236,7 @@ mod tests {
         assert_eq!(parse_status("VmRSS:\t1 kB\n"), None);
     }
 
-    /// The real call: it locks when the process has the privilege (root
-    /// with CAP_IPC_LOCK, or `ulimit -l unlimited`) and is refused with the
-    /// fix when it does not; which one is decided from the process's own
-    /// privilege, read independently of the function under test.
-    #[cfg(target_os = "linux")]
-    #[test]
-    fn lock_memory_locks_with_the_privilege_and_refuses_without() {
-        let status = std::fs::read_to_string("/proc/self/status").expect("status");
-        let cap = has_ipc_lock(&status).expect("CapEff");
-        let out = std::process::Command::new("sh").args(["-c", "ulimit -l"]).output().expect("sh");
-        let unlimited = String::from_utf8_lossy(&out.stdout).trim() == "unlimited";
-        let result = lock_memory();
-        unlock_memory();
-        match (cap || unlimited, result) {
-            (true, Ok(state)) => assert!(state.locked_kib > 0 && state.resident_kib > 0, "{state:?}"),
-            (false, Err(e @ LockError::LimitTooLow { .. })) => assert!(e.to_string().contains("ulimit -l unlimited"), "{e}"),
-            (privileged, other) => panic!("CAP_IPC_LOCK or unlimited: {privileged}; got {other:?}"),
-        }
-    }
+    // The real call runs in a child process (executor/tests/realtime_cli.rs:
+    // lock_memory_locks_or_is_refused_as_the_privilege_says), not here: mlockall
+    // here would lock every other test's memory in this process too.
 }

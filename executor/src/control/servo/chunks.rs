@@ -116,7 +116,8 @@ impl Loop {
         let ticks_per_step = link.ticks_per_step;
         let Some(link) = self.link.as_mut() else { return };
         let rule = self.config.transition();
-        let incoming = chunk_transition::Incoming { switch_tick: tick, anchor_tick: anchor, first_step: skip, ticks_per_step };
+        let incoming =
+            chunk_transition::Incoming { switch_tick: tick, anchor_tick: anchor, first_step: skip, ticks_per_step, old_cut: self.plan_cut };
         let guarded = match chunk.targets.get(skip * dim..end * dim) {
             Some(rows) => {
                 // The rule changes what is proposed, never what is checked:
@@ -171,8 +172,13 @@ impl Loop {
 }
 
 /// Raw chunk rows (the spec's order, row-major) in hand order; empty when
-/// a row is not one value per actuator (the shape was checked before).
+/// a row is not one value per actuator (the shape was checked before) or a
+/// value is not finite: these steps are never executed, so nothing else
+/// checked them, and a bad one must not spoil the next chunk's blend.
 fn raw_rows(rows: &[f32], map: &crate::hand::ActuatorMap) -> Vec<ActuatorVector> {
+    if rows.iter().any(|v| !v.is_finite()) {
+        return Vec::new();
+    }
     let mut out = Vec::with_capacity(rows.len() / crate::hand::ACTUATOR_COUNT);
     for row in rows.chunks(crate::hand::ACTUATOR_COUNT) {
         let Ok(row) = <&[f32; crate::hand::ACTUATOR_COUNT]>::try_from(row) else { return Vec::new() };
