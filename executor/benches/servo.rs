@@ -7,14 +7,14 @@
 //! Four conditions: recording off / on x real-time off / on. Real-time off
 //! is the executor's default scheduling (`--servo-sched slice`;
 //! TACSUSHI_SERVO_SCHED picks another, e.g. `inherit`); real-time on is
-//! `--servo-sched fifo:50 --lock-memory --servo-cpu K` (K the last allowed
+//! `--servo-sched fifo --lock-memory --servo-cpu K` (priority 40) (K the last allowed
 //! CPU; TACSUSHI_BENCH_SERVO_CPU picks another). The hog is two threads that
 //! spin for the whole bench at normal priority on any CPU (TACSUSHI_BENCH_HOG
 //! sets how many, 0 for none). The conditions run interleaved, in rounds whose
 //! order rotates, so a change in the machine's load hits all alike; each
 //! figure is the median over the rounds.
 //!
-//! The real-time options need CAP_SYS_NICE (or `ulimit -r 50`) and
+//! The real-time options need CAP_SYS_NICE (or `ulimit -r 40`) and
 //! CAP_IPC_LOCK (or `ulimit -l unlimited`): without them the bench says
 //! which was refused and runs the real-time off conditions only.
 //!
@@ -45,8 +45,8 @@ fn env<T: std::str::FromStr>(name: &str, default: T) -> T {
     std::env::var(name).ok().and_then(|s| s.parse().ok()).unwrap_or(default)
 }
 
-/// The real-time options' SCHED_FIFO priority (ros2_control's controller manager uses 50).
-const RT_PRIORITY: u8 = 50;
+/// The real-time options' SCHED_FIFO priority: the executor's default, as the shipped unit runs it.
+const RT_PRIORITY: u8 = tacsushi_executor::sched::DEFAULT_FIFO_PRIORITY;
 
 /// One condition's scheduling: the executor's default, or the real-time options.
 #[derive(Clone, Copy, PartialEq, Eq)]

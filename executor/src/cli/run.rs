@@ -34,9 +34,9 @@ Exit status (docs/exit-codes.md):
 
 Real-time servo thread (docs/executor.md), opt-in; each is refused at start (exit 1),
 naming the fix, when the process may not have it, and the summary says what the kernel took:
-  --servo-sched fifo:50  SCHED_FIFO at priority 50 (CAP_SYS_NICE, or ulimit -r 50 / LimitRTPRIO=50)
+  --servo-sched fifo     SCHED_FIFO at priority 40, fifo:N for another (CAP_SYS_NICE, or ulimit -r 40 / LimitRTPRIO=40)
   --lock-memory          mlockall (CAP_IPC_LOCK, or ulimit -l unlimited / LimitMEMLOCK=infinity)
-  --servo-cpu 1          the servo thread alone on CPU 1, the recorder and network on the others
+  --servo-cpu 1          the servo thread pinned to CPU 1, the recorder and network moved to the others
 deploy/systemd/tacsushi-executor.service runs with all three.";
 
 #[derive(Debug, Args)]
@@ -209,8 +209,9 @@ pub struct RealtimeArgs {
     #[arg(long, env = "TACSUSHI_LOCK_MEMORY", value_parser = clap::builder::BoolishValueParser::new())]
     pub lock_memory: bool,
 
-    /// Run the servo thread alone on CPU K; the recorder's threads (camera render, JPEG,
-    /// zstd) and the network thread run on the other CPUs the process may use. K must be
+    /// Pin the servo thread to CPU K; the recorder's threads (camera render, JPEG, zstd)
+    /// and the network thread move to the other CPUs the process may use (threads started
+    /// before, and other processes, are not moved: keep them off K with isolcpus=). K must be
     /// one of those (`taskset -cp $$` lists them), and not the only one.
     #[arg(long, env = "TACSUSHI_SERVO_CPU", value_name = "K")]
     pub servo_cpu: Option<usize>,
