@@ -162,23 +162,23 @@ impl fmt::Display for Applied {
 pub enum SchedError {
     /// `SCHED_FIFO` refused for lack of privilege.
     #[error(
-        "--servo-sched fifo:{priority}: not permitted ({source}); give the executor CAP_SYS_NICE \
+        "--servo-sched fifo:{priority}: not permitted ({cause}); give the executor CAP_SYS_NICE \
          (setcap cap_sys_nice+ep), raise its real-time limit (ulimit -r {priority}, or LimitRTPRIO={priority} \
          in its systemd unit), or use --servo-sched slice"
     )]
     FifoNotPermitted {
         /// The priority asked for.
         priority: u8,
-        /// The kernel's answer.
-        source: std::io::Error,
+        /// The kernel's answer (in the message, not a chained source: said once).
+        cause: std::io::Error,
     },
     /// Another failure of the system call.
-    #[error("--servo-sched {sched}: {source}")]
+    #[error("--servo-sched {sched}: {cause}")]
     Os {
         /// What was asked.
         sched: ServoSched,
-        /// The kernel's answer.
-        source: std::io::Error,
+        /// The kernel's answer (in the message).
+        cause: std::io::Error,
     },
 }
 
@@ -187,6 +187,22 @@ pub enum SchedError {
 /// a refused `fifo` is.
 pub fn apply_to_current_thread(sched: ServoSched) -> Result<Applied, SchedError> {
     imp::apply(sched)
+}
+
+/// What [`apply_to_current_thread`] would answer for `sched`, asked of a
+/// short-lived thread (so the caller keeps its own scheduling): `fifo` is
+/// tried for real, so every refusal the kernel has (no `CAP_SYS_NICE`, an
+/// `RLIMIT_RTPRIO` too low, a cgroup without real-time runtime) shows here
+/// as it would at start-up. For `config-check`.
+pub fn check_servo_sched(sched: ServoSched) -> Result<(), SchedError> {
+    if !matches!(sched, ServoSched::Fifo(_)) {
+        return Ok(());
+    }
+    match std::thread::Builder::new().name("sched-check".into()).spawn(move || imp::apply(sched).map(|_| ())) {
+        Ok(handle) => handle.join().unwrap_or(Ok(())),
+        // No thread to try on: start-up will say what it finds.
+        Err(_) => Ok(()),
+    }
 }
 
 /// How a thread beside the servo loop runs (the recorder's sampler and
@@ -275,7 +291,7 @@ mod imp {
     }
 
     pub(super) fn apply(sched: ServoSched) -> Result<Applied, SchedError> {
-        let os = |source| SchedError::Os { sched, source };
+        let os = |cause| SchedError::Os { sched, cause };
         match sched {
             ServoSched::Inherit => Ok(Applied::Inherited),
             ServoSched::Slice(slice) => {
@@ -310,7 +326,7 @@ mod imp {
                     ..SchedAttr::default()
                 };
                 set(&mut attr).map_err(|source| {
-                    if source.raw_os_error() == Some(libc::EPERM) { SchedError::FifoNotPermitted { priority, source } } else { os(source) }
+                    if source.raw_os_error() == Some(libc::EPERM) { SchedError::FifoNotPermitted { priority, cause: source } } else { os(source) }
                 })?;
                 precise_timers();
                 Ok(Applied::Fifo { priority })
@@ -348,7 +364,7 @@ mod imp {
         match sched {
             ServoSched::Inherit => Ok(Applied::Inherited),
             ServoSched::Slice(_) => Ok(Applied::SliceUnsupported),
-            ServoSched::Fifo(_) => Err(SchedError::Os { sched, source: std::io::Error::from(std::io::ErrorKind::Unsupported) }),
+            ServoSched::Fifo(_) => Err(SchedError::Os { sched, cause: std::io::Error::from(std::io::ErrorKind::Unsupported) }),
         }
     }
 

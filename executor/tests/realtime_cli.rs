@@ -99,3 +99,29 @@ fn lock_memory_locks_or_is_refused_as_the_privilege_says() {
         assert!(err.contains("--lock-memory: the executor may lock only") && err.contains("LimitMEMLOCK=infinity"), "{err}");
     }
 }
+
+/// `config-check` tries `fifo` as `run` would: it passes when the process may
+/// take SCHED_FIFO at 40 (CAP_SYS_NICE, or an RLIMIT_RTPRIO of 40 or more, read
+/// here independently of the executor) and is refused naming the key and the fix
+/// otherwise. (A cgroup without real-time runtime can refuse a privileged
+/// process too; that refusal names the same fix.)
+#[test]
+fn config_check_tries_fifo_as_run_would() {
+    let cap_sys_nice = u64::from_str_radix(&status("CapEff"), 16).expect("CapEff") & (1 << 23) != 0;
+    let limit = Command::new("sh").args(["-c", "ulimit -r"]).output().expect("sh");
+    let limit = String::from_utf8_lossy(&limit.stdout).trim().to_owned();
+    let rtprio_ok = limit == "unlimited" || limit.parse::<u32>().is_ok_and(|l| l >= 40);
+    let dir = std::env::temp_dir().join(format!("tacsushi-realtime-fifo-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("executor.toml");
+    std::fs::write(&file, "hand = \"sim\"\n[run]\nservo_sched = \"fifo\"\n").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_tacsushi-executor")).arg("config-check").arg(&file).output().expect("config-check");
+    let _ = std::fs::remove_dir_all(&dir);
+    let err = String::from_utf8_lossy(&out.stderr);
+    if cap_sys_nice || rtprio_ok {
+        assert_eq!(out.status.code(), Some(0), "CAP_SYS_NICE {cap_sys_nice}, ulimit -r {limit}: {err}");
+    } else {
+        assert_eq!(out.status.code(), Some(1), "{err}");
+        assert!(err.contains("config key `run.servo_sched`") && err.contains("ulimit -r"), "{err}");
+    }
+}

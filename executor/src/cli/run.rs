@@ -267,6 +267,7 @@ impl RunArgs {
         tacsushi_client::check_target(&self.server, &config.connect)?;
         config.validate()?;
         self.realtime.check()?;
+        tacsushi_executor::sched::check_servo_sched(self.sched.servo_sched)?;
         // Every ROS setting given is checked, whichever --hand runs: a bad value in
         // the file is a mistake even on a run that overrides --hand sim.
         let ros = self.ros.config(self.servo_hz)?;
