@@ -6,7 +6,7 @@
 //! through the same per-command guard, driver and recording as a policy
 //! rollout.
 //!
-//! # The teleop clock (why the guard never clips a teleop command)
+//! # The teleop clock (why the guard does not clip a teleop command)
 //!
 //! Teleop runs the per-command guard at the hand's own velocity limits (2
 //! rad/s for J0, J3, J4 and THJ2; 4 for THJ1, THJ4, THJ5), not the policy
@@ -22,6 +22,14 @@
 //! each other on this clock without a gap (the velocity is continuous), so
 //! the clock catches up with the wall clock only while the curve is idle (at
 //! rest, nothing pending); it never runs ahead of it.
+//!
+//! Two cases fall outside this: a tick whose command is not sent (the guard
+//! held it as colliding, or the driver refused it) leaves the guard's `dt`
+//! behind the teleop clock, and at a servo rate below 30 Hz a tick's 1.5
+//! rad/s times its period exceeds the guard's absolute 0.05 rad per
+//! command. The guard then shortens the next command (counted in
+//! `guard_clipped_ticks`): safe, and the motion's velocity is not continuous
+//! there.
 //!
 //! # Updates
 //!
@@ -144,7 +152,8 @@ pub struct TeleopSummary {
     /// Servo ticks held without an operator (including before the first frame).
     pub operator_hold_ticks: u64,
     /// Servo ticks whose command the per-command guard had to shorten or
-    /// clamp (0 by construction; see the module docs).
+    /// clamp (0 while every tick's command is sent at 30 Hz or more; see the
+    /// module docs).
     pub guard_clipped_ticks: u64,
 }
 
