@@ -181,7 +181,7 @@ pub struct TransitionArgs {
     #[arg(long, env = "TACSUSHI_BLEND_WEIGHT", default_value_t = control::chunk_transition::DEFAULT_BLEND_WEIGHT, value_name = "W")]
     pub blend_weight: f64,
 
-    /// ramp: chunk steps over which a new chunk is ramped into, 1 to 64.
+    /// ramp: chunk steps over which a new chunk is ramped into, 1 to 16 (more than the steps a chunk commits never reaches the model's targets).
     #[arg(long, env = "TACSUSHI_RAMP_STEPS", default_value_t = control::chunk_transition::DEFAULT_RAMP_STEPS, value_name = "N")]
     pub ramp_steps: usize,
 }

@@ -45,9 +45,10 @@ pub const DEFAULT_BLEND_WEIGHT: f64 = 0.3;
 /// boundary jump p99 on the trained package and within 5 % of the smallest
 /// on the reference model (docs/executor.md, chunk transitions).
 pub const DEFAULT_RAMP_STEPS: usize = 8;
-/// Longest `--ramp-steps` (four chunks of 16 steps: a ramp beyond that never ends
-/// within a chunk's commitment).
-pub const MAX_RAMP_STEPS: usize = 64;
+/// Longest `--ramp-steps`: one chunk of the paper's 16 steps. A ramp longer
+/// than the steps a chunk commits (12) never reaches the model's own targets
+/// before the next chunk takes over; up to 16 is allowed for `--exec-steps 16`.
+pub const MAX_RAMP_STEPS: usize = 16;
 
 /// The rule a new chunk takes over with, and its parameter.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]

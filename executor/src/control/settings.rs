@@ -112,8 +112,8 @@ impl RunConfig {
                 "--ramp-steps",
                 n,
                 format!(
-                    "must be in [1, {MAX_RAMP_STEPS}]: the chunk steps over which a new chunk is ramped into (a chunk \
-                     commits 12 of 16; longer ramps never finish)"
+                    "must be in [1, {MAX_RAMP_STEPS}]: the chunk steps over which a new chunk is ramped into (a ramp \
+                     longer than the steps a chunk commits, 12 by default, never reaches the model's own targets)"
                 ),
             ));
         }
@@ -222,7 +222,7 @@ mod tests {
             ("--blend-weight", |c| c.blend_weight = 1.5),
             ("--blend-weight", |c| c.blend_weight = f64::NAN),
             ("--ramp-steps", |c| c.ramp_steps = 0),
-            ("--ramp-steps", |c| c.ramp_steps = 65),
+            ("--ramp-steps", |c| c.ramp_steps = 17),
             ("--ramp-steps", |c| c.ramp_steps = usize::MAX),
         ];
         for (flag, f) in cases {

@@ -51,8 +51,9 @@ pub struct TransitionTracker(tacsushi_client::transitions::TransitionTracker);
 impl TransitionTracker {
     /// A plan that started from `start` finished after executing `executed`
     /// (its reached step targets, in order). A plan that executed nothing
-    /// leaves the boundary to the next one that does. After the first plan
-    /// no call allocates (the servo thread calls it).
+    /// leaves the boundary to the next one that does. Called on the servo
+    /// thread; it pushes one figure per plan, so its vectors grow (amortised)
+    /// with the run.
     pub fn plan_finished(&mut self, start: &ActuatorVector, executed: &[ActuatorVector]) {
         self.0.plan_finished(start, executed);
     }
