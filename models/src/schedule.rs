@@ -72,6 +72,13 @@ pub const SINGLE_TIE: f64 = 0.10;
 /// Runs of each bucket per round at least, whatever the budget.
 const MIN_RUNS: usize = 2;
 
+/// Runs of bucket 1 per round at least: the single request decides whether
+/// the latency set is kept ([`latency_candidate`]) and each batch's path
+/// ([`crate::path`]), so its median gets more samples. With [`MIN_RUNS`] on
+/// `small` (2 runs of about 10 ms in a 27 ms slot), one start in ten kept no
+/// latency set although 1 x 2 is 40 % faster alone.
+const MIN_SINGLE_RUNS: usize = 6;
+
 /// Interleaved measuring rounds per candidate and bucket (see [`measure`]).
 const ROUNDS: usize = 3;
 
@@ -498,7 +505,8 @@ fn time_bucket(pipelines: &mut [Pipeline], zero: &Prepared, b: usize, budget: Du
                     let cpu0 = thread_cpu_time();
                     let start = Instant::now();
                     let mut runs = Vec::new();
-                    while runs.len() < MIN_RUNS || start.elapsed() < budget {
+                    let min_runs = if b == 1 { MIN_SINGLE_RUNS } else { MIN_RUNS };
+                    while runs.len() < min_runs || start.elapsed() < budget {
                         let t = Instant::now();
                         p.run(batch)?;
                         runs.push(t.elapsed());
