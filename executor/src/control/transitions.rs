@@ -72,47 +72,25 @@ impl TransitionTracker {
 mod tests {
     use super::*;
 
-    fn v(first: f64, second: f64) -> ActuatorVector {
-        let mut x = [0.0; 13];
-        x[0] = first;
-        x[1] = second;
-        x
-    }
-
-    /// Worked by hand: plan A from 0 executes 0.1, 0.2, 0.3 on actuator 0
-    /// (constant velocity: second differences 0); plan B executes 0.5 and
-    /// then 0.7 on actuator 0 and 0.2 on actuator 1 for its second target.
-    /// Jump 0.5 - 0.3 = 0.2; step before (0.1, 0), after (0.2, 0): cosine 1.
-    /// B's path from its start 0.3: 0.3, 0.5, 0.7 | actuator 1: 0, 0, 0.2 ->
-    /// second difference (0, 0.2): RMS 0.2.
+    /// The figures themselves are tested where they are computed
+    /// (`tacsushi_client::transitions`); here, that each reaches its own field:
+    /// one boundary with a 0.2 rad jump, a cosine of -1 (a reversal) and two
+    /// plans' accelerations, 0 and 0.2.
     #[test]
-    fn worked_example() {
+    fn each_figure_reaches_its_field() {
+        let v = |x: f64, y: f64| {
+            let mut a = [0.0; 13];
+            (a[0], a[1]) = (x, y);
+            a
+        };
         let mut t = TransitionTracker::default();
         t.plan_finished(&v(0.0, 0.0), &[v(0.1, 0.0), v(0.2, 0.0), v(0.3, 0.0)]);
-        t.plan_finished(&v(0.3, 0.0), &[v(0.5, 0.0), v(0.7, 0.2)]);
+        t.plan_finished(&v(0.3, 0.0), &[v(0.1, 0.0), v(-0.1, 0.2)]);
         let s = t.summary();
-        assert_eq!(s.boundary_jump_rad.count, 1);
+        assert_eq!((s.boundary_jump_rad.count, s.boundary_velocity_cosine.count, s.intra_chunk_accel_rad.count), (1, 1, 2));
         assert!((s.boundary_jump_rad.p50 - 0.2).abs() < 1e-12, "{s:?}");
-        assert!((s.boundary_velocity_cosine.p50 - 1.0).abs() < 1e-12, "{s:?}");
-        assert_eq!(s.intra_chunk_accel_rad.count, 2);
-        assert!(s.intra_chunk_accel_rad.p50.abs() < 1e-12, "plan A is constant velocity: {s:?}");
-        assert!((s.intra_chunk_accel_rad.max - 0.2).abs() < 1e-12, "{s:?}");
-    }
-
-    /// A reversal at the boundary has cosine -1; a hand at rest has none.
-    #[test]
-    fn reversal_and_rest() {
-        let mut t = TransitionTracker::default();
-        t.plan_finished(&v(0.0, 0.0), &[v(0.1, 0.0)]);
-        t.plan_finished(&v(0.1, 0.0), &[v(0.0, 0.0)]);
-        assert!((t.summary().boundary_velocity_cosine.p50 + 1.0).abs() < 1e-12);
-        let mut rest = TransitionTracker::default();
-        rest.plan_finished(&v(0.0, 0.0), &[v(0.0, 0.0)]);
-        rest.plan_finished(&v(0.0, 0.0), &[v(0.0, 0.0)]);
-        let s = rest.summary();
-        assert_eq!((s.boundary_jump_rad.count, s.boundary_velocity_cosine.count), (1, 0));
-        // An empty plan does not count as a boundary.
-        rest.plan_finished(&v(0.0, 0.0), &[]);
-        assert_eq!(rest.summary().boundary_jump_rad.count, 1);
+        assert!((s.boundary_velocity_cosine.p50 + 1.0).abs() < 1e-12, "{s:?}");
+        assert!(s.intra_chunk_accel_rad.p50.abs() < 1e-12 && (s.intra_chunk_accel_rad.max - 0.2).abs() < 1e-12, "{s:?}");
+        assert_eq!(s.stats_entries()["boundary_jump_rad_count"], "1");
     }
 }
