@@ -209,7 +209,7 @@ for m in models:
         outside += [su["outside"]] if "outside" in su else []
         receive += [su["receive"]] if "receive" in su else []
     if over:
-        print(f"   serving overhead at 1 client, ours p50 - in-process floor p50 (floor at the schedule's intra-op threads), us: "
+        print(f"   serving overhead at 1 client, ours p50 - in-process floor p50 (floor at the threads a lone request runs on), us: "
               f"{' '.join(f(x, 0) for x in over)}; median {f(med(over), 0)}" + (" (target <= 350)" if m == "tiny" else ""))
         print(f"   ours at 1 client, server medians: outside_us {' '.join(f(x, 0) for x in outside)}" + (" (target < 50)" if m == "tiny" else "") + "; "
               f"receive_us (the body on the wire) {' '.join(f(x, 0) for x in receive)}; queue_us {' '.join(f(x, 0) for x in queue)}")
