@@ -195,19 +195,8 @@ impl WorkerPool {
         config: WorkerConfig,
         observer: Arc<dyn WorkerObserver>,
     ) -> Result<Self, LoadError> {
-        let workers = config.workers.max(1);
         let config = WorkerConfig { max_batch: config.max_batch.max(1), ..config };
-        let sizes = buckets(config.max_batch);
-        let cost = Arc::new(CostModel::new(&sizes));
-        let mut pipelines = Vec::with_capacity(workers);
-        for _ in 0..workers {
-            let mut pipeline = Pipeline::load(package.clone(), runtime)?;
-            let warm = pipeline.warm_up(&sizes).map_err(|e| schedule::warm_up_failed(&package, e))?;
-            for (n, took) in warm {
-                cost.observe(n, took);
-            }
-            pipelines.push(pipeline);
-        }
+        let (pipelines, cost) = warm_workers(&package, runtime, &config)?;
         Self::spawn(pipelines, config, cost, observer, None)
     }
 
@@ -222,18 +211,9 @@ impl WorkerPool {
         observer: Arc<dyn WorkerObserver>,
         set: LatencySet,
     ) -> Result<Self, LoadError> {
-        let workers = config.workers.max(1);
         let config = WorkerConfig { max_batch: config.max_batch.max(1), ..config };
+        let (pipelines, cost) = warm_workers(&package, runtime, &config)?;
         let sizes = buckets(config.max_batch);
-        let cost = Arc::new(CostModel::new(&sizes));
-        let mut pipelines = Vec::with_capacity(workers);
-        for _ in 0..workers {
-            let mut pipeline = Pipeline::load(package.clone(), runtime)?;
-            for (n, took) in pipeline.warm_up(&sizes).map_err(|e| schedule::warm_up_failed(&package, e))? {
-                cost.observe(n, took);
-            }
-            pipelines.push(pipeline);
-        }
         let options = PipelineOptions { intra_threads: Some(set.threads.max(1)), ..PipelineOptions::from_env()? };
         let mut latency = Pipeline::load_with(package.clone(), runtime, options)?;
         let lane_cost = CostModel::new(&sizes);
@@ -638,6 +618,27 @@ impl Worker {
             }
         }
     }
+}
+
+/// `config.workers` pipelines (at least one), each loaded and warmed up over
+/// the batch buckets up to `config.max_batch`, and the cost model their
+/// warm-up seeded.
+fn warm_workers(
+    package: &Arc<ModelPackage>,
+    runtime: &Runtime,
+    config: &WorkerConfig,
+) -> Result<(Vec<Pipeline>, Arc<CostModel>), LoadError> {
+    let sizes = buckets(config.max_batch);
+    let cost = Arc::new(CostModel::new(&sizes));
+    let mut pipelines = Vec::with_capacity(config.workers.max(1));
+    for _ in 0..config.workers.max(1) {
+        let mut pipeline = Pipeline::load(package.clone(), runtime)?;
+        for (n, took) in pipeline.warm_up(&sizes).map_err(|e| schedule::warm_up_failed(package, e))? {
+            cost.observe(n, took);
+        }
+        pipelines.push(pipeline);
+    }
+    Ok((pipelines, cost))
 }
 
 #[cfg(test)]
