@@ -487,7 +487,8 @@ fn median_cost(batch: usize, rounds: &[BucketCost]) -> BucketCost {
 type ThreadTiming = (Vec<Duration>, Option<Duration>);
 
 /// Runs batches of `b` on every pipeline at once, each for `budget` and at
-/// least [`MIN_RUNS`] times: the median run and the CPU per item.
+/// least [`MIN_RUNS`] times ([`MIN_SINGLE_RUNS`] for `b = 1`): the median run
+/// and the CPU per item.
 fn time_bucket(pipelines: &mut [Pipeline], zero: &Prepared, b: usize, budget: Duration) -> Result<BucketCost, crate::error::RunError> {
     let batch = zero_batch(zero, b);
     let barrier = std::sync::Barrier::new(pipelines.len());

@@ -97,8 +97,8 @@ struct Args {
     max_batch: Option<usize>,
 
     /// Time the warm-up spends timing the candidate schedules, in 3 rounds
-    /// that interleave them (each batch size runs at least twice a round, so
-    /// a slow model takes longer). Only without
+    /// that interleave them (each batch size runs at least twice a round, a
+    /// single request six times, so a slow model takes longer). Only without
     /// --workers and --intra-threads.
     #[arg(long, env = "TACSUSHI_SCHEDULE_BUDGET", default_value = "1s", value_parser = humantime::parse_duration)]
     schedule_budget: Duration,

@@ -20,7 +20,7 @@
 //! | `tacsushi_schedule_batch_seconds` | gauge | `workers`, `intra_threads`, `batch`: each candidate's measured time of one batch at warm-up (`--workers`/`--intra-threads` unset) |
 //! | `tacsushi_schedule_cpu_per_item_seconds` | gauge | same labels: CPU time per item while measuring |
 //! | `tacsushi_schedule_capacity_rps` | gauge | `workers`, `intra_threads`: each candidate's estimated capacity at the latency target |
-//! | `tacsushi_schedule_serving_cpu_seconds` | gauge | `part`: the CPU per request outside inference those capacities count, `preprocess` (this package's, measured at warm-up) and `transport` (gRPC, decoding, reply: an estimate) |
+//! | `tacsushi_schedule_serving_cpu_seconds` | gauge | `part`: the CPU per request outside inference those capacities count, `preprocess` (this package's, measured at warm-up) and `transport` (gRPC, decoding, reply: measured at start-up over loopback, an estimate with TLS or a token) |
 //! | `tacsushi_path_requests_total` | counter | `path` (`latency`, `throughput`): requests computed on each session set ([`tacsushi_model::path`]); without a latency set every one is `throughput` |
 //! | `tacsushi_path_single_seconds` | gauge | `path`: one request's measured time on each set, the costs the path is chosen on (only when a latency set is kept) |
 //!
@@ -271,7 +271,7 @@ impl Metrics {
         let schedule_serving = FloatGauge::<PartLabels>::default();
         registry.register_with_unit(
             "schedule_serving_cpu",
-            "CPU per request outside inference that the capacities count, by part (preprocess measured, transport estimated)",
+            "CPU per request outside inference that the capacities count, by part (preprocess measured at warm-up, transport measured at start-up or estimated)",
             prometheus_client::registry::Unit::Seconds,
             schedule_serving.clone(),
         );
