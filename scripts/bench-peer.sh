@@ -149,7 +149,8 @@ def load(m, s, r, lvl):
     lat = (l.get("latency_ms") or {}).get("corrected") or {}
     reqs = sum(x.get("requests", 0) for x in rep["levels"]) + (rep.get("warmup") or {}).get("requests", 0)
     return {"thr": l.get("throughput_rps", nan), "p50": lat.get("p50", nan), "p99": lat.get("p99", nan),
-            "cpu_ms": 1e3 * cpu / reqs if reqs else nan, "errors": l.get("errors", 0) + l.get("misses", 0), "n": l.get("ok", 0)}
+            "cpu_ms": 1e3 * cpu / reqs if reqs else nan, "errors": l.get("errors", 0) + l.get("misses", 0), "n": l.get("ok", 0),
+            "shed": l.get("shed", 0), "sent": l.get("requests", 0)}
 
 def med(v):
     v = [x for x in v if x == x]
@@ -180,7 +181,7 @@ for m in models:
         if shares:
             print(f"   {s} share of requests on the latency path, whole run per repeat: {' '.join(f(x) for x in shares)}")
     print(f"   {'level':<10} {'thr ours/peer (per repeat)':<30} {'median':>7} | {'p99 ours/peer (per repeat)':<30} {'median':>7} | "
-          f"{'p99 ours/mb1':>12} | {'ours ok/s':>9} {'peer ok/s':>9} | {'CPU-ms/req ours':>15} {'peer':>6} {'mb1':>6} | err")
+          f"{'p99 ours/mb1':>12} | {'ours ok/s':>9} {'peer ok/s':>9} | {'CPU-ms/req ours':>15} {'peer':>6} {'mb1':>6} | err | ours shed")
     for lvl in levels + ["robots"]:
         rows = {s: [load(m, s, r, lvl) for r in range(1, repeats + 1)] for s in servers}
         get = lambda s, k: [x[k] if x else nan for x in rows.get(s, [])]
@@ -189,9 +190,13 @@ for m in models:
         mb1_r = [a / b if b else nan for a, b in zip(get("ours", "p99"), get("mb1", "p99"))]
         name = f"{robots} robots" if lvl == "robots" else f"{lvl} clients"
         errs = sum(x["errors"] for s in servers for x in rows[s] if x)
+        # Requests our admission refused (RESOURCE_EXHAUSTED), as a share of those sent: a
+        # closed-loop client resends at once, so a high share means the throughput ratio
+        # measures the retry storm, not compute (the peer has no admission).
+        sheds = [x["shed"] / x["sent"] if x and x["sent"] else nan for x in rows.get("ours", [])]
         print(f"   {name:<10} {' '.join(f(x) for x in thr_r):<30} {f(med(thr_r)):>7} | {' '.join(f(x) for x in p99_r):<30} {f(med(p99_r)):>7} | "
               f"{f(med(mb1_r)):>12} | {f(med(get('ours', 'thr')), 0):>9} {f(med(get('peer', 'thr')), 0):>9} | "
-              f"{f(med(get('ours', 'cpu_ms')), 3):>15} {f(med(get('peer', 'cpu_ms')), 3):>6} {f(med(get('mb1', 'cpu_ms')), 3):>6} | {errs}")
+              f"{f(med(get('ours', 'cpu_ms')), 3):>15} {f(med(get('peer', 'cpu_ms')), 3):>6} {f(med(get('mb1', 'cpu_ms')), 3):>6} | {errs:>3} | {f(med(sheds))}")
         if lvl == "robots":
             print(f"   {'':<10} (each robots p99 is over the chunks of one run: ours {' '.join(f(x, 0) for x in get('ours', 'n'))}, "
                   f"peer {' '.join(f(x, 0) for x in get('peer', 'n'))})")
