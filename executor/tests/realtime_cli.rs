@@ -27,6 +27,18 @@ fn teleop(extra: &[&str]) -> (Option<i32>, String, String) {
     (out.status.code(), String::from_utf8_lossy(&out.stdout).into_owned(), String::from_utf8_lossy(&out.stderr).into_owned())
 }
 
+/// `config-check` on a config file holding `toml` (in a scratch folder named
+/// after `tag`): (exit code, stderr).
+fn config_check(tag: &str, toml: &str) -> (Option<i32>, String) {
+    let dir = std::env::temp_dir().join(format!("tacsushi-realtime-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let file = dir.join("executor.toml");
+    std::fs::write(&file, toml).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_tacsushi-executor")).arg("config-check").arg(&file).output().expect("config-check");
+    let _ = std::fs::remove_dir_all(&dir);
+    (out.status.code(), String::from_utf8_lossy(&out.stderr).into_owned())
+}
+
 /// A field of this process's `/proc/self/status`.
 fn status(key: &str) -> String {
     let text = std::fs::read_to_string("/proc/self/status").expect("/proc/self/status");
@@ -56,14 +68,8 @@ fn a_servo_cpu_outside_the_allowed_set_is_refused_naming_the_set() {
 
 #[test]
 fn config_check_refuses_the_same_cpu_naming_the_key() {
-    let dir = std::env::temp_dir().join(format!("tacsushi-realtime-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let file = dir.join("executor.toml");
-    std::fs::write(&file, "hand = \"sim\"\n[run]\nservo_cpu = 4095\n").unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_tacsushi-executor")).arg("config-check").arg(&file).output().expect("config-check");
-    let _ = std::fs::remove_dir_all(&dir);
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert_eq!(out.status.code(), Some(1), "{err}");
+    let (code, err) = config_check("servo-cpu", "hand = \"sim\"\n[run]\nservo_cpu = 4095\n");
+    assert_eq!(code, Some(1), "{err}");
     assert!(err.contains("--servo-cpu (config key `run.servo_cpu`) 4095: CPU 4095 is not one"), "{err}");
 }
 
@@ -111,17 +117,11 @@ fn config_check_tries_fifo_as_run_would() {
     let limit = Command::new("sh").args(["-c", "ulimit -r"]).output().expect("sh");
     let limit = String::from_utf8_lossy(&limit.stdout).trim().to_owned();
     let rtprio_ok = limit == "unlimited" || limit.parse::<u32>().is_ok_and(|l| l >= 40);
-    let dir = std::env::temp_dir().join(format!("tacsushi-realtime-fifo-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let file = dir.join("executor.toml");
-    std::fs::write(&file, "hand = \"sim\"\n[run]\nservo_sched = \"fifo\"\n").unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_tacsushi-executor")).arg("config-check").arg(&file).output().expect("config-check");
-    let _ = std::fs::remove_dir_all(&dir);
-    let err = String::from_utf8_lossy(&out.stderr);
+    let (code, err) = config_check("fifo", "hand = \"sim\"\n[run]\nservo_sched = \"fifo\"\n");
     if cap_sys_nice || rtprio_ok {
-        assert_eq!(out.status.code(), Some(0), "CAP_SYS_NICE {cap_sys_nice}, ulimit -r {limit}: {err}");
+        assert_eq!(code, Some(0), "CAP_SYS_NICE {cap_sys_nice}, ulimit -r {limit}: {err}");
     } else {
-        assert_eq!(out.status.code(), Some(1), "{err}");
+        assert_eq!(code, Some(1), "{err}");
         assert!(err.contains("config key `run.servo_sched`") && err.contains("ulimit -r"), "{err}");
     }
 }
