@@ -706,6 +706,34 @@ mod tests {
     }
 
     #[test]
+    fn admit_refuses_as_submit_would_and_queues_nothing() {
+        let cpu = [(1, ms(12)), (2, ms(24)), (4, ms(48)), (8, ms(96))];
+        let (handle, rx) = detached(6, &cpu, 1, BatchPolicy::Measured);
+        let handle = handle.with_wait_bound(Some(ms(50)));
+        // Behind 0..=4 queued jobs the wait is at most 48 ms: admitted, and
+        // asking does not queue anything.
+        for _ in 0..5 {
+            assert!(handle.admit(None).is_ok());
+            assert!(handle.admit(None).is_ok(), "asking twice is the same answer");
+            handle.submit(job(), None).unwrap();
+        }
+        assert_eq!(rx.len(), 5);
+        // Behind 5 it would wait 60 ms: refused by both, in the same words.
+        let asked = handle.admit(None).unwrap_err();
+        assert!(matches!(asked, RunError::QueueWait { expected, .. } if expected == ms(60)), "{asked:?}");
+        assert_eq!(handle.submit(job(), None).err().map(|e| e.to_string()), Some(asked.to_string()));
+        // A deadline the queue cannot meet: DeadlineExceeded, before any wait bound.
+        let soon = Some(Instant::now() + ms(1));
+        assert!(matches!(handle.admit(soon), Err(RunError::DeadlineExceeded { .. })));
+        // A full queue (no bound): Overloaded.
+        let (open, _rx) = detached(2, &cpu, 1, BatchPolicy::Measured);
+        open.submit(job(), None).unwrap();
+        assert!(open.admit(None).is_ok());
+        open.submit(job(), None).unwrap();
+        assert!(matches!(open.admit(None), Err(RunError::Overloaded)));
+    }
+
+    #[test]
     fn the_wait_counts_the_workers_and_the_batches_they_run() {
         let cpu = [(1, ms(12)), (2, ms(24)), (4, ms(48)), (8, ms(96))];
         // Two workers drain the queue twice as fast: 8 ahead wait 48 ms.

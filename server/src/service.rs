@@ -51,8 +51,11 @@ impl PolicyService {
     async fn predict_chunk(&self, request: Request<PredictRequest>, arrival: Arrival) -> Result<Chunk, Status> {
         let core = self.core()?;
         let deadline = deadline::from_metadata(request.metadata(), arrival.headers);
-        let ticket = core.inference.announce();
         let obs = request.into_inner().observation.ok_or_else(|| Status::invalid_argument("observation: required"))?;
+        // Refused before any image is decoded or preprocessed: under overload
+        // a refusal (and the client's retry) must cost almost nothing.
+        core.inference.admit(deadline).map_err(|e| status::run_error(&e))?;
+        let ticket = core.inference.announce();
         let decoded = Instant::now();
         let prepared = prepare::observation(&core.package, "observation", &obs).map_err(|e| status::invalid(&e))?;
         let clock = RequestClock { received: arrival.headers, body: arrival.body_time(), decoded, preprocess: decoded.elapsed() };

@@ -303,6 +303,11 @@ fn chunk_request(core: &Core, state: &State, request: ChunkRequest) -> Reply {
         }
         Some(_) => {}
     }
+    // Refused before the images are decoded and the window preprocessed.
+    if let Err(e) = core.inference.admit(deadline) {
+        let s = status::run_error(&e);
+        return Reply::Now(error(step, s.code(), "chunk_request", s.message()));
+    }
     let ticket = core.inference.announce();
     let t = Instant::now();
     let samples = state.history.window();

@@ -187,6 +187,40 @@ impl InferenceHandle {
         Ticket { handle: self, announced: Instant::now() }
     }
 
+    /// Whether a request with `deadline` would be admitted now, refused as
+    /// [`submit`](Self::submit) refuses ([`RunError::DeadlineExceeded`],
+    /// [`RunError::QueueWait`], and [`RunError::Overloaded`] for a full
+    /// queue), without queueing anything: the server asks before it decodes
+    /// images and preprocesses, so that a refusal costs almost nothing.
+    /// `submit` asks again (the queue may have grown meanwhile). A few atomic
+    /// loads, no allocation.
+    pub fn admit(&self, deadline: Option<Instant>) -> Result<(), RunError> {
+        if self.tx.is_full() {
+            return Err(RunError::Overloaded);
+        }
+        self.admission(Instant::now(), self.tx.len(), deadline)
+    }
+
+    /// The deadline and wait-bound checks at `now` for a job behind `ahead`.
+    fn admission(&self, now: Instant, ahead: usize, deadline: Option<Instant>) -> Result<(), RunError> {
+        if let Some(deadline) = deadline {
+            let mut needed = self.cost.least_latency(ahead, self.lanes, self.max_batch);
+            if let Some(single) = self.latency_single.filter(|s| ahead == 0 && !s.is_zero()) {
+                needed = needed.min(single);
+            }
+            if now + needed > deadline {
+                return Err(RunError::DeadlineExceeded { needed, left: deadline.saturating_duration_since(now) });
+            }
+        }
+        if let Some(bound) = self.wait_bound {
+            let expected = self.expected_wait_behind(ahead);
+            if expected > bound {
+                return Err(RunError::QueueWait { expected, bound });
+            }
+        }
+        Ok(())
+    }
+
     /// Queues `prepared` and waits for its chunk. Fails fast as
     /// [`submit`](Self::submit) does.
     pub async fn infer(&self, prepared: Prepared, deadline: Option<Instant>) -> Result<JobOutput, RunError> {
@@ -205,22 +239,7 @@ impl InferenceHandle {
     /// DeadlineExceeded by the worker, without being computed.
     pub fn submit(&self, prepared: Prepared, deadline: Option<Instant>) -> Result<Pending, RunError> {
         let now = Instant::now();
-        let ahead = self.tx.len();
-        if let Some(deadline) = deadline {
-            let mut needed = self.cost.least_latency(ahead, self.lanes, self.max_batch);
-            if let Some(single) = self.latency_single.filter(|s| ahead == 0 && !s.is_zero()) {
-                needed = needed.min(single);
-            }
-            if now + needed > deadline {
-                return Err(RunError::DeadlineExceeded { needed, left: deadline.saturating_duration_since(now) });
-            }
-        }
-        if let Some(bound) = self.wait_bound {
-            let expected = self.expected_wait_behind(ahead);
-            if expected > bound {
-                return Err(RunError::QueueWait { expected, bound });
-            }
-        }
+        self.admission(now, self.tx.len(), deadline)?;
         let (reply, rx) = oneshot::channel();
         let job = Job { prepared, submitted: now, deadline, span: tracing::Span::current(), reply };
         self.tx.try_send(Message::Job(job)).map_err(|e| match e {
