@@ -157,6 +157,9 @@ async fn a_measured_schedule_reports_its_choice_and_table_and_serves() {
     let transport = part("transport").unwrap_or_else(|| panic!("transport in\n{m}"));
     assert!(transport > 0.0 && transport < 100.0 * schedule::TRANSPORT_CPU_PER_REQUEST.as_secs_f64(), "transport {transport} s");
     assert_ne!(transport, schedule::TRANSPORT_CPU_PER_REQUEST.as_secs_f64(), "the estimate, not a measurement");
+    // Those start-up calls are the server's own: not in the clients' request counts.
+    assert_eq!(sample(&m, r#"tacsushi_requests_total{method="Predict",code="UNAVAILABLE"}"#), None, "{m}");
+    assert_eq!(sample(&m, r#"tacsushi_requests_total{method="Predict",code="OK"}"#), Some(1.0), "{m}");
     server.stop().await.unwrap();
 }
 

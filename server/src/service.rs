@@ -8,6 +8,7 @@ use tacsushi_proto::v1::policy_server::Policy;
 use tacsushi_proto::v1::{Chunk, GetSpecRequest, ModelSpec, PredictRequest, SessionRequest, SessionResponse};
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
+use tonic::metadata::MetadataValue;
 use tonic::{Code, Request, Response, Status, Streaming};
 use tracing::Instrument;
 
@@ -15,7 +16,10 @@ use crate::arrival::{self, Arrival};
 use crate::core::{Core, RequestClock};
 use crate::metrics::Metrics;
 use crate::status;
-use crate::{deadline, prepare, session};
+use crate::{deadline, prepare, session, transport_cpu};
+
+/// What a call is answered while the model warms up (UNAVAILABLE).
+const WARMING_UP: &str = "model is warming up; wait for health SERVING";
 
 /// Replies queued towards one session's client.
 const SESSION_OUTBOUND: usize = 16;
@@ -45,7 +49,21 @@ impl PolicyService {
         if *self.shutdown.borrow() {
             return Err(status::shutting_down());
         }
-        self.core.get().ok_or_else(|| Status::unavailable("model is warming up; wait for health SERVING"))
+        self.core.get().ok_or_else(|| Status::unavailable(WARMING_UP))
+    }
+
+    /// The answer to one of the server's own start-up calls that measure the
+    /// transport CPU ([`transport_cpu`]): only while warming up, UNAVAILABLE
+    /// as any call then, marked for the caller and not counted in
+    /// `tacsushi_requests_total`. `None` for every other call (a client that
+    /// sets the header once the model is warm is served and counted as usual).
+    fn transport_probe(&self, request: &Request<PredictRequest>) -> Option<Status> {
+        if self.core.get().is_some() || *self.shutdown.borrow() || !request.metadata().contains_key(transport_cpu::PROBE_HEADER) {
+            return None;
+        }
+        let mut answer = Status::unavailable(WARMING_UP);
+        answer.metadata_mut().insert(transport_cpu::PROBE_HEADER, MetadataValue::from_static(transport_cpu::PROBE_ANSWERED));
+        Some(answer)
     }
 
     async fn predict_chunk(&self, request: Request<PredictRequest>, arrival: Arrival) -> Result<Chunk, Status> {
@@ -78,6 +96,9 @@ impl Policy for PolicyService {
     }
 
     async fn predict(&self, request: Request<PredictRequest>) -> Result<Response<Chunk>, Status> {
+        if let Some(answer) = self.transport_probe(&request) {
+            return Err(answer);
+        }
         let arrival = arrival::of(&request);
         let span = tracing::info_span!("predict", peer = ?request.remote_addr());
         let call = Counted::new(&self.metrics, "Predict");

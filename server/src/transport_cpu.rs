@@ -10,7 +10,11 @@
 //! read (nothing else computes yet: the model's sessions are not loaded; in
 //! a process that runs more than the server, such as a test binary, the
 //! figure also holds whatever the rest did meanwhile).
-//! They are counted in `tacsushi_requests_total{method="Predict",code="UNAVAILABLE"}`.
+//! The calls carry [`PROBE_HEADER`]; the service answers them without
+//! counting them in `tacsushi_requests_total` (they are the server's, not a
+//! client's) and marks its answer with the header, so that only calls the
+//! server answered count: a round with a call that failed or took longer
+//! than [`CALL_TIMEOUT`] is dropped.
 
 use std::net::SocketAddr;
 use std::time::Duration;
@@ -25,6 +29,16 @@ use tacsushi_proto::v1::{Image, ImageEncoding, Observation, PredictRequest};
 /// moment on the host skews one round, not the figure).
 const CALLS: usize = 60;
 const ROUNDS: usize = 3;
+
+/// The longest one call may take: a call that takes longer (or fails) drops
+/// its round, so that a stuck transport delays start-up by seconds at most.
+pub(crate) const CALL_TIMEOUT: Duration = Duration::from_secs(1);
+
+/// Metadata key of the measuring calls, and of the service's answer to them
+/// while it warms up (value [`PROBE_ANSWERED`]).
+pub(crate) const PROBE_HEADER: &str = "x-tacsushi-transport-probe";
+/// [`PROBE_HEADER`]'s value in the service's answer.
+pub(crate) const PROBE_ANSWERED: &str = "answered";
 
 /// The CPU per call of the server's gRPC threads on loopback Predict calls to
 /// `addr` (see the module doc), or `None` when it cannot be measured (not
@@ -46,20 +60,41 @@ async fn rounds(addr: SocketAddr, request: PredictRequest, max_message: usize) -
     let endpoint = tonic::transport::Endpoint::from_shared(format!("http://{addr}")).ok()?.connect_timeout(Duration::from_secs(2));
     let channel = endpoint.connect().await.ok()?;
     let mut client = PolicyClient::new(channel).max_encoding_message_size(max_message);
-    // One untimed call: the connection's set-up is not a request's cost.
-    let _ = client.predict(request.clone()).await;
+    // One untimed call: the connection's set-up is not a request's cost. A
+    // server that does not answer it is not measured at all.
+    if !answered(&mut client, &request).await {
+        return None;
+    }
     let mut per_call = Vec::with_capacity(ROUNDS);
-    for _ in 0..ROUNDS {
+    'rounds: for _ in 0..ROUNDS {
         let before = server_cpu()?;
         for _ in 0..CALLS {
-            // Answered UNAVAILABLE (warming up): the point is the CPU it took.
-            let _ = client.predict(request.clone()).await;
+            if !answered(&mut client, &request).await {
+                continue 'rounds;
+            }
         }
         let after = server_cpu()?;
         per_call.push(after.saturating_sub(before) / CALLS as u32);
     }
     per_call.sort_unstable();
-    per_call.get(ROUNDS / 2).copied().filter(|d| !d.is_zero())
+    per_call.get(per_call.len() / 2).copied().filter(|d| !d.is_zero())
+}
+
+/// One measuring call: whether the server answered it (UNAVAILABLE, marked
+/// with [`PROBE_HEADER`]: the point is the CPU it took) within [`CALL_TIMEOUT`].
+async fn answered(client: &mut PolicyClient<tonic::transport::Channel>, request: &PredictRequest) -> bool {
+    let mut call = tonic::Request::new(request.clone());
+    call.metadata_mut().insert(PROBE_HEADER, tonic::metadata::MetadataValue::from_static("1"));
+    match tokio::time::timeout(CALL_TIMEOUT, client.predict(call)).await {
+        Ok(Err(status)) => is_probe_answer(&status),
+        Ok(Ok(_)) | Err(_) => false,
+    }
+}
+
+/// Whether `status` is the service's answer to a measuring call (not a
+/// transport error, which is UNAVAILABLE too).
+fn is_probe_answer(status: &tonic::Status) -> bool {
+    status.code() == tonic::Code::Unavailable && status.metadata().get(PROBE_HEADER).is_some_and(|v| v == PROBE_ANSWERED)
 }
 
 /// CPU so far of every thread of the process but `me` (Linux `schedstat`;
