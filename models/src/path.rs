@@ -99,9 +99,27 @@ fn plan(deadlines: &[Option<Instant>], now: Instant, done_at: impl Fn(usize) -> 
 #[derive(Debug, Default)]
 struct GateState {
     latency: bool,
-    /// A latency batch waits for the throughput batches to end: no new ones start.
-    latency_wanted: bool,
     throughput: usize,
+    /// The waiter a latency batch is owed to: it found a deadline that only
+    /// the latency path meets while throughput batches computed. Until it has
+    /// entered, no new batch starts but its own, so no one else can take the
+    /// hand-off (a worker ending a throughput batch and coming straight back
+    /// would otherwise be first in while the waiter still sleeps).
+    wanted: Option<u64>,
+    /// The next waiter's number.
+    next_waiter: u64,
+    /// The deadlines of the batches held by workers waiting at the gate, by
+    /// waiter: they are waiting jobs too, and the rule counts them.
+    held: Vec<(u64, Vec<Option<Instant>>)>,
+}
+
+impl GateState {
+    /// Whether waiter `me` must wait: a latency batch computes, the
+    /// hand-off is owed to another waiter, or it is owed to `me` and
+    /// throughput batches still compute.
+    fn must_wait(&self, me: u64) -> bool {
+        self.latency || self.wanted.is_some_and(|w| w != me || self.throughput > 0)
+    }
 }
 
 /// Keeps the two paths from computing at once, and decides each batch's path
@@ -156,32 +174,52 @@ impl Gate {
         self.state.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
     }
 
-    /// Waits until the batch may compute and says on which path. `deadlines`
-    /// (read after any wait, so they are current) are those of the jobs
-    /// waiting, the batch first ([`choose_path`]). While throughput batches
-    /// compute the answer is the throughput path, unless only the latency
-    /// path meets a deadline: then new throughput batches are held back
-    /// and the latency batch runs when the running ones end.
-    pub fn enter(&self, mut deadlines: impl FnMut() -> Vec<Option<Instant>>) -> Entry<'_> {
+    /// Waits until the batch may compute and says on which path. `batch` are
+    /// the deadlines of the batch's jobs; `others` (read after any wait, so
+    /// they are current) those of the other jobs waiting for this worker
+    /// (queued, being prepared); the batches other workers hold while they
+    /// wait here count too ([`choose_path`] decides on all of them, this
+    /// batch first). While throughput batches compute the answer is the
+    /// throughput path, unless only the latency path meets this batch's
+    /// first deadline: then the latency batch is owed to this caller, no
+    /// other batch starts, and it runs when the running ones end (the rule
+    /// decides again then, on the deadlines of that moment).
+    pub fn enter(&self, batch: &[Option<Instant>], mut others: impl FnMut() -> Vec<Option<Instant>>) -> Entry<'_> {
         let mut s = self.lock();
+        let me = s.next_waiter;
+        s.next_waiter = s.next_waiter.wrapping_add(1);
+        s.held.push((me, batch.to_vec()));
         loop {
-            while s.latency || (s.latency_wanted && s.throughput > 0) {
+            while s.must_wait(me) {
                 s = self.changed.wait(s).unwrap_or_else(|poisoned| poisoned.into_inner());
             }
-            let d = deadlines();
+            let mut d = batch.to_vec();
+            d.extend(others());
+            for (_, held) in s.held.iter().filter(|(w, _)| *w != me) {
+                d.extend_from_slice(held);
+            }
             let now = Instant::now();
             let path = if s.throughput == 0 {
-                s.latency_wanted = false;
                 choose_path(&self.costs, &d, now)
             } else if only_latency_meets(&self.costs, &d, now) {
-                s.latency_wanted = true;
+                s.wanted = Some(me);
                 continue;
             } else {
                 ComputePath::Throughput
             };
+            let owed = s.wanted == Some(me);
+            if owed {
+                s.wanted = None;
+            }
+            s.held.retain(|(w, _)| *w != me);
             match path {
                 ComputePath::Latency => s.latency = true,
                 ComputePath::Throughput => s.throughput += 1,
+            }
+            drop(s);
+            if owed {
+                // The others held back by the hand-off may look again.
+                self.changed.notify_all();
             }
             return Entry { gate: self, path };
         }
@@ -260,33 +298,146 @@ mod tests {
     }
 
     #[test]
+    fn ties_go_to_the_sooner_completions_then_to_the_latency_path() {
+        let now = Instant::now();
+        // Two waiting, 5 ms alone against 10 ms on each of two workers: both
+        // done in 10 ms, no deadlines; one after another finishes them at 5
+        // and 10 ms (15 in sum), side by side at 10 and 10 (20): the sum decides.
+        let even = PathCosts { latency: ms(5.0), throughput: ms(10.0), workers: 2 };
+        let d = [None, None];
+        let latency = plan(&d, now, |i| even.latency * (i as u32 + 1), even.latency * 2);
+        let throughput = plan(&d, now, |i| even.throughput * (i as u32 / 2 + 1), even.throughput);
+        assert_eq!((latency.misses, latency.makespan), (throughput.misses, throughput.makespan), "a tie up to the sum");
+        assert!(latency.completion < throughput.completion, "{latency:?} {throughput:?}");
+        assert_eq!(choose_path(&even, &d, now), ComputePath::Latency);
+        // The same with both deadlines missed on either path: still the sum.
+        let missed = [Some(now + ms(1.0)), Some(now + ms(1.0))];
+        assert_eq!(choose_path(&even, &missed, now), ComputePath::Latency);
+        // A full tie (one waiting, the same cost on both): the latency path.
+        let same = PathCosts { latency: ms(5.0), throughput: ms(5.0), workers: 2 };
+        assert_eq!(choose_path(&same, &[None], now), ComputePath::Latency);
+        assert_eq!(choose_path(&PathCosts { workers: 1, ..same }, &[None, None, None], now), ComputePath::Latency);
+        // Fewer misses beats a sooner makespan: a deadline at 5 ms that only
+        // the latency set meets, with a queue the workers drain sooner.
+        let mut d = vec![None; 6];
+        d[0] = Some(now + ms(5.0));
+        assert_eq!(choose_path(&PathCosts { latency: ms(5.0), throughput: ms(6.0), workers: 2 }, &d, now), ComputePath::Latency);
+    }
+
+    /// Waits (timing-free) until `gate`'s state satisfies `f`.
+    fn until(gate: &Gate, f: impl Fn(&GateState) -> bool) {
+        while !f(&gate.lock()) {
+            std::thread::yield_now();
+        }
+    }
+
+    /// `SMALL` in seconds: a deadline 125 s away is met by the latency set
+    /// (100 s) and missed by a worker (150 s), and never passes while a test
+    /// runs, however slow the host; a queue of two or more takes the workers.
+    const SLOW: PathCosts = PathCosts { latency: Duration::from_secs(100), throughput: Duration::from_secs(150), workers: 2 };
+
+    fn due() -> Option<Instant> {
+        Some(Instant::now() + Duration::from_secs(125))
+    }
+
+    #[test]
     fn the_gate_never_lets_both_paths_compute_at_once() {
-        let gate = Gate::new(SMALL);
+        let gate = Gate::new(SLOW);
         // Idle, one waiting: the latency path.
-        let first = gate.enter(|| vec![None]);
+        let first = gate.enter(&[None], Vec::new);
         assert_eq!(first.path(), ComputePath::Latency);
         drop(first);
         // Deep: the workers, and a second batch joins them whatever its queue.
-        let a = gate.enter(|| vec![None; 4]);
+        let a = gate.enter(&[None], || vec![None; 3]);
         assert_eq!(a.path(), ComputePath::Throughput);
-        let b = gate.enter(|| vec![None]);
+        let b = gate.enter(&[None], Vec::new);
         assert_eq!(b.path(), ComputePath::Throughput, "a worker computes: the others join it");
         // A batch whose deadline only the latency path meets waits for both to end.
-        let (tx, rx) = std::sync::mpsc::channel();
         std::thread::scope(|scope| {
+            let (tx, rx) = std::sync::mpsc::channel();
             let gate = &gate;
             scope.spawn(move || {
-                let e = gate.enter(|| vec![Some(Instant::now() + ms(4.0))]);
+                let e = gate.enter(&[due()], Vec::new);
                 tx.send(e.path()).unwrap();
             });
-            // Held back: nothing arrives while the throughput batches compute.
-            assert!(rx.recv_timeout(Duration::from_millis(50)).is_err());
+            until(gate, |s| s.wanted.is_some());
             drop(a);
             assert!(rx.recv_timeout(Duration::from_millis(50)).is_err(), "one throughput batch still computes");
             drop(b);
             assert_eq!(rx.recv().unwrap(), ComputePath::Latency);
         });
         let s = gate.lock();
-        assert!(!s.latency && s.throughput == 0 && !s.latency_wanted, "{s:?}");
+        assert!(!s.latency && s.throughput == 0 && s.wanted.is_none() && s.held.is_empty(), "{s:?}");
+    }
+
+    #[test]
+    fn the_latency_hand_off_cannot_be_taken_by_a_worker_coming_back() {
+        let gate = Gate::new(SLOW);
+        let running = gate.enter(&[None], || vec![None; 3]);
+        assert_eq!(running.path(), ComputePath::Throughput);
+        std::thread::scope(|scope| {
+            // Made in here, so that a failed assertion drops the senders and
+            // the threads end instead of waiting for ever.
+            let (tx, rx) = std::sync::mpsc::channel();
+            let (release_tx, release_rx) = std::sync::mpsc::channel::<()>();
+            let (back_tx, back_rx) = std::sync::mpsc::channel();
+            let gate = &gate;
+            // A batch whose deadline only the latency set meets.
+            scope.spawn(move || {
+                let e = gate.enter(&[due()], Vec::new);
+                let alone = { gate.lock().throughput == 0 };
+                tx.send((e.path(), alone)).unwrap();
+                let _ = release_rx.recv();
+            });
+            until(gate, |s| s.wanted.is_some());
+            // The throughput batch ends and its worker comes straight back
+            // with a deep queue, maybe before the waiting side has woken: it
+            // must not start a throughput batch in between.
+            drop(running);
+            scope.spawn(move || {
+                let e = gate.enter(&[None], || vec![None; 7]);
+                let _ = back_tx.send(e.path());
+            });
+            let (path, alone) = rx.recv().expect("the owed latency batch");
+            assert_eq!(path, ComputePath::Latency);
+            assert!(alone, "a throughput batch computed beside the latency batch");
+            assert!(back_rx.try_recv().is_err(), "entered while the latency batch computes");
+            release_tx.send(()).unwrap();
+            assert_eq!(back_rx.recv().unwrap(), ComputePath::Throughput, "a deep queue, after the latency batch");
+        });
+    }
+
+    #[test]
+    fn batches_held_at_the_gate_count_as_waiting() {
+        let gate = Gate::new(SMALL);
+        // One request alone takes the latency set.
+        let latency = gate.enter(&[None], Vec::new);
+        assert_eq!(latency.path(), ComputePath::Latency);
+        std::thread::scope(|scope| {
+            let (tx, rx) = std::sync::mpsc::channel();
+            let mut releases = Vec::new();
+            let gate = &gate;
+            // Two workers each hold one request while it computes. Each alone
+            // would take the latency set after it (one after another: 2 x 3.39
+            // ms); together they are two waiting, which the workers run side
+            // by side (5.74 ms).
+            for _ in 0..2 {
+                let tx = tx.clone();
+                let (release_tx, release_rx) = std::sync::mpsc::channel::<()>();
+                releases.push(release_tx);
+                scope.spawn(move || {
+                    let e = gate.enter(&[None], Vec::new);
+                    tx.send(e.path()).unwrap();
+                    // Computing until the test has both answers.
+                    let _ = release_rx.recv();
+                });
+            }
+            until(gate, |s| s.held.len() == 2);
+            drop(latency);
+            assert_eq!(rx.recv().unwrap(), ComputePath::Throughput);
+            // Were the first on the latency set, the second would wait for it.
+            assert_eq!(rx.recv_timeout(Duration::from_secs(60)), Ok(ComputePath::Throughput), "the second joins the first");
+            drop(releases);
+        });
     }
 }

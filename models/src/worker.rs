@@ -370,19 +370,32 @@ impl Worker {
                 continue;
             }
             let n = if alone { 1 } else { self.batch_size(&ready) };
-            let jobs: Vec<Job> = ready.drain(..n).collect();
+            let mut jobs: Vec<Job> = ready.drain(..n).collect();
             let Some(lane) = self.lane.as_deref() else {
                 self.run_batch(&mut pipeline, jobs, chunk_len, ComputePath::Throughput, &self.cost);
                 continue;
             };
-            // The jobs waiting, this batch first; those still queued or being
-            // prepared without their deadlines (not known before they are taken).
-            let entry = lane.gate.enter(|| {
-                let mut d: Vec<Option<Instant>> = jobs.iter().chain(ready.iter()).map(|j| j.deadline).collect();
+            // The jobs waiting: this batch, then the rest of this worker's,
+            // then those still queued or being prepared without their
+            // deadlines (not known before they are taken).
+            let batch: Vec<Option<Instant>> = jobs.iter().map(|j| j.deadline).collect();
+            let entry = lane.gate.enter(&batch, || {
+                let mut d: Vec<Option<Instant>> = ready.iter().map(|j| j.deadline).collect();
                 d.resize(d.len() + self.rx.len() + self.shared.preparing(), None);
                 d
             });
             let path = entry.path();
+            // The gate may have made it wait: what can no longer finish in
+            // time on this path is answered now, not computed.
+            let path_cost = match path {
+                ComputePath::Latency => &lane.cost,
+                ComputePath::Throughput => &*self.cost,
+            };
+            self.drop_late(&mut jobs, &mut ready, path_cost);
+            if jobs.is_empty() {
+                continue;
+            }
+            let n = jobs.len();
             tracing::debug!(worker = self.index, path = path.as_str(), batch = n, "path chosen");
             match path {
                 ComputePath::Latency => {
@@ -582,6 +595,38 @@ impl Worker {
             } else {
                 ready.push_back(job);
             }
+        }
+    }
+
+    /// Answers the jobs of `jobs` (a batch about to run on the path whose
+    /// costs are `cost`) that would finish after their deadline even at its
+    /// fastest run of the batch, and keeps the batch on a warmed-up bucket:
+    /// jobs beyond the largest bucket the rest fill go back to the front of
+    /// `ready`, in order.
+    fn drop_late(&self, jobs: &mut Vec<Job>, ready: &mut VecDeque<Job>, cost: &CostModel) {
+        let run = cost.fastest(jobs.len());
+        let now = Instant::now();
+        let late = |job: &Job| job.deadline.is_some_and(|d| !run.is_zero() && now + run > d);
+        if !jobs.iter().any(late) {
+            return;
+        }
+        let mut kept = Vec::with_capacity(jobs.len());
+        for job in jobs.drain(..) {
+            if !late(&job) {
+                kept.push(job);
+                continue;
+            }
+            self.observer.dropped(DropReason::DeadlineExceeded);
+            let left = job.deadline.map_or(Duration::ZERO, |d| d.saturating_duration_since(now));
+            let _ = job.reply.send(Err(RunError::DeadlineExceeded { needed: run, left }));
+        }
+        *jobs = kept;
+        if jobs.is_empty() {
+            return;
+        }
+        let keep = bucket_for(&self.buckets, jobs.len()).clamp(1, jobs.len());
+        for job in jobs.drain(keep..).rev() {
+            ready.push_front(job);
         }
     }
 
