@@ -78,15 +78,34 @@ pub fn invalid(e: &InputError) -> Status {
     Status::invalid_argument(bounded(e.to_string()))
 }
 
+/// The metadata key of the machine-readable back-off hint on a
+/// RESOURCE_EXHAUSTED status (sent in the trailers of a refused Predict): a
+/// whole number of milliseconds after which the request is expected to be
+/// admitted. Only the expected-wait refusal ([`RunError::QueueWait`])
+/// carries it; a full queue gives no time.
+pub const RETRY_AFTER_MS: &str = "retry-after-ms";
+
+/// The back-off hint of a refusal for `expected` queue wait over `bound`:
+/// the excess, which the queue ahead drains in that time, rounded up to whole
+/// milliseconds and at least 1 ms.
+pub fn retry_after_ms(expected: std::time::Duration, bound: std::time::Duration) -> u64 {
+    let excess = expected.saturating_sub(bound);
+    u64::try_from(excess.as_micros().div_ceil(1000)).unwrap_or(u64::MAX).max(1)
+}
+
 /// An inference failure.
 pub fn run_error(e: &RunError) -> Status {
     match e {
         RunError::Overloaded => Status::resource_exhausted("inference queue is full; retry with backoff"),
-        RunError::QueueWait { expected, bound } => Status::resource_exhausted(format!(
-            "expected queue wait {:.1} ms exceeds --max-queue-wait {:.1} ms; retry with backoff",
-            expected.as_secs_f64() * 1e3,
-            bound.as_secs_f64() * 1e3
-        )),
+        RunError::QueueWait { expected, bound } => {
+            let mut status = Status::resource_exhausted(format!(
+                "expected queue wait {:.1} ms exceeds --max-queue-wait {:.1} ms; retry with backoff",
+                expected.as_secs_f64() * 1e3,
+                bound.as_secs_f64() * 1e3
+            ));
+            status.metadata_mut().insert(RETRY_AFTER_MS, retry_after_ms(*expected, *bound).into());
+            status
+        }
         RunError::WorkerGone => Status::unavailable("inference workers stopped (server shutting down)"),
         RunError::DeadlineExceeded { needed, left } => Status::deadline_exceeded(format!(
             "not computed: the queue and the model need at least {:.2} ms, the deadline leaves {:.2} ms; \
@@ -150,6 +169,21 @@ mod tests {
         assert_eq!(echo_list(&names[..2]), "n0, n1");
         let listed = echo_list(&names);
         assert!(listed.starts_with("n0, n1,") && listed.ends_with("n15, … (4 more)"), "{listed}");
+    }
+
+    #[test]
+    fn an_expected_wait_refusal_carries_its_retry_hint() {
+        let ms = std::time::Duration::from_micros;
+        let s = run_error(&RunError::QueueWait { expected: ms(62_300), bound: ms(50_000) });
+        assert_eq!(s.code(), Code::ResourceExhausted);
+        assert_eq!(s.metadata().get(RETRY_AFTER_MS).and_then(|v| v.to_str().ok()), Some("13"), "{s:?}");
+        assert!(s.message().contains("retry with backoff"), "{}", s.message());
+        // Rounded up, at least 1 ms, never negative.
+        assert_eq!(retry_after_ms(ms(50_001), ms(50_000)), 1);
+        assert_eq!(retry_after_ms(ms(40_000), ms(50_000)), 1);
+        assert_eq!(retry_after_ms(ms(52_000), ms(50_000)), 2);
+        // A full queue gives no time.
+        assert!(run_error(&RunError::Overloaded).metadata().get(RETRY_AFTER_MS).is_none());
     }
 
     #[test]
