@@ -12,6 +12,7 @@ macro_rules! const_format_about {
     };
 }
 
+pub mod backoff;
 #[cfg(feature = "inproc")]
 mod inproc;
 mod load;
@@ -184,6 +185,15 @@ pub struct ConcurrencyArgs {
     /// Most windows per level.
     #[arg(long, default_value_t = 10, value_parser = clap::value_parser!(u32).range(2..))]
     pub max_windows: u32,
+    /// After a shed request (RESOURCE_EXHAUSTED): `backoff` waits before the
+    /// client's next request, as a client told to back off would: the
+    /// server's `retry-after-ms` hint (plus up to a quarter, jittered), else
+    /// 1 ms doubling per shed in a row up to 50 ms (half to all of it,
+    /// jittered; reset by a request not shed); jitter seeded from --seed.
+    /// `retry` resends at once. Sheds are counted either way; the waits are
+    /// reported as backoffs / backoff_ms.
+    #[arg(long, value_enum, env = "TACSUSHI_BENCH_ON_SHED", default_value_t = backoff::OnShed::Backoff, value_name = "POLICY")]
+    pub on_shed: backoff::OnShed,
     #[command(flatten)]
     #[allow(missing_docs)]
     pub common: CommonArgs,
@@ -280,7 +290,12 @@ const CONCURRENCY_ABOUT: &str = const_format_about!(
 previous one ends, for each N of --levels. Each level is measured in windows of \
 --window until two successive windows agree on p50 and throughput within \
 --stability percent (as perf_analyzer), or --max-windows; the level reports \
-the last two windows.\n\n"
+the last two windows. A client whose request was shed (RESOURCE_EXHAUSTED) \
+waits before its next one (--on-shed backoff, the default: the server's \
+retry-after-ms hint, else exponential back-off from 1 ms to 50 ms, both \
+jittered) or resends at once (--on-shed retry); the waits are in no \
+request's latency and are reported per level (backoffs, backoffs_hinted, \
+backoff_ms).\n\n"
 );
 const ROBOT_ABOUT: &str = const_format_about!(
     "N virtual robots, each with its own Session and control clock from the spec \

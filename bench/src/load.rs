@@ -6,15 +6,49 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::Semaphore;
 
+use super::backoff::{ShedBackoff, hint_of};
 use super::report::{LevelReport, LevelSpan, Warmup};
 use super::stats::{Outcome, Recorder};
 use super::{Arrivals, ConcurrencyArgs, Pool, Progress, RateArgs, run_secs};
-use tacsushi_client::PolicyConnection;
 use tacsushi_client::payload::SplitMix64;
-use tacsushi_client::proto::{ModelSpec, Observation};
+use tacsushi_client::proto::{Chunk, ModelSpec, Observation, PredictRequest};
+use tacsushi_client::{ClientError, PolicyConnection, validate_chunk};
+
+/// [`PolicyConnection::predict`] (the same request, chunk validation and
+/// step check), keeping what the status's metadata says and the error
+/// drops: the server's back-off hint on a refusal.
+async fn predict_with_hint(
+    conn: &PolicyConnection,
+    observation: Observation,
+    timeout: Duration,
+) -> (Result<Chunk, ClientError>, Option<Duration>) {
+    let spec = match conn.spec().await {
+        Ok(s) => s,
+        Err(e) => return (Err(e), None),
+    };
+    let step_index = observation.step_index;
+    let mut request = tonic::Request::new(PredictRequest { observation: Some(observation) });
+    request.set_timeout(timeout);
+    let chunk = match conn.raw().predict(request).await {
+        Ok(r) => r.into_inner(),
+        Err(status) => {
+            let hint = hint_of(status.metadata());
+            return (Err(ClientError::from(status)), hint);
+        }
+    };
+    if let Err(e) = validate_chunk(&spec, &chunk) {
+        return (Err(e), None);
+    }
+    if chunk.step_index != step_index {
+        let msg = format!("Predict for step {step_index} answered with a chunk for step {}", chunk.step_index);
+        return (Err(ClientError::Protocol(msg)), None);
+    }
+    (Ok(chunk), None)
+}
 
 /// One Predict of `obs` (built before `intended`, so the payload copy is not
-/// timed), recorded into `rec`.
+/// timed), recorded into `rec`. Returns how it ended and the server's
+/// back-off hint, if the refusal carried one.
 #[allow(clippy::too_many_arguments)]
 async fn one_predict(
     conn: &PolicyConnection,
@@ -24,10 +58,10 @@ async fn one_predict(
     intended: Instant,
     rec: &Mutex<Recorder>,
     progress: &Progress,
-) {
+) -> (Outcome, Option<Duration>) {
     let sent = Instant::now();
     progress.sent.fetch_add(1, Ordering::Relaxed);
-    let result = conn.predict(obs, Some(timeout)).await;
+    let (result, hint) = predict_with_hint(conn, obs, timeout).await;
     let done = Instant::now();
     progress.done.fetch_add(1, Ordering::Relaxed);
     let (outcome, timings, msg) = match result {
@@ -40,6 +74,7 @@ async fn one_predict(
     if let Ok(mut r) = rec.lock() {
         r.record(origin, intended, sent, done, Some(sent + timeout), outcome, timings, msg);
     }
+    (outcome, hint)
 }
 
 /// Open-loop Predict at each rate.
@@ -84,7 +119,8 @@ pub(crate) async fn run_rate(
             let target = if intended < measure_start { Arc::clone(&warm_rec) } else { Arc::clone(&rec) };
             let at = intended;
             tokio::spawn(async move {
-                one_predict(&conn, obs, timeout, zero, at, &target, &progress).await;
+                // Open loop: arrivals do not depend on answers, so a shed is not backed off.
+                let _ = one_predict(&conn, obs, timeout, zero, at, &target, &progress).await;
                 drop(permit);
             });
             let gap = match args.arrivals {
@@ -163,14 +199,25 @@ pub(crate) async fn run_concurrency(
         let current = Arc::new(Mutex::new(Recorder::new()));
         let stop = Arc::new(AtomicBool::new(false));
         let mut workers = Vec::new();
-        for _ in 0..level {
+        for client in 0..level {
             let (conn, pool, progress) = (conn.clone(), Arc::clone(&pool), Arc::clone(progress));
             let (current, stop, counter) = (Arc::clone(&current), Arc::clone(&stop), Arc::clone(&counter));
+            // Each client's jitter from its own seed: the level, the client and --seed.
+            let seed = args.common.seed ^ (u64::from(level) << 32 | u64::from(client)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+            let mut backoff = ShedBackoff::new(args.on_shed, seed);
             workers.push(tokio::spawn(async move {
                 while !stop.load(Ordering::Relaxed) {
                     let obs = pool.get(counter.fetch_add(1, Ordering::Relaxed));
                     let t0 = Instant::now();
-                    one_predict(&conn, obs, timeout, zero, t0, &current, &progress).await;
+                    let (outcome, hint) = one_predict(&conn, obs, timeout, zero, t0, &current, &progress).await;
+                    // Shed: wait as a client told to back off would (the wait is
+                    // in no request's latency; the level reports it as backoff_ms).
+                    if let Some(wait) = backoff.after(outcome == Outcome::Shed, hint) {
+                        if let Ok(mut r) = current.lock() {
+                            r.record_backoff(wait, hint.is_some());
+                        }
+                        tokio::time::sleep(wait).await;
+                    }
                 }
             }));
         }

@@ -61,6 +61,25 @@ pub struct Outcomes {
     pub errors: u64,
     /// Error message -> count (at most 32 kinds per recorder).
     pub error_messages: BTreeMap<String, u64>,
+    /// Concurrency mode with `--on-shed backoff`: waits a client made after a
+    /// shed request before sending the next (absent when none).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub backoffs: u64,
+    /// Of [`Outcomes::backoffs`], those that followed the server's
+    /// `retry-after-ms` hint (the rest: exponential back-off).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub backoffs_hinted: u64,
+    /// Total time of those waits, summed over the clients, milliseconds.
+    #[serde(default, skip_serializing_if = "is_zero_f64")]
+    pub backoff_ms: f64,
+}
+
+fn is_zero(v: &u64) -> bool {
+    *v == 0
+}
+
+fn is_zero_f64(v: &f64) -> bool {
+    *v == 0.0
 }
 
 impl Outcomes {
@@ -92,6 +111,9 @@ impl Outcomes {
         for (k, v) in &other.error_messages {
             *self.error_messages.entry(k.clone()).or_insert(0) += v;
         }
+        self.backoffs += other.backoffs;
+        self.backoffs_hinted += other.backoffs_hinted;
+        self.backoff_ms += other.backoff_ms;
     }
 }
 
@@ -193,6 +215,14 @@ impl Recorder {
         if let Some(t) = timings {
             self.timings.push(t);
         }
+    }
+
+    /// Records a wait of `wait` a client made after a shed request before
+    /// sending the next; `hinted` when it followed the server's hint.
+    pub fn record_backoff(&mut self, wait: Duration, hinted: bool) {
+        self.outcomes.backoffs += 1;
+        self.outcomes.backoffs_hinted += u64::from(hinted);
+        self.outcomes.backoff_ms += wait.as_secs_f64() * 1e3;
     }
 
     /// Adds another recorder's measurements.

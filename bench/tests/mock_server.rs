@@ -34,6 +34,9 @@ enum Fault {
     /// The first sample ends the session with OUT_OF_RANGE (what the server
     /// does with a message it cannot read).
     BreakOnSample,
+    /// Predict sheds odd steps with RESOURCE_EXHAUSTED: steps 1, 5, 9, ..
+    /// with a `retry-after-ms` hint of 2, steps 3, 7, .. without one.
+    ShedOdd,
 }
 
 struct Mock {
@@ -91,6 +94,13 @@ impl Policy for Mock {
         }
         if self.fault == Fault::Slow {
             tokio::time::sleep(Duration::from_millis(300)).await;
+        }
+        if self.fault == Fault::ShedOdd && obs.step_index % 2 == 1 {
+            let mut status = Status::resource_exhausted("expected queue wait 52.0 ms exceeds --max-queue-wait 50.0 ms; retry with backoff");
+            if obs.step_index % 4 == 1 {
+                status.metadata_mut().insert(tacsushi_bench::backoff::RETRY_AFTER_MS, "2".parse().unwrap());
+            }
+            return Err(status);
         }
         let mut n = (self.spec.horizon * self.spec.action_dim) as usize;
         if self.fault == Fault::ShortChunk {
@@ -432,6 +442,52 @@ async fn bench_runs_on_one_client_thread_or_several() {
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("--client-threads"), "{err}");
+}
+
+/// A closed-loop client whose request was shed waits before its next one
+/// (the default, `--on-shed backoff`): every shed is followed by a wait, on
+/// the server's `retry-after-ms` hint when the refusal carries one, else on
+/// the exponential schedule. `--on-shed retry` (or its environment variable)
+/// resends at once: the same sheds, no waits. Counts only, no timing.
+#[tokio::test]
+async fn a_shed_is_followed_by_a_wait_on_the_servers_hint() {
+    let s = serve(Fault::ShedOdd, None).await;
+    let url = s.url.clone();
+    let outs = tokio::task::spawn_blocking(move || {
+        let run = |extra: &[&str], env: Option<&str>| {
+            let mut cmd = bench();
+            cmd.args(["--server", &url, "concurrency", "--levels", "1", "--window", "200ms", "--warmup", "0s", "--json", "--quiet"]);
+            cmd.args(extra).env_remove("TACSUSHI_BENCH_ON_SHED");
+            if let Some(v) = env {
+                cmd.env("TACSUSHI_BENCH_ON_SHED", v);
+            }
+            cmd.output().unwrap()
+        };
+        [run(&[], None), run(&["--on-shed", "retry"], None), run(&[], Some("retry"))]
+    })
+    .await
+    .unwrap();
+    let levels: Vec<serde_json::Value> = outs
+        .iter()
+        .map(|out| {
+            assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+            let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+            v["levels"][0].clone()
+        })
+        .collect();
+    let n = |l: &serde_json::Value, k: &str| l[k].as_u64().unwrap_or(0);
+    let backoff = &levels[0];
+    // One client alternates: each shed is followed by one wait (a shed at the
+    // end of a window may wait in the next one, or end the level).
+    assert!(n(backoff, "shed") >= 2 && n(backoff, "ok") >= 2, "{backoff}");
+    assert!(n(backoff, "backoffs").abs_diff(n(backoff, "shed")) <= 2, "a wait per shed: {backoff}");
+    let hinted = n(backoff, "backoffs_hinted");
+    assert!(hinted > 0 && hinted < n(backoff, "backoffs"), "hinted and not: {backoff}");
+    assert!(backoff["backoff_ms"].as_f64().unwrap() > 0.0, "{backoff}");
+    for retry in &levels[1..] {
+        assert!(n(retry, "shed") >= 2, "{retry}");
+        assert!(retry.get("backoffs").is_none() && retry.get("backoff_ms").is_none(), "no waits: {retry}");
+    }
 }
 
 /// Robot mode's chunk-transition figures against the mock's known chunk

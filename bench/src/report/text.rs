@@ -72,6 +72,18 @@ pub fn render_human(r: &Report) -> String {
         if let (Some(w), Some(s)) = (l.windows, l.stable) {
             let _ = writeln!(out, "{:>8}   {w} windows, {}", "", if s { "stable" } else { "NOT stable (cap reached)" });
         }
+        if l.outcomes.backoffs > 0 {
+            let o = &l.outcomes;
+            let _ = writeln!(
+                out,
+                "{:>8}   backed off {} times after a shed ({} on the server's hint), {:.1} ms in all ({:.1} ms per client-second)",
+                "",
+                o.backoffs,
+                o.backoffs_hinted,
+                o.backoff_ms,
+                o.backoff_ms / (l.seconds * l.level.max(1.0)),
+            );
+        }
         if let Some(rb) = &l.robot {
             let _ = writeln!(
                 out,
