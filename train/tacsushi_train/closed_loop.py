@@ -20,7 +20,7 @@ the paper's five people and three VLMs; it is not one of them). `tacsushi-eval` 
 prints per-condition success rates with Wilson 95 % intervals and draws `OUT/eval.png`.
 The motion metrics of every rollout (boundary jump, velocity cosine across the boundary,
 intra-chunk acceleration) are summarised per condition in `OUT/summary.json` and the
-table. Exit 0 when every rollout ran and was judged, 1 otherwise.
+table, with how many rollouts failed each judge criterion (`failed_criteria`). Exit 0 when every rollout ran and was judged, 1 otherwise.
 """
 
 from __future__ import annotations
@@ -91,6 +91,16 @@ def motion(summaries: list[dict]) -> dict:
         vals = [s["transitions"][key]["p50"] for s in summaries if s.get("transitions", {}).get(key, {}).get("p50") is not None]
         out[key] = float(np.median(vals)) if vals else None
     return out
+
+
+def failed_criteria(summaries: list[dict]) -> dict[str, int]:
+    """Per judge criterion, the rollouts it failed (its grade below 3, the success bound)."""
+    out: dict[str, int] = {}
+    for s in summaries:
+        for name, grade in (s.get("task") or {}).get("judgement", {}).get("grades", []):
+            if grade < 3:
+                out[name] = out.get(name, 0) + 1
+    return dict(sorted(out.items()))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -183,6 +193,8 @@ def main(argv: list[str] | None = None) -> int:
         for split, res in splits_res.items():
             k, n = sum(r["success"] for r in res), len(res)
             m = motion([r["summary"] for r in res]) if name != "scripted" else {}
+            if name != "scripted":
+                m["failed_criteria"] = failed_criteria([r["summary"] for r in res])
             summary["conditions"][name][split] = {"successes": k, "n": n, "quality_median": float(np.median([r["quality"] for r in res])), **m}
             fmt = lambda v, f: format("-", f">{f.split('.')[0]}s") if v is None else format(v, f)  # noqa: E731
             lines.append(f"{name:<11} {split:<5} {k:>3}/{n:<3} {100 * k / n:5.1f} %  {np.median([r['quality'] for r in res]):>7.1f}"
