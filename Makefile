@@ -34,8 +34,8 @@ bench: setup-small
 	$(CARGO) bench --locked -p tacsushi-executor
 
 ## The trained-policy loop on the sim task: demonstrations, dataset, training (M3/M5/M6-like),
-## export, parity, closed-loop evaluation (docs/train-your-own-policy.md). About 24 minutes on 2 cores,
-## plus the set-up on a fresh machine (the trainer venv, release binaries).
+## export, parity, closed-loop evaluation (docs/train-your-own-policy.md), set-up included (the
+## trainer's venv, the loop's binaries in target/loop/).
 train-loop:
 	scripts/train-loop.sh
 

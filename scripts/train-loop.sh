@@ -13,9 +13,12 @@
 #   --smoke   the version make test runs (tests/train_loop.rs): 8 demonstrations, 200
 #             training steps of M6 only, parity on 200 frames, 3 rollouts
 #   --out     where everything goes (default out/train-loop, or out/train-loop-smoke)
-# Environment: DEMOS (240), STEPS (1500), ROLLOUTS (50), JOBS (2), SEED (0),
-#   TACSUSHI_TRAIN_THREADS (torch threads; 0: all cores).
-# Set-up (ONNX Runtime, models, both venvs, release binaries) happens first, as in make demo.
+# Environment: DEMOS (240), STEPS (1500), ROLLOUTS (50), JOBS (episodes and rollouts at once:
+#   4, 2 with --smoke; the sim is light, each job mostly waits on its servo clock), SEED (0),
+#   TACSUSHI_TRAIN_THREADS (torch threads; 0: all cores), TACSUSHI_LOOP_BIN (target/loop).
+# Set-up (ONNX Runtime, models, the trainer's venv) happens first, as in make demo; then the
+# binaries, in cargo's `loop` profile (release without debug info, the executor without
+# its ROS driver) into target/loop/.
 # Loopback only. Exit 0 when every stage succeeded.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -26,21 +29,21 @@ while [[ $# -gt 0 ]]; do
   case $1 in
     --smoke) SMOKE=1; shift ;;
     --out) OUT=$2; shift 2 ;;
-    -h|--help) sed -n '2,21p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) sed -n '2,22p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
     *) echo "train-loop: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
 
 if [[ $SMOKE == 1 ]]; then
   OUT=${OUT:-out/train-loop-smoke}
-  DEMOS=${DEMOS:-8}; STEPS=${STEPS:-200}; ROLLOUTS=${ROLLOUTS:-3}; VARIANTS=(m6); SPLITS=ID
+  # Two jobs: make test runs the smoke on debug binaries beside the rest of the suite.
+  DEMOS=${DEMOS:-8}; STEPS=${STEPS:-200}; ROLLOUTS=${ROLLOUTS:-3}; VARIANTS=(m6); SPLITS=ID; JOBS=${JOBS:-2}
 else
   OUT=${OUT:-out/train-loop}
-  DEMOS=${DEMOS:-240}; STEPS=${STEPS:-1500}; ROLLOUTS=${ROLLOUTS:-50}; VARIANTS=(m3 m5 m6); SPLITS=ID,OOD
+  DEMOS=${DEMOS:-240}; STEPS=${STEPS:-1500}; ROLLOUTS=${ROLLOUTS:-50}; VARIANTS=(m3 m5 m6); SPLITS=ID,OOD; JOBS=${JOBS:-4}
 fi
-JOBS=${JOBS:-2}
 SEED=${SEED:-0}
-BIN=${TACSUSHI_LOOP_BIN:-target/release}
+BIN=${TACSUSHI_LOOP_BIN:-target/loop}
 PY=.venv-train/bin/python
 export PYTHONPATH=train
 # Training decodes camera frames with the server's decoder (train/tacsushi_train/spec.py).
@@ -50,9 +53,10 @@ stage() { printf '\n== [%s] %s\n' "$(date +%H:%M:%S)" "$*" >&2; }
 START=$(date +%s)
 
 if [[ -z ${TACSUSHI_LOOP_NO_SETUP:-} ]]; then
-  stage "set-up (scripts/setup.sh --train) and release binaries"
+  stage "set-up (scripts/setup.sh --train) and the loop's binaries (target/loop/)"
   scripts/setup.sh --train
-  cargo build --release --locked --quiet -p tacsushi-server -p tacsushi-executor -p tacsushi-dataset -p tacsushi-eval
+  cargo build --profile loop --locked --quiet -p tacsushi-server -p tacsushi-executor -p tacsushi-dataset -p tacsushi-eval \
+    --no-default-features --features tacsushi-executor/sim
 fi
 mkdir -p "$OUT"
 
