@@ -92,7 +92,7 @@ async fn predict_once(conn: &PolicyConnection, spec: &Arc<ModelSpec>) {
 
 fn assert_unauthenticated(result: Result<(PolicyConnection, Arc<ModelSpec>), ClientError>, wanted: &str) {
     match result {
-        Err(ClientError::Status { code: Code::Unauthenticated, message }) => {
+        Err(ClientError::Status { code: Code::Unauthenticated, message, .. }) => {
             assert!(message.contains(wanted), "message {message:?} should contain {wanted:?}");
             assert!(!message.contains(TOKEN), "the token must never be echoed: {message:?}");
         }

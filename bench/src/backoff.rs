@@ -3,7 +3,8 @@
 //! a real client would, instead of resending at once.
 //!
 //! The wait is the server's hint when the refusal carries one (the
-//! `retry-after-ms` trailer of `tacsushi-server`'s expected-wait refusal),
+//! contract's `retry-after-ms` trailer on an expected-wait refusal, read by
+//! [`tacsushi_client::ClientError::retry_after`]),
 //! else a bounded exponential back-off: from [`BACKOFF_MIN`] doubling per
 //! consecutive shed up to [`BACKOFF_MAX`], reset by a request that was not
 //! shed. Both with jitter from a seeded RNG, so clients refused together do
@@ -13,10 +14,6 @@ use std::time::Duration;
 
 use clap::ValueEnum;
 use tacsushi_client::payload::SplitMix64;
-
-/// The metadata key of the server's back-off hint (whole milliseconds), as
-/// `tacsushi-server` sends it on RESOURCE_EXHAUSTED (`status::RETRY_AFTER_MS`).
-pub const RETRY_AFTER_MS: &str = "retry-after-ms";
 
 /// First wait of the exponential back-off (no hint).
 pub const BACKOFF_MIN: Duration = Duration::from_millis(1);
@@ -85,12 +82,6 @@ impl ShedBackoff {
     }
 }
 
-/// The hint in a status's metadata, if it carries a valid one.
-pub fn hint_of(metadata: &tonic::metadata::MetadataMap) -> Option<Duration> {
-    let v = metadata.get(RETRY_AFTER_MS)?.to_str().ok()?;
-    v.trim().parse::<u64>().ok().map(Duration::from_millis)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -143,15 +134,5 @@ mod tests {
         assert_eq!(run(3), run(3));
         let mut r = ShedBackoff::new(OnShed::Retry, 1);
         assert!((0..5).all(|_| r.after(true, Some(MS * 5)).is_none()));
-    }
-
-    #[test]
-    fn the_hint_is_read_from_the_metadata() {
-        let mut m = tonic::metadata::MetadataMap::new();
-        assert_eq!(hint_of(&m), None);
-        m.insert(RETRY_AFTER_MS, "13".parse().unwrap());
-        assert_eq!(hint_of(&m), Some(MS * 13));
-        m.insert(RETRY_AFTER_MS, "soon".parse().unwrap());
-        assert_eq!(hint_of(&m), None);
     }
 }

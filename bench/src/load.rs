@@ -6,45 +6,13 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::Semaphore;
 
-use super::backoff::{ShedBackoff, hint_of};
+use super::backoff::ShedBackoff;
 use super::report::{LevelReport, LevelSpan, Warmup};
 use super::stats::{Outcome, Recorder};
 use super::{Arrivals, ConcurrencyArgs, Pool, Progress, RateArgs, run_secs};
 use tacsushi_client::payload::SplitMix64;
-use tacsushi_client::proto::{Chunk, ModelSpec, Observation, PredictRequest};
-use tacsushi_client::{ClientError, PolicyConnection, validate_chunk};
-
-/// [`PolicyConnection::predict`] (the same request, chunk validation and
-/// step check), keeping what the status's metadata says and the error
-/// drops: the server's back-off hint on a refusal.
-async fn predict_with_hint(
-    conn: &PolicyConnection,
-    observation: Observation,
-    timeout: Duration,
-) -> (Result<Chunk, ClientError>, Option<Duration>) {
-    let spec = match conn.spec().await {
-        Ok(s) => s,
-        Err(e) => return (Err(e), None),
-    };
-    let step_index = observation.step_index;
-    let mut request = tonic::Request::new(PredictRequest { observation: Some(observation) });
-    request.set_timeout(timeout);
-    let chunk = match conn.raw().predict(request).await {
-        Ok(r) => r.into_inner(),
-        Err(status) => {
-            let hint = hint_of(status.metadata());
-            return (Err(ClientError::from(status)), hint);
-        }
-    };
-    if let Err(e) = validate_chunk(&spec, &chunk) {
-        return (Err(e), None);
-    }
-    if chunk.step_index != step_index {
-        let msg = format!("Predict for step {step_index} answered with a chunk for step {}", chunk.step_index);
-        return (Err(ClientError::Protocol(msg)), None);
-    }
-    (Ok(chunk), None)
-}
+use tacsushi_client::proto::{ModelSpec, Observation};
+use tacsushi_client::{ClientError, PolicyConnection};
 
 /// One Predict of `obs` (built before `intended`, so the payload copy is not
 /// timed), recorded into `rec`. Returns how it ended and the server's
@@ -61,7 +29,8 @@ async fn one_predict(
 ) -> (Outcome, Option<Duration>) {
     let sent = Instant::now();
     progress.sent.fetch_add(1, Ordering::Relaxed);
-    let (result, hint) = predict_with_hint(conn, obs, timeout).await;
+    let result = conn.predict(obs, Some(timeout)).await;
+    let hint = result.as_ref().err().and_then(ClientError::retry_after);
     let done = Instant::now();
     progress.done.fetch_add(1, Ordering::Relaxed);
     let (outcome, timings, msg) = match result {

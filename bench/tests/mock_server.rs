@@ -98,7 +98,7 @@ impl Policy for Mock {
         if self.fault == Fault::ShedOdd && obs.step_index % 2 == 1 {
             let mut status = Status::resource_exhausted("expected queue wait 52.0 ms exceeds --max-queue-wait 50.0 ms; retry with backoff");
             if obs.step_index % 4 == 1 {
-                status.metadata_mut().insert(tacsushi_bench::backoff::RETRY_AFTER_MS, "2".parse().unwrap());
+                status.metadata_mut().insert(tacsushi_proto::RETRY_AFTER_MS, "2".parse().unwrap());
             }
             return Err(status);
         }
@@ -205,7 +205,7 @@ async fn spec_is_cached_and_predict_validates() {
     let mut obs = g.observation(6, 1);
     obs.joint_positions.pop();
     match conn.predict(obs, None).await.unwrap_err() {
-        ClientError::Status { code, message } => {
+        ClientError::Status { code, message, .. } => {
             assert_eq!(code, tonic::Code::InvalidArgument);
             assert!(message.contains("observation.joint_positions"));
         }
@@ -336,7 +336,7 @@ async fn a_session_the_server_ended_reports_its_status_not_just_closed() {
     }
     let err = refused.expect("the ended session kept accepting chunk requests for 1 s");
     assert!(
-        matches!(err, ClientError::Status { code: tonic::Code::OutOfRange, ref message } if message.contains("could not be read")),
+        matches!(err, ClientError::Status { code: tonic::Code::OutOfRange, ref message, .. } if message.contains("could not be read")),
         "{err:?}"
     );
 }

@@ -4,6 +4,8 @@
 //! controller can decide what to do (retry, hold position, abort) from the
 //! variant and the gRPC code rather than from a string.
 
+use std::time::Duration;
+
 use tonic::Code;
 
 /// A boxed error, as a connection failure's cause.
@@ -58,6 +60,9 @@ pub enum ClientError {
         code: Code,
         /// The status message (names the field at fault for INVALID_ARGUMENT).
         message: String,
+        /// The server's back-off hint on RESOURCE_EXHAUSTED (the contract's
+        /// `retry-after-ms` trailer, [`tacsushi_proto::RETRY_AFTER_MS`]), if it sent a valid one.
+        retry_after: Option<Duration>,
     },
 
     /// A session message was refused by the server with a `MessageError`
@@ -209,6 +214,15 @@ impl ClientError {
         }
     }
 
+    /// How long the server asked this client to wait before sending again
+    /// (a RESOURCE_EXHAUSTED refusal's `retry-after-ms`), if it did.
+    pub fn retry_after(&self) -> Option<Duration> {
+        match self {
+            ClientError::Status { retry_after, .. } => *retry_after,
+            _ => None,
+        }
+    }
+
     /// True for connection-level failures: the URL could not be reached or
     /// the status is `UNAVAILABLE`.
     pub fn is_unavailable(&self) -> bool {
@@ -227,7 +241,13 @@ fn is_deadline_code(code: Code) -> bool {
 
 impl From<tonic::Status> for ClientError {
     fn from(status: tonic::Status) -> Self {
-        ClientError::Status { code: status.code(), message: status.message().to_owned() }
+        let retry_after = status
+            .metadata()
+            .get(tacsushi_proto::RETRY_AFTER_MS)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.trim().parse::<u64>().ok())
+            .map(Duration::from_millis);
+        ClientError::Status { code: status.code(), message: status.message().to_owned(), retry_after }
     }
 }
 
@@ -329,12 +349,28 @@ mod tests {
     fn status_keeps_code_and_message() {
         let err: ClientError = tonic::Status::invalid_argument("observation.joint_positions: want 16").into();
         match &err {
-            ClientError::Status { code, message } => {
+            ClientError::Status { code, message, retry_after } => {
                 assert_eq!(*code, Code::InvalidArgument);
                 assert_eq!(message, "observation.joint_positions: want 16");
+                assert_eq!(*retry_after, None);
             }
             other => panic!("unexpected {other:?}"),
         }
         assert_eq!(err.code(), Some(Code::InvalidArgument));
+    }
+
+    #[test]
+    fn a_refusals_back_off_hint_is_kept_when_valid() {
+        let refusal = |hint: Option<&str>| {
+            let mut s = tonic::Status::resource_exhausted("expected queue wait 62.3 ms exceeds --max-queue-wait 50.0 ms");
+            if let Some(h) = hint {
+                s.metadata_mut().insert(tacsushi_proto::RETRY_AFTER_MS, h.parse().unwrap());
+            }
+            ClientError::from(s)
+        };
+        assert_eq!(refusal(Some("13")).retry_after(), Some(Duration::from_millis(13)));
+        assert_eq!(refusal(Some("soon")).retry_after(), None);
+        assert_eq!(refusal(None).retry_after(), None);
+        assert_eq!(ClientError::Protocol("x".into()).retry_after(), None);
     }
 }

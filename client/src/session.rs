@@ -124,7 +124,7 @@ pub(crate) async fn open(mut client: RawClient, open: SessionOpen, buffer: usize
     };
     let (inbound, first) = tokio::time::timeout(timeout, handshake)
         .await
-        .map_err(|_| ClientError::Status { code: Code::DeadlineExceeded, message: format!("no SessionReady within {timeout:?}") })??;
+        .map_err(|_| ClientError::Status { code: Code::DeadlineExceeded, message: format!("no SessionReady within {timeout:?}"), retry_after: None })??;
 
     let ready = match first.and_then(|r| r.message) {
         Some(Inbound::Ready(ready)) => ready,

@@ -23,6 +23,12 @@ pub const FILE_DESCRIPTOR_SET: &[u8] = include_bytes!(concat!(env!("OUT_DIR"), "
 /// Contract version reported in `ModelSpec.contract_version`.
 pub const CONTRACT_VERSION: u32 = 1;
 
+/// The metadata key of the back-off hint on a RESOURCE_EXHAUSTED Predict (in
+/// its trailers): a whole number of milliseconds after which the request is
+/// expected to be admitted. Only the expected-wait refusal carries it; a full
+/// queue gives no time.
+pub const RETRY_AFTER_MS: &str = "retry-after-ms";
+
 /// The name of a gRPC status code as gRPC documents it (`OK`,
 /// `RESOURCE_EXHAUSTED`, ...), for metrics labels and summaries.
 pub fn code_name(code: tonic::Code) -> &'static str {

@@ -78,12 +78,9 @@ pub fn invalid(e: &InputError) -> Status {
     Status::invalid_argument(bounded(e.to_string()))
 }
 
-/// The metadata key of the machine-readable back-off hint on a
-/// RESOURCE_EXHAUSTED status (sent in the trailers of a refused Predict): a
-/// whole number of milliseconds after which the request is expected to be
-/// admitted. Only the expected-wait refusal ([`RunError::QueueWait`])
-/// carries it; a full queue gives no time.
-pub const RETRY_AFTER_MS: &str = "retry-after-ms";
+/// The metadata key of the back-off hint, defined by the contract; only the
+/// expected-wait refusal ([`RunError::QueueWait`]) carries it.
+pub use tacsushi_proto::RETRY_AFTER_MS;
 
 /// The back-off hint of a refusal for `expected` queue wait over `bound`:
 /// the excess, which the queue ahead drains in that time, rounded up to whole

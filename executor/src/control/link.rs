@@ -421,11 +421,11 @@ fn session_failed(what: &str, status: tonic::Status) -> Outcome {
 /// Why the run stops for a permanent error, with what to pass.
 fn permanent_reason(e: &ClientError) -> String {
     match e {
-        ClientError::Status { code: tonic::Code::Unauthenticated, message } => format!(
+        ClientError::Status { code: tonic::Code::Unauthenticated, message, .. } => format!(
             "the policy server refused the credentials (UNAUTHENTICATED: {message}); pass its token with --token-file \
              (or TACSUSHI_TOKEN_FILE / TACSUSHI_TOKEN); not retrying"
         ),
-        ClientError::Status { code: tonic::Code::PermissionDenied, message } => format!(
+        ClientError::Status { code: tonic::Code::PermissionDenied, message, .. } => format!(
             "the policy server does not allow this client (PERMISSION_DENIED: {message}); check the token and client \
              certificate it was given; not retrying"
         ),
