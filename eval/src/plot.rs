@@ -119,15 +119,25 @@ const GROUP_PAD: i32 = 40;
 const POOL_GAP: i32 = 24;
 const GLYPH: i32 = 8;
 
+const TITLE: &str = "Success (s_j >= 3), two-sided 95 % Wilson";
+
 fn text_width(text: &str, scale: i32) -> i32 {
     text.chars().count() as i32 * GLYPH * scale
+}
+
+/// A legend entry's width: its swatch, its name and the gap after it.
+fn legend_step(method: &str) -> i32 {
+    22 + text_width(method, 2) + 28
 }
 
 /// Lays out the success figure of an evaluation.
 pub fn figure(eval: &Evaluation) -> Figure {
     let methods = eval.methods.len().max(1) as i32;
-    let group_w = (methods * (BAR_W + BAR_GAP) - BAR_GAP + GROUP_PAD).max(180);
     let groups = eval.tasks.len() as i32 + 1;
+    // Wide enough for the title and the legend's one line, the groups sharing what is added.
+    let legend_w: i32 = eval.methods.iter().map(|m| legend_step(&m.method)).sum();
+    let header_w = text_width(TITLE, 2).max(legend_w);
+    let group_w = (methods * (BAR_W + BAR_GAP) - BAR_GAP + GROUP_PAD).max(180).max((header_w - POOL_GAP + groups - 1) / groups);
     let width = LEFT + groups * group_w + POOL_GAP + RIGHT;
     let plot_bottom = PLOT_TOP + PLOT_HEIGHT;
     let height = plot_bottom + 76;
@@ -143,13 +153,13 @@ pub fn figure(eval: &Evaluation) -> Figure {
     };
 
     shapes.push(Shape::Rect { x: 0, y: 0, w: width, h: height, fill: WHITE });
-    shapes.push(text(LEFT, 16, "Success (s_j >= 3), two-sided 95 % Wilson", 2, Anchor::Start, false));
+    shapes.push(text(LEFT, 16, TITLE, 2, Anchor::Start, false));
     // Legend: one swatch per method.
     let mut lx = LEFT;
     for (i, m) in eval.methods.iter().enumerate() {
         shapes.push(Shape::Rect { x: lx, y: 48, w: 16, h: 16, fill: PALETTE[i % PALETTE.len()] });
         shapes.push(text(lx + 22, 48, &m.method, 2, Anchor::Start, false));
-        lx += 22 + text_width(&m.method, 2) + 28;
+        lx += legend_step(&m.method);
     }
     // Grid and y axis.
     let plot_right = width - RIGHT;
@@ -360,4 +370,36 @@ pub fn write(eval: &Evaluation, prefix: &Path) -> Result<(PathBuf, PathBuf), Plo
     std::fs::write(&png_path, png).map_err(|source| PlotError::Io { path: png_path.clone(), source })?;
     std::fs::write(&svg_path, fig.svg()).map_err(|source| PlotError::Io { path: svg_path.clone(), source })?;
     Ok((png_path, svg_path))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Two tasks of five short-named methods gave a figure narrower than its
+    /// title (the title was cut at "Wil"); every label's box now fits.
+    #[test]
+    fn the_title_and_legend_fit_however_few_the_groups() {
+        let rows: Vec<crate::Rollout> = ["M3", "M5", "M6", "random", "scripted"]
+            .iter()
+            .flat_map(|m| {
+                [("rice ball", crate::Split::Id), ("held-out rice ball", crate::Split::Ood)].map(|(task, split)| crate::Rollout {
+                    id: format!("{m}/{task}"),
+                    method: (*m).to_owned(),
+                    task: task.to_owned(),
+                    split,
+                    human: [3; 5],
+                    vlm: [3; 3],
+                    line: 2,
+                })
+            })
+            .collect();
+        let fig = figure(&crate::evaluate(&rows));
+        for shape in &fig.shapes {
+            if let Shape::Text { x, text, scale, anchor: Anchor::Start, vertical: false, .. } = shape {
+                let right = x + text_width(text, *scale);
+                assert!(right <= fig.width as i32, "{text:?} ends at {right} px of {}", fig.width);
+            }
+        }
+    }
 }
