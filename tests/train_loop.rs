@@ -78,6 +78,13 @@ fn demonstrations_train_export_serve_at_parity_and_roll_out_judged() {
     for condition in ["scripted", "random", "M6"] {
         let cell = &eval["conditions"][condition]["ID"];
         assert_eq!(cell["n"], 3, "{condition}: three judged rollouts: {eval}");
+        if condition != "scripted" {
+            // Every failed rollout has a criterion graded below 3 (quality is the worst grade).
+            let failures = 3 - cell["successes"].as_u64().unwrap();
+            let counts: Vec<u64> = cell["failed_criteria"].as_object().unwrap().values().map(|v| v.as_u64().unwrap()).collect();
+            assert!(counts.iter().all(|&c| c <= failures), "{condition}: {cell}");
+            assert_eq!(counts.iter().max().copied().unwrap_or(0).min(1), failures.min(1), "{condition}: {cell}");
+        }
     }
     assert!(out.join("eval/eval.png").is_file());
     let table = std::fs::read_to_string(out.join("eval.txt")).unwrap();

@@ -34,8 +34,9 @@ complete and labelled, so re-running the same command skips finished episodes an
 an interrupted one (a larger --episodes extends the set). DIR/collect.json holds the set's
 settings; a re-run with other settings (seed, split, share, duration, rates, camera) is
 refused, so a set never mixes two. The sim runs in real time: about --duration + 0.4 s per episode,
-divided by --jobs (episodes run at once, each with its own servo thread; keep it at or
-below the number of cores, the summary's servo_overruns says whether ticks kept time).
+divided by --jobs (episodes run at once, each with its own servo thread, which mostly
+sleeps: 4 jobs on 2 cores kept every tick; the summary's servo_overruns says whether ticks
+kept time).
 
 Example:
   tacsushi-executor collect --out out/demos --seed 0 --jobs 2   # 240 episodes, 40 failing on purpose
@@ -198,7 +199,7 @@ pub fn run(args: &CollectArgs) -> anyhow::Result<u8> {
         bail!("--episodes must be at least 1");
     }
     if args.jobs == 0 || args.jobs > 16 {
-        bail!("--jobs {} must be in 1..=16 (episodes run at once; at most the machine's cores keeps servo timing sound)", args.jobs);
+        bail!("--jobs {} must be in 1..=16 (episodes run at once; servo_overruns in the summary says whether ticks kept time)", args.jobs);
     }
     if args.duration < Duration::from_millis(500) {
         bail!("--duration {:?} is too short for a grasp (give at least 500ms; 3s is the default)", args.duration);
