@@ -13,8 +13,10 @@
 #   --smoke   the version make test runs (tests/train_loop.rs): 8 demonstrations, 200
 #             training steps of M6 only, parity on 200 frames, 3 rollouts
 #   --out     where everything goes (default out/train-loop, or out/train-loop-smoke)
-# Environment: DEMOS (240), STEPS (1500), ROLLOUTS (50), JOBS (episodes and rollouts at once:
-#   4, 2 with --smoke; the sim is light, each job mostly waits on its servo clock), SEED (0),
+# Environment: DEMOS (240), STEPS (5000: at 1500 the trained policies held the ball in about
+#   half the rollouts, at 5000 in 80-98 %, at 10000 no better), ROLLOUTS (50), JOBS (episodes
+#   and rollouts at once: 6, 2 with --smoke; the sim is light, each job mostly waits on its
+#   servo clock), SEED (0),
 #   TACSUSHI_TRAIN_THREADS (torch threads; 0: all cores), TACSUSHI_LOOP_BIN (target/loop).
 # Set-up (ONNX Runtime, models, the trainer's venv) happens first, as in make demo; then the
 # binaries, in cargo's `loop` profile (release without debug info, the executor without
@@ -29,7 +31,7 @@ while [[ $# -gt 0 ]]; do
   case $1 in
     --smoke) SMOKE=1; shift ;;
     --out) OUT=$2; shift 2 ;;
-    -h|--help) sed -n '2,22p' "$0" | sed 's/^# \{0,1\}//'; exit 0 ;;
+    -h|--help) awk 'NR > 1 && !/^#/ { exit } NR > 1 { sub(/^# ?/, ""); print }' "$0"; exit 0 ;;
     *) echo "train-loop: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -40,7 +42,7 @@ if [[ $SMOKE == 1 ]]; then
   DEMOS=${DEMOS:-8}; STEPS=${STEPS:-200}; ROLLOUTS=${ROLLOUTS:-3}; VARIANTS=(m6); SPLITS=ID; JOBS=${JOBS:-2}
 else
   OUT=${OUT:-out/train-loop}
-  DEMOS=${DEMOS:-240}; STEPS=${STEPS:-1500}; ROLLOUTS=${ROLLOUTS:-50}; VARIANTS=(m3 m5 m6); SPLITS=ID,OOD; JOBS=${JOBS:-4}
+  DEMOS=${DEMOS:-240}; STEPS=${STEPS:-5000}; ROLLOUTS=${ROLLOUTS:-50}; VARIANTS=(m3 m5 m6); SPLITS=ID,OOD; JOBS=${JOBS:-6}
 fi
 SEED=${SEED:-0}
 BIN=${TACSUSHI_LOOP_BIN:-target/loop}
