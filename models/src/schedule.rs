@@ -57,11 +57,13 @@ impl ServingCpu {
 }
 
 /// Configurations whose capacity is within this fraction of the best count as
-/// equal (measurement noise); the one with the fastest single request wins
-/// among them. Narrow on purpose: with 10 %, `small` on 2 cores (1x2 measured
-/// at 0.88 to 0.92 of 2x1's capacity) flipped between the two from one start
-/// to the next. A single request's latency is chosen with `latency_target`
-/// instead: a candidate whose single batch runs past it is not a candidate.
+/// equal (measurement noise), and so do those whose rounds overlap the best
+/// one's less this fraction ([`choose_with`]). Narrow on purpose: with 10 %,
+/// `small` on 2 cores (1x2 measured at 0.88 to 0.92 of 2x1's capacity)
+/// flipped between the two from one start to the next, when a tie went to
+/// the faster single request. A single request's latency is chosen with
+/// `latency_target` instead: a candidate whose single batch runs past it is
+/// not a candidate.
 pub const TIE: f64 = 0.03;
 
 /// Among configurations tied on capacity, single-request times within this
@@ -131,6 +133,10 @@ pub struct Measured {
     /// Linux): what keeping its sessions costs, roughly (the first candidate
     /// loaded also pays the runtime's one-time allocations).
     pub memory: Option<u64>,
+    /// Each measuring round's own bucket costs (`buckets` holds their
+    /// medians): the spread that tells a measured difference from noise
+    /// ([`choose_with`]). Empty where only one table is known.
+    pub rounds: Vec<Vec<BucketCost>>,
 }
 
 impl Measured {
@@ -152,46 +158,105 @@ impl Measured {
     /// outside inference ([`ServingCpu::per_request`]): `cores / (cpu per
     /// item + serving)`.
     pub fn capacity_rps(&self, cores: usize, latency_target: Duration, serving: Duration) -> f64 {
-        let up_to = self.batches_up_to();
-        let w = self.candidate.workers as f64;
-        self.buckets
+        capacity_of(self.candidate, &self.buckets, cores, latency_target, serving)
+    }
+
+    /// The lowest and highest of [`Measured::capacity_rps`] over the
+    /// measuring rounds, each round's table on its own (the median table's
+    /// figure when no rounds are kept).
+    pub fn capacity_range(&self, cores: usize, latency_target: Duration, serving: Duration) -> (f64, f64) {
+        let median = self.capacity_rps(cores, latency_target, serving);
+        self.rounds
             .iter()
-            .filter(|b| b.batch <= up_to && (b.batch == 1 || b.run <= latency_target) && !b.run.is_zero())
-            .map(|b| {
-                let compute = w * b.batch as f64 / b.run.as_secs_f64();
-                let cpu = b.cpu_per_item.unwrap_or(b.run.mul_f64(self.candidate.intra_threads as f64 / b.batch as f64));
-                let cores_bound = cores.max(1) as f64 / (cpu + serving).as_secs_f64();
-                compute.min(cores_bound)
-            })
-            .fold(0.0, f64::max)
+            .map(|round| capacity_of(self.candidate, round, cores, latency_target, serving))
+            .fold((median, median), |(lo, hi), c| (lo.min(c), hi.max(c)))
     }
 
     /// One batch of one request (bucket 1).
     pub fn single(&self) -> Duration {
         self.buckets.first().map_or(Duration::MAX, |b| b.run)
     }
+
+    /// The fastest and slowest single request over the measuring rounds
+    /// (the median's where no rounds are kept).
+    pub fn single_range(&self) -> (Duration, Duration) {
+        let median = self.single();
+        self.rounds
+            .iter()
+            .filter_map(|round| round.first().filter(|b| b.batch == 1).map(|b| b.run))
+            .fold((median, median), |(lo, hi), r| (lo.min(r), hi.max(r)))
+    }
+}
+
+/// [`Measured::capacity_rps`] of one bucket table.
+fn capacity_of(candidate: Candidate, buckets: &[BucketCost], cores: usize, latency_target: Duration, serving: Duration) -> f64 {
+    let costs: Vec<(usize, Duration)> = buckets.iter().map(|b| (b.batch, b.run)).collect();
+    let up_to = batching::batches_up_to(&costs);
+    let w = candidate.workers as f64;
+    buckets
+        .iter()
+        .filter(|b| b.batch <= up_to && (b.batch == 1 || b.run <= latency_target) && !b.run.is_zero())
+        .map(|b| {
+            let compute = w * b.batch as f64 / b.run.as_secs_f64();
+            let cpu = b.cpu_per_item.unwrap_or(b.run.mul_f64(candidate.intra_threads as f64 / b.batch as f64));
+            let cores_bound = cores.max(1) as f64 / (cpu + serving).as_secs_f64();
+            compute.min(cores_bound)
+        })
+        .fold(0.0, f64::max)
+}
+
+/// The index of the configuration to run without a latency path:
+/// [`choose_with`] for a server that keeps one set of sessions.
+pub fn choose(measured: &[Measured], cores: usize, latency_target: Duration, serving: Duration) -> usize {
+    choose_with(measured, cores, latency_target, serving, false)
 }
 
 /// The index of the configuration to run: the most capacity at
 /// `latency_target` with `serving` CPU per request
-/// ([`Measured::capacity_rps`]); among those within [`TIE`] of it, the
-/// fastest single request (within [`SINGLE_TIE`]), then the fewest threads,
-/// then the fewest workers. When no candidate runs a single
-/// request within the target, the fastest one.
-pub fn choose(measured: &[Measured], cores: usize, latency_target: Duration, serving: Duration) -> usize {
+/// ([`Measured::capacity_rps`]). Tied with it: those within [`TIE`] of it,
+/// and those whose best measuring round reaches its worst round less
+/// [`TIE`] (a difference inside the measurement's own spread is noise:
+/// `tiny`'s three candidates, all bound by the serving CPU, came out in a
+/// different order from one start to the next). Among the tied, the fastest
+/// single request, again counting a single request tied when its fastest
+/// round is within [`SINGLE_TIE`] of the fastest one's slowest; then the
+/// fewest threads; then the fewest workers (one set of sessions), or with
+/// `latency_path` the most workers: a candidate beside which the all-core
+/// set would be kept ([`latency_candidate`]) answers a single request at
+/// that set's speed, and its workers run side by side under load (`small`:
+/// 2 x 1 with the 1 x 2 set, rather than 1 x 2 alone). Never the capacity
+/// again: inside a tie its order is the noise. When no candidate runs a
+/// single request within the target, the fastest one.
+pub fn choose_with(measured: &[Measured], cores: usize, latency_target: Duration, serving: Duration, latency_path: bool) -> usize {
     let feasible: Vec<usize> = (0..measured.len()).filter(|&i| measured[i].single() <= latency_target).collect();
     if feasible.is_empty() {
         return (0..measured.len()).min_by_key(|&i| measured[i].single()).unwrap_or(0);
     }
     let capacity = |i: usize| measured[i].capacity_rps(cores, latency_target, serving);
-    let best = feasible.iter().map(|&i| capacity(i)).fold(0.0, f64::max);
-    let tied: Vec<usize> = feasible.into_iter().filter(|&i| capacity(i) >= best * (1.0 - TIE)).collect();
-    let fastest = tied.iter().map(|&i| measured[i].single()).min().unwrap_or_default();
+    let range = |i: usize| measured[i].capacity_range(cores, latency_target, serving);
+    let best = feasible.iter().copied().max_by(|&a, &b| capacity(a).total_cmp(&capacity(b))).unwrap_or(0);
+    let (best_worst, _) = range(best);
+    let tied: Vec<usize> = feasible
+        .into_iter()
+        .filter(|&i| capacity(i) >= capacity(best) * (1.0 - TIE) || range(i).1 >= best_worst * (1.0 - TIE))
+        .collect();
+    // Where a single request would run: the all-core set's, when kept beside `i`.
+    let single_range = |i: usize| {
+        let lane = if latency_path { latency_candidate(measured, i, cores) } else { None };
+        measured[lane.unwrap_or(i)].single_range()
+    };
+    let single = |i: usize| {
+        let lane = if latency_path { latency_candidate(measured, i, cores) } else { None };
+        measured[lane.unwrap_or(i)].single()
+    };
+    let fastest = tied.iter().copied().min_by_key(|&i| single(i)).unwrap_or(best);
+    let fastest_slowest = single_range(fastest).1.max(single(fastest));
     tied.into_iter()
-        .filter(|&i| measured[i].single() <= fastest.mul_f64(1.0 + SINGLE_TIE))
+        .filter(|&i| single(i) <= single(fastest).mul_f64(1.0 + SINGLE_TIE) || single_range(i).0 <= fastest_slowest.mul_f64(1.0 + SINGLE_TIE))
         .min_by_key(|&i| {
             let c = measured[i].candidate;
-            (c.workers * c.intra_threads, c.workers, measured[i].single())
+            let workers = if latency_path { usize::MAX - c.workers } else { c.workers };
+            (c.workers * c.intra_threads, workers, single(i))
         })
         .unwrap_or(0)
 }
@@ -263,8 +328,9 @@ impl Schedule {
                 })
                 .collect();
             let memory = m.memory.map_or_else(|| "?".to_owned(), |b| format!("{:.0}", b as f64 / (1u64 << 20) as f64));
+            let (lo, hi) = m.capacity_range(self.cores, self.latency_target, self.serving.per_request());
             out.push_str(&format!(
-                "{mark} {}x{}: capacity {:.0}/s, batches up to {}, memory +{memory} MiB; {}\n",
+                "{mark} {}x{}: capacity {:.0}/s (rounds {lo:.0}-{hi:.0}), batches up to {}, memory +{memory} MiB; {}\n",
                 c.workers,
                 c.intra_threads,
                 self.capacity_rps(i),
@@ -402,6 +468,7 @@ pub fn measure(
             candidate,
             buckets: sizes.iter().zip(per_bucket).map(|(&b, rounds)| median_cost(b, rounds)).collect(),
             memory,
+            rounds: (0..ROUNDS).map(|r| per_bucket.iter().filter_map(|rounds| rounds.get(r).copied()).collect()).collect(),
         })
         .collect();
     let serving = ServingCpu {
@@ -409,7 +476,7 @@ pub fn measure(
         transport: plan.transport.unwrap_or(TRANSPORT_CPU_PER_REQUEST),
         transport_measured: plan.transport.is_some(),
     };
-    let chosen = choose(&measured, plan.cores, plan.latency_target, serving.per_request());
+    let chosen = choose_with(&measured, plan.cores, plan.latency_target, serving.per_request(), plan.latency_path);
     let latency = if plan.latency_path { latency_candidate(&measured, chosen, plan.cores) } else { None };
     let pipelines = std::mem::take(&mut loaded[chosen]);
     let latency_pipeline = latency.and_then(|i| loaded[i].pop());
@@ -571,7 +638,7 @@ mod tests {
     /// A candidate whose bucket `b` takes `run(b)` ms and `cpu(b)` ms of CPU per item.
     fn cand(workers: usize, intra_threads: usize, run: impl Fn(usize) -> f64, cpu: impl Fn(usize) -> f64) -> Measured {
         let buckets = [1, 2, 4, 8].iter().map(|&b| BucketCost { batch: b, run: ms(run(b)), cpu_per_item: Some(ms(cpu(b))) }).collect();
-        Measured { candidate: Candidate { workers, intra_threads }, buckets, memory: None }
+        Measured { candidate: Candidate { workers, intra_threads }, buckets, memory: None, rounds: Vec::new() }
     }
 
     #[test]
@@ -725,6 +792,65 @@ mod tests {
         assert_eq!(latency_candidate(&near, 1, 2), None);
         // No 1 x cores candidate measured (1 core: 1x1 is all there is).
         assert_eq!(latency_candidate(&small[1..], 0, 2), None);
+    }
+
+    /// `m` measured in three rounds, each bucket's run and CPU scaled by
+    /// `factors` in turn (the table itself is the unscaled median).
+    fn with_rounds(mut m: Measured, factors: [f64; 3]) -> Measured {
+        m.rounds = factors
+            .iter()
+            .map(|&f| {
+                m.buckets.iter().map(|b| BucketCost { run: b.run.mul_f64(f), cpu_per_item: b.cpu_per_item.map(|c| c.mul_f64(f)), ..*b }).collect()
+            })
+            .collect();
+        m
+    }
+
+    #[test]
+    fn a_difference_inside_the_rounds_spread_is_a_tie_that_one_thread_wins() {
+        // `tiny`'s kind: every candidate bound by the serving CPU, 2x1's
+        // median capacity 2 / (0.05 + 0.10) ms = 13.3k/s, 1x1's 2 / (0.065 +
+        // 0.10) = 12.1k/s: 9 % apart, outside TIE.
+        let serving = ms(0.10);
+        let two = cand(2, 1, |b| 0.06 * b as f64, |_| 0.05);
+        let one = cand(1, 1, |b| 0.06 * b as f64, |_| 0.065);
+        let (c2, c1) = (two.capacity_rps(2, ms(50.0), serving), one.capacity_rps(2, ms(50.0), serving));
+        assert!((c2 - 13333.3).abs() < 1.0 && (c1 - 12121.2).abs() < 1.0, "{c2} {c1}");
+        // Measured alone (no spread known), the difference counts: 2x1.
+        assert_eq!(choose(&[two.clone(), one.clone()], 2, ms(50.0), serving), 0);
+        // Rounds 20 % apart: 1x1's best round (CPU 0.052 ms: 13.1k/s) is above
+        // 2x1's worst (0.06 ms: 12.5k/s), a tie, and one thread wins it.
+        let spread = [two.clone(), with_rounds(one.clone(), [1.0, 0.8, 1.1])];
+        let (lo, hi) = spread[1].capacity_range(2, ms(50.0), serving);
+        assert!(hi > 13000.0 && lo < 12000.0, "{lo} {hi}");
+        let spread = [with_rounds(two.clone(), [1.0, 1.2, 0.95]), spread[1].clone()];
+        assert_eq!(choose(&spread, 2, ms(50.0), serving), 1);
+        // Tight rounds (1 % apart) keep the difference: 2x1.
+        let tight = [with_rounds(two, [1.0, 1.01, 0.99]), with_rounds(one, [1.0, 1.01, 0.99])];
+        assert_eq!(choose(&tight, 2, ms(50.0), serving), 0);
+    }
+
+    #[test]
+    fn with_the_latency_path_a_tie_goes_to_the_workers_not_to_the_all_core_sets_single_request() {
+        // `small`'s kind: 1x2 answers one request in 5 ms, 2x1 in 8.6 ms on
+        // a worker; 2x1 has the capacity (2 / 8.6 ms = 233/s against 200/s),
+        // and rounds 15 % apart make it a tie.
+        let one_by_two = with_rounds(cand(1, 2, |b| 5.0 * b as f64, |_| 8.8), [1.0, 0.9, 1.05]);
+        let two_by_one = with_rounds(cand(2, 1, |b| 8.6 * b as f64, |_| 8.2), [1.0, 1.15, 0.98]);
+        let all = [one_by_two, two_by_one];
+        // One set of sessions: the tie goes to the faster single request, 1x2.
+        assert_eq!(choose(&all, 2, ms(50.0), SERVING), 0);
+        assert_eq!(choose_with(&all, 2, ms(50.0), SERVING, false), 0);
+        // With the latency path, 1x2 is kept beside 2x1 and answers a lone
+        // request there too: the singles are equal, the workers side by side win.
+        assert_eq!(latency_candidate(&all, 1, 2), Some(0));
+        assert_eq!(choose_with(&all, 2, ms(50.0), SERVING, true), 1);
+        // Tied at the medians too, 1x2 a little ahead (200/s against 2 /
+        // 10.1 ms = 198/s): the tie still goes to the workers side by side.
+        let near = [all[0].clone(), cand(2, 1, |b| 10.1 * b as f64, |_| 8.2)];
+        assert!(near[0].capacity_rps(2, ms(50.0), SERVING) > near[1].capacity_rps(2, ms(50.0), SERVING));
+        assert_eq!(choose_with(&near, 2, ms(50.0), SERVING, true), 1);
+        assert_eq!(choose_with(&near, 2, ms(50.0), SERVING, false), 0);
     }
 
     #[test]
