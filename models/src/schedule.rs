@@ -57,8 +57,8 @@ impl ServingCpu {
 }
 
 /// Configurations whose capacity is within this fraction of the best count as
-/// equal (measurement noise), and so do those whose rounds overlap the best
-/// one's less this fraction ([`choose_with`]). Narrow on purpose: with 10 %,
+/// equal (measurement noise), and so do those whose capacity ranges overlap
+/// the best one's less this fraction ([`choose_with`]). Narrow on purpose: with 10 %,
 /// `small` on 2 cores (1x2 measured at 0.88 to 0.92 of 2x1's capacity)
 /// flipped between the two from one start to the next, when a tie went to
 /// the faster single request. A single request's latency is chosen with
@@ -161,14 +161,21 @@ impl Measured {
         capacity_of(self.candidate, &self.buckets, cores, latency_target, serving)
     }
 
-    /// The lowest and highest of [`Measured::capacity_rps`] over the
-    /// measuring rounds, each round's table on its own (the median table's
-    /// figure when no rounds are kept).
+    /// The lowest and highest of [`Measured::capacity_rps`] over the median
+    /// table and each measuring round's own, each also with its batches
+    /// [`BATCHING_MARGIN`] cheaper and dearer: where batching pays only at the
+    /// margin, whether the capacity counts it is noise too.
     pub fn capacity_range(&self, cores: usize, latency_target: Duration, serving: Duration) -> (f64, f64) {
         let median = self.capacity_rps(cores, latency_target, serving);
-        self.rounds
-            .iter()
-            .map(|round| capacity_of(self.candidate, round, cores, latency_target, serving))
+        std::iter::once(&self.buckets)
+            .chain(&self.rounds)
+            .flat_map(|table| {
+                [1.0 - BATCHING_MARGIN, 1.0, 1.0 + BATCHING_MARGIN].map(|scale| {
+                    let costs: Vec<(usize, Duration)> =
+                        table.iter().map(|b| (b.batch, if b.batch > 1 { b.run.mul_f64(scale) } else { b.run })).collect();
+                    capacity_up_to(self.candidate, table, batching::batches_up_to(&costs), cores, latency_target, serving)
+                })
+            })
             .fold((median, median), |(lo, hi), c| (lo.min(c), hi.max(c)))
     }
 
@@ -188,10 +195,20 @@ impl Measured {
     }
 }
 
+/// How far a batch's measured cost may be off before the choice of whether
+/// batching pays stands ([`Measured::capacity_range`]): on `tiny`, 2 cores,
+/// batches of 4 and 8 came within a few per cent of one request after
+/// another, and counting them or not moved a capacity by about 10 %.
+pub const BATCHING_MARGIN: f64 = 0.10;
+
 /// [`Measured::capacity_rps`] of one bucket table.
 fn capacity_of(candidate: Candidate, buckets: &[BucketCost], cores: usize, latency_target: Duration, serving: Duration) -> f64 {
     let costs: Vec<(usize, Duration)> = buckets.iter().map(|b| (b.batch, b.run)).collect();
-    let up_to = batching::batches_up_to(&costs);
+    capacity_up_to(candidate, buckets, batching::batches_up_to(&costs), cores, latency_target, serving)
+}
+
+/// The capacity of one bucket table over its batches up to `up_to`.
+fn capacity_up_to(candidate: Candidate, buckets: &[BucketCost], up_to: usize, cores: usize, latency_target: Duration, serving: Duration) -> f64 {
     let w = candidate.workers as f64;
     buckets
         .iter()
@@ -214,8 +231,8 @@ pub fn choose(measured: &[Measured], cores: usize, latency_target: Duration, ser
 /// The index of the configuration to run: the most capacity at
 /// `latency_target` with `serving` CPU per request
 /// ([`Measured::capacity_rps`]). Tied with it: those within [`TIE`] of it,
-/// and those whose best measuring round reaches its worst round less
-/// [`TIE`] (a difference inside the measurement's own spread is noise:
+/// and those whose [`Measured::capacity_range`] reaches the low end of its
+/// range less [`TIE`] (a difference inside the measurement's own spread is noise:
 /// `tiny`'s three candidates, all bound by the serving CPU, came out in a
 /// different order from one start to the next). Among the tied, the fastest
 /// single request, again counting a single request tied when its fastest
@@ -330,7 +347,7 @@ impl Schedule {
             let memory = m.memory.map_or_else(|| "?".to_owned(), |b| format!("{:.0}", b as f64 / (1u64 << 20) as f64));
             let (lo, hi) = m.capacity_range(self.cores, self.latency_target, self.serving.per_request());
             out.push_str(&format!(
-                "{mark} {}x{}: capacity {:.0}/s (rounds {lo:.0}-{hi:.0}), batches up to {}, memory +{memory} MiB; {}\n",
+                "{mark} {}x{}: capacity {:.0}/s (range {lo:.0}-{hi:.0}), batches up to {}, memory +{memory} MiB; {}\n",
                 c.workers,
                 c.intra_threads,
                 self.capacity_rps(i),
@@ -828,6 +845,35 @@ mod tests {
         // Tight rounds (1 % apart) keep the difference: 2x1.
         let tight = [with_rounds(two, [1.0, 1.01, 0.99]), with_rounds(one, [1.0, 1.01, 0.99])];
         assert_eq!(choose(&tight, 2, ms(50.0), serving), 0);
+    }
+
+    #[test]
+    fn batching_that_pays_only_at_the_margin_widens_the_range_into_a_tie() {
+        // `tiny`'s flips: 1x1's batch of 8 costs 0.30 ms against one request
+        // after another's break-even 0.07 x 4.5 = 0.315 ms (5 % under it), so
+        // its capacity counts batch 8's CPU per item (0.04 ms: 2 / 0.16 ms =
+        // 12.5k/s) or, 10 % dearer, only batch 1's (0.07: 2 / 0.19 = 10.5k/s).
+        let serving = ms(0.12);
+        // Batches of 2 and 4 never pay (0.15 and 0.30 ms).
+        let table = |b: usize| match b {
+            1 => 0.07,
+            2 => 0.15,
+            _ => 0.30,
+        };
+        let one = cand(1, 1, table, |b| if b == 8 { 0.04 } else { 0.07 });
+        assert_eq!(one.batches_up_to(), 8);
+        let (lo, hi) = one.capacity_range(2, ms(50.0), serving);
+        assert!((lo - 10526.3).abs() < 1.0 && (hi - 12500.0).abs() < 1.0, "{lo} {hi}");
+        // 1x2 batches clearly (batch 8 at 0.29 ms against 0.45): 2 / (0.05 + 0.12) ms = 11.8k/s.
+        let two_threads = cand(1, 2, |b| [0.10, 0.16, 0.21, 0.29][b.trailing_zeros() as usize], |b| if b == 8 { 0.05 } else { 0.11 });
+        assert_eq!(two_threads.capacity_range(2, ms(50.0), serving).0, two_threads.capacity_rps(2, ms(50.0), serving));
+        // 1x1 measured without its batches (batch 8 dearer: 0.33 ms) is below 1x2 by 11 %, but
+        // its range reaches it: a tie, which 1x1's faster single request wins.
+        let unlucky = cand(1, 1, |b| if b == 8 { 0.33 } else { table(b) }, |b| if b == 8 { 0.04 } else { 0.07 });
+        assert_eq!(unlucky.batches_up_to(), 1);
+        let all = [two_threads, unlucky];
+        assert!(all[1].capacity_rps(2, ms(50.0), serving) < 0.9 * all[0].capacity_rps(2, ms(50.0), serving));
+        assert_eq!(choose(&all, 2, ms(50.0), serving), 1);
     }
 
     #[test]
