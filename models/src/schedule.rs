@@ -249,14 +249,12 @@ pub fn choose_with(measured: &[Measured], cores: usize, latency_target: Duration
     let tied: Vec<usize> =
         feasible.into_iter().filter(|&i| capacity(i) >= capacity(best) * (1.0 - TIE) || range(i).1 >= best_worst * (1.0 - TIE)).collect();
     // Where a single request would run: the all-core set's, when kept beside `i`.
-    let single_range = |i: usize| {
+    let answers_single = |i: usize| {
         let lane = if latency_path { latency_candidate(measured, i, cores) } else { None };
-        measured[lane.unwrap_or(i)].single_range()
+        &measured[lane.unwrap_or(i)]
     };
-    let single = |i: usize| {
-        let lane = if latency_path { latency_candidate(measured, i, cores) } else { None };
-        measured[lane.unwrap_or(i)].single()
-    };
+    let single_range = |i: usize| answers_single(i).single_range();
+    let single = |i: usize| answers_single(i).single();
     let fastest = tied.iter().copied().min_by_key(|&i| single(i)).unwrap_or(best);
     let fastest_slowest = single_range(fastest).1.max(single(fastest));
     tied.into_iter()
