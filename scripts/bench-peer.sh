@@ -19,8 +19,9 @@
 # moves much less than throughput does. Ours at 1 client also runs the
 # in-process floor (tacsushi-bench --floor, at the intra-op threads a lone
 # request runs on: every core when the server keeps its latency path, else
-# the schedule's), for the serving overhead: its p50 less the floor's, and
-# its p50 over the floor's.
+# the schedule's; between the served windows), for the serving overhead: its
+# p50 less the floor's, its p50 over the floor's, and the backbone's median
+# served and in process (whether the overhead is in the graphs or around them).
 # Prints per level the ratios
 # ours/peer of throughput and p99 for every repeat and their median, ours/mb1
 # p99, CPU-ms per request, and the compute limit (cores / the best CPU-ms per
@@ -106,14 +107,16 @@ for rep in $(seq 1 "$REPEATS"); do
       # so that start-up is not charged to the 1-client level.
       "$BIN/tacsushi-bench" --server "$URL" --wait-ready 120s probe > /dev/null ||
         { echo "bench-peer: $s on $m did not become ready; its log: $OUT/server-$m-$s.log" >&2; exit 1; }
-      # Ours at 1 client also runs the in-process floor first, with the
-      # intra-op threads a lone request runs on (every core on the latency
-      # path, else the schedule's): the serving overhead is its p50 less the
-      # floor's (issue #15's definition).
+      # Ours at 1 client also runs the in-process floor, with the intra-op
+      # threads a lone request runs on (every core on the latency path, else
+      # the schedule's), for one window before each served window and after
+      # the last (the client held meanwhile), so that the host's speed
+      # drifting moves both alike: the serving overhead is the served p50
+      # less the floor's (issue #15's definition).
       floor=()
       if [[ $s == ours ]]; then
         threads=$(python3 -c 'import re,sys,urllib.request; t=urllib.request.urlopen(sys.argv[1]).read().decode(); m=re.search(r"tacsushi_schedule_info\{[^}]*intra_threads=\"(\d+)\"", t); print(sys.argv[2] if "tacsushi_path_single_seconds{path=\"latency\"}" in t else (m.group(1) if m else 0))' "$METRICS" "$(nproc)")
-        floor=(--floor "models/generated/$m" --floor-threads "$threads" --floor-duration 2s)
+        floor=(--floor "models/generated/$m" --floor-threads "$threads")
       fi
       IFS=, read -r -a levels <<< "$LEVELS"
       for c in "${levels[@]}"; do
@@ -200,7 +203,7 @@ for m in models:
         if lvl == "robots":
             print(f"   {'':<10} (each robots p99 is over the chunks of one run: ours {' '.join(f(x, 0) for x in get('ours', 'n'))}, "
                   f"peer {' '.join(f(x, 0) for x in get('peer', 'n'))})")
-    over, outside, receive, queue, ratio = [], [], [], [], []
+    over, outside, receive, queue, ratio, backbone = [], [], [], [], [], []
     for r in range(1, repeats + 1):
         try:
             rep = json.load(open(f"{out}/{m}-ours-r{r}-c1.json"))
@@ -213,11 +216,16 @@ for m in models:
         queue += [su["queue"]] if "queue" in su else []
         outside += [su["outside"]] if "outside" in su else []
         receive += [su["receive"]] if "receive" in su else []
+        fs = fl.get("stages_us") or {}
+        if "backbone" in su and fs.get("backbone"):
+            backbone.append((su["backbone"], fs["backbone"]))
     if over:
         print(f"   serving overhead at 1 client, ours p50 - in-process floor p50 (floor at the threads a lone request runs on), us: "
               f"{' '.join(f(x, 0) for x in over)}; median {f(med(over), 0)}" + (" (target <= 350)" if m == "tiny" else ""))
         print(f"   ours at 1 client, server medians: outside_us {' '.join(f(x, 0) for x in outside)}" + (" (target < 50)" if m == "tiny" else "") + "; "
               f"receive_us (the body on the wire) {' '.join(f(x, 0) for x in receive)}; queue_us {' '.join(f(x, 0) for x in queue)}")
+    if backbone:
+        print(f"   backbone median at 1 client, served / in process, us: {' '.join(f'{a}/{b}' for a, b in backbone)}")
     if ratio:
         print(f"   ours p50 / in-process floor p50 at 1 client: {' '.join(f(x) for x in ratio)}; median {f(med(ratio))}"
               + (" (target <= 1.15)" if m == "small" else ""))

@@ -325,7 +325,8 @@ fn inproc_and_the_floor_default_to_the_servers_intra_op_threads() {
 /// `--floor` runs the in-process pipeline off the runtime's thread, so it
 /// works on the one-thread runtime the bench uses by default (a current-thread
 /// test runtime here, where `block_in_place` would panic), and the report
-/// gives the overhead as the served p50 less the floor's.
+/// gives the overhead as the served p50 less the floor's. With `concurrency`
+/// the floor runs once before each served window and once after the last.
 #[tokio::test]
 async fn the_floor_runs_beside_a_one_thread_client() {
     let (server, conn) = serve_and_connect("tiny", workers()).await;
@@ -341,6 +342,9 @@ async fn the_floor_runs_beside_a_one_thread_client() {
     assert!(fl.requests > 0 && inproc > 0.0, "{fl:?}");
     let overhead = fl.overhead_p50_ms[0].expect("overhead of level 1");
     assert!((overhead - (served - inproc)).abs() < 1e-9, "{overhead} vs {served} - {inproc}");
+    let windows = o.report.levels[0].windows.expect("windows of level 1");
+    assert_eq!(fl.slices, windows + 1, "a floor slice before each of the {windows} window(s) and after the last");
+    assert!(fl.stages_us.is_some_and(|s| s.backbone > 0 && s.queue == 0), "{fl:?}");
     server.stop().await.unwrap();
 }
 

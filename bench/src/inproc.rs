@@ -59,42 +59,109 @@ fn infer(package: &ModelPackage, pipeline: &mut Pipeline, obs: &Observation) -> 
     })
 }
 
-/// Runs the in-process floor; returns (model id, hash, level, warm-up).
-pub(crate) fn run_inproc(args: &InprocArgs) -> anyhow::Result<(String, String, Vec<LevelReport>, Warmup)> {
-    let config = RuntimeConfig { library: args.ort_lib.clone(), intra_threads: args.threads, ..RuntimeConfig::default() };
-    let runtime = Runtime::init(&config).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let package = Arc::new(
-        ModelPackage::load(&args.model_dir)
-            .map_err(|e| anyhow::anyhow!("{e}"))
-            .with_context(|| format!("cannot load {}", args.model_dir.display()))?,
-    );
-    let mut pipeline = Pipeline::load(Arc::clone(&package), &runtime).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let spec = Arc::new(tacsushi_server::spec::model_spec(&package, &runtime.device().to_string()));
-    let pool = Pool::new(&spec, &args.common)?;
-    let origin = Instant::now();
-    let mut warm = Recorder::new();
-    let mut rec = Recorder::new();
-    let measure_start = origin + args.common.warmup;
-    let end = measure_start + args.duration;
-    let mut i = 0u64;
-    loop {
-        // The pool's copy of the observation is not part of the floor.
-        let obs = pool.get(i);
-        i += 1;
-        let t0 = Instant::now();
-        if t0 >= end {
-            break;
-        }
-        let res = infer(&package, &mut pipeline, &obs);
-        let done = Instant::now();
-        let target = if t0 < measure_start { &mut warm } else { &mut rec };
-        match res {
-            Ok(t) => target.record(origin, t0, t0, done, None, Outcome::Ok, Some(t), None),
-            Err(e) => target.record(origin, t0, t0, done, None, Outcome::Error, None, Some(format!("{e:#}"))),
+/// The pipeline loaded in this process, run back to back in one or more
+/// slices ([`run`](Self::run)); what every slice measured is pooled
+/// ([`level`](Self::level)). `concurrency --floor` runs a slice between the
+/// served windows, so that the host's speed drifting during the call moves
+/// the floor and the served latency alike.
+pub(crate) struct Floor {
+    package: Arc<ModelPackage>,
+    pipeline: Pipeline,
+    pool: Pool,
+    model_id: String,
+    model_hash: String,
+    /// The clock of the recorder's timeline: the first call.
+    origin: Instant,
+    calls: u64,
+    rec: Recorder,
+    measured: Duration,
+    slices: u32,
+}
+
+impl Floor {
+    /// Loads ONNX Runtime and the package, and builds the observations.
+    pub(crate) fn load(args: &InprocArgs) -> anyhow::Result<Self> {
+        let config = RuntimeConfig { library: args.ort_lib.clone(), intra_threads: args.threads, ..RuntimeConfig::default() };
+        let runtime = Runtime::init(&config).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let package = Arc::new(
+            ModelPackage::load(&args.model_dir)
+                .map_err(|e| anyhow::anyhow!("{e}"))
+                .with_context(|| format!("cannot load {}", args.model_dir.display()))?,
+        );
+        let pipeline = Pipeline::load(Arc::clone(&package), &runtime).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let spec = Arc::new(tacsushi_server::spec::model_spec(&package, &runtime.device().to_string()));
+        let pool = Pool::new(&spec, &args.common)?;
+        Ok(Self {
+            package,
+            pipeline,
+            pool,
+            model_id: spec.model_id.clone(),
+            model_hash: spec.model_hash.clone(),
+            origin: Instant::now(),
+            calls: 0,
+            rec: Recorder::new(),
+            measured: Duration::ZERO,
+            slices: 0,
+        })
+    }
+
+    /// Runs for `duration` without recording; returns the calls made.
+    pub(crate) fn warm_up(&mut self, duration: Duration) -> u64 {
+        let mut scratch = Recorder::new();
+        self.run_into(duration, &mut scratch);
+        scratch.outcomes.requests
+    }
+
+    /// Runs for `duration`, one observation at a time, and records it.
+    pub(crate) fn run(&mut self, duration: Duration) {
+        let mut rec = std::mem::take(&mut self.rec);
+        let started = Instant::now();
+        self.run_into(duration, &mut rec);
+        self.measured += started.elapsed();
+        self.rec = rec;
+        self.slices += 1;
+    }
+
+    /// How many times [`run`](Self::run) ran.
+    pub(crate) fn slices(&self) -> u32 {
+        self.slices
+    }
+
+    fn run_into(&mut self, duration: Duration, rec: &mut Recorder) {
+        let end = Instant::now() + duration;
+        loop {
+            // The pool's copy of the observation is not part of the floor.
+            let obs = self.pool.get(self.calls);
+            self.calls += 1;
+            let t0 = Instant::now();
+            if t0 >= end {
+                break;
+            }
+            let res = infer(&self.package, &mut self.pipeline, &obs);
+            let done = Instant::now();
+            match res {
+                Ok(t) => rec.record(self.origin, t0, t0, done, None, Outcome::Ok, Some(t), None),
+                Err(e) => rec.record(self.origin, t0, t0, done, None, Outcome::Error, None, Some(format!("{e:#}"))),
+            }
         }
     }
-    let warmup = Warmup { requests: warm.outcomes.requests, seconds: args.common.warmup.as_secs_f64() };
-    let mut level = LevelReport::from_recorder(1.0, &rec, args.duration.as_secs_f64());
+
+    /// Everything the slices measured, as one level (level 1).
+    pub(crate) fn level(&self) -> LevelReport {
+        LevelReport::from_recorder(1.0, &self.rec, self.measured.as_secs_f64())
+    }
+}
+
+/// Runs the in-process floor; returns (model id, hash, level, warm-up).
+pub(crate) fn run_inproc(args: &InprocArgs) -> anyhow::Result<(String, String, Vec<LevelReport>, Warmup)> {
+    let mut floor = Floor::load(args)?;
+    let origin = floor.origin;
+    let warm = floor.warm_up(args.common.warmup);
+    let measure_start = Instant::now();
+    floor.run(args.duration);
+    let end = Instant::now();
+    let warmup = Warmup { requests: warm, seconds: args.common.warmup.as_secs_f64() };
+    let mut level = floor.level();
     // The timeline's clock starts at the first call (`origin`).
     let secs = |t: Instant| super::run_secs(t, origin);
     level.span = Some(LevelSpan {
@@ -102,7 +169,7 @@ pub(crate) fn run_inproc(args: &InprocArgs) -> anyhow::Result<(String, String, V
         measured_from: secs(measure_start),
         stats: (secs(measure_start), secs(end)),
         windows: Vec::new(),
-        end: secs(Instant::now()),
+        end: secs(end),
     });
-    Ok((spec.model_id.clone(), spec.model_hash.clone(), vec![level], warmup))
+    Ok((floor.model_id, floor.model_hash, vec![level], warmup))
 }

@@ -125,12 +125,16 @@ pub struct CommonArgs {
     /// No progress line on stderr.
     #[arg(long)]
     pub quiet: bool,
-    /// Also run the in-process pipeline on this model package first (feature
+    /// Also run the in-process pipeline on this model package (feature
     /// `inproc`) and report each level's serving overhead as a ratio to it.
+    /// `concurrency` runs it for one --window before each of the first
+    /// level's windows and after the last, its clients held meanwhile, so
+    /// that a host whose speed drifts moves both alike; `rate` and `robot`
+    /// run it once, for --floor-duration, before the load.
     #[cfg(feature = "inproc")]
     #[arg(long, value_name = "MODEL_DIR")]
     pub floor: Option<PathBuf>,
-    /// How long the in-process floor runs.
+    /// How long the in-process floor runs before a `rate` or `robot` load.
     #[cfg(feature = "inproc")]
     #[arg(long, default_value = "3s", value_parser = parse_duration, value_name = "DUR")]
     pub floor_duration: Duration,
@@ -403,17 +407,44 @@ pub async fn execute(conn: &PolicyConnection, cmd: &LoadCommand) -> anyhow::Resu
                 common: CommonArgs { fail_if: Vec::new(), csv: None, plot: None, floor: None, ..common.clone() },
             };
             progress.set_label("in-process floor".into());
+            let warmup = common.warmup;
             // Off the runtime's thread, which may be the only one (`--client-threads 1`).
-            let (_, _, levels, _) = tokio::task::spawn_blocking(move || inproc::run_inproc(&args))
-                .await
-                .context("the in-process floor's thread ended abnormally")??;
-            levels.into_iter().next()
+            let floor = blocking(move || {
+                let mut floor = inproc::Floor::load(&args)?;
+                floor.warm_up(warmup);
+                Ok(floor)
+            })
+            .await?;
+            Some(Arc::new(std::sync::Mutex::new(floor)))
         }
         _ => None,
     };
+    // `concurrency` runs the floor in slices of one window between the first
+    // level's windows; the other modes run it once, before the load.
+    #[cfg(feature = "inproc")]
+    let slices = match (&floor, cmd) {
+        (Some(floor), LoadCommand::Concurrency(a)) => Some((Arc::clone(floor), a.window)),
+        (Some(floor), _) => {
+            let (floor, duration) = (Arc::clone(floor), common.floor_duration);
+            blocking(move || lock_floor(&floor).map(|mut f| f.run(duration))).await?;
+            None
+        }
+        (None, _) => None,
+    };
+    #[cfg(feature = "inproc")]
+    let slice = slices.map(|(floor, window)| {
+        move || -> std::pin::Pin<Box<dyn std::future::Future<Output = anyhow::Result<()>> + Send>> {
+            let floor = Arc::clone(&floor);
+            Box::pin(blocking(move || lock_floor(&floor).map(|mut f| f.run(window))))
+        }
+    });
+    #[cfg(feature = "inproc")]
+    let interlude: Option<load::Interlude<'_>> = slice.as_ref().map(|f| f as load::Interlude<'_>);
+    #[cfg(not(feature = "inproc"))]
+    let interlude: Option<load::Interlude<'_>> = None;
     let (levels, warmup) = match cmd {
         LoadCommand::Rate(a) => load::run_rate(conn, &spec, a, &progress).await?,
-        LoadCommand::Concurrency(a) => load::run_concurrency(conn, &spec, a, &progress).await?,
+        LoadCommand::Concurrency(a) => load::run_concurrency(conn, &spec, a, &progress, interlude).await?,
         LoadCommand::Robot(a) => robot::run_robots(conn, &spec, a, &progress).await?,
         #[cfg(feature = "inproc")]
         LoadCommand::Inproc(a) => {
@@ -426,11 +457,24 @@ pub async fn execute(conn: &PolicyConnection, cmd: &LoadCommand) -> anyhow::Resu
     let mut outcome = finish(cmd.mode(), conn.url(), &spec.model_id, &spec.model_hash, levels, warmup, common)?;
     #[cfg(feature = "inproc")]
     if let Some(floor) = floor {
-        outcome.report.set_floor(floor);
+        let (level, slices) = blocking(move || lock_floor(&floor).map(|f| (f.level(), f.slices()))).await?;
+        outcome.report.set_floor(level, slices);
         // Rewrite the files with the ratios.
         write_files(&outcome.report, common)?;
     }
     Ok(outcome)
+}
+
+/// Runs `f` on tokio's blocking pool: the floor computes there, off the
+/// runtime's thread, which may be the only one (`--client-threads 1`).
+#[cfg(feature = "inproc")]
+async fn blocking<T: Send + 'static>(f: impl FnOnce() -> anyhow::Result<T> + Send + 'static) -> anyhow::Result<T> {
+    tokio::task::spawn_blocking(f).await.context("the in-process floor's thread ended abnormally")?
+}
+
+#[cfg(feature = "inproc")]
+fn lock_floor(floor: &std::sync::Mutex<inproc::Floor>) -> anyhow::Result<std::sync::MutexGuard<'_, inproc::Floor>> {
+    floor.lock().map_err(|_| anyhow::anyhow!("the in-process floor panicked in an earlier slice"))
 }
 
 /// Runs `inproc` (no server); writes `--csv` / `--plot` files like [`execute`].

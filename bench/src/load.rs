@@ -1,10 +1,12 @@
 //! `rate` (open loop) and `concurrency` (closed loop) over Predict.
 
+use std::future::Future;
+use std::pin::Pin;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use tokio::sync::Semaphore;
+use tokio::sync::{RwLock, Semaphore};
 
 use super::backoff::ShedBackoff;
 use super::report::{LevelReport, LevelSpan, Warmup};
@@ -145,12 +147,30 @@ fn agree(a: f64, b: f64, tol: f64) -> bool {
     m == 0.0 || (a - b).abs() / m <= tol
 }
 
-/// Closed-loop sweep.
+/// Work that runs while the first level's clients are held (none of their
+/// requests in flight): before each of its windows and after its last.
+/// `--floor`'s slices, so that the floor is measured between the windows it
+/// is compared with.
+pub(crate) type Interlude<'a> = &'a (dyn Fn() -> Pin<Box<dyn Future<Output = anyhow::Result<()>> + Send>> + Sync);
+
+/// Holds the clients (waiting for the requests in flight), runs `interlude`,
+/// and drops what those last requests recorded: they were sent before it,
+/// so they belong to no window.
+async fn hold_for(hold: &RwLock<()>, current: &Mutex<Recorder>, interlude: Interlude<'_>) -> anyhow::Result<()> {
+    let held = hold.write().await;
+    let result = interlude().await;
+    let _ = std::mem::take(&mut *current.lock().expect("recorder lock"));
+    drop(held);
+    result
+}
+
+/// Closed-loop sweep; `interlude` runs between the first level's windows.
 pub(crate) async fn run_concurrency(
     conn: &PolicyConnection,
     spec: &Arc<ModelSpec>,
     args: &ConcurrencyArgs,
     progress: &Arc<Progress>,
+    interlude: Option<Interlude<'_>>,
 ) -> anyhow::Result<(Vec<LevelReport>, Warmup)> {
     anyhow::ensure!(!args.levels.is_empty() && args.levels.iter().all(|&l| l > 0), "--levels must be positive");
     anyhow::ensure!(!args.window.is_zero(), "--window must be > 0");
@@ -167,18 +187,22 @@ pub(crate) async fn run_concurrency(
         let origin = Instant::now();
         let current = Arc::new(Mutex::new(Recorder::new()));
         let stop = Arc::new(AtomicBool::new(false));
+        let hold = Arc::new(RwLock::new(()));
+        let interlude = interlude.filter(|_| li == 0);
         let mut workers = Vec::new();
         for client in 0..level {
             let (conn, pool, progress) = (conn.clone(), Arc::clone(&pool), Arc::clone(progress));
-            let (current, stop, counter) = (Arc::clone(&current), Arc::clone(&stop), Arc::clone(&counter));
+            let (current, stop, counter, hold) = (Arc::clone(&current), Arc::clone(&stop), Arc::clone(&counter), Arc::clone(&hold));
             // Each client's jitter from its own seed: the level, the client and --seed.
             let seed = args.common.seed ^ (u64::from(level) << 32 | u64::from(client)).wrapping_mul(0x9E37_79B9_7F4A_7C15);
             let mut backoff = ShedBackoff::new(args.on_shed, seed);
             workers.push(tokio::spawn(async move {
                 while !stop.load(Ordering::Relaxed) {
+                    let turn = hold.read().await;
                     let obs = pool.get(counter.fetch_add(1, Ordering::Relaxed));
                     let t0 = Instant::now();
                     let (outcome, hint) = one_predict(&conn, obs, timeout, zero, t0, &current, &progress).await;
+                    drop(turn);
                     // Shed: wait as a client told to back off would (the wait is
                     // in no request's latency; the level reports it as backoff_ms).
                     if let Some(wait) = backoff.after(outcome == Outcome::Shed, hint) {
@@ -199,6 +223,9 @@ pub(crate) async fn run_concurrency(
             // Discard what the ramp-up of this level recorded so far.
             let _ = std::mem::take(&mut *current.lock().expect("recorder lock"));
         }
+        if let Some(interlude) = interlude {
+            hold_for(&hold, &current, interlude).await?;
+        }
         let mut windows: Vec<(Recorder, f64)> = Vec::new();
         let mut stable = false;
         let mut t_prev = Instant::now();
@@ -212,6 +239,10 @@ pub(crate) async fn run_concurrency(
             t_prev = now;
             window_ends.push(now);
             windows.push((w, secs));
+            if let Some(interlude) = interlude {
+                hold_for(&hold, &current, interlude).await?;
+                t_prev = Instant::now();
+            }
             if let [.., (a, sa), (b, sb)] = windows.as_slice() {
                 let thr = |r: &Recorder, s: f64| r.outcomes.ok as f64 / s;
                 if let (Some(pa), Some(pb)) = (a.p50_ms(), b.p50_ms())

@@ -51,11 +51,21 @@ pub struct Floor {
     /// time (absent from reports written before it).
     #[serde(default)]
     pub overhead_p50_ms: Vec<Option<f64>>,
+    /// How many runs of the floor these figures pool: with `concurrency`,
+    /// one before each of the first level's windows and one after the last
+    /// (0 in reports written before slices).
+    #[serde(default)]
+    pub slices: u32,
+    /// Median in-process stage durations (queue 0), to set beside the
+    /// served `server_us`: whether the overhead is in the graphs or around them.
+    #[serde(default)]
+    pub stages_us: Option<StageMedians>,
 }
 
 impl Report {
-    /// Attaches the in-process floor (`level` from an `inproc` run) and computes the ratios.
-    pub fn set_floor(&mut self, level: LevelReport) {
+    /// Attaches the in-process floor (`level` from an `inproc` run, pooled
+    /// over `slices` runs) and computes the ratios.
+    pub fn set_floor(&mut self, level: LevelReport, slices: u32) {
         let f = level.latency_ms.corrected;
         let ratio = |l: &LevelReport, g: fn(&Percentiles) -> f64| match (l.latency_ms.corrected, f) {
             (Some(c), Some(f)) if g(&f) > 0.0 => Some(g(&c) / g(&f)),
@@ -67,6 +77,8 @@ impl Report {
             overhead_p50: self.levels.iter().map(|l| ratio(l, |p| p.p50)).collect(),
             overhead_p99: self.levels.iter().map(|l| ratio(l, |p| p.p99)).collect(),
             overhead_p50_ms: self.levels.iter().map(|l| l.latency_ms.corrected.zip(f).map(|(c, f)| c.p50 - f.p50)).collect(),
+            slices,
+            stages_us: level.server_us,
         });
     }
 }

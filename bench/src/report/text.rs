@@ -125,10 +125,12 @@ pub fn render_human(r: &Report) -> String {
     if let Some(fl) = &r.floor {
         let _ = writeln!(
             out,
-            "in-process floor: {} calls, p50 {} ms, p99 {} ms",
+            "in-process floor: {} calls in {} run(s), p50 {} ms, p99 {} ms{}",
             fl.requests,
+            fl.slices,
             f(fl.latency_ms.map(|p| p.p50)),
-            f(fl.latency_ms.map(|p| p.p99))
+            f(fl.latency_ms.map(|p| p.p99)),
+            fl.stages_us.map_or_else(String::new, |s| format!(" (median us: preprocess {}, backbone {})", s.preprocess, s.backbone))
         );
         for (i, l) in r.levels.iter().enumerate() {
             let _ = writeln!(
