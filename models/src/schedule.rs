@@ -278,11 +278,20 @@ pub const LATENCY_PAYS: f64 = 0.10;
 /// ([`crate::path`]): one worker on every core's thread (`1 x cores`), when it
 /// is not the chosen one and its single request beats the chosen one's by
 /// more than [`LATENCY_PAYS`]. `None`: one set serves every load.
+///
+/// The singles compared are each candidate's fastest round
+/// ([`Measured::single_range`]), not the median: a disturbance only ever
+/// slows a run, and it slows a set that needs every core at once the most.
+/// On a 2-core VM, `small`'s 1 x 2 once ran no faster than one thread in
+/// two of its three rounds (B1 8.05 ms at 14.9 CPU-ms, against 4.9-5.9 ms in
+/// other starts) and the median dropped the latency path for the server's
+/// lifetime; the dispatcher still takes the path only where its measured
+/// cost wins ([`crate::path::choose_path`]).
 pub fn latency_candidate(measured: &[Measured], chosen: usize, cores: usize) -> Option<usize> {
     let all_cores = Candidate { workers: 1, intra_threads: cores.max(1) };
     let i = measured.iter().position(|m| m.candidate == all_cores)?;
-    let single = |i: usize| measured.get(i).map_or(Duration::MAX, |m| m.single());
-    (i != chosen && !single(i).is_zero() && single(i) < single(chosen).mul_f64(1.0 - LATENCY_PAYS)).then_some(i)
+    let fastest = |i: usize| measured.get(i).map_or(Duration::MAX, |m| m.single_range().0);
+    (i != chosen && !fastest(i).is_zero() && fastest(i) < fastest(chosen).mul_f64(1.0 - LATENCY_PAYS)).then_some(i)
 }
 
 /// What the warm-up measured and chose.
@@ -505,6 +514,22 @@ mod tests {
         assert_eq!(latency_candidate(&near, 1, 2), None);
         // No 1 x cores candidate measured (1 core: 1x1 is all there is).
         assert_eq!(latency_candidate(&small[1..], 0, 2), None);
+    }
+
+    #[test]
+    fn the_latency_set_is_judged_on_its_fastest_round_not_a_disturbed_median() {
+        // `small` on a 2-core VM: 1x2 ran as slowly as one thread in two of
+        // three rounds (8.05 ms), 4.9 ms in the other; 2x1's rounds agreed.
+        let worker = with_rounds(cand(2, 1, |b| 8.23 * b as f64, |_| 7.9), [1.0, 0.98, 1.02]);
+        let disturbed = with_rounds(cand(1, 2, |b| 8.05 * b as f64, |_| 14.9), [1.0, 4.9 / 8.05, 1.01]);
+        assert_eq!(latency_candidate(&[disturbed.clone(), worker.clone()], 1, 2), Some(0), "4.9 ms is 40 % under 8.07 ms");
+        // Every round as slow: nothing to gain, not kept.
+        let slow = with_rounds(cand(1, 2, |b| 8.05 * b as f64, |_| 14.9), [1.0, 0.99, 1.01]);
+        assert_eq!(latency_candidate(&[slow, worker.clone()], 1, 2), None);
+        // The chosen set's own fastest round counts too: a 1x2 round 9 %
+        // under the workers' fastest (7.4 ms against 8.07) is within LATENCY_PAYS.
+        let near = with_rounds(cand(1, 2, |b| 8.05 * b as f64, |_| 14.9), [1.0, 7.35 / 8.05, 1.01]);
+        assert_eq!(latency_candidate(&[near, worker], 1, 2), None);
     }
 
     /// `m` measured in three rounds, each bucket's run and CPU scaled by
