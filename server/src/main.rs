@@ -204,8 +204,11 @@ struct Args {
     #[arg(long, env = "TACSUSHI_HANDSHAKE_TIMEOUT", default_value = "10s", value_parser = positive_duration)]
     handshake_timeout: Duration,
 
-    /// Threads of the async gRPC runtime.
-    #[arg(long, env = "TACSUSHI_IO_THREADS", default_value_t = 2)]
+    /// Threads of the async gRPC runtime (decoding, preprocessing, replies).
+    /// 0 (the default): one per four cores, at least one, since the inference
+    /// workers own the cores. Raise it when those threads saturate, for
+    /// example with many large JPEG cameras per request.
+    #[arg(long, env = "TACSUSHI_IO_THREADS", default_value_t = 0)]
     io_threads: usize,
 
     /// Log format.
@@ -315,16 +318,30 @@ fn main() -> std::process::ExitCode {
     }
 }
 
+/// `--io-threads`, 0 resolved: one per four cores, at least one. On a 2-core
+/// host one thread measured no slower at any load than two and faster alone:
+/// with two, every request also woke the idle sibling (small, one client,
+/// median p50 1.11x the in-process floor against 1.17x, 12 and 14 starts;
+/// tiny about 9,000 requests/s at 8 clients either way).
+fn io_threads(flag: usize, cores: usize) -> usize {
+    match flag {
+        0 => (cores / 4).max(1),
+        n => n,
+    }
+}
+
 fn run(args: Args) -> anyhow::Result<()> {
     // TLS files, the token and the exposure rule are checked before anything binds.
     let security = security_options(&args)?;
     security::check_exposure(args.listen, security.transport(), security.token.is_some(), security.insecure)?;
+    let io = io_threads(args.io_threads, std::thread::available_parallelism().map_or(1, |n| n.get()));
     let runtime = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(args.io_threads.max(1))
+        .worker_threads(io)
         .thread_name("tacsushi-io")
         .enable_all()
         .build()
         .context("cannot start the async runtime")?;
+    tracing::info!(io_threads = io, "async runtime started");
     let result = runtime.block_on(async {
         let measure = args.workers.is_none() && args.intra_threads.is_none();
         let queue_wait = max_queue_wait(&args);
@@ -438,6 +455,16 @@ fn init_tracing(format: LogFormat) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn io_threads_default_to_one_per_four_cores_and_at_least_one() {
+        let args = Args::parse_from(["tacsushi-server", "--model-dir", "m"]);
+        assert_eq!(args.io_threads, 0);
+        let cases = [(0, 1, 1), (0, 2, 1), (0, 4, 1), (0, 7, 1), (0, 8, 2), (0, 16, 4), (3, 2, 3), (1, 64, 1)];
+        for (flag, cores, want) in cases {
+            assert_eq!(io_threads(flag, cores), want, "--io-threads {flag} on {cores} cores");
+        }
+    }
 
     #[test]
     fn max_queue_wait_is_a_positive_duration_or_off_and_defaults_to_the_latency_target() {
