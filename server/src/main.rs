@@ -321,7 +321,7 @@ fn main() -> std::process::ExitCode {
 /// `--io-threads`, 0 resolved: one per four cores, at least one. On a 2-core
 /// host one thread measured no slower at any load than two and faster alone:
 /// with two, every request also woke the idle sibling (small, one client,
-/// median p50 1.11x the in-process floor against 1.17x, 12 and 14 starts;
+/// median p50 1.11x the in-process floor against 1.17x, 12 and 14 runs;
 /// tiny about 9,000 requests/s at 8 clients either way).
 fn io_threads(flag: usize, cores: usize) -> usize {
     match flag {
