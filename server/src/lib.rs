@@ -436,7 +436,8 @@ async fn serve_prepared(
         max_connections_per_peer = options.admission.max_per_peer,
         evict_idle_after = ?options.admission.evict_idle_after,
         handshake_timeout = ?options.connections.handshake_timeout,
-        max_queue_wait = ?options.max_queue_wait, "listening"
+        max_queue_wait = ?options.max_queue_wait,
+        io_threads = tokio::runtime::Handle::current().metrics().num_workers(), "listening"
     );
     let (drained_tx, drained_rx) = oneshot::channel::<()>();
     let mut builder = tonic::transport::Server::builder();

@@ -341,7 +341,6 @@ fn run(args: Args) -> anyhow::Result<()> {
         .enable_all()
         .build()
         .context("cannot start the async runtime")?;
-    tracing::info!(io_threads = io, "async runtime started");
     let result = runtime.block_on(async {
         let measure = args.workers.is_none() && args.intra_threads.is_none();
         let queue_wait = max_queue_wait(&args);
