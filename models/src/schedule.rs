@@ -144,7 +144,7 @@ impl Measured {
     /// outside inference ([`ServingCpu::per_request`]): `cores / (cpu per
     /// item + serving)`.
     pub fn capacity_rps(&self, cores: usize, latency_target: Duration, serving: Duration) -> f64 {
-        capacity_of(self.candidate, &self.buckets, cores, latency_target, serving)
+        capacity_up_to(self.candidate, &self.buckets, self.batches_up_to(), cores, latency_target, serving)
     }
 
     /// The lowest and highest of [`Measured::capacity_rps`] over the median
@@ -186,12 +186,6 @@ impl Measured {
 /// batches of 4 and 8 came within a few per cent of one request after
 /// another, and counting them or not moved a capacity by about 10 %.
 pub const BATCHING_MARGIN: f64 = 0.10;
-
-/// [`Measured::capacity_rps`] of one bucket table.
-fn capacity_of(candidate: Candidate, buckets: &[BucketCost], cores: usize, latency_target: Duration, serving: Duration) -> f64 {
-    let costs: Vec<(usize, Duration)> = buckets.iter().map(|b| (b.batch, b.run)).collect();
-    capacity_up_to(candidate, buckets, batching::batches_up_to(&costs), cores, latency_target, serving)
-}
 
 /// The capacity of one bucket table over its batches up to `up_to`.
 fn capacity_up_to(
@@ -283,8 +277,8 @@ pub const LATENCY_PAYS: f64 = 0.10;
 /// ([`Measured::single_range`]), not the median: a disturbance only ever
 /// slows a run, and it slows a set that needs every core at once the most.
 /// On a 2-core VM, `small`'s 1 x 2 once ran no faster than one thread in
-/// two of its three rounds (B1 8.05 ms at 14.9 CPU-ms, against 4.9-5.9 ms in
-/// other starts) and the median dropped the latency path for the server's
+/// two of its three rounds (B1 8.05 ms at 14.9 CPU-ms, against 4.8-6.4 ms in
+/// most other starts) and the median dropped the latency path for the server's
 /// lifetime; the dispatcher still takes the path only where its measured
 /// cost wins ([`crate::path::choose_path`]).
 pub fn latency_candidate(measured: &[Measured], chosen: usize, cores: usize) -> Option<usize> {
