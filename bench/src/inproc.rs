@@ -70,7 +70,7 @@ pub(crate) struct Floor {
     pool: Pool,
     model_id: String,
     model_hash: String,
-    /// The clock of the recorder's timeline: the first call.
+    /// The clock of the recorder's timeline: when the pipeline was loaded.
     origin: Instant,
     calls: u64,
     rec: Recorder,
@@ -107,18 +107,16 @@ impl Floor {
 
     /// Runs for `duration` without recording; returns the calls made.
     pub(crate) fn warm_up(&mut self, duration: Duration) -> u64 {
-        let mut scratch = Recorder::new();
-        self.run_into(duration, &mut scratch);
-        scratch.outcomes.requests
+        self.run_for(duration).outcomes.requests
     }
 
-    /// Runs for `duration`, one observation at a time, and records it.
+    /// Runs for `duration`, one observation at a time, and adds it to what
+    /// the earlier slices measured.
     pub(crate) fn run(&mut self, duration: Duration) {
-        let mut rec = std::mem::take(&mut self.rec);
         let started = Instant::now();
-        self.run_into(duration, &mut rec);
+        let rec = self.run_for(duration);
         self.measured += started.elapsed();
-        self.rec = rec;
+        self.rec.merge(&rec);
         self.slices += 1;
     }
 
@@ -127,7 +125,8 @@ impl Floor {
         self.slices
     }
 
-    fn run_into(&mut self, duration: Duration, rec: &mut Recorder) {
+    fn run_for(&mut self, duration: Duration) -> Recorder {
+        let mut rec = Recorder::new();
         let end = Instant::now() + duration;
         loop {
             // The pool's copy of the observation is not part of the floor.
@@ -135,7 +134,7 @@ impl Floor {
             self.calls += 1;
             let t0 = Instant::now();
             if t0 >= end {
-                break;
+                return rec;
             }
             let res = infer(&self.package, &mut self.pipeline, &obs);
             let done = Instant::now();

@@ -422,26 +422,18 @@ pub async fn execute(conn: &PolicyConnection, cmd: &LoadCommand) -> anyhow::Resu
     // `concurrency` runs the floor in slices of one window between the first
     // level's windows; the other modes run it once, before the load.
     #[cfg(feature = "inproc")]
-    let slices = match (&floor, cmd) {
-        (Some(floor), LoadCommand::Concurrency(a)) => Some((Arc::clone(floor), a.window)),
+    let slice = match (&floor, cmd) {
+        (Some(floor), LoadCommand::Concurrency(a)) => Some(floor_slice(Arc::clone(floor), a.window)),
         (Some(floor), _) => {
-            let (floor, duration) = (Arc::clone(floor), common.floor_duration);
-            blocking(move || lock_floor(&floor).map(|mut f| f.run(duration))).await?;
+            floor_slice(Arc::clone(floor), common.floor_duration)().await?;
             None
         }
         (None, _) => None,
     };
     #[cfg(feature = "inproc")]
-    let slice = slices.map(|(floor, window)| {
-        move || -> std::pin::Pin<Box<dyn std::future::Future<Output = anyhow::Result<()>> + Send>> {
-            let floor = Arc::clone(&floor);
-            Box::pin(blocking(move || lock_floor(&floor).map(|mut f| f.run(window))))
-        }
-    });
-    #[cfg(feature = "inproc")]
-    let interlude: Option<load::Interlude<'_>> = slice.as_ref().map(|f| f as load::Interlude<'_>);
+    let interlude = slice.as_ref().map(|f| f as load::Interlude<'_>);
     #[cfg(not(feature = "inproc"))]
-    let interlude: Option<load::Interlude<'_>> = None;
+    let interlude = None;
     let (levels, warmup) = match cmd {
         LoadCommand::Rate(a) => load::run_rate(conn, &spec, a, &progress).await?,
         LoadCommand::Concurrency(a) => load::run_concurrency(conn, &spec, a, &progress, interlude).await?,
@@ -470,6 +462,18 @@ pub async fn execute(conn: &PolicyConnection, cmd: &LoadCommand) -> anyhow::Resu
 #[cfg(feature = "inproc")]
 async fn blocking<T: Send + 'static>(f: impl FnOnce() -> anyhow::Result<T> + Send + 'static) -> anyhow::Result<T> {
     tokio::task::spawn_blocking(f).await.context("the in-process floor's thread ended abnormally")?
+}
+
+/// One run of the floor for `duration`, as often as called (the `--floor` interlude).
+#[cfg(feature = "inproc")]
+fn floor_slice(
+    floor: Arc<std::sync::Mutex<inproc::Floor>>,
+    duration: Duration,
+) -> impl Fn() -> std::pin::Pin<Box<dyn std::future::Future<Output = anyhow::Result<()>> + Send>> + Sync {
+    move || {
+        let floor = Arc::clone(&floor);
+        Box::pin(blocking(move || lock_floor(&floor).map(|mut f| f.run(duration))))
+    }
 }
 
 #[cfg(feature = "inproc")]
